@@ -1,0 +1,93 @@
+"""Start the node: ``vimu run`` and ``python -m firmware_sim`` (same options)."""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from typing import Sequence
+
+import numpy as np
+
+from firmware_sim import scenarios
+from firmware_sim.bus import add_bus_arguments, open_from_args
+from firmware_sim.clock import RealClock, VirtualClock
+from firmware_sim.errors import VimuError
+from firmware_sim.node import Node
+from firmware_sim.scheduler import Scheduler
+from firmware_sim.sensors.bmi160 import Bmi160Noise
+from firmware_sim.store import NvStore, default_path
+
+STATUS_EVERY_S = 0.5
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_bus_arguments(parser)
+    parser.add_argument("--scenario", default="static", choices=scenarios.NAMES, help="motion source (default static)")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    parser.add_argument("--virtual-time", action="store_true",
+                        help="run on the virtual clock: deterministic, as fast as the host allows")
+    parser.add_argument("--config-store", metavar="PATH",
+                        help=f"non-volatile memory file (default {default_path()})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and the scenario")
+    parser.add_argument("--no-noise", action="store_true", help="ideal sensors: no noise, no offsets")
+    parser.add_argument("--spin-us", type=int, default=300,
+                        help="real time: sleep until this many microseconds before each tick, then spin (0: sleep only)")
+    parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _status_line(node: Node) -> str:
+    st = node.scheduler.stats
+    p50 = float(np.median(st.periods_ns)) * 1e-6 if st.periods_ns else 0.0
+    return (f"cycle p50 {p50:6.3f} ms max {st.max_period_ns * 1e-6:7.3f} ms | overruns {st.overruns} | "
+            f"frames {node.frames_sent} | send errors {node.send_errors} | base 0x{node.frames.base_id:03X}")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
+    try:
+        bus, choice = open_from_args(args)
+    except VimuError as exc:
+        print(f"vimu run: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"vimu run: bus {choice.describe()}", flush=True)
+    stop = {"flag": False}
+
+    def _on_signal(signum: int, frame: object) -> None:
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=args.spin_us * 1000)
+        node = Node(clock, port=bus, store=NvStore(args.config_store),
+                    scenario=scenarios.make(args.scenario, seed=args.seed), seed=args.seed,
+                    noise=Bmi160Noise.none() if args.no_noise else None)
+        tty = sys.stderr.isatty()
+        last = {"t": time.monotonic()}
+
+        def _on_cycle(_: Scheduler) -> None:
+            now = time.monotonic()
+            if not args.quiet and now - last["t"] >= STATUS_EVERY_S:
+                last["t"] = now
+                line = _status_line(node)
+                sys.stderr.write(("\r" + line + "\x1b[K") if tty else line + "\n")
+                sys.stderr.flush()
+
+        node.scheduler.on_cycle = _on_cycle
+        node.run(duration_s=args.duration, should_stop=lambda: stop["flag"])
+        if tty and not args.quiet:
+            sys.stderr.write("\n")
+        print(f"vimu run: stopped after {node.scheduler.stats.cycles} cycles; {_status_line(node)}",
+              file=sys.stderr, flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        bus.shutdown()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m firmware_sim", description="Run the virtual IMU node.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))

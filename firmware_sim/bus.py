@@ -1,0 +1,101 @@
+"""Which CAN bus to use, the python-can way.
+
+Order: the ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate`` flags; then python-can's own configuration
+(``can.rc``, the ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE`` environment, ``can.ini``/``~/.canrc`` files); then
+the embedded default: SocketCAN ``vcan0`` when it exists, else ``udp_multicast`` on python-can's IPv4 group
+239.74.163.2 with ``hop_limit=0`` (host-local: no packet leaves the machine).
+
+A ``udp_multicast`` bus chosen any other way also gets ``hop_limit=0`` unless a hop limit is configured
+explicitly: python-can's own default (1) would put the traffic on the local network.
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import can.util
+
+from firmware_sim.errors import BusSelectionError
+
+UDP_GROUP_IPV4 = "239.74.163.2"
+DEFAULT_VCAN = "vcan0"
+
+
+@dataclass
+class BusChoice:
+    interface: str
+    channel: Any
+    options: dict[str, Any] = field(default_factory=dict)
+    source: str = "embedded default"
+
+    def describe(self) -> str:
+        extra = " ".join(f"{k}={v}" for k, v in sorted(self.options.items()))
+        return f"{self.interface} channel {self.channel}" + (f" {extra}" if extra else "") + f" ({self.source})"
+
+    def kwargs(self) -> dict[str, Any]:
+        return {"interface": self.interface, "channel": self.channel, **self.options}
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("bus (python-can)")
+    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, virtual, udp_multicast")
+    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, PCAN_USBBUS1, 239.74.163.2")
+    g.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s, e.g. 500000")
+
+
+def vcan0_exists() -> bool:
+    return Path("/sys/class/net", DEFAULT_VCAN).exists()
+
+
+def choose(interface: str | None = None, channel: str | None = None, bitrate: int | None = None) -> BusChoice:
+    flags = {k: v for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate)) if v is not None}
+    configured: dict[str, Any] = {}
+    for layer in (can.util.load_file_config(), can.util.load_environment_config(), dict(can.rc)):
+        configured.update({k: v for k, v in layer.items() if v is not None})
+    if "bustype" in configured and "interface" not in configured:
+        configured["interface"] = configured.pop("bustype")
+    configured.pop("bustype", None)
+    merged = {**configured, **flags}
+    if "interface" in flags:
+        source = "command line"
+    elif "interface" in configured:
+        source = "python-can configuration"
+    else:
+        source = "embedded default"
+    if "interface" not in merged:
+        if vcan0_exists():
+            merged.update(interface="socketcan", channel=merged.get("channel", DEFAULT_VCAN))
+            source = "embedded default: vcan0 exists"
+        else:
+            merged = {**{k: v for k, v in merged.items() if k != "channel"}, "interface": "udp_multicast",
+                      "channel": flags.get("channel", UDP_GROUP_IPV4)}
+            source = "embedded default: no vcan0 here"
+    try:
+        cfg = dict(can.util.load_config(config=merged))
+    except (can.CanInterfaceNotImplementedError, ValueError) as exc:
+        raise BusSelectionError(f"bad bus configuration {merged}: {exc}") from exc
+    iface = cfg.pop("interface")
+    chan = cfg.pop("channel", None)
+    if iface == "udp_multicast":
+        cfg.setdefault("hop_limit", 0)
+        if chan is None:
+            chan = UDP_GROUP_IPV4
+    return BusChoice(iface, chan, cfg, source)
+
+
+def open_bus(choice: BusChoice, **extra: Any) -> can.BusABC:
+    """Open the chosen bus; a missing interface or channel is a BusSelectionError with a clear message."""
+    kw = {**choice.kwargs(), **extra}
+    try:
+        return can.Bus(**kw)
+    except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
+        raise BusSelectionError(f"cannot open the CAN bus {choice.describe()}: {exc}") from exc
+
+
+def open_from_args(args: argparse.Namespace, **extra: Any) -> tuple[can.BusABC, BusChoice]:
+    choice = choose(args.interface, args.channel, args.bitrate)
+    return open_bus(choice, **extra), choice
+

@@ -1,0 +1,121 @@
+"""The board's active configuration (its RAM image): parameters, temperature compensation, zero offsets."""
+from __future__ import annotations
+
+import binascii
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from firmware_sim import params
+from firmware_sim.errors import ConfigError
+from firmware_sim.params import PARAMS, TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES, ParamError
+
+
+def _f32(value: float) -> float:
+    """Round to the nearest float32, as the coefficient travels in the TcValue signal."""
+    return float(np.float32(value))
+
+
+def _zero_tc() -> dict[str, list[list[list[float]]]]:
+    return {q: [[[0.0] * len(TC_COEFS) for _ in TC_AXES] for _ in TC_RANGES[q]] for q in TC_QUANTITIES}
+
+
+@dataclass
+class Config:
+    """Raw parameter values by DBC signal name, plus the tables that are not single parameters."""
+
+    raw: dict[str, int] = field(default_factory=lambda: {p.signal: p.default_raw for p in PARAMS})
+    #: tempcomp[quantity][range index][axis][coef] (eq. 3.15: Comp(T) = A T^3 + B T^2 + C T + D)
+    tempcomp: dict[str, list[list[list[float]]]] = field(default_factory=_zero_tc)
+    #: offsets captured by the Zero command, subtracted from the readings (g and deg/s)
+    zero_accel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    zero_gyro: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    # --- parameters --------------------------------------------------------------------------------------------
+    def value(self, name: str) -> float:
+        p = params.get(name)
+        return p.from_raw(self.raw[p.signal])
+
+    def set_raw(self, name: str, raw: int) -> None:
+        p = params.get(name)
+        p.check_raw(int(raw))
+        self.raw[p.signal] = int(raw)
+
+    def set(self, name: str, value: float) -> None:
+        p = params.get(name)
+        self.raw[p.signal] = p.to_raw(value)
+
+    # --- temperature compensation ------------------------------------------------------------------------------
+    def tc_index(self, quantity: str, range_index: int, axis: int, coef: int) -> tuple[str, int, int, int]:
+        if quantity not in TC_QUANTITIES:
+            raise ParamError(f"tempcomp quantity {quantity!r} is not one of {TC_QUANTITIES}")
+        if not 0 <= range_index < len(TC_RANGES[quantity]):
+            raise ParamError(f"tempcomp range index {range_index} does not exist for {quantity}")
+        if not 0 <= axis < len(TC_AXES) or not 0 <= coef < len(TC_COEFS):
+            raise ParamError(f"tempcomp axis {axis} / coefficient {coef} does not exist")
+        return quantity, range_index, axis, coef
+
+    def tc_get(self, quantity: str, range_index: int, axis: int, coef: int) -> float:
+        q, r, a, c = self.tc_index(quantity, range_index, axis, coef)
+        return self.tempcomp[q][r][a][c]
+
+    def tc_set(self, quantity: str, range_index: int, axis: int, coef: int, value: float) -> None:
+        q, r, a, c = self.tc_index(quantity, range_index, axis, coef)
+        if not math.isfinite(value) or abs(value) > 3.4e38:
+            raise ParamError(f"tempcomp coefficient {value!r} is not a finite float32")
+        self.tempcomp[q][r][a][c] = _f32(value)
+
+    def tc_polynomials(self, quantity: str, range_value: int) -> np.ndarray:
+        """(3, 4) array of [A, B, C, D] per axis for the active range."""
+        r = TC_RANGES[quantity].index(range_value)
+        return np.array(self.tempcomp[quantity][r], dtype=float)
+
+    # --- serialisation -----------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "params": {p.name: self.raw[p.signal] for p in PARAMS},
+            "tempcomp": self.tempcomp,
+            "zero_accel": list(self.zero_accel),
+            "zero_gyro": list(self.zero_gyro),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        """Validate every value; raises ConfigError on anything unexpected (never a partial config)."""
+        cfg = cls()
+        try:
+            for name, raw in dict(data["params"]).items():
+                if name not in params.BY_NAME:
+                    continue  # a parameter of a newer firmware: ignore
+                if not isinstance(raw, int) or isinstance(raw, bool):
+                    raise ParamError(f"{name}: raw value {raw!r} is not an integer")
+                cfg.set_raw(name, raw)
+            tc = data.get("tempcomp", {})
+            for q in TC_QUANTITIES:
+                for r in range(len(TC_RANGES[q])):
+                    for a in range(len(TC_AXES)):
+                        for c in range(len(TC_COEFS)):
+                            cfg.tc_set(q, r, a, c, float(tc[q][r][a][c]) if q in tc else 0.0)
+            for key in ("zero_accel", "zero_gyro"):
+                vec = [float(v) for v in data.get(key, [0.0, 0.0, 0.0])]
+                if len(vec) != 3 or not all(math.isfinite(v) for v in vec):
+                    raise ConfigError(f"{key}: expected three finite numbers")
+                setattr(cfg, key, vec)
+        except ConfigError:
+            raise
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise ConfigError(f"malformed configuration: {exc!r}") from exc
+        return cfg
+
+    def canonical_bytes(self) -> bytes:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
+
+    def crc16(self) -> int:
+        """CRC-16/CCITT-FALSE of the canonical configuration (the ConfigCrc status signal)."""
+        return binascii.crc_hqx(self.canonical_bytes(), 0xFFFF)
+
+    def copy(self) -> "Config":
+        return Config.from_dict(json.loads(self.canonical_bytes()))

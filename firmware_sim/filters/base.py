@@ -1,0 +1,41 @@
+"""The filter interface: ``step(sample, dt) -> Attitude`` and ``reset()``."""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """What the read-sensors task hands to the filter, in the board's units."""
+
+    t: float
+    accel_g: np.ndarray  # specific force, g, FRD
+    gyro_dps: np.ndarray  # body rates, deg/s, FRD
+    temp_c: float
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """Euler angles ZYX in degrees."""
+
+    roll: float
+    pitch: float
+    yaw: float
+    valid: bool = True
+    fallback: bool = False
+
+
+class Filter(ABC):
+    name: str = "?"
+    code: int = -1
+
+    @abstractmethod
+    def step(self, sample: ImuSample, dt: float) -> Attitude:
+        """Advance by ``dt`` seconds with ``sample`` and return the estimate."""
+
+    @abstractmethod
+    def reset(self, attitude: Attitude | None = None) -> None:
+        """Forget the state; start from ``attitude`` (or initialise from the next sample)."""

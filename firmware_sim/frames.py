@@ -1,0 +1,114 @@
+"""Every frame the board sends or receives, encoded and decoded through cantools and ``dbc/vimu.dbc``.
+
+The DBC defines the output frames at the default base ID 0x100 (``IMU_Accel`` = base+0 ... ``IMU_StatusTasks`` =
+base+4). When the configured base ID moves, every output frame moves by the same offset; ``IMU_Config`` (0x0E5,
+reserved by the datasheet) and the emulated pin frame ``SIM_Pins`` never move.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import can
+from cantools.database.can import Database, Message
+
+import dbc
+
+DBC_BASE_ID = 0x100
+CONFIG_ID = 0x0E5
+OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_StatusTasks")
+FIXED_NAMES = ("IMU_Config", "SIM_Pins")
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A received frame decoded through the DBC."""
+
+    name: str
+    signals: dict[str, Any]
+    message: can.Message
+
+
+class Frames:
+    """The DBC at a given base ID: encode by message name, decode any received frame."""
+
+    def __init__(self, base_id: int = DBC_BASE_ID, database: Database | None = None) -> None:
+        self.db = database if database is not None else dbc.load()
+        self._msgs: dict[str, Message] = {m.name: m for m in self.db.messages}
+        # signal ranges for clamping (saturating) before a strict encode
+        self._limits: dict[str, dict[str, tuple[float, float]]] = {
+            m.name: {
+                s.name: (float(s.minimum), float(s.maximum))
+                for s in m.signals
+                if s.minimum is not None and s.maximum is not None
+            }
+            for m in self.db.messages
+        }
+        self.base_id = DBC_BASE_ID
+        self.set_base(base_id)
+
+    # --- IDs -----------------------------------------------------------------------------------------------
+    def set_base(self, base_id: int) -> None:
+        self.base_id = int(base_id)
+        self._ids = {name: self.frame_id(name) for name in self._msgs}
+        self._by_id = {fid: self._msgs[name] for name, fid in self._ids.items()}
+
+    def frame_id(self, name: str) -> int:
+        """The arbitration ID of a message at the current base ID."""
+        dbc_id = self._msgs[name].frame_id
+        if name in OUTPUT_NAMES:
+            return dbc_id - DBC_BASE_ID + self.base_id
+        return dbc_id
+
+    def message(self, name: str) -> Message:
+        return self._msgs[name]
+
+    def output_ids(self) -> list[int]:
+        return [self._ids[n] for n in OUTPUT_NAMES]
+
+    # --- encode / decode -----------------------------------------------------------------------------------
+    def encode_data(self, name: str, signals: Mapping[str, Any], clamp: bool = True, scaling: bool = True) -> bytes:
+        """The payload of ``name``; numeric values outside the DBC range saturate at it when ``clamp``.
+
+        ``scaling=False`` takes raw signal values (as the 0x0E5 protocol carries them) and never clamps.
+        """
+        msg = self._msgs[name]
+        if not scaling:
+            return bytes(msg.encode(dict(signals), scaling=False, padding=False, strict=True))
+        if clamp:
+            limits = self._limits[name]
+            data = dict(signals)
+            for key, value in data.items():
+                lim = limits.get(key)
+                if lim is not None and isinstance(value, (int, float)):
+                    lo, hi = lim
+                    if value < lo:
+                        data[key] = lo
+                    elif value > hi:
+                        data[key] = hi
+            signals = data
+        return bytes(msg.encode(dict(signals), scaling=True, padding=False, strict=True))
+
+    def encode(self, name: str, signals: Mapping[str, Any], clamp: bool = True, scaling: bool = True) -> can.Message:
+        """A python-can message ready to send."""
+        msg = self._msgs[name]
+        return can.Message(
+            arbitration_id=self._ids[name],
+            data=self.encode_data(name, signals, clamp, scaling),
+            is_extended_id=msg.is_extended_frame,
+        )
+
+    def lookup(self, arbitration_id: int, is_extended_id: bool = False) -> Message | None:
+        msg = self._by_id.get(arbitration_id)
+        if msg is None or msg.is_extended_frame != is_extended_id:
+            return None
+        return msg
+
+    def decode(self, message: can.Message, decode_choices: bool = True, scaling: bool = True) -> Decoded | None:
+        """Decode a received frame; ``None`` for an ID the DBC does not know. Raises cantools' DecodeError."""
+        msg = self.lookup(message.arbitration_id, message.is_extended_id)
+        if msg is None or message.is_remote_frame or message.is_error_frame:
+            return None
+        values = msg.decode(bytes(message.data), decode_choices=decode_choices, scaling=scaling,
+                            allow_truncated=False)
+        return Decoded(msg.name, dict(values), message)  # type: ignore[arg-type]

@@ -1,0 +1,286 @@
+"""The board: sensors -> filter -> CAN, driven by the scheduler.
+
+One firmware code path whether the node runs on a bus (``port`` is a python-can ``BusABC``), in virtual time
+(``VirtualClock``), or offline (no port: frames are still encoded, and handed to ``sink`` if one is given).
+
+The three tasks of each cycle (thesis section 3.6):
+
+1. ``read_sensors``: sample the scenario's truth through the BMI160 model, convert the registers to g, deg/s and
+   degC, subtract the temperature compensation curves (eqs. 3.14-3.15) and the zero offsets.
+2. ``run_filter``: one step of the selected filter with the measured time since the previous sample.
+3. ``transmit``: serve the 0x0E5 requests that arrived (the CAN RX FIFO), then send the accel, gyro and angle
+   frames, and the two status frames at 10 Hz.
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+from typing import Callable
+
+import can
+import numpy as np
+
+from firmware_sim import filters
+from firmware_sim.clock import Clock
+from firmware_sim.config import Config
+from firmware_sim.errors import ConfigError, StoreError
+from firmware_sim.filters.base import Attitude, ImuSample
+from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.protocol import ConfigServer
+from firmware_sim.scenarios import Scenario
+from firmware_sim.scenarios.static import Static
+from firmware_sim.scheduler import CostModel, Scheduler
+from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from firmware_sim.store import NvStore
+
+log = logging.getLogger("vimu.node")
+
+STATUS_PERIOD_NS = 100_000_000
+SEND_ERROR_HOLD_NS = 1_000_000_000
+ZERO_SAMPLES = 32
+RX_FIFO_DEPTH = 64
+SEND_TIMEOUT_S = 0.002
+PIN_ID = 0x7F0
+
+
+class Node:
+    def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
+                 scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
+                 cost_model: CostModel | None = None,
+                 sink: Callable[[can.Message], None] | None = None) -> None:
+        self.clock = clock
+        self.port = port
+        self.store = store
+        self.scenario = scenario if scenario is not None else Static(seed=seed)
+        self.sink = sink
+        self.frames = Frames()
+        self.server = ConfigServer(self.frames, self)
+        self.rng = np.random.default_rng(seed)
+        self.imu = Bmi160(self.rng, noise if noise is not None else Bmi160Noise())
+        self.scheduler = Scheduler(clock, 10_000_000, [
+            ("read", self.read_sensors), ("filter", self.run_filter), ("transmit", self.transmit)],
+            cost_model)
+        self.config = Config()
+        self.filter: filters.Filter | None = None
+        self.sample: ImuSample | None = None
+        self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)
+        self.t0_ns = clock.now_ns()
+        # counters
+        self.frames_sent = 0
+        self.send_errors = 0
+        self.rx_errors = 0
+        self._last_send_error_ns: int | None = None
+        self._angle_counter = 0
+        self._status_counter = 0
+        self._next_status_ns = 0
+        self._prev_sample_t: float | None = None
+        self._zero_buf: deque[np.ndarray] = deque(maxlen=ZERO_SAMPLES)
+        self._zero_input = False
+        self._reset_pending = False
+        self._inbox: deque[can.Message] = deque()
+        self.store_status = "none"
+        self.store_write_failed = False
+        self.active_bitrate = 0
+        self.boots = 0
+        self._setup_rx_filters()
+        self.boot()
+
+    # --- life cycle ------------------------------------------------------------------------------------------
+    def boot(self) -> None:
+        """Power-on or reset: load the non-volatile store, apply it, lock the configuration."""
+        if self.store is not None:
+            result = self.store.load()
+            self.config = result.config
+            self.store_status = result.status
+            (log.error if result.status == "corrupt" else log.info)("%s", result.message)
+        else:
+            self.config = Config()
+            self.store_status = "none"
+        self.server.lock()
+        self.filter = None
+        self._prev_sample_t = None
+        self._zero_buf.clear()
+        self.apply_config()
+        self.active_bitrate = int(self.config.value("bitrate"))
+        self.scheduler.stats.reset_max()
+        self.boots += 1
+
+    def apply_config(self) -> None:
+        """Make the RAM configuration effective (all parameters but the bit rate act at once)."""
+        cfg = self.config
+        self.frames.set_base(cfg.raw["CanBaseId"])
+        rate = float(cfg.value("rate"))
+        self.scheduler.period_ns = round(1e9 / rate)
+        self.imu.configure(int(cfg.value("accel-range")), int(cfg.value("gyro-range")),
+                           float(cfg.value("accel-cutoff")), float(cfg.value("gyro-cutoff")), rate)
+        code = cfg.raw["FilterType"]
+        alpha = float(cfg.value("cf-alpha"))
+        if self.filter is None or self.filter.code != code:
+            self.filter = filters.make(code, alpha=alpha)
+        elif hasattr(self.filter, "alpha"):
+            self.filter.alpha = alpha  # type: ignore[attr-defined]
+        self._tc_accel = cfg.tc_polynomials("accel", int(cfg.value("accel-range")))
+        self._tc_gyro = cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))
+        self._zero_accel = np.array(cfg.zero_accel)
+        self._zero_gyro = np.array(cfg.zero_gyro)
+        self.config_crc = cfg.crc16()
+
+    # --- Device interface of the config protocol -------------------------------------------------------------
+    def save(self) -> None:
+        if self.store is None:
+            self.store_write_failed = True
+            raise StoreError("this node runs without a non-volatile store")
+        try:
+            self.store.save(self.config)
+        except StoreError:
+            self.store_write_failed = True
+            raise
+        self.store_write_failed = False
+
+    def restore_defaults(self) -> None:
+        self.config = Config()
+        self.apply_config()
+
+    def request_reset(self) -> None:
+        self._reset_pending = True
+
+    def zero(self) -> None:
+        """Capture the current offsets: the mean of the last readings becomes (0, 0, -1 g) and 0 deg/s."""
+        if len(self._zero_buf) < ZERO_SAMPLES:
+            raise ConfigError(f"zero needs {ZERO_SAMPLES} samples, {len(self._zero_buf)} so far")
+        mean = np.mean(np.array(self._zero_buf), axis=0)
+        self.config.zero_accel = [float(v) for v in mean[:3] - np.array([0.0, 0.0, -1.0])]
+        self.config.zero_gyro = [float(v) for v in mean[3:]]
+        self.apply_config()
+        log.info("zero offsets captured: accel %s g, gyro %s deg/s", self.config.zero_accel, self.config.zero_gyro)
+
+    def set_zero_input(self, grounded: bool) -> None:
+        """The datasheet's zero-offset input pin: grounding it (an open -> grounded edge) captures the offsets."""
+        if grounded and not self._zero_input:
+            try:
+                self.zero()
+            except ConfigError as exc:
+                log.warning("zero input ignored: %s", exc)
+        self._zero_input = grounded
+
+    def inject(self, msg: can.Message) -> None:
+        """Queue a received frame (offline runs and tests without a bus)."""
+        self._inbox.append(msg)
+
+    # --- the three tasks -------------------------------------------------------------------------------------
+    def read_sensors(self) -> None:
+        t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
+        truth = self.scenario.sample(t)
+        reading = self.imu.read(truth)
+        temp = self.imu.temperature_c(reading)
+        powers = np.array([temp ** 3, temp ** 2, temp, 1.0])
+        accel = self.imu.accel_g(reading) - self._tc_accel @ powers
+        gyro = self.imu.gyro_dps(reading) - self._tc_gyro @ powers
+        self._zero_buf.append(np.concatenate((accel, gyro)))
+        self.sample = ImuSample(t, accel - self._zero_accel, gyro - self._zero_gyro, temp)
+        self.saturated = reading.accel_saturated or reading.gyro_saturated
+
+    def run_filter(self) -> None:
+        s = self.sample
+        assert s is not None and self.filter is not None
+        dt = self.scheduler.period_ns * 1e-9 if self._prev_sample_t is None else s.t - self._prev_sample_t
+        self._prev_sample_t = s.t
+        self.attitude = self.filter.step(s, dt)
+
+    def transmit(self) -> None:
+        self._service_rx()
+        s, a = self.sample, self.attitude
+        assert s is not None and self.filter is not None
+        f = self.frames
+        ax, ay, az = s.accel_g
+        gx, gy, gz = s.gyro_dps
+        self._send(f.encode("IMU_Accel", {"AccelX": ax, "AccelY": ay, "AccelZ": az}))
+        self._send(f.encode("IMU_Gyro", {"GyroX": gx, "GyroY": gy, "GyroZ": gz, "Temperature": s.temp_c}))
+        self._angle_counter = (self._angle_counter + 1) & 0xFF
+        self._send(f.encode("IMU_Angles", {
+            "Roll": a.roll, "Pitch": a.pitch, "Yaw": a.yaw, "AngleFilter": self.filter.code,
+            "AngleValid": int(a.valid), "AngleFallback": int(a.fallback), "AngleCounter": self._angle_counter}))
+        now = self.clock.now_ns()
+        if now >= self._next_status_ns:
+            self._next_status_ns = max(self._next_status_ns + STATUS_PERIOD_NS, now - STATUS_PERIOD_NS // 2)
+            self._send_status(now)
+        if self._reset_pending:
+            self._reset_pending = False
+            self.boot()
+
+    # --- CAN -------------------------------------------------------------------------------------------------
+    def _setup_rx_filters(self) -> None:
+        """Kernel filters where the interface has them (SocketCAN); elsewhere the node filters by itself, so
+        that ``recv(0)`` returning None always means an empty FIFO."""
+        self._rx_ids = {CONFIG_ID, PIN_ID}
+        if self.port is None:
+            return
+        try:
+            self.port.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self._rx_ids])
+            if not getattr(self.port, "_is_filtered", False):
+                self.port.set_filters(None)
+        except (can.CanError, NotImplementedError, OSError):
+            self.port.set_filters(None)
+
+    def _service_rx(self) -> None:
+        now = self.clock.now_ns()
+        for _ in range(RX_FIFO_DEPTH):
+            if self._inbox:
+                msg: can.Message | None = self._inbox.popleft()
+            elif self.port is not None:
+                try:
+                    msg = self.port.recv(0.0)
+                except (can.CanError, OSError, ValueError) as exc:  # a malformed packet must not stop the node
+                    self.rx_errors += 1
+                    log.warning("receive error: %s", exc)
+                    continue
+            else:
+                msg = None
+            if msg is None:
+                break
+            if msg.arbitration_id not in self._rx_ids or msg.is_extended_id:
+                continue
+            if msg.arbitration_id == CONFIG_ID:
+                response = self.server.handle(msg, now)
+                if response is not None:
+                    self._send(response)
+            elif msg.arbitration_id == PIN_ID and len(msg.data) >= 1 and not msg.is_remote_frame:
+                self.set_zero_input(bool(msg.data[0] & 0x01))
+
+    def _send(self, msg: can.Message) -> None:
+        if self.sink is not None:
+            self.sink(msg)
+        if self.port is None:
+            self.frames_sent += 1
+            return
+        try:
+            self.port.send(msg, timeout=SEND_TIMEOUT_S)
+        except (can.CanError, OSError) as exc:
+            self.send_errors += 1
+            if self._last_send_error_ns is None:
+                log.warning("send failed: %s", exc)
+            self._last_send_error_ns = self.clock.now_ns()
+            return
+        self.frames_sent += 1
+
+    def _send_status(self, now: int) -> None:
+        st = self.scheduler.stats
+        code = self.filter.code if self.filter is not None else 0
+        send_failed = self._last_send_error_ns is not None and now - self._last_send_error_ns < SEND_ERROR_HOLD_NS
+        self._status_counter = (self._status_counter + 1) & 0xFF
+        self._send(self.frames.encode("IMU_Status", {
+            "CycleTimeLast": st.last_period_ns * 1e-6, "CycleTimeMax": st.max_period_ns * 1e-6,
+            "OverrunCount": min(st.overruns, 65535), "ActiveFilter": code,
+            "FallbackActive": int(self.attitude.fallback), "ErrSendFailed": int(send_failed),
+            "ErrStoreCorrupt": int(self.store_status == "corrupt"), "ErrStoreWrite": int(self.store_write_failed),
+            "ConfigUnlocked": int(self.server.unlocked(now)), "FrameCounter": self._status_counter}))
+        tasks = st.last_task_ns
+        self._send(self.frames.encode("IMU_StatusTasks", {
+            "TaskReadTime": tasks.get("read", 0) * 1e-6, "TaskFilterTime": tasks.get("filter", 0) * 1e-6,
+            "TaskTransmitTime": tasks.get("transmit", 0) * 1e-6, "ConfigCrc": self.config_crc}))
+
+    # --- running ---------------------------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None, cycles: int | None = None,
+            should_stop: Callable[[], bool] | None = None) -> None:
+        until = None if duration_s is None else self.clock.now_ns() + int(duration_s * 1e9)
+        self.scheduler.run(cycles=cycles, until_ns=until, should_stop=should_stop)

@@ -1,0 +1,209 @@
+"""The configuration parameter table: one row per 0x0E5 parameter.
+
+A row names the parameter (CLI name), its DBC signal (which is also its 0x0E5 command), its default and when it
+takes effect. Everything else (unit, range, resolution, allowed values, encoding) is read from the DBC signal, so
+the node's range checks, the CLI's parsing and listing, and the store all follow ``dbc/vimu.dbc``. A new parameter
+is one row here and one signal there.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable
+
+from cantools.database.can import Signal
+
+import dbc
+from firmware_sim.errors import ConfigError
+from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES
+
+CONFIG_MESSAGE = "IMU_Config"
+#: first ID after the output block, and the emulated pin frame: the base ID must keep clear of them
+_PIN_ID = 0x7F0
+
+
+class ParamError(ConfigError):
+    """A value the parameter does not accept; ``reason`` is the DBC ErrorCode name the node answers with."""
+
+    def __init__(self, message: str, reason: str = "OutOfRange") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def _check_base_id(raw: int) -> None:
+    block = range(raw, raw + len(OUTPUT_NAMES))
+    if CONFIG_ID in block:
+        raise ParamError(f"base ID 0x{raw:03X} would put an output frame on the reserved ID 0x0E5")
+    if _PIN_ID in block:
+        raise ParamError(f"base ID 0x{raw:03X} would put an output frame on the pin frame 0x{_PIN_ID:03X}")
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    signal: str
+    default: float
+    effect: str = "immediate"  # or "reset"
+    doc: str = ""
+    check: Callable[[int], None] | None = field(default=None, compare=False)
+
+    # --- from the DBC ----------------------------------------------------------------------------------------
+    @cached_property
+    def dbc_signal(self) -> Signal:
+        return dbc.load().get_message_by_name(CONFIG_MESSAGE).get_signal_by_name(self.signal)
+
+    @cached_property
+    def command(self) -> int:
+        """The 0x0E5 command (multiplexer value) that reads and writes this parameter."""
+        ids = self.dbc_signal.multiplexer_ids
+        assert ids and len(ids) == 1, self.signal
+        return ids[0]
+
+    @property
+    def unit(self) -> str:
+        return self.dbc_signal.unit or ""
+
+    @property
+    def scale(self) -> float:
+        return float(self.dbc_signal.scale)
+
+    @cached_property
+    def choices(self) -> dict[int, str]:
+        """Allowed raw values and their names, when the parameter is an enumeration."""
+        ch = self.dbc_signal.choices or {}
+        return {int(k): str(v) for k, v in ch.items()}
+
+    @property
+    def minimum(self) -> float:
+        return float(self.dbc_signal.minimum)
+
+    @property
+    def maximum(self) -> float:
+        return float(self.dbc_signal.maximum)
+
+    @property
+    def default_raw(self) -> int:
+        return self.to_raw(self.default)
+
+    # --- conversions -----------------------------------------------------------------------------------------
+    def to_raw(self, value: float) -> int:
+        """Physical value -> raw integer, checked against the DBC range and allowed values."""
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ParamError(f"{self.name}: {value!r} is not a finite number")
+        sig = self.dbc_signal
+        raw_f = (float(value) - float(sig.offset)) / self.scale
+        raw = round(raw_f)
+        if abs(raw - raw_f) > 1e-6 * max(1.0, abs(raw_f)):
+            raise ParamError(f"{self.name}: {value} is not a multiple of the resolution {self.scale:g} {self.unit}")
+        self.check_raw(raw)
+        return raw
+
+    def from_raw(self, raw: int) -> float:
+        sig = self.dbc_signal
+        value = raw * self.scale + float(sig.offset)
+        return int(value) if self.scale == 1 and float(sig.offset) == 0 else value
+
+    def check_raw(self, raw: int) -> None:
+        """Raise ParamError unless ``raw`` is a value this parameter may take."""
+        if self.choices:
+            if raw not in self.choices:
+                allowed = ", ".join(self.choices.values())
+                raise ParamError(f"{self.name}: {self.format_raw(raw)} is not one of {allowed}")
+        else:
+            value = raw * self.scale + float(self.dbc_signal.offset)
+            lo, hi = self.minimum, self.maximum
+            tol = self.scale / 2
+            if not (lo - tol <= value <= hi + tol):
+                raise ParamError(f"{self.name}: {value:g} {self.unit} is outside {lo:g}..{hi:g} {self.unit}".rstrip())
+        if self.check is not None:
+            self.check(raw)
+
+    # --- human text ------------------------------------------------------------------------------------------
+    def parse(self, text: str) -> int:
+        """Human text ('8g', '500k', '0x200', '20.25', 'cf') -> raw value. Raises ParamError."""
+        t = text.strip()
+        for raw, label in self.choices.items():
+            if t.lower() == label.lower():
+                return raw
+        candidates = [t]
+        unit = self.unit.lower()
+        low = t.lower()
+        for suffix in {unit, "dps", "hz", "g", "ut"}:
+            if suffix and low.endswith(suffix) and len(low) > len(suffix):
+                candidates.append(t[: -len(suffix)].strip())
+        for cand in candidates:
+            try:
+                number: float = int(cand, 0)
+            except ValueError:
+                try:
+                    number = float(cand)
+                except ValueError:
+                    continue
+            return self.to_raw(number)
+        hint = f" (one of {', '.join(self.choices.values())})" if self.choices else ""
+        raise ParamError(f"{self.name}: cannot read {text!r}{hint}")
+
+    def format_raw(self, raw: int) -> str:
+        if raw in self.choices:
+            return self.choices[raw]
+        if self.signal == "CanBaseId":
+            return f"0x{raw:03X}"
+        value = self.from_raw(raw)
+        text = f"{value:g}" if isinstance(value, float) else str(value)
+        return f"{text} {self.unit}".strip()
+
+    def describe_range(self) -> str:
+        if self.choices:
+            return "|".join(self.choices.values())
+        if self.signal == "CanBaseId":
+            return f"0x000..0x{int(self.maximum):03X}"
+        return f"{self.minimum:g}..{self.maximum:g} {self.unit}".strip()
+
+
+def _filter_check(raw: int) -> None:
+    from firmware_sim.filters import available  # the filters that exist in this firmware
+
+    if raw not in available():
+        raise ParamError(f"filter code {raw} is not implemented in this firmware", reason="NotSupported")
+
+
+PARAMS: tuple[Param, ...] = (
+    Param("can-id", "CanBaseId", DBC_BASE_ID, doc="base CAN ID of the output frames", check=_check_base_id),
+    Param("bitrate", "Bitrate", 1000, effect="reset", doc="CAN bit rate"),
+    Param("accel-range", "AccelRange", 8, doc="accelerometer range"),
+    Param("gyro-range", "GyroRange", 250, doc="gyroscope range"),
+    Param("accel-cutoff", "AccelCutoff", 20.25, doc="accelerometer 3 dB cut-off"),
+    Param("gyro-cutoff", "GyroCutoff", 20.8, doc="gyroscope 3 dB cut-off"),
+    Param("filter", "FilterType", 0, doc="attitude filter", check=_filter_check),
+    Param("rate", "OutputRate", 100, doc="cycle rate (timer tick)"),
+    Param("cf-alpha", "CfAlpha", 0.98, doc="complementary filter weight alpha (eq. 3.5)"),
+    Param("mag-offset-x", "MagOffsetX", 0.0, doc="magnetometer hard-iron offset x"),
+    Param("mag-offset-y", "MagOffsetY", 0.0, doc="magnetometer hard-iron offset y"),
+    Param("mag-offset-z", "MagOffsetZ", 0.0, doc="magnetometer hard-iron offset z"),
+)
+
+BY_NAME: dict[str, Param] = {p.name: p for p in PARAMS}
+BY_SIGNAL: dict[str, Param] = {p.signal: p for p in PARAMS}
+
+
+def get(name: str) -> Param:
+    """The parameter by CLI name or DBC signal name."""
+    p = BY_NAME.get(name) or BY_SIGNAL.get(name)
+    if p is None:
+        raise ConfigError(f"unknown parameter {name!r}; known: {', '.join(BY_NAME)}")
+    return p
+
+
+def by_command(command: int) -> Param | None:
+    for p in PARAMS:
+        if p.command == command:
+            return p
+    return None
+
+
+# --- temperature compensation table (eq. 3.15), addressed by TcQuantity/TcAxis/TcRange/TcCoef ------------------
+TC_QUANTITIES = ("accel", "gyro")
+TC_RANGES = {"accel": (2, 4, 8, 16), "gyro": (125, 250, 500, 1000, 2000)}
+TC_AXES = ("x", "y", "z")
+TC_COEFS = ("A", "B", "C", "D")

@@ -1,0 +1,233 @@
+"""The 0x0E5 configuration protocol, node side.
+
+Every frame on 0x0E5 is 8 bytes: ``Command`` (the multiplexer), ``Response`` (0 request, 1 response), ``Write``
+(parameter commands: 0 read, 1 write), ``ErrorCode`` (responses: 0 ACK, otherwise the NACK reason), and the
+command's own signals; all named in the DBC. Every request gets exactly one response:
+
+* a parameter command (``CanBaseId`` ... ``MagOffsetZ``) reads or writes that parameter; the response carries the
+  value (the new one after a write, the unchanged one after a NACK);
+* ``TempComp`` reads or writes one coefficient of eq. 3.15, addressed by quantity, axis, range and coefficient;
+* ``Unlock`` (with the key), ``Lock``, ``Save`` (to non-volatile memory), ``Defaults`` (restore the defaults in
+  RAM; ``Save`` makes them permanent), ``Reset`` (reboot: reload the store, apply the bit rate, lock), ``Zero``
+  (capture the current offsets), ``Identify`` (firmware and protocol version).
+
+Writes (parameter and TempComp writes, Save, Defaults, Zero) need an Unlock first; the lock returns on Reset, on
+Lock, and :data:`LOCK_TIMEOUT_S` after the last accepted write or unlock. Unknown command, wrong DLC, out-of-range
+value, write while locked: NACK, and nothing changes. A request the node cannot parse at all is answered with
+``Command=Invalid`` and the rejected command byte.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Any, Protocol
+
+import can
+from cantools.database.errors import DecodeError
+
+from firmware_sim import FIRMWARE_VERSION, HARDWARE_REVISION, PROTOCOL_VERSION, params
+from firmware_sim.config import Config
+from firmware_sim.errors import ConfigError, StoreError
+from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.params import TC_AXES, TC_QUANTITIES, ParamError
+
+UNLOCK_KEY = 0x554D4956  # bytes 56 49 4D 55, "VIMU"
+LOCK_TIMEOUT_S = 30.0
+CONFIG_DLC = 8
+MESSAGE = "IMU_Config"
+
+log = logging.getLogger("vimu.protocol")
+
+
+def _error_codes() -> dict[str, int]:
+    sig = Frames().message(MESSAGE).get_signal_by_name("ErrorCode")
+    return {str(name): int(code) for code, name in sig.choices.items()}
+
+
+def _commands() -> dict[str, int]:
+    sig = Frames().message(MESSAGE).get_signal_by_name("Command")
+    return {str(name): int(code) for code, name in sig.choices.items()}
+
+
+ERROR_CODES = _error_codes()
+ERROR_NAMES = {v: k for k, v in ERROR_CODES.items()}
+COMMANDS = _commands()
+COMMAND_NAMES = {v: k for k, v in COMMANDS.items()}
+
+
+def filler_values(command: int) -> dict[str, Any]:
+    """Every signal of ``command``'s multiplexed group at its smallest legal raw value (0 where 0 is legal): the
+    payload of a request that reads, or of a NACK that carries no value."""
+    out: dict[str, Any] = {}
+    msg = Frames().message(MESSAGE)
+    for sig in msg.signals:
+        if sig.multiplexer_ids and command in sig.multiplexer_ids:
+            lo = float(sig.minimum) if sig.minimum is not None else 0.0
+            raw = 0 if lo <= 0 else int(round((lo - float(sig.offset)) / float(sig.scale)))
+            out[sig.name] = 0.0 if sig.is_float else raw
+    return out
+
+
+class Device(Protocol):
+    """What the protocol needs from the board."""
+
+    config: Config
+
+    def apply_config(self) -> None: ...
+    def save(self) -> None: ...  # raises StoreError
+    def restore_defaults(self) -> None: ...
+    def request_reset(self) -> None: ...
+    def zero(self) -> None: ...  # raises ConfigError when no data to zero on
+
+
+class ConfigServer:
+    def __init__(self, frames: Frames, device: Device) -> None:
+        self.frames = frames
+        self.device = device
+        self._msg = frames.message(MESSAGE)
+        self.unlocked_until_ns: int | None = None
+        self.requests = 0
+        self.nacks = 0
+
+    # --- lock ------------------------------------------------------------------------------------------------
+    def unlocked(self, now_ns: int) -> bool:
+        return self.unlocked_until_ns is not None and now_ns < self.unlocked_until_ns
+
+    def lock(self) -> None:
+        self.unlocked_until_ns = None
+
+    def _touch(self, now_ns: int) -> None:
+        self.unlocked_until_ns = now_ns + int(LOCK_TIMEOUT_S * 1e9)
+
+    # --- requests --------------------------------------------------------------------------------------------
+    def _reply(self, command: int, error: str = "Ack", write: int = 0, **values: Any) -> can.Message:
+        signals = {"Command": command, "Response": 1, "Write": write, "ErrorCode": ERROR_CODES[error]}
+        signals.update(values)
+        if error != "Ack":
+            self.nacks += 1
+        return self.frames.encode(MESSAGE, signals, scaling=False)
+
+    def _invalid(self, rejected: int, error: str) -> can.Message:
+        return self._reply(COMMANDS["Invalid"], error, RejectedCommand=rejected & 0xFF)
+
+    def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
+        """The response to one frame on 0x0E5, or None when the frame is not a request (e.g. a response)."""
+        try:
+            return self._handle(msg, now_ns)
+        except Exception:  # never let one frame crash the node
+            log.exception("internal error while handling %s", msg)
+            return self._invalid(bytes(msg.data)[0] if msg.data else 0xFF, "BadRequest")
+
+    def _handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
+        if msg.arbitration_id != CONFIG_ID or msg.is_extended_id or msg.is_error_frame:
+            return None
+        data = bytes(msg.data)
+        if msg.is_remote_frame or len(data) != CONFIG_DLC:
+            if len(data) >= 2 and data[1] & 0x01:
+                return None  # a (malformed) response from someone else: not ours to answer
+            self.requests += 1
+            command = data[0] if data else COMMANDS["Invalid"]
+            if command in COMMAND_NAMES and command != COMMANDS["Invalid"]:
+                return self._reply(command, "WrongDlc", **self._zero_values(command))
+            return self._invalid(command, "WrongDlc")
+        if data[1] & 0x01:
+            return None  # a response (ours, echoed, or another node's)
+        self.requests += 1
+        try:
+            req = self._msg.decode(data, decode_choices=False, scaling=False)
+        except DecodeError:
+            return self._invalid(data[0], "UnknownCommand")
+        command = int(req["Command"])
+        if command == COMMANDS["Invalid"]:
+            return self._invalid(command, "UnknownCommand")
+        if int(req["ErrorCode"]) != 0:
+            return self._reply(command, "BadRequest", int(req["Write"]), **self._zero_values(command))
+        return self._dispatch(command, req, now_ns)
+
+    @staticmethod
+    def _zero_values(command: int) -> dict[str, Any]:
+        return filler_values(command)
+
+    def _dispatch(self, command: int, req: dict[str, Any], now_ns: int) -> can.Message:
+        name = COMMAND_NAMES[command]
+        dev = self.device
+        write = int(req["Write"])
+        p = params.by_command(command)
+        if p is not None:
+            current = dev.config.raw[p.signal]
+            if not write:
+                return self._reply(command, **{p.signal: current})
+            if not self.unlocked(now_ns):
+                return self._reply(command, "Locked", 1, **{p.signal: current})
+            raw = int(req[p.signal])
+            try:
+                p.check_raw(raw)
+            except ParamError as exc:
+                log.info("NACK %s: %s", name, exc)
+                return self._reply(command, exc.reason, 1, **{p.signal: current})
+            dev.config.raw[p.signal] = raw
+            dev.apply_config()
+            self._touch(now_ns)
+            return self._reply(command, write=1, **{p.signal: raw})
+        if name == "TempComp":
+            return self._tempcomp(command, req, write, now_ns)
+        if name == "Unlock":
+            key = int(req["UnlockKey"])
+            if key != UNLOCK_KEY:
+                self.lock()
+                return self._reply(command, "BadKey", UnlockKey=0)
+            self._touch(now_ns)
+            return self._reply(command, UnlockKey=key)
+        if name == "Lock":
+            self.lock()
+            return self._reply(command)
+        if name == "Identify":
+            major, minor, patch = FIRMWARE_VERSION
+            return self._reply(command, ProtocolVersion=PROTOCOL_VERSION, FwMajor=major, FwMinor=minor,
+                               FwPatch=patch, HwRevision=HARDWARE_REVISION)
+        if name == "Reset":
+            dev.request_reset()
+            return self._reply(command)
+        # the remaining commands write
+        if not self.unlocked(now_ns):
+            return self._reply(command, "Locked")
+        if name == "Save":
+            try:
+                dev.save()
+            except StoreError as exc:
+                log.error("%s", exc)
+                return self._reply(command, "StoreFailed")
+        elif name == "Defaults":
+            dev.restore_defaults()
+        elif name == "Zero":
+            try:
+                dev.zero()
+            except ConfigError as exc:
+                log.info("NACK Zero: %s", exc)
+                return self._reply(command, "Busy")
+        else:  # a command in the DBC this firmware does not implement
+            return self._reply(command, "NotSupported", **self._zero_values(command))
+        self._touch(now_ns)
+        return self._reply(command)
+
+    def _tempcomp(self, command: int, req: dict[str, Any], write: int, now_ns: int) -> can.Message:
+        q, a, r, c = int(req["TcQuantity"]), int(req["TcAxis"]), int(req["TcRange"]), int(req["TcCoef"])
+        addr = {"TcQuantity": q, "TcAxis": a, "TcRange": r, "TcCoef": c}
+        cfg = self.device.config
+        try:
+            quantity = TC_QUANTITIES[q]
+            if a >= len(TC_AXES):
+                raise ParamError(f"axis {a}")
+            current = cfg.tc_get(quantity, r, a, c)
+        except (IndexError, ParamError):
+            return self._reply(command, "OutOfRange", write, **addr, TcValue=0.0)
+        if not write:
+            return self._reply(command, **addr, TcValue=current)
+        if not self.unlocked(now_ns):
+            return self._reply(command, "Locked", 1, **addr, TcValue=current)
+        try:
+            cfg.tc_set(quantity, r, a, c, float(req["TcValue"]))
+        except ParamError:
+            return self._reply(command, "OutOfRange", 1, **addr, TcValue=current)
+        self.device.apply_config()
+        self._touch(now_ns)
+        return self._reply(command, write=1, **addr, TcValue=cfg.tc_get(quantity, r, a, c))

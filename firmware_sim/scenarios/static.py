@@ -1,0 +1,23 @@
+"""The board level and at rest."""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_sim.kinematics import specific_force
+from firmware_sim.scenarios.base import Scenario, Truth
+
+_ZERO = np.zeros(3)
+
+
+class Static(Scenario):
+    name = "static"
+
+    def __init__(self, seed: int = 0, roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0,
+                 ambient_c: float = 25.0) -> None:
+        super().__init__(seed)
+        self.euler = np.array([roll, pitch, yaw], dtype=float)
+        self._f = specific_force(roll, pitch, yaw, _ZERO)
+        self.ambient_c = ambient_c
+
+    def sample(self, t: float) -> Truth:
+        return Truth(t, self.euler, _ZERO, self._f, _ZERO, self.ambient_c)

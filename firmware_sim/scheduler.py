@@ -1,0 +1,113 @@
+"""The board's main loop: a timer tick starts three tasks in sequence, no OS, no preemption.
+
+Semantics (as on the dsPIC board of the thesis, section 3.6):
+
+* Cycle ``k`` is due at tick ``T_k``. The scheduler waits for it, then runs the tasks in order, timing each one.
+* The budget is one period ``P``: when the tasks end at ``E_k <= T_k + P`` the next tick is ``T_k + P``
+  (absolute deadlines, no drift).
+* When they end later (an overrun), the overrun is counted and the next cycle starts at once, at ``E_k``: the
+  timer is restarted there, missed ticks are dropped (no burst to catch up), and the frames come out at the
+  stretched rate.
+* The cycle time reported is the start-to-start period, what a CAN sniffer sees.
+
+The loop is the same under the real and the virtual clock; a cost model can add emulated execution time per task
+(a slower CPU than the host), which the clock consumes.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+from firmware_sim.clock import Clock
+
+Task = Callable[[], None]
+#: extra emulated execution time of a task, in ns, asked for after the task ran
+CostModel = Callable[[str], int]
+
+
+@dataclass
+class CycleStats:
+    cycles: int = 0
+    overruns: int = 0
+    last_period_ns: int = 0
+    max_period_ns: int = 0
+    last_busy_ns: int = 0
+    last_lateness_ns: int = 0
+    last_task_ns: dict[str, int] = field(default_factory=dict)
+    #: recent start-to-start periods, for medians in the live status line
+    periods_ns: deque[int] = field(default_factory=lambda: deque(maxlen=2000))
+
+    def reset_max(self) -> None:
+        self.max_period_ns = 0
+
+
+class Scheduler:
+    def __init__(self, clock: Clock, period_ns: int, tasks: Sequence[tuple[str, Task]],
+                 cost_model: CostModel | None = None) -> None:
+        if period_ns <= 0:
+            raise ValueError("period must be positive")
+        self.clock = clock
+        self.period_ns = int(period_ns)
+        self.tasks = list(tasks)
+        self.cost_model = cost_model
+        self.stats = CycleStats()
+        self.next_tick_ns: int | None = None
+        self.cycle_start_ns: int = 0
+        self._prev_start_ns: int | None = None
+        self._stop = False
+        #: called after each cycle with the scheduler (live status, recording)
+        self.on_cycle: Callable[["Scheduler"], None] | None = None
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def run_cycle(self) -> None:
+        clock = self.clock
+        if self.next_tick_ns is None:
+            self.next_tick_ns = clock.now_ns()
+        tick = self.next_tick_ns
+        clock.sleep_until_ns(tick)
+        start = clock.now_ns()
+        self.cycle_start_ns = start
+        task_ns = self.stats.last_task_ns
+        for name, task in self.tasks:
+            t0 = clock.now_ns()
+            task()
+            if self.cost_model is not None:
+                clock.consume_ns(self.cost_model(name))
+            task_ns[name] = clock.now_ns() - t0
+        end = clock.now_ns()
+        st = self.stats
+        st.cycles += 1
+        st.last_busy_ns = end - start
+        st.last_lateness_ns = start - tick
+        if self._prev_start_ns is not None:
+            period = start - self._prev_start_ns
+            st.last_period_ns = period
+            st.periods_ns.append(period)
+            if period > st.max_period_ns:
+                st.max_period_ns = period
+        self._prev_start_ns = start
+        if end > tick + self.period_ns:
+            st.overruns += 1
+            self.next_tick_ns = end
+        else:
+            self.next_tick_ns = tick + self.period_ns
+        if self.on_cycle is not None:
+            self.on_cycle(self)
+
+    def run(self, cycles: int | None = None, until_ns: int | None = None,
+            should_stop: Callable[[], bool] | None = None) -> None:
+        """Run until ``cycles`` cycles ran, the clock passed ``until_ns``, ``stop()`` or ``should_stop()``."""
+        self._stop = False
+        n = 0
+        while not self._stop:
+            if cycles is not None and n >= cycles:
+                break
+            if until_ns is not None and self.next_tick_ns is not None and self.next_tick_ns >= until_ns:
+                break
+            if should_stop is not None and should_stop():
+                break
+            self.run_cycle()
+            n += 1

@@ -1,0 +1,119 @@
+"""Bosch BMI160 6-axis IMU, as the board reads it.
+
+Signal chain per axis, each sample:
+
+    truth -> + constant offset -> saturate at the range's full scale -> 3 dB low-pass (configured cut-off, run at
+    the board's sampling rate) -> + white noise -> quantise to the range's LSB -> int16
+
+Sensitivities from the datasheet: accel 16384/8192/4096/2048 LSB/g for +-2/4/8/16 g, gyro 262.4/131.2/65.6/32.8/16.4
+LSB/(deg/s) for +-125/250/500/1000/2000 deg/s. Temperature: 0x8000 LSB = 23 degC, 1/512 K per LSB, a die that warms
+by ``self_heating_c`` above ambient with a time constant ``heating_tau_s``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_sim.scenarios.base import Truth
+from firmware_sim.sensors.lowpass import Butterworth2
+from firmware_sim.units import G0, RAD
+
+ACCEL_LSB_PER_G = {2: 16384.0, 4: 8192.0, 8: 4096.0, 16: 2048.0}
+GYRO_LSB_PER_DPS = {125: 262.4, 250: 131.2, 500: 65.6, 1000: 32.8, 2000: 16.4}
+ACCEL_CUTOFFS_HZ = (10.12, 20.25, 40.50)
+GYRO_CUTOFFS_HZ = (10.7, 20.8, 39.9)
+INT16_MIN, INT16_MAX = -32768, 32767
+TEMP_LSB_PER_K = 512.0
+TEMP_ZERO_C = 23.0
+
+
+@dataclass(frozen=True)
+class Bmi160Noise:
+    """Noise figures of one device: white noise (1 sigma per sample) and 1-sigma spread of the constant offsets."""
+
+    accel_white_g: float = 0.001
+    gyro_white_dps: float = 0.05
+    accel_offset_g: float = 0.005
+    gyro_offset_dps: float = 0.1
+
+    @classmethod
+    def none(cls) -> "Bmi160Noise":
+        return cls(0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class Bmi160Reading:
+    accel_lsb: np.ndarray  # int16[3]
+    gyro_lsb: np.ndarray  # int16[3]
+    temp_lsb: int  # int16
+    accel_saturated: bool = False
+    gyro_saturated: bool = False
+
+
+@dataclass
+class Bmi160:
+    rng: np.random.Generator
+    noise: Bmi160Noise = field(default_factory=Bmi160Noise)
+    accel_range: int = 8
+    gyro_range: int = 250
+    accel_cutoff: float = 20.25
+    gyro_cutoff: float = 20.8
+    rate_hz: float = 100.0
+    self_heating_c: float = 6.0
+    heating_tau_s: float = 120.0
+
+    def __post_init__(self) -> None:
+        n = self.noise
+        self.accel_offset = self.rng.normal(0.0, n.accel_offset_g, 3) if n.accel_offset_g else np.zeros(3)
+        self.gyro_offset = self.rng.normal(0.0, n.gyro_offset_dps, 3) if n.gyro_offset_dps else np.zeros(3)
+        self._accel_lp = Butterworth2(self.accel_cutoff, self.rate_hz)
+        self._gyro_lp = Butterworth2(self.gyro_cutoff, self.rate_hz)
+        self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
+
+    def configure(self, accel_range: int, gyro_range: int, accel_cutoff: float, gyro_cutoff: float,
+                  rate_hz: float) -> None:
+        if accel_range not in ACCEL_LSB_PER_G or gyro_range not in GYRO_LSB_PER_DPS:
+            raise ValueError(f"BMI160 has no range {accel_range} g / {gyro_range} deg/s")
+        self.accel_range, self.gyro_range = accel_range, gyro_range
+        self.accel_sens = ACCEL_LSB_PER_G[accel_range]
+        self.gyro_sens = GYRO_LSB_PER_DPS[gyro_range]
+        if (accel_cutoff, rate_hz) != (self._accel_lp.fc, self._accel_lp.fs):
+            self._accel_lp.design(accel_cutoff, rate_hz)
+        if (gyro_cutoff, rate_hz) != (self._gyro_lp.fc, self._gyro_lp.fs):
+            self._gyro_lp.design(gyro_cutoff, rate_hz)
+        self.accel_cutoff, self.gyro_cutoff, self.rate_hz = accel_cutoff, gyro_cutoff, rate_hz
+
+    # --- the chain -------------------------------------------------------------------------------------------
+    def die_temperature(self, truth: Truth) -> float:
+        return truth.ambient_c + self.self_heating_c * (1.0 - math.exp(-truth.t / self.heating_tau_s))
+
+    def read(self, truth: Truth) -> Bmi160Reading:
+        n = self.noise
+        accel_g = truth.specific_force * (1.0 / G0) + self.accel_offset
+        gyro_dps = truth.omega * RAD + self.gyro_offset
+        a_fs, g_fs = float(self.accel_range), float(self.gyro_range)
+        a_sat = bool(np.any(np.abs(accel_g) > a_fs))
+        g_sat = bool(np.any(np.abs(gyro_dps) > g_fs))
+        accel_g = self._accel_lp(np.clip(accel_g, -a_fs, a_fs))
+        gyro_dps = self._gyro_lp(np.clip(gyro_dps, -g_fs, g_fs))
+        if n.accel_white_g:
+            accel_g = accel_g + self.rng.normal(0.0, n.accel_white_g, 3)
+        if n.gyro_white_dps:
+            gyro_dps = gyro_dps + self.rng.normal(0.0, n.gyro_white_dps, 3)
+        accel_lsb = np.clip(np.rint(accel_g * self.accel_sens), INT16_MIN, INT16_MAX).astype(np.int16)
+        gyro_lsb = np.clip(np.rint(gyro_dps * self.gyro_sens), INT16_MIN, INT16_MAX).astype(np.int16)
+        t_lsb = int(np.clip(round((self.die_temperature(truth) - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN, INT16_MAX))
+        return Bmi160Reading(accel_lsb, gyro_lsb, t_lsb, a_sat, g_sat)
+
+    # --- register values to physical units (what the firmware does after the SPI read) ------------------------
+    def accel_g(self, reading: Bmi160Reading) -> np.ndarray:
+        return reading.accel_lsb.astype(float) / self.accel_sens
+
+    def gyro_dps(self, reading: Bmi160Reading) -> np.ndarray:
+        return reading.gyro_lsb.astype(float) / self.gyro_sens
+
+    @staticmethod
+    def temperature_c(reading: Bmi160Reading) -> float:
+        return TEMP_ZERO_C + reading.temp_lsb / TEMP_LSB_PER_K

@@ -1,0 +1,122 @@
+"""Non-volatile memory of the board, emulated as a file.
+
+The file is JSON: ``{"format": 1, "crc32": ..., "config": {...}}`` where the CRC-32 covers the canonical bytes of
+``config``. A save writes a temporary file in the same directory, fsyncs it, renames it over the old one and fsyncs
+the directory, so a kill at any moment leaves either the old or the new image, never a mix.
+
+At load: a missing file gives the defaults; a corrupt one (unreadable JSON, wrong format, CRC mismatch, a value out
+of range) gives the defaults, a clear log line, and the corrupt file moved aside as ``<name>.corrupt-<time>``, so
+the next save never silently overwrites the only copy.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from firmware_sim.config import Config
+from firmware_sim.errors import ConfigError, StoreError
+
+FORMAT_VERSION = 1
+log = logging.getLogger("vimu.store")
+
+
+def default_path() -> Path:
+    import platformdirs
+
+    return Path(platformdirs.user_data_dir("vimu", appauthor=False)) / "eeprom.json"
+
+
+@dataclass
+class LoadResult:
+    config: Config
+    status: str  # "ok", "missing" or "corrupt"
+    message: str = ""
+    kept_aside: Path | None = None
+
+
+class NvStore:
+    """The EEPROM image in a file."""
+
+    def __init__(self, path: str | os.PathLike[str] | None = None) -> None:
+        self.path = Path(path) if path is not None else default_path()
+
+    def load(self) -> LoadResult:
+        try:
+            blob = self.path.read_bytes()
+        except FileNotFoundError:
+            return LoadResult(Config(), "missing", f"no configuration store at {self.path}: defaults")
+        except OSError as exc:
+            return LoadResult(Config(), "corrupt", f"cannot read {self.path}: {exc}; defaults")
+        try:
+            cfg = self._parse(blob)
+        except (ValueError, ConfigError) as exc:
+            aside = self._keep_aside()
+            msg = f"configuration store {self.path} is corrupt ({exc}); defaults loaded"
+            if aside is not None:
+                msg += f", the corrupt file kept as {aside}"
+            log.error(msg)
+            return LoadResult(Config(), "corrupt", msg, aside)
+        return LoadResult(cfg, "ok", f"configuration loaded from {self.path}")
+
+    @staticmethod
+    def _parse(blob: bytes) -> Config:
+        try:
+            doc = json.loads(blob.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"not a store image: {exc}") from exc
+        if not isinstance(doc, dict) or "config" not in doc or "crc32" not in doc:
+            raise ValueError("not a store image: missing fields")
+        if doc.get("format") != FORMAT_VERSION:
+            raise ValueError(f"unknown format version {doc.get('format')!r}")
+        body = json.dumps(doc["config"], sort_keys=True, separators=(",", ":")).encode()
+        if zlib.crc32(body) != doc["crc32"]:
+            raise ValueError("CRC mismatch")
+        return Config.from_dict(doc["config"])
+
+    def _keep_aside(self) -> Path | None:
+        stamp = time.strftime("%Y%m%dT%H%M%S")
+        for n in range(1000):
+            aside = self.path.with_name(f"{self.path.name}.corrupt-{stamp}" + (f"-{n}" if n else ""))
+            if not aside.exists():
+                try:
+                    os.replace(self.path, aside)
+                except OSError as exc:
+                    log.error("cannot move the corrupt store aside: %s", exc)
+                    return None
+                return aside
+        return None
+
+    def save(self, config: Config) -> None:
+        """Atomically replace the image. Raises StoreError; the old image is then still intact."""
+        body = config.to_dict()
+        crc = zlib.crc32(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+        blob = json.dumps({"format": FORMAT_VERSION, "crc32": crc, "config": body}, indent=1).encode()
+        directory = self.path.parent
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=directory)
+            try:
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(blob)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, self.path)
+            except BaseException:
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
+                raise
+            dfd = os.open(directory, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        except OSError as exc:
+            raise StoreError(f"cannot save the configuration to {self.path}: {exc}") from exc

@@ -1,0 +1,124 @@
+"""The host side of the 0x0E5 configuration protocol (what the vendor tool does over a PCAN dongle).
+
+    with can.Bus(...) as bus:
+        node = ConfigClient(bus)
+        node.set("accel-range", "4g")      # unlocks first
+        node.save()
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import can
+
+from firmware_sim import params
+from firmware_sim.errors import NackError, ResponseTimeoutError
+from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
+from firmware_sim.protocol import COMMANDS, ERROR_NAMES, MESSAGE, UNLOCK_KEY, filler_values
+
+DEFAULT_TIMEOUT_S = 1.0
+
+
+class ConfigClient:
+    def __init__(self, bus: can.BusABC, timeout: float = DEFAULT_TIMEOUT_S) -> None:
+        self.bus = bus
+        self.timeout = timeout
+        self.frames = Frames()
+        self._msg = self.frames.message(MESSAGE)
+
+    # --- one exchange ----------------------------------------------------------------------------------------
+    def request(self, command: str, write: bool = False, **signals: Any) -> dict[str, Any]:
+        """Send one request and return the node's ACK (raw signal values). Raises NackError, ResponseTimeoutError."""
+        code = COMMANDS[command]
+        payload = {"Command": code, "Response": 0, "Write": int(write), "ErrorCode": 0, **filler_values(code)}
+        payload.update(signals)
+        msg = self.frames.encode(MESSAGE, payload, scaling=False)
+        self._drain()
+        self.bus.send(msg)
+        deadline = time.monotonic() + self.timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ResponseTimeoutError(
+                    f"no response to {command} on 0x{CONFIG_ID:03X} within {self.timeout:g} s: is the node on this bus?")
+            rx = self.bus.recv(left)
+            if rx is None or rx.arbitration_id != CONFIG_ID or rx.is_extended_id or len(rx.data) != 8:
+                continue
+            try:
+                resp = self._msg.decode(bytes(rx.data), decode_choices=False, scaling=False)
+            except Exception:
+                continue
+            if not resp["Response"]:
+                continue
+            rejected = resp["Command"] == COMMANDS["Invalid"] and resp.get("RejectedCommand") == code
+            if resp["Command"] != code and not rejected:
+                continue
+            err = int(resp["ErrorCode"])
+            if err:
+                raise NackError(command, err, ERROR_NAMES.get(err, "unknown error"))
+            return dict(resp)
+
+    def _drain(self) -> None:
+        for _ in range(10000):
+            if self.bus.recv(0.0) is None:
+                return
+
+    # --- commands --------------------------------------------------------------------------------------------
+    def unlock(self, key: int = UNLOCK_KEY) -> None:
+        self.request("Unlock", UnlockKey=key)
+
+    def lock(self) -> None:
+        self.request("Lock")
+
+    def save(self) -> None:
+        self.request("Save")
+
+    def defaults(self) -> None:
+        self.request("Defaults")
+
+    def reset(self) -> None:
+        self.request("Reset")
+
+    def zero(self) -> None:
+        self.request("Zero")
+
+    def identify(self) -> dict[str, int]:
+        r = self.request("Identify")
+        return {k: int(r[k]) for k in ("ProtocolVersion", "FwMajor", "FwMinor", "FwPatch", "HwRevision")}
+
+    def get_raw(self, name: str) -> int:
+        p = params.get(name)
+        return int(self.request(p.signal)[p.signal])
+
+    def get(self, name: str) -> float:
+        """The parameter's physical value (Hz, g, deg/s, ...)."""
+        p = params.get(name)
+        return p.from_raw(self.get_raw(name))
+
+    def set_raw(self, name: str, raw: int, unlock: bool = True) -> int:
+        p = params.get(name)
+        if unlock:
+            self.unlock()
+        return int(self.request(p.signal, write=True, **{p.signal: raw})[p.signal])
+
+    def set(self, name: str, value: str | float, unlock: bool = True) -> int:
+        """Set from human text ('4g', '500k', '0x200') or a physical number; checked locally first (ConfigError)."""
+        p = params.get(name)
+        raw = p.parse(value) if isinstance(value, str) else p.to_raw(value)
+        return self.set_raw(name, raw, unlock)
+
+    def tc_address(self, quantity: str, range_value: int, axis: str, coef: str) -> dict[str, int]:
+        return {"TcQuantity": TC_QUANTITIES.index(quantity), "TcAxis": TC_AXES.index(axis),
+                "TcRange": TC_RANGES[quantity].index(range_value), "TcCoef": TC_COEFS.index(coef)}
+
+    def tc_get(self, quantity: str, range_value: int, axis: str, coef: str) -> float:
+        return float(self.request("TempComp", **self.tc_address(quantity, range_value, axis, coef))["TcValue"])
+
+    def tc_set(self, quantity: str, range_value: int, axis: str, coef: str, value: float,
+               unlock: bool = True) -> float:
+        if unlock:
+            self.unlock()
+        addr = self.tc_address(quantity, range_value, axis, coef)
+        return float(self.request("TempComp", write=True, **addr, TcValue=float(value))["TcValue"])

@@ -1,0 +1,1 @@
+"""The ``vimu`` command line: one module per subcommand, thin (parse, call the library, print)."""
