@@ -102,9 +102,12 @@ class ConfigServer:
     def _reply(self, command: int, error: str = "Ack", write: int = 0, **values: Any) -> can.Message:
         signals = {"Command": command, "Response": 1, "Write": write, "ErrorCode": ERROR_CODES[error]}
         signals.update(values)
-        if error != "Ack":
-            self.nacks += 1
-        return self.frames.encode(MESSAGE, signals, scaling=False)
+        if error == "Ack":
+            return self.frames.encode(MESSAGE, signals, scaling=False)
+        self.nacks += 1
+        # a NACK echoes what it refuses, which may lie outside the DBC range: no range check on this encode
+        data = self._msg.encode(signals, scaling=False, padding=False, strict=False)
+        return can.Message(arbitration_id=CONFIG_ID, data=data, is_extended_id=False)
 
     def _invalid(self, rejected: int, error: str) -> can.Message:
         return self._reply(COMMANDS["Invalid"], error, RejectedCommand=rejected & 0xFF)

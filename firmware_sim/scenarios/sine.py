@@ -19,7 +19,8 @@ class Sine(Scenario):
     name = "sine"
 
     def __init__(self, seed: int = 0, roll_amp_deg: float = 30.0, pitch_amp_deg: float = 8.0,
-                 yaw_rate_deg: float = 10.0, freq_hz: float = 0.2, speed: float = 20.0) -> None:
+                 yaw_rate_deg: float = 10.0, freq_hz: float = 0.2, speed: float = 20.0, surge_amp: float = 2.0,
+                 heave_amp: float = 0.5) -> None:
         super().__init__(seed)
         rng = np.random.default_rng(seed)
         self.phase = rng.uniform(0, 2 * math.pi, size=5)
@@ -28,6 +29,8 @@ class Sine(Scenario):
         self.yaw_amp = yaw_rate_deg * DEG / (2 * math.pi * freq_hz * 0.5)
         self.w = 2 * math.pi * freq_hz
         self.speed = speed
+        self.surge_amp = surge_amp
+        self.heave_amp = heave_amp
 
     def sample(self, t: float) -> Truth:
         w, ph = self.w, self.phase
@@ -41,7 +44,7 @@ class Sine(Scenario):
         ])
         omega = body_rates(phi, theta, euler_dot)
         # velocity: forward speed with a sinusoidal surge, plus a small vertical oscillation
-        a_amp, v_amp = 2.0, 0.5
+        a_amp, v_amp = self.surge_amp, self.heave_amp
         u = self.speed + (a_amp / w) * math.sin(w * t + ph[3])
         du = a_amp * math.cos(w * t + ph[3])
         vd = v_amp * math.sin(2 * w * t + ph[4])

@@ -1,0 +1,98 @@
+"""dbc/vimu.dbc: the one definition of every frame."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import cantools
+import pytest
+
+import dbc
+from firmware_sim import params
+from firmware_sim.frames import CONFIG_ID, OUTPUT_NAMES, Frames
+from firmware_sim.protocol import COMMANDS, ERROR_CODES
+
+
+def test_loads_strict_without_warnings() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        db = cantools.database.load_file(str(dbc.PATH), strict=True)
+    assert {m.name for m in db.messages} >= set(OUTPUT_NAMES) | {"IMU_Config"}
+    dump = subprocess.run([sys.executable, "-m", "cantools", "dump", str(dbc.PATH)], capture_output=True, text=True)
+    assert dump.returncode == 0
+    assert dump.stderr == ""
+    assert "IMU_Config" in dump.stdout
+
+
+def test_datasheet_layout_and_units() -> None:
+    db = dbc.load()
+    accel = db.get_message_by_frame_id(0x100)
+    assert [s.name for s in accel.signals] == ["AccelX", "AccelY", "AccelZ"]
+    for s in accel.signals:
+        assert (s.length, s.is_signed, s.scale, s.unit, s.byte_order) == (16, True, 0.001, "g", "little_endian")
+    assert accel.signals[2].start == 32  # bytes 6-7 unused
+    gyro = db.get_message_by_frame_id(0x101)
+    assert [s.name for s in gyro.signals] == ["GyroX", "GyroY", "GyroZ", "Temperature"]
+    assert [s.scale for s in gyro.signals] == [0.1, 0.1, 0.1, 0.1]
+    assert gyro.get_signal_by_name("Temperature").unit == "degC"
+    angles = db.get_message_by_name("IMU_Angles")
+    for name in ("Roll", "Pitch", "Yaw"):
+        s = angles.get_signal_by_name(name)
+        assert (s.length, s.is_signed, s.scale, s.unit) == (16, True, 0.1, "deg")
+    cycle = {m.name: m.cycle_time for m in db.messages}
+    assert cycle["IMU_Accel"] == cycle["IMU_Gyro"] == cycle["IMU_Angles"] == 10
+    assert cycle["IMU_Status"] == cycle["IMU_StatusTasks"] == 100
+
+
+@pytest.mark.parametrize("name", [m.name for m in dbc.load().messages if not m.is_multiplexed()])
+def test_every_plain_frame_round_trips(name: str) -> None:
+    f = Frames()
+    msg = f.message(name)
+    values = {}
+    for i, s in enumerate(msg.signals):
+        lo, hi = float(s.minimum), float(s.maximum)
+        values[s.name] = lo + (hi - lo) * (i + 1) / (len(msg.signals) + 2)
+    data = f.encode_data(name, values)
+    decoded = msg.decode(data, decode_choices=False)
+    for s in msg.signals:
+        assert decoded[s.name] == pytest.approx(values[s.name], abs=s.scale)
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_every_config_command_round_trips(command: str) -> None:
+    msg = dbc.load().get_message_by_name("IMU_Config")
+    code = COMMANDS[command]
+    values = {"Command": code, "Response": 1, "Write": 1, "ErrorCode": 3}
+    for s in msg.signals:
+        if s.multiplexer_ids and code in s.multiplexer_ids:
+            values[s.name] = s.maximum if not s.is_float else 1.25e-7
+    data = msg.encode(values, scaling=True)
+    assert msg.decode(data, decode_choices=False) == pytest.approx(values)
+
+
+def test_every_parameter_and_error_code_is_named() -> None:
+    msg = dbc.load().get_message_by_name("IMU_Config")
+    cmd = msg.get_signal_by_name("Command")
+    for p in params.PARAMS:
+        assert cmd.choices[p.command] == p.signal
+    assert set(ERROR_CODES) >= {"Ack", "UnknownCommand", "WrongDlc", "OutOfRange", "Locked", "BadKey"}
+    assert ERROR_CODES["Ack"] == 0
+
+
+def test_output_ids_move_with_base_and_config_id_never() -> None:
+    f = Frames(0x300)
+    assert f.output_ids() == [0x300, 0x301, 0x302, 0x303, 0x304]
+    assert f.frame_id("IMU_Config") == CONFIG_ID
+    m = f.encode("IMU_Angles", {"Roll": 12.3, "Pitch": -4.5, "Yaw": 170.0, "AngleFilter": 0, "AngleValid": 1,
+                                "AngleFallback": 0, "AngleCounter": 7})
+    assert m.arbitration_id == 0x302
+    d = f.decode(m)
+    assert d is not None and d.name == "IMU_Angles" and d.signals["Roll"] == pytest.approx(12.3)
+    assert Frames(0x100).decode(m) is None or Frames(0x100).decode(m).name != "IMU_Angles"
+
+
+def test_values_saturate_at_the_int16_range() -> None:
+    f = Frames()
+    d = f.message("IMU_Accel").decode(f.encode_data("IMU_Accel", {"AccelX": 99.0, "AccelY": -99.0, "AccelZ": 0}))
+    assert d["AccelX"] == pytest.approx(32.767) and d["AccelY"] == pytest.approx(-32.768)

@@ -1,0 +1,120 @@
+"""The cooperative three-task loop: budget, overruns, stretched cycles, absolute deadlines."""
+from __future__ import annotations
+
+import statistics
+from typing import Callable
+
+import can
+import pytest
+
+from firmware_sim.clock import RealClock, VirtualClock
+from firmware_sim.node import Node
+from firmware_sim.scheduler import Scheduler
+from firmware_sim.sensors.bmi160 import Bmi160Noise
+from nodeutil import FRAMES
+
+MS = 1_000_000
+
+
+def _recording(clock: VirtualClock, costs: Callable[[int, str], int]) -> tuple[Scheduler, list[int]]:
+    starts: list[int] = []
+    state = {"cycle": 0}
+
+    def read() -> None:
+        starts.append(clock.now_ns())
+
+    def noop() -> None:
+        pass
+
+    def cost(task: str) -> int:
+        return costs(state["cycle"], task)
+
+    sched = Scheduler(clock, 10 * MS, [("read", read), ("filter", noop), ("transmit", noop)], cost_model=cost)
+
+    def next_cycle(_: Scheduler) -> None:
+        state["cycle"] += 1
+
+    sched.on_cycle = next_cycle
+    return sched, starts
+
+
+def test_within_budget_ticks_on_absolute_deadlines() -> None:
+    clock = VirtualClock()
+    sched, starts = _recording(clock, lambda c, t: 3 * MS if t == "filter" else 1 * MS)
+    sched.run(cycles=50)
+    assert [b - a for a, b in zip(starts, starts[1:])] == [10 * MS] * 49
+    assert sched.stats.overruns == 0
+    assert sched.stats.last_task_ns == {"read": 1 * MS, "filter": 3 * MS, "transmit": 1 * MS}
+    assert sched.stats.last_busy_ns == 5 * MS
+
+
+def test_persistent_overrun_stretches_every_cycle() -> None:
+    """The thesis' EKF+GPS on the dsPIC: 35 ms of work per cycle -> one cycle every 35 ms (28.6 Hz)."""
+    clock = VirtualClock()
+    sched, starts = _recording(clock, lambda c, t: 33 * MS if t == "filter" else 1 * MS)
+    sched.run(cycles=20)
+    assert [b - a for a, b in zip(starts, starts[1:])] == [35 * MS] * 19
+    assert sched.stats.overruns == 20
+    assert sched.stats.max_period_ns == 35 * MS
+
+
+def test_single_overrun_starts_late_without_a_catch_up_burst() -> None:
+    clock = VirtualClock()
+    sched, starts = _recording(clock, lambda c, t: 14 * MS if (c == 3 and t == "filter") else 0)
+    sched.run(cycles=8)
+    periods = [b - a for a, b in zip(starts, starts[1:])]
+    # cycle 3 starts at 30 ms and ends at 44 ms: cycle 4 starts at once at 44 ms, then every 10 ms from there
+    assert starts[:5] == [0, 10 * MS, 20 * MS, 30 * MS, 44 * MS]
+    assert periods == [10 * MS, 10 * MS, 10 * MS, 14 * MS, 10 * MS, 10 * MS, 10 * MS]
+    assert sched.stats.overruns == 1
+
+
+def test_ending_exactly_on_the_budget_is_not_an_overrun() -> None:
+    clock = VirtualClock()
+    sched, starts = _recording(clock, lambda c, t: 10 * MS if t == "transmit" else 0)
+    sched.run(cycles=5)
+    assert sched.stats.overruns == 0
+    assert [b - a for a, b in zip(starts, starts[1:])] == [10 * MS] * 4
+
+
+def test_node_reports_stretched_cycles_in_its_status_and_frames_slow_down() -> None:
+    sent: list[can.Message] = []
+    clock = VirtualClock()
+    node = Node(clock, sink=sent.append, noise=Bmi160Noise.none(),
+                cost_model=lambda task: 34 * MS if task == "filter" else 0)
+    node.run(cycles=30)
+    # the frames come out once per stretched cycle
+    assert sum(1 for m in sent if m.arbitration_id == 0x100) == 30
+    status = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x103]
+    tasks = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x104]
+    assert status[-1]["CycleTimeLast"] == pytest.approx(34.0, abs=0.02)
+    assert status[-1]["CycleTimeMax"] == pytest.approx(34.0, abs=0.02)
+    assert status[-1]["OverrunCount"] >= 25
+    assert tasks[-1]["TaskFilterTime"] == pytest.approx(34.0, abs=0.02)
+    # status stays at about 10 Hz in time: 30 cycles x 34 ms = 1.02 s
+    assert 9 <= len(status) <= 12
+
+
+def test_rate_parameter_sets_the_tick() -> None:
+    clock = VirtualClock()
+    node = Node(clock, noise=Bmi160Noise.none())
+    node.config.set("rate", 50)
+    node.apply_config()
+    node.run(cycles=11)
+    assert clock.now_ns() == 10 * 20 * MS + node.scheduler.stats.last_busy_ns
+
+
+def test_real_time_median_period_is_10_ms() -> None:
+    """Behaviour, not speed: on a shared host the median period must still be the 10 ms tick."""
+    with can.Bus(interface="virtual", channel="sched-rt", receive_own_messages=False) as port, \
+            can.Bus(interface="virtual", channel="sched-rt") as listener:
+        node = Node(RealClock(), port=port, noise=Bmi160Noise.none())
+        node.run(duration_s=1.5)
+        stamps = []
+        while (m := listener.recv(0)) is not None:
+            if m.arbitration_id == 0x100:
+                stamps.append(m.timestamp)
+    periods = [b - a for a, b in zip(stamps, stamps[1:])]
+    assert len(periods) > 100
+    assert statistics.median(periods) == pytest.approx(0.010, abs=0.0005)
+    assert statistics.median(node.scheduler.stats.periods_ns) == pytest.approx(10 * MS, abs=0.5 * MS)
