@@ -8,10 +8,11 @@ import sys
 import time
 from typing import Sequence
 
+import can
 import numpy as np
 
 from firmware_sim import scenarios
-from firmware_sim.bus import add_bus_arguments, open_from_args
+from firmware_sim.bus import add_bus_arguments, open_bus, open_from_args
 from firmware_sim.clock import RealClock, VirtualClock
 from firmware_sim.errors import VimuError
 from firmware_sim.node import Node
@@ -20,6 +21,8 @@ from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.store import NvStore, default_path
 
 STATUS_EVERY_S = 0.5
+#: interfaces where python-can sets no bit rate (virtual buses; SocketCAN's is set with `ip link`)
+NO_BITRATE_INTERFACES = ("virtual", "udp_multicast", "socketcan")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         stop["flag"] = True
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    port: dict[str, can.BusABC | None] = {"bus": bus}
     try:
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=args.spin_us * 1000)
         node = Node(clock, port=bus, store=NvStore(args.config_store),
@@ -75,6 +79,23 @@ def run(args: argparse.Namespace) -> int:
                 sys.stderr.flush()
 
         node.scheduler.on_cycle = _on_cycle
+
+        def _on_bitrate(bitrate: int) -> None:
+            if choice.interface in NO_BITRATE_INTERFACES:
+                logging.getLogger("vimu.node").info(
+                    "the %s interface has no bit rate of its own: the bus stays as it is", choice.interface)
+                return
+            if port["bus"] is not None:
+                port["bus"].shutdown()
+            choice.options["bitrate"] = bitrate
+            try:
+                port["bus"] = open_bus(choice)
+            except VimuError as exc:
+                logging.getLogger("vimu.node").error("%s", exc)
+                port["bus"] = None
+            node.attach(port["bus"])
+
+        node.on_bitrate_change = _on_bitrate
         node.run(duration_s=args.duration, should_stop=lambda: stop["flag"])
         if tty and not args.quiet:
             sys.stderr.write("\n")
@@ -83,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        bus.shutdown()
+        if port["bus"] is not None:
+            port["bus"].shutdown()
     return 0
 
 

@@ -72,7 +72,7 @@ class Node:
         self._last_send_error_ns: int | None = None
         self._angle_counter = 0
         self._status_counter = 0
-        self._next_status_ns = 0
+        self._next_status_ns = clock.now_ns()
         self._prev_sample_t: float | None = None
         self._zero_buf: deque[np.ndarray] = deque(maxlen=ZERO_SAMPLES)
         self._zero_input = False
@@ -82,7 +82,9 @@ class Node:
         self.store_write_failed = False
         self.active_bitrate = 0
         self.boots = 0
-        self._setup_rx_filters()
+        #: called with the new bit rate (bit/s) when a reset makes a changed bit rate effective
+        self.on_bitrate_change: Callable[[int], None] | None = None
+        self.attach(port)
         self.boot()
 
     # --- life cycle ------------------------------------------------------------------------------------------
@@ -101,7 +103,12 @@ class Node:
         self._prev_sample_t = None
         self._zero_buf.clear()
         self.apply_config()
-        self.active_bitrate = int(self.config.value("bitrate"))
+        bitrate = int(self.config.value("bitrate"))
+        if self.boots and bitrate != self.active_bitrate:
+            log.info("CAN bit rate now %d kbit/s", bitrate)
+            if self.on_bitrate_change is not None:
+                self.on_bitrate_change(bitrate * 1000)
+        self.active_bitrate = bitrate
         self.scheduler.stats.reset_max()
         self.boots += 1
 
@@ -202,16 +209,20 @@ class Node:
             "AngleValid": int(a.valid), "AngleFallback": int(a.fallback), "AngleCounter": self._angle_counter}))
         now = self.clock.now_ns()
         if now >= self._next_status_ns:
-            self._next_status_ns = max(self._next_status_ns + STATUS_PERIOD_NS, now - STATUS_PERIOD_NS // 2)
+            self._next_status_ns += STATUS_PERIOD_NS
+            if self._next_status_ns <= now:  # after a stretched cycle: no burst of status frames
+                self._next_status_ns = now + STATUS_PERIOD_NS
             self._send_status(now)
         if self._reset_pending:
             self._reset_pending = False
             self.boot()
 
     # --- CAN -------------------------------------------------------------------------------------------------
-    def _setup_rx_filters(self) -> None:
-        """Kernel filters where the interface has them (SocketCAN); elsewhere the node filters by itself, so
-        that ``recv(0)`` returning None always means an empty FIFO."""
+    def attach(self, port: can.BusABC | None) -> None:
+        """Connect the CAN controller to ``port`` (None: offline). Kernel receive filters where the interface has
+        them (SocketCAN); elsewhere the node filters by itself, so that ``recv(0)`` returning None always means
+        an empty FIFO."""
+        self.port = port
         self._rx_ids = {CONFIG_ID, PIN_ID}
         if self.port is None:
             return

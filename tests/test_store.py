@@ -107,6 +107,7 @@ def test_kill_mid_write_never_loses_the_store(tmp_path: Path) -> None:
         time.sleep(0.05 + 0.013 * trial)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+        proc.stdout.close()
         r = NvStore(path).load()
         assert r.status == "ok", r.message
         seen.add(r.config.raw["AccelRange"])

@@ -1,0 +1,166 @@
+"""The node in one process, the test client in another, over udp_multicast with hop_limit=0 (host-local)."""
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import can
+import pytest
+
+from firmware_sim.store import NvStore
+from hil.client import ConfigClient
+from firmware_sim.errors import NackError
+from nodeutil import FRAMES
+
+pytestmark = pytest.mark.crossprocess
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _group() -> str:
+    return f"239.74.163.{random.randint(10, 250)}"
+
+
+class NodeProcess:
+    def __init__(self, group: str, store: Path, *extra: str) -> None:
+        self.group = group
+        env = {**os.environ, "PYTHONPATH": str(REPO)}
+        self.log = open(store.with_suffix(".log"), "w")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
+             "--quiet", *extra], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
+        assert self.proc.stdout is not None
+        self.banner = self.proc.stdout.readline()
+
+    def stop(self, sig: int = signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        rc = self.proc.wait(timeout=10)
+        assert self.proc.stdout is not None
+        self.proc.stdout.close()
+        self.log.close()
+        return rc
+
+
+@pytest.fixture
+def group() -> str:
+    return _group()
+
+
+@pytest.fixture
+def node(group: str, tmp_path: Path) -> Iterator[NodeProcess]:
+    n = NodeProcess(group, tmp_path / "ee.json")
+    yield n
+    n.stop(signal.SIGKILL)
+
+
+@pytest.fixture
+def client_bus(group: str) -> Iterator[can.BusABC]:
+    with can.Bus(interface="udp_multicast", channel=group, hop_limit=0) as b:
+        yield b
+
+
+def _collect(bus: can.BusABC, seconds: float) -> dict[int, list[can.Message]]:
+    out: dict[int, list[can.Message]] = {}
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = bus.recv(0.05)
+        if m is not None:
+            out.setdefault(m.arbitration_id, []).append(m)
+    return out
+
+
+def test_node_banner_and_frames_every_10_ms(node: NodeProcess, client_bus: can.BusABC) -> None:
+    assert node.banner.startswith(f"vimu run: bus udp_multicast channel {node.group} hop_limit=0")
+    time.sleep(0.5)
+    while client_bus.recv(0) is not None:  # what queued while the node started
+        pass
+    out = _collect(client_bus, 2.0)
+    for fid in (0x100, 0x101, 0x102):
+        stamps = [m.timestamp for m in out[fid]]
+        periods = [b - a for a, b in zip(stamps, stamps[1:])]
+        assert len(periods) > 150
+        assert statistics.median(periods) == pytest.approx(0.010, abs=0.0005), hex(fid)
+    accel = FRAMES.decode(out[0x100][-1])
+    assert accel is not None and accel.signals["AccelZ"] == pytest.approx(-1.0, abs=0.03)
+    assert 15 <= len(out[0x103]) <= 25 and len(out[0x104]) == pytest.approx(len(out[0x103]), abs=1)
+
+
+def test_config_client_round_trip_and_base_move(node: NodeProcess, client_bus: can.BusABC, tmp_path: Path) -> None:
+    c = ConfigClient(client_bus, timeout=1.0)
+    assert c.get("accel-range") == 8
+    assert c.set("accel-range", "4g") == 4
+    assert c.get("accel-range") == 4
+    with pytest.raises(NackError) as exc:
+        c.set_raw("accel-range", 3)
+    assert exc.value.reason == "OutOfRange"
+    c.set("can-id", "0x200")
+    time.sleep(0.1)
+    out = _collect(client_bus, 0.5)
+    assert 0x200 in out and 0x202 in out and 0x100 not in out
+    c.unlock()
+    c.save()
+    assert node.stop() == 0  # SIGTERM: clean exit
+    stored = NvStore(tmp_path / "ee.json").load()
+    assert stored.status == "ok" and stored.config.raw["CanBaseId"] == 0x200 and stored.config.raw["AccelRange"] == 4
+
+
+def _vimu(group: str, *args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "tools.cli", "config", "-i", "udp_multicast", "-c", group, *args],
+                          capture_output=True, text=True, env=env, timeout=timeout, cwd=REPO)
+
+
+def test_vimu_config_cli(node: NodeProcess) -> None:
+    g = node.group
+    r = _vimu(g, "set", "accel-range", "4g")
+    assert r.returncode == 0 and r.stdout.strip() == "accel-range = 4g", r.stderr
+    assert f"bus udp_multicast channel {g}" in r.stderr
+    r = _vimu(g, "get", "accel-range")
+    assert r.stdout.strip() == "accel-range = 4g"
+    for name, value, text in [("gyro-range", "250", "250dps"), ("bitrate", "500k", "500k"),
+                              ("accel-cutoff", "20.25", "20.25Hz"), ("gyro-cutoff", "20.8", "20.8Hz"),
+                              ("filter", "cf", "cf"), ("rate", "100", "100 Hz"), ("can-id", "0x100", "0x100")]:
+        r = _vimu(g, "set", name, value)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.startswith(f"{name} = {text}")
+    r = _vimu(g, "set", "filter", "ekf-gps")  # valid name, not in this firmware: the node's NACK
+    assert r.returncode == 1 and "NACK 7 (NotSupported)" in r.stderr
+    r = _vimu(g, "set", "accel-range", "3g")  # refused before sending
+    assert r.returncode == 2 and "not one of 2g, 4g, 8g, 16g" in r.stderr
+    for op in ("unlock", "save", "defaults", "reset"):
+        r = _vimu(g, op)
+        assert r.returncode == 0 and r.stdout.strip() == f"{op}: ACK", r.stderr
+    # Save stored 4g, Defaults put 8g in RAM only, Reset reloaded the store: 4g again
+    r = _vimu(g, "--json", "get", "accel-range")
+    assert json.loads(r.stdout) == {"op": "get", "name": "accel-range", "raw": 4, "value": 4, "text": "4g"}
+
+
+def test_no_node_is_a_clear_timeout(group: str) -> None:
+    r = _vimu(group, "--timeout", "0.3", "get", "rate")
+    assert r.returncode == 1
+    assert "no response to OutputRate on 0x0E5 within 0.3 s" in r.stderr
+
+
+def test_kill_at_any_moment_keeps_the_store(group: str, tmp_path: Path, client_bus: can.BusABC) -> None:
+    store = tmp_path / "ee.json"
+    n = NodeProcess(group, store)
+    c = ConfigClient(client_bus)
+    c.set("gyro-range", "2000")
+    c.save()
+    c.set("gyro-range", "500")  # unsaved
+    assert n.stop(signal.SIGKILL) != 0
+    r = NvStore(store).load()
+    assert r.status == "ok" and r.config.raw["GyroRange"] == 2000
+    n2 = NodeProcess(group, store)
+    try:
+        assert ConfigClient(client_bus).get("gyro-range") == 2000
+    finally:
+        n2.stop()

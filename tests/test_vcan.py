@@ -1,0 +1,370 @@
+"""The node on a real SocketCAN ``vcan0``, observed and driven with can-utils only (``candump``, ``cansend``).
+
+Run inside ``../shared/vcan-vm`` (``.ci/vcan-tests``): the default pytest run deselects the ``vcan`` marker, and
+every test here skips when ``vcan0`` or can-utils are missing. The node runs as a subprocess, exactly as a user
+starts it (``python -m firmware_sim`` with no bus flags: it must pick SocketCAN ``vcan0`` by itself). All timing
+comes from candump's own kernel timestamps (``candump -L``), never from this process.
+
+Every payload sent with cansend is encoded through the DBC (``Frames`` and ``firmware_sim.protocol``), and every
+frame candump records is decoded through it.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import can
+import pytest
+from cantools.database.errors import DecodeError
+
+from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.protocol import COMMANDS, ERROR_CODES, ERROR_NAMES, UNLOCK_KEY, filler_values
+
+REPO = Path(__file__).resolve().parents[1]
+IFACE = "vcan0"
+PERIOD_S = 0.010
+PERIOD_TOL_S = 0.0005
+#: the TCG-emulated VM needs ~10 s just to import numpy/cantools; allow for a loaded CI machine
+NODE_START_TIMEOUT_S = 90.0
+RESPONSE_TIMEOUT_S = 10.0
+STOP_TIMEOUT_S = 10.0
+SETTLE_S = 0.5  # skip the first cycles after the first frame (caches warming up)
+WINDOW_S = 3.5  # measured window, candump time
+MIN_FRAME_FRACTION = 0.7  # frames seen / nominal frames in the window, per ID (overruns stretch cycles)
+AFTER_S = 1.0  # observed after the last answer
+POLL_S = 0.1
+NEW_BASE = 0x200
+
+FRAMES = Frames()
+CONFIG = FRAMES.message("IMU_Config")
+CANDUMP_LINE = re.compile(r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]{3})#(?P<data>[0-9A-Fa-f]*)$")
+
+
+# --- can-utils -------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Frame:
+    """One classic, standard-ID data frame as candump -L logged it."""
+
+    t: float  # candump's (kernel) timestamp, s
+    can_id: int
+    data: bytes
+
+    def message(self) -> can.Message:
+        return can.Message(timestamp=self.t, arbitration_id=self.can_id, data=self.data, is_extended_id=False)
+
+
+def parse_candump(text: str) -> list[Frame]:
+    """Parse ``candump -L`` output; any line that is not a standard-ID data frame on vcan0 fails the test."""
+    frames: list[Frame] = []
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        m = CANDUMP_LINE.match(line.strip())
+        assert m is not None and m["iface"] == IFACE, f"unexpected candump line: {line!r}"
+        frames.append(Frame(float(m["t"]), int(m["id"], 16), bytes.fromhex(m["data"])))
+    return frames
+
+
+class Candump:
+    """``candump -L`` with kernel filters, logging to a file that is parsed incrementally, and only while a test
+    waits for something: during a timing window the test just sleeps, so that it does not load the (slow) VM."""
+
+    def __init__(self, log: Path, filters: list[str]) -> None:
+        self._out = log.open("wb")
+        self._in = log.open("rb")
+        self._partial = b""
+        self.frames: list[Frame] = []
+        self.proc = subprocess.Popen(["candump", "-L", ",".join([IFACE, *filters])], stdout=self._out,
+                                     stderr=subprocess.PIPE)
+
+    def poll(self) -> list[Frame]:
+        """The frames logged since the last poll (candump flushes every frame; a line may be half written)."""
+        chunk = self._in.read()
+        if not chunk:
+            return []
+        complete, _, self._partial = (self._partial + chunk).rpartition(b"\n")
+        new = parse_candump(complete.decode())
+        self.frames.extend(new)
+        return new
+
+    def wait_for(self, what: str, pred: Callable[[Frame], bool], timeout_s: float) -> Frame:
+        """The first newly logged frame that matches ``pred``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for frame in self.poll():
+                if pred(frame):
+                    return frame
+            assert self.proc.poll() is None, f"candump exited ({self.proc.returncode}) waiting for {what}"
+            assert time.monotonic() < deadline, f"no {what} within {timeout_s} s on {IFACE}"
+            time.sleep(POLL_S)
+
+    def stop(self) -> list[Frame]:
+        """Stop candump (SIGTERM); every frame it logged."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._out.close()
+        self.poll()
+        self._in.close()
+        err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+        assert self.proc.returncode == 0, f"candump exited {self.proc.returncode}: {err}"
+        assert not self._partial, f"candump's log ends in a partial line: {self._partial!r}"
+        return self.frames
+
+
+def cansend(msg: can.Message) -> None:
+    """Send one frame with can-utils' cansend."""
+    assert not msg.is_extended_id and msg.arbitration_id <= 0x7FF
+    frame = f"{msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}"
+    subprocess.run(["cansend", IFACE, frame], check=True, timeout=RESPONSE_TIMEOUT_S)
+
+
+# --- requests and responses, through the DBC --------------------------------------------------------------------
+def request(command: str, write: bool = False, **signals: Any) -> can.Message:
+    code = COMMANDS[command]
+    payload: dict[str, Any] = {"Command": code, "Response": 0, "Write": int(write), "ErrorCode": 0,
+                               **filler_values(code)}
+    payload.update(signals)
+    msg = FRAMES.encode("IMU_Config", payload, scaling=False)
+    assert msg.arbitration_id == CONFIG_ID
+    return msg
+
+
+def config_response(frame: Frame) -> dict[str, int] | None:
+    """The raw signals of a node's answer on 0x0E5 (Response=1); None for any other frame, e.g. our requests."""
+    if frame.can_id != CONFIG_ID or len(frame.data) != CONFIG.length:
+        return None  # the node always answers with 8 bytes; a short frame is one of our malformed requests
+    try:
+        values = CONFIG.decode(frame.data, decode_choices=False, scaling=False)
+    except DecodeError:
+        return None  # one of our requests, with a command the DBC does not know
+    raw = {k: int(v) for k, v in values.items()}
+    return raw if raw["Response"] == 1 else None
+
+
+def config_responses(frames: list[Frame]) -> list[tuple[Frame, dict[str, int]]]:
+    return [(f, v) for f in frames if (v := config_response(f)) is not None]
+
+
+def ids_at(frames: list[Frame], can_id: int) -> list[Frame]:
+    return [f for f in frames if f.can_id == can_id]
+
+
+def median_period_s(frames: list[Frame]) -> float:
+    ts = [f.t for f in frames]
+    return statistics.median(b - a for a, b in zip(ts, ts[1:]))
+
+
+# --- the node ---------------------------------------------------------------------------------------------------
+class NodeProcess:
+    """``python -m firmware_sim`` on the default bus, with its own configuration store."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.stdout_path = tmp / "node.stdout"
+        self.stderr_path = tmp / "node.stderr"
+        env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}  # no python-can bus config
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+        with self.stdout_path.open("wb") as out, self.stderr_path.open("wb") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "firmware_sim", "--config-store", str(tmp / "ee.json"), "--quiet"],
+                cwd=REPO, env=env, stdout=out, stderr=err)
+
+    def output(self) -> str:
+        return (f"--- node stdout\n{self.stdout_path.read_text(errors='replace')}"
+                f"--- node stderr\n{self.stderr_path.read_text(errors='replace')}")
+
+    def bus_line(self) -> str:
+        lines = [ln for ln in self.stdout_path.read_text().splitlines() if ln.startswith("vimu run: bus ")]
+        assert lines, f"the node did not print its bus\n{self.output()}"
+        return lines[0]
+
+    def final_status(self) -> str:
+        """The node's own summary on stderr after it stopped (cycles, overruns, frames)."""
+        lines = [ln for ln in self.stderr_path.read_text(errors="replace").splitlines() if "stopped after" in ln]
+        return lines[-1] if lines else "(the node printed no final status)"
+
+    def assert_running(self) -> None:
+        assert self.proc.poll() is None, f"the node exited with {self.proc.returncode}\n{self.output()}"
+
+    def stop(self) -> int:
+        """SIGTERM, as a service manager would; the exit code (or a failure when it does not stop in time)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            pytest.fail(f"the node did not exit within {STOP_TIMEOUT_S} s of SIGTERM\n{self.output()}")
+
+
+@pytest.fixture
+def vcan0() -> str:
+    """Skip without vcan0 or can-utils, unless $VIMU_VCAN_REQUIRED=1 (the VM run): then fail."""
+    problems = [] if Path("/sys/class/net", IFACE).exists() else [f"no {IFACE} here (run .ci/vcan-tests)"]
+    problems += [f"can-utils' {tool} is not on PATH" for tool in ("candump", "cansend") if shutil.which(tool) is None]
+    if problems:
+        (pytest.fail if os.environ.get("VIMU_VCAN_REQUIRED") == "1" else pytest.skip)("; ".join(problems))
+    return IFACE
+
+
+StartFn = Callable[[list[str]], tuple[Candump, NodeProcess]]
+
+
+@pytest.fixture
+def start(vcan0: str, tmp_path: Path) -> Iterator[StartFn]:
+    """Start candump (with the given filters), then the node; return once candump logged the node's 0x100."""
+    started: list[Candump | NodeProcess] = []
+
+    def _start(filters: list[str]) -> tuple[Candump, NodeProcess]:
+        dump = Candump(tmp_path / "candump.log", filters)
+        started.append(dump)
+        node = NodeProcess(tmp_path)
+        started.append(node)
+        try:
+            dump.wait_for("IMU_Accel on 0x100", lambda f: f.can_id == 0x100, NODE_START_TIMEOUT_S)
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}\n{node.output()}") from None
+        assert "socketcan channel vcan0" in node.bus_line(), node.bus_line()
+        return dump, node
+
+    yield _start
+    for p in reversed(started):  # leftovers after a failure; a passing test stopped both already
+        if p.proc.poll() is None:
+            p.proc.kill()
+            p.proc.wait()
+
+
+def stop_both(dump: Candump, node: NodeProcess) -> list[Frame]:
+    """Stop candump, then the node (SIGTERM, exit code 0); candump's log."""
+    node.assert_running()
+    frames = dump.stop()
+    rc = node.stop()
+    assert rc == 0, f"the node exited with {rc} after SIGTERM\n{node.output()}"
+    return frames
+
+
+# --- tests ------------------------------------------------------------------------------------------------------
+@pytest.mark.vcan
+def test_output_frames_every_10ms_and_decode(start: StartFn) -> None:
+    dump, node = start(["100:7FF", "101:7FF", "102:7FF"])
+    t0 = dump.frames[0].t + SETTLE_S
+    t1 = t0 + WINDOW_S
+    time.sleep(SETTLE_S + WINDOW_S + 0.3)  # the window, measured by candump alone
+    log = stop_both(dump, node)
+    assert log[-1].t > t1, "candump's log ends before the measuring window does"
+    frames = [f for f in log if t0 <= f.t <= t1]
+
+    assert {f.can_id for f in frames} == {0x100, 0x101, 0x102}, "candump's filters let other IDs through"
+    medians: dict[int, float] = {}
+    for can_id in (0x100, 0x101, 0x102):
+        seen = ids_at(frames, can_id)
+        assert len(seen) >= MIN_FRAME_FRACTION * WINDOW_S / PERIOD_S, f"0x{can_id:03X}: {len(seen)} frames"
+        medians[can_id] = median_period_s(seen)
+    print(f"median periods over {WINDOW_S} s (candump -L timestamps): "
+          + ", ".join(f"0x{i:03X} {m * 1e3:.3f} ms ({len(ids_at(frames, i))} frames)" for i, m in medians.items()))
+    print(node.final_status())
+    for can_id, med in medians.items():
+        assert abs(med - PERIOD_S) <= PERIOD_TOL_S, f"0x{can_id:03X}: median period {med * 1e3:.3f} ms"
+
+    accel = [FRAMES.decode(f.message()) for f in ids_at(frames, 0x100)]
+    assert all(d is not None and d.name == "IMU_Accel" for d in accel)
+    ax, ay, az = (statistics.median(d.signals[name] for d in accel if d is not None)
+                  for name in ("AccelX", "AccelY", "AccelZ"))
+    assert az == pytest.approx(-1.0, abs=0.05), f"AccelZ {az} g: not level at rest"
+    assert abs(ax) < 0.05 and abs(ay) < 0.05, f"AccelX {ax} g, AccelY {ay} g: not level at rest"
+
+    angles = [FRAMES.decode(f.message()) for f in ids_at(frames, 0x102)]
+    assert all(d is not None and d.name == "IMU_Angles" for d in angles)
+    last = angles[-1]
+    assert last is not None
+    assert abs(last.signals["Roll"]) < 2.0 and abs(last.signals["Pitch"]) < 2.0, last.signals
+    counters = [d.signals["AngleCounter"] for d in angles if d is not None]
+    assert all(b != a for a, b in zip(counters, counters[1:])), "IMU_Angles repeated an AngleCounter"
+
+
+@pytest.mark.vcan
+def test_unlock_and_move_base_id_with_cansend(start: StartFn) -> None:
+    dump, node = start(["0E5:7FF", "100:7F8", "200:7F8"])  # 0x0E5, 0x100..0x107, 0x200..0x207
+
+    cansend(request("Unlock", UnlockKey=UNLOCK_KEY))
+    dump.wait_for("answer to Unlock", lambda f: config_response(f) is not None, RESPONSE_TIMEOUT_S)
+    cansend(request("CanBaseId", write=True, CanBaseId=NEW_BASE))
+    t_moved = dump.wait_for("answer to the CanBaseId write", lambda f: config_response(f) is not None,
+                            RESPONSE_TIMEOUT_S).t
+    time.sleep(AFTER_S + 0.3)
+    frames = stop_both(dump, node)
+    assert frames[-1].t > t_moved + AFTER_S, "candump's log ends too early"
+
+    responses = config_responses(frames)
+    assert len(responses) == 2, f"not one answer per request: {responses}"
+    (unlock_frame, unlock), (_, moved) = responses
+    assert unlock["Command"] == COMMANDS["Unlock"] and unlock["Response"] == 1
+    assert unlock["ErrorCode"] == ERROR_CODES["Ack"], ERROR_NAMES.get(unlock["ErrorCode"])
+    assert unlock["UnlockKey"] == UNLOCK_KEY
+    assert moved["Command"] == COMMANDS["CanBaseId"] and moved["Response"] == 1 and moved["Write"] == 1
+    assert moved["ErrorCode"] == ERROR_CODES["Ack"], ERROR_NAMES.get(moved["ErrorCode"])
+    assert moved["CanBaseId"] == NEW_BASE
+
+    old = [f for f in frames if 0x100 <= f.can_id <= 0x104]
+    new = [f for f in frames if NEW_BASE <= f.can_id <= NEW_BASE + 4]
+    assert [f for f in old if f.can_id == 0x100 and f.t < unlock_frame.t], "no IMU_Accel at 0x100 before"
+    assert not [f for f in new if f.t < t_moved], "frames at the new base before the write was answered"
+    late_old = [f for f in old if f.t > t_moved + 0.1]
+    assert not late_old, f"{len(late_old)} frames at the old base >100 ms after the move, first {late_old[0]}"
+    new_after = [f for f in new if f.t <= t_moved + AFTER_S]
+    for offset, period_s in ((0, PERIOD_S), (1, PERIOD_S), (2, PERIOD_S), (3, 0.1), (4, 0.1)):
+        n = len(ids_at(new_after, NEW_BASE + offset))
+        assert n >= MIN_FRAME_FRACTION * AFTER_S / period_s, f"0x{NEW_BASE + offset:03X}: {n} frames in {AFTER_S} s"
+    accel = FRAMES.decode(can.Message(arbitration_id=0x100, data=ids_at(new, NEW_BASE)[-1].data,
+                                      is_extended_id=False))
+    assert accel is not None and accel.signals["AccelZ"] == pytest.approx(-1.0, abs=0.1)
+
+
+@pytest.mark.vcan
+def test_malformed_requests_get_nacks_and_the_node_keeps_sending(start: StartFn) -> None:
+    dump, node = start(["0E5:7FF", "100:7FF"])
+
+    # DLC 1: only the command byte of a CanBaseId read (cansend vcan0 0E5#10)
+    short = request("CanBaseId")
+    short.data, short.dlc = short.data[:1], 1
+    # DLC 8 with a command byte the DBC does not define (the Command signal is byte 0)
+    sig = CONFIG.get_signal_by_name("Command")
+    assert sig.start == 0 and sig.length == 8 and sig.byte_order == "little_endian"
+    unknown = min(set(range(1, 255)) - set(COMMANDS.values()))
+    bogus = request("Identify")
+    bogus.data = bytearray([unknown]) + bogus.data[1:]
+
+    cansend(short)
+    dump.wait_for("answer to the DLC-1 request", lambda f: config_response(f) is not None, RESPONSE_TIMEOUT_S)
+    cansend(bogus)
+    t_nack = dump.wait_for("answer to the unknown command", lambda f: config_response(f) is not None,
+                           RESPONSE_TIMEOUT_S).t
+    time.sleep(AFTER_S + 0.3)
+    frames = stop_both(dump, node)
+    assert frames[-1].t > t_nack + AFTER_S, "candump's log ends too early"
+
+    responses = config_responses(frames)
+    assert len(responses) == 2, f"not one answer per request: {responses}"
+    (_, wrong_dlc), (_, unknown_cmd) = responses
+    assert wrong_dlc["Command"] == COMMANDS["CanBaseId"] and wrong_dlc["Response"] == 1
+    assert wrong_dlc["ErrorCode"] == ERROR_CODES["WrongDlc"], ERROR_NAMES.get(wrong_dlc["ErrorCode"])
+    assert unknown_cmd["Command"] == COMMANDS["Invalid"] and unknown_cmd["Response"] == 1
+    assert unknown_cmd["ErrorCode"] == ERROR_CODES["UnknownCommand"], ERROR_NAMES.get(unknown_cmd["ErrorCode"])
+    assert unknown_cmd["RejectedCommand"] == unknown
+    after = [f for f in ids_at(frames, 0x100) if t_nack < f.t <= t_nack + AFTER_S]
+    assert len(after) >= MIN_FRAME_FRACTION * AFTER_S / PERIOD_S, f"{len(after)} IMU_Accel frames after the NACKs"
