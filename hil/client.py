@@ -88,6 +88,16 @@ class ConfigClient:
         r = self.request("Identify")
         return {k: int(r[k]) for k in ("ProtocolVersion", "FwMajor", "FwMinor", "FwPatch", "HwRevision")}
 
+    def set_zero_input(self, grounded: bool) -> None:
+        """Drive the emulated zero-offset input pin (the SIM_Pins frame; the node does not answer it)."""
+        self.bus.send(self.frames.encode("SIM_Pins", {"ZeroInput": int(grounded)}))
+
+    def press_zero_input(self, hold_s: float = 0.1) -> None:
+        """Ground the pin for ``hold_s`` seconds, then open it: one zero capture."""
+        self.set_zero_input(True)
+        time.sleep(hold_s)
+        self.set_zero_input(False)
+
     def get_raw(self, name: str) -> int:
         p = params.get(name)
         return int(self.request(p.signal)[p.signal])

@@ -164,3 +164,29 @@ def test_kill_at_any_moment_keeps_the_store(group: str, tmp_path: Path, client_b
         assert ConfigClient(client_bus).get("gyro-range") == 2000
     finally:
         n2.stop()
+
+
+def test_zero_pin_from_the_cli_zeroes_the_offsets(group: str, tmp_path: Path, client_bus: can.BusABC) -> None:
+    node = NodeProcess(group, tmp_path / "ee.json", "--seed", "2")  # a device with gyro offsets of 0.32 deg/s
+
+    def mean_abs_gyro() -> float:
+        """Norm of the mean gyro reading at rest: the offset."""
+        while client_bus.recv(0) is not None:
+            pass
+        frames = _collect(client_bus, 0.5).get(0x101, [])
+        assert len(frames) > 30
+        vals = [FRAMES.decode(m).signals for m in frames]
+        means = [sum(v[k] for v in vals) / len(vals) for k in ("GyroX", "GyroY", "GyroZ")]
+        return sum(m * m for m in means) ** 0.5
+
+    try:
+        time.sleep(0.6)  # 32 samples for the zero
+        before = mean_abs_gyro()
+        r = _vimu(node.group, "zero-pin")
+        assert r.returncode == 0 and "zero input grounded" in r.stdout, r.stderr
+        time.sleep(0.1)
+        after = mean_abs_gyro()
+    finally:
+        node.stop()
+    assert before == pytest.approx(0.324, abs=0.03)
+    assert after < 0.05

@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")
     for name in ACTIONS:
         ops.add_parser(name, help=f"{name} (the node's {name.capitalize()} command)")
+    pin = ops.add_parser("zero-pin", help="ground the emulated zero-offset input pin for a moment (no unlock: "
+                                           "it is a wire, not a command; sends SIM_Pins)")
+    pin.add_argument("--hold", type=float, default=0.1, metavar="S", help="seconds to hold it grounded")
     g = ops.add_parser("get", help="read a parameter")
     g.add_argument("name", choices=list(params.BY_NAME))
     s = ops.add_parser("set", help="write a parameter (unlocks first)")
@@ -58,6 +61,9 @@ def main(args: argparse.Namespace) -> int:
             line = f"{p.name} = {p.format_raw(raw)}"
             if args.op == "set" and p.effect == "reset":
                 line += " (takes effect after reset)"
+        elif args.op == "zero-pin":
+            client.press_zero_input(args.hold)
+            line = f"zero input grounded for {args.hold:g} s"
         elif args.op == "identify":
             ident = client.identify()
             result.update(ident)

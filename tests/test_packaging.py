@@ -1,0 +1,35 @@
+"""The DBC is found from an installed wheel, outside the checkout."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"),
+                        str(REPO)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    (wheel,) = (tmp_path / "dist").glob("vimu-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        assert "dbc/vimu.dbc" in names
+        assert {"firmware_sim/node.py", "tools/cli.py", "hil/client.py"} <= names
+        assert any(n.endswith("entry_points.txt") and b"vimu = tools.cli:main" in z.read(n) for n in names)
+        site = tmp_path / "site"
+        z.extractall(site)
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = str(site)
+    code = ("import dbc, firmware_sim.frames as f; print(dbc.PATH); "
+            "print(f.Frames().message('IMU_Config').frame_id)")
+    r = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
+                       capture_output=True, text=True, cwd=outside, env=env, timeout=60)
+    assert r.returncode == 0, r.stderr
+    path, fid = r.stdout.split()
+    assert Path(path).is_relative_to(site) and int(fid) == 0x0E5
