@@ -73,21 +73,18 @@ class Frames:
         ``scaling=False`` takes raw signal values (as the 0x0E5 protocol carries them) and never clamps.
         """
         msg = self._msgs[name]
-        if not scaling:
-            return bytes(msg.encode(dict(signals), scaling=False, padding=False, strict=True))
-        if clamp:
-            limits = self._limits[name]
-            data = dict(signals)
-            for key, value in data.items():
-                lim = limits.get(key)
-                if lim is not None and isinstance(value, (int, float)):
-                    lo, hi = lim
-                    if value < lo:
-                        data[key] = lo
-                    elif value > hi:
-                        data[key] = hi
-            signals = data
-        return bytes(msg.encode(dict(signals), scaling=True, padding=False, strict=True))
+        if not scaling or not clamp:
+            return bytes(msg.encode(dict(signals), scaling=scaling, padding=False, strict=True))
+        limits = self._limits[name]
+        data: dict[str, Any] = {}
+        for key, value in signals.items():
+            lim = limits.get(key)
+            if lim is not None and not isinstance(value, str):
+                lo, hi = lim
+                value = lo if value < lo else hi if value > hi else value
+            data[key] = value
+        # every numeric value is inside its DBC range now; cantools still checks that every signal is given
+        return bytes(msg.encode(data, scaling=True, padding=False, strict=False))
 
     def encode(self, name: str, signals: Mapping[str, Any], clamp: bool = True, scaling: bool = True) -> can.Message:
         """A python-can message ready to send."""

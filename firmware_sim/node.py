@@ -126,10 +126,10 @@ class Node:
             self.filter = filters.make(code, alpha=alpha)
         elif hasattr(self.filter, "alpha"):
             self.filter.alpha = alpha  # type: ignore[attr-defined]
-        self._tc_accel = cfg.tc_polynomials("accel", int(cfg.value("accel-range")))
-        self._tc_gyro = cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))
-        self._zero_accel = np.array(cfg.zero_accel)
-        self._zero_gyro = np.array(cfg.zero_gyro)
+        self._tc6 = np.vstack((cfg.tc_polynomials("accel", int(cfg.value("accel-range"))),
+                               cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))))
+        self._tc_active = bool(np.any(self._tc6))
+        self._zero6 = np.array(cfg.zero_accel + cfg.zero_gyro)
         self.config_crc = cfg.crc16()
 
     # --- Device interface of the config protocol -------------------------------------------------------------
@@ -180,11 +180,12 @@ class Node:
         truth = self.scenario.sample(t)
         reading = self.imu.read(truth)
         temp = self.imu.temperature_c(reading)
-        powers = np.array([temp ** 3, temp ** 2, temp, 1.0])
-        accel = self.imu.accel_g(reading) - self._tc_accel @ powers
-        gyro = self.imu.gyro_dps(reading) - self._tc_gyro @ powers
-        self._zero_buf.append(np.concatenate((accel, gyro)))
-        self.sample = ImuSample(t, accel - self._zero_accel, gyro - self._zero_gyro, temp)
+        phys = self.imu.physical(reading)  # [accel g, gyro deg/s]
+        if self._tc_active:  # eqs. 3.14-3.15: CompensatedValue(T) = SensorValue - Comp(T)
+            phys = phys - self._tc6 @ np.array([temp ** 3, temp ** 2, temp, 1.0])
+        self._zero_buf.append(phys)
+        out = phys - self._zero6
+        self.sample = ImuSample(t, out[:3], out[3:], temp)
         self.saturated = reading.accel_saturated or reading.gyro_saturated
 
     def run_filter(self) -> None:
@@ -199,8 +200,8 @@ class Node:
         s, a = self.sample, self.attitude
         assert s is not None and self.filter is not None
         f = self.frames
-        ax, ay, az = s.accel_g
-        gx, gy, gz = s.gyro_dps
+        ax, ay, az = s.accel_g.tolist()
+        gx, gy, gz = s.gyro_dps.tolist()
         self._send(f.encode("IMU_Accel", {"AccelX": ax, "AccelY": ay, "AccelZ": az}))
         self._send(f.encode("IMU_Gyro", {"GyroX": gx, "GyroY": gy, "GyroZ": gz, "Temperature": s.temp_c}))
         self._angle_counter = (self._angle_counter + 1) & 0xFF

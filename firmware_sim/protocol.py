@@ -130,7 +130,7 @@ class ConfigServer:
             self.requests += 1
             command = data[0] if data else COMMANDS["Invalid"]
             if command in COMMAND_NAMES and command != COMMANDS["Invalid"]:
-                return self._reply(command, "WrongDlc", **self._zero_values(command))
+                return self._reply(command, "WrongDlc", **self._current_values(command))
             return self._invalid(command, "WrongDlc")
         if data[1] & 0x01:
             return None  # a response (ours, echoed, or another node's)
@@ -143,11 +143,18 @@ class ConfigServer:
         if command == COMMANDS["Invalid"]:
             return self._invalid(command, "UnknownCommand")
         if int(req["ErrorCode"]) != 0:
-            return self._reply(command, "BadRequest", int(req["Write"]), **self._zero_values(command))
+            return self._reply(command, "BadRequest", int(req["Write"]), **self._current_values(command))
         return self._dispatch(command, req, now_ns)
 
     @staticmethod
     def _zero_values(command: int) -> dict[str, Any]:
+        return filler_values(command)
+
+    def _current_values(self, command: int) -> dict[str, Any]:
+        """What a NACK to ``command`` carries: the parameter's unchanged value, else the filler."""
+        p = params.by_command(command)
+        if p is not None:
+            return {p.signal: self.device.config.raw[p.signal]}
         return filler_values(command)
 
     def _dispatch(self, command: int, req: dict[str, Any], now_ns: int) -> can.Message:

@@ -70,7 +70,7 @@ def test_unknown_command_and_wrong_dlc(h: Harness) -> None:
     r = decode_config(h.raw_request(bytes([0x99, 0, 0, 0, 0, 0, 0, 0])))
     assert r["Command"] == COMMANDS["Invalid"] and r["error"] == "UnknownCommand" and r["RejectedCommand"] == 0x99
     r = decode_config(h.raw_request(bytes([0x12, 0x02, 0, 0, 4])))
-    assert r["Command"] == COMMANDS["AccelRange"] and r["error"] == "WrongDlc"
+    assert r["Command"] == COMMANDS["AccelRange"] and r["error"] == "WrongDlc" and r["AccelRange"] == 8
     r = decode_config(h.raw_request(b""))
     assert r["Command"] == COMMANDS["Invalid"] and r["error"] == "WrongDlc"
     r = decode_config(h.raw_request(bytes([0xEE, 0])))
@@ -80,7 +80,7 @@ def test_unknown_command_and_wrong_dlc(h: Harness) -> None:
     # a request that carries an error code is not a request
     payload = {"Command": 0x12, "Response": 0, "Write": 1, "ErrorCode": 3, "AccelRange": 4}
     r = decode_config(h.raw_request(bytes(FRAMES.encode("IMU_Config", payload, scaling=False).data)))
-    assert r["error"] == "BadRequest" and h.node.config.raw["AccelRange"] == 8
+    assert r["error"] == "BadRequest" and r["AccelRange"] == 8 and h.node.config.raw["AccelRange"] == 8
     # a remote frame on 0x0E5
     r = decode_config(h.raw_request(b"", is_remote_frame=True))
     assert r["error"] == "WrongDlc"

@@ -5,6 +5,8 @@ Signal chain per axis, each sample:
     truth -> + constant offset -> saturate at the range's full scale -> 3 dB low-pass (configured cut-off, run at
     the board's sampling rate) -> + white noise -> quantise to the range's LSB -> int16
 
+The white-noise figures are those of the output (after the low-pass), per sample.
+
 Sensitivities from the datasheet: accel 16384/8192/4096/2048 LSB/g for +-2/4/8/16 g, gyro 262.4/131.2/65.6/32.8/16.4
 LSB/(deg/s) for +-125/250/500/1000/2000 deg/s. Temperature: 0x8000 LSB = 23 degC, 1/512 K per LSB, a die that warms
 by ``self_heating_c`` above ambient with a time constant ``heating_tau_s``.
@@ -50,6 +52,8 @@ class Bmi160Reading:
     temp_lsb: int  # int16
     accel_saturated: bool = False
     gyro_saturated: bool = False
+    #: both, as one int16[6] (accel then gyro)
+    lsb6: np.ndarray | None = None
 
 
 @dataclass
@@ -68,8 +72,12 @@ class Bmi160:
         n = self.noise
         self.accel_offset = self.rng.normal(0.0, n.accel_offset_g, 3) if n.accel_offset_g else np.zeros(3)
         self.gyro_offset = self.rng.normal(0.0, n.gyro_offset_dps, 3) if n.gyro_offset_dps else np.zeros(3)
-        self._accel_lp = Butterworth2(self.accel_cutoff, self.rate_hz)
-        self._gyro_lp = Butterworth2(self.gyro_cutoff, self.rate_hz)
+        # the chain runs on one 6-vector [accel x y z (g), gyro x y z (deg/s)]
+        self._offset6 = np.concatenate((self.accel_offset, self.gyro_offset))
+        self._sigma6 = np.array([n.accel_white_g] * 3 + [n.gyro_white_dps] * 3)
+        self._noisy = bool(np.any(self._sigma6))
+        self._lp = Butterworth2([self.accel_cutoff] * 3 + [self.gyro_cutoff] * 3, self.rate_hz, n=6)
+        self._lp_key: tuple[float, float, float] | None = None
         self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
 
     def configure(self, accel_range: int, gyro_range: int, accel_cutoff: float, gyro_cutoff: float,
@@ -79,10 +87,13 @@ class Bmi160:
         self.accel_range, self.gyro_range = accel_range, gyro_range
         self.accel_sens = ACCEL_LSB_PER_G[accel_range]
         self.gyro_sens = GYRO_LSB_PER_DPS[gyro_range]
-        if (accel_cutoff, rate_hz) != (self._accel_lp.fc, self._accel_lp.fs):
-            self._accel_lp.design(accel_cutoff, rate_hz)
-        if (gyro_cutoff, rate_hz) != (self._gyro_lp.fc, self._gyro_lp.fs):
-            self._gyro_lp.design(gyro_cutoff, rate_hz)
+        self._fs6 = np.array([float(accel_range)] * 3 + [float(gyro_range)] * 3)
+        self._sens6 = np.array([self.accel_sens] * 3 + [self.gyro_sens] * 3)
+        self._inv_sens6 = 1.0 / self._sens6
+        key = (accel_cutoff, gyro_cutoff, rate_hz)
+        if key != self._lp_key:
+            self._lp.design([accel_cutoff] * 3 + [gyro_cutoff] * 3, rate_hz)
+            self._lp_key = key
         self.accel_cutoff, self.gyro_cutoff, self.rate_hz = accel_cutoff, gyro_cutoff, rate_hz
 
     # --- the chain -------------------------------------------------------------------------------------------
@@ -90,24 +101,24 @@ class Bmi160:
         return truth.ambient_c + self.self_heating_c * (1.0 - math.exp(-truth.t / self.heating_tau_s))
 
     def read(self, truth: Truth) -> Bmi160Reading:
-        n = self.noise
-        accel_g = truth.specific_force * (1.0 / G0) + self.accel_offset
-        gyro_dps = truth.omega * RAD + self.gyro_offset
-        a_fs, g_fs = float(self.accel_range), float(self.gyro_range)
-        a_sat = bool(np.any(np.abs(accel_g) > a_fs))
-        g_sat = bool(np.any(np.abs(gyro_dps) > g_fs))
-        accel_g = self._accel_lp(np.clip(accel_g, -a_fs, a_fs))
-        gyro_dps = self._gyro_lp(np.clip(gyro_dps, -g_fs, g_fs))
-        if n.accel_white_g:
-            accel_g = accel_g + self.rng.normal(0.0, n.accel_white_g, 3)
-        if n.gyro_white_dps:
-            gyro_dps = gyro_dps + self.rng.normal(0.0, n.gyro_white_dps, 3)
-        accel_lsb = np.clip(np.rint(accel_g * self.accel_sens), INT16_MIN, INT16_MAX).astype(np.int16)
-        gyro_lsb = np.clip(np.rint(gyro_dps * self.gyro_sens), INT16_MIN, INT16_MAX).astype(np.int16)
-        t_lsb = int(np.clip(round((self.die_temperature(truth) - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN, INT16_MAX))
-        return Bmi160Reading(accel_lsb, gyro_lsb, t_lsb, a_sat, g_sat)
+        x = np.concatenate((truth.specific_force * (1.0 / G0), truth.omega * RAD))
+        x += self._offset6
+        fs = self._fs6
+        clipped = np.minimum(np.maximum(x, -fs), fs)
+        sat = clipped != x
+        y = self._lp(clipped)
+        if self._noisy:
+            y = y + self.rng.standard_normal(6) * self._sigma6
+        lsb = np.minimum(np.maximum(np.rint(y * self._sens6), INT16_MIN), INT16_MAX).astype(np.int16)
+        t_lsb = int(min(max(round((self.die_temperature(truth) - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN),
+                        INT16_MAX))
+        return Bmi160Reading(lsb[:3], lsb[3:], t_lsb, bool(sat[:3].any()), bool(sat[3:].any()), lsb)
 
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------
+    def physical(self, reading: Bmi160Reading) -> np.ndarray:
+        """[accel (g), gyro (deg/s)] as one 6-vector."""
+        return reading.lsb6 * self._inv_sens6
+
     def accel_g(self, reading: Bmi160Reading) -> np.ndarray:
         return reading.accel_lsb.astype(float) / self.accel_sens
 
