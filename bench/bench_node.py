@@ -5,7 +5,9 @@
 1. Cycle cost: the three tasks (read sensors, CF, transmit with DBC encode and send on python-can's virtual bus),
    timed per cycle with perf_counter_ns on the virtual clock (no sleeping), p50/p99 in microseconds.
 2. Real time: the node on the real clock for ``--cycles`` ticks (sleep-then-spin), lateness of each cycle start
-   against its absolute deadline (p50/p99/max) and the mean start-to-start period; per-task times of that run.
+   against its absolute deadline (p50/p99/max), the mean start-to-start period, and the time per timer tick (the
+   grid's drift: equal to the mean period unless a stall of the host made the node drop ticks); per-task times of
+   that run.
    In the same run, a separate process runs python-can's ``send_periodic`` at 10 ms on a virtual bus and records
    the interval error |interval - 10 ms| of what it sends (p50/p99/max), the reference on this host.
 
@@ -72,16 +74,18 @@ def _periodic_reference(cycles: int, conn) -> None:  # runs in a child process
     conn.close()
 
 
-def real_time(cycles: int, spin_us: int) -> dict[str, float]:
+def real_time(cycles: int, spin_us: int | None) -> dict[str, float]:
     parent, child = mp.Pipe(duplex=False)
     ref = mp.get_context("spawn").Process(target=_periodic_reference, args=(cycles, child))
     ref.start()
     lateness = np.empty(cycles, dtype=np.int64)
     starts = np.empty(cycles, dtype=np.int64)
+    ticks = np.empty(cycles, dtype=np.int64)
     tasks = np.empty((cycles, 3), dtype=np.int64)
     with can.Bus(interface="virtual", channel="bench-rt") as port, \
             can.Bus(interface="virtual", channel="bench-rt") as sink:
-        node = Node(RealClock(spin_ns=spin_us * 1000), port=port, scenario=Sine(seed=1))
+        clock = RealClock(spin_ns=None if spin_us is None else spin_us * 1000)
+        node = Node(clock, port=port, scenario=Sine(seed=1))
         i = {"k": 0}
 
         def on_cycle(s: Scheduler) -> None:
@@ -89,6 +93,7 @@ def real_time(cycles: int, spin_us: int) -> dict[str, float]:
             if k < cycles:
                 lateness[k] = s.stats.last_lateness_ns
                 starts[k] = s.cycle_start_ns
+                ticks[k] = s.cycle_start_ns - s.stats.last_lateness_ns
                 t = s.stats.last_task_ns
                 tasks[k] = (t["read"], t["filter"], t["transmit"])
             i["k"] = k + 1
@@ -99,14 +104,19 @@ def real_time(cycles: int, spin_us: int) -> dict[str, float]:
         node.scheduler.on_cycle = on_cycle
         node.run(cycles=cycles)
         overruns = node.scheduler.stats.overruns
+        final_spin_us = clock.spin_ns / 1e3
     ref_stats = parent.recv()
     ref.join()
     late_us = lateness / 1e3
     mean_period_ns = (starts[-1] - starts[0]) / (cycles - 1)
+    tick_index = np.rint((ticks - ticks[0]) / PERIOD_NS).astype(np.int64)
+    per_tick_ns = (starts[-1] - starts[0]) / tick_index[-1]
     out = {
+        "per_tick_period_us": per_tick_ns / 1e3, "per_tick_error_us": (per_tick_ns - PERIOD_NS) / 1e3,
+        "dropped_ticks": int(tick_index[-1] - (cycles - 1)),
         "late_p50_us": _pct(late_us, 50), "late_p99_us": _pct(late_us, 99), "late_max_us": float(late_us.max()),
         "mean_period_us": mean_period_ns / 1e3, "mean_period_error_us": (mean_period_ns - PERIOD_NS) / 1e3,
-        "overruns": overruns,
+        "overruns": overruns, "final_spin_us": final_spin_us,
         "task_read_p99_us": _pct(tasks[:, 0] / 1e3, 99), "task_filter_p99_us": _pct(tasks[:, 1] / 1e3, 99),
         "task_transmit_p99_us": _pct(tasks[:, 2] / 1e3, 99),
         "busy_p99_us": _pct(tasks.sum(axis=1) / 1e3, 99),
@@ -120,7 +130,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=3000, help="real-time cycles (>= 2000 for the targets)")
     ap.add_argument("--cost-cycles", type=int, default=5000)
-    ap.add_argument("--spin-us", type=int, default=300)
+    ap.add_argument("--spin-us", type=int, default=None, help="fixed spin margin (default: auto)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     res = {"cycles": args.cycles, "spin_us": args.spin_us, **cycle_cost(args.cost_cycles), **real_time(args.cycles, args.spin_us)}
@@ -133,10 +143,13 @@ def main() -> int:
     print(f"  per task p99 in the real-time run: read {res['task_read_p99_us']:.0f} us, filter "
           f"{res['task_filter_p99_us']:.0f} us, transmit {res['task_transmit_p99_us']:.0f} us; "
           f"all three {res['busy_p99_us']:.0f} us")
-    print(f"real time, {args.cycles} cycles, spin {args.spin_us} us: lateness p50 {res['late_p50_us']:.1f} us  "
+    spin = "auto" if args.spin_us is None else f"{args.spin_us} us"
+    print(f"real time, {args.cycles} cycles, spin {spin} (ended at {res['final_spin_us']:.0f} us): lateness p50 {res['late_p50_us']:.1f} us  "
           f"p99 {res['late_p99_us']:.1f} us  max {res['late_max_us']:.1f} us; overruns {res['overruns']}")
     print(f"  mean period {res['mean_period_us']:.4f} us (error {res['mean_period_error_us']:+.4f} us)"
           f"   [target |error| <= 1 us: {'ok' if abs(res['mean_period_error_us']) <= 1 else 'MISSED'}]")
+    print(f"  timer grid: {res['per_tick_period_us']:.4f} us per tick (drift {res['per_tick_error_us']:+.4f} us); "
+          f"{res['dropped_ticks']} ticks dropped by overruns (a stalled host; the node does not burst to catch up)")
     print(f"python-can send_periodic 10 ms (separate process, same time): interval error p50 "
           f"{res['ref_err_p50_us']:.1f} us  p99 {res['ref_err_p99_us']:.1f} us  max {res['ref_err_max_us']:.1f} us; "
           f"mean period {res['ref_mean_period_us']:.2f} us")

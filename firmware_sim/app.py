@@ -35,9 +35,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"non-volatile memory file (default {default_path()})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and the scenario")
     parser.add_argument("--no-noise", action="store_true", help="ideal sensors: no noise, no offsets")
-    parser.add_argument("--spin-us", type=int, default=300,
-                        help="real time: sleep until this many microseconds before each tick, then spin (0: sleep only)")
+    parser.add_argument("--spin-us", type=_spin, default=None, metavar="auto|US",
+                        help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
+                             "only; auto (default): a margin that follows the host's sleep overshoot")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _spin(text: str) -> int | None:
+    if text == "auto":
+        return None
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError("the spin margin is a number of microseconds >= 0, or auto")
+    return value
 
 
 def _status_line(node: Node) -> str:
@@ -63,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     port: dict[str, can.BusABC | None] = {"bus": bus}
     try:
-        clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=args.spin_us * 1000)
+        spin = None if args.spin_us is None else args.spin_us * 1000
+        clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
         node = Node(clock, port=bus, store=NvStore(args.config_store),
                     scenario=scenarios.make(args.scenario, seed=args.seed), seed=args.seed,
                     noise=Bmi160Noise.none() if args.no_noise else None)

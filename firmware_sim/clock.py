@@ -1,12 +1,13 @@
 """Where time comes from: the only two clocks the firmware knows.
 
 Both count integer nanoseconds. ``RealClock`` follows ``time.perf_counter_ns`` and sleeps to absolute deadlines
-(optionally sleeping to ``spin_ns`` before the deadline, then spinning, for low jitter). ``VirtualClock`` only moves
+(sleeping to a margin before the deadline, then spinning, for low jitter). ``VirtualClock`` only moves
 when the scheduler sleeps or a task consumes emulated execution time: deterministic and as fast as the host allows.
 """
 from __future__ import annotations
 
 import time
+from collections import deque
 from abc import ABC, abstractmethod
 
 
@@ -32,17 +33,41 @@ class Clock(ABC):
 
 
 class RealClock(Clock):
-    def __init__(self, spin_ns: int = 300_000) -> None:
-        self.spin_ns = max(0, int(spin_ns))
+    """``time.perf_counter_ns`` with absolute deadlines.
+
+    ``sleep_until_ns`` sleeps until ``spin_ns`` before the deadline, then spins. With ``spin_ns=None`` (auto) the
+    margin follows the host: the 99.5th percentile of the last 512 overshoots of ``time.sleep`` plus 50 us,
+    between 50 us and 2 ms, updated every 64 sleeps (a virtualised host can overshoot by 250 us or more).
+    ``spin_ns=0`` only sleeps.
+    """
+
+    AUTO_MIN_NS = 50_000
+    AUTO_MAX_NS = 2_000_000
+    AUTO_GUARD_NS = 50_000
+    AUTO_QUANTILE = 0.995
+    AUTO_EVERY = 64
+
+    def __init__(self, spin_ns: int | None = None) -> None:
+        self.auto = spin_ns is None
+        self.spin_ns = 300_000 if spin_ns is None else max(0, int(spin_ns))
+        self._overshoots: deque[int] = deque(maxlen=512)
+        self._sleeps = 0
 
     def now_ns(self) -> int:
         return time.perf_counter_ns()
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
-        remaining = deadline_ns - time.perf_counter_ns()
-        coarse = remaining - self.spin_ns
-        if coarse > 0:
-            time.sleep(coarse * 1e-9)
+        if self.auto and self._sleeps % self.AUTO_EVERY == self.AUTO_EVERY - 1 and self._overshoots:
+            ranked = sorted(self._overshoots)
+            q = ranked[min(len(ranked) - 1, int(self.AUTO_QUANTILE * len(ranked)))]
+            self.spin_ns = int(min(self.AUTO_MAX_NS, max(self.AUTO_MIN_NS, q + self.AUTO_GUARD_NS)))
+        wake = deadline_ns - self.spin_ns
+        remaining = wake - time.perf_counter_ns()
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+            self._sleeps += 1
+            if self.auto:
+                self._overshoots.append(time.perf_counter_ns() - wake)
         while time.perf_counter_ns() < deadline_ns:
             pass
 

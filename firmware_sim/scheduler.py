@@ -1,14 +1,16 @@
 """The board's main loop: a timer tick starts three tasks in sequence, no OS, no preemption.
 
-Semantics (as on the dsPIC board of the thesis, section 3.6):
+Semantics (as on the dsPIC board of the thesis, section 3.6): a free-running timer ticks every period ``P`` on a
+fixed grid ``T_0 + n P`` (absolute deadlines, no drift) and sets a flag; the main loop waits for the flag, clears
+it and runs the three tasks in order, timing each one.
 
-* Cycle ``k`` is due at tick ``T_k``. The scheduler waits for it, then runs the tasks in order, timing each one.
-* The budget is one period ``P``: when the tasks end at ``E_k <= T_k + P`` the next tick is ``T_k + P``
-  (absolute deadlines, no drift).
-* When they end later (an overrun), the overrun is counted and the next cycle starts at once, at ``E_k``: the
-  timer is restarted there, missed ticks are dropped (no burst to catch up), and the frames come out at the
-  stretched rate.
-* The cycle time reported is the start-to-start period, what a CAN sniffer sees.
+* When the tasks of the cycle due at ``T_k`` end at ``E_k <= T_k + P``, the next cycle starts at ``T_k + P``.
+* When they end later (an overrun), the overrun is counted and the tick that passed meanwhile has left its flag
+  pending: the next cycle starts at once, at ``E_k``, late. The flag holds one tick, so the ticks missed while
+  the tasks ran are dropped (no burst to catch up), and the cycle after that is due at the next tick of the grid.
+  Tasks that always take 35 ms therefore run every 35 ms, and the frames come out at that stretched rate.
+* The cycle time reported is the start-to-start period, what a CAN sniffer sees; lateness is the start's delay
+  after the tick it serves.
 
 The loop is the same under the real and the virtual clock; a cost model can add emulated execution time per task
 (a slower CPU than the host), which the clock consumes.
@@ -52,7 +54,9 @@ class Scheduler:
         self.tasks = list(tasks)
         self.cost_model = cost_model
         self.stats = CycleStats()
+        #: the timer tick the next cycle serves, and when it starts (later than the tick after an overrun)
         self.next_tick_ns: int | None = None
+        self._start_at_ns = 0
         self.cycle_start_ns: int = 0
         self._prev_start_ns: int | None = None
         self._stop = False
@@ -65,9 +69,9 @@ class Scheduler:
     def run_cycle(self) -> None:
         clock = self.clock
         if self.next_tick_ns is None:
-            self.next_tick_ns = clock.now_ns()
+            self.next_tick_ns = self._start_at_ns = clock.now_ns()
         tick = self.next_tick_ns
-        clock.sleep_until_ns(tick)
+        clock.sleep_until_ns(self._start_at_ns)
         start = clock.now_ns()
         self.cycle_start_ns = start
         task_ns = self.stats.last_task_ns
@@ -89,11 +93,13 @@ class Scheduler:
             if period > st.max_period_ns:
                 st.max_period_ns = period
         self._prev_start_ns = start
-        if end > tick + self.period_ns:
+        p = self.period_ns
+        if end <= tick + p:
+            self.next_tick_ns = self._start_at_ns = tick + p
+        else:  # overrun: the flag of the last tick that passed is pending, start at once
             st.overruns += 1
-            self.next_tick_ns = end
-        else:
-            self.next_tick_ns = tick + self.period_ns
+            self.next_tick_ns = tick + (end - tick) // p * p
+            self._start_at_ns = end
         if self.on_cycle is not None:
             self.on_cycle(self)
 

@@ -62,11 +62,21 @@ def test_single_overrun_starts_late_without_a_catch_up_burst() -> None:
     clock = VirtualClock()
     sched, starts = _recording(clock, lambda c, t: 14 * MS if (c == 3 and t == "filter") else 0)
     sched.run(cycles=8)
-    periods = [b - a for a, b in zip(starts, starts[1:])]
-    # cycle 3 starts at 30 ms and ends at 44 ms: cycle 4 starts at once at 44 ms, then every 10 ms from there
-    assert starts[:5] == [0, 10 * MS, 20 * MS, 30 * MS, 44 * MS]
-    assert periods == [10 * MS, 10 * MS, 10 * MS, 14 * MS, 10 * MS, 10 * MS, 10 * MS]
+    # cycle 3 starts at 30 ms and ends at 44 ms: the 40 ms tick is pending, so cycle 4 starts at once at 44 ms;
+    # the timer grid is kept, cycle 5 serves the 50 ms tick
+    assert starts == [0, 10 * MS, 20 * MS, 30 * MS, 44 * MS, 50 * MS, 60 * MS, 70 * MS]
     assert sched.stats.overruns == 1
+    assert sched.stats.max_period_ns == 14 * MS
+
+
+def test_a_long_overrun_drops_the_missed_ticks() -> None:
+    """No burst: the three ticks that passed during a 43 ms cycle leave one pending flag, not three."""
+    clock = VirtualClock()
+    sched, starts = _recording(clock, lambda c, t: 43 * MS if (c == 2 and t == "filter") else 0)
+    sched.run(cycles=6)
+    assert starts == [0, 10 * MS, 20 * MS, 63 * MS, 70 * MS, 80 * MS]
+    assert sched.stats.overruns == 1
+    assert sched.stats.last_lateness_ns == 0
 
 
 def test_ending_exactly_on_the_budget_is_not_an_overrun() -> None:
