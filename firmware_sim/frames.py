@@ -20,6 +20,14 @@ OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_Status
 FIXED_NAMES = ("IMU_Config", "SIM_Pins")
 
 
+def decode_raw(message: Message, data: bytes) -> dict[str, Any]:
+    """Raw signal values (no scaling, no choice names) of one frame; raises cantools' DecodeError."""
+    values = message.decode(data, decode_choices=False, scaling=False, allow_truncated=False)
+    if not isinstance(values, dict):
+        raise TypeError(f"{message.name} is a container message")
+    return values
+
+
 @dataclass(frozen=True)
 class Decoded:
     """A received frame decoded through the DBC."""
@@ -108,4 +116,6 @@ class Frames:
             return None
         values = msg.decode(bytes(message.data), decode_choices=decode_choices, scaling=scaling,
                             allow_truncated=False)
-        return Decoded(msg.name, dict(values), message)  # type: ignore[arg-type]
+        if not isinstance(values, dict):
+            raise TypeError(f"{msg.name} is a container message")
+        return Decoded(msg.name, values, message)

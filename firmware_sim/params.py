@@ -71,16 +71,19 @@ class Param:
     @cached_property
     def choices(self) -> dict[int, str]:
         """Allowed raw values and their names, when the parameter is an enumeration."""
-        ch = self.dbc_signal.choices or {}
-        return {int(k): str(v) for k, v in ch.items()}
+        return {int(k): str(v) for k, v in (self.dbc_signal.choices or {}).items()}
 
     @property
     def minimum(self) -> float:
-        return float(self.dbc_signal.minimum)
+        lo = self.dbc_signal.minimum
+        assert lo is not None, f"{self.signal} has no minimum in the DBC"
+        return float(lo)
 
     @property
     def maximum(self) -> float:
-        return float(self.dbc_signal.maximum)
+        hi = self.dbc_signal.maximum
+        assert hi is not None, f"{self.signal} has no maximum in the DBC"
+        return float(hi)
 
     @property
     def default_raw(self) -> int:

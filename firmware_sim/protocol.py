@@ -19,7 +19,7 @@ value, write while locked: NACK, and nothing changes. A request the node cannot 
 from __future__ import annotations
 
 import logging
-from typing import Any, Protocol
+from typing import Any, Mapping, Protocol
 
 import can
 from cantools.database.errors import DecodeError
@@ -27,7 +27,7 @@ from cantools.database.errors import DecodeError
 from firmware_sim import FIRMWARE_VERSION, HARDWARE_REVISION, PROTOCOL_VERSION, params
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
-from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
 from firmware_sim.params import TC_AXES, TC_QUANTITIES, ParamError
 
 UNLOCK_KEY = 0x554D4956  # bytes 56 49 4D 55, "VIMU"
@@ -40,12 +40,12 @@ log = logging.getLogger("vimu.protocol")
 
 def _error_codes() -> dict[str, int]:
     sig = Frames().message(MESSAGE).get_signal_by_name("ErrorCode")
-    return {str(name): int(code) for code, name in sig.choices.items()}
+    return {str(name): int(code) for code, name in (sig.choices or {}).items()}
 
 
 def _commands() -> dict[str, int]:
     sig = Frames().message(MESSAGE).get_signal_by_name("Command")
-    return {str(name): int(code) for code, name in sig.choices.items()}
+    return {str(name): int(code) for code, name in (sig.choices or {}).items()}
 
 
 ERROR_CODES = _error_codes()
@@ -99,9 +99,10 @@ class ConfigServer:
         self.unlocked_until_ns = now_ns + int(LOCK_TIMEOUT_S * 1e9)
 
     # --- requests --------------------------------------------------------------------------------------------
-    def _reply(self, command: int, error: str = "Ack", write: int = 0, **values: Any) -> can.Message:
-        signals = {"Command": command, "Response": 1, "Write": write, "ErrorCode": ERROR_CODES[error]}
-        signals.update(values)
+    def _reply(self, command: int, error: str = "Ack", write: int = 0,
+               values: Mapping[str, Any] | None = None) -> can.Message:
+        signals: dict[str, Any] = {"Command": command, "Response": 1, "Write": write, "ErrorCode": ERROR_CODES[error]}
+        signals.update(values or {})
         if error == "Ack":
             return self.frames.encode(MESSAGE, signals, scaling=False)
         self.nacks += 1
@@ -110,7 +111,7 @@ class ConfigServer:
         return can.Message(arbitration_id=CONFIG_ID, data=data, is_extended_id=False)
 
     def _invalid(self, rejected: int, error: str) -> can.Message:
-        return self._reply(COMMANDS["Invalid"], error, RejectedCommand=rejected & 0xFF)
+        return self._reply(COMMANDS["Invalid"], error, values={"RejectedCommand": rejected & 0xFF})
 
     def handle(self, msg: can.Message, now_ns: int) -> can.Message | None:
         """The response to one frame on 0x0E5, or None when the frame is not a request (e.g. a response)."""
@@ -130,25 +131,21 @@ class ConfigServer:
             self.requests += 1
             command = data[0] if data else COMMANDS["Invalid"]
             if command in COMMAND_NAMES and command != COMMANDS["Invalid"]:
-                return self._reply(command, "WrongDlc", **self._current_values(command))
+                return self._reply(command, "WrongDlc", values=self._current_values(command))
             return self._invalid(command, "WrongDlc")
         if data[1] & 0x01:
             return None  # a response (ours, echoed, or another node's)
         self.requests += 1
         try:
-            req = self._msg.decode(data, decode_choices=False, scaling=False)
+            req = decode_raw(self._msg, data)
         except DecodeError:
             return self._invalid(data[0], "UnknownCommand")
         command = int(req["Command"])
         if command == COMMANDS["Invalid"]:
             return self._invalid(command, "UnknownCommand")
         if int(req["ErrorCode"]) != 0:
-            return self._reply(command, "BadRequest", int(req["Write"]), **self._current_values(command))
+            return self._reply(command, "BadRequest", int(req["Write"]), self._current_values(command))
         return self._dispatch(command, req, now_ns)
-
-    @staticmethod
-    def _zero_values(command: int) -> dict[str, Any]:
-        return filler_values(command)
 
     def _current_values(self, command: int) -> dict[str, Any]:
         """What a NACK to ``command`` carries: the parameter's unchanged value, else the filler."""
@@ -165,35 +162,35 @@ class ConfigServer:
         if p is not None:
             current = dev.config.raw[p.signal]
             if not write:
-                return self._reply(command, **{p.signal: current})
+                return self._reply(command, values={p.signal: current})
             if not self.unlocked(now_ns):
-                return self._reply(command, "Locked", 1, **{p.signal: current})
+                return self._reply(command, "Locked", 1, {p.signal: current})
             raw = int(req[p.signal])
             try:
                 p.check_raw(raw)
             except ParamError as exc:
                 log.info("NACK %s: %s", name, exc)
-                return self._reply(command, exc.reason, 1, **{p.signal: current})
+                return self._reply(command, exc.reason, 1, {p.signal: current})
             dev.config.raw[p.signal] = raw
             dev.apply_config()
             self._touch(now_ns)
-            return self._reply(command, write=1, **{p.signal: raw})
+            return self._reply(command, write=1, values={p.signal: raw})
         if name == "TempComp":
             return self._tempcomp(command, req, write, now_ns)
         if name == "Unlock":
             key = int(req["UnlockKey"])
             if key != UNLOCK_KEY:
                 self.lock()
-                return self._reply(command, "BadKey", UnlockKey=0)
+                return self._reply(command, "BadKey", values={"UnlockKey": 0})
             self._touch(now_ns)
-            return self._reply(command, UnlockKey=key)
+            return self._reply(command, values={"UnlockKey": key})
         if name == "Lock":
             self.lock()
             return self._reply(command)
         if name == "Identify":
             major, minor, patch = FIRMWARE_VERSION
-            return self._reply(command, ProtocolVersion=PROTOCOL_VERSION, FwMajor=major, FwMinor=minor,
-                               FwPatch=patch, HwRevision=HARDWARE_REVISION)
+            return self._reply(command, values={"ProtocolVersion": PROTOCOL_VERSION, "FwMajor": major,
+                                               "FwMinor": minor, "FwPatch": patch, "HwRevision": HARDWARE_REVISION})
         if name == "Reset":
             dev.request_reset()
             return self._reply(command)
@@ -215,7 +212,7 @@ class ConfigServer:
                 log.info("NACK Zero: %s", exc)
                 return self._reply(command, "Busy")
         else:  # a command in the DBC this firmware does not implement
-            return self._reply(command, "NotSupported", **self._zero_values(command))
+            return self._reply(command, "NotSupported", values=filler_values(command))
         self._touch(now_ns)
         return self._reply(command)
 
@@ -229,15 +226,15 @@ class ConfigServer:
                 raise ParamError(f"axis {a}")
             current = cfg.tc_get(quantity, r, a, c)
         except (IndexError, ParamError):
-            return self._reply(command, "OutOfRange", write, **addr, TcValue=0.0)
+            return self._reply(command, "OutOfRange", write, {**addr, "TcValue": 0.0})
         if not write:
-            return self._reply(command, **addr, TcValue=current)
+            return self._reply(command, values={**addr, "TcValue": current})
         if not self.unlocked(now_ns):
-            return self._reply(command, "Locked", 1, **addr, TcValue=current)
+            return self._reply(command, "Locked", 1, {**addr, "TcValue": current})
         try:
             cfg.tc_set(quantity, r, a, c, float(req["TcValue"]))
         except ParamError:
-            return self._reply(command, "OutOfRange", 1, **addr, TcValue=current)
+            return self._reply(command, "OutOfRange", 1, {**addr, "TcValue": current})
         self.device.apply_config()
         self._touch(now_ns)
-        return self._reply(command, write=1, **addr, TcValue=cfg.tc_get(quantity, r, a, c))
+        return self._reply(command, write=1, values={**addr, "TcValue": cfg.tc_get(quantity, r, a, c)})

@@ -8,13 +8,13 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Mapping
 
 import can
 
 from firmware_sim import params
 from firmware_sim.errors import NackError, ResponseTimeoutError
-from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from firmware_sim.protocol import COMMANDS, ERROR_NAMES, MESSAGE, UNLOCK_KEY, filler_values
 
@@ -29,11 +29,11 @@ class ConfigClient:
         self._msg = self.frames.message(MESSAGE)
 
     # --- one exchange ----------------------------------------------------------------------------------------
-    def request(self, command: str, write: bool = False, **signals: Any) -> dict[str, Any]:
+    def request(self, command: str, signals: Mapping[str, Any] | None = None, write: bool = False) -> dict[str, Any]:
         """Send one request and return the node's ACK (raw signal values). Raises NackError, ResponseTimeoutError."""
         code = COMMANDS[command]
         payload = {"Command": code, "Response": 0, "Write": int(write), "ErrorCode": 0, **filler_values(code)}
-        payload.update(signals)
+        payload.update(signals or {})
         msg = self.frames.encode(MESSAGE, payload, scaling=False)
         self._drain()
         self.bus.send(msg)
@@ -47,7 +47,7 @@ class ConfigClient:
             if rx is None or rx.arbitration_id != CONFIG_ID or rx.is_extended_id or len(rx.data) != 8:
                 continue
             try:
-                resp = self._msg.decode(bytes(rx.data), decode_choices=False, scaling=False)
+                resp = decode_raw(self._msg, bytes(rx.data))
             except Exception:
                 continue
             if not resp["Response"]:
@@ -58,7 +58,7 @@ class ConfigClient:
             err = int(resp["ErrorCode"])
             if err:
                 raise NackError(command, err, ERROR_NAMES.get(err, "unknown error"))
-            return dict(resp)
+            return resp
 
     def _drain(self) -> None:
         for _ in range(10000):
@@ -67,7 +67,7 @@ class ConfigClient:
 
     # --- commands --------------------------------------------------------------------------------------------
     def unlock(self, key: int = UNLOCK_KEY) -> None:
-        self.request("Unlock", UnlockKey=key)
+        self.request("Unlock", {"UnlockKey": key})
 
     def lock(self) -> None:
         self.request("Lock")
@@ -111,7 +111,7 @@ class ConfigClient:
         p = params.get(name)
         if unlock:
             self.unlock()
-        return int(self.request(p.signal, write=True, **{p.signal: raw})[p.signal])
+        return int(self.request(p.signal, {p.signal: raw}, write=True)[p.signal])
 
     def set(self, name: str, value: str | float, unlock: bool = True) -> int:
         """Set from human text ('4g', '500k', '0x200') or a physical number; checked locally first (ConfigError)."""
@@ -124,11 +124,11 @@ class ConfigClient:
                 "TcRange": TC_RANGES[quantity].index(range_value), "TcCoef": TC_COEFS.index(coef)}
 
     def tc_get(self, quantity: str, range_value: int, axis: str, coef: str) -> float:
-        return float(self.request("TempComp", **self.tc_address(quantity, range_value, axis, coef))["TcValue"])
+        return float(self.request("TempComp", self.tc_address(quantity, range_value, axis, coef))["TcValue"])
 
     def tc_set(self, quantity: str, range_value: int, axis: str, coef: str, value: float,
                unlock: bool = True) -> float:
         if unlock:
             self.unlock()
         addr = self.tc_address(quantity, range_value, axis, coef)
-        return float(self.request("TempComp", write=True, **addr, TcValue=float(value))["TcValue"])
+        return float(self.request("TempComp", {**addr, "TcValue": float(value)}, write=True)["TcValue"])

@@ -55,16 +55,12 @@ def test_failed_sends_are_counted_flagged_and_keep_the_timing() -> None:
 def test_config_frames_over_a_virtual_bus() -> None:
     with can.Bus(interface="virtual", channel="node-cfg") as port, can.Bus(interface="virtual", channel="node-cfg") as tool:
         node = Node(VirtualClock(), port=port, noise=Bmi160Noise.none())
-        from hil.client import ConfigClient
-
-        client = ConfigClient(tool, timeout=0.01)
         tool.send(FRAMES.encode("IMU_Config", {"Command": 7, "Response": 0, "Write": 0, "ErrorCode": 0,
                                                "ProtocolVersion": 0, "FwMajor": 0, "FwMinor": 0, "FwPatch": 0,
                                                "HwRevision": 0}, scaling=False))
         node.run(cycles=1)
         answers = [m for m in iter(lambda: tool.recv(0), None) if m.arbitration_id == 0x0E5]
         assert len(answers) == 1 and FRAMES.decode(answers[0]).signals["FwMinor"] == 1
-        del client
 
 
 def test_bitrate_takes_effect_on_reset_through_the_hook(tmp_path: Path) -> None:

@@ -117,7 +117,8 @@ class Bmi160:
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------
     def physical(self, reading: Bmi160Reading) -> np.ndarray:
         """[accel (g), gyro (deg/s)] as one 6-vector."""
-        return reading.lsb6 * self._inv_sens6
+        lsb6 = reading.lsb6 if reading.lsb6 is not None else np.concatenate((reading.accel_lsb, reading.gyro_lsb))
+        return lsb6 * self._inv_sens6
 
     def accel_g(self, reading: Bmi160Reading) -> np.ndarray:
         return reading.accel_lsb.astype(float) / self.accel_sens
