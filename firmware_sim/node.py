@@ -31,6 +31,7 @@ from firmware_sim.scenarios import Scenario
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.store import NvStore
 
 log = logging.getLogger("vimu.node")
@@ -47,7 +48,7 @@ class Node:
     def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,
-                 sink: Callable[[can.Message], None] | None = None) -> None:
+                 sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None) -> None:
         self.clock = clock
         self.port = port
         self.store = store
@@ -56,7 +57,8 @@ class Node:
         self.frames = Frames()
         self.server = ConfigServer(self.frames, self)
         self.rng = np.random.default_rng(seed)
-        self.imu = Bmi160(self.rng, noise if noise is not None else Bmi160Noise())
+        self.board = board if board is not None else SensorBoard.default(self.rng, noise)
+        self.imu: Bmi160 = self.board.imu
         self.scheduler = Scheduler(clock, 10_000_000, [
             ("read", self.read_sensors), ("filter", self.run_filter), ("transmit", self.transmit)],
             cost_model)
@@ -130,6 +132,8 @@ class Node:
                                cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))))
         self._tc_active = bool(np.any(self._tc6))
         self._zero6 = np.array(cfg.zero_accel + cfg.zero_gyro)
+        self._mag_offset = np.array([cfg.value("mag-offset-x"), cfg.value("mag-offset-y"), cfg.value("mag-offset-z")],
+                                    dtype=float)
         self.config_crc = cfg.crc16()
 
     # --- Device interface of the config protocol -------------------------------------------------------------
@@ -177,16 +181,17 @@ class Node:
     # --- the three tasks -------------------------------------------------------------------------------------
     def read_sensors(self) -> None:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
-        truth = self.scenario.sample(t)
-        reading = self.imu.read(truth)
-        temp = self.imu.temperature_c(reading)
-        phys = self.imu.physical(reading)  # [accel g, gyro deg/s]
+        sc = self.scenario
+        r = sc.readings(t) if sc.recorded else self.board.read(sc.sample(t))
+        temp = r.temp_c
+        phys = np.concatenate((r.accel_g, r.gyro_dps))  # [accel g, gyro deg/s]
         if self._tc_active:  # eqs. 3.14-3.15: CompensatedValue(T) = SensorValue - Comp(T)
             phys = phys - self._tc6 @ np.array([temp ** 3, temp ** 2, temp, 1.0])
         self._zero_buf.append(phys)
         out = phys - self._zero6
-        self.sample = ImuSample(t, out[:3], out[3:], temp)
-        self.saturated = reading.accel_saturated or reading.gyro_saturated
+        mag = None if r.mag_ut is None else r.mag_ut - self._mag_offset  # hard-iron compensation (thesis 3.8)
+        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, r.gps_vel)
+        self.saturated = r.saturated
 
     def run_filter(self) -> None:
         s = self.sample

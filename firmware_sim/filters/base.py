@@ -15,6 +15,10 @@ class ImuSample:
     accel_g: np.ndarray  # specific force, g, FRD
     gyro_dps: np.ndarray  # body rates, deg/s, FRD
     temp_c: float
+    #: magnetic field in body axes, uT, hard-iron compensated; None when the board has no magnetometer
+    mag_ut: np.ndarray | None = None
+    #: NED velocity of a GPS fix that arrived this cycle, m/s; None on the cycles without one
+    gps_vel: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 Signal chain per axis, each sample:
 
-    truth -> + constant offset -> saturate at the range's full scale -> 3 dB low-pass (configured cut-off, run at
+    truth -> + constant offset + temperature drift of the offset (a cubic per axis) -> saturate at the range's full scale -> 3 dB low-pass (configured cut-off, run at
     the board's sampling rate) -> + white noise -> quantise to the range's LSB -> int16
 
 The white-noise figures are those of the output (after the low-pass), per sample.
@@ -39,10 +39,32 @@ class Bmi160Noise:
     gyro_white_dps: float = 0.05
     accel_offset_g: float = 0.005
     gyro_offset_dps: float = 0.1
+    #: scale of the temperature drift of the offsets: about the largest |drift| over 0..80 degC (0 at 25 degC)
+    accel_drift_g: float = 0.01
+    gyro_drift_dps: float = 0.3
 
     @classmethod
     def none(cls) -> "Bmi160Noise":
-        return cls(0.0, 0.0, 0.0, 0.0)
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def random_drift(rng: np.random.Generator, scale: float) -> np.ndarray:
+    """(3, 4) coefficients [A, B, C, D] per axis of a cubic offset drift ``A T^3 + B T^2 + C T + D`` (T in degC),
+    zero at 25 degC and of size about ``scale`` at the ends of 0..80 degC (fig. 3.6: a device-specific curve)."""
+    out = np.zeros((3, 4))
+    if not scale:
+        return out
+    for axis in range(3):
+        a = rng.normal(0.0, scale / math.sqrt(3.0), 3)  # in u = (T - 25) / 55, u in [-0.45, 1]
+        poly_u = np.polynomial.Polynomial([0.0, a[0], a[1], a[2]])
+        poly_t = poly_u(np.polynomial.Polynomial([-25.0 / 55.0, 1.0 / 55.0]))
+        out[axis] = poly_t.coef[::-1]
+    return out
+
+
+def drift_at(coefs: np.ndarray, temp_c: float) -> np.ndarray:
+    """Evaluate (3, 4) cubic coefficients at one temperature (eq. 3.15)."""
+    return coefs @ np.array([temp_c ** 3, temp_c ** 2, temp_c, 1.0])
 
 
 @dataclass
@@ -72,6 +94,10 @@ class Bmi160:
         n = self.noise
         self.accel_offset = self.rng.normal(0.0, n.accel_offset_g, 3) if n.accel_offset_g else np.zeros(3)
         self.gyro_offset = self.rng.normal(0.0, n.gyro_offset_dps, 3) if n.gyro_offset_dps else np.zeros(3)
+        self.accel_drift = random_drift(self.rng, n.accel_drift_g)
+        self.gyro_drift = random_drift(self.rng, n.gyro_drift_dps)
+        self._drift6 = np.vstack((self.accel_drift, self.gyro_drift))
+        self._drifting = bool(np.any(self._drift6))
         # the chain runs on one 6-vector [accel x y z (g), gyro x y z (deg/s)]
         self._offset6 = np.concatenate((self.accel_offset, self.gyro_offset))
         self._sigma6 = np.array([n.accel_white_g] * 3 + [n.gyro_white_dps] * 3)
@@ -103,6 +129,9 @@ class Bmi160:
     def read(self, truth: Truth) -> Bmi160Reading:
         x = np.concatenate((truth.specific_force * (1.0 / G0), truth.omega * RAD))
         x += self._offset6
+        die_c = self.die_temperature(truth)
+        if self._drifting:
+            x += self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
         fs = self._fs6
         clipped = np.minimum(np.maximum(x, -fs), fs)
         sat = clipped != x
@@ -110,8 +139,7 @@ class Bmi160:
         if self._noisy:
             y = y + self.rng.standard_normal(6) * self._sigma6
         lsb = np.minimum(np.maximum(np.rint(y * self._sens6), INT16_MIN), INT16_MAX).astype(np.int16)
-        t_lsb = int(min(max(round((self.die_temperature(truth) - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN),
-                        INT16_MAX))
+        t_lsb = int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
         return Bmi160Reading(lsb[:3], lsb[3:], t_lsb, bool(sat[:3].any()), bool(sat[3:].any()), lsb)
 
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------

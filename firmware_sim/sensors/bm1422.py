@@ -1,0 +1,50 @@
+"""ROHM BM1422AGMV 3-axis magnetometer (the Magneto 7 click soldered on the board's I2C pins, thesis 3.4, 3.8).
+
+    m_body = S (R(Theta) m_ned) + h + white noise  -> quantise to 0.042 uT/LSB -> saturate at +-1200 uT (int16)
+
+``h`` is the hard-iron offset (the thesis measured a sphere centred near [-60, -40, -60] uT), ``S`` the soft-iron
+matrix (identity: the part resists soft iron), ``m_ned`` the Earth field.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_sim.kinematics import rotation_ned_to_body
+from firmware_sim.scenarios.base import Truth
+
+UT_PER_LSB = 0.042
+FULL_SCALE_UT = 1200.0
+#: Earth field at Bologna (WMM, 2021): 47.0 uT, inclination 59.5 deg, declination 3.5 deg east; NED, uT
+BOLOGNA_FIELD_NED = (23.8, 1.5, 40.5)
+
+
+@dataclass
+class Bm1422:
+    rng: np.random.Generator
+    field_ned: np.ndarray = field(default_factory=lambda: np.array(BOLOGNA_FIELD_NED))
+    hard_iron: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    soft_iron: np.ndarray = field(default_factory=lambda: np.eye(3))
+    white_ut: float = 0.3
+
+    def __post_init__(self) -> None:
+        self.field_ned = np.asarray(self.field_ned, dtype=float)
+        self.hard_iron = np.asarray(self.hard_iron, dtype=float)
+        self.soft_iron = np.asarray(self.soft_iron, dtype=float)
+        self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
+
+    def read_lsb(self, truth: Truth) -> np.ndarray:
+        phi, theta, psi = truth.euler
+        m = rotation_ned_to_body(phi, theta, psi) @ self.field_ned
+        if not self._identity:
+            m = self.soft_iron @ m
+        m = m + self.hard_iron
+        if self.white_ut:
+            m = m + self.rng.standard_normal(3) * self.white_ut
+        m = np.minimum(np.maximum(m, -FULL_SCALE_UT), FULL_SCALE_UT)
+        return np.rint(m / UT_PER_LSB).astype(np.int16)
+
+    def read(self, truth: Truth) -> np.ndarray:
+        """The body-frame field in uT as the firmware converts the registers."""
+        return self.read_lsb(truth) * UT_PER_LSB

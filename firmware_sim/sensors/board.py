@@ -1,0 +1,53 @@
+"""The chips the read-sensors task talks to: BMI160 (SPI), BM1422 magnetometer (I2C), and the GPS receiver."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.scenarios.base import Truth
+from firmware_sim.sensors.bm1422 import Bm1422
+from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from firmware_sim.sensors.gps import Gps
+
+
+@dataclass
+class Readings:
+    """One cycle's readings in physical units, before the firmware's compensation (temperature, zero, hard iron)."""
+
+    accel_g: np.ndarray
+    gyro_dps: np.ndarray
+    temp_c: float
+    mag_ut: np.ndarray | None = None
+    gps_vel: np.ndarray | None = None
+    saturated: bool = False
+
+
+class SensorBoard:
+    def __init__(self, rng: np.random.Generator, noise: Bmi160Noise | None = None, mag: Bm1422 | None = None,
+                 gps: Gps | None = None) -> None:
+        self.imu = Bmi160(rng, noise if noise is not None else Bmi160Noise())
+        self.mag = mag
+        self.gps = gps
+
+    @classmethod
+    def default(cls, rng: np.random.Generator, noise: Bmi160Noise | None = None, gps_sigma: float = 0.1,
+                mag_sigma: float = 0.3, field_ned: np.ndarray | None = None,
+                hard_iron: np.ndarray | None = None, gps_lean_degraded: bool = False) -> "SensorBoard":
+        """The board with the Magneto 7 click and an external 10 Hz GPS; ``noise=Bmi160Noise.none()`` and zero
+        sigmas give ideal sensors (still quantised)."""
+        board = cls(rng, noise)
+        kw = {} if field_ned is None else {"field_ned": np.asarray(field_ned, dtype=float)}
+        board.mag = Bm1422(rng, hard_iron=np.zeros(3) if hard_iron is None else np.asarray(hard_iron, float),
+                           white_ut=mag_sigma, **kw)  # type: ignore[arg-type]
+        board.gps = Gps(rng, vel_sigma=gps_sigma, lean_degraded=gps_lean_degraded)
+        return board
+
+    def read(self, truth: Truth) -> Readings:
+        reading = self.imu.read(truth)
+        phys = self.imu.physical(reading)
+        return Readings(
+            accel_g=phys[:3], gyro_dps=phys[3:], temp_c=self.imu.temperature_c(reading),
+            mag_ut=self.mag.read(truth) if self.mag is not None else None,
+            gps_vel=self.gps.read(truth) if self.gps is not None else None,
+            saturated=reading.accel_saturated or reading.gyro_saturated)

@@ -1,0 +1,53 @@
+"""A motorsport GPS receiver: NED velocity at 10 Hz (thesis 3.3), on the board's model of the bus.
+
+A fix arrives every ``1 / rate_hz`` seconds of scenario time with white noise ``vel_sigma`` per axis, or is lost
+with probability ``dropout``. With ``lean_degraded`` the antenna's sky view at high lean is modelled as the thesis
+saw it: above ``lean_limit_deg`` of roll the noise is multiplied by ``lean_noise_factor`` and fixes drop out with
+probability ``lean_dropout``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.scenarios.base import Truth
+from firmware_sim.units import DEG
+
+
+@dataclass
+class Gps:
+    rng: np.random.Generator
+    rate_hz: float = 10.0
+    vel_sigma: float = 0.1
+    dropout: float = 0.0
+    lean_degraded: bool = False
+    lean_limit_deg: float = 40.0
+    lean_noise_factor: float = 10.0
+    lean_dropout: float = 0.3
+
+    def __post_init__(self) -> None:
+        self._next_fix: float | None = None
+        self.fixes = 0
+        self.lost = 0
+
+    def read(self, truth: Truth) -> np.ndarray | None:
+        """The NED velocity of a fix that arrives at ``truth.t``, else None."""
+        period = 1.0 / self.rate_hz
+        if self._next_fix is None:
+            self._next_fix = truth.t
+        if truth.t + 1e-9 < self._next_fix:
+            return None
+        self._next_fix += period * max(1, math.floor((truth.t - self._next_fix) / period + 1e-9) + 1)
+        sigma, p_lost = self.vel_sigma, self.dropout
+        if self.lean_degraded and abs(truth.euler[0]) > self.lean_limit_deg * DEG:
+            sigma *= self.lean_noise_factor
+            p_lost = max(p_lost, self.lean_dropout)
+        u = self.rng.random()
+        noise = self.rng.standard_normal(3)
+        if p_lost and u < p_lost:
+            self.lost += 1
+            return None
+        self.fixes += 1
+        return np.asarray(truth.velocity, dtype=float) + noise * sigma
