@@ -64,6 +64,7 @@ class Node:
             cost_model)
         self.config = Config()
         self.filter: filters.Filter | None = None
+        self._filter_built_from: tuple[int, ...] = ()
         self.sample: ImuSample | None = None
         self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)
         self.t0_ns = clock.now_ns()
@@ -122,12 +123,10 @@ class Node:
         self.scheduler.period_ns = round(1e9 / rate)
         self.imu.configure(int(cfg.value("accel-range")), int(cfg.value("gyro-range")),
                            float(cfg.value("accel-cutoff")), float(cfg.value("gyro-cutoff")), rate)
-        code = cfg.raw["FilterType"]
-        alpha = float(cfg.value("cf-alpha"))
-        if self.filter is None or self.filter.code != code:
-            self.filter = filters.make(code, alpha=alpha)
-        elif hasattr(self.filter, "alpha"):
-            self.filter.alpha = alpha  # type: ignore[attr-defined]
+        key = self._filter_key(cfg)
+        if self.filter is None or key != self._filter_built_from:
+            self.filter = filters.make(cfg.raw["FilterType"], cfg)
+            self._filter_built_from = key
         self._tc6 = np.vstack((cfg.tc_polynomials("accel", int(cfg.value("accel-range"))),
                                cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))))
         self._tc_active = bool(np.any(self._tc6))
@@ -135,6 +134,13 @@ class Node:
         self._mag_offset = np.array([cfg.value("mag-offset-x"), cfg.value("mag-offset-y"), cfg.value("mag-offset-z")],
                                     dtype=float)
         self.config_crc = cfg.crc16()
+
+    @staticmethod
+    def _filter_key(cfg: Config) -> tuple[int, ...]:
+        """The parameters the filter is built from: a change of any restarts the filter."""
+        names = ("FilterType", "CfAlpha", "MagFieldN", "MagFieldE", "MagFieldD", "EkfTimeout", "EkfRollVarMax",
+                 "EkfAccelNoise", "EkfGyroNoise", "EkfGpsNoise", "EkfMagNoise", "EkfBiasStates")
+        return tuple(cfg.raw[n] for n in names)
 
     # --- Device interface of the config protocol -------------------------------------------------------------
     def save(self) -> None:

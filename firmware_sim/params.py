@@ -184,6 +184,16 @@ PARAMS: tuple[Param, ...] = (
     Param("mag-offset-x", "MagOffsetX", 0.0, doc="magnetometer hard-iron offset x"),
     Param("mag-offset-y", "MagOffsetY", 0.0, doc="magnetometer hard-iron offset y"),
     Param("mag-offset-z", "MagOffsetZ", 0.0, doc="magnetometer hard-iron offset z"),
+    Param("mag-field-n", "MagFieldN", 23.8, doc="Earth field the EKF expects, north (default Bologna)"),
+    Param("mag-field-e", "MagFieldE", 1.5, doc="Earth field the EKF expects, east"),
+    Param("mag-field-d", "MagFieldD", 40.5, doc="Earth field the EKF expects, down"),
+    Param("ekf-timeout", "EkfTimeout", 5.0, doc="fallback to the CF after this long without EKF corrections"),
+    Param("ekf-roll-var-max", "EkfRollVarMax", 4.0, doc="fallback to the CF above this EKF roll variance"),
+    Param("ekf-accel-noise", "EkfAccelNoise", 0.002, doc="EKF Q: accelerometer noise per sample"),
+    Param("ekf-gyro-noise", "EkfGyroNoise", 0.1, doc="EKF Q: gyroscope noise per sample"),
+    Param("ekf-gps-noise", "EkfGpsNoise", 0.1, doc="EKF R: GPS velocity noise per axis"),
+    Param("ekf-mag-noise", "EkfMagNoise", 0.3, doc="EKF R: magnetometer noise per axis"),
+    Param("ekf-bias", "EkfBiasStates", 3, doc="EKF bias states beyond the thesis"),
 )
 
 BY_NAME: dict[str, Param] = {p.name: p for p in PARAMS}

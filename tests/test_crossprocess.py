@@ -32,7 +32,7 @@ class NodeProcess:
     def __init__(self, group: str, store: Path, *extra: str) -> None:
         self.group = group
         env = {**os.environ, "PYTHONPATH": str(REPO)}
-        self.log = open(store.with_suffix(".log"), "w")
+        self.log = open(store.parent.parent / f"{store.parent.name}-{store.stem}.log", "w")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
              "--quiet", *extra], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
@@ -131,8 +131,8 @@ def test_vimu_config_cli(node: NodeProcess) -> None:
         r = _vimu(g, "set", name, value)
         assert r.returncode == 0, r.stderr
         assert r.stdout.startswith(f"{name} = {text}")
-    r = _vimu(g, "set", "filter", "ekf-gps")  # valid name, not in this firmware: the node's NACK
-    assert r.returncode == 1 and "NACK 7 (NotSupported)" in r.stderr
+    r = _vimu(g, "set", "filter", "ekf-gps")
+    assert r.returncode == 0 and r.stdout.startswith("filter = ekf-gps")
     r = _vimu(g, "set", "accel-range", "3g")  # refused before sending
     assert r.returncode == 2 and "not one of 2g, 4g, 8g, 16g" in r.stderr
     for op in ("unlock", "save", "defaults", "reset"):
@@ -190,3 +190,14 @@ def test_zero_pin_from_the_cli_zeroes_the_offsets(group: str, tmp_path: Path, cl
         node.stop()
     assert before == pytest.approx(0.324, abs=0.03)
     assert after < 0.05
+
+
+def test_a_nack_from_the_node_is_printed_in_words(group: str, tmp_path: Path) -> None:
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")
+    node = NodeProcess(group, blocker / "ee.json")  # the store cannot be written
+    try:
+        r = _vimu(group, "save")
+        assert r.returncode == 1 and "NACK 8 (StoreFailed)" in r.stderr, r.stderr
+    finally:
+        node.stop()

@@ -60,10 +60,14 @@ def test_out_of_range_is_nacked_and_changes_nothing(h: Harness) -> None:
     assert h.node.config_crc == crc
 
 
-def test_filter_not_implemented_is_not_supported(h: Harness) -> None:
+def test_filter_selection(h: Harness) -> None:
     h.unlock()
-    r = h.request("FilterType", write=True, FilterType=1)
-    assert r["error"] == "NotSupported" and r["FilterType"] == 0
+    for code in (1, 2, 3, 0):
+        r = h.request("FilterType", write=True, FilterType=code)
+        assert r["error"] == "Ack" and r["FilterType"] == code
+        h.cycles(2)
+        assert h.node.filter is not None and h.node.filter.code == code
+    assert h.request("FilterType", write=True, FilterType=5)["error"] == "OutOfRange"
 
 
 def test_unknown_command_and_wrong_dlc(h: Harness) -> None:

@@ -1,24 +1,54 @@
 """Attitude filters, one module each, behind one interface (:class:`firmware_sim.filters.base.Filter`).
 
-Codes are the DBC's FilterType / AngleFilter values.
+Codes are the DBC's FilterType / AngleFilter values. An EKF runs supervised, with the complementary filter as its
+backup (:mod:`firmware_sim.filters.supervisor`).
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from firmware_sim.filters.base import Attitude, Filter, ImuSample
+
+if TYPE_CHECKING:
+    from firmware_sim.config import Config
 
 __all__ = ["Attitude", "Filter", "ImuSample", "CODES", "available", "make"]
 
 CODES = {"cf": 0, "ekf-gps": 1, "ekf-mag": 2, "ekf-gps-mag": 3}
+NAMES = {v: k for k, v in CODES.items()}
 
 
 def available() -> dict[int, str]:
     """Filter codes this firmware implements."""
-    return {0: "cf"}
+    return dict(NAMES)
 
 
-def make(code: int, **options: float) -> Filter:
+def make(code: int, config: "Config | None" = None) -> Filter:
+    """The filter ``code`` with its options from ``config`` (the defaults without one)."""
+    import numpy as np
+
+    from firmware_sim.config import Config
+    from firmware_sim.filters.complementary import ComplementaryFilter
+    from firmware_sim.units import DEG, G0
+
+    cfg = config if config is not None else Config()
+    cf = ComplementaryFilter(alpha=float(cfg.value("cf-alpha")))
     if code == 0:
-        from firmware_sim.filters.complementary import ComplementaryFilter
+        return cf
+    from firmware_sim.filters.ekf import EkfNoise
+    from firmware_sim.filters.ekf_gps import EkfGps
+    from firmware_sim.filters.ekf_gps_mag import EkfGpsMag
+    from firmware_sim.filters.ekf_mag import EkfMag
+    from firmware_sim.filters.supervisor import Supervised
 
-        return ComplementaryFilter(**options)
-    raise ValueError(f"filter code {code} is not implemented")
+    classes = {1: EkfGps, 2: EkfMag, 3: EkfGpsMag}
+    if code not in classes:
+        raise ValueError(f"filter code {code} is not implemented")
+    noise = EkfNoise(accel_ms2=float(cfg.value("ekf-accel-noise")) * G0,
+                     gyro_rads=float(cfg.value("ekf-gyro-noise")) * DEG,
+                     gps_ms=float(cfg.value("ekf-gps-noise")), mag_ut=float(cfg.value("ekf-mag-noise")))
+    bias = int(cfg.value("ekf-bias"))
+    field = np.array([cfg.value("mag-field-n"), cfg.value("mag-field-e"), cfg.value("mag-field-d")], dtype=float)
+    ekf = classes[code](noise, field, gyro_bias=bool(bias & 1), accel_bias=bool(bias & 2))
+    return Supervised(ekf, cf, timeout_s=float(cfg.value("ekf-timeout")),
+                      roll_var_max_deg2=float(cfg.value("ekf-roll-var-max")))

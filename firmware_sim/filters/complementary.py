@@ -71,6 +71,13 @@ class ComplementaryFilter(Filter):
         self._x = (phi, theta, math.remainder(psi, 2 * math.pi))
         return self._output()
 
+    def set_yaw(self, yaw_deg: float) -> None:
+        if self._x is not None:
+            self._x = (self._x[0], self._x[1], yaw_deg * DEG)
+
+    def output(self) -> Attitude:
+        return self._output()
+
     def _output(self) -> Attitude:
         assert self._x is not None
         phi, theta, psi = self._x

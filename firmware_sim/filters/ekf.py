@@ -1,0 +1,288 @@
+r"""The Extended Kalman Filter of the thesis (sections 2.3, 3.2.2), shared by ``ekf-gps``, ``ekf-mag`` and
+``ekf-gps-mag``: the model, its analytic Jacobians, the prediction and the two measurement updates.
+
+State (eq. 2.6), optionally extended by gyro and accelerometer bias states (beyond the thesis):
+
+    x = [v_N, v_E, v_D, phi, theta, psi (, b_gx, b_gy, b_gz) (, b_ax, b_ay, b_az)]
+
+Inputs: the specific force ``f`` (m/s^2, body) and the body rates ``omega`` (rad/s), eq. 2.5.
+
+Continuous model (eq. 2.6, with the biases as random walks):
+
+    v_dot     = R(Theta)^T (f - b_a) + g,        g = [0, 0, g0]
+    Theta_dot = M(Theta) (omega - b_g)                                              (eq. 2.2)
+
+Discretised by forward Euler at the loop rate (eq. 3.4): ``x_k = x_{k-1} + dt f(x_{k-1}, u_k)``, with the
+Jacobian (eqs. 2.20, 3.13 in discrete form)
+
+    A_k = I + dt F,   F = [[0, dC/dTheta f_c, 0, -C], [0, d(M omega_c)/dTheta, -M, 0], [0 ...], [0 ...]]
+
+where ``C = R(Theta)^T`` (body -> NED), ``f_c = f - b_a`` and ``omega_c = omega - b_g``. Prediction (eq. 3.7):
+``P_k^- = A_k P_{k-1} A_k^T + Q_k``.
+
+Measurements (eq. 2.3): GPS velocity ``y_1 = v + nu`` (H = [I 0]) and the magnetometer ``y_2 = R(Theta) m + nu``
+with ``m`` the Earth field (NED, uT) and ``H = [0, d(R m)/dTheta, 0]`` (eq. 2.28's discrete form). Update
+(eqs. 3.8-3.12): ``y~ = y - h(x^-)``, ``S = C P C^T + R``, ``K = P C^T S^-1``, ``x = x^- + K y~``,
+``P = (I - K C) P^-`` (then symmetrised). Each update is gated: an innovation whose Mahalanobis distance
+``y~^T S^-1 y~`` exceeds the 99.9 % chi-square bound (16.27 for three degrees of freedom) is rejected, and so is a
+magnetometer sample whose magnitude is off the reference by more than 20 %.
+
+Noise (how Q and R follow from the sensor figures): a white accelerometer noise of sigma_a (m/s^2 per sample)
+enters the velocity as ``dt C w_a``, so ``Q_vv = dt^2 sigma_a^2 C C^T = (dt sigma_a)^2 I``; a gyro noise sigma_g
+(rad/s per sample) enters the angles as ``dt M w_g``, so ``Q_TT = dt^2 sigma_g^2 M M^T``; quantisation adds
+``LSB^2 / 12`` to each variance. The bias states walk with ``sigma_b sqrt(dt)`` per step. ``R_gps = sigma_v^2 I``,
+``R_mag = (sigma_m^2 + LSB^2/12) I``. Every sigma is a configuration parameter (``ekf-*-noise``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.filters.base import Attitude, Filter, ImuSample
+from firmware_sim.filters.complementary import accel_angles
+from firmware_sim.units import DEG, G0, RAD, wrap_deg
+
+CHI2_3_999 = 16.27
+MAG_MAGNITUDE_TOLERANCE = 0.20
+
+
+# --- the model (module functions: the filters, the tests and the observability tool share them) -----------------
+def body_to_ned(phi: float, theta: float, psi: float) -> np.ndarray:
+    """C = R(Theta)^T of eq. 2.4."""
+    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    return np.array([
+        [ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp],
+        [ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp],
+        [-st, sf * ct, cf * ct],
+    ])
+
+
+def dC_times(phi: float, theta: float, psi: float, f: np.ndarray) -> np.ndarray:
+    """[dC/dphi f, dC/dtheta f, dC/dpsi f] as a 3x3 matrix (columns), the velocity row of F."""
+    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    fx, fy, fz = f
+    d_phi = ((cf * st * cp + sf * sp) * fy + (-sf * st * cp + cf * sp) * fz,
+             (cf * st * sp - sf * cp) * fy + (-sf * st * sp - cf * cp) * fz,
+             cf * ct * fy - sf * ct * fz)
+    d_theta = (-st * cp * fx + sf * ct * cp * fy + cf * ct * cp * fz,
+               -st * sp * fx + sf * ct * sp * fy + cf * ct * sp * fz,
+               -ct * fx - sf * st * fy - cf * st * fz)
+    d_psi = (-ct * sp * fx + (-sf * st * sp - cf * cp) * fy + (-cf * st * sp + sf * cp) * fz,
+             ct * cp * fx + (sf * st * cp - cf * sp) * fy + (cf * st * cp + sf * sp) * fz,
+             0.0)
+    return np.array([d_phi, d_theta, d_psi]).T
+
+
+def euler_rates(phi: float, theta: float, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M(Theta), M omega, d(M omega)/d[phi, theta, psi]) of eq. 2.2."""
+    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    tt, sec = st / ct, 1.0 / ct
+    p, q, r = w
+    m = np.array([[1.0, sf * tt, cf * tt], [0.0, cf, -sf], [0.0, sf * sec, cf * sec]])
+    a = q * sf + r * cf
+    b = q * cf - r * sf
+    rates = np.array([p + a * tt, b, a * sec])
+    d = np.array([
+        [b * tt, a * sec * sec, 0.0],
+        [-a, 0.0, 0.0],
+        [b * sec, a * sec * tt, 0.0],
+    ])
+    return m, rates, d
+
+
+def mag_model(phi: float, theta: float, psi: float, m_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(h = R(Theta) m, dh/d[phi, theta, psi]) of eq. 2.3."""
+    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    mn, me, md = m_ned
+    h = body_to_ned(phi, theta, psi).T @ m_ned
+    # R rows (eq. 2.4): r1 = [ct cp, ct sp, -st]; r2 = [sf st cp - cf sp, sf st sp + cf cp, sf ct];
+    #                   r3 = [cf st cp + sf sp, cf st sp - sf cp, cf ct]
+    d_phi = (0.0,
+             (cf * st * cp + sf * sp) * mn + (cf * st * sp - sf * cp) * me + cf * ct * md,
+             (-sf * st * cp + cf * sp) * mn + (-sf * st * sp - cf * cp) * me - sf * ct * md)
+    d_theta = (-st * cp * mn - st * sp * me - ct * md,
+               sf * ct * cp * mn + sf * ct * sp * me - sf * st * md,
+               cf * ct * cp * mn + cf * ct * sp * me - cf * st * md)
+    d_psi = (-ct * sp * mn + ct * cp * me,
+             (-sf * st * sp - cf * cp) * mn + (sf * st * cp - cf * sp) * me,
+             (-cf * st * sp + sf * cp) * mn + (cf * st * cp + sf * sp) * me)
+    return h, np.array([d_phi, d_theta, d_psi]).T
+
+
+def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int, n_ba: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """One forward-Euler step (eq. 3.4) and its Jacobian A_k (eq. 3.13) for a state of 6 + n_bg + n_ba."""
+    n = 6 + n_bg + n_ba
+    phi, theta, psi = float(x[3]), float(x[4]), float(x[5])
+    w_c = w - x[6:9] if n_bg else w
+    f_c = f - x[6 + n_bg:9 + n_bg] if n_ba else f
+    c = body_to_ned(phi, theta, psi)
+    m, rates, d_rates = euler_rates(phi, theta, w_c)
+    x_new = x.copy()
+    x_new[0:3] = x[0:3] + dt * (c @ f_c + np.array([0.0, 0.0, G0]))
+    x_new[3:6] = x[3:6] + dt * rates
+    a = np.eye(n)
+    a[0:3, 3:6] += dt * dC_times(phi, theta, psi, f_c)
+    a[3:6, 3:6] += dt * d_rates
+    if n_bg:
+        a[3:6, 6:9] = -dt * m
+    if n_ba:
+        a[0:3, 6 + n_bg:9 + n_bg] = -dt * c
+    return x_new, a
+
+
+@dataclass
+class EkfNoise:
+    """Standard deviations, per sample at the loop rate (see the module docstring)."""
+
+    accel_ms2: float = 0.001 * G0 * 2.0  # sensor white noise x2 for the unmodelled (low-pass, quantisation)
+    gyro_rads: float = 0.05 * DEG * 2.0
+    gps_ms: float = 0.1
+    mag_ut: float = 0.3
+    gyro_bias_rw: float = 0.002 * DEG  # rad/s per sqrt(s)
+    accel_bias_rw: float = 0.0005 * G0  # m/s^2 per sqrt(s)
+    init_gyro_bias: float = 0.2 * DEG
+    init_accel_bias: float = 0.01 * G0
+
+
+class Ekf(Filter):
+    """The EKF core; a subclass says which updates it uses (``use_gps``, ``use_mag``)."""
+
+    use_gps = False
+    use_mag = False
+
+    def __init__(self, noise: EkfNoise | None = None, mag_field_ned: np.ndarray | None = None,
+                 gyro_bias: bool = True, accel_bias: bool = True) -> None:
+        self.noise = noise if noise is not None else EkfNoise()
+        self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=float)
+        self.n_bg = 3 if gyro_bias else 0
+        self.n_ba = 3 if accel_bias else 0
+        self.n = 6 + self.n_bg + self.n_ba
+        self.reset()
+
+    # --- life cycle ------------------------------------------------------------------------------------------
+    def reset(self, attitude: Attitude | None = None) -> None:
+        self.x = np.zeros(self.n)
+        self.P = np.eye(self.n)
+        self.initialised = False
+        self._start = attitude
+        self.yaw_known = False
+        self.last_correction_t: float | None = None
+        self.t = 0.0
+        self.rejected = {"gps": 0, "mag": 0}
+        self.accepted = {"gps": 0, "mag": 0}
+
+    def _initialise(self, s: ImuSample) -> None:
+        nz = self.noise
+        phi, theta = accel_angles(*(float(v) for v in s.accel_g))
+        psi, yaw_sigma = 0.0, math.pi
+        if self._start is not None:
+            phi, theta, psi = self._start.roll * DEG, self._start.pitch * DEG, self._start.yaw * DEG
+        if self.use_mag and s.mag_ut is not None:
+            psi, yaw_sigma = self.mag_heading(s.mag_ut, phi, theta), 10 * DEG
+            self.yaw_known = True
+        v = np.zeros(3)
+        v_sigma = 5.0
+        if s.gps_vel is not None:
+            v, v_sigma = np.asarray(s.gps_vel, dtype=float), nz.gps_ms * 3
+            if not self.use_mag and math.hypot(v[0], v[1]) > 3.0:  # a moving bike points where it goes
+                psi, yaw_sigma = math.atan2(v[1], v[0]), 10 * DEG
+                self.yaw_known = True
+        self.x[0:3] = v
+        self.x[3:6] = (phi, theta, psi)
+        diag = [v_sigma ** 2] * 3 + [(5 * DEG) ** 2, (5 * DEG) ** 2, yaw_sigma ** 2]
+        diag += [nz.init_gyro_bias ** 2] * self.n_bg + [nz.init_accel_bias ** 2] * self.n_ba
+        self.P = np.diag(diag)
+        self.initialised = True
+        self.last_correction_t = s.t
+
+    def mag_heading(self, m: np.ndarray, phi: float, theta: float) -> float:
+        """Tilt-compensated heading: the yaw that makes R(Theta) m_ref point along the measured field."""
+        c = body_to_ned(phi, theta, 0.0)  # level the measurement
+        h = c @ np.asarray(m, dtype=float)
+        return math.atan2(self.m_ref[1], self.m_ref[0]) - math.atan2(h[1], h[0])
+
+    # --- the filter ------------------------------------------------------------------------------------------
+    def step(self, sample: ImuSample, dt: float) -> Attitude:
+        self.t = sample.t
+        if not self.initialised:
+            self._initialise(sample)
+            return self.attitude()
+        self.predict(sample, dt)
+        if self.use_gps and sample.gps_vel is not None:
+            if not self.yaw_known and math.hypot(sample.gps_vel[0], sample.gps_vel[1]) > 3.0:
+                self.x[5] = math.atan2(sample.gps_vel[1], sample.gps_vel[0])
+                self.P[5, :] = 0.0
+                self.P[:, 5] = 0.0
+                self.P[5, 5] = (10 * DEG) ** 2
+                self.yaw_known = True
+            self.update_velocity(np.asarray(sample.gps_vel, dtype=float))
+        if self.use_mag and sample.mag_ut is not None:
+            self.update_mag(np.asarray(sample.mag_ut, dtype=float))
+        return self.attitude()
+
+    def predict(self, s: ImuSample, dt: float) -> None:
+        nz = self.noise
+        f = np.asarray(s.accel_g, dtype=float) * G0
+        w = np.asarray(s.gyro_dps, dtype=float) * DEG
+        x, a = transition(self.x, f, w, dt, self.n_bg, self.n_ba)
+        x[5] = math.remainder(x[5], 2 * math.pi)
+        self.x = x
+        m, _, _ = euler_rates(float(x[3]), float(x[4]), w)
+        p = a @ self.P @ a.T
+        qa = (dt * nz.accel_ms2) ** 2
+        p[0, 0] += qa
+        p[1, 1] += qa
+        p[2, 2] += qa
+        p[3:6, 3:6] += (dt * nz.gyro_rads) ** 2 * (m @ m.T)
+        if self.n_bg:
+            qb = nz.gyro_bias_rw ** 2 * dt
+            for i in range(6, 9):
+                p[i, i] += qb
+        if self.n_ba:
+            qb = nz.accel_bias_rw ** 2 * dt
+            for i in range(6 + self.n_bg, 9 + self.n_bg):
+                p[i, i] += qb
+        self.P = p
+
+    def _update(self, y: np.ndarray, h_rows: np.ndarray, cols: slice, r: float, kind: str) -> bool:
+        """Update with innovation ``y`` and a measurement Jacobian nonzero only in ``cols``."""
+        p = self.P
+        ph = p[:, cols] @ h_rows.T  # P H^T (n x 3)
+        s = h_rows @ ph[cols, :] + r * np.eye(3)
+        s_inv = np.linalg.inv(s)
+        if float(y @ s_inv @ y) > CHI2_3_999:
+            self.rejected[kind] += 1
+            return False
+        k = ph @ s_inv
+        self.x = self.x + k @ y
+        self.x[5] = math.remainder(self.x[5], 2 * math.pi)
+        p = p - k @ ph.T
+        self.P = 0.5 * (p + p.T)
+        self.accepted[kind] += 1
+        self.last_correction_t = self.t
+        return True
+
+    def update_velocity(self, v: np.ndarray) -> bool:
+        """GPS velocity update, H = [I 0] (eqs. 3.8-3.12)."""
+        return self._update(v - self.x[0:3], np.eye(3), slice(0, 3), self.noise.gps_ms ** 2, "gps")
+
+    def update_mag(self, m: np.ndarray) -> bool:
+        """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""
+        ref = float(np.linalg.norm(self.m_ref))
+        if abs(float(np.linalg.norm(m)) - ref) > MAG_MAGNITUDE_TOLERANCE * ref:
+            self.rejected["mag"] += 1
+            return False
+        h, dh = mag_model(float(self.x[3]), float(self.x[4]), float(self.x[5]), self.m_ref)
+        r = self.noise.mag_ut ** 2 + 0.042 ** 2 / 12
+        return self._update(m - h, dh, slice(3, 6), r, "mag")
+
+    # --- outputs ---------------------------------------------------------------------------------------------
+    def attitude(self) -> Attitude:
+        phi, theta, psi = self.x[3], self.x[4], self.x[5]
+        return Attitude(float(phi) * RAD, float(theta) * RAD, wrap_deg(float(psi) * RAD), valid=self.initialised)
+
+    def roll_variance_deg2(self) -> float:
+        return float(self.P[3, 3]) * RAD * RAD
