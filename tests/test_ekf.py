@@ -65,3 +65,33 @@ def test_transition_jacobian_is_the_discrete_a_k(n_bg: int, n_ba: int) -> None:
     num = _num_jac(lambda xx: transition(xx, f, w, dt, n_bg, n_ba)[0], x)
     assert a == pytest.approx(num, abs=1e-7)
     assert a[0:3, 0:3] == pytest.approx(np.eye(3))
+
+
+@pytest.mark.parametrize("bias", [(False, False), (True, False), (True, True), (False, True)])
+def test_fast_prediction_is_eq_3_7_with_the_reference_jacobian(bias: tuple[bool, bool]) -> None:
+    from firmware_sim.filters.base import ImuSample
+    from firmware_sim.filters.ekf import EkfNoise
+    from firmware_sim.filters.ekf_gps import EkfGps
+    from firmware_sim.units import DEG, G0
+
+    ekf = EkfGps(EkfNoise(), gyro_bias=bias[0], accel_bias=bias[1])
+    n = ekf.n
+    ekf.initialised = True
+    ekf.x = np.concatenate(([10.0, 2.0, -0.3], [0.4, -0.2, 2.5], RNG.normal(0, 0.01, n - 6)))
+    q0 = RNG.normal(size=(n, n))
+    ekf.P = 1e-6 * q0 @ q0.T  # small, so that Q (about 1e-10) is not lost in rounding
+    x0, p0 = ekf.x.copy(), ekf.P.copy()
+    s = ImuSample(0.0, np.array([0.1, -0.3, -0.95]), np.array([10.0, -4.0, 20.0]), 25.0)
+    dt = 0.01
+    ekf.predict(s, dt)
+    x_ref, a = transition(x0, s.accel_g * G0, s.gyro_dps * DEG, dt, ekf.n_bg, ekf.n_ba)
+    assert ekf.x == pytest.approx(x_ref, abs=1e-12)
+    p_ref = a @ p0 @ a.T
+    diff = ekf.P - p_ref  # what is left must be Q: symmetric, positive on the diagonal, only where noise enters
+    assert diff == pytest.approx(diff.T, abs=1e-12)
+    assert np.all(np.diag(diff)[[0, 1, 2, 3, 4, 5]] > 0)
+    assert diff[0:3, 3:] == pytest.approx(np.zeros((3, n - 3)), abs=1e-15)
+    m = euler_rates(x0[3], x0[4], np.zeros(3))[0]  # Q_TT = dt^2 sigma_g^2 M M^T, M at x_{k-1} (eq. 3.13)
+    qg = (dt * ekf.noise.gyro_rads) ** 2
+    assert diff[3:6, 3:6] / qg == pytest.approx(m @ m.T, rel=1e-6, abs=1e-9)
+    assert diff[0:3, 0:3] / (dt * ekf.noise.accel_ms2) ** 2 == pytest.approx(np.eye(3), abs=1e-6)

@@ -6,9 +6,9 @@ import sys
 from typing import Sequence
 
 from firmware_sim import __version__
-from tools import config, run
+from tools import calibrate, config, run
 
-SUBCOMMANDS = (run, config)
+SUBCOMMANDS = (run, config, calibrate)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -25,7 +25,9 @@ with ``m`` the Earth field (NED, uT) and ``H = [0, d(R m)/dTheta, 0]`` (eq. 2.28
 (eqs. 3.8-3.12): ``y~ = y - h(x^-)``, ``S = C P C^T + R``, ``K = P C^T S^-1``, ``x = x^- + K y~``,
 ``P = (I - K C) P^-`` (then symmetrised). Each update is gated: an innovation whose Mahalanobis distance
 ``y~^T S^-1 y~`` exceeds the 99.9 % chi-square bound (16.27 for three degrees of freedom) is rejected, and so is a
-magnetometer sample whose magnitude is off the reference by more than 20 %.
+magnetometer sample whose magnitude is off the reference by more than 20 %. After a second of consecutive
+rejections the filter, not the sensor, is off: the measurement is then taken with its noise inflated so that the
+innovation sits on the gate (no lock-out, no jump).
 
 Noise (how Q and R follow from the sensor figures): a white accelerometer noise of sigma_a (m/s^2 per sample)
 enters the velocity as ``dt C w_a``, so ``Q_vv = dt^2 sigma_a^2 C C^T = (dt sigma_a)^2 I``; a gyro noise sigma_g
@@ -46,6 +48,8 @@ from firmware_sim.units import DEG, G0, RAD, wrap_deg
 
 CHI2_3_999 = 16.27
 MAG_MAGNITUDE_TOLERANCE = 0.20
+#: after this long of consecutive rejections a measurement is taken de-weighted instead of rejected
+REJECT_STREAK_S = 1.0
 
 
 # --- the model (module functions: the filters, the tests and the observability tool share them) -----------------
@@ -133,6 +137,23 @@ def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int
     return x_new, a
 
 
+def _inv3(a: float, b: float, c: float, d: float, e: float, f: float, g: float, h: float, i: float
+          ) -> list[list[float]]:
+    """Inverse of [[a, b, c], [d, e, f], [g, h, i]] by cofactors."""
+    co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * co_a + b * co_b + c * co_c
+    k = 1.0 / det
+    return [[co_a * k, (c * h - b * i) * k, (b * f - c * e) * k],
+            [co_b * k, (a * i - c * g) * k, (c * d - a * f) * k],
+            [co_c * k, (b * g - a * h) * k, (a * e - b * d) * k]]
+
+
+def _quad3(m: list[list[float]], y0: float, y1: float, y2: float) -> float:
+    """y^T M y."""
+    return (y0 * (m[0][0] * y0 + m[0][1] * y1 + m[0][2] * y2) + y1 * (m[1][0] * y0 + m[1][1] * y1 + m[1][2] * y2)
+            + y2 * (m[2][0] * y0 + m[2][1] * y1 + m[2][2] * y2))
+
+
 @dataclass
 class EkfNoise:
     """Standard deviations, per sample at the loop rate (see the module docstring)."""
@@ -160,6 +181,7 @@ class Ekf(Filter):
         self.n_bg = 3 if gyro_bias else 0
         self.n_ba = 3 if accel_bias else 0
         self.n = 6 + self.n_bg + self.n_ba
+        self._layout()
         self.reset()
 
     # --- life cycle ------------------------------------------------------------------------------------------
@@ -173,6 +195,8 @@ class Ekf(Filter):
         self.t = 0.0
         self.rejected = {"gps": 0, "mag": 0}
         self.accepted = {"gps": 0, "mag": 0}
+        self._streak = {"gps": 0, "mag": 0}
+        self._period_s = {"gps": 0.1, "mag": 0.01}
 
     def _initialise(self, s: ImuSample) -> None:
         nz = self.noise
@@ -223,42 +247,115 @@ class Ekf(Filter):
             self.update_mag(np.asarray(sample.mag_ut, dtype=float))
         return self.attitude()
 
-    def predict(self, s: ImuSample, dt: float) -> None:
-        nz = self.noise
-        f = np.asarray(s.accel_g, dtype=float) * G0
-        w = np.asarray(s.gyro_dps, dtype=float) * DEG
-        x, a = transition(self.x, f, w, dt, self.n_bg, self.n_ba)
-        x[5] = math.remainder(x[5], 2 * math.pi)
-        self.x = x
-        m, _, _ = euler_rates(float(x[3]), float(x[4]), w)
-        p = a @ self.P @ a.T
-        qa = (dt * nz.accel_ms2) ** 2
-        p[0, 0] += qa
-        p[1, 1] += qa
-        p[2, 2] += qa
-        p[3:6, 3:6] += (dt * nz.gyro_rads) ** 2 * (m @ m.T)
+    def _layout(self) -> None:
+        """Flat indices of the nonzero entries of F in A = I + dt F, in the order ``predict`` computes them."""
+        n, ia = self.n, 6 + self.n_bg
+        idx = [r * n + c for r in range(3) for c in range(3, 6)]  # dC/dTheta f
+        idx += [3 * n + 3, 3 * n + 4, 4 * n + 3, 5 * n + 3, 5 * n + 4]  # d(M omega)/dTheta (psi column is 0)
         if self.n_bg:
-            qb = nz.gyro_bias_rw ** 2 * dt
-            for i in range(6, 9):
-                p[i, i] += qb
+            idx += [r * n + c for r in range(3, 6) for c in range(6, 9)]  # -M
         if self.n_ba:
-            qb = nz.accel_bias_rw ** 2 * dt
-            for i in range(6 + self.n_bg, 9 + self.n_bg):
-                p[i, i] += qb
-        self.P = p
+            idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]  # -C
+        self._a_idx = np.array(idx)
+        self._a_base = np.eye(n).ravel()[self._a_idx]
+        self._eye = np.eye(n)
+        nz = self.noise
+        self._q_idx = np.array([i * n + i for i in (0, 1, 2)] + [i * n + i for i in range(6, n)])
+        self._q_rate = np.array([0.0] * 3 + [nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba)
 
-    def _update(self, y: np.ndarray, h_rows: np.ndarray, cols: slice, r: float, kind: str) -> bool:
-        """Update with innovation ``y`` and a measurement Jacobian nonzero only in ``cols``."""
+    def predict(self, s: ImuSample, dt: float) -> None:
+        """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q. The same equations as :func:`transition`, written
+        out on scalars for speed (a test checks the two agree)."""
+        nz = self.noise
+        ax, ay, az = s.accel_g.tolist()
+        gx, gy, gz = s.gyro_dps.tolist()
+        xl = self.x.tolist()
+        p_, q_, r_ = gx * DEG, gy * DEG, gz * DEG
+        fx, fy, fz = ax * G0, ay * G0, az * G0
+        if self.n_bg:
+            p_, q_, r_ = p_ - xl[6], q_ - xl[7], r_ - xl[8]
+        if self.n_ba:
+            ia = 6 + self.n_bg
+            fx, fy, fz = fx - xl[ia], fy - xl[ia + 1], fz - xl[ia + 2]
+        phi, theta, psi = xl[3], xl[4], xl[5]
+        cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+        # C = R^T (body -> NED)
+        c11, c12, c13 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+        c21, c22, c23 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+        c31, c32, c33 = -st, sf * ct, cf * ct
+        tt, sec = st / ct, 1.0 / ct
+        a_ = q_ * sf + r_ * cf
+        b_ = q_ * cf - r_ * sf
+        xl[0] += dt * (c11 * fx + c12 * fy + c13 * fz)
+        xl[1] += dt * (c21 * fx + c22 * fy + c23 * fz)
+        xl[2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
+        xl[3] += dt * (p_ + a_ * tt)
+        xl[4] += dt * b_
+        xl[5] = math.remainder(psi + dt * a_ * sec, 2 * math.pi)
+        # dC/dTheta f (rows N, E, D; columns phi, theta, psi)
+        vals = [
+            dt * ((cf * st * cp + sf * sp) * fy + (-sf * st * cp + cf * sp) * fz),
+            dt * (-st * cp * fx + sf * ct * cp * fy + cf * ct * cp * fz),
+            dt * (-ct * sp * fx + (-sf * st * sp - cf * cp) * fy + (-cf * st * sp + sf * cp) * fz),
+            dt * ((cf * st * sp - sf * cp) * fy + (-sf * st * sp - cf * cp) * fz),
+            dt * (-st * sp * fx + sf * ct * sp * fy + cf * ct * sp * fz),
+            dt * (ct * cp * fx + (sf * st * cp - cf * sp) * fy + (cf * st * cp + sf * sp) * fz),
+            dt * (cf * ct * fy - sf * ct * fz),
+            dt * (-ct * fx - sf * st * fy - cf * st * fz),
+            0.0,
+            dt * b_ * tt, dt * a_ * sec * sec, -dt * a_, dt * b_ * sec, dt * a_ * sec * tt,
+        ]
+        m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
+        if self.n_bg:
+            vals += [-dt, -dt * m12, -dt * m13, 0.0, -dt * m22, -dt * m23, 0.0, -dt * m32, -dt * m33]
+        if self.n_ba:
+            vals += [-dt * c11, -dt * c12, -dt * c13, -dt * c21, -dt * c22, -dt * c23, -dt * c31, -dt * c32,
+                     -dt * c33]
+        self.x = np.array(xl)
+        a = self._eye.copy()
+        a.flat[self._a_idx] = self._a_base + np.array(vals)
+        pm = a @ self.P @ a.T
+        # Q: (dt sigma_a)^2 I on the velocities, dt^2 sigma_g^2 M M^T on the angles, random walks on the biases
+        qa = (dt * nz.accel_ms2) ** 2
+        qg = (dt * nz.gyro_rads) ** 2
+        mm = np.array([
+            [1.0 + m12 * m12 + m13 * m13, m12 * m22 + m13 * m23, m12 * m32 + m13 * m33],
+            [m12 * m22 + m13 * m23, m22 * m22 + m23 * m23, m22 * m32 + m23 * m33],
+            [m12 * m32 + m13 * m33, m22 * m32 + m23 * m33, m32 * m32 + m33 * m33],
+        ])
+        pm[3:6, 3:6] += qg * mm
+        q = self._q_rate * dt
+        q[0:3] = qa
+        pm.flat[self._q_idx] += q
+        self.P = pm
+
+    def _update(self, y: np.ndarray, h_rows: np.ndarray | None, cols: slice, r: float, kind: str) -> bool:
+        """Update (eqs. 3.8-3.12) with innovation ``y`` and a measurement Jacobian that is nonzero only in the
+        three columns ``cols`` (``h_rows``; None for the identity)."""
         p = self.P
-        ph = p[:, cols] @ h_rows.T  # P H^T (n x 3)
-        s = h_rows @ ph[cols, :] + r * np.eye(3)
-        s_inv = np.linalg.inv(s)
-        if float(y @ s_inv @ y) > CHI2_3_999:
+        ph = p[:, cols] if h_rows is None else p[:, cols] @ h_rows.T  # P H^T (n x 3)
+        hph = ph[cols, :] if h_rows is None else h_rows @ ph[cols, :]
+        (s11, s12, s13), (s21, s22, s23), (s31, s32, s33) = hph.tolist()
+        s11 += r
+        s22 += r
+        s33 += r
+        s_inv = _inv3(s11, s12, s13, s21, s22, s23, s31, s32, s33)
+        y0, y1, y2 = y.tolist()
+        d2 = _quad3(s_inv, y0, y1, y2)
+        if d2 > CHI2_3_999:
             self.rejected[kind] += 1
-            return False
-        k = ph @ s_inv
-        self.x = self.x + k @ y
-        self.x[5] = math.remainder(self.x[5], 2 * math.pi)
+            self._streak[kind] += 1
+            if self._streak[kind] * self._period_s[kind] < REJECT_STREAK_S:
+                return False
+            # rejected for too long: the filter, not the sensor, is off. Take the measurement de-weighted so that
+            # its innovation sits on the gate (no lock-out, no jump)
+            extra = (d2 / CHI2_3_999 - 1.0) * r
+            s_inv = _inv3(s11 + extra, s12, s13, s21, s22 + extra, s23, s31, s32, s33 + extra)
+        self._streak[kind] = 0
+        k = ph @ np.array(s_inv)
+        x = self.x + k @ y
+        x[5] = math.remainder(float(x[5]), 2 * math.pi)
+        self.x = x
         p = p - k @ ph.T
         self.P = 0.5 * (p + p.T)
         self.accepted[kind] += 1
@@ -267,7 +364,7 @@ class Ekf(Filter):
 
     def update_velocity(self, v: np.ndarray) -> bool:
         """GPS velocity update, H = [I 0] (eqs. 3.8-3.12)."""
-        return self._update(v - self.x[0:3], np.eye(3), slice(0, 3), self.noise.gps_ms ** 2, "gps")
+        return self._update(v - self.x[0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")
 
     def update_mag(self, m: np.ndarray) -> bool:
         """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""

@@ -1,0 +1,278 @@
+"""A motorbike ride on a flat track: straights, braking, corners to 55 deg of lean and fast chicanes.
+
+Physics (point mass at the IMU, rigid bike, no tyre slip, flat track):
+
+* The rider's two inputs are smooth time profiles, each a chain of holds and quintic smoothstep transitions
+  (``s(u) = 10u^3 - 15u^4 + 6u^5``, C2 at every knot): the longitudinal acceleration ``a(t)`` (throttle and brake,
+  accelerations to 0.3-0.5 g, braking to 0.8-1.0 g) and the lean angle ``phi(t)``.
+* Speed ``V = V0 + int a dt``, within 15..60 m/s. Every corner is a balanced (coordinated) turn: the path
+  curvature is ``kappa = g tan(phi) / V^2``, so the heading rate is ``psi_dot = V kappa = g tan(phi) / V`` and the
+  lean obeys ``phi = atan(V psi_dot / g)`` at every instant. Prescribing the lean and deriving the curvature is the
+  same relation read the other way; the corner radius is ``V^2 / (g tan phi)`` (about 15 m in a 15 m/s hairpin,
+  100-200 m in fast corners).
+* With no sideslip the velocity points along the heading: ``v_ned = V [cos psi, sin psi, 0]`` and, analytically,
+  ``a_ned = [a cos psi - V psi_dot sin psi, a sin psi + V psi_dot cos psi, 0]`` (the centripetal part is
+  ``V psi_dot = g tan phi``).
+* Pitch from the suspension: ``theta = k a / g`` (``k = pitch_per_g_deg``, 0.5 deg by default: nose down when
+  braking, up when accelerating), ``theta_dot = k a_dot / g``; both smooth because ``a`` is C2.
+* Body rates from the analytic Euler angle rates through the inverse of eq. 2.2 (``body_rates``); the specific
+  force ``f = R(Theta) (a_ned - g)`` (eq. 2.5). In a balanced turn with ``theta = 0`` the lateral component is
+  ``f_y = cos(phi) (V psi_dot - g tan phi) = 0``: an accelerometer alone sees "upright" at any lean, which is what
+  defeats accel-only roll estimates. The pitch adds a few thousandths of a g.
+
+The trajectory is built once on a fine grid (1 kHz by default): ``V`` and ``psi`` are cumulative trapezoid
+integrals of their analytic rates, every other quantity is analytic on the grid. ``sample(t)`` interpolates the
+stored table linearly (a few microseconds).
+
+The seed varies the track: the order of the corners (a 15 m/s hairpin at 50-55 deg, a deep corner at 45-55 deg, a
+chicane, then random corners, sweepers and chicanes), their speeds, leans, turn angles, roll rates (corner entry
+35-60 deg/s, chicane flicks 70-90 deg/s), straight lengths and top speeds, and the initial heading. Every seed
+reaches 60 m/s on the first straight and 15 m/s in the hairpin, and leans past 50 deg; with the default 120 s the
+ride always holds the hairpin, the deep corner and the chicane (they come first, in a seeded order).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_sim.kinematics import GRAVITY_NED
+from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.units import DEG, G0
+
+__all__ = ["Ride", "TruthTable", "Knots", "body_rates_v", "specific_force_v"]
+
+_TWO_PI = 2.0 * math.pi
+#: peak slope of the quintic smoothstep (at u = 1/2)
+_S5_PEAK = 15.0 / 8.0
+
+
+# --- vectorised kinematics (the same equations as firmware_sim.kinematics, over arrays) -------------------------
+def body_rates_v(phi: np.ndarray, theta: np.ndarray, phid: np.ndarray, thetad: np.ndarray,
+                 psid: np.ndarray) -> np.ndarray:
+    """(N, 3) body rates [p, q, r] from Euler angles and their rates (inverse of eq. 2.2), element-wise."""
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    return np.column_stack((phid - st * psid, cf * thetad + sf * ct * psid, -sf * thetad + cf * ct * psid))
+
+
+def specific_force_v(phi: np.ndarray, theta: np.ndarray, psi: np.ndarray, accel_ned: np.ndarray) -> np.ndarray:
+    """(N, 3) body specific force ``R(Theta) (a - g)`` (eqs. 2.4, 2.5) for (N, 3) NED accelerations."""
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    cp, sp = np.cos(psi), np.sin(psi)
+    d = np.asarray(accel_ned, dtype=float) - GRAVITY_NED
+    dn, de, dd = d[:, 0], d[:, 1], d[:, 2]
+    return np.column_stack((
+        cp * ct * dn + sp * ct * de - st * dd,
+        (cp * st * sf - cf * sp) * dn + (cf * cp + sf * sp * st) * de + ct * sf * dd,
+        (sf * sp + cf * cp * st) * dn + (cf * sp * st - cp * sf) * de + cf * ct * dd,
+    ))
+
+
+def cumtrapz(y: np.ndarray, dt: float, y0: float = 0.0) -> np.ndarray:
+    """Cumulative trapezoid integral of ``y`` sampled every ``dt``, starting at ``y0``."""
+    out = np.empty_like(y)
+    out[0] = y0
+    np.cumsum((y[1:] + y[:-1]) * (0.5 * dt), out=out[1:])
+    out[1:] += y0
+    return out
+
+
+# --- tabulated truth ------------------------------------------------------------------------------------------
+class TruthTable:
+    """A trajectory stored on a uniform time grid, sampled by linear interpolation.
+
+    ``table`` is (N, 12): ``[phi, theta, psi, p, q, r, f_x, f_y, f_z, v_n, v_e, v_d]`` at ``t = i * dt``. The
+    angles are stored unwrapped (so that interpolation never crosses a +-pi jump); the columns in ``wrap`` are
+    wrapped to [-pi, pi) after interpolation. Outside the grid the first or last row holds.
+    """
+
+    def __init__(self, dt: float, table: np.ndarray, ambient_c: float = 25.0, wrap: tuple[int, ...] = (2,)) -> None:
+        self.dt = float(dt)
+        self.table = np.ascontiguousarray(table, dtype=float)
+        self.n = len(self.table)
+        self._inv_dt = 1.0 / self.dt
+        self.ambient_c = float(ambient_c)
+        self.wrap = tuple(wrap)
+
+    def row(self, t: float) -> np.ndarray:
+        """The interpolated row at ``t`` (a new array)."""
+        x = t * self._inv_dt
+        tab = self.table
+        if x <= 0.0:
+            r = tab[0].copy()
+        else:
+            i = int(x)
+            if i >= self.n - 1:
+                r = tab[-1].copy()
+            else:
+                a = tab[i]
+                r = a + (x - i) * (tab[i + 1] - a)
+        for k in self.wrap:
+            r[k] = (r[k] + math.pi) % _TWO_PI - math.pi
+        return r
+
+    def truth(self, t: float) -> Truth:
+        r = self.row(t)
+        return Truth(t, r[0:3], r[3:6], r[6:9], r[9:12], self.ambient_c)
+
+
+# --- smooth piecewise profiles --------------------------------------------------------------------------------
+class Knots:
+    """A profile through knots ``(t_k, y_k)``: quintic smoothstep between consecutive knots (a hold where two
+    consecutive values are equal), constant before the first and after the last knot. C2 everywhere."""
+
+    def __init__(self, t0: float = 0.0, y0: float = 0.0) -> None:
+        self.t = [float(t0)]
+        self.y = [float(y0)]
+
+    @property
+    def end(self) -> float:
+        return self.t[-1]
+
+    @property
+    def last(self) -> float:
+        return self.y[-1]
+
+    def to(self, t: float, y: float) -> float:
+        """Move to ``y`` by time ``t`` (after the last knot); returns ``t``."""
+        if t <= self.t[-1] + 1e-12:
+            if abs(y - self.y[-1]) > 1e-12:
+                raise ValueError(f"knot at {t} not after {self.t[-1]}")
+            return self.t[-1]
+        self.t.append(float(t))
+        self.y.append(float(y))
+        return t
+
+    def hold_until(self, t: float) -> float:
+        """Hold the last value until ``t`` (no-op if ``t`` is not later)."""
+        if t > self.t[-1]:
+            self.to(t, self.y[-1])
+        return max(t, self.t[-1])
+
+    def eval(self, tt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Value and first derivative on the times ``tt``."""
+        kt, ky = np.array(self.t), np.array(self.y)
+        if len(kt) == 1:
+            return np.full_like(tt, ky[0]), np.zeros_like(tt)
+        idx = np.clip(np.searchsorted(kt, tt, side="right") - 1, 0, len(kt) - 2)
+        h = kt[idx + 1] - kt[idx]
+        u = np.clip((tt - kt[idx]) / h, 0.0, 1.0)
+        dy = ky[idx + 1] - ky[idx]
+        s = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+        ds = 30.0 * u * u * (1.0 - u) * (1.0 - u)
+        return ky[idx] + dy * s, dy * ds / h
+
+
+def _pulse(acc: Knots, t0: float, dv: float, a_peak: float, ramp: float) -> float:
+    """Append an acceleration pulse starting at ``t0`` (the profile is 0 there) that changes the speed by exactly
+    ``dv``: smoothstep ramp to +-a_peak, hold, smoothstep back to 0 (integral ``A (ramp + hold)``). Returns the end."""
+    acc.hold_until(t0)
+    if abs(dv) < 1e-9:
+        return acc.end
+    if abs(dv) >= a_peak * ramp:
+        level, hold = math.copysign(a_peak, dv), abs(dv) / a_peak - ramp
+    else:
+        level, hold = dv / ramp, 0.0
+    t = acc.to(acc.end + ramp, level)
+    if hold > 1e-9:
+        t = acc.to(t + hold, level)
+    return acc.to(t + ramp, 0.0)
+
+
+class Ride(Scenario):
+    """A seeded ride of ``duration`` seconds (see the module docstring for the physics)."""
+
+    name = "ride"
+
+    def __init__(self, seed: int = 0, duration: float = 120.0, dt: float = 0.001, pitch_per_g_deg: float = 0.5,
+                 ambient_c: float = 25.0) -> None:
+        super().__init__(seed)
+        if duration <= 0 or dt <= 0:
+            raise ValueError("duration and dt must be positive")
+        self.duration = float(duration)
+        self.dt = float(dt)
+        rng = np.random.default_rng(seed)
+        acc, lean, v0, psi0, self.plan = _plan(rng, self.duration)
+        n = int(math.ceil(self.duration / self.dt - 1e-9)) + 1
+        t = np.arange(n) * self.dt
+        a, a_dot = acc.eval(t)
+        phi, phi_dot = lean.eval(t)
+        speed = cumtrapz(a, self.dt, v0)
+        psi_dot = G0 * np.tan(phi) / speed
+        psi = cumtrapz(psi_dot, self.dt, psi0)
+        k = pitch_per_g_deg * DEG / G0
+        theta, theta_dot = k * a, k * a_dot
+        cpsi, spsi = np.cos(psi), np.sin(psi)
+        vel = np.column_stack((speed * cpsi, speed * spsi, np.zeros(n)))
+        centripetal = speed * psi_dot
+        acc_ned = np.column_stack((a * cpsi - centripetal * spsi, a * spsi + centripetal * cpsi, np.zeros(n)))
+        omega = body_rates_v(phi, theta, phi_dot, theta_dot, psi_dot)
+        f = specific_force_v(phi, theta, psi, acc_ned)
+        self.t_grid = t
+        self.speed = speed
+        self.accel_long = a
+        self.accel_ned = acc_ned
+        self.position_ned = np.column_stack((cumtrapz(vel[:, 0], self.dt), cumtrapz(vel[:, 1], self.dt), np.zeros(n)))
+        self.euler_unwrapped = np.column_stack((phi, theta, psi))
+        self.table = TruthTable(self.dt, np.column_stack((phi, theta, psi, omega, f, vel)), ambient_c)
+
+    def sample(self, t: float) -> Truth:
+        return self.table.truth(t)
+
+
+def _plan(rng: np.random.Generator, duration: float) -> tuple[Knots, Knots, float, float, list[str]]:
+    """The acceleration and lean profiles of a seeded ride; also the start speed, heading and the element list."""
+    g = G0
+    acc, lean = Knots(), Knots()
+    v = v_start = float(rng.uniform(25.0, 35.0))
+    psi0 = float(rng.uniform(-math.pi, math.pi))
+    mandatory = ["hairpin", "deep", "chicane"]
+    rng.shuffle(mandatory)
+    plan: list[str] = []
+    t_throttle = float(rng.uniform(1.0, 2.0))  # when the next acceleration may start
+    t_free = 0.0  # when the bike is upright again
+    first = True
+    while min(acc.end, lean.end) < duration:
+        kind = mandatory.pop(0) if mandatory else str(rng.choice(["corner", "corner", "sweeper", "chicane"]))
+        plan.append(kind)
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        if kind == "hairpin":
+            v_c, lean_deg, turn_deg = 15.0, rng.uniform(50.0, 55.0), rng.uniform(150.0, 180.0)
+        elif kind == "deep":
+            v_c, lean_deg, turn_deg = rng.uniform(28.0, 42.0), rng.uniform(45.0, 55.0), rng.uniform(70.0, 140.0)
+        elif kind == "corner":
+            v_c, lean_deg, turn_deg = rng.uniform(18.0, 40.0), rng.uniform(35.0, 55.0), rng.uniform(50.0, 150.0)
+        elif kind == "sweeper":
+            v_c, lean_deg, turn_deg = rng.uniform(38.0, 48.0), rng.uniform(25.0, 45.0), rng.uniform(40.0, 90.0)
+        else:  # chicane
+            v_c = rng.uniform(22.0, 32.0)
+            lean_deg, turn_deg = 0.0, 0.0
+        # the straight: throttle from the previous exit up to the top speed, hold, then brake to the corner speed
+        v_top = 60.0 if first else float(rng.uniform(max(45.0, v_c + 10.0), 60.0))
+        first = False
+        t_acc_end = _pulse(acc, t_throttle, v_top - v, rng.uniform(0.3, 0.5) * g, 0.5)
+        t_brake = max(t_acc_end + rng.uniform(0.5, 2.5), t_free + 1.0)
+        t_brake_end = _pulse(acc, t_brake, v_c - v_top, rng.uniform(0.8, 1.0) * g, 0.3)
+        v = float(v_c)
+        t_in = max(t_brake_end - rng.uniform(0.0, 0.5), t_free)  # trail braking into the turn
+        lean.hold_until(t_in)
+        if kind == "chicane":
+            a1, a2 = rng.uniform(35.0, 48.0), rng.uniform(35.0, 48.0)
+            t1 = lean.to(lean.end + _S5_PEAK * a1 / rng.uniform(50.0, 70.0), sign * a1 * DEG)
+            t1 = lean.hold_until(t1 + rng.uniform(0.2, 0.5))
+            t2 = lean.to(t1 + _S5_PEAK * (a1 + a2) / rng.uniform(70.0, 90.0), -sign * a2 * DEG)
+            t_exit = lean.hold_until(t2 + rng.uniform(0.3, 0.8))
+            t_out = _S5_PEAK * a2 / rng.uniform(45.0, 65.0)
+        else:
+            t_turn = _S5_PEAK * lean_deg / rng.uniform(35.0, 60.0)
+            t_out = _S5_PEAK * lean_deg / rng.uniform(35.0, 60.0)
+            psi_rate = g * math.tan(lean_deg * DEG) / v_c
+            hold = max(0.3, turn_deg * DEG / psi_rate - 0.5 * (t_turn + t_out))
+            t1 = lean.to(lean.end + t_turn, sign * lean_deg * DEG)
+            t_exit = lean.hold_until(t1 + hold)
+        acc.hold_until(t_exit)
+        t_free = lean.to(t_exit + t_out, 0.0)
+        t_throttle = t_exit + 0.3 * t_out
+    return acc, lean, v_start, psi0, plan
