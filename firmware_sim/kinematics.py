@@ -53,3 +53,12 @@ def body_rates(phi: float, theta: float, euler_dot: np.ndarray) -> np.ndarray:
 def specific_force(phi: float, theta: float, psi: float, accel_ned: np.ndarray) -> np.ndarray:
     """Body-frame specific force (m/s^2) for an inertial acceleration ``accel_ned``."""
     return rotation_ned_to_body(phi, theta, psi) @ (np.asarray(accel_ned, dtype=float) - GRAVITY_NED)
+
+
+def ned_to_body(phi: float, theta: float, psi: float, v: np.ndarray) -> np.ndarray:
+    """R(Theta) v for one vector, on scalars (faster than building R)."""
+    vn, ve, vd = v.tolist() if isinstance(v, np.ndarray) else v
+    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    hn = cp * vn + sp * ve
+    he = -sp * vn + cp * ve
+    return np.array([ct * hn - st * vd, sf * st * hn + cf * he + sf * ct * vd, cf * st * hn - sf * he + cf * ct * vd])

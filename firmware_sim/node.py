@@ -28,6 +28,7 @@ from firmware_sim.filters.base import Attitude, ImuSample
 from firmware_sim.frames import CONFIG_ID, Frames
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
+from firmware_sim.scenarios.base import Truth
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
@@ -48,7 +49,8 @@ class Node:
     def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,
-                 sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None) -> None:
+                 sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
+                 transmit: bool = True) -> None:
         self.clock = clock
         self.port = port
         self.store = store
@@ -59,13 +61,16 @@ class Node:
         self.rng = np.random.default_rng(seed)
         self.board = board if board is not None else SensorBoard.default(self.rng, noise)
         self.imu: Bmi160 = self.board.imu
-        self.scheduler = Scheduler(clock, 10_000_000, [
-            ("read", self.read_sensors), ("filter", self.run_filter), ("transmit", self.transmit)],
-            cost_model)
+        tasks = [("read", self.read_sensors), ("filter", self.run_filter)]
+        if transmit:  # an offline simulation may leave the CAN task out: it does not touch the angles
+            tasks.append(("transmit", self.transmit))
+        self.scheduler = Scheduler(clock, 10_000_000, tasks, cost_model)
         self.config = Config()
         self.filter: filters.Filter | None = None
         self._filter_built_from: tuple[int, ...] = ()
         self.sample: ImuSample | None = None
+        #: the truth the sensors saw this cycle (None for recorded telemetry)
+        self.truth: Truth | None = None
         self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)
         self.t0_ns = clock.now_ns()
         # counters
@@ -188,9 +193,14 @@ class Node:
     def read_sensors(self) -> None:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
-        r = sc.readings(t) if sc.recorded else self.board.read(sc.sample(t))
+        if sc.recorded:
+            r = sc.readings(t)
+            self.truth = None
+        else:
+            self.truth = sc.sample(t)
+            r = self.board.read(self.truth)
         temp = r.temp_c
-        phys = np.concatenate((r.accel_g, r.gyro_dps))  # [accel g, gyro deg/s]
+        phys = r.imu6 if r.imu6 is not None else np.concatenate((r.accel_g, r.gyro_dps))  # [accel g, gyro deg/s]
         if self._tc_active:  # eqs. 3.14-3.15: CompensatedValue(T) = SensorValue - Comp(T)
             phys = phys - self._tc6 @ np.array([temp ** 3, temp ** 2, temp, 1.0])
         self._zero_buf.append(phys)

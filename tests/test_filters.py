@@ -90,3 +90,11 @@ def test_node_cf_tracks_rotations_and_is_fooled_by_lateral_acceleration() -> Non
     node_static = Node(VirtualClock(), scenario=Static(roll=10 * DEG), noise=Bmi160Noise.none())
     node_static.run(cycles=300)
     assert node_static.attitude.roll == pytest.approx(10.0, abs=0.05)
+
+
+def test_ned_to_body_is_r_of_eq_2_4() -> None:
+    from firmware_sim.kinematics import ned_to_body
+
+    v = np.array([23.8, 1.5, 40.5])
+    for ang in [(0.3, -0.2, 1.1), (-1.0, 0.7, -2.9), (0.0, 0.0, 0.0)]:
+        assert ned_to_body(*ang, v) == pytest.approx(rotation_ned_to_body(*ang) @ v)

@@ -61,7 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--every", type=int, default=10, metavar="N", help="keep every N-th 10 ms sample (default 10)")
     p.add_argument("--read-path", choices=("board", "node"), default="board",
                    help="board: the chips' readings directly (fast); node: run the whole firmware in virtual time")
-    p.add_argument("--degree", type=int, default=3, choices=(0, 1, 2, 3), help="polynomial degree (default 3)")
+    p.add_argument("--degree", type=int, default=3, choices=(0, 1, 2, 3), help="temp: polynomial degree (default 3)")
+    p.add_argument("--fit", choices=("sphere", "ellipsoid"), default="sphere",
+                   help="mag: whose centre becomes the offsets (default sphere; ellipsoid when there is soft iron)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="plot data and fit (needs matplotlib)")
     p.add_argument("--upload", action="store_true", help="write the result to the node over 0x0E5 and save it")
@@ -253,19 +255,23 @@ def _mag(args: argparse.Namespace, rec: cal.Recording, board: SensorBoard | None
     if rec.mag_ut is None:
         raise InputError(f"{rec.source}: no magnetometer readings")
     sphere = cal.fit_sphere(rec.mag_ut)
-    result: dict[str, Any] = {"kind": "mag", "source": rec.source, "samples": len(rec), "sphere": sphere.to_dict(),
-                              "offsets": dict(sphere.offsets())}
+    result: dict[str, Any] = {"kind": "mag", "source": rec.source, "samples": len(rec), "sphere": sphere.to_dict()}
     try:
-        ellipsoid = cal.fit_ellipsoid(rec.mag_ut)
-        result["ellipsoid"] = ellipsoid.to_dict()
+        ellipsoid: cal.EllipsoidFit | None = cal.fit_ellipsoid(rec.mag_ut)
+        result["ellipsoid"] = ellipsoid.to_dict()  # type: ignore[union-attr]
     except ValueError as exc:
+        if args.fit == "ellipsoid":
+            raise
         ellipsoid = None
         result["ellipsoid"] = {"error": str(exc)}
+    chosen = ellipsoid if args.fit == "ellipsoid" and ellipsoid is not None else sphere
+    result["offsets_from"] = args.fit
+    result["offsets"] = dict(chosen.offsets())
     if board is not None and board.mag is not None:
         result["truth"] = {"hard_iron": board.mag.hard_iron.tolist(), "soft_iron": board.mag.soft_iron.tolist(),
                            "field_ut": float(np.linalg.norm(board.mag.field_ned)),
-                           "center_error": (sphere.center - board.mag.hard_iron).tolist()}
-    for name, value in sphere.offsets():  # in range for the parameter? checked before anything is sent
+                           "center_error": (chosen.center - board.mag.hard_iron).tolist()}
+    for name, value in chosen.offsets():  # in range for the parameter? checked before anything is sent
         try:
             params.get(name).to_raw(value)
         except ValueError as exc:
@@ -314,11 +320,13 @@ def _print_mag(result: dict[str, Any]) -> None:
         print("  soft iron (reported, not uploaded: no parameter), W (m - c) lies on the sphere:")
         for row in e["soft_iron"]:
             print("    [" + " ".join(f"{v:+.5f}" for v in row) + "]")
+        if result["offsets_from"] == "sphere" and e["residual_rms"] < 0.8 * s["residual_rms"]:
+            print("  note: the ellipsoid fits clearly better (soft iron): --fit ellipsoid takes its centre")
     if "truth" in result:
         t = result["truth"]
-        print("  emulated hard iron " + ", ".join(f"{v:g}" for v in t["hard_iron"]) + " uT: centre error "
+        print("  emulated hard iron " + ", ".join(f"{v:g}" for v in t["hard_iron"]) + f" uT: {result['offsets_from']} centre error "
               + ", ".join(f"{v:+.3f}" for v in t["center_error"]) + f" uT; field {t['field_ut']:.3f} uT")
-    print("parameters: " + ", ".join(f"{n} = {v:.3f} uT" for n, v in result["offsets"].items()))
+    print(f"parameters ({result['offsets_from']} centre): " + ", ".join(f"{n} = {v:.3f} uT" for n, v in result["offsets"].items()))
 
 
 def _plot(plt: Any, result: dict[str, Any], rec: cal.Recording, path: str) -> None:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class ImuSample:
     """What the read-sensors task hands to the filter, in the board's units."""
 
@@ -21,7 +21,7 @@ class ImuSample:
     gps_vel: np.ndarray | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Attitude:
     """Euler angles ZYX in degrees."""
 

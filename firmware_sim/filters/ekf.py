@@ -97,22 +97,21 @@ def euler_rates(phi: float, theta: float, w: np.ndarray) -> tuple[np.ndarray, np
 
 
 def mag_model(phi: float, theta: float, psi: float, m_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(h = R(Theta) m, dh/d[phi, theta, psi]) of eq. 2.3."""
+    """(h = R(Theta) m, dh/d[phi, theta, psi]) of eq. 2.3, R of eq. 2.4."""
     cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
-    mn, me, md = m_ned
-    h = body_to_ned(phi, theta, psi).T @ m_ned
-    # R rows (eq. 2.4): r1 = [ct cp, ct sp, -st]; r2 = [sf st cp - cf sp, sf st sp + cf cp, sf ct];
-    #                   r3 = [cf st cp + sf sp, cf st sp - sf cp, cf ct]
-    d_phi = (0.0,
-             (cf * st * cp + sf * sp) * mn + (cf * st * sp - sf * cp) * me + cf * ct * md,
-             (-sf * st * cp + cf * sp) * mn + (-sf * st * sp - cf * cp) * me - sf * ct * md)
-    d_theta = (-st * cp * mn - st * sp * me - ct * md,
-               sf * ct * cp * mn + sf * ct * sp * me - sf * st * md,
-               cf * ct * cp * mn + cf * ct * sp * me - cf * st * md)
-    d_psi = (-ct * sp * mn + ct * cp * me,
-             (-sf * st * sp - cf * cp) * mn + (sf * st * cp - cf * sp) * me,
-             (-cf * st * sp + sf * cp) * mn + (cf * st * cp + sf * sp) * me)
-    return h, np.array([d_phi, d_theta, d_psi]).T
+    mn, me, md = m_ned.tolist() if isinstance(m_ned, np.ndarray) else m_ned
+    # R rows: r1 = [ct cp, ct sp, -st]; r2 = [sf st cp - cf sp, sf st sp + cf cp, sf ct];
+    #         r3 = [cf st cp + sf sp, cf st sp - sf cp, cf ct]
+    hn = cp * mn + sp * me  # the field's horizontal component along the heading
+    he = -sp * mn + cp * me  # ... across it
+    h = np.array([ct * hn - st * md, sf * st * hn + cf * he + sf * ct * md, cf * st * hn - sf * he + cf * ct * md])
+    # d(hn)/dpsi = he, d(he)/dpsi = -hn
+    dh = np.array([
+        [0.0, -st * hn - ct * md, ct * he],
+        [cf * st * hn - sf * he + cf * ct * md, sf * ct * hn - sf * st * md, sf * st * he - cf * hn],
+        [-sf * st * hn - cf * he - sf * ct * md, cf * ct * hn - cf * st * md, cf * st * he + sf * hn],
+    ])
+    return h, dh
 
 
 def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int, n_ba: int
@@ -178,6 +177,7 @@ class Ekf(Filter):
                  gyro_bias: bool = True, accel_bias: bool = True) -> None:
         self.noise = noise if noise is not None else EkfNoise()
         self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=float)
+        self._m_ref_norm = float(np.linalg.norm(self.m_ref))
         self.n_bg = 3 if gyro_bias else 0
         self.n_ba = 3 if accel_bias else 0
         self.n = 6 + self.n_bg + self.n_ba
@@ -368,8 +368,9 @@ class Ekf(Filter):
 
     def update_mag(self, m: np.ndarray) -> bool:
         """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""
-        ref = float(np.linalg.norm(self.m_ref))
-        if abs(float(np.linalg.norm(m)) - ref) > MAG_MAGNITUDE_TOLERANCE * ref:
+        ref = self._m_ref_norm
+        mx, my, mz = m.tolist()
+        if abs(math.sqrt(mx * mx + my * my + mz * mz) - ref) > MAG_MAGNITUDE_TOLERANCE * ref:
             self.rejected["mag"] += 1
             return False
         h, dh = mag_model(float(self.x[3]), float(self.x[4]), float(self.x[5]), self.m_ref)

@@ -1,21 +1,33 @@
-"""Motion sources: ``Scenario.sample(t) -> Truth`` feeds the sensor models."""
+"""Motion sources: ``Scenario.sample(t) -> Truth`` feeds the sensor models.
+
+``make(name, seed, **options)`` builds one by name (NAMES); the recorded replay is
+``firmware_sim.scenarios.telemetry.Telemetry(path)``.
+"""
 from __future__ import annotations
+
+import importlib
 
 from firmware_sim.scenarios.base import Scenario, Truth
 
 __all__ = ["Scenario", "Truth", "NAMES", "make"]
 
-NAMES = ("static", "sine")
+#: name -> (module, class), imported on first use
+_CLASSES = {
+    "static": ("static", "Static"),
+    "sine": ("sine", "Sine"),
+    "ride": ("ride", "Ride"),
+    "stepper": ("stepper", "Stepper"),
+    "thermal": ("thermal", "Thermal"),
+    "magcal": ("magcal", "Magcal"),
+}
+NAMES = tuple(_CLASSES)
 
 
-def make(name: str, seed: int = 0) -> Scenario:
-    """The scenario called ``name`` (see NAMES), seeded."""
-    if name == "static":
-        from firmware_sim.scenarios.static import Static
-
-        return Static(seed=seed)
-    if name == "sine":
-        from firmware_sim.scenarios.sine import Sine
-
-        return Sine(seed=seed)
-    raise ValueError(f"unknown scenario {name!r}; known: {', '.join(NAMES)}")
+def make(name: str, seed: int = 0, **options: object) -> Scenario:
+    """The scenario called ``name`` (see NAMES), seeded; ``options`` go to its constructor."""
+    try:
+        module, cls = _CLASSES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(NAMES)}") from None
+    scenario: Scenario = getattr(importlib.import_module(f"firmware_sim.scenarios.{module}"), cls)(seed=seed, **options)
+    return scenario

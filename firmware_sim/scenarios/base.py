@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     from firmware_sim.sensors.board import Readings
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Truth:
     t: float
     #: Euler angles ZYX [phi, theta, psi], rad

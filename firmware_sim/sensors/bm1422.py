@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.kinematics import rotation_ned_to_body
+from firmware_sim.kinematics import ned_to_body
 from firmware_sim.scenarios.base import Truth
 
 UT_PER_LSB = 0.042
@@ -35,8 +35,8 @@ class Bm1422:
         self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
 
     def read_lsb(self, truth: Truth) -> np.ndarray:
-        phi, theta, psi = truth.euler
-        m = rotation_ned_to_body(phi, theta, psi) @ self.field_ned
+        phi, theta, psi = truth.euler.tolist()
+        m = ned_to_body(phi, theta, psi, self.field_ned)
         if not self._identity:
             m = self.soft_iron @ m
         m = m + self.hard_iron

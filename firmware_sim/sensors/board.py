@@ -11,7 +11,7 @@ from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.gps import Gps
 
 
-@dataclass
+@dataclass(slots=True)
 class Readings:
     """One cycle's readings in physical units, before the firmware's compensation (temperature, zero, hard iron)."""
 
@@ -21,6 +21,8 @@ class Readings:
     mag_ut: np.ndarray | None = None
     gps_vel: np.ndarray | None = None
     saturated: bool = False
+    #: accel and gyro as one 6-vector, when the source has it at hand
+    imu6: np.ndarray | None = None
 
 
 class SensorBoard:
@@ -50,4 +52,4 @@ class SensorBoard:
             accel_g=phys[:3], gyro_dps=phys[3:], temp_c=self.imu.temperature_c(reading),
             mag_ut=self.mag.read(truth) if self.mag is not None else None,
             gps_vel=self.gps.read(truth) if self.gps is not None else None,
-            saturated=reading.accel_saturated or reading.gyro_saturated)
+            saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys)
