@@ -14,7 +14,9 @@ The three tasks of each cycle (thesis section 3.6):
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
+from dataclasses import replace
 from typing import Callable
 
 import can
@@ -34,8 +36,21 @@ from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.store import NvStore
+from firmware_sim.units import DEG, RAD, wrap_deg
 
 log = logging.getLogger("vimu.node")
+
+
+def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Attitude:
+    """The attitude ``delay_s`` later: the BMI160's low-pass makes the readings (and so the filter) lag the motion
+    by its group delay; extrapolate with the Euler rates of eq. 2.2, Theta + delay M(Theta) omega."""
+    phi, theta = att.roll * DEG, att.pitch * DEG
+    p, q, r = (float(v) * DEG for v in gyro_dps)
+    sf, cf, ct = math.sin(phi), math.cos(phi), math.cos(theta)
+    a = q * sf + r * cf
+    return replace(att, roll=att.roll + delay_s * (p + a * math.tan(theta)) * RAD,
+                   pitch=att.pitch + delay_s * (q * cf - r * sf) * RAD,
+                   yaw=wrap_deg(att.yaw + delay_s * a / ct * RAD))
 
 STATUS_PERIOD_NS = 100_000_000
 SEND_ERROR_HOLD_NS = 1_000_000_000
@@ -136,6 +151,7 @@ class Node:
                                cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))))
         self._tc_active = bool(np.any(self._tc6))
         self._zero6 = np.array(cfg.zero_accel + cfg.zero_gyro)
+        self._lag_comp = bool(cfg.raw["LagCompensation"])
         self._mag_offset = np.array([cfg.value("mag-offset-x"), cfg.value("mag-offset-y"), cfg.value("mag-offset-z")],
                                     dtype=float)
         self.config_crc = cfg.crc16()
@@ -206,7 +222,7 @@ class Node:
         self._zero_buf.append(phys)
         out = phys - self._zero6
         mag = None if r.mag_ut is None else r.mag_ut - self._mag_offset  # hard-iron compensation (thesis 3.8)
-        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, r.gps_vel)
+        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, r.gps_vel, r.delay_s)
         self.saturated = r.saturated
 
     def run_filter(self) -> None:
@@ -214,7 +230,10 @@ class Node:
         assert s is not None and self.filter is not None
         dt = self.scheduler.period_ns * 1e-9 if self._prev_sample_t is None else s.t - self._prev_sample_t
         self._prev_sample_t = s.t
-        self.attitude = self.filter.step(s, dt)
+        att = self.filter.step(s, dt)
+        if s.delay_s and self._lag_comp:
+            att = lag_compensated(att, s.gyro_dps, s.delay_s)
+        self.attitude = att
 
     def transmit(self) -> None:
         self._service_rx()

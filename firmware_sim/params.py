@@ -194,6 +194,7 @@ PARAMS: tuple[Param, ...] = (
     Param("ekf-gps-noise", "EkfGpsNoise", 0.1, doc="EKF R: GPS velocity noise per axis"),
     Param("ekf-mag-noise", "EkfMagNoise", 0.3, doc="EKF R: magnetometer noise per axis"),
     Param("ekf-bias", "EkfBiasStates", 3, doc="EKF bias states beyond the thesis"),
+    Param("lag-comp", "LagCompensation", 1, doc="advance the angles by the sensor low-pass group delay"),
 )
 
 BY_NAME: dict[str, Param] = {p.name: p for p in PARAMS}

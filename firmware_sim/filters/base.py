@@ -19,6 +19,8 @@ class ImuSample:
     mag_ut: np.ndarray | None = None
     #: NED velocity of a GPS fix that arrived this cycle, m/s; None on the cycles without one
     gps_vel: np.ndarray | None = None
+    #: how much the IMU readings lag the motion (the BMI160 low-pass group delay), s
+    delay_s: float = 0.0
 
 
 @dataclass(slots=True)

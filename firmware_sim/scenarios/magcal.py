@@ -40,8 +40,8 @@ class Magcal(Scenario):
         n = int(math.ceil(self.duration / self.dt - 1e-9)) + 1
         t = np.arange(n) * self.dt
         two_pi = 2.0 * math.pi
-        # three to five roll and pitch cycles a minute: the full ranges are covered from ~30 s on
-        w_roll = two_pi * rng.uniform(1 / 20, 1 / 14)
+        # four to five and a half roll and pitch cycles a minute: the full ranges are covered within ~20 s
+        w_roll = two_pi * rng.uniform(1 / 15, 1 / 11)
         w_pitch = two_pi * rng.uniform(1 / 16, 1 / 11)
         a_r, a_r_dot = _phase(rng, t, w_roll, rng.choice([0.0, math.pi]))
         a_p, a_p_dot = _phase(rng, t, w_pitch, rng.choice([0.0, math.pi]))

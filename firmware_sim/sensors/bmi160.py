@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_sim.scenarios.base import Truth
-from firmware_sim.sensors.lowpass import Butterworth2
+from firmware_sim.sensors.lowpass import Butterworth2, group_delay_s
 from firmware_sim.units import G0, RAD
 
 ACCEL_LSB_PER_G = {2: 16384.0, 4: 8192.0, 8: 4096.0, 16: 2048.0}
@@ -120,6 +120,8 @@ class Bmi160:
         if key != self._lp_key:
             self._lp.design([accel_cutoff] * 3 + [gyro_cutoff] * 3, rate_hz)
             self._lp_key = key
+            #: how far the gyro's output lags its input at low frequency
+            self.gyro_delay_s = group_delay_s(gyro_cutoff, rate_hz)
         self.accel_cutoff, self.gyro_cutoff, self.rate_hz = accel_cutoff, gyro_cutoff, rate_hz
 
     # --- the chain -------------------------------------------------------------------------------------------

@@ -23,6 +23,8 @@ class Readings:
     saturated: bool = False
     #: accel and gyro as one 6-vector, when the source has it at hand
     imu6: np.ndarray | None = None
+    #: the low-pass group delay of the chain that produced the rates (0 when unknown, e.g. a recording)
+    delay_s: float = 0.0
 
 
 class SensorBoard:
@@ -52,4 +54,4 @@ class SensorBoard:
             accel_g=phys[:3], gyro_dps=phys[3:], temp_c=self.imu.temperature_c(reading),
             mag_ut=self.mag.read(truth) if self.mag is not None else None,
             gps_vel=self.gps.read(truth) if self.gps is not None else None,
-            saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys)
+            saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys, delay_s=self.imu.gyro_delay_s)

@@ -53,3 +53,13 @@ class Butterworth2:
         self._z1 = self.b1 * x - self.a1 * y + self._z2
         self._z2 = self.b2 * x - self.a2 * y
         return y
+
+
+def group_delay_s(fc: float, fs: float) -> float:
+    """Low-frequency group delay of the digital filter, seconds: for H = B/A, tau(0) = sum(k b_k)/sum(b_k) -
+    sum(k a_k)/sum(a_k) samples (0 for a channel that passes its input unchanged)."""
+    b0, b1, b2, a1, a2 = design(fc, fs)
+    if (b1, b2, a1, a2) == (0.0, 0.0, 0.0, 0.0):
+        return 0.0
+    samples = (b1 + 2 * b2) / (b0 + b1 + b2) - (a1 + 2 * a2) / (1.0 + a1 + a2)
+    return samples / fs
