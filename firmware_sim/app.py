@@ -6,6 +6,7 @@ import logging
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Sequence
 
 import can
@@ -18,6 +19,7 @@ from firmware_sim.errors import VimuError
 from firmware_sim.node import Node
 from firmware_sim.scheduler import Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160Noise
+from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.store import NvStore, default_path
 
 STATUS_EVERY_S = 0.5
@@ -25,15 +27,45 @@ STATUS_EVERY_S = 0.5
 NO_BITRATE_INTERFACES = ("virtual", "udp_multicast", "socketcan")
 
 
+def parse_vector(text: str) -> tuple[float, float, float]:
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers N,E,D, got {text!r}")
+    return parts[0], parts[1], parts[2]
+
+
+def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> None:
+    """--scenario / --telemetry and the options of the modelled world (shared by ``run`` and ``simulate``)."""
+    src = p.add_mutually_exclusive_group(required=required)
+    src.add_argument("--scenario", choices=scenarios.NAMES, help="motion source" + ("" if required else
+                                                                                     " (default static)"))
+    src.add_argument("--telemetry", type=Path, metavar="FILE.csv", help="replay logged sensor readings")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenario and the sensor noise")
+    p.add_argument("--gps-degraded", action="store_true",
+                   help="GPS noise x10 and dropouts above 40 deg of lean (the thesis' finding)")
+    p.add_argument("--mag-field", type=parse_vector, metavar="N,E,D",
+                   help="Earth field in uT, NED (the world's and the filter's; default Bologna 23.8,1.5,40.5)")
+
+
+def make_source(args: argparse.Namespace) -> scenarios.Scenario:
+    if args.telemetry is not None:
+        from firmware_sim.scenarios.telemetry import Telemetry
+
+        return Telemetry(args.telemetry)
+    return scenarios.make(args.scenario or "static", seed=args.seed)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
-    parser.add_argument("--scenario", default="static", choices=scenarios.NAMES, help="motion source (default static)")
+    add_source_arguments(parser)
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     parser.add_argument("--virtual-time", action="store_true",
                         help="run on the virtual clock: deterministic, as fast as the host allows")
     parser.add_argument("--config-store", metavar="PATH",
                         help=f"non-volatile memory file (default {default_path()})")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and the scenario")
     parser.add_argument("--no-noise", action="store_true", help="ideal sensors: no noise, no offsets")
     parser.add_argument("--spin-us", type=_spin, default=None, metavar="auto|US",
                         help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
@@ -60,6 +92,11 @@ def _status_line(node: Node) -> str:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
     try:
+        source = make_source(args)
+    except (VimuError, OSError) as exc:
+        print(f"vimu run: error: {exc}", file=sys.stderr)
+        return 2
+    try:
         bus, choice = open_from_args(args)
     except VimuError as exc:
         print(f"vimu run: error: {exc}", file=sys.stderr)
@@ -75,9 +112,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
-        node = Node(clock, port=bus, store=NvStore(args.config_store),
-                    scenario=scenarios.make(args.scenario, seed=args.seed), seed=args.seed,
-                    noise=Bmi160Noise.none() if args.no_noise else None)
+        noise = Bmi160Noise.none() if args.no_noise else None
+        board = SensorBoard.default(np.random.default_rng(args.seed), noise,
+                                    field_ned=None if args.mag_field is None else np.array(args.mag_field),
+                                    gps_lean_degraded=args.gps_degraded,
+                                    **({"gps_sigma": 0.0, "mag_sigma": 0.0} if args.no_noise else {}))
+        node = Node(clock, port=bus, store=NvStore(args.config_store), scenario=source, seed=args.seed,
+                    board=board)
         tty = sys.stderr.isatty()
         last = {"t": time.monotonic()}
 

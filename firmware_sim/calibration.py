@@ -17,11 +17,10 @@ that maps the ellipsoid onto a sphere (``W (m - c)`` has constant norm; soft iro
 configuration parameter for ``W``: it is reported, not uploaded.
 
 Data come from the emulated board in virtual time (:func:`record_board`, :func:`record_node`) or from a telemetry
-CSV (:func:`load_recording_csv`); all fits take plain numpy arrays.
+CSV (:func:`load_recording_csv`, through the telemetry scenario's reader); all fits take plain numpy arrays.
 """
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -338,67 +337,21 @@ class Recording:
     def __len__(self) -> int:
         return int(self.t.shape[0])
 
-    def to_csv(self, path: str | Path) -> None:
-        """Write the telemetry columns t, ax, ay, az, gx, gy, gz, temp[, mx, my, mz]."""
-        cols = [self.t[:, None], self.accel_g, self.gyro_dps, self.temp_c[:, None]]
-        names = ["t", "ax", "ay", "az", "gx", "gy", "gz", "temp"]
-        if self.mag_ut is not None:
-            cols.append(self.mag_ut)
-            names += ["mx", "my", "mz"]
-        data = np.hstack(cols)
-        with open(path, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(names)
-            for row in data:
-                w.writerow([repr(float(v)) for v in row])
 
+def load_recording_csv(path: str | Path, need: tuple[str, ...] = ("temp",)) -> Recording:
+    """A telemetry CSV, read by ``firmware_sim.scenarios.telemetry.Telemetry`` (its format: t, ax, ay, az, gx,
+    gy, gz, and the optional groups temp, mx/my/mz, ...). ``need`` names the optional columns the calibration
+    requires ("temp" for eq. 3.15, "mag" for the hard iron). Raises TelemetryError (a ValueError), one line."""
+    from firmware_sim.scenarios.telemetry import Telemetry
 
-CSV_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz", "temp")
-CSV_MAG_COLUMNS = ("mx", "my", "mz")
-
-
-def load_recording_csv(path: str | Path, need: tuple[str, ...] = CSV_COLUMNS) -> Recording:
-    """A telemetry CSV with a header row (columns t, ax, ay, az, gx, gy, gz, temp, mx, my, mz; others ignored;
-    empty cells are NaN). Raises TelemetryError (a ValueError) with a one-line reason."""
-    p = Path(path)
-    try:
-        with open(p, newline="") as f:
-            rows = list(csv.reader(f))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise TelemetryError(f"cannot read {p}: {exc.strerror if isinstance(exc, OSError) else exc}") from exc
-    except csv.Error as exc:
-        raise TelemetryError(f"{p}: not a CSV file: {exc}") from exc
-    if not rows:
-        raise TelemetryError(f"{p}: empty file")
-    header = [h.strip().lower() for h in rows[0]]
-    missing = [c for c in need if c not in header]
-    if missing:
-        raise TelemetryError(f"{p}: missing column(s) {', '.join(missing)} (header: {', '.join(header)})")
-    wanted = [c for c in CSV_COLUMNS + CSV_MAG_COLUMNS if c in header]
-    index = [header.index(c) for c in wanted]
-    data = np.full((len(rows) - 1, len(wanted)), np.nan)
-    for i, row in enumerate(rows[1:]):
-        if not row or all(not cell.strip() for cell in row):
-            continue
-        for j, col in enumerate(index):
-            cell = row[col].strip() if col < len(row) else ""
-            if cell:
-                try:
-                    data[i, j] = float(cell)
-                except ValueError:
-                    raise TelemetryError(f"{p}:{i + 2}: column {wanted[j]}: {cell!r} is not a number") from None
-    data = data[~np.all(np.isnan(data), axis=1)]
-    if data.shape[0] == 0:
-        raise TelemetryError(f"{p}: no data rows")
-
-    def col(name: str) -> np.ndarray:
-        return data[:, wanted.index(name)] if name in wanted else np.full(data.shape[0], np.nan)
-
-    def vec(names: tuple[str, ...]) -> np.ndarray:
-        return np.column_stack([col(n) for n in names])
-
-    mag = vec(CSV_MAG_COLUMNS) if all(c in wanted for c in CSV_MAG_COLUMNS) else None
-    return Recording(col("t"), vec(("ax", "ay", "az")), vec(("gx", "gy", "gz")), col("temp"), mag, source=str(p))
+    tel = Telemetry(path)
+    if "temp" in need and not tel.has_temp:
+        raise TelemetryError(f"{path}: no temp column: the temperature compensation needs the sensor temperature")
+    if "mag" in need and tel.mag_ut is None:
+        raise TelemetryError(f"{path}: no mx, my, mz columns: the hard-iron fit needs the magnetometer")
+    return Recording(tel.t_file.copy(), tel.accel_g.copy(), tel.gyro_dps.copy(), np.asarray(tel.temp_c, float),
+                     None if tel.mag_ut is None else tel.mag_ut.copy(), source=str(path),
+                     meta={"path": "telemetry", "rows": tel.n})
 
 
 # --- generating the data on the emulated board -----------------------------------------------------------------

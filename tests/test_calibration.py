@@ -28,6 +28,7 @@ from firmware_sim.kinematics import rotation_ned_to_body
 from firmware_sim.node import Node
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_RANGES
 from firmware_sim.scenarios.static import Static
+from firmware_sim.scenarios.telemetry import write_telemetry
 from firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED, UT_PER_LSB
 from firmware_sim.sensors.bmi160 import drift_at, random_drift
 from firmware_sim.store import NvStore
@@ -319,9 +320,8 @@ def test_telemetry_csv(tmp_path: Path) -> None:
     coefs, temps, values = synthetic(rng, n=2000)
     gyro = cal.comp_curve(coefs * 10.0, temps) + rng.normal(0.0, 0.05, (2000, 3))
     mag = synthetic_mag(rng, np.eye(3), n=2000)
-    rec = cal.Recording(np.arange(2000) * 0.1, values, gyro, temps, mag)
     path = tmp_path / "sweep.csv"
-    rec.to_csv(path)
+    write_telemetry(path, np.arange(2000) * 0.1, values, gyro, mag=mag, temp=temps)
     code, out, err = run_cli("temp", "--telemetry", str(path), "--json")
     assert code == 0, err
     result = json.loads(out)
@@ -335,9 +335,12 @@ def test_telemetry_csv(tmp_path: Path) -> None:
     bad = tmp_path / "bad.csv"
     bad.write_text("t,ax,ay,az,gx,gy,gz,temp\n0,0,0,-1,0,0,0,oops\n")
     code, out, err = run_cli("temp", "--telemetry", str(bad))
-    assert code == 2 and "bad.csv:2: column temp: 'oops' is not a number" in err
-    code, out, err = run_cli("mag", "--telemetry", str(bad))  # no mx, my, mz
-    assert code == 2 and "missing column(s) mx, my, mz" in err
+    assert code == 2 and "line 2: column 'temp': 'oops' is not a number" in err and err.count("\n") == 1
+    bad.write_text("t,ax,ay,az,gx,gy,gz\n0,0,0,-1,0,0,0\n0.01,0,0,-1,0,0,0\n")
+    code, out, err = run_cli("temp", "--telemetry", str(bad))
+    assert code == 2 and "no temp column" in err
+    code, out, err = run_cli("mag", "--telemetry", str(bad))
+    assert code == 2 and "no mx, my, mz columns" in err
 
 
 def test_text_output_lists_the_tempcomp_values() -> None:
@@ -352,6 +355,17 @@ def test_text_output_lists_the_tempcomp_values() -> None:
     err_mg = cal.comp_curve(coefs, GRID) - true_comp(board.imu.accel_offset, board.imu.accel_drift, GRID)
     assert np.max(np.abs(err_mg)) < 0.0003  # the printed values round-trip (9 significant digits)
     assert "residual RMS" in out
+
+
+def test_cli_soft_iron_and_ellipsoid_centre() -> None:
+    code, out, err = run_cli("mag", "--json", "--scenario-duration", "30", "--hard-iron", "10,-20,30",
+                             "--soft-iron", "1.1,0.05,0,0.05,0.95,0,0,0,1", "--fit", "ellipsoid")
+    assert code == 0, err
+    result = json.loads(out)
+    assert result["samples"] == 301 and result["offsets_from"] == "ellipsoid"
+    assert np.max(np.abs(np.array(list(result["offsets"].values())) - [10.0, -20.0, 30.0])) < 0.5
+    soft = np.array(result["ellipsoid"]["soft_iron"]) @ np.array([[1.1, 0.05, 0], [0.05, 0.95, 0], [0, 0, 1]])
+    assert np.max(np.abs(soft / np.mean(np.diag(soft)) - np.eye(3))) < 0.01
 
 
 def test_plot(tmp_path: Path) -> None:

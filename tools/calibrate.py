@@ -16,11 +16,10 @@ Exit codes: 0 done; 1 the node answered NACK, did not answer, or read back anoth
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import sys
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -28,9 +27,8 @@ from firmware_sim import calibration as cal
 from firmware_sim import params, scenarios
 from firmware_sim.bus import add_bus_arguments, open_from_args
 from firmware_sim.errors import NackError, ProtocolError, VimuError
-from firmware_sim.kinematics import body_rates, specific_force
 from firmware_sim.params import TC_RANGES
-from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.scenarios.base import Scenario
 from firmware_sim.sensors.bm1422 import Bm1422
 from firmware_sim.sensors.bmi160 import drift_at
 from firmware_sim.sensors.board import SensorBoard
@@ -72,64 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-# --- the calibration motions ------------------------------------------------------------------------------------
-class _Thermal(Scenario):
-    """Stand-in for scenarios.make("thermal"): level, at rest, ambient ramping 0 -> 80 degC with holds at the ends."""
-
-    name = "thermal"
-
-    def __init__(self, seed: int = 0, duration: float = 1800.0) -> None:
-        super().__init__(seed)
-        self.duration = float(duration)
-        self._f = specific_force(0.0, 0.0, 0.0, np.zeros(3))
-
-    def sample(self, t: float) -> Truth:
-        hold = 0.05 * self.duration
-        frac = min(1.0, max(0.0, (t - hold) / (self.duration - 2 * hold)))
-        return Truth(t, np.zeros(3), np.zeros(3), self._f, np.zeros(3), 80.0 * frac)
-
-
-class _MagCal(Scenario):
-    """Stand-in for scenarios.make("magcal"): tumbling through every orientation (roll and yaw full turns, pitch
-    +-80 deg, incommensurate periods)."""
-
-    name = "magcal"
-
-    def __init__(self, seed: int = 0, duration: float = 300.0) -> None:
-        super().__init__(seed)
-        self.duration = float(duration)
-        self.phase = np.random.default_rng(seed).uniform(0.0, 2 * math.pi, 3)
-        self.w = 2 * math.pi / np.array([37.0, 53.0, 71.0])
-
-    def sample(self, t: float) -> Truth:
-        w, ph = self.w, self.phase
-        pitch_amp = math.radians(80.0)
-        phi = (w[0] * t + ph[0] + math.pi) % (2 * math.pi) - math.pi
-        theta = pitch_amp * math.sin(w[1] * t + ph[1])
-        psi = (w[2] * t + ph[2] + math.pi) % (2 * math.pi) - math.pi
-        rates = body_rates(phi, theta, np.array([w[0], pitch_amp * w[1] * math.cos(w[1] * t + ph[1]), w[2]]))
-        return Truth(t, np.array([phi, theta, psi]), rates, specific_force(phi, theta, psi, np.zeros(3)),
-                     np.zeros(3))
-
-
-_FALLBACK = {"thermal": _Thermal, "magcal": _MagCal}
-
-
+# --- the calibration motion and the device ----------------------------------------------------------------------
 def calibration_scenario(name: str, seed: int = 0, duration: float | None = None) -> Scenario:
-    """``scenarios.make(name, seed)``, or a local stand-in while that scenario does not exist; ``duration``
-    (seconds) rebuilds it with that length when its constructor takes one."""
-    try:
-        sc = scenarios.make(name, seed)
-    except ValueError:
-        fallback = _FALLBACK[name]
-        return fallback(seed) if duration is None else fallback(seed, duration=duration)
-    if duration is None:
-        return sc
-    sig = inspect.signature(type(sc))
-    for key in ("duration", "duration_s"):
-        if key in sig.parameters:
-            return type(sc)(seed=seed, **{key: duration})
-    raise InputError(f"scenario {name} has a fixed duration ({sc.duration} s): --scenario-duration cannot change it")
+    """``scenarios.make(name, seed)`` ("thermal" or "magcal"), ``duration`` seconds long when given."""
+    return scenarios.make(name, seed, **({} if duration is None else {"duration": duration}))
 
 
 def emulated_board(seed: int, hard_iron: np.ndarray, soft_iron: np.ndarray | None = None) -> SensorBoard:
@@ -171,7 +115,7 @@ class _Bar:
 
     def __init__(self, total: int, desc: str) -> None:
         try:
-            from tqdm import tqdm
+            from tqdm import tqdm  # type: ignore[import-untyped]
         except ImportError:
             self._bar = None
         else:
@@ -204,8 +148,7 @@ def _err(text: str) -> None:
 def _record(args: argparse.Namespace, hard_iron: np.ndarray, soft_iron: np.ndarray | None
             ) -> tuple[cal.Recording, SensorBoard | None]:
     if args.telemetry:
-        need = cal.CSV_COLUMNS if args.kind == "temp" else ("t",) + cal.CSV_MAG_COLUMNS
-        return cal.load_recording_csv(args.telemetry, need=need), None
+        return cal.load_recording_csv(args.telemetry, need=("temp",) if args.kind == "temp" else ("mag",)), None
     sc = calibration_scenario(SCENARIO[args.kind], args.seed, args.scenario_duration)
     board = emulated_board(args.seed, hard_iron, soft_iron)
     duration = cal._duration(sc, None)
@@ -220,8 +163,7 @@ def _record(args: argparse.Namespace, hard_iron: np.ndarray, soft_iron: np.ndarr
                                    gyro_range=args.gyro_range, progress=bar)
     finally:
         bar.close()
-    stand_in = " (local stand-in)" if isinstance(sc, (_Thermal, _MagCal)) else ""
-    rec.source = (f"scenario {sc.name}{stand_in} seed {args.seed}, {duration:g} s, every {args.every} cycles, "
+    rec.source = (f"scenario {sc.name} seed {args.seed}, {duration:g} s, every {args.every} cycles, "
                   f"{args.read_path} read path")
     return rec, board
 
@@ -347,7 +289,8 @@ def _plot(plt: Any, result: dict[str, Any], rec: cal.Recording, path: str) -> No
                     ax.set_xlabel("die temperature (degC)")
         axes[0, 0].legend(loc="best")
     else:
-        m = rec.mag_ut[np.all(np.isfinite(rec.mag_ut), axis=1)]  # type: ignore[index]
+        assert rec.mag_ut is not None
+        m = rec.mag_ut[np.all(np.isfinite(rec.mag_ut), axis=1)]
         c = np.asarray(result["sphere"]["center"])
         fig, axes = plt.subplots(1, 3, figsize=(14, 5))
         for k, (i, j) in enumerate(((0, 1), (0, 2), (1, 2))):

@@ -6,9 +6,9 @@ import sys
 from typing import Sequence
 
 from firmware_sim import __version__
-from tools import calibrate, config, run
+from tools import calibrate, config, observability, run, simulate
 
-SUBCOMMANDS = (run, config, calibrate)
+SUBCOMMANDS = (run, config, simulate, calibrate, observability)
 
 
 def build_parser() -> argparse.ArgumentParser:

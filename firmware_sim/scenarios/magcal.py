@@ -28,6 +28,7 @@ from firmware_sim.units import DEG
 
 class Magcal(Scenario):
     name = "magcal"
+    duration: float
 
     def __init__(self, seed: int = 0, duration: float = 60.0, dt: float = 0.001, pitch_max_deg: float = 80.0,
                  ambient_c: float = 25.0) -> None:

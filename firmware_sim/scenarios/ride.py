@@ -185,6 +185,7 @@ class Ride(Scenario):
     """A seeded ride of ``duration`` seconds (see the module docstring for the physics)."""
 
     name = "ride"
+    duration: float
 
     def __init__(self, seed: int = 0, duration: float = 120.0, dt: float = 0.001, pitch_per_g_deg: float = 0.5,
                  ambient_c: float = 25.0) -> None:

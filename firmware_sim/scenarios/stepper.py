@@ -32,6 +32,7 @@ _ZERO = np.zeros(3)
 
 class Stepper(Scenario):
     name = "stepper"
+    duration: float
 
     def __init__(self, seed: int = 0, amplitude_deg: float = 45.0, sweeps: int = 3, rate_dps: float | None = None,
                  accel_dps2: float = 200.0, dwell_s: float = 4.0, ripple: float = 0.3,

@@ -32,7 +32,7 @@ import bisect
 import csv
 import math
 import os
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -57,7 +57,13 @@ _NAN3 = np.full(3, np.nan)
 
 
 class Telemetry(Scenario):
+    """A telemetry file, loaded whole. Attributes: ``n`` rows; ``t_file`` (n,) the file's times, ``t_rel`` the
+    same from 0; ``accel_g``, ``gyro_dps`` (n, 3); ``mag_ut`` (n, 3) or None; ``gps_vel`` (n, 3, NaN rows without a
+    fix) or None, ``fix_rows`` and ``n_fixes``; ``temp_c`` (n,) (25.0 without the column); ``truth_deg`` (n, 3) or
+    None; ``has_mag``, ``has_gps``, ``has_temp``, ``has_truth``; ``duration`` = last t - first t + 0.01 s."""
+
     name = "telemetry"
+    duration: float
     recorded = True
 
     def __init__(self, path: str | os.PathLike[str], seed: int = 0) -> None:
@@ -79,11 +85,11 @@ class Telemetry(Scenario):
         self.mag_ut = np.column_stack([cols[c] for c in GROUPS["mag"]]) if self.has_mag else None
         self.temp_c = cols["temp"] if self.has_temp else np.full(self.n, DEFAULT_TEMP_C)
         self._temp_list = self.temp_c.tolist()
+        self.gps_vel: np.ndarray | None = None
         if self.has_gps:
             self.gps_vel = np.column_stack([cols[c] for c in GROUPS["gps"]])
             self.fix_rows = np.flatnonzero(~np.isnan(self.gps_vel[:, 0]))
         else:
-            self.gps_vel = None
             self.fix_rows = np.zeros(0, dtype=int)
         self._fix_list = self.fix_rows.tolist()
         self.n_fixes = len(self._fix_list)
@@ -246,7 +252,7 @@ def _read(path: str) -> dict[str, np.ndarray]:
     return {c: np.array(v, dtype=float) for c, v in values.items()}
 
 
-def _nonblank(reader: Iterable[list[str]]) -> Iterable[list[str]]:
+def _nonblank(reader: Iterable[list[str]]) -> Iterator[list[str]]:
     """The rows that are not empty lines (csv yields [] for those)."""
     for row in reader:
         if row:

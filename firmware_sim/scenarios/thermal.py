@@ -19,6 +19,7 @@ _ZERO = np.zeros(3)
 
 class Thermal(Scenario):
     name = "thermal"
+    duration: float
 
     def __init__(self, seed: int = 0, duration: float = 2400.0, start_c: float = 0.0, end_c: float = 80.0,
                  dwell_s: float = 120.0, roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0) -> None:

@@ -27,6 +27,8 @@ class Bm1422:
     hard_iron: np.ndarray = field(default_factory=lambda: np.zeros(3))
     soft_iron: np.ndarray = field(default_factory=lambda: np.eye(3))
     white_ut: float = 0.3
+    #: (start, end, field in uT, body) windows of scenario time with an extra field (a magnet, a motor)
+    disturbances: tuple[tuple[float, float, tuple[float, float, float]], ...] = ()
 
     def __post_init__(self) -> None:
         self.field_ned = np.asarray(self.field_ned, dtype=float)
@@ -40,6 +42,9 @@ class Bm1422:
         if not self._identity:
             m = self.soft_iron @ m
         m = m + self.hard_iron
+        for a, b, extra in self.disturbances:
+            if a <= truth.t < b:
+                m = m + np.asarray(extra, dtype=float)
         if self.white_ut:
             m = m + self.rng.standard_normal(3) * self.white_ut
         m = np.minimum(np.maximum(m, -FULL_SCALE_UT), FULL_SCALE_UT)

@@ -26,6 +26,8 @@ class Gps:
     lean_limit_deg: float = 40.0
     lean_noise_factor: float = 10.0
     lean_dropout: float = 0.3
+    #: (start, end) windows of scenario time without any fix (a tunnel, a lost antenna)
+    outages: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         self._next_fix: float | None = None
@@ -46,7 +48,7 @@ class Gps:
             p_lost = max(p_lost, self.lean_dropout)
         u = self.rng.random()
         noise = self.rng.standard_normal(3)
-        if p_lost and u < p_lost:
+        if (p_lost and u < p_lost) or any(a <= truth.t < b for a, b in self.outages):
             self.lost += 1
             return None
         self.fixes += 1

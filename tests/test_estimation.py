@@ -1,0 +1,119 @@
+"""Estimation on the node: the EKFs on a ride, the fallback to the CF, SIL bit-identity, and `vimu simulate`."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim import scenarios, simulation
+from firmware_sim.clock import VirtualClock
+from firmware_sim.node import Node
+from firmware_sim.sensors.board import SensorBoard
+from nodeutil import FRAMES
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ride() -> scenarios.Scenario:
+    return scenarios.make("ride", seed=1)
+
+
+def test_sil_node_in_virtual_time_and_simulate_are_bit_identical(ride: scenarios.Scenario) -> None:
+    """Software in the loop (thesis 4.2.2): simulate leaves out the CAN task, the node runs all three."""
+    res = simulation.simulate(ride, "ekf-gps-mag", 20.0, seed=4)
+    sent: list[can.Message] = []
+    node = simulation.make_node(ride, "ekf-gps-mag", seed=4, transmit=True)
+    node.sink = sent.append
+    angles = []
+
+    def grab(_: object) -> None:
+        a = node.attitude
+        angles.append((a.roll, a.pitch, a.yaw))
+
+    node.scheduler.on_cycle = grab
+    node.run(cycles=len(res.t))
+    assert np.array_equal(np.array(angles), res.est)  # bit-identical, not approximately equal
+    # and the angle frames carry them, at the DBC's 0.1 deg
+    frames = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x102]
+    assert len(frames) == len(res.t)
+    assert frames[-1]["Roll"] == pytest.approx(res.est[-1, 0], abs=0.051)
+    assert frames[-1]["AngleFilter"] == "ekf-gps-mag" and frames[-1]["AngleValid"] == 1
+
+
+@pytest.mark.parametrize("name,roll_rms,roll_max", [("ekf-gps", 0.4, 1.2), ("ekf-gps-mag", 0.3, 1.0)])
+def test_ekfs_track_the_ride_and_the_cf_cannot(ride: scenarios.Scenario, name: str, roll_rms: float,
+                                               roll_max: float) -> None:
+    m = simulation.simulate(ride, name, 60.0, seed=2).metrics()
+    assert m["roll_rms"] <= roll_rms and m["roll_max"] <= roll_max
+    assert m["pitch_rms"] <= 0.75
+    cf = simulation.simulate(ride, "cf", 60.0, seed=2).metrics()
+    assert cf["roll_max"] > 10.0  # in a balanced turn the accelerometer reads no lean
+
+
+def _outage_node(ride: scenarios.Scenario, outage: tuple[float, float]) -> Node:
+    rng = np.random.default_rng(3)
+    board = SensorBoard.default(rng)
+    assert board.gps is not None
+    board.gps.outages = (outage,)
+    node = Node(VirtualClock(), scenario=ride, seed=3, board=board)
+    node.config.set("filter", 1)
+    node.apply_config()
+    return node
+
+
+def test_ekf_coasts_through_a_short_gps_gap(ride: scenarios.Scenario) -> None:
+    node = _outage_node(ride, (20.0, 23.0))
+    node.run(cycles=3000)
+    assert node.filter is not None and node.filter.fallbacks <= 1  # only the start-up (P0 above the bound)
+    assert not node.attitude.fallback
+
+
+def test_long_gps_outage_falls_back_to_the_cf_and_returns(ride: scenarios.Scenario) -> None:
+    sent: list[can.Message] = []
+    node = _outage_node(ride, (20.0, 32.0))
+    node.sink = sent.append
+    flags = []
+    for k in range(4000):
+        node.run(cycles=1)
+        flags.append((node.sample.t, node.attitude.fallback))  # type: ignore[union-attr]
+    fb = [t for t, f in flags if f and t > 10]
+    # the last fix before the outage came at t < 20; the timeout is 5 s
+    assert fb and 24.9 <= fb[0] <= 25.2
+    assert 31.9 <= fb[-1] <= 32.3  # back on the EKF at the first fix after the outage
+    angles = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x102]
+    status = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x103]
+    assert any(a["AngleFallback"] == 1 for a in angles[2600:3100])
+    assert any(s["FallbackActive"] == 1 for s in status[260:310])
+    assert angles[-1]["AngleFallback"] == 0 and status[-1]["FallbackActive"] == 0
+
+
+def test_a_disturbed_magnetometer_is_skipped(ride: scenarios.Scenario) -> None:
+    rng = np.random.default_rng(5)
+    board = SensorBoard.default(rng)
+    assert board.mag is not None
+    board.mag.disturbances = ((15.0, 18.0, (30.0, 0.0, 0.0)),)  # |m| off by far more than 20 %
+    res = simulation.run(simulation.make_node(ride, "ekf-gps-mag", seed=5, board=board), 30.0)
+    assert res.metrics()["roll_max"] < 1.0
+
+
+def test_simulate_cli(tmp_path: Path) -> None:
+    out = tmp_path / "sim.csv"
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "simulate", "--scenario", "stepper", "--filter", "cf",
+                        "--duration", "12", "--out", str(out), "--json"], capture_output=True, text=True,
+                       cwd=REPO, timeout=120)
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    assert m["filter"] == "cf" and m["roll_max"] <= 1.1 and m["cycles"] == 1200
+    lines = out.read_text().splitlines()
+    assert lines[0] == "t,roll_est,pitch_est,yaw_est,roll_true,pitch_true,yaw_true" and len(lines) == 1201
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,ax,ay\n0,1,2\n")
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "simulate", "--telemetry", str(bad), "--filter", "cf",
+                        "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr

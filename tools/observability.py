@@ -1,0 +1,59 @@
+"""``vimu observability``: the rank of the numerical observability matrix along a trajectory and the smallest
+eigenvalue of the EKF's P over time, for a sensor setup (thesis 2.4)."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from firmware_sim import observability, scenarios
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("observability", help="observability of a sensor setup along a scenario", description=__doc__)
+    p.add_argument("--setup", required=True, choices=list(observability.SETUPS))
+    p.add_argument("--scenario", default="ride", choices=scenarios.NAMES)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--window", type=float, default=1.0, metavar="S", help="observability window (default 1 s)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", type=Path, metavar="OUT.png")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    sc = scenarios.make(args.scenario, seed=args.seed)
+    res = observability.observability(sc, args.setup, args.duration, window_s=args.window, seed=args.seed)
+    summ = res.summary()
+    summ["scenario"] = args.scenario
+    if args.json:
+        print(json.dumps(summ))
+    else:
+        print(f"{args.setup} on {args.scenario}: rank of the observability matrix (6 states, {args.window:g} s "
+              f"windows): min {summ['rank_min']}, median {summ['rank_median']:g}, max {summ['rank_max']}; "
+              f"full rank {100 * float(summ['full_rank_share']):.0f} % of the time")  # type: ignore[arg-type]
+        unobs = summ["unobservable_share"]
+        if unobs:
+            print("unobservable directions (share of windows): " +
+                  ", ".join(f"{k} {100 * v:.0f} %" for k, v in unobs.items()))  # type: ignore[union-attr]
+        att = ", ".join(f"{v:.3g}" for v in summ["p_attitude_eig_deg2_end"])  # type: ignore[union-attr]
+        print(f"smallest eigenvalue of P (angles scaled by g0): {summ['p_min_eig_start']:.3g} at the start, "
+              f"{summ['p_min_eig_end']:.3g} at the end; attitude block at the end: {att} deg^2")
+    if args.plot is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+        ax[0].step(res.t, res.rank, where="post")
+        ax[0].set_ylabel("rank of O")
+        ax[0].set_ylim(-0.2, 6.2)
+        ax[0].set_title(f"observability: {args.setup} on {args.scenario}")
+        ax[1].semilogy(res.p_t, res.p_min_eig)
+        ax[1].set_ylabel("min eig P")
+        ax[1].set_xlabel("t (s)")
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
+        plt.close(fig)
+    return 0
