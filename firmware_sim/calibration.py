@@ -358,7 +358,8 @@ def load_recording_csv(path: str | Path, need: tuple[str, ...] = ("temp",)) -> R
 Progress = Callable[[int], None]
 
 
-def _duration(scenario: Any, duration_s: float | None) -> float:
+def scenario_duration(scenario: Any, duration_s: float | None = None) -> float:
+    """``duration_s``, else the scenario's own duration; ValueError for an endless scenario without one."""
     d = duration_s if duration_s is not None else getattr(scenario, "duration", None)
     if d is None or not d > 0:
         raise ValueError(f"scenario {getattr(scenario, 'name', '?')} is endless: give a duration")
@@ -376,7 +377,7 @@ def record_board(scenario: Any, board: Any, duration_s: float | None = None, eve
     scenarios (a board at rest in a temperature ramp; the magnetometer has no low-pass), not for fast motion.
     ``accel_range``/``gyro_range`` configure the BMI160 first (the coefficients belong to a range).
     """
-    duration = _duration(scenario, duration_s)
+    duration = scenario_duration(scenario, duration_s)
     imu = board.imu
     imu.configure(accel_range or imu.accel_range, gyro_range or imu.gyro_range, imu.accel_cutoff,
                   imu.gyro_cutoff, rate_hz)
@@ -412,7 +413,7 @@ def record_node(scenario: Any, board: Any, duration_s: float | None = None, ever
     from firmware_sim.clock import VirtualClock
     from firmware_sim.node import Node
 
-    duration = _duration(scenario, duration_s)
+    duration = scenario_duration(scenario, duration_s)
     node = Node(VirtualClock(), scenario=scenario, board=board)
     cfg = node.config
     cfg.set_raw("accel-range", params.get("accel-range").parse(f"{accel_range}g"))

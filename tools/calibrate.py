@@ -151,7 +151,7 @@ def _record(args: argparse.Namespace, hard_iron: np.ndarray, soft_iron: np.ndarr
         return cal.load_recording_csv(args.telemetry, need=("temp",) if args.kind == "temp" else ("mag",)), None
     sc = calibration_scenario(SCENARIO[args.kind], args.seed, args.scenario_duration)
     board = emulated_board(args.seed, hard_iron, soft_iron)
-    duration = cal._duration(sc, None)
+    duration = cal.scenario_duration(sc)
     n = cal.samples(duration, args.every)
     bar = _Bar(n, f"{sc.name} scenario")
     try:

@@ -50,6 +50,10 @@ CHI2_3_999 = 16.27
 MAG_MAGNITUDE_TOLERANCE = 0.20
 #: after this long of consecutive rejections a measurement is taken de-weighted instead of rejected
 REJECT_STREAK_S = 1.0
+#: the yaw a moving bike starts from and is aided with: its GPS course (no sideslip to speak of)
+COURSE_SIGMA = 2.0 * DEG
+COURSE_MIN_SPEED = 5.0
+CHI2_1_999 = 10.83
 
 
 # --- the model (module functions: the filters, the tests and the observability tool share them) -----------------
@@ -172,6 +176,7 @@ class Ekf(Filter):
 
     use_gps = False
     use_mag = False
+    course_aiding = True
 
     def __init__(self, noise: EkfNoise | None = None, mag_field_ned: np.ndarray | None = None,
                  gyro_bias: bool = True, accel_bias: bool = True) -> None:
@@ -212,7 +217,7 @@ class Ekf(Filter):
         if s.gps_vel is not None:
             v, v_sigma = np.asarray(s.gps_vel, dtype=float), nz.gps_ms * 3
             if not self.use_mag and math.hypot(v[0], v[1]) > 3.0:  # a moving bike points where it goes
-                psi, yaw_sigma = math.atan2(v[1], v[0]), 10 * DEG
+                psi, yaw_sigma = math.atan2(v[1], v[0]), COURSE_SIGMA
                 self.yaw_known = True
         self.x[0:3] = v
         self.x[3:6] = (phi, theta, psi)
@@ -240,9 +245,11 @@ class Ekf(Filter):
                 self.x[5] = math.atan2(sample.gps_vel[1], sample.gps_vel[0])
                 self.P[5, :] = 0.0
                 self.P[:, 5] = 0.0
-                self.P[5, 5] = (10 * DEG) ** 2
+                self.P[5, 5] = COURSE_SIGMA ** 2
                 self.yaw_known = True
             self.update_velocity(np.asarray(sample.gps_vel, dtype=float))
+            if self.course_aiding:
+                self.update_course(np.asarray(sample.gps_vel, dtype=float))
         if self.use_mag and sample.mag_ut is not None:
             self.update_mag(np.asarray(sample.mag_ut, dtype=float))
         return self.attitude()
@@ -365,6 +372,30 @@ class Ekf(Filter):
     def update_velocity(self, v: np.ndarray) -> bool:
         """GPS velocity update, H = [I 0] (eqs. 3.8-3.12)."""
         return self._update(v - self.x[0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")
+
+    def update_course(self, v: np.ndarray) -> bool:
+        """Beyond the thesis: a motorbike goes where it points (its sideslip is a degree or two), so above
+        ``COURSE_MIN_SPEED`` the GPS course is a measurement of the yaw, H = [0 0 0 0 0 1 0 ...], with variance
+        ``COURSE_SIGMA^2 + (sigma_v / speed)^2``. It resolves the roll-yaw ambiguity of an accelerating straight."""
+        vn, ve = float(v[0]), float(v[1])
+        speed = math.hypot(vn, ve)
+        if speed < COURSE_MIN_SPEED:
+            return False
+        y = math.remainder(math.atan2(ve, vn) - float(self.x[5]), 2 * math.pi)
+        r = COURSE_SIGMA ** 2 + (self.noise.gps_ms / speed) ** 2
+        p = self.P
+        ph = p[:, 5].copy()
+        s_ = float(ph[5]) + r
+        if y * y / s_ > CHI2_1_999:
+            self.rejected["course"] = self.rejected.get("course", 0) + 1
+            return False
+        k = ph / s_
+        x = self.x + k * y
+        x[5] = math.remainder(float(x[5]), 2 * math.pi)
+        self.x = x
+        p = p - np.outer(k, ph)
+        self.P = 0.5 * (p + p.T)
+        return True
 
     def update_mag(self, m: np.ndarray) -> bool:
         """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""
