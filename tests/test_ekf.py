@@ -95,3 +95,24 @@ def test_fast_prediction_is_eq_3_7_with_the_reference_jacobian(bias: tuple[bool,
     qg = (dt * ekf.noise.gyro_rads) ** 2
     assert diff[3:6, 3:6] / qg == pytest.approx(m @ m.T, rel=1e-6, abs=1e-9)
     assert diff[0:3, 0:3] / (dt * ekf.noise.accel_ms2) ** 2 == pytest.approx(np.eye(3), abs=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["ekf-gps", "ekf-gps-mag", "ekf-mag"])
+def test_batch_ekf_is_the_same_filter(kind: str) -> None:
+    """N copies of the vectorised EKF fed the node's samples follow the scalar EKF exactly."""
+    from firmware_sim import scenarios, simulation
+    from firmware_sim.filters.ekf_batch import BatchEkf
+
+    node = simulation.make_node(scenarios.make("ride", seed=2), kind, seed=2)
+    ekf = node.filter.ekf  # type: ignore[union-attr]
+    batch = BatchEkf(3, ekf.noise, ekf.use_gps, ekf.use_mag, bool(ekf.n_bg), bool(ekf.n_ba), ekf.m_ref)
+    prev_t = None
+    for _ in range(1500):
+        node.scheduler.run_cycle()
+        s = node.sample
+        dt = 0.01 if prev_t is None else s.t - prev_t
+        prev_t = s.t
+        rep = lambda v: None if v is None else np.tile(v, (3, 1))  # noqa: E731
+        batch.step(rep(s.accel_g), rep(s.gyro_dps), dt, rep(s.gps_vel), rep(s.mag_ut))
+    assert batch.x == pytest.approx(np.tile(ekf.x, (3, 1)), abs=1e-8)
+    assert batch.P[1] == pytest.approx(ekf.P, rel=1e-9, abs=1e-12)

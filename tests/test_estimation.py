@@ -117,3 +117,16 @@ def test_simulate_cli(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "tools.cli", "simulate", "--telemetry", str(bad), "--filter", "cf",
                         "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_monte_carlo_batch_matches_the_single_runs_statistically() -> None:
+    from firmware_sim import batch
+
+    sc = scenarios.make("ride", seed=0)
+    r = batch.monte_carlo(sc, "ekf-gps-mag", 40, 30.0, seed=1)
+    assert r.roll_rms.shape == (40,) and np.all(np.isfinite(r.roll_rms))
+    single = [simulation.simulate(sc, "ekf-gps-mag", 30.0, seed=s).metrics()["roll_rms"] for s in range(3)]
+    assert np.median(r.roll_rms) == pytest.approx(np.median(single), rel=0.6)
+    assert np.max(r.roll_max) < 2.0
+    again = batch.monte_carlo(sc, "ekf-gps-mag", 40, 30.0, seed=1)
+    assert np.array_equal(again.roll_rms, r.roll_rms)  # seeded and reproducible

@@ -11,6 +11,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from firmware_sim import filters, simulation
 from firmware_sim.app import add_source_arguments, make_source
 from firmware_sim.errors import TelemetryError
@@ -24,7 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
     p.add_argument("--duration", type=float, metavar="S", help="seconds (default: the scenario's length)")
     p.add_argument("--no-noise", action="store_true", help="ideal sensors (still quantised)")
-    p.add_argument("--out", type=Path, required=True, metavar="OUT.csv")
+    p.add_argument("--out", type=Path, metavar="OUT.csv", help="the angles per cycle (required but with --batch)")
+    p.add_argument("--batch", type=int, metavar="N",
+                   help="Monte Carlo: N seeds of the board and the EKF in one numpy-vectorised pass (EKFs, scenarios)")
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="true vs estimated roll and the error")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(func=main)
@@ -70,7 +74,35 @@ def plot(path: Path, result: simulation.SimResult, title: str) -> None:
     plt.close(fig)
 
 
+def main_batch(args: argparse.Namespace) -> int:
+    from firmware_sim import batch, scenarios
+
+    if args.telemetry is not None or args.filter not in batch.FILTERS or args.batch < 1:
+        print("vimu simulate: error: --batch runs an EKF (ekf-gps, ekf-mag, ekf-gps-mag) on a --scenario, N >= 1",
+              file=sys.stderr)
+        return 2
+    sc = scenarios.make(args.scenario, seed=args.seed)
+    r = batch.monte_carlo(sc, args.filter, args.batch, args.duration, seed=args.seed,
+                          noise=Bmi160Noise.none() if args.no_noise else None)
+    out = {"filter": args.filter, "scenario": args.scenario, "seeds": args.batch, "steps": r.steps,
+           "steps_per_s": r.steps_per_s}
+    for name, arr in (("roll_rms", r.roll_rms), ("roll_max", r.roll_max), ("pitch_rms", r.pitch_rms)):
+        out[name] = {"mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)), "max": float(arr.max())}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{args.filter} on scenario {args.scenario}, {args.batch} seeds x {r.steps} cycles: roll RMS mean "
+              f"{out['roll_rms']['mean']:.3f} p95 {out['roll_rms']['p95']:.3f} deg; roll max p95 "
+              f"{out['roll_max']['p95']:.3f} worst {out['roll_max']['max']:.3f} deg; {r.steps_per_s:,.0f} filter steps/s")
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.batch is not None:
+        return main_batch(args)
+    if args.out is None:
+        print("vimu simulate: error: --out OUT.csv is required", file=sys.stderr)
+        return 2
     try:
         source = make_source(args)
     except (TelemetryError, OSError) as exc:

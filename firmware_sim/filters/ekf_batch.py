@@ -1,0 +1,226 @@
+"""The EKF of :mod:`firmware_sim.filters.ekf`, vectorised over N independent filters (Monte Carlo studies).
+
+The same equations, in the same order (prediction eq. 3.7 with A_k of eq. 3.13; GPS velocity, GPS course and
+magnetometer updates eqs. 3.8-3.12 with their gates and the de-weighting after a rejection streak), on arrays with a
+leading axis of N: ``x`` (N, n), ``P`` (N, n, n). A test runs it beside the scalar filter on the same inputs and
+finds the same states.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA, MAG_MAGNITUDE_TOLERANCE,
+                                      REJECT_STREAK_S, EkfNoise)
+from firmware_sim.units import DEG, G0
+
+TWO_PI = 2 * np.pi
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """As math.remainder(a, 2 pi): to [-pi, pi]."""
+    return a - TWO_PI * np.round(a / TWO_PI)
+
+
+class BatchEkf:
+    def __init__(self, n_filters: int, noise: EkfNoise | None = None, use_gps: bool = True, use_mag: bool = False,
+                 gyro_bias: bool = True, accel_bias: bool = True, mag_field_ned: np.ndarray | None = None,
+                 course_aiding: bool = True) -> None:
+        self.N = n_filters
+        self.noise = noise if noise is not None else EkfNoise()
+        self.use_gps, self.use_mag, self.course_aiding = use_gps, use_mag, course_aiding
+        self.n_bg = 3 if gyro_bias else 0
+        self.n_ba = 3 if accel_bias else 0
+        self.n = 6 + self.n_bg + self.n_ba
+        self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=float)
+        self.x = np.zeros((self.N, self.n))
+        self.P = np.tile(np.eye(self.n), (self.N, 1, 1))
+        self.initialised = False
+        self.streak = {"gps": np.zeros(self.N, dtype=int), "mag": np.zeros(self.N, dtype=int)}
+        self.period_s = {"gps": 0.1, "mag": 0.01}
+        self.rejected = {"gps": 0, "mag": 0, "course": 0}
+
+    # --- initialisation (as Ekf._initialise) -----------------------------------------------------------------
+    def initialise(self, accel_g: np.ndarray, gps_vel: np.ndarray | None = None, mag_ut: np.ndarray | None = None
+                   ) -> None:
+        nz = self.noise
+        ax, ay, az = accel_g[:, 0], accel_g[:, 1], accel_g[:, 2]
+        phi = np.arctan2(-ay, -az)
+        theta = np.arctan2(ax, -(ay * np.sin(phi) + az * np.cos(phi)))
+        psi = np.zeros(self.N)
+        yaw_var = np.full(self.N, np.pi ** 2)
+        if self.use_mag and mag_ut is not None:
+            psi = self._mag_heading(mag_ut, phi, theta)
+            yaw_var[:] = (10 * DEG) ** 2
+        v = np.zeros((self.N, 3))
+        v_var = np.full(self.N, 25.0)
+        if gps_vel is not None:
+            v = gps_vel.copy()
+            v_var[:] = (nz.gps_ms * 3) ** 2
+            if not self.use_mag:
+                moving = np.hypot(v[:, 0], v[:, 1]) > 3.0
+                psi = np.where(moving, np.arctan2(v[:, 1], v[:, 0]), psi)
+                yaw_var = np.where(moving, COURSE_SIGMA ** 2, yaw_var)
+        self.x[:, 0:3] = v
+        self.x[:, 3], self.x[:, 4], self.x[:, 5] = phi, theta, psi
+        diag = np.zeros((self.N, self.n))
+        diag[:, 0:3] = v_var[:, None]
+        diag[:, 3:5] = (5 * DEG) ** 2
+        diag[:, 5] = yaw_var
+        diag[:, 6:6 + self.n_bg] = nz.init_gyro_bias ** 2
+        diag[:, 6 + self.n_bg:] = nz.init_accel_bias ** 2
+        self.P = np.einsum("ni,ij->nij", diag, np.eye(self.n))
+        self.initialised = True
+
+    def _mag_heading(self, m: np.ndarray, phi: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        cf, sf, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
+        mx, my, mz = m[:, 0], m[:, 1], m[:, 2]
+        hn = ct * mx + sf * st * my + cf * st * mz
+        he = cf * my - sf * mz
+        return np.arctan2(self.m_ref[1], self.m_ref[0]) - np.arctan2(he, hn)
+
+    # --- the filter ------------------------------------------------------------------------------------------
+    def step(self, accel_g: np.ndarray, gyro_dps: np.ndarray, dt: float, gps_vel: np.ndarray | None = None,
+             mag_ut: np.ndarray | None = None) -> None:
+        if not self.initialised:
+            self.initialise(accel_g, gps_vel, mag_ut)
+            return
+        self.predict(accel_g * G0, gyro_dps * DEG, dt)
+        if self.use_gps and gps_vel is not None:
+            self.update_velocity(gps_vel)
+            if self.course_aiding:
+                self.update_course(gps_vel)
+        if self.use_mag and mag_ut is not None:
+            self.update_mag(mag_ut)
+
+    def predict(self, f: np.ndarray, w: np.ndarray, dt: float) -> None:
+        nz, n, N = self.noise, self.n, self.N
+        x = self.x
+        if self.n_bg:
+            w = w - x[:, 6:9]
+        if self.n_ba:
+            ia = 6 + self.n_bg
+            f = f - x[:, ia:ia + 3]
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        p_, q_, r_ = w[:, 0], w[:, 1], w[:, 2]
+        phi, theta, psi = x[:, 3], x[:, 4], x[:, 5]
+        cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
+        c = np.empty((N, 3, 3))
+        c[:, 0, 0], c[:, 0, 1], c[:, 0, 2] = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+        c[:, 1, 0], c[:, 1, 1], c[:, 1, 2] = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+        c[:, 2, 0], c[:, 2, 1], c[:, 2, 2] = -st, sf * ct, cf * ct
+        tt, sec = st / ct, 1.0 / ct
+        a_ = q_ * sf + r_ * cf
+        b_ = q_ * cf - r_ * sf
+        xn = x.copy()
+        xn[:, 0:3] += dt * (np.einsum("nij,nj->ni", c, f) + np.array([0.0, 0.0, G0]))
+        xn[:, 3] += dt * (p_ + a_ * tt)
+        xn[:, 4] += dt * b_
+        xn[:, 5] = _wrap(psi + dt * a_ * sec)
+        a = np.tile(np.eye(n), (N, 1, 1))
+        a[:, 0, 3] += dt * ((cf * st * cp + sf * sp) * fy + (-sf * st * cp + cf * sp) * fz)
+        a[:, 0, 4] += dt * (-st * cp * fx + sf * ct * cp * fy + cf * ct * cp * fz)
+        a[:, 0, 5] += dt * (-ct * sp * fx + (-sf * st * sp - cf * cp) * fy + (-cf * st * sp + sf * cp) * fz)
+        a[:, 1, 3] += dt * ((cf * st * sp - sf * cp) * fy + (-sf * st * sp - cf * cp) * fz)
+        a[:, 1, 4] += dt * (-st * sp * fx + sf * ct * sp * fy + cf * ct * sp * fz)
+        a[:, 1, 5] += dt * (ct * cp * fx + (sf * st * cp - cf * sp) * fy + (cf * st * cp + sf * sp) * fz)
+        a[:, 2, 3] += dt * (cf * ct * fy - sf * ct * fz)
+        a[:, 2, 4] += dt * (-ct * fx - sf * st * fy - cf * st * fz)
+        a[:, 3, 3] += dt * b_ * tt
+        a[:, 3, 4] += dt * a_ * sec * sec
+        a[:, 4, 3] += -dt * a_
+        a[:, 5, 3] += dt * b_ * sec
+        a[:, 5, 4] += dt * a_ * sec * tt
+        m = np.zeros((N, 3, 3))
+        m[:, 0, 0] = 1.0
+        m[:, 0, 1], m[:, 0, 2] = sf * tt, cf * tt
+        m[:, 1, 1], m[:, 1, 2] = cf, -sf
+        m[:, 2, 1], m[:, 2, 2] = sf * sec, cf * sec
+        if self.n_bg:
+            a[:, 3:6, 6:9] = -dt * m
+        if self.n_ba:
+            a[:, 0:3, ia:ia + 3] = -dt * c
+        pm = a @ self.P @ a.transpose(0, 2, 1)
+        pm[:, 3:6, 3:6] += (dt * nz.gyro_rads) ** 2 * (m @ m.transpose(0, 2, 1))
+        qa = (dt * nz.accel_ms2) ** 2
+        for i in range(3):
+            pm[:, i, i] += qa
+        for i in range(6, 6 + self.n_bg):
+            pm[:, i, i] += nz.gyro_bias_rw ** 2 * dt
+        for i in range(6 + self.n_bg, n):
+            pm[:, i, i] += nz.accel_bias_rw ** 2 * dt
+        self.x = xn
+        self.P = pm
+
+    def _update3(self, y: np.ndarray, h: np.ndarray | None, cols: slice, r: float, kind: str,
+                 valid: np.ndarray | None = None) -> None:
+        p = self.P
+        ph = p[:, :, cols] if h is None else p[:, :, cols] @ h.transpose(0, 2, 1)
+        hph = ph[:, cols, :] if h is None else h @ ph[:, cols, :]
+        s = hph + r * np.eye(3)
+        s_inv = np.linalg.inv(s)
+        d2 = np.einsum("ni,nij,nj->n", y, s_inv, y)
+        over = d2 > CHI2_3_999
+        streak = self.streak[kind]
+        take_anyway = over & ((streak + 1) * self.period_s[kind] >= REJECT_STREAK_S)
+        if np.any(take_anyway):
+            extra = np.where(take_anyway, d2 / CHI2_3_999 - 1.0, 0.0) * r
+            s_inv = np.linalg.inv(s + extra[:, None, None] * np.eye(3))
+        accept = ~over | take_anyway
+        if valid is not None:
+            accept &= valid
+            over &= valid
+        self.rejected[kind] += int(np.sum(over))
+        self.streak[kind] = np.where(accept, 0, np.where(over, streak + 1, streak))
+        k = ph @ s_inv
+        g = accept.astype(float)
+        x = self.x + g[:, None] * np.einsum("nij,nj->ni", k, y)
+        x[:, 5] = _wrap(x[:, 5])
+        self.x = x
+        pn = p - g[:, None, None] * (k @ ph.transpose(0, 2, 1))
+        self.P = 0.5 * (pn + pn.transpose(0, 2, 1))
+
+    def update_velocity(self, v: np.ndarray) -> None:
+        self._update3(v - self.x[:, 0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")
+
+    def update_course(self, v: np.ndarray) -> None:
+        speed = np.hypot(v[:, 0], v[:, 1])
+        moving = speed >= COURSE_MIN_SPEED
+        y = _wrap(np.arctan2(v[:, 1], v[:, 0]) - self.x[:, 5])
+        r = COURSE_SIGMA ** 2 + (self.noise.gps_ms / np.maximum(speed, 1e-9)) ** 2
+        ph = self.P[:, :, 5].copy()
+        s = ph[:, 5] + r
+        accept = moving & (y * y / s <= CHI2_1_999)
+        self.rejected["course"] += int(np.sum(moving & ~accept))
+        k = ph / s[:, None]
+        g = accept.astype(float)
+        x = self.x + (g * y)[:, None] * k
+        x[:, 5] = _wrap(x[:, 5])
+        self.x = x
+        pn = self.P - g[:, None, None] * np.einsum("ni,nj->nij", k, ph)
+        self.P = 0.5 * (pn + pn.transpose(0, 2, 1))
+
+    def update_mag(self, m: np.ndarray) -> None:
+        ref = float(np.linalg.norm(self.m_ref))
+        valid = np.abs(np.linalg.norm(m, axis=1) - ref) <= MAG_MAGNITUDE_TOLERANCE * ref
+        self.rejected["mag"] += int(np.sum(~valid))
+        x = self.x
+        phi, theta, psi = x[:, 3], x[:, 4], x[:, 5]
+        cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
+        mn, me, md = self.m_ref
+        hn = cp * mn + sp * me
+        he = -sp * mn + cp * me
+        h = np.stack((ct * hn - st * md, sf * st * hn + cf * he + sf * ct * md, cf * st * hn - sf * he + cf * ct * md),
+                     axis=1)
+        dh = np.zeros((self.N, 3, 3))
+        dh[:, 0, 1], dh[:, 0, 2] = -st * hn - ct * md, ct * he
+        dh[:, 1, 0] = cf * st * hn - sf * he + cf * ct * md
+        dh[:, 1, 1] = sf * ct * hn - sf * st * md
+        dh[:, 1, 2] = sf * st * he - cf * hn
+        dh[:, 2, 0] = -sf * st * hn - cf * he - sf * ct * md
+        dh[:, 2, 1] = cf * ct * hn - cf * st * md
+        dh[:, 2, 2] = cf * st * he + sf * hn
+        r = self.noise.mag_ut ** 2 + 0.042 ** 2 / 12
+        self._update3(m - h, dh, slice(3, 6), r, "mag", valid)
+
+    def angles_deg(self) -> np.ndarray:
+        return np.degrees(self.x[:, 3:6])
