@@ -115,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
         noise = Bmi160Noise.none() if args.no_noise else None
         board = SensorBoard.default(np.random.default_rng(args.seed), noise,
                                     field_ned=None if args.mag_field is None else np.array(args.mag_field),
-                                    gps_lean_degraded=args.gps_degraded,
-                                    **({"gps_sigma": 0.0, "mag_sigma": 0.0} if args.no_noise else {}))
+                                    gps_lean_degraded=args.gps_degraded, gps_sigma=0.0 if args.no_noise else 0.1,
+                                    mag_sigma=0.0 if args.no_noise else 0.3)
         node = Node(clock, port=bus, store=NvStore(args.config_store), scenario=source, seed=args.seed,
                     board=board)
         tty = sys.stderr.isatty()

@@ -77,7 +77,7 @@ def monte_carlo(scenario: Scenario, filter_name: str, n_seeds: int, duration_s: 
             gps = tr.velocity[None, :] + rng.standard_normal((n, 3)) * gps_sigma
         mag = None
         if use_mag:
-            phi, theta, psi = tr.euler
+            phi, theta, psi = tr.euler.tolist()
             cf, sf, ct, st, cp, sp = (math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi),
                                       math.sin(psi))
             hn, he = cp * field[0] + sp * field[1], -sp * field[0] + cp * field[1]
@@ -91,9 +91,9 @@ def monte_carlo(scenario: Scenario, filter_name: str, n_seeds: int, duration_s: 
             # the node's output: the estimate advanced by the low-pass group delay (firmware_sim.node)
             phi_e, theta_e = ekf.x[:, 3], ekf.x[:, 4]
             w = x[:, 3:] / RAD
-            sf, cf = np.sin(phi_e), np.cos(phi_e)
-            roll = phi_e + delay * (w[:, 0] + (w[:, 1] * sf + w[:, 2] * cf) * np.tan(theta_e))
-            pitch = theta_e + delay * (w[:, 1] * cf - w[:, 2] * sf)
+            s_phi, c_phi = np.sin(phi_e), np.cos(phi_e)
+            roll = phi_e + delay * (w[:, 0] + (w[:, 1] * s_phi + w[:, 2] * c_phi) * np.tan(theta_e))
+            pitch = theta_e + delay * (w[:, 1] * c_phi - w[:, 2] * s_phi)
             err_r = roll * RAD - tr.euler[0] * RAD
             err_p = pitch * RAD - tr.euler[1] * RAD
             se_roll += err_r * err_r

@@ -59,12 +59,14 @@ class SimResult:
 def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160Noise | None = None,
               config: Config | None = None, board: SensorBoard | None = None,
               mag_field: tuple[float, float, float] | None = None, transmit: bool = False,
-              **board_options: object) -> Node:
-    """A node in virtual time running ``filter_name`` on ``scenario``, offline."""
+              gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False) -> Node:
+    """A node in virtual time running ``filter_name`` on ``scenario``, offline; the board options go to
+    :meth:`SensorBoard.default` when no ``board`` is given."""
     rng = np.random.default_rng(seed)
     if board is None:
-        board = SensorBoard.default(rng, noise, field_ned=None if mag_field is None else np.array(mag_field),
-                                    **board_options)  # type: ignore[arg-type]
+        board = SensorBoard.default(rng, noise, gps_sigma=gps_sigma, mag_sigma=mag_sigma,
+                                    field_ned=None if mag_field is None else np.array(mag_field),
+                                    gps_lean_degraded=gps_lean_degraded)
     node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit)
     if config is not None:
         node.config = config.copy()
@@ -120,7 +122,9 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
 def simulate(scenario: Scenario, filter_name: str, duration_s: float | None = None, seed: int = 0,
              noise: Bmi160Noise | None = None, config: Config | None = None,
              mag_field: tuple[float, float, float] | None = None,
-             progress: Callable[[int], None] | None = None, **board_options: object) -> SimResult:
+             progress: Callable[[int], None] | None = None, gps_sigma: float = 0.1, mag_sigma: float = 0.3,
+             gps_lean_degraded: bool = False) -> SimResult:
     duration = duration_s if duration_s is not None else (scenario.duration or 60.0)
-    node = make_node(scenario, filter_name, seed, noise, config, mag_field=mag_field, **board_options)
+    node = make_node(scenario, filter_name, seed, noise, config, mag_field=mag_field, gps_sigma=gps_sigma,
+                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded)
     return run(node, duration, progress)

@@ -32,11 +32,12 @@ def main(args: argparse.Namespace) -> int:
         print(f"{args.setup} on {args.scenario}: rank of the observability matrix (6 states, {args.window:g} s "
               f"windows): min {summ['rank_min']}, median {summ['rank_median']:g}, max {summ['rank_max']}; "
               f"full rank {100 * float(summ['full_rank_share']):.0f} % of the time")  # type: ignore[arg-type]
-        unobs = summ["unobservable_share"]
+        unobs: dict[str, float] = summ["unobservable_share"]  # type: ignore[assignment]
         if unobs:
             print("unobservable directions (share of windows): " +
-                  ", ".join(f"{k} {100 * v:.0f} %" for k, v in unobs.items()))  # type: ignore[union-attr]
-        att = ", ".join(f"{v:.3g}" for v in summ["p_attitude_eig_deg2_end"])  # type: ignore[union-attr]
+                  ", ".join(f"{k} {100 * v:.0f} %" for k, v in unobs.items()))
+        eig: list[float] = summ["p_attitude_eig_deg2_end"]  # type: ignore[assignment]
+        att = ", ".join(f"{v:.3g}" for v in eig)
         print(f"smallest eigenvalue of P (angles scaled by g0): {summ['p_min_eig_start']:.3g} at the start, "
               f"{summ['p_min_eig_end']:.3g} at the end; attitude block at the end: {att} deg^2")
     if args.plot is not None:

@@ -111,8 +111,8 @@ def main(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else (source.duration or 60.0)
     node = simulation.make_node(source, args.filter, seed=args.seed,
                                 noise=Bmi160Noise.none() if args.no_noise else None, mag_field=args.mag_field,
-                                gps_lean_degraded=args.gps_degraded,
-                                **({"gps_sigma": 0.0, "mag_sigma": 0.0} if args.no_noise else {}))
+                                gps_lean_degraded=args.gps_degraded, gps_sigma=0.0 if args.no_noise else 0.1,
+                                mag_sigma=0.0 if args.no_noise else 0.3)
     progress = None
     bar = None
     cycles = int(round(duration / (node.scheduler.period_ns * 1e-9)))

@@ -15,6 +15,7 @@ from firmware_sim.kinematics import specific_force
 from firmware_sim.scenarios.base import Scenario, Truth
 
 _ZERO = np.zeros(3)
+_ZERO.setflags(write=False)  # shared by every Truth: read-only
 
 
 class Thermal(Scenario):
