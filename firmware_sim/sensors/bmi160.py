@@ -98,6 +98,8 @@ class Bmi160:
         self.gyro_drift = random_drift(self.rng, n.gyro_drift_dps)
         self._drift6 = np.vstack((self.accel_drift, self.gyro_drift))
         self._drifting = bool(np.any(self._drift6))
+        self._drift_at_c = float("inf")
+        self._drift_now = np.zeros(6)
         # the chain runs on one 6-vector [accel x y z (g), gyro x y z (deg/s)]
         self._offset6 = np.concatenate((self.accel_offset, self.gyro_offset))
         self._sigma6 = np.array([n.accel_white_g] * 3 + [n.gyro_white_dps] * 3)
@@ -133,7 +135,10 @@ class Bmi160:
         x += self._offset6
         die_c = self.die_temperature(truth)
         if self._drifting:
-            x += self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
+            if abs(die_c - self._drift_at_c) > 0.005:  # the die warms slowly: re-evaluate every 5 mK
+                self._drift_now = self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
+                self._drift_at_c = die_c
+            x += self._drift_now
         fs = self._fs6
         clipped = np.minimum(np.maximum(x, -fs), fs)
         sat = clipped != x
