@@ -67,11 +67,21 @@ def _outage_node(ride: scenarios.Scenario, outage: tuple[float, float]) -> Node:
     return node
 
 
-def test_ekf_coasts_through_a_short_gps_gap(ride: scenarios.Scenario) -> None:
-    node = _outage_node(ride, (20.0, 23.0))
-    node.run(cycles=3000)
-    assert node.filter is not None and node.filter.fallbacks <= 1  # only the start-up (P0 above the bound)
-    assert not node.attitude.fallback
+def test_ekf_coasts_through_a_short_gps_gap_far_better_than_the_cf(ride: scenarios.Scenario) -> None:
+    """The thesis' fallback choice, measured: a 4 s GPS gap in a corner; the EKF coasts on the gyro, the CF would
+    read the balanced turn's accelerometer as no lean."""
+    gap = (25.0, 29.0)
+    errors = {}
+    for name in ("ekf-gps", "cf"):
+        board = SensorBoard.default(np.random.default_rng(3))
+        assert board.gps is not None
+        board.gps.outages = (gap,)
+        r = simulation.run(simulation.make_node(ride, name, seed=3, board=board), 35.0)
+        w = (r.t >= gap[0]) & (r.t < gap[1])
+        assert not r.fallback[w].any()  # shorter than the 5 s timeout: no fallback
+        errors[name] = float(np.abs(r.est[w, 0] - r.true[w, 0]).max())
+    assert errors["ekf-gps"] < 1.5
+    assert errors["cf"] > 10 * errors["ekf-gps"]
 
 
 def test_long_gps_outage_falls_back_to_the_cf_and_returns(ride: scenarios.Scenario) -> None:
