@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from dataclasses import replace
 from typing import Callable
 
 import can
@@ -48,9 +47,8 @@ def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Atti
     p, q, r = (float(v) * DEG for v in gyro_dps)
     sf, cf, ct = math.sin(phi), math.cos(phi), math.cos(theta)
     a = q * sf + r * cf
-    return replace(att, roll=att.roll + delay_s * (p + a * math.tan(theta)) * RAD,
-                   pitch=att.pitch + delay_s * (q * cf - r * sf) * RAD,
-                   yaw=wrap_deg(att.yaw + delay_s * a / ct * RAD))
+    return Attitude(att.roll + delay_s * (p + a * math.tan(theta)) * RAD, att.pitch + delay_s * (q * cf - r * sf) * RAD,
+                    wrap_deg(att.yaw + delay_s * a / ct * RAD), att.valid, att.fallback)
 
 STATUS_PERIOD_NS = 100_000_000
 SEND_ERROR_HOLD_NS = 1_000_000_000

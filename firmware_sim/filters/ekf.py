@@ -264,11 +264,11 @@ class Ekf(Filter):
         if self.n_ba:
             idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]  # -C
         self._a_idx = np.array(idx)
-        self._a_base = np.eye(n).ravel()[self._a_idx]
         self._eye = np.eye(n)
         nz = self.noise
-        self._q_idx = np.array([i * n + i for i in (0, 1, 2)] + [i * n + i for i in range(6, n)])
-        self._q_rate = np.array([0.0] * 3 + [nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba)
+        self._q_all_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
+                                   + [i * n + i for i in range(6, n)])
+        self._q_bias_rate_list = [nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba
 
     def predict(self, s: ImuSample, dt: float) -> None:
         """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q. The same equations as :func:`transition`, written
@@ -293,23 +293,23 @@ class Ekf(Filter):
         tt, sec = st / ct, 1.0 / ct
         a_ = q_ * sf + r_ * cf
         b_ = q_ * cf - r_ * sf
-        xl[0] += dt * (c11 * fx + c12 * fy + c13 * fz)
-        xl[1] += dt * (c21 * fx + c22 * fy + c23 * fz)
+        # dC/dTheta f (rows N, E, D; columns phi, theta, psi), sharing terms:
+        # dC/dphi f = [c13 fy - c12 fz, c23 fy - c22 fz, c33 fy - c32 fz]; dC/dpsi f = [-(C f)_E, (C f)_N, 0];
+        # dC/dtheta f = [cp g, sp g, -ct fx - st (sf fy + cf fz)] with g = -st fx + ct (sf fy + cf fz)
+        cfn = c11 * fx + c12 * fy + c13 * fz
+        cfe = c21 * fx + c22 * fy + c23 * fz
+        u = sf * fy + cf * fz
+        g_ = -st * fx + ct * u
+        xl[0] += dt * cfn
+        xl[1] += dt * cfe
         xl[2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
         xl[3] += dt * (p_ + a_ * tt)
         xl[4] += dt * b_
         xl[5] = math.remainder(psi + dt * a_ * sec, 2 * math.pi)
-        # dC/dTheta f (rows N, E, D; columns phi, theta, psi)
         vals = [
-            dt * ((cf * st * cp + sf * sp) * fy + (-sf * st * cp + cf * sp) * fz),
-            dt * (-st * cp * fx + sf * ct * cp * fy + cf * ct * cp * fz),
-            dt * (-ct * sp * fx + (-sf * st * sp - cf * cp) * fy + (-cf * st * sp + sf * cp) * fz),
-            dt * ((cf * st * sp - sf * cp) * fy + (-sf * st * sp - cf * cp) * fz),
-            dt * (-st * sp * fx + sf * ct * sp * fy + cf * ct * sp * fz),
-            dt * (ct * cp * fx + (sf * st * cp - cf * sp) * fy + (cf * st * cp + sf * sp) * fz),
-            dt * (cf * ct * fy - sf * ct * fz),
-            dt * (-ct * fx - sf * st * fy - cf * st * fz),
-            0.0,
+            dt * (c13 * fy - c12 * fz), dt * cp * g_, -dt * cfe,
+            dt * (c23 * fy - c22 * fz), dt * sp * g_, dt * cfn,
+            dt * (c33 * fy - c32 * fz), dt * (-ct * fx - st * u), 0.0,
             dt * b_ * tt, dt * a_ * sec * sec, -dt * a_, dt * b_ * sec, dt * a_ * sec * tt,
         ]
         m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
@@ -320,20 +320,18 @@ class Ekf(Filter):
                      -dt * c33]
         self.x = np.array(xl)
         a = self._eye.copy()
-        a.flat[self._a_idx] = self._a_base + np.array(vals)
+        a.flat[self._a_idx] += vals
         pm = a @ self.P @ a.T
-        # Q: (dt sigma_a)^2 I on the velocities, dt^2 sigma_g^2 M M^T on the angles, random walks on the biases
+        # Q in one go: (dt sigma_a)^2 I on the velocities, dt^2 sigma_g^2 M M^T on the angles, bias random walks
         qa = (dt * nz.accel_ms2) ** 2
         qg = (dt * nz.gyro_rads) ** 2
-        mm = np.array([
-            [1.0 + m12 * m12 + m13 * m13, m12 * m22 + m13 * m23, m12 * m32 + m13 * m33],
-            [m12 * m22 + m13 * m23, m22 * m22 + m23 * m23, m22 * m32 + m23 * m33],
-            [m12 * m32 + m13 * m33, m22 * m32 + m23 * m33, m32 * m32 + m33 * m33],
-        ])
-        pm[3:6, 3:6] += qg * mm
-        q = self._q_rate * dt
-        q[0:3] = qa
-        pm.flat[self._q_idx] += q
+        mm01 = qg * (m12 * m22 + m13 * m23)
+        mm02 = qg * (m12 * m32 + m13 * m33)
+        mm12 = qg * (m22 * m32 + m23 * m33)
+        q = [qa, qa, qa, qg * (1.0 + m12 * m12 + m13 * m13), mm01, mm02, mm01, qg * (m22 * m22 + m23 * m23), mm12,
+             mm02, mm12, qg * (m32 * m32 + m33 * m33)]
+        q += [rate * dt for rate in self._q_bias_rate_list]
+        pm.flat[self._q_all_idx] += q
         self.P = pm
 
     def _update(self, y: np.ndarray, h_rows: np.ndarray | None, cols: slice, r: float, kind: str) -> bool:

@@ -37,6 +37,9 @@ class Bm1422:
         self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
 
     def read_lsb(self, truth: Truth) -> np.ndarray:
+        return np.rint(self._read_ut(truth) / UT_PER_LSB).astype(np.int16)
+
+    def _read_ut(self, truth: Truth) -> np.ndarray:
         phi, theta, psi = truth.euler.tolist()
         m = ned_to_body(phi, theta, psi, self.field_ned)
         if not self._identity:
@@ -47,9 +50,8 @@ class Bm1422:
                 m = m + np.asarray(extra, dtype=float)
         if self.white_ut:
             m = m + self.rng.standard_normal(3) * self.white_ut
-        m = np.minimum(np.maximum(m, -FULL_SCALE_UT), FULL_SCALE_UT)
-        return np.rint(m / UT_PER_LSB).astype(np.int16)
+        return np.minimum(np.maximum(m, -FULL_SCALE_UT), FULL_SCALE_UT)
 
     def read(self, truth: Truth) -> np.ndarray:
-        """The body-frame field in uT as the firmware converts the registers."""
-        return self.read_lsb(truth) * UT_PER_LSB
+        """The body-frame field in uT as the firmware converts the registers (int16 LSB x 0.042 uT)."""
+        return np.rint(self._read_ut(truth) * (1.0 / UT_PER_LSB)) * UT_PER_LSB

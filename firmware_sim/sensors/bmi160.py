@@ -140,14 +140,18 @@ class Bmi160:
                 self._drift_at_c = die_c
             x += self._drift_now
         fs = self._fs6
-        clipped = np.minimum(np.maximum(x, -fs), fs)
-        sat = clipped != x
-        y = self._lp(clipped)
+        over = np.abs(x) > fs
+        if over.any():  # saturated at the range's full scale
+            a_sat, g_sat = bool(over[:3].any()), bool(over[3:].any())
+            x = np.minimum(np.maximum(x, -fs), fs)
+        else:
+            a_sat = g_sat = False
+        y = self._lp(x)
         if self._noisy:
             y = y + self.rng.standard_normal(6) * self._sigma6
         lsb = np.minimum(np.maximum(np.rint(y * self._sens6), INT16_MIN), INT16_MAX).astype(np.int16)
         t_lsb = int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
-        return Bmi160Reading(lsb[:3], lsb[3:], t_lsb, bool(sat[:3].any()), bool(sat[3:].any()), lsb)
+        return Bmi160Reading(lsb[:3], lsb[3:], t_lsb, a_sat, g_sat, lsb)
 
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------
     def physical(self, reading: Bmi160Reading) -> np.ndarray:
