@@ -25,6 +25,8 @@ def available() -> dict[int, str]:
 
 def make(code: int, config: "Config | None" = None) -> Filter:
     """The filter ``code`` with its options from ``config`` (the defaults without one)."""
+    import math
+
     import numpy as np
 
     from firmware_sim.config import Config
@@ -48,6 +50,15 @@ def make(code: int, config: "Config | None" = None) -> Filter:
                      gyro_rads=float(cfg.value("ekf-gyro-noise")) * DEG,
                      gps_ms=float(cfg.value("ekf-gps-noise")), mag_ut=float(cfg.value("ekf-mag-noise")))
     bias = int(cfg.value("ekf-bias"))
+    # without bias states the sensor offsets are unmodelled: Q must cover them. A constant offset sigma_b acts over
+    # the correction interval T like a white noise of sigma_b sqrt(T / dt) per sample (same velocity or angle error
+    # after T); T = 0.1 s (the GPS rate), the offsets of the noise figures (5 mg, 0.1 deg/s with margin x2)
+    dt = 1.0 / float(cfg.value("rate"))
+    stretch = math.sqrt(max(1.0, 0.1 / dt))
+    if not bias & 2:
+        noise.accel_ms2 = math.hypot(noise.accel_ms2, noise.init_accel_bias * stretch)
+    if not bias & 1:
+        noise.gyro_rads = math.hypot(noise.gyro_rads, noise.init_gyro_bias * stretch)
     field = np.array([cfg.value("mag-field-n"), cfg.value("mag-field-e"), cfg.value("mag-field-d")], dtype=float)
     ekf = classes[code](noise, field, gyro_bias=bool(bias & 1), accel_bias=bool(bias & 2))
     return Supervised(ekf, cf, timeout_s=float(cfg.value("ekf-timeout")),
