@@ -32,6 +32,7 @@ class BatchEkf:
         self.n_ba = 3 if accel_bias else 0
         self.n = 6 + self.n_bg + self.n_ba
         self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=float)
+        self._layout()
         self.x = np.zeros((self.N, self.n))
         self.P = np.tile(np.eye(self.n), (self.N, 1, 1))
         self.initialised = False
@@ -92,7 +93,24 @@ class BatchEkf:
         if self.use_mag and mag_ut is not None:
             self.update_mag(mag_ut)
 
+    def _layout(self) -> None:
+        """Flat indices (into n*n) of A's Jacobian entries and of Q's entries, in the order predict computes them."""
+        n, ia = self.n, 6 + self.n_bg
+        idx = [r * n + c for r in range(3) for c in range(3, 6)]
+        idx += [3 * n + 3, 3 * n + 4, 4 * n + 3, 5 * n + 3, 5 * n + 4]
+        if self.n_bg:
+            idx += [r * n + c for r in range(3, 6) for c in range(6, 9)]
+        if self.n_ba:
+            idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]
+        self._a_idx = np.array(idx)
+        self._eye_flat = np.eye(n).ravel()
+        self._q_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
+                               + [i * n + i for i in range(6, n)])
+        nz = self.noise
+        self._q_bias = np.array([nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba)
+
     def predict(self, f: np.ndarray, w: np.ndarray, dt: float) -> None:
+        """The scalar filter's predict (eq. 3.7, A_k of eq. 3.13), term by term on (N,) arrays."""
         nz, n, N = self.noise, self.n, self.N
         x = self.x
         if self.n_bg:
@@ -102,54 +120,53 @@ class BatchEkf:
             f = f - x[:, ia:ia + 3]
         fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
         p_, q_, r_ = w[:, 0], w[:, 1], w[:, 2]
-        phi, theta, psi = x[:, 3], x[:, 4], x[:, 5]
-        cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
-        c = np.empty((N, 3, 3))
-        c[:, 0, 0], c[:, 0, 1], c[:, 0, 2] = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
-        c[:, 1, 0], c[:, 1, 1], c[:, 1, 2] = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
-        c[:, 2, 0], c[:, 2, 1], c[:, 2, 2] = -st, sf * ct, cf * ct
+        ang = x[:, 3:6].T
+        (cf, ct, cp), (sf, st, sp) = np.cos(ang), np.sin(ang)
+        c11, c12, c13 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+        c21, c22, c23 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+        c31, c32, c33 = -st, sf * ct, cf * ct
         tt, sec = st / ct, 1.0 / ct
         a_ = q_ * sf + r_ * cf
         b_ = q_ * cf - r_ * sf
+        cfn = c11 * fx + c12 * fy + c13 * fz
+        cfe = c21 * fx + c22 * fy + c23 * fz
+        u = sf * fy + cf * fz
+        g_ = -st * fx + ct * u
         xn = x.copy()
-        xn[:, 0:3] += dt * (np.einsum("nij,nj->ni", c, f) + np.array([0.0, 0.0, G0]))
+        xn[:, 0] += dt * cfn
+        xn[:, 1] += dt * cfe
+        xn[:, 2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
         xn[:, 3] += dt * (p_ + a_ * tt)
         xn[:, 4] += dt * b_
-        xn[:, 5] = _wrap(psi + dt * a_ * sec)
-        a = np.tile(np.eye(n), (N, 1, 1))
-        a[:, 0, 3] += dt * ((cf * st * cp + sf * sp) * fy + (-sf * st * cp + cf * sp) * fz)
-        a[:, 0, 4] += dt * (-st * cp * fx + sf * ct * cp * fy + cf * ct * cp * fz)
-        a[:, 0, 5] += dt * (-ct * sp * fx + (-sf * st * sp - cf * cp) * fy + (-cf * st * sp + sf * cp) * fz)
-        a[:, 1, 3] += dt * ((cf * st * sp - sf * cp) * fy + (-sf * st * sp - cf * cp) * fz)
-        a[:, 1, 4] += dt * (-st * sp * fx + sf * ct * sp * fy + cf * ct * sp * fz)
-        a[:, 1, 5] += dt * (ct * cp * fx + (sf * st * cp - cf * sp) * fy + (cf * st * cp + sf * sp) * fz)
-        a[:, 2, 3] += dt * (cf * ct * fy - sf * ct * fz)
-        a[:, 2, 4] += dt * (-ct * fx - sf * st * fy - cf * st * fz)
-        a[:, 3, 3] += dt * b_ * tt
-        a[:, 3, 4] += dt * a_ * sec * sec
-        a[:, 4, 3] += -dt * a_
-        a[:, 5, 3] += dt * b_ * sec
-        a[:, 5, 4] += dt * a_ * sec * tt
-        m = np.zeros((N, 3, 3))
-        m[:, 0, 0] = 1.0
-        m[:, 0, 1], m[:, 0, 2] = sf * tt, cf * tt
-        m[:, 1, 1], m[:, 1, 2] = cf, -sf
-        m[:, 2, 1], m[:, 2, 2] = sf * sec, cf * sec
+        xn[:, 5] = _wrap(x[:, 5] + dt * a_ * sec)
+        zero = np.zeros(N)
+        cols = [c13 * fy - c12 * fz, cp * g_, -cfe, c23 * fy - c22 * fz, sp * g_, cfn, c33 * fy - c32 * fz,
+                -ct * fx - st * u, zero, b_ * tt, a_ * sec * sec, -a_, b_ * sec, a_ * sec * tt]
+        m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
         if self.n_bg:
-            a[:, 3:6, 6:9] = -dt * m
+            one = np.ones(N)
+            cols += [-one, -m12, -m13, zero, -m22, -m23, zero, -m32, -m33]
         if self.n_ba:
-            a[:, 0:3, ia:ia + 3] = -dt * c
-        pm = a @ self.P @ a.transpose(0, 2, 1)
-        pm[:, 3:6, 3:6] += (dt * nz.gyro_rads) ** 2 * (m @ m.transpose(0, 2, 1))
+            cols += [-c11, -c12, -c13, -c21, -c22, -c23, -c31, -c32, -c33]
+        a = np.tile(self._eye_flat, (N, 1))
+        a[:, self._a_idx] += dt * np.stack(cols, axis=1)
+        a = a.reshape(N, n, n)
+        pm = (a @ self.P @ a.transpose(0, 2, 1)).reshape(N, n * n)
         qa = (dt * nz.accel_ms2) ** 2
-        for i in range(3):
-            pm[:, i, i] += qa
-        for i in range(6, 6 + self.n_bg):
-            pm[:, i, i] += nz.gyro_bias_rw ** 2 * dt
-        for i in range(6 + self.n_bg, n):
-            pm[:, i, i] += nz.accel_bias_rw ** 2 * dt
+        qg = (dt * nz.gyro_rads) ** 2
+        mm01 = m12 * m22 + m13 * m23
+        mm02 = m12 * m32 + m13 * m33
+        mm12 = m22 * m32 + m23 * m33
+        qa_col = np.full(N, qa)
+        qcols = [qa_col, qa_col, qa_col, 1.0 + m12 * m12 + m13 * m13, mm01, mm02, mm01, m22 * m22 + m23 * m23, mm12,
+                 mm02, mm12, m32 * m32 + m33 * m33]
+        q = np.stack(qcols, axis=1)
+        q[:, 3:] *= qg
+        pm[:, self._q_idx[:12]] += q
+        if len(self._q_bias):
+            pm[:, self._q_idx[12:]] += self._q_bias * dt
         self.x = xn
-        self.P = pm
+        self.P = pm.reshape(N, n, n)
 
     def _update3(self, y: np.ndarray, h: np.ndarray | None, cols: slice, r: float, kind: str,
                  valid: np.ndarray | None = None) -> None:
