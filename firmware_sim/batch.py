@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,6 +62,8 @@ def monte_carlo(scenario: Scenario, filter_name: str, n_seeds: int, duration_s: 
     ekf = BatchEkf(n, ekf_noise, use_gps, use_mag, gyro_bias, accel_bias, field)
     keep = int(convergence_s / dt)
     delay = group_delay_s(gyro_cutoff, rate_hz) if lag_compensation else 0.0
+    hold = int(round(delay / dt))
+    held: deque[tuple[np.ndarray | None, np.ndarray | None]] = deque()
     se_roll = np.zeros(n)
     se_pitch = np.zeros(n)
     max_roll = np.zeros(n)
@@ -84,6 +87,9 @@ def monte_carlo(scenario: Scenario, filter_name: str, n_seeds: int, duration_s: 
             m = np.array([ct * hn - st * field[2], sf * st * hn + cf * he + sf * ct * field[2],
                           cf * st * hn - sf * he + cf * ct * field[2]])
             mag = np.rint((m[None, :] + rng.standard_normal((n, 3)) * mag_sigma) / UT_PER_LSB) * UT_PER_LSB
+        if hold:  # as the node: the aiding held back by the low-pass delay, in whole cycles
+            held.append((gps, mag))
+            gps, mag = held.popleft() if len(held) > hold else (None, None)
         t0 = time.perf_counter_ns()
         ekf.step(x[:, :3], x[:, 3:], dt, gps, mag)
         filter_ns += time.perf_counter_ns() - t0

@@ -99,6 +99,7 @@ class Node:
         self._zero_input = False
         self._reset_pending = False
         self._inbox: deque[can.Message] = deque()
+        self._aiding: deque[tuple[np.ndarray | None, np.ndarray | None]] = deque()
         self.store_status = "none"
         self.store_write_failed = False
         self.active_bitrate = 0
@@ -211,7 +212,12 @@ class Node:
             r = sc.readings(t)
             self.truth = None
         else:
-            self.truth = sc.sample(t)
+            period = self.scheduler.period_ns * 1e-9
+            if sc.bandwidth_hz is not None and sc.bandwidth_hz * period > 0.5:  # faster than the loop's Nyquist
+                k = min(32, int(math.ceil(2.0 * sc.bandwidth_hz * period)))
+                self.truth = sc.sample_mean(t - period, t, k)
+            else:
+                self.truth = sc.sample(t)
             r = self.board.read(self.truth)
         temp = r.temp_c
         phys = r.imu6 if r.imu6 is not None else np.concatenate((r.accel_g, r.gyro_dps))  # [accel g, gyro deg/s]
@@ -220,7 +226,18 @@ class Node:
         self._zero_buf.append(phys)
         out = phys - self._zero6
         mag = None if r.mag_ut is None else r.mag_ut - self._mag_offset  # hard-iron compensation (thesis 3.8)
-        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, r.gps_vel, r.delay_s)
+        gps = r.gps_vel
+        if self._lag_comp and r.delay_s:
+            # the low-pass makes the IMU readings lag by its group delay; the GPS and the magnetometer do not: hold
+            # them back by the same (whole cycles) so the filter sees one instant, and advance its output after
+            steps = int(round(r.delay_s / (self.scheduler.period_ns * 1e-9)))
+            if steps:
+                self._aiding.append((mag, gps))
+                if len(self._aiding) <= steps:
+                    mag, gps = None, None
+                else:
+                    mag, gps = self._aiding.popleft()
+        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s)
         self.saturated = r.saturated
 
     def run_filter(self) -> None:

@@ -49,9 +49,11 @@ class BatchEkf:
         theta = np.arctan2(ax, -(ay * np.sin(phi) + az * np.cos(phi)))
         psi = np.zeros(self.N)
         yaw_var = np.full(self.N, np.pi ** 2)
+        self.yaw_known = np.zeros(self.N, dtype=bool)
         if self.use_mag and mag_ut is not None:
             psi = self._mag_heading(mag_ut, phi, theta)
             yaw_var[:] = (10 * DEG) ** 2
+            self.yaw_known[:] = True
         v = np.zeros((self.N, 3))
         v_var = np.full(self.N, 25.0)
         if gps_vel is not None:
@@ -61,6 +63,7 @@ class BatchEkf:
                 moving = np.hypot(v[:, 0], v[:, 1]) > 3.0
                 psi = np.where(moving, np.arctan2(v[:, 1], v[:, 0]), psi)
                 yaw_var = np.where(moving, COURSE_SIGMA ** 2, yaw_var)
+                self.yaw_known |= moving
         self.x[:, 0:3] = v
         self.x[:, 3], self.x[:, 4], self.x[:, 5] = phi, theta, psi
         diag = np.zeros((self.N, self.n))
@@ -87,6 +90,13 @@ class BatchEkf:
             return
         self.predict(accel_g * G0, gyro_dps * DEG, dt)
         if self.use_gps and gps_vel is not None:
+            start = ~self.yaw_known & (np.hypot(gps_vel[:, 0], gps_vel[:, 1]) > 3.0)
+            if start.any():  # as Ekf.step: a moving bike's yaw starts from its course
+                self.x[start, 5] = np.arctan2(gps_vel[start, 1], gps_vel[start, 0])
+                self.P[start, 5, :] = 0.0
+                self.P[start, :, 5] = 0.0
+                self.P[start, 5, 5] = COURSE_SIGMA ** 2
+                self.yaw_known |= start
             self.update_velocity(gps_vel)
             if self.course_aiding:
                 self.update_course(gps_vel)

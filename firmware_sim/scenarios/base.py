@@ -38,12 +38,29 @@ class Scenario(ABC):
     #: seconds; None for endless
     duration: float | None = None
     recorded: bool = False
+    #: the highest frequency in the motion, Hz, when it may exceed the loop's Nyquist (None: it does not)
+    bandwidth_hz: float | None = None
 
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
 
     @abstractmethod
     def sample(self, t: float) -> Truth: ...
+
+    def sample_mean(self, t0: float, t1: float, k: int) -> Truth:
+        """The truth at ``t1`` with the rates and the specific force averaged over ``k`` instants of (t0, t1]:
+        what a sensor that samples far faster than the loop and filters before decimating (the BMI160 at its
+        1600/3200 Hz output data rate) sees of motion above the loop's Nyquist."""
+        last = self.sample(t1)
+        if k <= 1:
+            return last
+        omega = last.omega.copy()
+        force = last.specific_force.copy()
+        for i in range(1, k):
+            tr = self.sample(t1 - (t1 - t0) * i / k)
+            omega += tr.omega
+            force += tr.specific_force
+        return Truth(last.t, last.euler, omega / k, force / k, last.velocity, last.ambient_c)
 
     def readings(self, t: float) -> "Readings":
         raise NotImplementedError(f"scenario {self.name} has no recorded readings")

@@ -90,6 +90,8 @@ class Stepper(Scenario):
         self._t0 = [s[0] for s in segs]
         self._segs = segs
         self.duration = t
+        # the microstep ripple pulsates at the microstep rate (hundreds of Hz): above the loop's Nyquist
+        self.bandwidth_hz = 2.0 * max(self.rates_dps) / MICROSTEP_DEG if self.ripple > 0 else None
 
     def command(self, t: float) -> tuple[float, float]:
         """The commanded angle and rate in microsteps and microsteps/s."""
