@@ -7,7 +7,10 @@ The three tasks of each cycle (thesis section 3.6):
 
 1. ``read_sensors``: sample the scenario's truth through the BMI160 model, convert the registers to g, deg/s and
    degC, subtract the temperature compensation curves (eqs. 3.14-3.15) and the zero offsets.
-2. ``run_filter``: one step of the selected filter with the measured time since the previous sample.
+2. ``run_filter``: one step of the selected filter with the measured time since the previous sample. The BMI160's
+   low-pass makes the IMU readings lag the motion by its group delay (about 9 ms at 20.8 Hz); with ``lag-comp`` on
+   the GPS and magnetometer readings are held back by the same (in whole cycles) so the filter sees one instant,
+   and its output is advanced by the delay with the Euler rates of eq. 2.2.
 3. ``transmit``: serve the 0x0E5 requests that arrived (the CAN RX FIFO), then send the accel, gyro and angle
    frames, and the two status frames at 10 Hz.
 """

@@ -70,13 +70,14 @@ def _outage_node(ride: scenarios.Scenario, outage: tuple[float, float]) -> Node:
 def test_ekf_coasts_through_a_short_gps_gap_far_better_than_the_cf(ride: scenarios.Scenario) -> None:
     """The thesis' fallback choice, measured: a 4 s GPS gap in a corner; the EKF coasts on the gyro, the CF would
     read the balanced turn's accelerometer as no lean."""
-    gap = (25.0, 29.0)
+    corner = next(t for t in np.arange(10.0, 100.0, 0.1) if abs(ride.sample(float(t)).euler[0]) > 0.7)  # 40 deg
+    gap = (float(corner) - 1.0, float(corner) + 3.0)
     errors = {}
     for name in ("ekf-gps", "cf"):
         board = SensorBoard.default(np.random.default_rng(3))
         assert board.gps is not None
         board.gps.outages = (gap,)
-        r = simulation.run(simulation.make_node(ride, name, seed=3, board=board), 35.0)
+        r = simulation.run(simulation.make_node(ride, name, seed=3, board=board), gap[1] + 1.0)
         w = (r.t >= gap[0]) & (r.t < gap[1])
         assert not r.fallback[w].any()  # shorter than the 5 s timeout: no fallback
         errors[name] = float(np.abs(r.est[w, 0] - r.true[w, 0]).max())

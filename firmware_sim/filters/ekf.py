@@ -237,6 +237,10 @@ class Ekf(Filter):
     def step(self, sample: ImuSample, dt: float) -> Attitude:
         self.t = sample.t
         if not self.initialised:
+            # start when the aiding sensors have spoken: the first GPS fix (velocity, course) and magnetometer
+            # sample (heading); until then the supervisor outputs the CF
+            if (self.use_gps and sample.gps_vel is None) or (self.use_mag and sample.mag_ut is None):
+                return self.attitude()
             self._initialise(sample)
             return self.attitude()
         self.predict(sample, dt)

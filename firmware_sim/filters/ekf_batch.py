@@ -86,6 +86,8 @@ class BatchEkf:
     def step(self, accel_g: np.ndarray, gyro_dps: np.ndarray, dt: float, gps_vel: np.ndarray | None = None,
              mag_ut: np.ndarray | None = None) -> None:
         if not self.initialised:
+            if (self.use_gps and gps_vel is None) or (self.use_mag and mag_ut is None):
+                return  # as Ekf.step: start with the first aiding
             self.initialise(accel_g, gps_vel, mag_ut)
             return
         self.predict(accel_g * G0, gyro_dps * DEG, dt)
