@@ -31,7 +31,8 @@
    and of ``vimu simulate --scenario ride --filter name --out ... --json`` (its ``cycles_per_s``), for ``ekf-mag``
    (the target) and for information ``cf``, ``ekf-gps``, ``ekf-gps-mag``; also as a multiple of real time (100 Hz).
    Median of ``--sim-repeats`` runs each (the best run printed beside it).
-3. The numpy-vectorised batch EKF: ``firmware_sim.batch.monte_carlo(ride, name, n_seeds=1000, duration_s=10)``,
+3. The numpy-vectorised batch EKF: ``firmware_sim.batch.monte_carlo(ride, name, n_seeds=1000, duration_s=10)`` for
+   the thesis' 6-state model (``NAME/6``) and the default with bias states,
    its ``steps_per_s`` (``ekf-gps`` carries the target; ``ekf-mag``, ``ekf-gps-mag`` for information), when the
    module exists; otherwise "not available" (:func:`batch_not_available`).
 
@@ -76,7 +77,7 @@ TARGET_SPEEDUP = 2.0
 TARGET_SIL_CPS = 10_000.0
 TARGET_BATCH_STEPS = 1_000_000.0
 SIL_FILTERS = ("ekf-mag", "cf", "ekf-gps", "ekf-gps-mag")
-BATCH_FILTERS = ("ekf-gps", "ekf-mag", "ekf-gps-mag")
+BATCH_FILTERS = ("ekf-gps/6", "ekf-gps", "ekf-mag/6", "ekf-mag", "ekf-gps-mag/6", "ekf-gps-mag")
 TWO_PI = 2.0 * math.pi
 
 
@@ -115,7 +116,9 @@ def record_stream(duration_s: float, seed: int = 0) -> Stream:
                                  None, gps, s.delay_s))
         dts.append(node.scheduler.period_ns * 1e-9 if prev is None else s.t - prev)
         prev = s.t
-    return Stream(samples, dts)
+    # our EKF starts with its first GPS fix: start the stream there, so sample 0 initialises it
+    first = next(i for i, smp in enumerate(samples) if smp.gps_vel is not None)
+    return Stream(samples[first:], dts[first:])
 
 
 # --- 1. filterpy on the thesis' model ------------------------------------------------------------------------------
@@ -336,16 +339,14 @@ def batch_throughput(n_seeds: int, duration_s: float, filter_names: list[str]) -
 
 
 def _batch_one(n_seeds: int, duration_s: float, filter_name: str) -> dict:
+    """``filter_name`` may end in ``/6`` for the thesis' 6-state model (no bias states)."""
     try:
         batch = importlib.import_module("firmware_sim.batch")
         fn = batch.monte_carlo
         scenario = scenarios.make("ride", seed=0)
-        params = inspect.signature(fn).parameters
-        kw = {"n_seeds": n_seeds, "duration_s": duration_s}
-        if all(k in params for k in kw):
-            res = fn(scenario, filter_name, **kw)
-        else:
-            res = fn(scenario, filter_name, n_seeds, duration_s)
+        name, _, states = filter_name.partition("/")
+        bias = states != "6"
+        res = fn(scenario, name, n_seeds=n_seeds, duration_s=duration_s, gyro_bias=bias, accel_bias=bias)
         steps = float(res.steps_per_s)
     except Exception as exc:  # a module being written: report, do not fail
         return batch_not_available(f"firmware_sim.batch.monte_carlo failed: {type(exc).__name__}: {exc}")
@@ -409,8 +410,10 @@ def _print_batch(res: dict) -> None:
         if not r["available"]:
             print(f"   {name:<12} not available ({r['reason']})")
             continue
-        tgt = f"   [target >= {TARGET_BATCH_STEPS:,.0f}: {_ok(r['target_met'])}]" if name == res["filter"] else ""
-        print(f"   {name:<12} {r['steps_per_s']:12,.0f} filter steps/s{tgt}")
+        tgt = f"   [target >= {TARGET_BATCH_STEPS:,.0f}: {_ok(r['target_met'])}]" if name.startswith("ekf-gps") \
+            and "mag" not in name else ""
+        label = name.replace("/6", " (6 states, thesis)") if "/6" in name else f"{name} (default, bias states)"
+        print(f"   {label:<32} {r['steps_per_s']:12,.0f} filter steps/s{tgt}")
 
 
 def main() -> int:
