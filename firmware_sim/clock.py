@@ -36,15 +36,17 @@ class RealClock(Clock):
     """``time.perf_counter_ns`` with absolute deadlines.
 
     ``sleep_until_ns`` sleeps until ``spin_ns`` before the deadline, then spins. With ``spin_ns=None`` (auto) the
-    margin follows the host: the 99.5th percentile of the last 512 overshoots of ``time.sleep`` plus 50 us,
-    between 50 us and 2 ms, updated every 64 sleeps (a virtualised host can overshoot by 250 us or more).
+    margin follows the host: the 99th percentile of the last 512 overshoots of ``time.sleep`` (each clipped at 1 ms:
+    a stall of the host is not an overshoot spinning could absorb) plus 50 us, between 50 us and 2 ms, updated
+    every 64 sleeps (a virtualised host can overshoot by 250 us or more).
     ``spin_ns=0`` only sleeps.
     """
 
     AUTO_MIN_NS = 50_000
     AUTO_MAX_NS = 2_000_000
     AUTO_GUARD_NS = 50_000
-    AUTO_QUANTILE = 0.995
+    AUTO_QUANTILE = 0.99
+    AUTO_CLIP_NS = 1_000_000
     AUTO_EVERY = 64
 
     def __init__(self, spin_ns: int | None = None) -> None:
@@ -66,8 +68,8 @@ class RealClock(Clock):
         if remaining > 0:
             time.sleep(remaining * 1e-9)
             self._sleeps += 1
-            if self.auto:
-                self._overshoots.append(time.perf_counter_ns() - wake)
+            if self.auto:  # a stall of the host (ms) is no sleep overshoot that spinning could absorb: clip it
+                self._overshoots.append(min(time.perf_counter_ns() - wake, self.AUTO_CLIP_NS))
         while time.perf_counter_ns() < deadline_ns:
             pass
 
