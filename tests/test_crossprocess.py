@@ -25,7 +25,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _group() -> str:
-    return f"239.74.163.{random.randint(10, 250)}"
+    """A multicast group of its own for one test (administratively scoped 239/8; with hop_limit=0 host-local), drawn
+    from 20,000 so that concurrent test runs on this machine do not meet."""
+    return f"239.74.{random.randint(164, 243)}.{random.randint(1, 250)}"
 
 
 class NodeProcess:

@@ -1,19 +1,40 @@
 """``vimu config``: configure the node over 0x0E5, as the vendor tool does.
 
-Exit codes: 0 done; 1 the node answered NACK or did not answer; 2 bad input (nothing sent) or no bus.
+    vimu config list                         every parameter: value read from the node, unit, range, default
+    vimu config get accel-range              vimu config set accel-range 8g   (writes unlock first by themselves)
+    vimu config zero | save | defaults | reset | identify | unlock | lock
+    vimu config zero-pin                     ground the emulated zero-offset input for a moment
+    vimu config mag-offset -60 -40 -60       the hard-iron offsets, uT
+    vimu config tempcomp load FILE           coefficients from `vimu calibrate temp --json` or a CSV
+                                             (quantity,range,axis,coef,value)
+    vimu config export FILE.toml             all parameters and coefficients in one TOML file
+    vimu config import FILE.toml [--save]    the vendor tool's configuration-file workflow
+
+Exit codes: 0 done; 1 the node answered NACK (printed in words) or did not answer; 2 bad input (checked before
+anything is sent) or no bus.
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
 
 from firmware_sim import params
 from firmware_sim.bus import add_bus_arguments, open_from_args
 from firmware_sim.errors import ConfigError, NackError, ProtocolError, VimuError
+from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
+WRITES = ("save", "defaults", "zero")
+EXPORT_FORMAT = 1
+
+TcRow = tuple[str, int, str, str, float]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")
     for name in ACTIONS:
-        ops.add_parser(name, help=f"{name} (the node's {name.capitalize()} command)")
+        ops.add_parser(name, help=f"the node's {name.capitalize()} command")
+    ops.add_parser("list", help="every parameter with its value on the node, unit, range and default")
     pin = ops.add_parser("zero-pin", help="ground the emulated zero-offset input pin for a moment (no unlock: "
                                            "it is a wire, not a command; sends SIM_Pins)")
     pin.add_argument("--hold", type=float, default=0.1, metavar="S", help="seconds to hold it grounded")
@@ -34,17 +56,125 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = ops.add_parser("set", help="write a parameter (unlocks first)")
     s.add_argument("name", choices=list(params.BY_NAME))
     s.add_argument("value", help="value in human units: 8g, 250, 500k, 0x200, 20.25, cf")
+    m = ops.add_parser("mag-offset", help="write the magnetometer hard-iron offsets (uT)")
+    m.add_argument("x")
+    m.add_argument("y")
+    m.add_argument("z")
+    tc = ops.add_parser("tempcomp", help="temperature compensation coefficients (eq. 3.15)")
+    tc.add_argument("action", choices=["load"])
+    tc.add_argument("file", type=Path)
+    e = ops.add_parser("export", help="read every parameter and coefficient into a TOML file")
+    e.add_argument("file", type=Path)
+    i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
+    i.add_argument("file", type=Path)
+    i.add_argument("--save", action="store_true", help="save to non-volatile memory afterwards")
     p.set_defaults(func=main)
 
 
-def main(args: argparse.Namespace) -> int:
-    raw_value = None
-    if args.op == "set":
+# --- files (checked completely before anything is sent) ------------------------------------------------------------
+def _tc_row(quantity: str, rng: Any, axis: str, coef: str, value: Any, where: str) -> TcRow:
+    try:
+        q = str(quantity).strip()
+        r = int(str(rng).strip().removesuffix("g").removesuffix("dps"))
+        a, c, v = str(axis).strip(), str(coef).strip(), float(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    if q not in TC_QUANTITIES or r not in TC_RANGES[q] or a not in TC_AXES or c not in TC_COEFS:
+        raise ConfigError(f"{where}: no coefficient {q} range {r} axis {a} coef {c}")
+    if v != v or abs(v) > 3.4e38:
+        raise ConfigError(f"{where}: {value!r} is not a float32 value")
+    return q, r, a, c, v
+
+
+def read_tempcomp(path: Path) -> list[TcRow]:
+    """Rows from `vimu calibrate temp --json` output (its "uploads") or a CSV quantity,range,axis,coef,value."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if text.lstrip().startswith("{"):
         try:
-            raw_value = params.get(args.name).parse(args.value)
-        except ConfigError as exc:
-            print(f"vimu config: error: {exc}", file=sys.stderr)
-            return 2
+            uploads = json.loads(text)["uploads"]
+            return [_tc_row(u["quantity"], u["range"], u["axis"], u["coef"], u["value"], f"{path} entry {k + 1}")
+                    for k, u in enumerate(uploads)]
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ConfigError(f"{path}: not the JSON of `vimu calibrate temp --json` ({exc})") from None
+    rows = list(csv.DictReader(text.splitlines()))
+    need = {"quantity", "range", "axis", "coef", "value"}
+    if not rows or not need <= set(rows[0]):
+        raise ConfigError(f"{path}: expected a CSV header with {', '.join(sorted(need))}")
+    return [_tc_row(r["quantity"], r["range"], r["axis"], r["coef"], r["value"], f"{path} line {k + 2}")
+            for k, r in enumerate(rows)]
+
+
+def read_export(path: Path) -> tuple[dict[str, int], list[TcRow]]:
+    """An export file -> raw parameter values and coefficient rows; raises ConfigError naming what is wrong."""
+    try:
+        doc = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not TOML: {exc}") from None
+    if doc.get("format") != EXPORT_FORMAT:
+        raise ConfigError(f"{path}: unknown export format {doc.get('format')!r} (expected {EXPORT_FORMAT})")
+    raw: dict[str, int] = {}
+    for name, value in dict(doc.get("params", {})).items():
+        if name not in params.BY_NAME:
+            raise ConfigError(f"{path}: unknown parameter {name!r}")
+        raw[name] = params.get(name).parse(str(value))
+    rows: list[TcRow] = []
+    for q, ranges in dict(doc.get("tempcomp", {})).items():
+        for rng, axes in dict(ranges).items():
+            for axis, coefs in dict(axes).items():
+                if not isinstance(coefs, list) or len(coefs) != len(TC_COEFS):
+                    raise ConfigError(f"{path}: tempcomp.{q}.{rng}.{axis} must be [A, B, C, D]")
+                rows += [_tc_row(q, rng, axis, c, v, f"{path} tempcomp.{q}.{rng}.{axis}")
+                         for c, v in zip(TC_COEFS, coefs)]
+    return raw, rows
+
+
+def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, str, str], float],
+                 ident: dict[str, int]) -> None:
+    import tomli_w
+
+    doc: dict[str, Any] = {
+        "format": EXPORT_FORMAT,
+        "node": {"firmware": f"{ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}",
+                 "hardware": ident["HwRevision"], "exported": time.strftime("%Y-%m-%dT%H:%M:%S")},
+        "params": {name: params.get(name).format_raw(raw).replace(" ", "") for name, raw in values.items()},
+        "tempcomp": {q: {str(r): {a: [tc[(q, r, a, c)] for c in TC_COEFS] for a in TC_AXES} for r in TC_RANGES[q]}
+                     for q in TC_QUANTITIES},
+    }
+    path.write_text("# vimu node configuration (vimu config export); vimu config import restores it\n"
+                    + tomli_w.dumps(doc))
+
+
+# --- the command ---------------------------------------------------------------------------------------------------
+def _prepare(args: argparse.Namespace) -> Any:
+    """Everything that can be checked without the node; raises ConfigError."""
+    if args.op == "set":
+        return params.get(args.name).parse(args.value)
+    if args.op == "mag-offset":
+        return [params.get(f"mag-offset-{a}").parse(v) for a, v in zip("xyz", (args.x, args.y, args.z))]
+    if args.op == "tempcomp":
+        return read_tempcomp(args.file)
+    if args.op == "import":
+        return read_export(args.file)
+    if args.op == "export":
+        try:
+            args.file.parent.mkdir(parents=True, exist_ok=True)
+            args.file.touch()
+        except OSError as exc:
+            raise ConfigError(f"cannot write {args.file}: {exc.strerror or exc}") from None
+    return None
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        prepared = _prepare(args)
+    except ConfigError as exc:
+        print(f"vimu config: error: {exc}", file=sys.stderr)
+        return 2
     try:
         bus, choice = open_from_args(args)
     except VimuError as exc:
@@ -53,27 +183,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"vimu config: bus {choice.describe()}", file=sys.stderr, flush=True)
     try:
         client = ConfigClient(bus, timeout=args.timeout)
-        result: dict[str, object] = {"op": args.op}
-        if args.op in ("get", "set"):
-            p = params.get(args.name)
-            raw = client.get_raw(p.name) if args.op == "get" else client.set_raw(p.name, int(raw_value or 0))
-            result.update(name=p.name, raw=raw, value=p.from_raw(raw), text=p.format_raw(raw))
-            line = f"{p.name} = {p.format_raw(raw)}"
-            if args.op == "set" and p.effect == "reset":
-                line += " (takes effect after reset)"
-        elif args.op == "zero-pin":
-            client.press_zero_input(args.hold)
-            line = f"zero input grounded for {args.hold:g} s"
-        elif args.op == "identify":
-            ident = client.identify()
-            result.update(ident)
-            line = (f"vimu firmware {ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}, "
-                    f"hardware rev {ident['HwRevision']}, protocol {ident['ProtocolVersion']}")
-        else:
-            if args.op in ("save", "defaults", "zero"):
-                client.unlock()
-            getattr(client, args.op)()
-            line = f"{args.op}: ACK"
+        result, line = _run(client, args, prepared)
         print(json.dumps(result) if args.json else line)
         return 0
     except NackError as exc:
@@ -84,3 +194,71 @@ def main(args: argparse.Namespace) -> int:
         return 1
     finally:
         bus.shutdown()
+
+
+def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple[Any, str]:
+    op = args.op
+    if op in ("get", "set"):
+        p = params.get(args.name)
+        raw = client.get_raw(p.name) if op == "get" else client.set_raw(p.name, int(prepared))
+        line = f"{p.name} = {p.format_raw(raw)}"
+        if op == "set" and p.effect == "reset":
+            line += " (takes effect after reset)"
+        return {"op": op, "name": p.name, "raw": raw, "value": p.from_raw(raw), "text": p.format_raw(raw)}, line
+    if op == "list":
+        rows = []
+        for p in params.PARAMS:
+            raw = client.get_raw(p.name)
+            rows.append({"name": p.name, "value": p.from_raw(raw), "text": p.format_raw(raw), "unit": p.unit,
+                         "range": p.describe_range(), "default": p.format_raw(p.default_raw), "effect": p.effect})
+        width = max(len(r["name"]) for r in rows)
+        lines = [f"{'parameter':<{width}}  {'value':<12} {'default':<12} range"]
+        lines += [f"{r['name']:<{width}}  {r['text']:<12} {r['default']:<12} {r['range']}"
+                  + ("  (after reset)" if r["effect"] == "reset" else "") for r in rows]
+        return rows, "\n".join(lines)
+    if op == "mag-offset":
+        client.unlock()
+        got = [client.set_raw(f"mag-offset-{a}", raw, unlock=False) for a, raw in zip("xyz", prepared)]
+        vals = [params.get(f"mag-offset-{a}").from_raw(r) for a, r in zip("xyz", got)]
+        return {"op": op, "uT": vals}, "mag-offset = " + ", ".join(f"{v:g}" for v in vals) + " uT"
+    if op == "tempcomp":
+        n = _write_tempcomp(client, prepared)
+        return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {n} coefficients written (save to keep them)"
+    if op == "export":
+        values = {p.name: client.get_raw(p.name) for p in params.PARAMS}
+        tc = {(q, r, a, c): client.tc_get(q, r, a, c)
+              for q in TC_QUANTITIES for r in TC_RANGES[q] for a in TC_AXES for c in TC_COEFS}
+        write_export(args.file, values, tc, client.identify())
+        return ({"op": "export", "file": str(args.file), "params": len(values), "coefficients": len(tc)},
+                f"exported {len(values)} parameters and {len(tc)} coefficients to {args.file}")
+    if op == "import":
+        raw, rows = prepared
+        client.unlock()
+        for name, value in raw.items():
+            client.set_raw(name, value, unlock=False)
+        n = _write_tempcomp(client, rows)
+        if args.save:
+            client.save()
+        return ({"op": "import", "params": len(raw), "coefficients": n, "saved": bool(args.save)},
+                f"imported {len(raw)} parameters and {n} coefficients" + (", saved" if args.save else
+                                                                           " (not saved: add --save)"))
+    if op == "zero-pin":
+        client.press_zero_input(args.hold)
+        return {"op": op, "hold_s": args.hold}, f"zero input grounded for {args.hold:g} s"
+    if op == "identify":
+        ident = client.identify()
+        return ({"op": op, **ident}, f"vimu firmware {ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}, "
+                f"hardware rev {ident['HwRevision']}, protocol {ident['ProtocolVersion']}")
+    if op in WRITES:
+        client.unlock()
+    getattr(client, op)()
+    return {"op": op}, f"{op}: ACK"
+
+
+def _write_tempcomp(client: ConfigClient, rows: list[TcRow]) -> int:
+    client.unlock()
+    for k, (q, r, a, c, v) in enumerate(rows):
+        if k and k % 40 == 0:
+            client.unlock()  # keep the lock timer fresh on long uploads
+        client.tc_set(q, r, a, c, v, unlock=False)
+    return len(rows)

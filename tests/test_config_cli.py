@@ -1,0 +1,98 @@
+"""`vimu config` against a node in another process (udp_multicast, hop_limit=0): list, export/import, tempcomp."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from firmware_sim import params
+from firmware_sim.store import NvStore
+from test_crossprocess import REPO, NodeProcess, _group, _vimu
+
+
+@pytest.fixture
+def node(tmp_path: Path):  # type: ignore[no-untyped-def]
+    n = NodeProcess(_group(), tmp_path / "ee.json")
+    yield n
+    n.stop()
+
+
+def test_list_reads_every_parameter(node: NodeProcess) -> None:
+    r = _vimu(node.group, "--json", "list")
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)
+    assert [row["name"] for row in rows] == [p.name for p in params.PARAMS]
+    by = {row["name"]: row for row in rows}
+    assert by["accel-range"]["text"] == "8g" and by["accel-range"]["default"] == "8g"
+    assert by["bitrate"]["effect"] == "reset" and by["rate"]["unit"] == "Hz" and by["can-id"]["text"] == "0x100"
+    text = _vimu(node.group, "list").stdout
+    assert "gyro-cutoff" in text and "20.8Hz" in text
+
+
+def test_export_import_round_trip(node: NodeProcess, tmp_path: Path) -> None:
+    g = node.group
+    assert _vimu(g, "set", "gyro-range", "1000").returncode == 0
+    assert _vimu(g, "mag-offset", "-60", "-40.5", "-59.25").returncode == 0
+    tc = tmp_path / "tc.csv"
+    tc.write_text("quantity,range,axis,coef,value\naccel,8,y,D,0.0125\ngyro,250,z,C,-0.003\n")
+    r = _vimu(g, "tempcomp", "load", str(tc))
+    assert r.returncode == 0 and "2 coefficients" in r.stdout, r.stderr
+    exp = tmp_path / "node.toml"
+    r = _vimu(g, "export", str(exp))
+    assert r.returncode == 0, r.stderr
+    doc = tomllib.loads(exp.read_text())
+    assert doc["params"]["gyro-range"] == "1000dps" and doc["params"]["mag-offset-z"] == "-59.25uT"
+    assert doc["tempcomp"]["accel"]["8"]["y"][3] == pytest.approx(0.0125)
+    assert doc["tempcomp"]["gyro"]["250"]["z"][2] == pytest.approx(-0.003)
+    assert _vimu(g, "defaults").returncode == 0
+    assert _vimu(g, "get", "gyro-range").stdout.strip() == "gyro-range = 250dps"
+    r = _vimu(g, "import", str(exp), "--save")
+    assert r.returncode == 0 and "saved" in r.stdout, r.stderr
+    assert _vimu(g, "get", "gyro-range").stdout.strip() == "gyro-range = 1000dps"
+    again = tmp_path / "again.toml"
+    assert _vimu(g, "export", str(again)).returncode == 0
+    strip = lambda d: {k: v for k, v in d.items() if k != "node"}  # noqa: E731
+    assert strip(tomllib.loads(again.read_text())) == strip(doc)
+    node.stop()
+    stored = NvStore(node_store(node)).load().config
+    assert stored.raw["GyroRange"] == 1000 and stored.tc_get("accel", 2, 1, 3) == pytest.approx(0.0125)
+
+
+def node_store(node: NodeProcess) -> Path:
+    return Path(node.proc.args[node.proc.args.index("--config-store") + 1])  # type: ignore[index, union-attr]
+
+
+@pytest.mark.parametrize("content,expect", [
+    ("format = 1\n[params]\naccel-range = \"3g\"\n", "not one of 2g, 4g, 8g, 16g"),
+    ("format = 1\n[params]\nno-such = \"1\"\n", "unknown parameter"),
+    ("format = 2\n", "unknown export format"),
+    ("this is not toml = = =\n", "not TOML"),
+    ("format = 1\n[tempcomp.accel.3]\nx = [0, 0, 0, 0]\n", "no coefficient"),
+])
+def test_bad_import_files_send_nothing(tmp_path: Path, content: str, expect: str) -> None:
+    f = tmp_path / "bad.toml"
+    f.write_text(content)
+    # no node on this group: exit 2 (bad input) comes before any bus traffic, not 1 (no answer)
+    r = _vimu(_group(), "import", str(f))
+    assert r.returncode == 2 and expect in r.stderr and "Traceback" not in r.stderr
+
+
+def test_bad_tempcomp_and_values(tmp_path: Path) -> None:
+    g = _group()
+    bad = tmp_path / "tc.csv"
+    bad.write_text("quantity,range,axis,coef,value\naccel,8,w,D,1\n")
+    r = _vimu(g, "tempcomp", "load", str(bad))
+    assert r.returncode == 2 and "line 2" in r.stderr
+    r = _vimu(g, "tempcomp", "load", str(tmp_path / "missing.csv"))
+    assert r.returncode == 2 and "cannot read" in r.stderr
+    r = _vimu(g, "mag-offset", "1", "2", "5000")
+    assert r.returncode == 2 and "outside" in r.stderr
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "config", "set", "rate", "fast"], capture_output=True,
+                       text=True, env=env, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and "cannot read 'fast'" in r.stderr
