@@ -11,6 +11,7 @@ explicitly: python-can's own default (1) would put the traffic on the local netw
 from __future__ import annotations
 
 import argparse
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,9 +91,29 @@ def open_bus(choice: BusChoice, **extra: Any) -> can.BusABC:
     """Open the chosen bus; a missing interface or channel is a BusSelectionError with a clear message."""
     kw = {**choice.kwargs(), **extra}
     try:
-        return can.Bus(**kw)
+        bus = can.Bus(**kw)
     except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
         raise BusSelectionError(f"cannot open the CAN bus {choice.describe()}: {exc}") from exc
+    if choice.interface == "udp_multicast":
+        isolate_multicast_group(bus)
+    return bus
+
+
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux
+
+
+def isolate_multicast_group(bus: can.BusABC) -> None:
+    """Receive only the bus's own group. python-can binds its UDP socket to the port on every address, and Linux
+    then delivers the datagrams of every group any socket on the host joined on that port (IP_MULTICAST_ALL is on
+    by default): two virtual buses on two groups would hear each other. Best effort: other systems lack the option
+    (and filter by group already)."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None or sock.family != socket.AF_INET:
+        return
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+    except OSError:
+        pass
 
 
 def open_from_args(args: argparse.Namespace, **extra: Any) -> tuple[can.BusABC, BusChoice]:

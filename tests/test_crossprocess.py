@@ -15,6 +15,7 @@ from typing import Iterator
 import can
 import pytest
 
+from firmware_sim.bus import choose, open_bus
 from firmware_sim.store import NvStore
 from hil.client import ConfigClient
 from firmware_sim.errors import NackError
@@ -65,7 +66,7 @@ def node(group: str, tmp_path: Path) -> Iterator[NodeProcess]:
 
 @pytest.fixture
 def client_bus(group: str) -> Iterator[can.BusABC]:
-    with can.Bus(interface="udp_multicast", channel=group, hop_limit=0) as b:
+    with open_bus(choose("udp_multicast", group)) as b:  # hop_limit=0, and deaf to other groups on the port
         yield b
 
 

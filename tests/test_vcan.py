@@ -50,7 +50,7 @@ NEW_BASE = 0x200
 
 FRAMES = Frames()
 CONFIG = FRAMES.message("IMU_Config")
-CANDUMP_LINE = re.compile(r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]{3})#(?P<data>[0-9A-Fa-f]*)$")
+CANDUMP_LINE = re.compile(r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(?P<data>[0-9A-Fa-f]*)$")
 
 
 # --- can-utils -------------------------------------------------------------------------------------------------

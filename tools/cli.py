@@ -6,9 +6,9 @@ import sys
 from typing import Sequence
 
 from firmware_sim import __version__
-from tools import calibrate, config, observability, run, simulate
+from tools import calibrate, config, monitor, observability, run, simulate, send, record, replay, decode, plot
 
-SUBCOMMANDS = (run, config, simulate, calibrate, observability)
+SUBCOMMANDS = (run, config, simulate, calibrate, observability, monitor, send, record, replay, decode, plot)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,55 @@
+"""The command line on a real SocketCAN vcan0 (the VM suite, marker ``vcan``): ``vimu monitor`` and ``vimu config``
+against the node on vcan0, and candump checks ``vimu send``. Run by ``.ci/vcan-tests``."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from test_vcan import REPO, Candump, StartFn, start, stop_both, vcan0  # noqa: F401  (fixtures)
+
+pytestmark = pytest.mark.vcan
+CLI_TIMEOUT_S = 120.0
+
+
+def vimu(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}  # the embedded default: vcan0
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=env,
+                          cwd=REPO, timeout=CLI_TIMEOUT_S)
+
+
+def test_monitor_and_config_against_the_node_on_vcan0(start: StartFn) -> None:
+    dump, node = start(["100:7FF"])
+    r = vimu("monitor", "--duration", "3", "--json")
+    assert r.returncode == 0, r.stderr
+    assert "socketcan channel vcan0" in r.stderr
+    rows = {row["id"]: row for row in json.loads(r.stdout)}
+    for fid, name in ((0x100, "IMU_Accel"), (0x101, "IMU_Gyro"), (0x102, "IMU_Angles")):
+        assert rows[fid]["name"] == name
+        assert rows[fid]["cycle_ms"] == pytest.approx(10.0, abs=1.0), rows[fid]
+    assert rows[0x100]["signals"]["AccelZ"] == pytest.approx(-1.0, abs=0.05)
+    r = vimu("config", "get", "accel-range")
+    assert r.returncode == 0 and r.stdout.strip() == "accel-range = 8g", r.stderr
+    r = vimu("config", "set", "accel-range", "4g")
+    assert r.returncode == 0 and r.stdout.strip() == "accel-range = 4g", r.stderr
+    assert vimu("config", "get", "accel-range").stdout.strip() == "accel-range = 4g"
+    stop_both(dump, node)
+
+
+def test_candump_sees_what_vimu_send_sends(vcan0: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    dump = Candump(tmp_path / "candump.log", ["123:7FF", "12345678:1FFFFFFF"])
+    try:
+        r = vimu("send", "123#DE.AD.BE.EF")
+        assert r.returncode == 0, r.stderr
+        r = vimu("send", "12345678#0102")
+        assert r.returncode == 0, r.stderr
+        f1 = dump.wait_for("123#DEADBEEF", lambda f: f.can_id == 0x123, 10.0)
+        assert f1.data == bytes.fromhex("DEADBEEF")
+    finally:
+        frames = dump.stop()
+    assert [f.can_id for f in frames if f.can_id == 0x123] == [0x123]

@@ -1,0 +1,119 @@
+"""``vimu decode``: decode every frame of a log file through dbc/vimu.dbc.
+
+One line per frame: the time in seconds since the first frame of the file, the ID, the message name and its
+signals with units (choice names where the DBC has a value table). Frames the DBC does not know are printed
+raw (candump-like). ``--base-id`` is the node's output base ID when it was moved (parameter can-id).
+
+``--csv OUT`` writes the signals over time instead: columns ``t`` (seconds since the first frame), then
+``Message.Signal`` for every signal seen in the file (in DBC order); one row per decoded frame with the values
+of that frame's signals (physical values, numbers: choices are not replaced by names), the other cells empty.
+Exit codes: 0 done; 2 bad input (missing/corrupt file).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import Any, Iterator
+
+import can
+
+from firmware_sim.frames import DBC_BASE_ID, Frames
+from tools.canutils import BadInput, format_frame, read_log
+
+
+def _int_auto(text: str) -> int:
+    return int(text, 0)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("decode", help="decode a log file through the DBC (text, or signals over time as CSV)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
+    p.add_argument("--csv", metavar="OUT", help="write the signals over time to OUT (CSV)")
+    p.add_argument("--base-id", type=_int_auto, default=DBC_BASE_ID, metavar="ID",
+                   help="base ID of the output messages in the file (default 0x100)")
+    p.set_defaults(func=main)
+
+
+def decoded_frames(messages: list[can.Message], frames: Frames, decode_choices: bool = True
+                   ) -> Iterator[tuple[float, can.Message, str | None, dict[str, Any] | None, str | None]]:
+    """(t since the first frame, message, name or None, signals or None, decode error or None) per frame."""
+    t0 = messages[0].timestamp
+    for m in messages:
+        t = m.timestamp - t0
+        try:
+            d = frames.decode(m, decode_choices=decode_choices)
+        except Exception as exc:  # cantools' DecodeError: a known ID with a wrong length or a bad mux value
+            msg = frames.lookup(m.arbitration_id, m.is_extended_id)
+            yield t, m, msg.name if msg else None, None, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            continue
+        if d is None:
+            yield t, m, None, None, None
+        else:
+            yield t, m, d.name, d.signals, None
+
+
+def _fmt_value(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def format_line(t: float, m: can.Message, name: str | None, signals: dict[str, Any] | None,
+                error: str | None, frames: Frames) -> str:
+    head = f"{t:12.6f} {format_frame(m)}" if signals is None else f"{t:12.6f} {m.arbitration_id:>8X}  {name}"
+    if error is not None:
+        return f"{head}  ({name}: cannot decode: {error})"
+    if signals is None:
+        return head
+    msg = frames.message(name)  # type: ignore[arg-type]
+    parts = []
+    for key, value in signals.items():
+        unit = msg.get_signal_by_name(key).unit
+        parts.append(f"{key}={_fmt_value(value)}" + (f" {unit}" if unit and not isinstance(value, str)
+                                                        and not hasattr(value, "name") else ""))
+    return f"{head}  " + ", ".join(parts)
+
+
+def write_csv(out: Path, messages: list[can.Message], frames: Frames) -> tuple[int, list[str]]:
+    rows: list[dict[str, Any]] = []
+    seen: set[str] = set()
+    for t, _m, name, signals, _err in decoded_frames(messages, frames, decode_choices=False):
+        if signals is None:
+            continue
+        row: dict[str, Any] = {"t": f"{t:.6f}"}
+        for key, value in signals.items():
+            col = f"{name}.{key}"
+            seen.add(col)
+            row[col] = value
+        rows.append(row)
+    order = [f"{m.name}.{s.name}" for m in frames.db.messages for s in m.signals]
+    columns = ["t"] + [c for c in order if c in seen]
+    with open(out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=columns, restval="")
+        w.writeheader()
+        w.writerows(rows)
+    return len(rows), columns
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        messages = read_log(args.file)
+        if args.csv and not Path(args.csv).resolve().parent.is_dir():
+            raise BadInput(f"cannot write {args.csv!r}: no such directory")
+    except BadInput as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"vimu decode: error: {exc}", file=sys.stderr)
+        return 2
+    frames = Frames(args.base_id)
+    if args.csv:
+        n, columns = write_csv(Path(args.csv), messages, frames)
+        print(f"vimu decode: {n} decoded frames of {len(messages)}, {len(columns) - 1} signals -> {args.csv}",
+              file=sys.stderr)
+        return 0
+    for t, m, name, signals, error in decoded_frames(messages, frames):
+        print(format_line(t, m, name, signals, error, frames))
+    return 0

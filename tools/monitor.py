@@ -1,0 +1,405 @@
+"""``vimu monitor``: a live receive list, like PCAN-View's.
+
+One row per arbitration ID: the message name from the DBC (``--base-id`` moves the node's output frames as the
+``can-id`` parameter does), the count, the cycle time from the frames' timestamps (last, mean, min, max, in ms), the
+DLC, the data bytes (on a terminal the bytes that changed since the previous refresh are shown in reverse video)
+and the decoded signals with their units. The header shows the bus load, the error frames the interface reported
+(``is_error_frame``) and the bus state when the interface reports one (an interface that does not override
+python-can's ``BusABC.state`` has no state to show).
+
+Bus load: the bits of every frame received over the refresh interval (the whole run for the final figures),
+divided by the bit rate (``--bitrate-for-load``; default ``-b``, else the configured bit rate, else 1 Mbit/s). A
+frame's length is can-utils' ``canbusload`` estimate with worst-case bit stuffing: standard frame
+47 + 8*n + floor((34 + 8*n - 1) / 4) bits, extended frame 67 + 8*n + floor((54 + 8*n - 1) / 4) bits, n the number
+of data bytes (0 for a remote frame); the fixed part includes the 3-bit intermission. CAN FD frames are counted
+with the same formula (no separate data-phase rate): an approximation. Error frames add no bits.
+
+On a terminal the list refreshes in place about 4 times a second (ANSI cursor home and clear, no curses). When
+stdout is not a terminal nothing is printed live, only the list once at the end. ``--duration S`` ends the run,
+Ctrl-C (or SIGTERM) ends it cleanly. ``--json`` prints the final list as one JSON list of objects
+(``id``, ``extended``, ``name``, ``count``, ``cycle_ms`` (mean), ``cycle_ms_last``, ``cycle_ms_min``,
+``cycle_ms_max``, ``dlc``, ``data`` (hex), ``changed`` (indexes of the bytes that ever changed), ``signals``
+(decoded with ``decode_choices=False``: every value is a number), ``units``, ``load_percent`` (this ID's share of
+the bit rate)); the totals (frames, error frames, bus load, state) go to stderr at the end.
+
+The receive loop only counts: per frame a dict lookup, counters and the interval's min/max; the last frame of
+each ID is decoded only when it is shown.
+
+Exit codes: 0 done; 2 no bus.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, TextIO
+
+import can
+
+from firmware_sim.bus import add_bus_arguments, open_from_args
+from firmware_sim.errors import VimuError
+from firmware_sim.frames import DBC_BASE_ID, Frames
+
+DEFAULT_LOAD_BITRATE = 1_000_000
+REFRESH_S = 0.25
+MAX_DATA = 64  # CAN FD
+
+
+def frame_bits(n_data: int, extended: bool = False) -> int:
+    """Bits on the wire of one frame with ``n_data`` data bytes, worst-case stuffing (can-utils canbusload)."""
+    if extended:
+        return 67 + 8 * n_data + (54 + 8 * n_data - 1) // 4
+    return 47 + 8 * n_data + (34 + 8 * n_data - 1) // 4
+
+
+_STD_BITS = tuple(frame_bits(n, False) for n in range(MAX_DATA + 1))
+_EXT_BITS = tuple(frame_bits(n, True) for n in range(MAX_DATA + 1))
+
+
+def load_percent(bits: int, seconds: float, bitrate: int) -> float:
+    """Bus load in percent: ``bits`` over ``seconds`` at ``bitrate``; 0 for an empty interval."""
+    if seconds <= 0 or bitrate <= 0:
+        return 0.0
+    return 100.0 * bits / (bitrate * seconds)
+
+
+class _Row:
+    """Bookkeeping of one ID: kept small, updated in O(1) per frame."""
+
+    __slots__ = ("arbitration_id", "extended", "count", "first_ts", "last_ts", "dt_last", "dt_min", "dt_max",
+                 "msg", "bits", "changed_recent", "changed_ever", "_decoded_for", "_decoded")
+
+    def __init__(self, msg: can.Message, bits: int) -> None:
+        self.arbitration_id = msg.arbitration_id
+        self.extended = bool(msg.is_extended_id)
+        self.count = 1
+        self.first_ts = self.last_ts = msg.timestamp
+        self.dt_last: float | None = None
+        self.dt_min = float("inf")
+        self.dt_max = float("-inf")
+        self.msg = msg
+        self.bits = bits
+        self.changed_recent = 0  # XOR of the data as little-endian ints: bit 8*i..8*i+7 set = byte i changed
+        self.changed_ever = 0
+        self._decoded_for: can.Message | None = None
+        self._decoded: tuple[dict[str, Any] | None, str | None] = (None, None)
+
+
+@dataclass
+class RowView:
+    """One row of a snapshot, ready to render or to dump as JSON."""
+
+    arbitration_id: int
+    extended: bool
+    name: str | None
+    count: int
+    cycle_ms_last: float | None
+    cycle_ms_mean: float | None
+    cycle_ms_min: float | None
+    cycle_ms_max: float | None
+    dlc: int
+    data: bytes
+    changed: list[int]  # byte indexes changed since the previous snapshot that cleared them
+    changed_ever: list[int]
+    signals: dict[str, Any] | None
+    units: dict[str, str] = field(default_factory=dict)
+    decode_error: str | None = None
+    bits: int = 0
+    remote: bool = False
+
+    def as_json(self, seconds: float, bitrate: int) -> dict[str, Any]:
+        return {
+            "id": self.arbitration_id, "extended": self.extended, "name": self.name, "count": self.count,
+            "cycle_ms": _round(self.cycle_ms_mean), "cycle_ms_last": _round(self.cycle_ms_last),
+            "cycle_ms_min": _round(self.cycle_ms_min), "cycle_ms_max": _round(self.cycle_ms_max),
+            "dlc": self.dlc, "data": self.data.hex(), "changed": self.changed_ever, "remote": self.remote,
+            "signals": self.signals, "units": self.units, "decode_error": self.decode_error,
+            "load_percent": round(load_percent(self.bits, seconds, bitrate), 3),
+        }
+
+
+def _round(v: float | None, nd: int = 3) -> float | None:
+    return None if v is None else round(v, nd)
+
+
+def _byte_indexes(mask: int) -> list[int]:
+    out = []
+    i = 0
+    while mask:
+        if mask & 0xFF:
+            out.append(i)
+        mask >>= 8
+        i += 1
+    return out
+
+
+class ReceiveList:
+    """The receive list's state: ``add(msg)`` per received frame (cheap), ``snapshot()`` when showing it."""
+
+    def __init__(self, frames: Frames | None = None) -> None:
+        self.frames = frames
+        self._rows: dict[int, _Row] = {}
+        self.frames_total = 0
+        self.error_frames = 0
+        self.last_error: can.Message | None = None
+        self.bits = 0  # every frame since the start
+        self._mark_bits = 0  # ``bits`` at the last ``interval_bits()``
+
+    def add(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            self.last_error = msg
+            return
+        ext = msg.is_extended_id
+        data = msg.data
+        n = len(data) if not msg.is_remote_frame else 0
+        bits = _EXT_BITS[n] if ext else _STD_BITS[n]
+        self.frames_total += 1
+        self.bits += bits
+        key = msg.arbitration_id | 0x20000000 if ext else msg.arbitration_id
+        row = self._rows.get(key)
+        if row is None:
+            self._rows[key] = _Row(msg, bits)
+            return
+        ts = msg.timestamp
+        dt = ts - row.last_ts
+        row.last_ts = ts
+        row.dt_last = dt
+        if dt < row.dt_min:
+            row.dt_min = dt
+        if dt > row.dt_max:
+            row.dt_max = dt
+        row.count += 1
+        row.bits += bits
+        old = row.msg.data
+        if data != old:
+            x = int.from_bytes(data, "little") ^ int.from_bytes(old, "little")
+            row.changed_recent |= x
+            row.changed_ever |= x
+        row.msg = msg
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def interval_bits(self) -> int:
+        """The bits received since the previous call (for the live bus load)."""
+        b = self.bits - self._mark_bits
+        self._mark_bits = self.bits
+        return b
+
+    def _decode(self, row: _Row, decode_choices: bool) -> tuple[dict[str, Any] | None, str | None]:
+        if row._decoded_for is row.msg:
+            return row._decoded
+        result: tuple[dict[str, Any] | None, str | None] = (None, None)
+        if self.frames is not None and not row.msg.is_remote_frame:
+            try:
+                dec = self.frames.decode(row.msg, decode_choices=decode_choices)
+                if dec is not None:
+                    result = (dict(dec.signals), None)
+            except Exception as exc:  # cantools' DecodeError: a frame of the wrong length, say
+                result = (None, str(exc) or type(exc).__name__)
+        row._decoded_for = row.msg
+        row._decoded = result
+        return result
+
+    def snapshot(self, decode: bool = True, decode_choices: bool = False, clear_changed: bool = True) -> list[RowView]:
+        """The rows sorted by ID (standard before extended); the last frame of each ID decoded if ``decode``."""
+        out: list[RowView] = []
+        for key in sorted(self._rows):
+            row = self._rows[key]
+            msg = row.msg
+            db_msg = self.frames.lookup(row.arbitration_id, row.extended) if self.frames is not None else None
+            signals, err = self._decode(row, decode_choices) if decode else (None, None)
+            units = {}
+            if db_msg is not None and signals is not None:
+                units = {s.name: s.unit for s in db_msg.signals if s.unit and s.name in signals}
+            n = row.count
+            out.append(RowView(
+                arbitration_id=row.arbitration_id, extended=row.extended,
+                name=db_msg.name if db_msg is not None else None, count=n,
+                cycle_ms_last=None if row.dt_last is None else row.dt_last * 1e3,
+                cycle_ms_mean=(row.last_ts - row.first_ts) / (n - 1) * 1e3 if n > 1 else None,
+                cycle_ms_min=row.dt_min * 1e3 if n > 1 else None,
+                cycle_ms_max=row.dt_max * 1e3 if n > 1 else None,
+                dlc=msg.dlc, data=bytes(msg.data), changed=_byte_indexes(row.changed_recent),
+                changed_ever=_byte_indexes(row.changed_ever), signals=signals, units=units, decode_error=err,
+                bits=row.bits, remote=bool(msg.is_remote_frame)))
+            if clear_changed:
+                row.changed_recent = 0
+        return out
+
+
+# --- rendering -----------------------------------------------------------------------------------------------
+REVERSE, RESET = "\x1b[7m", "\x1b[0m"
+HOME, CLEAR, CLEAR_EOL, CLEAR_EOS = "\x1b[H", "\x1b[2J", "\x1b[K", "\x1b[J"
+
+
+def _fmt_ms(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
+def _fmt_value(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def format_data(row: RowView, highlight: bool) -> str:
+    if row.remote:
+        return "RTR"
+    parts = []
+    changed = set(row.changed)
+    for i, b in enumerate(row.data):
+        s = f"{b:02X}"
+        parts.append(f"{REVERSE}{s}{RESET}" if highlight and i in changed else s)
+    return " ".join(parts)
+
+
+def bus_state_of(bus: can.BusABC | None) -> str | None:
+    """The bus state when the interface reports one (overrides ``BusABC.state``), else ``None``."""
+    if bus is None or getattr(type(bus), "state", None) is can.BusABC.state:
+        return None
+    try:
+        state = bus.state
+    except Exception:
+        return None
+    return getattr(state, "name", str(state))
+
+
+def render(rows: list[RowView], header: str, highlight: bool, width: int = 120) -> list[str]:
+    lines = [header, "",
+             f"{'ID':>10}  {'Message':<16} {'Count':>8} {'Last':>7} {'Mean':>7} {'Min':>7} {'Max':>7} "
+             f"{'DLC':>3}  Data"]
+    for r in rows:
+        ident = f"{r.arbitration_id:08X}h" if r.extended else f"{r.arbitration_id:03X}h"
+        lines.append(f"{ident:>10}  {(r.name or ''):<16} {r.count:>8} {_fmt_ms(r.cycle_ms_last):>7} "
+                     f"{_fmt_ms(r.cycle_ms_mean):>7} {_fmt_ms(r.cycle_ms_min):>7} {_fmt_ms(r.cycle_ms_max):>7} "
+                     f"{r.dlc:>3}  {format_data(r, highlight)}")
+        if r.decode_error:
+            lines.append(f"{'':12}decode error: {r.decode_error}")
+        elif r.signals:
+            items = [f"{k}={_fmt_value(v)}" + (f" {r.units[k]}" if k in r.units else "") for k, v in r.signals.items()]
+            line = f"{'':12}"
+            for it in items:
+                if len(line) + len(it) + 2 > width and line.strip():
+                    lines.append(line.rstrip())
+                    line = f"{'':12}"
+                line += it + "  "
+            lines.append(line.rstrip())
+    return lines
+
+
+# --- the command ---------------------------------------------------------------------------------------------
+def _int0(text: str) -> int:
+    return int(text, 0)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("monitor", help="live receive list: one row per ID, cycle times, decoded signals, bus load",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bus_arguments(p)
+    p.add_argument("--base-id", type=_int0, default=DBC_BASE_ID, metavar="ID",
+                   help="the node's base ID for decoding (default 0x100)")
+    p.add_argument("--bitrate-for-load", type=int, metavar="BIT/S",
+                   help="bit rate for the bus load (default: -b, else the configured bit rate, else 1000000)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--json", action="store_true", help="print the final list as JSON (nothing live)")
+    p.set_defaults(func=main)
+
+
+def receive_loop(bus: can.BusABC, rl: ReceiveList, end: float | None,
+                 on_tick: Callable[[], None] | None = None, tick_s: float = REFRESH_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+    """recv + ``rl.add`` until ``end`` (a ``clock`` time; ``None``: forever); ``on_tick`` every ``tick_s``."""
+    recv = bus.recv
+    add = rl.add
+    next_tick = clock() + tick_s if on_tick is not None else float("inf")
+    stop = end if end is not None else float("inf")
+    while True:
+        now = clock()
+        if now >= stop:
+            return
+        if now >= next_tick:
+            on_tick()  # type: ignore[misc]
+            next_tick = max(next_tick + tick_s, now + tick_s / 2)
+        wait = min(next_tick, stop) - now
+        msg = recv(wait if wait < 1.0 else 1.0)
+        if msg is not None:
+            add(msg)
+
+
+def _summary(rl: ReceiveList, seconds: float, bitrate: int, state: str | None) -> str:
+    s = (f"{rl.frames_total} frames, {len(rl)} IDs, {rl.error_frames} error frames, bus load "
+         f"{load_percent(rl.bits, seconds, bitrate):.1f} % of {bitrate} bit/s over {seconds:.1f} s")
+    return s + (f", bus state {state}" if state else "")
+
+
+def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
+    out = out if out is not None else sys.stdout
+    try:
+        bus, choice = open_from_args(args)
+    except VimuError as exc:
+        print(f"vimu monitor: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"vimu monitor: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bitrate = int(args.bitrate_for_load or args.bitrate or choice.options.get("bitrate") or DEFAULT_LOAD_BITRATE)
+    frames = Frames(args.base_id)
+    rl = ReceiveList(frames)
+    live = not args.json and out.isatty()
+    start = time.monotonic()
+    last_tick = [start]
+
+    def header(load: float) -> str:
+        state = bus_state_of(bus)
+        return (f"vimu monitor  {choice.describe()}  {time.monotonic() - start:7.1f} s  bus load {load:5.1f} % "
+                f"of {bitrate} bit/s  frames {rl.frames_total}  error frames {rl.error_frames}"
+                + (f"  state {state}" if state else ""))
+
+    def tick() -> None:
+        now = time.monotonic()
+        load = load_percent(rl.interval_bits(), now - last_tick[0], bitrate)
+        last_tick[0] = now
+        width = shutil.get_terminal_size((120, 40)).columns
+        lines = render(rl.snapshot(decode_choices=True), header(load), True, width)
+        out.write(HOME + "".join(line + CLEAR_EOL + "\n" for line in lines) + CLEAR_EOS)
+        out.flush()
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old_term = None
+    try:
+        old_term = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        if live:
+            out.write(HOME + CLEAR)
+            out.flush()
+        end = start + args.duration if args.duration is not None else None
+        try:
+            receive_loop(bus, rl, end, tick if live else None)
+        except KeyboardInterrupt:
+            pass
+        elapsed = time.monotonic() - start
+        state = bus_state_of(bus)
+        if args.json:
+            rows = rl.snapshot(decode_choices=False)
+            print(json.dumps([r.as_json(elapsed, bitrate) for r in rows]), file=out)
+        elif live:
+            tick()
+        else:
+            rows = rl.snapshot(decode_choices=True, clear_changed=False)
+            load = load_percent(rl.bits, elapsed, bitrate)
+            print("\n".join(render(rows, header(load), False)), file=out)
+        print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}", file=sys.stderr)
+        out.flush()
+        return 0
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        bus.shutdown()
