@@ -629,7 +629,7 @@ def headline(agg: dict, tg: list[dict[str, Any]]) -> list[str]:
     official = [t for t in tg if t["kind"] == "target"]
     bad = [t for t in tg if t["unexpected"]]
     out.append(f"- targets: {sum(t['pass'] for t in official)} of {len(official)} PASS on the worst seed"
-               + (f"; FAIL: " + "; ".join(f"{t['target']} (worst {t['worst']:.2f} deg, {t['seeds_within']}/"
+               + ("; FAIL: " + "; ".join(f"{t['target']} (worst {t['worst']:.2f} deg, {t['seeds_within']}/"
                                           f"{t['seeds']} seeds within)" for t in bad) if bad else "")
                + "; the CF on the ride fails, as physics says it must.")
     return out

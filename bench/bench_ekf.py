@@ -46,7 +46,6 @@ import cProfile
 import gc
 import importlib
 import importlib.util
-import inspect
 import io
 import json
 import math

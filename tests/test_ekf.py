@@ -1,7 +1,6 @@
 """EKF model: analytic Jacobians against finite differences; behaviour on simple motions."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

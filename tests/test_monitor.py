@@ -217,14 +217,14 @@ def test_cli_in_process_not_a_tty_prints_the_list_once(monkeypatch: pytest.Monke
     args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", channel, "--duration", "0.3"])
     out = io.StringIO()
     with can.Bus(interface="virtual", channel=channel) as tx:
-        real_open = monitor.open_from_args
+        real_open = monitor.open_bus_or_report
 
-        def open_and_send(a: types.SimpleNamespace):  # type: ignore[no-untyped-def]
-            bus, choice = real_open(a)
+        def open_and_send(a: types.SimpleNamespace, prog: str):  # type: ignore[no-untyped-def]
+            opened = real_open(a, prog)
             tx.send(FRAMES.encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.0, "AccelZ": -1.0}))
-            return bus, choice
+            return opened
 
-        monkeypatch.setattr(monitor, "open_from_args", open_and_send)
+        monkeypatch.setattr(monitor, "open_bus_or_report", open_and_send)
         assert monitor.main(args, out=out) == 0
     text = out.getvalue()
     assert "\x1b" not in text

@@ -5,7 +5,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-import pytest
 
 from firmware_sim import app
 from firmware_sim.clock import VirtualClock

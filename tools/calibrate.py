@@ -25,14 +25,15 @@ import numpy as np
 
 from firmware_sim import calibration as cal
 from firmware_sim import params, scenarios
-from firmware_sim.bus import add_bus_arguments, open_from_args
-from firmware_sim.errors import NackError, ProtocolError, VimuError
+from firmware_sim.bus import add_bus_arguments
+from firmware_sim.errors import NackError, ProtocolError
 from firmware_sim.params import TC_RANGES
 from firmware_sim.scenarios.base import Scenario
 from firmware_sim.sensors.bm1422 import Bm1422
 from firmware_sim.sensors.bmi160 import drift_at
 from firmware_sim.sensors.board import SensorBoard
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
+from tools.common import open_bus_or_report
 
 PROG = "vimu calibrate"
 SCENARIO = {"temp": "thermal", "mag": "magcal"}
@@ -310,12 +311,10 @@ def _plot(plt: Any, result: dict[str, Any], rec: cal.Recording, path: str) -> No
 
 
 def _upload(args: argparse.Namespace, result: dict[str, Any]) -> int:
-    try:
-        bus, choice = open_from_args(args)
-    except VimuError as exc:
-        _err(str(exc))
+    opened = open_bus_or_report(args, "calibrate")
+    if opened is None:
         return 2
-    print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bus, choice = opened
     report: dict[str, Any] = {"written": 0, "verified": False, "saved": False}
     result["upload"] = report
     try:

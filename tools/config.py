@@ -25,10 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from firmware_sim import params
-from firmware_sim.bus import add_bus_arguments, open_from_args
-from firmware_sim.errors import ConfigError, NackError, ProtocolError, VimuError
+from firmware_sim.bus import add_bus_arguments
+from firmware_sim.errors import ConfigError, NackError, ProtocolError
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
+from tools.common import open_bus_or_report
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
@@ -175,12 +176,10 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"vimu config: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        bus, choice = open_from_args(args)
-    except VimuError as exc:
-        print(f"vimu config: error: {exc}", file=sys.stderr)
+    opened = open_bus_or_report(args, "config")
+    if opened is None:
         return 2
-    print(f"vimu config: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bus, choice = opened
     try:
         client = ConfigClient(bus, timeout=args.timeout)
         result, line = _run(client, args, prepared)

@@ -40,9 +40,9 @@ from typing import Any, Callable, TextIO
 
 import can
 
-from firmware_sim.bus import add_bus_arguments, open_from_args
-from firmware_sim.errors import VimuError
+from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import DBC_BASE_ID, Frames
+from tools.common import open_bus_or_report
 
 DEFAULT_LOAD_BITRATE = 1_000_000
 REFRESH_S = 0.25
@@ -340,12 +340,10 @@ def _summary(rl: ReceiveList, seconds: float, bitrate: int, state: str | None) -
 
 def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     out = out if out is not None else sys.stdout
-    try:
-        bus, choice = open_from_args(args)
-    except VimuError as exc:
-        print(f"vimu monitor: error: {exc}", file=sys.stderr)
+    opened = open_bus_or_report(args, "monitor")
+    if opened is None:
         return 2
-    print(f"vimu monitor: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bus, choice = opened
     bitrate = int(args.bitrate_for_load or args.bitrate or choice.options.get("bitrate") or DEFAULT_LOAD_BITRATE)
     frames = Frames(args.base_id)
     rl = ReceiveList(frames)

@@ -21,9 +21,9 @@ from pathlib import Path
 import can
 from can.io.trc import TRCFileVersion, TRCWriter
 
-from firmware_sim.bus import add_bus_arguments, open_from_args
-from firmware_sim.errors import VimuError
+from firmware_sim.bus import add_bus_arguments
 from tools.canutils import BadInput, writer_suffixes
+from tools.common import open_bus_or_report
 
 DEFAULT_SUFFIX = ".trc"
 
@@ -119,12 +119,10 @@ def main(args: argparse.Namespace) -> int:
     except BadInput as exc:
         print(f"vimu record: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        bus, choice = open_from_args(args)
-    except VimuError as exc:
-        print(f"vimu record: error: {exc}", file=sys.stderr)
+    opened = open_bus_or_report(args, "record")
+    if opened is None:
         return 2
-    print(f"vimu record: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bus, choice = opened
     rot = f", rotating at {args.max_bytes} bytes" if args.max_bytes else ""
     print(f"vimu record: recording to {path}{rot} ({'Ctrl-C' if args.duration is None else f'{args.duration:g} s'})",
           file=sys.stderr, flush=True)

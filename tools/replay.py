@@ -16,9 +16,9 @@ from typing import Sequence
 
 import can
 
-from firmware_sim.bus import add_bus_arguments, open_from_args
-from firmware_sim.errors import VimuError
+from firmware_sim.bus import add_bus_arguments
 from tools.canutils import BadInput, format_frame, id_matches, parse_id_filter, read_log
+from tools.common import open_bus_or_report
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,12 +75,10 @@ def main(args: argparse.Namespace) -> int:
             raise
         print(f"vimu replay: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        bus, choice = open_from_args(args)
-    except VimuError as exc:
-        print(f"vimu replay: error: {exc}", file=sys.stderr)
+    opened = open_bus_or_report(args, "replay")
+    if opened is None:
         return 2
-    print(f"vimu replay: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bus, choice = opened
     span = frames[-1].timestamp - frames[0].timestamp
     print(f"vimu replay: {len(frames)} frames, {span:.3f} s at speed {args.speed:g}"
           f"{', looping until Ctrl-C' if args.loop else ''}", file=sys.stderr, flush=True)

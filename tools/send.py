@@ -33,14 +33,10 @@ from typing import Any
 import can
 from cantools.database.can import Message as DbcMessage
 
-from firmware_sim.bus import add_bus_arguments, open_from_args
-from firmware_sim.errors import VimuError
+from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, format_frame, parse_frame
-
-
-def _int_auto(text: str) -> int:
-    return int(text, 0)
+from tools.common import int_auto, open_bus_or_report
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -52,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--period", type=float, metavar="MS", help="send cyclically, one frame every MS milliseconds")
     p.add_argument("--count", type=int, metavar="N", help="number of frames to send (default 1; with --period: "
                                                            "until Ctrl-C)")
-    p.add_argument("--base-id", type=_int_auto, default=DBC_BASE_ID, metavar="ID",
+    p.add_argument("--base-id", type=int_auto, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages (default 0x100)")
     p.set_defaults(func=main)
 
@@ -61,7 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _parse_value(msg: DbcMessage, sig_name: str, text: str) -> Any:
     sig = msg.get_signal_by_name(sig_name)
     try:
-        return _int_auto(text)
+        return int_auto(text)
     except ValueError:
         pass
     try:
@@ -200,12 +196,10 @@ def main(args: argparse.Namespace) -> int:
             raise
         print(f"vimu send: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        bus, choice = open_from_args(args)
-    except VimuError as exc:
-        print(f"vimu send: error: {exc}", file=sys.stderr)
+    opened = open_bus_or_report(args, "send")
+    if opened is None:
         return 2
-    print(f"vimu send: bus {choice.describe()}", file=sys.stderr, flush=True)
+    bus, choice = opened
     count = args.count if args.count is not None else (None if args.period is not None else 1)
     sent = 0
     try:
