@@ -230,3 +230,30 @@ def test_status_frames_report_state(h: Harness) -> None:
     assert tasks["ConfigCrc"] == h.node.config.crc16()
     counters = [FRAMES.decode(m).signals["AngleCounter"] for m in out[0x102]]
     assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:]))
+
+
+def test_random_frames_never_crash_the_node_nor_change_a_locked_config(h: Harness) -> None:
+    """Fuzz: 3000 random frames on 0x0E5 (any DLC, any bytes, remote or not). Every request gets exactly one
+    answer that decodes through the DBC; the locked configuration never changes; the node keeps its cycle."""
+    import numpy as np
+
+    rng = np.random.default_rng(11)
+    crc = h.node.config_crc
+    answered = 0
+    for _ in range(3000):
+        dlc = int(rng.integers(0, 9))
+        data = bytes(rng.integers(0, 256, dlc, dtype=np.uint8))
+        if len(data) >= 8 and data[0] == 0x01:
+            data = data[:4] + bytes(4)  # never the unlock key by chance
+        remote = bool(rng.random() < 0.05)
+        answer = h.raw_request(b"" if remote else data, is_remote_frame=remote)
+        is_response = len(data) >= 2 and bool(data[1] & 0x01) and not remote
+        if is_response:
+            assert answer is None
+            continue
+        assert answer is not None
+        FRAMES.message("IMU_Config").decode(bytes(answer.data))  # the DBC explains every answer
+        answered += 1
+    assert answered > 1000
+    assert h.node.config_crc == crc
+    assert len([m for m in h.sent if m.arbitration_id == 0x100]) == 1  # still one accel frame per cycle
