@@ -96,15 +96,10 @@ def write_csv(out: Path, messages: list[can.Message], frames: Frames) -> tuple[i
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        messages = read_log(args.file)
-        if args.csv and not Path(args.csv).resolve().parent.is_dir():
-            raise BadInput(f"cannot write {args.csv!r}: no such directory")
-    except BadInput as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"vimu decode: error: {exc}", file=sys.stderr)
-        return 2
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    messages = read_log(args.file)
+    if args.csv and not Path(args.csv).resolve().parent.is_dir():
+        raise BadInput(f"cannot write {args.csv!r}: no such directory")
     frames = Frames(args.base_id)
     if args.csv:
         n, columns = write_csv(Path(args.csv), messages, frames)

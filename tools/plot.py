@@ -58,36 +58,31 @@ def resolve_signals(spec: str, frames: Frames) -> list[tuple[str, str]]:
 
 
 def main(args: argparse.Namespace) -> int:
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
     frames = Frames(args.base_id)
+    wanted = resolve_signals(args.signals, frames)
+    out = Path(args.output)
+    if not out.resolve().parent.is_dir():
+        raise BadInput(f"cannot write {args.output!r}: no such directory")
     try:
-        wanted = resolve_signals(args.signals, frames)
-        out = Path(args.output)
-        if not out.resolve().parent.is_dir():
-            raise BadInput(f"cannot write {args.output!r}: no such directory")
-        try:
-            import matplotlib
+        import matplotlib
 
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
-        except ImportError as exc:
-            raise BadInput(f"vimu plot needs matplotlib ({exc}): pip install matplotlib") from exc
-        messages = read_log(args.file)
-        series: dict[tuple[str, str], tuple[list[float], list[float]]] = {w: ([], []) for w in wanted}
-        for t, _m, name, signals, _err in decoded_frames(messages, frames, decode_choices=False):
-            if signals is None:
-                continue
-            for (mname, sname), (ts, vs) in series.items():
-                if mname == name and sname in signals:
-                    ts.append(t)
-                    vs.append(float(signals[sname]))
-        empty = [f"{m}.{s}" for (m, s), (ts, _) in series.items() if not ts]
-        if len(empty) == len(series):
-            raise BadInput(f"no samples of {', '.join(empty)} in {args.file!r}")
-    except BadInput as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"vimu plot: error: {exc}", file=sys.stderr)
-        return 2
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise BadInput(f"vimu plot needs matplotlib ({exc}): pip install matplotlib") from exc
+    messages = read_log(args.file)
+    series: dict[tuple[str, str], tuple[list[float], list[float]]] = {w: ([], []) for w in wanted}
+    for t, _m, name, signals, _err in decoded_frames(messages, frames, decode_choices=False):
+        if signals is None:
+            continue
+        for (mname, sname), (ts, vs) in series.items():
+            if mname == name and sname in signals:
+                ts.append(t)
+                vs.append(float(signals[sname]))
+    empty = [f"{m}.{s}" for (m, s), (ts, _) in series.items() if not ts]
+    if len(empty) == len(series):
+        raise BadInput(f"no samples of {', '.join(empty)} in {args.file!r}")
     for name in empty:
         print(f"vimu plot: warning: no samples of {name} in {args.file}", file=sys.stderr)
     fig, ax = plt.subplots(figsize=(10, 5))

@@ -108,17 +108,14 @@ def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        path = resolve_path(args.output, args.format)
-        if args.duration is not None and not args.duration > 0:
-            raise BadInput(f"--duration {args.duration:g}: must be > 0 s")
-        if args.max_bytes < 0:
-            raise BadInput(f"--max-bytes {args.max_bytes}: must be >= 0")
-        if not path.parent.is_dir():
-            raise BadInput(f"cannot write {str(path)!r}: no directory {str(path.parent)!r}")
-    except BadInput as exc:
-        print(f"vimu record: error: {exc}", file=sys.stderr)
-        return 2
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    path = resolve_path(args.output, args.format)
+    if args.duration is not None and not args.duration > 0:
+        raise BadInput(f"--duration {args.duration:g}: must be > 0 s")
+    if args.max_bytes < 0:
+        raise BadInput(f"--max-bytes {args.max_bytes}: must be >= 0")
+    if not path.parent.is_dir():
+        raise BadInput(f"cannot write {str(path)!r}: no directory {str(path.parent)!r}")
     opened = open_bus_or_report(args, "record")
     if opened is None:
         return 2

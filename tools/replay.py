@@ -63,18 +63,13 @@ def replay(bus: can.BusABC, frames: Sequence[can.Message], loop: bool = False, v
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        if not args.speed > 0:
-            raise BadInput(f"--speed {args.speed:g}: must be > 0")
-        ranges = parse_id_filter(args.id_filter) if args.id_filter else None
-        frames = prepare(read_log(args.file), args.speed, ranges)
-        if not frames:
-            raise BadInput(f"no frames in {args.file!r} pass the ID filter {args.id_filter}")
-    except BadInput as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"vimu replay: error: {exc}", file=sys.stderr)
-        return 2
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    if not args.speed > 0:
+        raise BadInput(f"--speed {args.speed:g}: must be > 0")
+    ranges = parse_id_filter(args.id_filter) if args.id_filter else None
+    frames = prepare(read_log(args.file), args.speed, ranges)
+    if not frames:
+        raise BadInput(f"no frames in {args.file!r} pass the ID filter {args.id_filter}")
     opened = open_bus_or_report(args, "replay")
     if opened is None:
         return 2

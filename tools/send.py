@@ -185,17 +185,12 @@ def _send(bus: can.BusABC, msg: can.Message) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        if args.period is not None and not args.period > 0:
-            raise BadInput(f"--period {args.period:g}: must be > 0 ms")
-        if args.count is not None and args.count < 1:
-            raise BadInput(f"--count {args.count}: must be >= 1")
-        msg = build_frame(args.frame, args.signals, args.base_id)
-    except BadInput as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"vimu send: error: {exc}", file=sys.stderr)
-        return 2
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    if args.period is not None and not args.period > 0:
+        raise BadInput(f"--period {args.period:g}: must be > 0 ms")
+    if args.count is not None and args.count < 1:
+        raise BadInput(f"--count {args.count}: must be >= 1")
+    msg = build_frame(args.frame, args.signals, args.base_id)
     opened = open_bus_or_report(args, "send")
     if opened is None:
         return 2
