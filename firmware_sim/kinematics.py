@@ -62,3 +62,26 @@ def ned_to_body(phi: float, theta: float, psi: float, v: np.ndarray) -> np.ndarr
     hn = cp * vn + sp * ve
     he = -sp * vn + cp * ve
     return np.array([ct * hn - st * vd, sf * st * hn + cf * he + sf * ct * vd, cf * st * hn - sf * he + cf * ct * vd])
+
+
+# --- the same equations over arrays (tabulated scenarios) ---------------------------------------------------
+def body_rates_v(phi: np.ndarray, theta: np.ndarray, phid: np.ndarray, thetad: np.ndarray,
+                 psid: np.ndarray) -> np.ndarray:
+    """(N, 3) body rates [p, q, r] from Euler angles and their rates (inverse of eq. 2.2), element-wise."""
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    return np.column_stack((phid - st * psid, cf * thetad + sf * ct * psid, -sf * thetad + cf * ct * psid))
+
+
+def specific_force_v(phi: np.ndarray, theta: np.ndarray, psi: np.ndarray, accel_ned: np.ndarray) -> np.ndarray:
+    """(N, 3) body specific force ``R(Theta) (a - g)`` (eqs. 2.4, 2.5) for (N, 3) NED accelerations."""
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    cp, sp = np.cos(psi), np.sin(psi)
+    d = np.asarray(accel_ned, dtype=float) - GRAVITY_NED
+    dn, de, dd = d[:, 0], d[:, 1], d[:, 2]
+    return np.column_stack((
+        cp * ct * dn + sp * ct * de - st * dd,
+        (cp * st * sf - cf * sp) * dn + (cf * cp + sf * sp * st) * de + ct * sf * dd,
+        (sf * sp + cf * cp * st) * dn + (cf * sp * st - cp * sf) * de + cf * ct * dd,
+    ))

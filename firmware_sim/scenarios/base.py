@@ -1,6 +1,7 @@
 """The truth a scenario gives at each instant."""
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -64,3 +65,42 @@ class Scenario(ABC):
 
     def readings(self, t: float) -> "Readings":
         raise NotImplementedError(f"scenario {self.name} has no recorded readings")
+
+
+# --- tabulated truth ------------------------------------------------------------------------------------------
+class TruthTable:
+    """A trajectory stored on a uniform time grid, sampled by linear interpolation.
+
+    ``table`` is (N, 12): ``[phi, theta, psi, p, q, r, f_x, f_y, f_z, v_n, v_e, v_d]`` at ``t = i * dt``. The
+    angles are stored unwrapped (so that interpolation never crosses a +-pi jump); the columns in ``wrap`` are
+    wrapped to [-pi, pi) after interpolation. Outside the grid the first or last row holds.
+    """
+
+    def __init__(self, dt: float, table: np.ndarray, ambient_c: float = 25.0, wrap: tuple[int, ...] = (2,)) -> None:
+        self.dt = float(dt)
+        self.table = np.ascontiguousarray(table, dtype=float)
+        self.n = len(self.table)
+        self._inv_dt = 1.0 / self.dt
+        self.ambient_c = float(ambient_c)
+        self.wrap = tuple(wrap)
+
+    def row(self, t: float) -> np.ndarray:
+        """The interpolated row at ``t`` (a new array)."""
+        x = t * self._inv_dt
+        tab = self.table
+        if x <= 0.0:
+            r = tab[0].copy()
+        else:
+            i = int(x)
+            if i >= self.n - 1:
+                r = tab[-1].copy()
+            else:
+                a = tab[i]
+                r = a + (x - i) * (tab[i + 1] - a)
+        for k in self.wrap:
+            r[k] = (r[k] + math.pi) % (2.0 * math.pi) - math.pi
+        return r
+
+    def truth(self, t: float) -> Truth:
+        r = self.row(t)
+        return Truth(t, r[0:3], r[3:6], r[6:9], r[9:12], self.ambient_c)

@@ -22,7 +22,8 @@ import math
 import numpy as np
 
 from firmware_sim.scenarios.base import Scenario, Truth
-from firmware_sim.scenarios.ride import TruthTable, body_rates_v, specific_force_v
+from firmware_sim.kinematics import body_rates_v, specific_force_v
+from firmware_sim.scenarios.base import TruthTable
 from firmware_sim.units import DEG
 
 

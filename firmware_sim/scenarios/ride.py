@@ -36,38 +36,14 @@ import math
 
 import numpy as np
 
-from firmware_sim.kinematics import GRAVITY_NED
-from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.kinematics import body_rates_v, specific_force_v
+from firmware_sim.scenarios.base import Scenario, Truth, TruthTable
 from firmware_sim.units import DEG, G0
 
-__all__ = ["Ride", "TruthTable", "Knots", "body_rates_v", "specific_force_v"]
+__all__ = ["Ride", "Knots"]
 
-_TWO_PI = 2.0 * math.pi
 #: peak slope of the quintic smoothstep (at u = 1/2)
 _S5_PEAK = 15.0 / 8.0
-
-
-# --- vectorised kinematics (the same equations as firmware_sim.kinematics, over arrays) -------------------------
-def body_rates_v(phi: np.ndarray, theta: np.ndarray, phid: np.ndarray, thetad: np.ndarray,
-                 psid: np.ndarray) -> np.ndarray:
-    """(N, 3) body rates [p, q, r] from Euler angles and their rates (inverse of eq. 2.2), element-wise."""
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(theta), np.sin(theta)
-    return np.column_stack((phid - st * psid, cf * thetad + sf * ct * psid, -sf * thetad + cf * ct * psid))
-
-
-def specific_force_v(phi: np.ndarray, theta: np.ndarray, psi: np.ndarray, accel_ned: np.ndarray) -> np.ndarray:
-    """(N, 3) body specific force ``R(Theta) (a - g)`` (eqs. 2.4, 2.5) for (N, 3) NED accelerations."""
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(theta), np.sin(theta)
-    cp, sp = np.cos(psi), np.sin(psi)
-    d = np.asarray(accel_ned, dtype=float) - GRAVITY_NED
-    dn, de, dd = d[:, 0], d[:, 1], d[:, 2]
-    return np.column_stack((
-        cp * ct * dn + sp * ct * de - st * dd,
-        (cp * st * sf - cf * sp) * dn + (cf * cp + sf * sp * st) * de + ct * sf * dd,
-        (sf * sp + cf * cp * st) * dn + (cf * sp * st - cp * sf) * de + cf * ct * dd,
-    ))
 
 
 def cumtrapz(y: np.ndarray, dt: float, y0: float = 0.0) -> np.ndarray:
@@ -77,45 +53,6 @@ def cumtrapz(y: np.ndarray, dt: float, y0: float = 0.0) -> np.ndarray:
     np.cumsum((y[1:] + y[:-1]) * (0.5 * dt), out=out[1:])
     out[1:] += y0
     return out
-
-
-# --- tabulated truth ------------------------------------------------------------------------------------------
-class TruthTable:
-    """A trajectory stored on a uniform time grid, sampled by linear interpolation.
-
-    ``table`` is (N, 12): ``[phi, theta, psi, p, q, r, f_x, f_y, f_z, v_n, v_e, v_d]`` at ``t = i * dt``. The
-    angles are stored unwrapped (so that interpolation never crosses a +-pi jump); the columns in ``wrap`` are
-    wrapped to [-pi, pi) after interpolation. Outside the grid the first or last row holds.
-    """
-
-    def __init__(self, dt: float, table: np.ndarray, ambient_c: float = 25.0, wrap: tuple[int, ...] = (2,)) -> None:
-        self.dt = float(dt)
-        self.table = np.ascontiguousarray(table, dtype=float)
-        self.n = len(self.table)
-        self._inv_dt = 1.0 / self.dt
-        self.ambient_c = float(ambient_c)
-        self.wrap = tuple(wrap)
-
-    def row(self, t: float) -> np.ndarray:
-        """The interpolated row at ``t`` (a new array)."""
-        x = t * self._inv_dt
-        tab = self.table
-        if x <= 0.0:
-            r = tab[0].copy()
-        else:
-            i = int(x)
-            if i >= self.n - 1:
-                r = tab[-1].copy()
-            else:
-                a = tab[i]
-                r = a + (x - i) * (tab[i + 1] - a)
-        for k in self.wrap:
-            r[k] = (r[k] + math.pi) % _TWO_PI - math.pi
-        return r
-
-    def truth(self, t: float) -> Truth:
-        r = self.row(t)
-        return Truth(t, r[0:3], r[3:6], r[6:9], r[9:12], self.ambient_c)
 
 
 # --- smooth piecewise profiles --------------------------------------------------------------------------------
