@@ -243,3 +243,18 @@ def test_plot_unknown_signal_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
     err = capsys.readouterr().err.strip()
     assert "unknown signal 'Rol'" in err and "Roll" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "f.png").exists()
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_record_survives_a_channel_name_with_a_large_number(tmp_path: Path, suffix: str) -> None:
+    """A virtual channel called e.g. "bench-2241308" has no channel number a log format can hold."""
+    from tools.record import _file_channel
+
+    msg = can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False, channel="bench-2241308")
+    assert _file_channel(msg).channel is None
+    assert _file_channel(can.Message(channel="vcan1")).channel == "vcan1"
+    out = tmp_path / f"x{suffix}"
+    with can.Logger(str(out)) as w:
+        w.on_message_received(_file_channel(msg))
+    got = list(can.LogReader(str(out)))
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x100, b"\x01")]

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import can
+import can.util
 from can.io.trc import TRCFileVersion, TRCWriter
 
 from firmware_sim.bus import add_bus_arguments
@@ -86,6 +87,16 @@ def rotated_files(path: Path) -> list[Path]:
     return ([path] if path.exists() else []) + more
 
 
+def _file_channel(msg: can.Message) -> can.Message:
+    """Log formats number their channels (python-can's writers read the digits of the channel name: "vcan0" -> 0,
+    "can1" -> 1). A channel name whose digits are no channel number (a virtual bus named "bench-2241308", a
+    multicast group) would overflow the BLF/ASC channel field: such a frame is written without a channel."""
+    n = can.util.channel2int(msg.channel)
+    if msg.channel is not None and (n is None or not 0 <= n <= 255):
+        msg.channel = None
+    return msg
+
+
 def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes: int = 0) -> int:
     """Record until ``duration`` seconds passed or Ctrl-C; the number of frames written."""
     writer = open_writer(path, max_bytes)
@@ -98,7 +109,7 @@ def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes
                 break
             msg = bus.recv(timeout=timeout)
             if msg is not None:
-                writer.on_message_received(msg)
+                writer.on_message_received(_file_channel(msg))
                 count += 1
     except KeyboardInterrupt:
         pass
