@@ -12,10 +12,10 @@ from typing import Sequence
 import can
 import numpy as np
 
-from firmware_sim import scenarios
-from firmware_sim.bus import add_bus_arguments, open_bus, open_from_args
+from firmware_sim import argtypes, scenarios
+from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus
 from firmware_sim.clock import RealClock, VirtualClock
-from firmware_sim.errors import VimuError
+from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.node import Node
 from firmware_sim.scheduler import Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160Noise
@@ -25,16 +25,7 @@ from firmware_sim.store import NvStore, default_path
 STATUS_EVERY_S = 0.5
 #: interfaces where python-can sets no bit rate (virtual buses; SocketCAN's is set with `ip link`)
 NO_BITRATE_INTERFACES = ("virtual", "udp_multicast", "socketcan")
-
-
-def parse_vector(text: str) -> tuple[float, float, float]:
-    try:
-        parts = [float(v) for v in text.split(",")]
-    except ValueError:
-        parts = []
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected three numbers N,E,D, got {text!r}")
-    return parts[0], parts[1], parts[2]
+PROG = "vimu run"
 
 
 def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> None:
@@ -43,65 +34,98 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> 
     src.add_argument("--scenario", choices=scenarios.NAMES, help="motion source" + ("" if required else
                                                                                      " (default static)"))
     src.add_argument("--telemetry", type=Path, metavar="FILE.csv", help="replay logged sensor readings")
-    p.add_argument("--seed", type=int, default=0, help="seed of the scenario and the sensor noise")
+    p.add_argument("--loop", action="store_true",
+                   help="with --telemetry: start the file again after its last row (default: stop at its end)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
     p.add_argument("--gps-degraded", action="store_true",
                    help="GPS noise x10 and dropouts above 40 deg of lean (the thesis' finding)")
-    p.add_argument("--mag-field", type=parse_vector, metavar="N,E,D",
+    p.add_argument("--mag-field", type=argtypes.vector(3, "numbers N,E,D"), metavar="N,E,D",
                    help="Earth field in uT, NED (the world's and the filter's; default Bologna 23.8,1.5,40.5)")
+    p.add_argument("--hard-iron", type=argtypes.vector(3, "numbers X,Y,Z"), metavar="X,Y,Z",
+                   help="hard iron of the board's magnetometer, uT, body axes (default 0,0,0; the thesis measured "
+                        "about -60,-40,-60): what `vimu calibrate mag` finds")
+    p.add_argument("--soft-iron", type=argtypes.vector(9, "numbers, the matrix row by row"), metavar="M11,...,M33",
+                   help="soft-iron matrix of the board's magnetometer, 9 numbers row by row (default identity)")
+    p.add_argument("--no-noise", action="store_true", help="ideal sensors: no noise, no offsets")
 
 
 def make_source(args: argparse.Namespace) -> scenarios.Scenario:
     if args.telemetry is not None:
         from firmware_sim.scenarios.telemetry import Telemetry
 
-        return Telemetry(args.telemetry)
+        return Telemetry(args.telemetry, loop=args.loop)
+    if args.loop:
+        raise ConfigError("--loop replays a --telemetry file; a generated scenario goes on by itself")
     return scenarios.make(args.scenario or "static", seed=args.seed)
+
+
+def make_board(args: argparse.Namespace) -> SensorBoard:
+    """The board of the world options (the same random stream for the same ``--seed``)."""
+    soft = None
+    if args.soft_iron is not None:
+        soft = np.array(args.soft_iron, dtype=float).reshape(3, 3)
+        if not np.linalg.det(soft) > 0:
+            raise ConfigError("--soft-iron: the matrix must have a positive determinant (a real magnetometer's)")
+    return SensorBoard.default(np.random.default_rng(args.seed), Bmi160Noise.none() if args.no_noise else None,
+                               field_ned=None if args.mag_field is None else np.array(args.mag_field),
+                               hard_iron=None if args.hard_iron is None else np.array(args.hard_iron),
+                               soft_iron=soft, gps_lean_degraded=args.gps_degraded,
+                               gps_sigma=0.0 if args.no_noise else 0.1, mag_sigma=0.0 if args.no_noise else 0.3)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     add_source_arguments(parser)
-    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    parser.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                        help="stop after S seconds (default: until Ctrl-C, or the end of a --telemetry file)")
     parser.add_argument("--virtual-time", action="store_true",
                         help="run on the virtual clock: deterministic, as fast as the host allows")
+    parser.add_argument("--node-id", type=argtypes.node_id, metavar="NAME",
+                        help="this node's name, for its own non-volatile store beside other nodes' on one bus")
     parser.add_argument("--config-store", metavar="PATH",
-                        help=f"non-volatile memory file (default {default_path()})")
-    parser.add_argument("--no-noise", action="store_true", help="ideal sensors: no noise, no offsets")
-    parser.add_argument("--spin-us", type=_spin, default=None, metavar="auto|US",
+                        help=f"non-volatile memory file (default {default_path('IF', 'CH', None)} named after the "
+                             f"bus and --node-id, in that directory)")
+    parser.add_argument("--spin-us", type=argtypes.spin_us, default=None, metavar="auto|US",
                         help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
                              "only; auto (default): a margin that follows the host's sleep overshoot")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
 
 
-def _spin(text: str) -> int | None:
-    if text == "auto":
-        return None
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError("the spin margin is a number of microseconds >= 0, or auto")
-    return value
-
-
-def _status_line(node: Node) -> str:
+def status_line(node: Node) -> str:
     st = node.scheduler.stats
     p50 = float(np.median(st.periods_ns)) * 1e-6 if st.periods_ns else 0.0
-    return (f"cycle p50 {p50:6.3f} ms max {st.max_period_ns * 1e-6:7.3f} ms | overruns {st.overruns} | "
-            f"frames {node.frames_sent} | send errors {node.send_errors} | base 0x{node.frames.base_id:03X}")
+    return (f"cycle p50 {p50:.3f} ms max {st.max_period_ns * 1e-6:.3f} ms | overruns {st.overruns} | host stalls "
+            f"{st.host_stalls} (max {st.max_host_stall_ns * 1e-6:.1f} ms) | frames {node.frames_sent} | send errors "
+            f"{node.send_errors} | base 0x{node.frames.base_id:03X}")
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
     try:
         source = make_source(args)
+        board = make_board(args)
+        choice = choose(args.interface, args.channel, args.bitrate)
+        store = NvStore(args.config_store if args.config_store is not None
+                        else default_path(choice.interface, choice.channel, args.node_id))
+        store.acquire()
     except (VimuError, OSError) as exc:
-        print(f"vimu run: error: {exc}", file=sys.stderr)
+        argtypes.print_error(PROG, str(exc))
         return 2
     try:
-        bus, choice = open_from_args(args)
+        return _run(args, source, board, choice, store)
+    finally:
+        store.release()
+
+
+def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
+         store: NvStore) -> int:
+    try:
+        bus = open_bus(choice)
     except VimuError as exc:
-        print(f"vimu run: error: {exc}", file=sys.stderr)
+        argtypes.print_error(PROG, str(exc))
         return 2
-    print(f"vimu run: bus {choice.describe()}", flush=True)
+    print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
+    print(f"{PROG}: configuration store {store.path}", file=sys.stderr, flush=True)
     stop = {"flag": False}
 
     def _on_signal(signum: int, frame: object) -> None:
@@ -112,13 +136,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
-        noise = Bmi160Noise.none() if args.no_noise else None
-        board = SensorBoard.default(np.random.default_rng(args.seed), noise,
-                                    field_ned=None if args.mag_field is None else np.array(args.mag_field),
-                                    gps_lean_degraded=args.gps_degraded, gps_sigma=0.0 if args.no_noise else 0.1,
-                                    mag_sigma=0.0 if args.no_noise else 0.3)
-        node = Node(clock, port=bus, store=NvStore(args.config_store), scenario=source, seed=args.seed,
-                    board=board)
+        node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board)
         tty = sys.stderr.isatty()
         last = {"t": time.monotonic()}
 
@@ -126,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
             now = time.monotonic()
             if not args.quiet and now - last["t"] >= STATUS_EVERY_S:
                 last["t"] = now
-                line = _status_line(node)
+                line = status_line(node)
                 sys.stderr.write(("\r" + line + "\x1b[K") if tty else line + "\n")
                 sys.stderr.flush()
 
@@ -148,10 +166,18 @@ def run(args: argparse.Namespace) -> int:
             node.attach(port["bus"])
 
         node.on_bitrate_change = _on_bitrate
-        node.run(duration_s=args.duration, should_stop=lambda: stop["flag"])
+        duration = args.duration
+        end = source.end
+        if end is not None and (duration is None or duration > end):
+            duration = end
+        node.run(duration_s=duration, should_stop=lambda: stop["flag"])
         if tty and not args.quiet:
             sys.stderr.write("\n")
-        print(f"vimu run: stopped after {node.scheduler.stats.cycles} cycles; {_status_line(node)}",
+        elapsed = (node.clock.now_ns() - node.t0_ns) * 1e-9
+        if end is not None and duration == end and not stop["flag"]:
+            print(f"{PROG}: end of the telemetry file {args.telemetry} ({end:g} s of readings); --loop replays it "
+                  f"again", file=sys.stderr, flush=True)
+        print(f"{PROG}: stopped after {node.scheduler.stats.cycles} cycles ({elapsed:.2f} s); {status_line(node)}",
               file=sys.stderr, flush=True)
     finally:
         for s, h in old.items():
@@ -162,6 +188,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m firmware_sim", description="Run the virtual IMU node.")
+    parser = argtypes.ArgumentParser(prog="python -m firmware_sim", description="Run the virtual IMU node.")
     add_arguments(parser)
     return run(parser.parse_args(argv))

@@ -12,7 +12,8 @@ from abc import ABC, abstractmethod
 
 
 class Clock(ABC):
-    """``now_ns`` reads the time, ``sleep_until_ns`` waits for an absolute deadline, ``consume_ns`` emulates work."""
+    """``now_ns`` reads the time, ``sleep_until_ns`` waits for an absolute deadline, ``consume_ns`` emulates work,
+    ``work_ns`` counts the firmware's own execution time (what a cycle costs the board, without the host's stalls)."""
 
     @abstractmethod
     def now_ns(self) -> int: ...
@@ -23,6 +24,11 @@ class Clock(ABC):
     @abstractmethod
     def consume_ns(self, duration_ns: int) -> None:
         """Let ``duration_ns`` of emulated execution time pass (a slower CPU than the host)."""
+
+    def work_ns(self) -> int:
+        """A counter of execution time (ns) whose differences are what the firmware's code took to run: on the
+        real clock the thread's CPU time plus the emulated time consumed, on the virtual clock the time itself."""
+        return self.now_ns()
 
     def now(self) -> float:
         return self.now_ns() * 1e-9
@@ -54,9 +60,15 @@ class RealClock(Clock):
         self.spin_ns = 300_000 if spin_ns is None else max(0, int(spin_ns))
         self._overshoots: deque[int] = deque(maxlen=512)
         self._sleeps = 0
+        self._consumed_ns = 0
 
     def now_ns(self) -> int:
         return time.perf_counter_ns()
+
+    def work_ns(self) -> int:
+        """The calling thread's CPU time (the host's preemptions do not count) plus the emulated execution time
+        consumed so far (``consume_ns``)."""
+        return time.thread_time_ns() + self._consumed_ns
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
         if self.auto and self._sleeps % self.AUTO_EVERY == self.AUTO_EVERY - 1 and self._overshoots:
@@ -75,7 +87,10 @@ class RealClock(Clock):
 
     def consume_ns(self, duration_ns: int) -> None:
         if duration_ns > 0:
+            cpu0 = time.thread_time_ns()
             self.sleep_until_ns(time.perf_counter_ns() + int(duration_ns))
+            # the emulated time counts as work; the CPU the wait itself spent spinning must not count twice
+            self._consumed_ns += int(duration_ns) - (time.thread_time_ns() - cpu0)
 
 
 class VirtualClock(Clock):

@@ -68,6 +68,19 @@ class Config:
             raise ParamError(f"tempcomp coefficient {value!r} is not a finite float32")
         self.tempcomp[q][r][a][c] = _f32(value)
 
+    # --- zero offsets ---------------------------------------------------------------------------------------
+    #: the largest zero offset a ZeroOffset write accepts: a quarter of the largest range (4 g, 500 deg/s)
+    ZERO_LIMITS = {"accel": 4.0, "gyro": 500.0}
+
+    def set_zero(self, quantity: str, axis: int, value: float) -> None:
+        """One zero offset (g or deg/s), as the ZeroOffset command writes it (float32)."""
+        if quantity not in self.ZERO_LIMITS or not 0 <= axis < len(TC_AXES):
+            raise ParamError(f"zero offset {quantity!r} axis {axis} does not exist")
+        limit = self.ZERO_LIMITS[quantity]
+        if not math.isfinite(value) or abs(value) > limit:
+            raise ParamError(f"zero offset {value!r} is outside +-{limit:g}")
+        (self.zero_accel if quantity == "accel" else self.zero_gyro)[axis] = _f32(value)
+
     def tc_polynomials(self, quantity: str, range_value: int) -> np.ndarray:
         """(3, 4) array of [A, B, C, D] per axis for the active range."""
         r = TC_RANGES[quantity].index(range_value)

@@ -14,6 +14,10 @@ class StoreError(VimuError, OSError):
     """The non-volatile store could not be read or written."""
 
 
+class StoreLockedError(StoreError):
+    """Another process holds the non-volatile store."""
+
+
 class ProtocolError(VimuError):
     """A 0x0E5 exchange failed."""
 

@@ -1,7 +1,7 @@
 """Every frame the board sends or receives, encoded and decoded through cantools and ``dbc/vimu.dbc``.
 
-The DBC defines the output frames at the default base ID 0x100 (``IMU_Accel`` = base+0 ... ``IMU_StatusTasks`` =
-base+4). When the configured base ID moves, every output frame moves by the same offset; ``IMU_Config`` (0x0E5,
+The DBC defines the output frames at the default base ID 0x100 (``IMU_Accel`` = base+0 ... ``SIM_HostStatus`` =
+base+7). When the configured base ID moves, every output frame moves by the same offset; ``IMU_Config`` (0x0E5,
 reserved by the datasheet) and the emulated pin frame ``SIM_Pins`` never move.
 """
 from __future__ import annotations
@@ -16,8 +16,16 @@ import dbc
 
 DBC_BASE_ID = 0x100
 CONFIG_ID = 0x0E5
-OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_StatusTasks")
+OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_StatusTasks", "IMU_Mag", "IMU_MagRaw",
+                "SIM_HostStatus")
 FIXED_NAMES = ("IMU_Config", "SIM_Pins")
+
+
+def resolution_digits(scale: float) -> int:
+    """The decimals a signal's resolution has (0.01 -> 2, 0.042 -> 3, 1 -> 0): physical values are rounded to
+    them, so that 68 x 0.1 reads 6.8, not 6.800000000000001."""
+    text = f"{float(scale):.12f}".rstrip("0")
+    return len(text.split(".")[1]) if "." in text else 0
 
 
 def decode_raw(message: Message, data: bytes) -> dict[str, Any]:
@@ -43,6 +51,12 @@ class Frames:
     def __init__(self, base_id: int = DBC_BASE_ID, database: Database | None = None) -> None:
         self.db = database if database is not None else dbc.load()
         self._msgs: dict[str, Message] = {m.name: m for m in self.db.messages}
+        # the decimals of each scaled integer signal, for rounding decoded values (floats are left as they are)
+        self._digits: dict[str, dict[str, int]] = {
+            m.name: {s.name: resolution_digits(float(s.scale)) for s in m.signals
+                     if not s.is_float and float(s.scale) != 1.0}
+            for m in self.db.messages
+        }
         # signal ranges for clamping (saturating) before a strict encode
         self._limits: dict[str, dict[str, tuple[float, float]]] = {
             m.name: {
@@ -118,4 +132,7 @@ class Frames:
                             allow_truncated=False)
         if not isinstance(values, dict):
             raise TypeError(f"{msg.name} is a container message")
+        if scaling:
+            digits = self._digits[msg.name]
+            values = {k: round(v, digits[k]) if k in digits and isinstance(v, float) else v for k, v in values.items()}
         return Decoded(msg.name, values, message)

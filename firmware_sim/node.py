@@ -12,7 +12,8 @@ The three tasks of each cycle (thesis section 3.6):
    the GPS and magnetometer readings are held back by the same (in whole cycles) so the filter sees one instant,
    and its output is advanced by the delay with the Euler rates of eq. 2.2.
 3. ``transmit``: serve the 0x0E5 requests that arrived (the CAN RX FIFO), then send the accel, gyro and angle
-   frames, and the two status frames at 10 Hz.
+   frames, the magnetometer frames (compensated and raw) when the board has one, and the status frames at 10 Hz
+   (the emulator's own ``SIM_HostStatus`` among them: host stalls, counted apart from the firmware's overruns).
 """
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ from firmware_sim.scenarios.base import Truth
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
 from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg
@@ -50,7 +52,8 @@ def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Atti
     p, q, r = (float(v) * DEG for v in gyro_dps)
     sf, cf, ct = math.sin(phi), math.cos(phi), math.cos(theta)
     a = q * sf + r * cf
-    return Attitude(att.roll + delay_s * (p + a * math.tan(theta)) * RAD, att.pitch + delay_s * (q * cf - r * sf) * RAD,
+    return Attitude(wrap_deg(att.roll + delay_s * (p + a * math.tan(theta)) * RAD),
+                    att.pitch + delay_s * (q * cf - r * sf) * RAD,
                     wrap_deg(att.yaw + delay_s * a / ct * RAD), att.valid, att.fallback)
 
 STATUS_PERIOD_NS = 100_000_000
@@ -95,7 +98,11 @@ class Node:
         self.rx_errors = 0
         self._last_send_error_ns: int | None = None
         self._angle_counter = 0
+        self._mag_counter = 0
         self._status_counter = 0
+        #: this cycle's magnetometer reading: raw (uT, as the registers give it) and hard-iron compensated
+        self.mag_raw: np.ndarray | None = None
+        self.mag_comp: np.ndarray | None = None
         self._next_status_ns = clock.now_ns()
         self._prev_sample_t: float | None = None
         self._zero_buf: deque[np.ndarray] = deque(maxlen=ZERO_SAMPLES)
@@ -156,6 +163,7 @@ class Node:
         self._lag_comp = bool(cfg.raw["LagCompensation"])
         self._mag_offset = np.array([cfg.value("mag-offset-x"), cfg.value("mag-offset-y"), cfg.value("mag-offset-z")],
                                     dtype=float)
+        self._mag_field_norm = math.sqrt(sum(float(cfg.value(f"mag-field-{a}")) ** 2 for a in "ned"))
         self.config_crc = cfg.crc16()
 
     @staticmethod
@@ -189,8 +197,9 @@ class Node:
         if len(self._zero_buf) < ZERO_SAMPLES:
             raise ConfigError(f"zero needs {ZERO_SAMPLES} samples, {len(self._zero_buf)} so far")
         mean = np.mean(np.array(self._zero_buf), axis=0)
-        self.config.zero_accel = [float(v) for v in mean[:3] - np.array([0.0, 0.0, -1.0])]
-        self.config.zero_gyro = [float(v) for v in mean[3:]]
+        # float32, as the board stores them (and as ZeroOffset reads them back)
+        self.config.zero_accel = [float(np.float32(v)) for v in mean[:3] - np.array([0.0, 0.0, -1.0])]
+        self.config.zero_gyro = [float(np.float32(v)) for v in mean[3:]]
         self.apply_config()
         log.info("zero offsets captured: accel %s g, gyro %s deg/s", self.config.zero_accel, self.config.zero_gyro)
 
@@ -229,6 +238,7 @@ class Node:
         self._zero_buf.append(phys)
         out = phys - self._zero6
         mag = None if r.mag_ut is None else r.mag_ut - self._mag_offset  # hard-iron compensation (thesis 3.8)
+        self.mag_raw, self.mag_comp = r.mag_ut, mag
         gps = r.gps_vel
         if self._lag_comp and r.delay_s:
             # the low-pass makes the IMU readings lag by its group delay; the GPS and the magnetometer do not: hold
@@ -266,6 +276,8 @@ class Node:
         self._send(f.encode("IMU_Angles", {
             "Roll": a.roll, "Pitch": a.pitch, "Yaw": a.yaw, "AngleFilter": self.filter.code,
             "AngleValid": int(a.valid), "AngleFallback": int(a.fallback), "AngleCounter": self._angle_counter}))
+        if self.board.mag is not None:
+            self._send_mag()
         now = self.clock.now_ns()
         if now >= self._next_status_ns:
             self._next_status_ns += STATUS_PERIOD_NS
@@ -333,6 +345,27 @@ class Node:
             return
         self.frames_sent += 1
 
+    def _send_mag(self) -> None:
+        raw, comp = self.mag_raw, self.mag_comp
+        self._mag_counter = (self._mag_counter + 1) & 0xFF
+        if raw is None or comp is None:
+            zero = {"MagX": 0.0, "MagY": 0.0, "MagZ": 0.0}
+            self._send(self.frames.encode("IMU_Mag", {**zero, "MagValid": 0, "MagSaturated": 0, "MagDisturbed": 0,
+                                                      "MagCounter": self._mag_counter}))
+            return
+        mx, my, mz = comp.tolist()
+        limit = 327.67
+        norm = math.sqrt(mx * mx + my * my + mz * mz)
+        ref = self._mag_field_norm
+        self._send(self.frames.encode("IMU_Mag", {
+            "MagX": mx, "MagY": my, "MagZ": mz, "MagValid": 1,
+            "MagSaturated": int(max(abs(mx), abs(my), abs(mz)) > limit),
+            "MagDisturbed": int(ref > 0 and abs(norm - ref) > 0.2 * ref), "MagCounter": self._mag_counter}))
+        rx, ry, rz = raw.tolist()
+        self._send(self.frames.encode("IMU_MagRaw", {
+            "MagRawX": rx, "MagRawY": ry, "MagRawZ": rz,
+            "MagRawSaturated": int(max(abs(rx), abs(ry), abs(rz)) >= MAG_FULL_SCALE_UT), "MagRawCounter": self._mag_counter}))
+
     def _send_status(self, now: int) -> None:
         st = self.scheduler.stats
         code = self.filter.code if self.filter is not None else 0
@@ -348,6 +381,9 @@ class Node:
         self._send(self.frames.encode("IMU_StatusTasks", {
             "TaskReadTime": tasks.get("read", 0) * 1e-6, "TaskFilterTime": tasks.get("filter", 0) * 1e-6,
             "TaskTransmitTime": tasks.get("transmit", 0) * 1e-6, "ConfigCrc": self.config_crc}))
+        self._send(self.frames.encode("SIM_HostStatus", {
+            "HostStallCount": min(st.host_stalls, 65535), "HostStallLast": st.last_host_stall_ns * 1e-6,
+            "HostStallMax": st.max_host_stall_ns * 1e-6, "HostLatenessMax": st.max_lateness_ns * 1e-6}))
 
     # --- running ---------------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, cycles: int | None = None,

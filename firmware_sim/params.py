@@ -16,7 +16,7 @@ from cantools.database.can import Signal
 
 import dbc
 from firmware_sim.errors import ConfigError
-from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES
+from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, resolution_digits
 
 CONFIG_MESSAGE = "IMU_Config"
 #: first ID after the output block, and the emulated pin frame: the base ID must keep clear of them
@@ -103,9 +103,11 @@ class Param:
         return raw
 
     def from_raw(self, raw: int) -> float:
+        """The physical value, rounded to the resolution's decimals (0.1 x 68 is 6.8)."""
         sig = self.dbc_signal
-        value = raw * self.scale + float(sig.offset)
-        return int(value) if self.scale == 1 and float(sig.offset) == 0 else value
+        if self.scale == 1 and float(sig.offset) == 0:
+            return int(raw)
+        return round(raw * self.scale + float(sig.offset), resolution_digits(self.scale))
 
     def check_raw(self, raw: int) -> None:
         """Raise ParamError unless ``raw`` is a value this parameter may take."""
@@ -118,7 +120,7 @@ class Param:
             lo, hi = self.minimum, self.maximum
             tol = self.scale / 2
             if not (lo - tol <= value <= hi + tol):
-                raise ParamError(f"{self.name}: {value:g} {self.unit} is outside {lo:g}..{hi:g} {self.unit}".rstrip())
+                raise ParamError(f"{self.name}: {self.format_raw(raw)} is outside {self.describe_range()}")
         if self.check is not None:
             self.check(raw)
 

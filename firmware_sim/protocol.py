@@ -7,11 +7,12 @@ command's own signals; all named in the DBC. Every request gets exactly one resp
 * a parameter command (``CanBaseId`` ... ``MagOffsetZ``) reads or writes that parameter; the response carries the
   value (the new one after a write, the unchanged one after a NACK);
 * ``TempComp`` reads or writes one coefficient of eq. 3.15, addressed by quantity, axis, range and coefficient;
+* ``ZeroOffset`` reads or writes one zero offset (what ``Zero`` captured), addressed by quantity and axis;
 * ``Unlock`` (with the key), ``Lock``, ``Save`` (to non-volatile memory), ``Defaults`` (restore the defaults in
   RAM; ``Save`` makes them permanent), ``Reset`` (reboot: reload the store, apply the bit rate, lock), ``Zero``
   (capture the current offsets), ``Identify`` (firmware and protocol version).
 
-Writes (parameter and TempComp writes, Save, Defaults, Zero) need an Unlock first; the lock returns on Reset, on
+Writes (parameter, TempComp and ZeroOffset writes, Save, Defaults, Zero) need an Unlock first; the lock returns on Reset, on
 Lock, and :data:`LOCK_TIMEOUT_S` after the last accepted write or unlock. Unknown command, wrong DLC, out-of-range
 value, write while locked: NACK, and nothing changes. A request the node cannot parse at all is answered with
 ``Command=Invalid`` and the rejected command byte.
@@ -177,6 +178,8 @@ class ConfigServer:
             return self._reply(command, write=1, values={p.signal: raw})
         if name == "TempComp":
             return self._tempcomp(command, req, write, now_ns)
+        if name == "ZeroOffset":
+            return self._zero_offset(command, req, write, now_ns)
         if name == "Unlock":
             key = int(req["UnlockKey"])
             if key != UNLOCK_KEY:
@@ -215,6 +218,26 @@ class ConfigServer:
             return self._reply(command, "NotSupported", values=filler_values(command))
         self._touch(now_ns)
         return self._reply(command)
+
+    def _zero_offset(self, command: int, req: dict[str, Any], write: int, now_ns: int) -> can.Message:
+        q, a = int(req["ZoQuantity"]), int(req["ZoAxis"])
+        addr = {"ZoQuantity": q, "ZoAxis": a}
+        cfg = self.device.config
+        if a >= len(TC_AXES):
+            return self._reply(command, "OutOfRange", write, {**addr, "ZoValue": 0.0})
+        offsets = cfg.zero_accel if q == 0 else cfg.zero_gyro
+        current = offsets[a]
+        if not write:
+            return self._reply(command, values={**addr, "ZoValue": current})
+        if not self.unlocked(now_ns):
+            return self._reply(command, "Locked", 1, {**addr, "ZoValue": current})
+        try:
+            cfg.set_zero(TC_QUANTITIES[q], a, float(req["ZoValue"]))
+        except ParamError:
+            return self._reply(command, "OutOfRange", 1, {**addr, "ZoValue": current})
+        self.device.apply_config()
+        self._touch(now_ns)
+        return self._reply(command, write=1, values={**addr, "ZoValue": offsets[a]})
 
     def _tempcomp(self, command: int, req: dict[str, Any], write: int, now_ns: int) -> can.Message:
         q, a, r, c = int(req["TcQuantity"]), int(req["TcAxis"]), int(req["TcRange"]), int(req["TcCoef"])

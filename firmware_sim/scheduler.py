@@ -11,6 +11,12 @@ it and runs the three tasks in order, timing each one.
   Tasks that always take 35 ms therefore run every 35 ms, and the frames come out at that stretched rate.
 * The cycle time reported is the start-to-start period, what a CAN sniffer sees; lateness is the start's delay
   after the tick it serves.
+* Overruns are the firmware's or the host's. The firmware's own execution time of a cycle is what the clock counts
+  as work (``Clock.work_ns``: the thread's CPU time plus any emulated cost on the real clock, all of it on the
+  virtual clock); the host's time is the rest: the sleep's overshoot past the planned start, and the tasks' wall
+  time beyond their work (the host preempted the process). An overrunning cycle that would have ended within its
+  budget without the host's time is a host stall (``host_stalls``), not a firmware overrun (``overruns``, the
+  status frame's OverrunCount): the board itself would not have overrun.
 
 The loop is the same under the real and the virtual clock; a cost model can add emulated execution time per task
 (a slower CPU than the host), which the clock consumes.
@@ -31,7 +37,13 @@ CostModel = Callable[[str], int]
 @dataclass
 class CycleStats:
     cycles: int = 0
+    #: cycles that overran because of the firmware's own execution time
     overruns: int = 0
+    #: cycles that overran only because of the host (sleep overshoot, preemption)
+    host_stalls: int = 0
+    last_host_stall_ns: int = 0
+    max_host_stall_ns: int = 0
+    max_lateness_ns: int = 0
     last_period_ns: int = 0
     max_period_ns: int = 0
     last_busy_ns: int = 0
@@ -42,6 +54,8 @@ class CycleStats:
 
     def reset_max(self) -> None:
         self.max_period_ns = 0
+        self.max_host_stall_ns = 0
+        self.max_lateness_ns = 0
 
 
 class Scheduler:
@@ -71,8 +85,10 @@ class Scheduler:
         if self.next_tick_ns is None:
             self.next_tick_ns = self._start_at_ns = clock.now_ns()
         tick = self.next_tick_ns
-        clock.sleep_until_ns(self._start_at_ns)
+        planned = self._start_at_ns
+        clock.sleep_until_ns(planned)
         start = clock.now_ns()
+        work0 = clock.work_ns()
         self.cycle_start_ns = start
         task_ns = self.stats.last_task_ns
         for name, task in self.tasks:
@@ -82,10 +98,13 @@ class Scheduler:
                 clock.consume_ns(self.cost_model(name))
             task_ns[name] = clock.now_ns() - t0
         end = clock.now_ns()
+        work = clock.work_ns() - work0
         st = self.stats
         st.cycles += 1
         st.last_busy_ns = end - start
         st.last_lateness_ns = start - tick
+        if start - tick > st.max_lateness_ns:
+            st.max_lateness_ns = start - tick
         if self._prev_start_ns is not None:
             period = start - self._prev_start_ns
             st.last_period_ns = period
@@ -97,7 +116,14 @@ class Scheduler:
         if end <= tick + p:
             self.next_tick_ns = self._start_at_ns = tick + p
         else:  # overrun: the flag of the last tick that passed is pending, start at once
-            st.overruns += 1
+            host = max(0, start - planned) + max(0, end - start - work)
+            if end - host <= tick + p:  # the board would have made it: the host stalled
+                st.host_stalls += 1
+                st.last_host_stall_ns = host
+                if host > st.max_host_stall_ns:
+                    st.max_host_stall_ns = host
+            else:
+                st.overruns += 1
             self.next_tick_ns = tick + (end - tick) // p * p
             self._start_at_ns = end
         if self.on_cycle is not None:

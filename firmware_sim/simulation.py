@@ -40,6 +40,7 @@ class SimResult:
             return None
         keep = self.t >= after_s
         e = self.est[keep] - self.true[keep]
+        e[:, 0] = (e[:, 0] + 180.0) % 360.0 - 180.0  # roll and yaw wrap (the board may turn upside down)
         e[:, 2] = (e[:, 2] + 180.0) % 360.0 - 180.0
         return e
 
@@ -101,7 +102,7 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
         fb[k] = a.fallback
         tr = node.truth
         if tr is not None:
-            true[k] = (tr.euler[0] * RAD, tr.euler[1] * RAD, wrap_deg(tr.euler[2] * RAD))
+            true[k] = (wrap_deg(tr.euler[0] * RAD), tr.euler[1] * RAD, wrap_deg(tr.euler[2] * RAD))
         elif node.scenario.recorded:
             e = node.scenario.sample(s.t).euler
             true[k] = (e[0] * RAD, e[1] * RAD, wrap_deg(e[2] * RAD))

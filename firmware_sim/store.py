@@ -7,12 +7,19 @@ the directory, so a kill at any moment leaves either the old or the new image, n
 At load: a missing file gives the defaults; a corrupt one (unreadable JSON, wrong format, CRC mismatch, a value out
 of range) gives the defaults, a clear log line, and the corrupt file moved aside as ``<name>.corrupt-<time>``, so
 the next save never silently overwrites the only copy.
+
+One node, one EEPROM: the default file is named after the node's identity, the bus it is on (interface and channel)
+and an optional node ID (``default_path``), so that nodes on different buses, or with different IDs on one bus,
+never share a store. A running node holds an exclusive lock on its store (``acquire``: ``flock`` on
+``<name>.lock``, which records the holder's PID): a second process on the same store is refused.
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
+import re
 import tempfile
 import time
 import zlib
@@ -20,16 +27,30 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from firmware_sim.config import Config
-from firmware_sim.errors import ConfigError, StoreError
+from firmware_sim.errors import ConfigError, StoreError, StoreLockedError
 
 FORMAT_VERSION = 1
 log = logging.getLogger("vimu.store")
 
 
-def default_path() -> Path:
+def data_dir() -> Path:
     import platformdirs
 
-    return Path(platformdirs.user_data_dir("vimu", appauthor=False)) / "eeprom.json"
+    return Path(platformdirs.user_data_dir("vimu", appauthor=False))
+
+
+def _safe(part: object) -> str:
+    """A file-name-safe form of an interface, channel or node ID (``239.74.163.2`` stays, ``/dev/x`` -> ``_dev_x``)."""
+    return re.sub(r"[^A-Za-z0-9.+-]+", "_", str(part)).strip("_") or "_"
+
+
+def default_path(interface: str | None = None, channel: object = None, node_id: str | None = None) -> Path:
+    """The node's own store in the user's data directory: ``eeprom-<interface>-<channel>[-<node id>].json``
+    (``eeprom.json`` with no identity at all)."""
+    if interface is None:
+        return data_dir() / "eeprom.json"
+    name = f"eeprom-{_safe(interface)}-{_safe(channel)}" + (f"-{_safe(node_id)}" if node_id else "")
+    return data_dir() / f"{name}.json"
 
 
 @dataclass
@@ -45,6 +66,46 @@ class NvStore:
 
     def __init__(self, path: str | os.PathLike[str] | None = None) -> None:
         self.path = Path(path) if path is not None else default_path()
+        self._lock_fd: int | None = None
+
+    # --- one process per store -------------------------------------------------------------------------------
+    @property
+    def lock_path(self) -> Path:
+        return self.path.with_name(self.path.name + ".lock")
+
+    def acquire(self) -> None:
+        """Take the store for this process (exclusive ``flock`` on ``<name>.lock``, released when the process ends
+        or on ``release``). Raises StoreLockedError when another process holds it. Where no lock file can be
+        created (a read-only directory) the node runs unlocked, with an error in the log: it cannot save there
+        anyway, and its Save answers StoreFailed."""
+        if self._lock_fd is not None:
+            return
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:  # a read-only place: no lock, and no Save either (it answers StoreFailed)
+            log.error("cannot lock the configuration store %s (%s): running on it without the lock; a Save will "
+                      "fail", self.path, exc.strerror or exc)
+            return
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = ""
+            try:
+                pid = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+                holder = f" (pid {pid})" if pid.isdigit() else ""
+            finally:
+                os.close(fd)
+            raise StoreLockedError(f"the configuration store {self.path} is in use by another node{holder}; give "
+                                   f"this one its own with --node-id NAME or --config-store PATH") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def release(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor drops the flock
+            self._lock_fd = None
 
     def load(self) -> LoadResult:
         try:

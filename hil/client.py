@@ -126,6 +126,17 @@ class ConfigClient:
     def tc_get(self, quantity: str, range_value: int, axis: str, coef: str) -> float:
         return float(self.request("TempComp", self.tc_address(quantity, range_value, axis, coef))["TcValue"])
 
+    def zero_get(self, quantity: str, axis: str) -> float:
+        """One zero offset (g or deg/s) as the node holds it (float32)."""
+        addr = {"ZoQuantity": TC_QUANTITIES.index(quantity), "ZoAxis": TC_AXES.index(axis)}
+        return float(self.request("ZeroOffset", addr)["ZoValue"])
+
+    def zero_set(self, quantity: str, axis: str, value: float, unlock: bool = True) -> float:
+        if unlock:
+            self.unlock()
+        addr = {"ZoQuantity": TC_QUANTITIES.index(quantity), "ZoAxis": TC_AXES.index(axis)}
+        return float(self.request("ZeroOffset", {**addr, "ZoValue": float(value)}, write=True)["ZoValue"])
+
     def tc_set(self, quantity: str, range_value: int, axis: str, coef: str, value: float,
                unlock: bool = True) -> float:
         if unlock:

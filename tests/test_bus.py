@@ -82,4 +82,4 @@ def test_programs_print_the_bus_and_fail_cleanly_without_one(tmp_path: Path) -> 
                         "--config-store", str(tmp_path / "ee.json"), "--quiet"],
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.startswith("vimu run: bus virtual channel x (command line)")
+    assert r.stderr.startswith("vimu run: bus virtual channel x (command line)") and not r.stdout

@@ -23,6 +23,9 @@ import numpy as np
 import pytest
 
 from firmware_sim import calibration as cal
+from firmware_sim import scenarios
+from firmware_sim.scenarios.base import Scenario
+from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.clock import RealClock, VirtualClock
 from firmware_sim.kinematics import rotation_ned_to_body
 from firmware_sim.node import Node
@@ -237,11 +240,12 @@ def run_cli(*argv: str) -> tuple[int, str, str]:
 
 
 @contextmanager
-def node_on_virtual_bus(store: NvStore | None) -> Iterator[tuple[Node, str]]:
+def node_on_virtual_bus(store: NvStore | None, scenario: Scenario | None = None,
+                        board: SensorBoard | None = None) -> Iterator[tuple[Node, str]]:
     channel = f"calib-{uuid.uuid4().hex}"
     stop = threading.Event()
     with can.Bus(interface="virtual", channel=channel) as port:
-        node = Node(RealClock(), port=port, store=store, scenario=Static(), seed=0)
+        node = Node(RealClock(), port=port, store=store, scenario=scenario or Static(), seed=0, board=board)
         thread = threading.Thread(target=node.run, kwargs={"should_stop": stop.is_set}, daemon=True)
         thread.start()
         try:
@@ -252,20 +256,47 @@ def node_on_virtual_bus(store: NvStore | None) -> Iterator[tuple[Node, str]]:
             assert not thread.is_alive()
 
 
-def test_upload_mag_offsets_over_a_virtual_bus(tmp_path: Path) -> None:
+def test_mag_calibration_round_trip_through_the_bus(tmp_path: Path) -> None:
+    """The node's own magnetometer (its hard iron) is what the calibration sees: the tool records the node's
+    IMU_MagRaw frames while it runs the magcal scenario, fits, uploads, and the node's compensated frames then
+    show the Earth field's sphere about 0."""
     store = NvStore(tmp_path / "ee.json")
-    with node_on_virtual_bus(store) as (node, channel):
-        code, out, err = run_cli("mag", "--json", "--upload", "-i", "virtual", "-c", channel)
+    board = SensorBoard.default(np.random.default_rng(SEED), hard_iron=HARD_IRON)
+    with node_on_virtual_bus(store, scenarios.make("magcal", seed=SEED), board) as (node, channel):
+        code, out, err = run_cli("mag", "--json", "--upload", "--duration", "12", "--verify", "3",
+                                 "-i", "virtual", "-c", channel)
+        compensated = node.mag_comp
     assert code == 0, err
     assert f"bus virtual channel {channel}" in err
     result = json.loads(out)
     assert result["upload"] == {"written": 3, "verified": True, "saved": True}
+    assert result["samples"] > 1000  # 12 s of 100 Hz frames
     offsets = result["offsets"]
     assert np.max(np.abs(np.array(list(offsets.values())) - HARD_IRON)) < 0.5
     for name, value in offsets.items():
         assert node.config.value(name) == pytest.approx(value, abs=1e-9)
     saved = store.load().config
     assert [saved.value(n) for n in offsets] == pytest.approx(list(offsets.values()), abs=1e-9)
+    # before: the uncompensated hard iron (|h| = 88 uT) spreads |m| far off the 47 uT field; after: noise only
+    assert result["offsets_before"] == {"mag-offset-x": 0.0, "mag-offset-y": 0.0, "mag-offset-z": 0.0}
+    assert result["residual_before"] > 20.0 and result["residual_after"] < 1.0
+    assert compensated is not None and abs(np.linalg.norm(compensated) - np.linalg.norm(FIELD)) < 2.0
+
+
+def test_mag_calibration_of_a_board_at_rest_is_not_uploaded(tmp_path: Path) -> None:
+    """A board that was not turned gives a blob, not a sphere: its fit (the Earth field as the 'hard iron')
+    must never reach the node."""
+    with node_on_virtual_bus(NvStore(tmp_path / "ee.json")) as (node, channel):
+        code, out, err = run_cli("mag", "--upload", "--duration", "1.5", "-i", "virtual", "-c", channel)
+    assert code == 1
+    assert "not uploaded" in err and "--scenario magcal" in err
+    assert [node.config.value(f"mag-offset-{a}") for a in "xyz"] == [0.0, 0.0, 0.0]
+
+
+def test_mag_calibration_of_the_emulated_board_is_never_uploaded() -> None:
+    code, out, err = run_cli("mag", "--emulated", "--upload", "-i", "virtual", "-c", f"none-{uuid.uuid4().hex}")
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "not the node's" in err
 
 
 def test_upload_temperature_compensation_over_a_virtual_bus(tmp_path: Path) -> None:
@@ -290,20 +321,22 @@ def test_upload_temperature_compensation_over_a_virtual_bus(tmp_path: Path) -> N
 
 def test_upload_nack_is_exit_1_in_words() -> None:
     with node_on_virtual_bus(None) as (node, channel):  # no non-volatile store: Save is refused
-        code, out, err = run_cli("mag", "--upload", "-i", "virtual", "-c", channel)
+        code, out, err = run_cli("temp", "--upload", "-i", "virtual", "-c", channel)
     assert code == 1
     assert "NACK 8 (StoreFailed)" in err
-    assert node.config.value("mag-offset-x") != 0.0  # written before the Save
+    assert any(node.config.tc_get("accel", 2, a, 3) != 0.0 for a in range(3))  # written before the Save
 
 
-def test_upload_without_a_node_is_exit_1() -> None:
-    code, out, err = run_cli("mag", "--upload", "--timeout", "0.2", "-i", "virtual", "-c", f"empty-{uuid.uuid4().hex}")
+@pytest.mark.parametrize("kind,command", [("temp", "Unlock"), ("mag", "MagOffsetX")])
+def test_upload_without_a_node_is_exit_1(kind: str, command: str) -> None:
+    code, out, err = run_cli(kind, "--upload", "--timeout", "0.2", "-i", "virtual", "-c", f"empty-{uuid.uuid4().hex}")
     assert code == 1
-    assert "no response to Unlock" in err
+    assert f"no response to {command}" in err
 
 
 @pytest.mark.parametrize("argv,message", [
     (("mag", "--hard-iron", "1,2"), "--hard-iron"),
+    (("mag", "--emulated", "--duration", "0"), "--duration"),
     (("mag", "--hard-iron", "1,x,3"), "--hard-iron"),
     (("mag", "--soft-iron", "1,0,0,0,1,0,0,0"), "--soft-iron"),
     (("temp", "--scenario-duration", "-5"), "--scenario-duration"),
@@ -358,7 +391,7 @@ def test_text_output_lists_the_tempcomp_values() -> None:
 
 
 def test_cli_soft_iron_and_ellipsoid_centre() -> None:
-    code, out, err = run_cli("mag", "--json", "--scenario-duration", "30", "--hard-iron", "10,-20,30",
+    code, out, err = run_cli("mag", "--emulated", "--json", "--scenario-duration", "30", "--hard-iron", "10,-20,30",
                              "--soft-iron", "1.1,0.05,0,0.05,0.95,0,0,0,1", "--fit", "ellipsoid")
     assert code == 0, err
     result = json.loads(out)
@@ -373,9 +406,9 @@ def test_plot(tmp_path: Path) -> None:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
-        code, out, err = run_cli("mag", "--plot", str(out_png))
+        code, out, err = run_cli("mag", "--emulated", "--plot", str(out_png))
         assert code == 2 and "--plot needs matplotlib" in err and not out_png.exists()
     else:
-        code, out, err = run_cli("mag", "--plot", str(out_png))
+        code, out, err = run_cli("mag", "--emulated", "--plot", str(out_png))
         assert code == 0, err
         assert out_png.stat().st_size > 1000

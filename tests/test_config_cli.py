@@ -25,8 +25,11 @@ def node(tmp_path: Path):  # type: ignore[no-untyped-def]
 def test_list_reads_every_parameter(node: NodeProcess) -> None:
     r = _vimu(node.group, "--json", "list")
     assert r.returncode == 0, r.stderr
-    rows = json.loads(r.stdout)
+    doc = json.loads(r.stdout)
+    rows = doc["params"]
     assert [row["name"] for row in rows] == [p.name for p in params.PARAMS]
+    assert doc["zero"] == {"accel": [0.0, 0.0, 0.0], "gyro": [0.0, 0.0, 0.0]}
+    assert set(doc["tempcomp"]["accel"]) == {"8"} and set(doc["tempcomp"]["gyro"]) == {"250"}  # the active ranges
     by = {row["name"]: row for row in rows}
     assert by["accel-range"]["text"] == "8g" and by["accel-range"]["default"] == "8g"
     assert by["bitrate"]["effect"] == "reset" and by["rate"]["unit"] == "Hz" and by["can-id"]["text"] == "0x100"

@@ -31,16 +31,35 @@ def _group() -> str:
     return f"239.74.{random.randint(164, 243)}.{random.randint(1, 250)}"
 
 
+def wait_for_line(path: Path, needle: str, proc: subprocess.Popen, timeout: float = 20.0) -> str:
+    """The first line of the log file ``path`` holding ``needle``, once the process wrote it (AssertionError after
+    ``timeout`` seconds or when the process ended first)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for line in path.read_text().splitlines():
+            if needle in line:
+                return line + "\n"
+        if proc.poll() is not None:
+            raise AssertionError(f"the process ended ({proc.returncode}) before {needle!r}: {path.read_text()}")
+        time.sleep(0.02)
+    raise AssertionError(f"no {needle!r} within {timeout} s: {path.read_text()}")
+
+
 class NodeProcess:
+    """``python -m firmware_sim`` on a group of its own; its stderr (the banner, the log) in a file beside the
+    store. Ready when the banner says which bus and store it uses."""
+
     def __init__(self, group: str, store: Path, *extra: str) -> None:
         self.group = group
         env = {**os.environ, "PYTHONPATH": str(REPO)}
-        self.log = open(store.parent.parent / f"{store.parent.name}-{store.stem}.log", "w")
+        self.log_path = store.parent.parent / f"{store.parent.name}-{store.stem}.log"
+        self.log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
              "--quiet", *extra], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
         assert self.proc.stdout is not None
-        self.banner = self.proc.stdout.readline()
+        self.banner = wait_for_line(self.log_path, "vimu run: bus ", self.proc)
+        wait_for_line(self.log_path, "vimu run: configuration store ", self.proc)
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
         if self.proc.poll() is None:

@@ -175,8 +175,9 @@ def test_cli_monitor_json_against_a_node(tmp_path: Path) -> None:
         [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store",
          str(tmp_path / "ee.json"), "--quiet"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=log, text=True)
     try:
-        assert node.stdout is not None
-        node.stdout.readline()  # the banner: the node is up
+        from test_crossprocess import wait_for_line
+
+        wait_for_line(tmp_path / "node.log", "vimu run: configuration store ", node)  # the banner: the node is up
         r = _monitor("-i", "udp_multicast", "-c", group, "--duration", "2", "--json")
     finally:
         node.send_signal(signal.SIGKILL)

@@ -150,14 +150,22 @@ def test_ride_seeds_are_reproducible_and_vary_the_track() -> None:
     a, b, c = Ride(seed=5), Ride(seed=5), Ride(seed=6)
     np.testing.assert_array_equal(grid(a), grid(b))
     assert a.plan == b.plan
-    assert grid(a).shape == grid(c).shape and not np.allclose(grid(a), grid(c))
-    assert not np.allclose(a.position_ned, c.position_ned)
+    n = min(len(grid(a)), len(grid(c)))
+    assert not np.allclose(grid(a)[:n], grid(c)[:n])
+    assert not np.allclose(a.position_ned[:n], c.position_ned[:n])
+    # the laps after the first are seeded too: the same seed rides the same track for ever
+    for t in (a.lap_end + 7.3, 1000.0):
+        sa, sb, sc = a.sample(t), b.sample(t), c.sample(t)
+        np.testing.assert_array_equal(sa.euler, sb.euler)
+        np.testing.assert_array_equal(sa.velocity, sb.velocity)
+        assert not np.allclose(sa.velocity, sc.velocity)
+    assert a.plans[1] == b.plans[1] and len(a.plans) >= 8
 
 
-def test_ride_duration_and_clamping() -> None:
+def test_ride_duration_and_interpolation() -> None:
     ride = Ride(seed=0, duration=30.0)
     assert ride.duration == 30.0 and ride.sample(30.0).t == 30.0
-    np.testing.assert_array_equal(ride.sample(1e6).euler, ride.sample(30.0).euler)
+    assert 30.0 <= ride.lap_end < 60.0  # the first lap ends on a straight after its last element
     np.testing.assert_array_equal(ride.sample(-1.0).omega, ride.sample(0.0).omega)
     # interpolation, not indexing: halfway between two grid points
     s0, s1, sm = ride.sample(10.0), ride.sample(10.001), ride.sample(10.0005)

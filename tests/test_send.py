@@ -135,9 +135,11 @@ def test_bad_input_exit_2_nothing_sent(argv: list[str], needle: str, capsys: pyt
     assert io.out == ""
 
 
-def test_debug_shows_traceback() -> None:
-    with pytest.raises(ValueError, match="DLC > 8"):
-        cli.main(["--debug", "send", "-i", "virtual", "-c", _channel(), "0E5#010203040506070809"])
+def test_debug_shows_traceback_and_keeps_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["--debug", "send", "-i", "virtual", "-c", _channel(), "0E5#010203040506070809"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and "DLC > 8" in err
+    assert err.strip().splitlines()[-1].startswith("vimu send: error: malformed frame")
 
 
 def test_no_bus_exit_2(capsys: pytest.CaptureFixture[str]) -> None:

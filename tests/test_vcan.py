@@ -198,7 +198,7 @@ class NodeProcess:
                 f"--- node stderr\n{self.stderr_path.read_text(errors='replace')}")
 
     def bus_line(self) -> str:
-        lines = [ln for ln in self.stdout_path.read_text().splitlines() if ln.startswith("vimu run: bus ")]
+        lines = [ln for ln in self.stderr_path.read_text(errors="replace").splitlines() if ln.startswith("vimu run: bus ")]
         assert lines, f"the node did not print its bus\n{self.output()}"
         return lines[0]
 

@@ -1,15 +1,25 @@
 """``vimu calibrate``: fit the temperature compensation (eq. 3.15) or the magnetometer's hard iron, and upload it.
 
-    vimu calibrate temp                        # the thermal scenario (0 -> 80 degC at rest) on the emulated board
-    vimu calibrate mag --hard-iron -60,-40,-60 # the magcal scenario (rotated in all directions)
+    vimu run --scenario magcal --hard-iron -60,-40,-60 &   # a board with hard iron, turned in all directions
+    vimu calibrate mag --upload                # records the node's IMU_MagRaw frames, fits, uploads, verifies
+    vimu calibrate mag --emulated --hard-iron -60,-40,-60  # the method on an in-process board, no node
+    vimu calibrate temp --upload               # the thermal scenario (0 -> 80 degC at rest), emulated
     vimu calibrate temp --telemetry sweep.csv --upload -i socketcan -c vcan0
 
-Without --telemetry the data come from the emulated board in virtual time; ``--seed N`` picks the same device
-(offsets, drift) as ``vimu run --seed N``. A telemetry CSV has a header with the columns t, ax, ay, az, gx, gy, gz,
-temp (g, deg/s, degC; a level board at rest) and mx, my, mz (uT) for mag. temp prints the 24 TempComp values
-(quantity, range, axis, coef, float32) and the fit residuals; mag the sphere centre (the mag-offset-x/y/z values),
-its radius and residuals, and an ellipsoid fit (soft iron: reported, there is no parameter for it). --upload
-writes them over 0x0E5 (unlock, write, read back, save).
+mag, by default, calibrates the node on the bus, as the vendor tool does the real board: it records the node's
+raw magnetometer frames (IMU_MagRaw, base+6) and its compensated ones (IMU_Mag, base+5) for ``--duration``
+seconds while the board is turned in all directions (run the node with ``--scenario magcal``), fits a sphere (and an
+ellipsoid) to the raw readings, and prints the centre (the mag-offset-x/y/z values) and the residual before (the
+node's compensated field against the fitted radius, with the offsets it has now). ``--upload`` writes the offsets
+(unlock, write, read back, save), then records ``--verify`` seconds of compensated frames and prints the residual
+after. A fit that covers the sphere poorly is not uploaded.
+
+temp, and mag with ``--emulated``, fit an emulated board in virtual time instead; ``--seed N`` picks the same device
+(offsets, drift) as ``vimu run --seed N``, ``--hard-iron``/``--soft-iron`` its magnetometer. (An emulated
+magnetometer is not the node's: an emulated mag fit is never uploaded.) A telemetry CSV has a header with the
+columns t, ax, ay, az, gx, gy, gz, temp (g, deg/s, degC; a level board at rest) and mx, my, mz (uT) for mag. temp
+prints the 24 TempComp values (quantity, range, axis, coef, float32) and the fit residuals; mag the sphere centre,
+its radius and residuals, and an ellipsoid fit (soft iron: reported, there is no parameter for it).
 
 Exit codes: 0 done; 1 the node answered NACK, did not answer, or read back another value; 2 bad input or no bus.
 """
@@ -23,21 +33,29 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from firmware_sim import argtypes, params, scenarios
 from firmware_sim import calibration as cal
-from firmware_sim import params, scenarios
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.errors import NackError, ProtocolError
+from firmware_sim.frames import DBC_BASE_ID, Frames
 from firmware_sim.params import TC_RANGES
 from firmware_sim.scenarios.base import Scenario
-from firmware_sim.sensors.bm1422 import Bm1422
 from firmware_sim.sensors.bmi160 import drift_at
 from firmware_sim.sensors.board import SensorBoard
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from tools.common import open_bus_or_report
+from hil.recorder import collect
+from tools.common import int_auto, open_bus_or_report
 
 PROG = "vimu calibrate"
 SCENARIO = {"temp": "thermal", "mag": "magcal"}
-DEFAULT_HARD_IRON = "-60,-40,-60"
+#: the hard iron of an emulated magnetometer when none is given: what the thesis measured (uT)
+DEFAULT_HARD_IRON = (-60.0, -40.0, -60.0)
+#: below this sphere coverage the fit is not uploaded (the board was not turned in all directions)
+MIN_COVERAGE = 0.2
+#: fewer raw samples than this are no calibration
+MIN_SAMPLES = 100
+#: the fitted radius must be the Earth field the node expects (parameters mag-field-n/e/d) within this share
+RADIUS_TOLERANCE = 0.3
 
 
 class InputError(ValueError):
@@ -48,16 +66,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="fit the temperature compensation or the magnetometer offsets, and upload",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=("temp", "mag"), help="temp: eq. 3.15 coefficients; mag: hard-iron offsets")
-    p.add_argument("--seed", type=int, default=0, help="the emulated device and scenario (as vimu run --seed)")
-    p.add_argument("--scenario-duration", type=float, metavar="S", help="seconds of the thermal/magcal scenario")
+    p.add_argument("--emulated", action="store_true",
+                   help="mag: fit an in-process emulated board instead of the node on the bus (temp always does)")
+    p.add_argument("--duration", type=argtypes.positive_seconds, default=60.0, metavar="S",
+                   help="mag from the bus: seconds of frames to record (default 60, one magcal lap)")
+    p.add_argument("--verify", type=argtypes.nonnegative_seconds, default=10.0, metavar="S",
+                   help="mag from the bus, after --upload: seconds of compensated frames to check (default 10; 0: "
+                        "no check)")
+    p.add_argument("--base-id", type=int_auto, default=DBC_BASE_ID, metavar="ID",
+                   help="the node's output base ID (parameter can-id; default 0x100)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="the emulated device and scenario (as vimu run --seed)")
+    p.add_argument("--scenario-duration", type=argtypes.positive_seconds, metavar="S",
+                   help="emulated: seconds of the thermal/magcal scenario")
     p.add_argument("--telemetry", metavar="FILE.csv", help="fit recorded readings instead of the emulated board")
     p.add_argument("--accel-range", type=int, default=8, choices=TC_RANGES["accel"], help="g (default 8)")
     p.add_argument("--gyro-range", type=int, default=250, choices=TC_RANGES["gyro"], help="deg/s (default 250)")
-    p.add_argument("--hard-iron", default=DEFAULT_HARD_IRON, metavar="X,Y,Z",
-                   help=f"hard iron of the emulated magnetometer, uT (default {DEFAULT_HARD_IRON})")
-    p.add_argument("--soft-iron", metavar="M11,...,M33",
-                   help="soft-iron matrix of the emulated magnetometer, 9 numbers row by row (default identity)")
-    p.add_argument("--every", type=int, default=10, metavar="N", help="keep every N-th 10 ms sample (default 10)")
+    p.add_argument("--hard-iron", type=argtypes.vector(3, "numbers X,Y,Z"), metavar="X,Y,Z",
+                   help="emulated: hard iron of the magnetometer, uT (default -60,-40,-60, what the thesis measured)")
+    p.add_argument("--soft-iron", type=argtypes.vector(9, "numbers, the matrix row by row"), metavar="M11,...,M33",
+                   help="emulated: soft-iron matrix of the magnetometer, 9 numbers row by row (default identity)")
+    p.add_argument("--every", type=argtypes.count(1), default=10, metavar="N",
+                   help="emulated: keep every N-th 10 ms sample (default 10)")
     p.add_argument("--read-path", choices=("board", "node"), default="board",
                    help="board: the chips' readings directly (fast); node: run the whole firmware in virtual time")
     p.add_argument("--degree", type=int, default=3, choices=(0, 1, 2, 3), help="temp: polynomial degree (default 3)")
@@ -67,7 +96,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plot", metavar="OUT.png", help="plot data and fit (needs matplotlib)")
     p.add_argument("--upload", action="store_true", help="write the result to the node over 0x0E5 and save it")
     add_bus_arguments(p)
-    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="seconds to wait for each response")
+    p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
+                   help="seconds to wait for each response")
     p.set_defaults(func=main)
 
 
@@ -78,27 +108,11 @@ def calibration_scenario(name: str, seed: int = 0, duration: float | None = None
 
 
 def emulated_board(seed: int, hard_iron: np.ndarray, soft_iron: np.ndarray | None = None) -> SensorBoard:
-    """The device ``vimu run --seed N`` emulates (same random stream), with the given magnetometer iron."""
-    rng = np.random.default_rng(seed)
-    board = SensorBoard.default(rng, hard_iron=hard_iron)
-    if soft_iron is not None:
-        assert board.mag is not None
-        board.mag = Bm1422(rng, field_ned=board.mag.field_ned, hard_iron=hard_iron, soft_iron=soft_iron,
-                           white_ut=board.mag.white_ut)
-    return board
+    """The device ``vimu run --seed N --hard-iron ... --soft-iron ...`` emulates (same random stream)."""
+    return SensorBoard.default(np.random.default_rng(seed), hard_iron=hard_iron, soft_iron=soft_iron)
 
 
 # --- helpers ----------------------------------------------------------------------------------------------------
-def _vector(text: str, n: int, option: str) -> np.ndarray:
-    parts = [s for s in text.replace(";", ",").split(",")]
-    try:
-        values = np.array([float(s) for s in parts])
-    except ValueError:
-        raise InputError(f"{option}: {text!r} is not {n} comma-separated numbers") from None
-    if values.size != n or not np.all(np.isfinite(values)):
-        raise InputError(f"{option}: {text!r} is not {n} comma-separated finite numbers")
-    return values
-
 
 def _pyplot() -> Any:
     try:
@@ -310,6 +324,41 @@ def _plot(plt: Any, result: dict[str, Any], rec: cal.Recording, path: str) -> No
     plt.close(fig)
 
 
+def _write(client: ConfigClient, result: dict[str, Any], report: dict[str, Any]) -> int:
+    """Write the result over 0x0E5 (unlock, write, read back, save); 0, or 1 after a one-line error."""
+    client.unlock()
+    mismatches: list[str] = []
+    if result["kind"] == "temp":
+        items = [(u["quantity"], u["range"], u["axis"], u["coef"], u["value"]) for u in result["uploads"]]
+        for q, r, a, c, v in _iter_bar(items, "writing TempComp"):
+            client.tc_set(q, r, a, c, v, unlock=False)
+            report["written"] += 1
+        for q, r, a, c, v in _iter_bar(items, "reading back"):
+            back = client.tc_get(q, r, a, c)
+            if back != v:
+                mismatches.append(f"{q} {r} {a} {c}: wrote {v!r}, read {back!r}")
+    else:
+        raws = [(name, params.get(name).to_raw(value)) for name, value in result["offsets"].items()]
+        for name, raw in raws:
+            client.set_raw(name, raw, unlock=False)
+            report["written"] += 1
+        for name, raw in raws:
+            back = client.get_raw(name)
+            if back != raw:
+                p = params.get(name)
+                mismatches.append(f"{name}: wrote {p.format_raw(raw)}, read {p.format_raw(back)}")
+    if mismatches:
+        report["mismatches"] = mismatches
+        _err("read-back differs: " + "; ".join(mismatches))
+        return 1
+    report["verified"] = True
+    client.unlock()  # the lock returns 30 s after the last write: make sure Save is accepted
+    client.save()
+    report["saved"] = True
+    print(f"{PROG}: {report['written']} values written, read back and saved", file=sys.stderr)
+    return 0
+
+
 def _upload(args: argparse.Namespace, result: dict[str, Any]) -> int:
     opened = open_bus_or_report(args, "calibrate")
     if opened is None:
@@ -318,43 +367,8 @@ def _upload(args: argparse.Namespace, result: dict[str, Any]) -> int:
     report: dict[str, Any] = {"written": 0, "verified": False, "saved": False}
     result["upload"] = report
     try:
-        client = ConfigClient(bus, timeout=args.timeout)
-        client.unlock()
-        mismatches: list[str] = []
-        if result["kind"] == "temp":
-            items = [(u["quantity"], u["range"], u["axis"], u["coef"], u["value"]) for u in result["uploads"]]
-            for q, r, a, c, v in _iter_bar(items, "writing TempComp"):
-                client.tc_set(q, r, a, c, v, unlock=False)
-                report["written"] += 1
-            for q, r, a, c, v in _iter_bar(items, "reading back"):
-                back = client.tc_get(q, r, a, c)
-                if back != v:
-                    mismatches.append(f"{q} {r} {a} {c}: wrote {v!r}, read {back!r}")
-        else:
-            raws = [(name, params.get(name).to_raw(value)) for name, value in result["offsets"].items()]
-            for name, raw in raws:
-                client.set_raw(name, raw, unlock=False)
-                report["written"] += 1
-            for name, raw in raws:
-                back = client.get_raw(name)
-                if back != raw:
-                    p = params.get(name)
-                    mismatches.append(f"{name}: wrote {p.format_raw(raw)}, read {p.format_raw(back)}")
-        if mismatches:
-            report["mismatches"] = mismatches
-            _err("read-back differs: " + "; ".join(mismatches))
-            return 1
-        report["verified"] = True
-        client.unlock()  # the lock returns 30 s after the last write: make sure Save is accepted
-        client.save()
-        report["saved"] = True
-        print(f"{PROG}: {report['written']} values written, read back and saved", file=sys.stderr)
-        return 0
-    except NackError as exc:
-        report["error"] = str(exc)
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 1
-    except ProtocolError as exc:
+        return _write(ConfigClient(bus, timeout=args.timeout), result, report)
+    except ProtocolError as exc:  # NackError is one: "node refused ...: NACK n (Reason)"
         report["error"] = str(exc)
         _err(str(exc))
         return 1
@@ -362,19 +376,130 @@ def _upload(args: argparse.Namespace, result: dict[str, Any]) -> int:
         bus.shutdown()
 
 
-def main(args: argparse.Namespace) -> int:
+# --- mag from the bus ---------------------------------------------------------------------------------------------
+def _field(samples: list[tuple[float, dict[str, Any]]], prefix: str) -> np.ndarray:
+    return np.array([[d[f"{prefix}X"], d[f"{prefix}Y"], d[f"{prefix}Z"]] for _, d in samples], dtype=float)
+
+
+def _norm_residual(m: np.ndarray, radius: float) -> float:
+    """RMS of |m| - radius (uT): how far the compensated field is from a sphere about 0 of the field's radius."""
+    if m.size == 0:
+        return math.nan
+    return float(np.sqrt(np.mean((np.linalg.norm(m, axis=1) - radius) ** 2)))
+
+
+def _record_bus(bus: Any, frames: Frames, names: list[str], duration: float, desc: str
+                ) -> dict[str, list[tuple[float, dict[str, Any]]]]:
+    bar = _Bar(int(math.ceil(duration)), desc)
+    acc = {"s": 0.0, "shown": 0}
+
+    def progress(dt: float) -> None:
+        acc["s"] += dt
+        whole = min(int(acc["s"]), int(math.ceil(duration)))
+        if whole > acc["shown"]:
+            bar(whole - acc["shown"])
+            acc["shown"] = whole
+
     try:
-        hard_iron = _vector(args.hard_iron, 3, "--hard-iron")
-        soft_iron = _vector(args.soft_iron, 9, "--soft-iron").reshape(3, 3) if args.soft_iron else None
+        return collect(bus, frames, names, duration, progress)
+    finally:
+        bar.close()
+
+
+def _mag_from_bus(args: argparse.Namespace) -> int:
+    plt = _pyplot() if args.plot else None
+    opened = open_bus_or_report(args, "calibrate")
+    if opened is None:
+        return 2
+    bus, choice = opened
+    frames = Frames(args.base_id)
+    result: dict[str, Any] = {"kind": "mag"}
+    try:
+        client = ConfigClient(bus, timeout=args.timeout)
+        before = {f"mag-offset-{a}": client.get(f"mag-offset-{a}") for a in "xyz"}
+        field = math.sqrt(sum(client.get(f"mag-field-{a}") ** 2 for a in "ned"))
+        got = _record_bus(bus, frames, ["IMU_MagRaw", "IMU_Mag"], args.duration, "recording IMU_MagRaw")
+        raw_s = got["IMU_MagRaw"]
+        raw, comp = _field(raw_s, "MagRaw"), _field(got["IMU_Mag"], "Mag")
+        span = raw_s[-1][0] - raw_s[0][0] if len(raw_s) > 1 else 0.0
+        source = (f"node at 0x{args.base_id:03X} on {choice.interface} {choice.channel}: {len(raw)} IMU_MagRaw "
+                  f"frames over {span:.1f} s")
+        if len(raw) < MIN_SAMPLES:
+            _err(f"{source}: at least {MIN_SAMPLES} are needed")
+            return 1
+        rec = cal.Recording(np.array([t for t, _ in raw_s]), np.zeros((len(raw), 3)), np.zeros((len(raw), 3)),
+                            np.full(len(raw), math.nan), raw, source=source)
+        try:
+            result = _mag(args, rec, None)
+        except ValueError as exc:
+            _err(str(exc))
+            return 2
+        sphere = result["_fits"]["sphere"]
+        chosen = result["_fits"]["ellipsoid"] if result["offsets_from"] == "ellipsoid" else sphere
+        result["offsets_before"] = before
+        result["field_expected_ut"] = round(field, 2)
+        result["residual_before"] = round(_norm_residual(comp, sphere.radius), 3)
+        result["residual_after_predicted"] = round(_norm_residual(raw - chosen.center, sphere.radius), 3)
+        code = 0
+        if args.upload:
+            turn = "run the node with --scenario magcal, or turn the board in all directions, for longer (--duration)"
+            if field > 0 and abs(sphere.radius - field) > RADIUS_TOLERANCE * field:
+                _err(f"not uploaded: the fitted sphere's radius {sphere.radius:.1f} uT is not the Earth field the "
+                     f"node expects ({field:.1f} uT, parameters mag-field-n/e/d): the board was not turned enough; "
+                     f"{turn}")
+                code = 1
+            elif sphere.coverage < MIN_COVERAGE:
+                _err(f"not uploaded: the readings cover the sphere poorly (coverage {sphere.coverage:.2f} < "
+                     f"{MIN_COVERAGE}): {turn}")
+                code = 1
+            else:
+                report: dict[str, Any] = {"written": 0, "verified": False, "saved": False}
+                result["upload"] = report
+                code = _write(client, result, report)
+                if code == 0 and args.verify > 0:
+                    after = _record_bus(bus, frames, ["IMU_Mag"], args.verify, "verifying IMU_Mag")
+                    result["residual_after"] = round(_norm_residual(_field(after["IMU_Mag"], "Mag"),
+                                                                    sphere.radius), 3)
+        if not args.json:
+            _print_mag(result)
+            _print_residuals(result)
+        if plt is not None:
+            _plot(plt, result, rec, args.plot)
+            if not args.json:
+                print(f"plot: {args.plot}")
+        if args.json:
+            print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
+        return code
+    except ProtocolError as exc:  # no node, a NACK
+        _err(str(exc))
+        return 1
+    finally:
+        bus.shutdown()
+
+
+def _print_residuals(result: dict[str, Any]) -> None:
+    before = ", ".join(f"{v:g}" for v in result["offsets_before"].values())
+    print(f"residual (|compensated field| - radius, RMS): before {result['residual_before']:.3f} uT with the "
+          f"node's offsets {before} uT", end="")
+    if "residual_after" in result:
+        print(f"; after {result['residual_after']:.3f} uT with the uploaded ones")
+    else:
+        print(f"; {result['residual_after_predicted']:.3f} uT expected with the fitted ones"
+              + ("" if "upload" in result else " (--upload writes them)"))
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.kind == "mag" and not args.emulated and args.telemetry is None:
+        return _mag_from_bus(args)
+    try:
+        if args.kind == "mag" and args.emulated and args.upload:
+            raise InputError("--emulated fits an in-process magnetometer, not the node's: its offsets would "
+                             "mis-calibrate the node. Calibrate the node from the bus (vimu calibrate mag --upload, "
+                             "with the node running --scenario magcal)")
+        hard_iron = np.array(args.hard_iron if args.hard_iron is not None else DEFAULT_HARD_IRON, dtype=float)
+        soft_iron = np.array(args.soft_iron, dtype=float).reshape(3, 3) if args.soft_iron else None
         if soft_iron is not None and not np.linalg.det(soft_iron) > 0:
             raise InputError("--soft-iron: the matrix must have a positive determinant")
-        if args.scenario_duration is not None and not (math.isfinite(args.scenario_duration)
-                                                       and args.scenario_duration > 0):
-            raise InputError(f"--scenario-duration: {args.scenario_duration:g} is not a positive number of seconds")
-        if args.every < 1:
-            raise InputError(f"--every: {args.every} is not a positive number of cycles")
-        if not (math.isfinite(args.timeout) and args.timeout > 0):
-            raise InputError(f"--timeout: {args.timeout:g} is not a positive number of seconds")
         plt = _pyplot() if args.plot else None
         rec, board = _record(args, hard_iron, soft_iron)
         result = (_temp if args.kind == "temp" else _mag)(args, rec, board)

@@ -3,16 +3,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+import traceback
 from typing import Sequence
 
-from firmware_sim import __version__
+from firmware_sim import __version__, argtypes
 from tools import calibrate, config, monitor, observability, run, simulate, send, record, replay, decode, plot
 
 SUBCOMMANDS = (run, config, simulate, calibrate, observability, monitor, send, record, replay, decode, plot)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vimu", description="Virtual IMU node and its CAN tools.")
+    parser = argtypes.ArgumentParser(prog="vimu", description="Virtual IMU node and its CAN tools.")
     parser.add_argument("--version", action="version", version=f"vimu {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -23,7 +24,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # bad options (one line, 2), --help, --version: the code, also when called in-process
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
@@ -34,10 +38,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
-    except Exception as exc:
+    except Exception as exc:  # bad input (the tools raise it) or a bug: one line, exit 2; --debug adds the traceback
         if args.debug:
-            raise
-        print(f"vimu {args.command}: error: {exc}", file=sys.stderr)
+            traceback.print_exc()
+        argtypes.print_error(f"vimu {args.command}", str(exc) or type(exc).__name__)
         return 2
 
 

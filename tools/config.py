@@ -7,7 +7,9 @@
     vimu config mag-offset -60 -40 -60       the hard-iron offsets, uT
     vimu config tempcomp load FILE           coefficients from `vimu calibrate temp --json` or a CSV
                                              (quantity,range,axis,coef,value)
-    vimu config export FILE.toml             all parameters and coefficients in one TOML file
+    vimu config tempcomp list [--all]        the coefficients of the active ranges (--all: every range)
+    vimu config tempcomp get accel 8 x A     one coefficient
+    vimu config export FILE.toml             all parameters, zero offsets and coefficients in one TOML file
     vimu config import FILE.toml [--save]    the vendor tool's configuration-file workflow
 
 Exit codes: 0 done; 1 the node answered NACK (printed in words) or did not answer; 2 bad input (checked before
@@ -17,15 +19,21 @@ from __future__ import annotations
 
 import argparse
 import csv
+import difflib
 import json
+import os
 import sys
+import tempfile
 import time
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from firmware_sim import params
+import numpy as np
+
+from firmware_sim import argtypes, params
 from firmware_sim.bus import add_bus_arguments
+from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, NackError, ProtocolError
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
@@ -43,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter,
                        epilog="parameters: " + ", ".join(f"{q.name} ({q.describe_range()})" for q in params.PARAMS))
     add_bus_arguments(p)
-    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="seconds to wait for each response")
+    p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
+                   help="seconds to wait for each response")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")
     for name in ACTIONS:
@@ -51,19 +60,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     ops.add_parser("list", help="every parameter with its value on the node, unit, range and default")
     pin = ops.add_parser("zero-pin", help="ground the emulated zero-offset input pin for a moment (no unlock: "
                                            "it is a wire, not a command; sends SIM_Pins)")
-    pin.add_argument("--hold", type=float, default=0.1, metavar="S", help="seconds to hold it grounded")
+    pin.add_argument("--hold", type=argtypes.positive_seconds, default=0.1, metavar="S",
+                     help="seconds to hold it grounded")
     g = ops.add_parser("get", help="read a parameter")
-    g.add_argument("name", choices=list(params.BY_NAME))
+    g.add_argument("name", metavar="NAME", help="a parameter (vimu config list shows them)")
     s = ops.add_parser("set", help="write a parameter (unlocks first)")
-    s.add_argument("name", choices=list(params.BY_NAME))
+    s.add_argument("name", metavar="NAME", help="a parameter (vimu config list shows them)")
     s.add_argument("value", help="value in human units: 8g, 250, 500k, 0x200, 20.25, cf")
     m = ops.add_parser("mag-offset", help="write the magnetometer hard-iron offsets (uT)")
     m.add_argument("x")
     m.add_argument("y")
     m.add_argument("z")
-    tc = ops.add_parser("tempcomp", help="temperature compensation coefficients (eq. 3.15)")
-    tc.add_argument("action", choices=["load"])
-    tc.add_argument("file", type=Path)
+    tc = ops.add_parser("tempcomp", help="temperature compensation coefficients (eq. 3.15): load, list, get")
+    tc_ops = tc.add_subparsers(dest="tc_op", required=True, metavar="ACTION")
+    tc_load = tc_ops.add_parser("load", help="write coefficients from a file (vimu calibrate temp --json, or CSV)")
+    tc_load.add_argument("file", type=Path)
+    tc_list = tc_ops.add_parser("list", help="read the coefficients of the active ranges")
+    tc_list.add_argument("--all", action="store_true", help="every range, not only the active ones")
+    tc_get = tc_ops.add_parser("get", help="read one coefficient")
+    tc_get.add_argument("quantity", choices=TC_QUANTITIES)
+    tc_get.add_argument("range", help="the range: 2, 4, 8, 16 (g) or 125 ... 2000 (deg/s)")
+    tc_get.add_argument("axis", choices=TC_AXES)
+    tc_get.add_argument("coef", choices=TC_COEFS)
     e = ops.add_parser("export", help="read every parameter and coefficient into a TOML file")
     e.add_argument("file", type=Path)
     i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
@@ -108,8 +126,9 @@ def read_tempcomp(path: Path) -> list[TcRow]:
             for k, r in enumerate(rows)]
 
 
-def read_export(path: Path) -> tuple[dict[str, int], list[TcRow]]:
-    """An export file -> raw parameter values and coefficient rows; raises ConfigError naming what is wrong."""
+def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str, str], float]]:
+    """An export file -> raw parameter values, coefficient rows and zero offsets; raises ConfigError naming what is
+    wrong."""
     try:
         doc = tomllib.loads(path.read_text())
     except OSError as exc:
@@ -123,6 +142,19 @@ def read_export(path: Path) -> tuple[dict[str, int], list[TcRow]]:
         if name not in params.BY_NAME:
             raise ConfigError(f"{path}: unknown parameter {name!r}")
         raw[name] = params.get(name).parse(str(value))
+    zero: dict[tuple[str, str], float] = {}
+    for q, vec in dict(doc.get("zero", {})).items():
+        if q not in TC_QUANTITIES or not isinstance(vec, list) or len(vec) != len(TC_AXES):
+            raise ConfigError(f"{path}: zero.{q} must be accel or gyro = [x, y, z]")
+        for a, v in zip(TC_AXES, vec):
+            try:
+                value = float(v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{path}: zero.{q}: {v!r} is not a number") from None
+            limit = Config.ZERO_LIMITS[q]
+            if value != value or abs(value) > limit:
+                raise ConfigError(f"{path}: zero.{q}.{a} = {v!r} is outside +-{limit:g}")
+            zero[(q, a)] = value
     rows: list[TcRow] = []
     for q, ranges in dict(doc.get("tempcomp", {})).items():
         for rng, axes in dict(ranges).items():
@@ -131,11 +163,19 @@ def read_export(path: Path) -> tuple[dict[str, int], list[TcRow]]:
                     raise ConfigError(f"{path}: tempcomp.{q}.{rng}.{axis} must be [A, B, C, D]")
                 rows += [_tc_row(q, rng, axis, c, v, f"{path} tempcomp.{q}.{rng}.{axis}")
                          for c, v in zip(TC_COEFS, coefs)]
-    return raw, rows
+    return raw, rows, zero
+
+
+def f32(value: float) -> float:
+    """A float32 from the bus in its shortest form (0.1, not 0.10000000149011612): the same float32 when written
+    back, and what a person reads."""
+    return float(str(np.float32(value)))
 
 
 def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, str, str], float],
-                 ident: dict[str, int]) -> None:
+                 ident: dict[str, int], zero: dict[tuple[str, str], float] | None = None) -> None:
+    """Write the export file atomically: a temporary file beside it, renamed over it when complete, so that a
+    failure never leaves a partial or empty file (nor touches an existing one)."""
     import tomli_w
 
     doc: dict[str, Any] = {
@@ -143,30 +183,57 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
         "node": {"firmware": f"{ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}",
                  "hardware": ident["HwRevision"], "exported": time.strftime("%Y-%m-%dT%H:%M:%S")},
         "params": {name: params.get(name).format_raw(raw).replace(" ", "") for name, raw in values.items()},
-        "tempcomp": {q: {str(r): {a: [tc[(q, r, a, c)] for c in TC_COEFS] for a in TC_AXES} for r in TC_RANGES[q]}
-                     for q in TC_QUANTITIES},
     }
-    path.write_text("# vimu node configuration (vimu config export); vimu config import restores it\n"
-                    + tomli_w.dumps(doc))
+    if zero is not None:
+        doc["zero"] = {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES}
+    doc["tempcomp"] = {q: {str(r): {a: [f32(tc[(q, r, a, c)]) for c in TC_COEFS] for a in TC_AXES}
+                           for r in TC_RANGES[q]} for q in TC_QUANTITIES}
+    text = "# vimu node configuration (vimu config export); vimu config import restores it\n" + tomli_w.dumps(doc)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
 
 
 # --- the command ---------------------------------------------------------------------------------------------------
+def parameter(name: str) -> params.Param:
+    """The parameter called ``name``; an unknown name is a ConfigError with the closest names."""
+    p = params.BY_NAME.get(name)
+    if p is not None:
+        return p
+    close = difflib.get_close_matches(name, list(params.BY_NAME), n=3, cutoff=0.5)
+    hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+    raise ConfigError(f"no parameter {name!r}{hint} (vimu config list shows them all)")
+
+
 def _prepare(args: argparse.Namespace) -> Any:
     """Everything that can be checked without the node; raises ConfigError."""
+    if args.op == "get":
+        return parameter(args.name)
     if args.op == "set":
-        return params.get(args.name).parse(args.value)
+        return parameter(args.name).parse(args.value)
     if args.op == "mag-offset":
         return [params.get(f"mag-offset-{a}").parse(v) for a, v in zip("xyz", (args.x, args.y, args.z))]
-    if args.op == "tempcomp":
+    if args.op == "tempcomp" and args.tc_op == "load":
         return read_tempcomp(args.file)
+    if args.op == "tempcomp" and args.tc_op == "get":
+        row = _tc_row(args.quantity, args.range, args.axis, args.coef, 0.0, "tempcomp get")
+        return row[:4]
     if args.op == "import":
         return read_export(args.file)
     if args.op == "export":
-        try:
-            args.file.parent.mkdir(parents=True, exist_ok=True)
-            args.file.touch()
-        except OSError as exc:
-            raise ConfigError(f"cannot write {args.file}: {exc.strerror or exc}") from None
+        directory = args.file.resolve().parent
+        if not directory.is_dir():
+            raise ConfigError(f"cannot write {args.file}: no directory {args.file.parent}")
+        if not os.access(directory, os.W_OK):
+            raise ConfigError(f"cannot write {args.file}: {args.file.parent} is not writable")
     return None
 
 
@@ -198,7 +265,7 @@ def main(args: argparse.Namespace) -> int:
 def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple[Any, str]:
     op = args.op
     if op in ("get", "set"):
-        p = params.get(args.name)
+        p = parameter(args.name)
         raw = client.get_raw(p.name) if op == "get" else client.set_raw(p.name, int(prepared))
         line = f"{p.name} = {p.format_raw(raw)}"
         if op == "set" and p.effect == "reset":
@@ -213,34 +280,65 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         width = max(len(r["name"]) for r in rows)
         lines = [f"{'parameter':<{width}}  {'value':<12} {'default':<12} range"]
         lines += [f"{r['name']:<{width}}  {r['text']:<12} {r['default']:<12} {r['range']}"
-                  + ("  (after reset)" if r["effect"] == "reset" else "") for r in rows]
-        return rows, "\n".join(lines)
+                  + (" (after reset)" if r["effect"] == "reset" else "") for r in rows]
+        zero = _read_zero(client)
+        lines.append("zero offsets (Zero command; subtracted from the readings):")
+        for q, unit in (("accel", "g"), ("gyro", "deg/s")):
+            lines.append(f"  {q:<5} " + ", ".join(f"{a} {zero[(q, a)]:+.6g}" for a in TC_AXES) + f" {unit}")
+        ranges = {"accel": int(params.get("accel-range").from_raw(client.get_raw("accel-range"))),
+                  "gyro": int(params.get("gyro-range").from_raw(client.get_raw("gyro-range")))}
+        tc = _read_tc(client, ranges)
+        lines.append("temperature compensation, active ranges (Comp(T) = A T^3 + B T^2 + C T + D, T in degC):")
+        lines += _tc_lines(tc)
+        doc = {"params": rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
+               "tempcomp": _tc_json(tc)}
+        return doc, "\n".join(lines)
     if op == "mag-offset":
         client.unlock()
         got = [client.set_raw(f"mag-offset-{a}", raw, unlock=False) for a, raw in zip("xyz", prepared)]
         vals = [params.get(f"mag-offset-{a}").from_raw(r) for a, r in zip("xyz", got)]
         return {"op": op, "uT": vals}, "mag-offset = " + ", ".join(f"{v:g}" for v in vals) + " uT"
-    if op == "tempcomp":
+    if op == "tempcomp" and args.tc_op == "load":
         n = _write_tempcomp(client, prepared)
         return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {n} coefficients written (save to keep them)"
+    if op == "tempcomp" and args.tc_op == "get":
+        q, r, a, c = prepared
+        value = f32(client.tc_get(q, r, a, c))
+        return ({"op": "tempcomp get", "quantity": q, "range": r, "axis": a, "coef": c, "value": value},
+                f"tempcomp {q} {r} {a} {c} = {value!r}")
+    if op == "tempcomp" and args.tc_op == "list":
+        if args.all:
+            ranges: dict[str, Any] = dict(TC_RANGES)
+        else:
+            ranges = {"accel": int(params.get("accel-range").from_raw(client.get_raw("accel-range"))),
+                      "gyro": int(params.get("gyro-range").from_raw(client.get_raw("gyro-range")))}
+        tc = _read_tc(client, ranges)
+        head = "Comp(T) = A T^3 + B T^2 + C T + D, T in degC; g/degC^n (accel), deg/s/degC^n (gyro)"
+        return {"op": "tempcomp list", "tempcomp": _tc_json(tc)}, "\n".join([head] + _tc_lines(tc))
     if op == "export":
         values = {p.name: client.get_raw(p.name) for p in params.PARAMS}
-        tc = {(q, r, a, c): client.tc_get(q, r, a, c)
-              for q in TC_QUANTITIES for r in TC_RANGES[q] for a in TC_AXES for c in TC_COEFS}
-        write_export(args.file, values, tc, client.identify())
-        return ({"op": "export", "file": str(args.file), "params": len(values), "coefficients": len(tc)},
-                f"exported {len(values)} parameters and {len(tc)} coefficients to {args.file}")
+        zero = _read_zero(client)
+        tc = _read_tc(client, dict(TC_RANGES))
+        write_export(args.file, values, tc, client.identify(), zero)
+        return ({"op": "export", "file": str(args.file), "params": len(values), "zero_offsets": len(zero),
+                 "coefficients": len(tc)},
+                f"exported {len(values)} parameters, {len(zero)} zero offsets and {len(tc)} coefficients to "
+                f"{args.file}")
     if op == "import":
-        raw, rows = prepared
+        raw, rows, zero = prepared
         client.unlock()
         for name, value in raw.items():
             client.set_raw(name, value, unlock=False)
+        for (q, a), v in zero.items():
+            client.zero_set(q, a, v, unlock=False)
         n = _write_tempcomp(client, rows)
         if args.save:
+            client.unlock()
             client.save()
-        return ({"op": "import", "params": len(raw), "coefficients": n, "saved": bool(args.save)},
-                f"imported {len(raw)} parameters and {n} coefficients" + (", saved" if args.save else
-                                                                           " (not saved: add --save)"))
+        return ({"op": "import", "params": len(raw), "zero_offsets": len(zero), "coefficients": n,
+                 "saved": bool(args.save)},
+                f"imported {len(raw)} parameters, {len(zero)} zero offsets and {n} coefficients"
+                + (", saved" if args.save else " (not saved: add --save)"))
     if op == "zero-pin":
         client.press_zero_input(args.hold)
         return {"op": op, "hold_s": args.hold}, f"zero input grounded for {args.hold:g} s"
@@ -252,6 +350,36 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         client.unlock()
     getattr(client, op)()
     return {"op": op}, f"{op}: ACK"
+
+
+def _read_zero(client: ConfigClient) -> dict[tuple[str, str], float]:
+    return {(q, a): client.zero_get(q, a) for q in TC_QUANTITIES for a in TC_AXES}
+
+
+def _read_tc(client: ConfigClient, ranges: dict[str, Any]) -> dict[tuple[str, int, str, str], float]:
+    """The coefficients of ``ranges`` (quantity -> one range value or a sequence of them)."""
+    out = {}
+    for q in TC_QUANTITIES:
+        rs = ranges[q] if isinstance(ranges[q], (list, tuple)) else (ranges[q],)
+        for r in rs:
+            for a in TC_AXES:
+                for c in TC_COEFS:
+                    out[(q, int(r), a, c)] = client.tc_get(q, int(r), a, c)
+    return out
+
+
+def _tc_lines(tc: dict[tuple[str, int, str, str], float]) -> list[str]:
+    keys = sorted({(q, r, a) for q, r, a, _ in tc}, key=lambda k: (TC_QUANTITIES.index(k[0]), k[1], k[2]))
+    unit = {"accel": "g", "gyro": "dps"}
+    return [f"  {q:<5} {str(r) + unit[q]:<7} {a}  " + "  ".join(f"{c} {f32(tc[(q, r, a, c)]):+.7g}" for c in TC_COEFS)
+            for q, r, a in keys]
+
+
+def _tc_json(tc: dict[tuple[str, int, str, str], float]) -> dict[str, dict[str, dict[str, list[float]]]]:
+    out: dict[str, dict[str, dict[str, list[float]]]] = {}
+    for (q, r, a, c), v in tc.items():
+        out.setdefault(q, {}).setdefault(str(r), {}).setdefault(a, [0.0] * len(TC_COEFS))[TC_COEFS.index(c)] = f32(v)
+    return out
 
 
 def _write_tempcomp(client: ConfigClient, rows: list[TcRow]) -> int:

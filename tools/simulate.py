@@ -10,13 +10,17 @@ import csv
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from firmware_sim import filters, simulation
-from firmware_sim.app import add_source_arguments, make_source
-from firmware_sim.errors import TelemetryError
+from firmware_sim import argtypes, filters, simulation
+from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.sensors.bmi160 import Bmi160Noise
+from tools.canutils import BadInput
+
+if TYPE_CHECKING:
+    from firmware_sim.batch import MonteCarloResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,12 +28,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     add_source_arguments(p, required=True)
     p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
-    p.add_argument("--duration", type=float, metavar="S", help="seconds (default: the scenario's length)")
-    p.add_argument("--no-noise", action="store_true", help="ideal sensors (still quantised)")
-    p.add_argument("--out", type=Path, metavar="OUT.csv", help="the angles per cycle (required but with --batch)")
-    p.add_argument("--batch", type=int, metavar="N",
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                   help="seconds (default: the scenario's nominal length, one lap; the scenario goes on past it)")
+    p.add_argument("--out", type=Path, metavar="OUT.csv",
+                   help="the angles per cycle (required); with --batch one row of figures per seed")
+    p.add_argument("--batch", type=argtypes.count(1), metavar="N",
                    help="Monte Carlo: N seeds of the board and the EKF in one numpy-vectorised pass (EKFs, scenarios)")
-    p.add_argument("--plot", type=Path, metavar="OUT.png", help="true vs estimated roll and the error")
+    p.add_argument("--plot", type=Path, metavar="OUT.png",
+                   help="true vs estimated roll and the error; with --batch histograms of the figures over the seeds")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(func=main)
 
@@ -48,14 +54,19 @@ def write_csv(path: Path, result: simulation.SimResult) -> None:
             w.writerow(row)
 
 
-def plot(path: Path, result: simulation.SimResult, title: str) -> None:
+def _pyplot() -> Any:
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-    except ImportError as exc:
-        raise SystemExit("vimu simulate: error: --plot needs matplotlib (pip install 'vimu[plot]')") from exc
+    except ImportError:
+        raise BadInput("--plot needs matplotlib, which is not installed (pip install 'vimu[plot]')") from None
+    return plt
+
+
+def plot(path: Path, result: simulation.SimResult, title: str) -> None:
+    plt = _pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     axes[0].plot(result.t, result.est[:, 0], label="estimated roll", lw=1)
     if result.true is not None:
@@ -74,45 +85,103 @@ def plot(path: Path, result: simulation.SimResult, title: str) -> None:
     plt.close(fig)
 
 
+def _round(value: float, digits: int = 4) -> float:
+    """A figure for JSON at the resolution it means (1e-4 deg for angles): no 0.30000000000000004."""
+    return round(float(value), digits)
+
+
+def _check_output(path: Path | None, option: str) -> None:
+    if path is not None and not path.resolve().parent.is_dir():
+        raise BadInput(f"{option} {path}: no directory {path.parent}")
+
+
+def write_batch_csv(path: Path, r: "MonteCarloResult") -> None:
+    """One row per seed of the Monte Carlo run: its index and its roll RMS, roll max and pitch RMS (deg)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["seed", "roll_rms", "roll_max", "pitch_rms"])
+        for k in range(r.n_seeds):
+            w.writerow([k, f"{r.roll_rms[k]:.4f}", f"{r.roll_max[k]:.4f}", f"{r.pitch_rms[k]:.4f}"])
+
+
+def plot_batch(path: Path, r: "MonteCarloResult", title: str) -> None:
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4))
+    for ax, (label, arr) in zip(axes, (("roll RMS (deg)", r.roll_rms), ("roll max (deg)", r.roll_max),
+                                       ("pitch RMS (deg)", r.pitch_rms))):
+        ax.hist(arr, bins=max(5, min(50, r.n_seeds // 4)), color="C0", alpha=0.8)
+        ax.axvline(float(np.percentile(arr, 95)), color="C3", ls="--", label="p95")
+        ax.set_xlabel(label)
+        ax.set_ylabel("seeds")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main_batch(args: argparse.Namespace) -> int:
     from firmware_sim import batch, scenarios
 
     if args.telemetry is not None or args.filter not in batch.FILTERS or args.batch < 1:
-        print("vimu simulate: error: --batch runs an EKF (ekf-gps, ekf-mag, ekf-gps-mag) on a --scenario, N >= 1",
-              file=sys.stderr)
-        return 2
+        raise BadInput("--batch runs an EKF (ekf-gps, ekf-mag, ekf-gps-mag) on a --scenario, N >= 1")
+    if args.hard_iron is not None or args.soft_iron is not None or args.gps_degraded or args.mag_field is not None:
+        raise BadInput("--batch models a calibrated board in the default world: --hard-iron, --soft-iron, "
+                       "--gps-degraded and --mag-field are not supported with it")
+    _check_output(args.out, "--out")
+    _check_output(args.plot, "--plot")
+    if args.plot is not None:
+        _pyplot()
+    if args.duration is not None and args.duration <= simulation.CONVERGENCE_S:
+        raise BadInput(f"--duration {args.duration:g}: the figures start after the {simulation.CONVERGENCE_S:g} s "
+                       f"convergence window; give a longer run")
     sc = scenarios.make(args.scenario, seed=args.seed)
     r = batch.monte_carlo(sc, args.filter, args.batch, args.duration, seed=args.seed,
                           noise=Bmi160Noise.none() if args.no_noise else None)
-    out = {"filter": args.filter, "scenario": args.scenario, "seeds": args.batch, "steps": r.steps,
-           "steps_per_s": r.steps_per_s}
+    out: dict[str, object] = {"filter": args.filter, "scenario": args.scenario, "seeds": args.batch,
+                              "steps": r.steps, "steps_per_s": round(r.steps_per_s)}
     for name, arr in (("roll_rms", r.roll_rms), ("roll_max", r.roll_max), ("pitch_rms", r.pitch_rms)):
-        out[name] = {"mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)), "max": float(arr.max())}
+        out[name] = {"mean": _round(arr.mean()), "p95": _round(np.percentile(arr, 95)), "max": _round(arr.max())}
+    title = f"{args.filter} on scenario {args.scenario}, {args.batch} seeds x {r.steps} cycles"
+    if args.out is not None:
+        write_batch_csv(args.out, r)
+        out["out"] = str(args.out)
+    if args.plot is not None:
+        plot_batch(args.plot, r, title)
+        out["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"{args.filter} on scenario {args.scenario}, {args.batch} seeds x {r.steps} cycles: roll RMS mean "
-              f"{out['roll_rms']['mean']:.3f} p95 {out['roll_rms']['p95']:.3f} deg; roll max p95 "
-              f"{out['roll_max']['p95']:.3f} worst {out['roll_max']['max']:.3f} deg; {r.steps_per_s:,.0f} filter steps/s")
+        rr, rm = out["roll_rms"], out["roll_max"]
+        assert isinstance(rr, dict) and isinstance(rm, dict)
+        print(f"{title}: roll RMS mean {rr['mean']:.3f} p95 {rr['p95']:.3f} deg; roll max p95 {rm['p95']:.3f} worst "
+              f"{rm['max']:.3f} deg; {r.steps_per_s:,.0f} filter steps/s")
+        for key in ("out", "plot"):
+            if key in out:
+                print(f"{key}: {out[key]}")
     return 0
 
 
 def main(args: argparse.Namespace) -> int:
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
     if args.batch is not None:
         return main_batch(args)
     if args.out is None:
-        print("vimu simulate: error: --out OUT.csv is required", file=sys.stderr)
-        return 2
-    try:
-        source = make_source(args)
-    except (TelemetryError, OSError) as exc:
-        print(f"vimu simulate: error: {exc}", file=sys.stderr)
-        return 2
+        raise BadInput("--out OUT.csv is required (the angles per cycle)")
+    _check_output(args.out, "--out")
+    _check_output(args.plot, "--plot")
+    if args.plot is not None:
+        _pyplot()
+    source = make_source(args)
+    board = make_board(args)
     duration = args.duration if args.duration is not None else (source.duration or 60.0)
-    node = simulation.make_node(source, args.filter, seed=args.seed,
-                                noise=Bmi160Noise.none() if args.no_noise else None, mag_field=args.mag_field,
-                                gps_lean_degraded=args.gps_degraded, gps_sigma=0.0 if args.no_noise else 0.1,
-                                mag_sigma=0.0 if args.no_noise else 0.3)
+    end = source.end
+    if end is not None and duration > end:
+        print(f"vimu simulate: the telemetry file ends after {end:g} s: simulating {end:g} s, not {duration:g} "
+              f"(--loop replays it again)", file=sys.stderr)
+        duration = end
+    node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board)
     progress = None
     bar = None
     cycles = int(round(duration / (node.scheduler.period_ns * 1e-9)))
@@ -132,14 +201,18 @@ def main(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot(args.plot, result, f"{args.filter} on {name}")
     metrics = result.metrics()
-    metrics["cycles_per_s"] = result.cycles_per_s
     if args.json:
-        print(json.dumps({"filter": args.filter, "source": name, "duration_s": duration, **metrics}))
+        figures = {k: (int(v) if k == "cycles" else _round(v)) for k, v in metrics.items()}
+        print(json.dumps({"filter": args.filter, "source": name, "duration_s": _round(duration, 3), **figures,
+                          "cycles_per_s": round(result.cycles_per_s)}))
     elif "roll_rms" in metrics:
         print(f"{args.filter} on {name}, {duration:g} s: roll RMS {metrics['roll_rms']:.3f} deg, max "
               f"{metrics['roll_max']:.3f} deg; pitch RMS {metrics['pitch_rms']:.3f} deg, max "
               f"{metrics['pitch_max']:.3f} deg (after {simulation.CONVERGENCE_S:g} s); fallback "
               f"{100 * metrics['fallback_share']:.1f} % of the time; {result.cycles_per_s:,.0f} cycles/s")
+    elif result.true is not None:
+        print(f"{args.filter} on {name}, {duration:g} s: no figures (they start after the "
+              f"{simulation.CONVERGENCE_S:g} s convergence window); angles in {args.out}")
     else:
         print(f"{args.filter} on {name}, {duration:g} s: no truth to compare with; angles in {args.out}")
     return 0

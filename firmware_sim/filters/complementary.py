@@ -65,7 +65,10 @@ class ComplementaryFilter(Filter):
         theta_dot = q * cf - r * sf
         psi_dot = (q * sf + r * cf) / ct
         a = self.alpha
-        phi = a * (phi + dt * phi_dot) + (1 - a) * phi_a
+        # eq. 3.5 written as prediction + (1 - alpha) x innovation, the innovation taken the short way round, so
+        # that a roll through +-180 deg (the board upside down) blends across the wrap instead of through 0
+        phi = phi + dt * phi_dot
+        phi = math.remainder(phi + (1 - a) * math.remainder(phi_a - phi, 2 * math.pi), 2 * math.pi)
         theta = a * (theta + dt * theta_dot) + (1 - a) * theta_a
         psi = psi + dt * psi_dot
         self._x = (phi, theta, math.remainder(psi, 2 * math.pi))
@@ -81,4 +84,4 @@ class ComplementaryFilter(Filter):
     def _output(self) -> Attitude:
         assert self._x is not None
         phi, theta, psi = self._x
-        return Attitude(phi * RAD, theta * RAD, wrap_deg(psi * RAD), valid=True)
+        return Attitude(wrap_deg(phi * RAD), theta * RAD, wrap_deg(psi * RAD), valid=True)

@@ -54,6 +54,7 @@ REJECT_STREAK_S = 1.0
 COURSE_SIGMA = 2.0 * DEG
 COURSE_MIN_SPEED = 5.0
 CHI2_1_999 = 10.83
+HALF_PI = 0.5 * math.pi
 
 
 # --- the model (module functions: the filters, the tests and the observability tool share them) -----------------
@@ -307,7 +308,7 @@ class Ekf(Filter):
         xl[0] += dt * cfn
         xl[1] += dt * cfe
         xl[2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
-        xl[3] += dt * (p_ + a_ * tt)
+        xl[3] = math.remainder(phi + dt * (p_ + a_ * tt), 2 * math.pi)
         xl[4] += dt * b_
         xl[5] = math.remainder(psi + dt * a_ * sec, 2 * math.pi)
         vals = [
@@ -337,6 +338,24 @@ class Ekf(Filter):
         q += [rate * dt for rate in self._q_bias_rate_list]
         pm.flat[self._q_all_idx] += q
         self.P = pm
+        if abs(xl[4]) > HALF_PI:
+            self._canonical()
+
+    def _canonical(self) -> None:
+        """Keep the Euler angles canonical: roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2]. A pitch past
+        +-90 deg is the same attitude as (phi + pi, pi - theta, psi + pi) (ZYX); the covariance follows the
+        map's Jacobian, which only flips the sign of the pitch row and column."""
+        x = self.x
+        theta = float(x[4])
+        if abs(theta) > HALF_PI:
+            x[3] = math.remainder(float(x[3]) + math.pi, 2 * math.pi)
+            x[4] = math.copysign(math.pi, theta) - theta
+            x[5] = math.remainder(float(x[5]) + math.pi, 2 * math.pi)
+            self.P[4, :] *= -1.0
+            self.P[:, 4] *= -1.0
+        else:
+            x[3] = math.remainder(float(x[3]), 2 * math.pi)
+            x[5] = math.remainder(float(x[5]), 2 * math.pi)
 
     def _update(self, y: np.ndarray, h_rows: np.ndarray | None, cols: slice, r: float, kind: str) -> bool:
         """Update (eqs. 3.8-3.12) with innovation ``y`` and a measurement Jacobian that is nonzero only in the
@@ -362,11 +381,10 @@ class Ekf(Filter):
             s_inv = _inv3(s11 + extra, s12, s13, s21, s22 + extra, s23, s31, s32, s33 + extra)
         self._streak[kind] = 0
         k = ph @ np.array(s_inv)
-        x = self.x + k @ y
-        x[5] = math.remainder(float(x[5]), 2 * math.pi)
-        self.x = x
+        self.x = self.x + k @ y
         p = p - k @ ph.T
         self.P = 0.5 * (p + p.T)
+        self._canonical()
         self.accepted[kind] += 1
         self.last_correction_t = self.t
         return True
@@ -392,11 +410,10 @@ class Ekf(Filter):
             self.rejected["course"] = self.rejected.get("course", 0) + 1
             return False
         k = ph / s_
-        x = self.x + k * y
-        x[5] = math.remainder(float(x[5]), 2 * math.pi)
-        self.x = x
+        self.x = self.x + k * y
         p = p - np.outer(k, ph)
         self.P = 0.5 * (p + p.T)
+        self._canonical()
         return True
 
     def update_mag(self, m: np.ndarray) -> bool:
@@ -413,7 +430,8 @@ class Ekf(Filter):
     # --- outputs ---------------------------------------------------------------------------------------------
     def attitude(self) -> Attitude:
         phi, theta, psi = self.x[3], self.x[4], self.x[5]
-        return Attitude(float(phi) * RAD, float(theta) * RAD, wrap_deg(float(psi) * RAD), valid=self.initialised)
+        return Attitude(wrap_deg(float(phi) * RAD), float(theta) * RAD, wrap_deg(float(psi) * RAD),
+                        valid=self.initialised)
 
     def roll_variance_deg2(self) -> float:
         return float(self.P[3, 3]) * RAD * RAD

@@ -148,7 +148,7 @@ class BatchEkf:
         xn[:, 0] += dt * cfn
         xn[:, 1] += dt * cfe
         xn[:, 2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
-        xn[:, 3] += dt * (p_ + a_ * tt)
+        xn[:, 3] = _wrap(x[:, 3] + dt * (p_ + a_ * tt))
         xn[:, 4] += dt * b_
         xn[:, 5] = _wrap(x[:, 5] + dt * a_ * sec)
         zero = np.zeros(N)
@@ -203,6 +203,7 @@ class BatchEkf:
         k = ph @ s_inv
         g = accept.astype(float)
         x = self.x + g[:, None] * np.einsum("nij,nj->ni", k, y)
+        x[:, 3] = _wrap(x[:, 3])
         x[:, 5] = _wrap(x[:, 5])
         self.x = x
         pn = p - g[:, None, None] * (k @ ph.transpose(0, 2, 1))
@@ -223,6 +224,7 @@ class BatchEkf:
         k = ph / s[:, None]
         g = accept.astype(float)
         x = self.x + (g * y)[:, None] * k
+        x[:, 3] = _wrap(x[:, 3])
         x[:, 5] = _wrap(x[:, 5])
         self.x = x
         pn = self.P - g[:, None, None] * np.einsum("ni,nj->nij", k, ph)

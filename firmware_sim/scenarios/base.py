@@ -1,11 +1,18 @@
-"""The truth a scenario gives at each instant."""
+"""The truth a scenario gives at each instant, for any duration.
+
+A generated scenario never leaves physics: past its nominal ``duration`` it goes on (a generator that keeps
+riding, a rig that repeats its sweeps, a chamber that cycles), so that its truth stays kinematically consistent
+(the attitude integrates from the body rates, the velocity from the specific force and gravity) at every instant
+and across every join. Only a recording (telemetry) ends.
+"""
 from __future__ import annotations
 
+import bisect
 import math
 from abc import ABC, abstractmethod
+from collections import OrderedDict
 from dataclasses import dataclass
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -36,8 +43,10 @@ class Scenario(ABC):
     """
 
     name: str = "?"
-    #: seconds; None for endless
+    #: the nominal length in seconds (one lap, one sweep sequence: what ``vimu simulate`` runs by default); a
+    #: generated scenario goes on past it, physically consistent; None: no natural length (static, sine)
     duration: float | None = None
+    #: True for a recording (telemetry): it has readings, not a motion model
     recorded: bool = False
     #: the highest frequency in the motion, Hz, when it may exceed the loop's Nyquist (None: it does not)
     bandwidth_hz: float | None = None
@@ -65,6 +74,17 @@ class Scenario(ABC):
 
     def readings(self, t: float) -> "Readings":
         raise NotImplementedError(f"scenario {self.name} has no recorded readings")
+
+    @property
+    def end(self) -> float | None:
+        """When the source has nothing more to give (s), or None when it goes on forever (every generated
+        scenario; a looped recording)."""
+        return None
+
+    def joins(self, until: float) -> list[float]:
+        """The instants in (0, ``until``] where the scenario joins one piece of its motion to the next (a new lap,
+        a repeated sweep, the turn of a temperature cycle): where a discontinuity would show if there were one."""
+        return []
 
 
 # --- tabulated truth ------------------------------------------------------------------------------------------
@@ -104,3 +124,64 @@ class TruthTable:
     def truth(self, t: float) -> Truth:
         r = self.row(t)
         return Truth(t, r[0:3], r[3:6], r[6:9], r[9:12], self.ambient_c)
+
+
+class ChunkedTruth:
+    """An endless trajectory tabulated chunk by chunk, so that a run of hours keeps a few chunks in memory.
+
+    ``build(k)`` returns chunk ``k`` as ``(table, length)``: a :class:`TruthTable` whose time 0 is the chunk's
+    start, valid on ``[0, length]``. Chunks are built in order (chunk ``k`` may start from the state where chunk
+    ``k - 1`` ended, which ``build`` keeps itself), their start times are remembered for good, and at most ``keep``
+    tables are held (the least recently used is dropped, and rebuilt when asked for again: ``build`` must be
+    deterministic). Before 0 the first row holds.
+    """
+
+    def __init__(self, build: Callable[[int], tuple[TruthTable, float]], keep: int = 3) -> None:
+        self._build = build
+        self.keep = max(2, int(keep))
+        self.starts: list[float] = [0.0]
+        self._tables: OrderedDict[int, TruthTable] = OrderedDict()
+        self._last: tuple[int, float, float, TruthTable] | None = None  # chunk, start, end, table
+
+    def chunk(self, k: int) -> TruthTable:
+        """Chunk ``k``'s table (building every chunk before it first)."""
+        while len(self.starts) <= k + 1:
+            n = len(self.starts) - 1
+            table, length = self._build(n)
+            self.starts.append(self.starts[-1] + length)
+            self._remember(n, table)
+        table = self._tables.get(k)
+        if table is None:
+            table, _ = self._build(k)
+            self._remember(k, table)
+        else:
+            self._tables.move_to_end(k)
+        return table
+
+    def _remember(self, k: int, table: TruthTable) -> None:
+        self._tables[k] = table
+        self._tables.move_to_end(k)
+        while len(self._tables) > self.keep:
+            self._tables.popitem(last=False)
+
+    def locate(self, t: float) -> int:
+        """The chunk that holds ``t`` (chunk 0 before the start)."""
+        while t >= self.starts[-1]:
+            self.chunk(len(self.starts) - 1)
+        return max(0, bisect.bisect_right(self.starts, t) - 1)
+
+    def truth(self, t: float) -> Truth:
+        last = self._last
+        if last is None or not last[1] <= t < last[2]:
+            k = self.locate(t)
+            table = self.chunk(k)
+            last = self._last = (k, self.starts[k], self.starts[k + 1], table)
+            if k == 0:
+                last = self._last = (0, -math.inf, self.starts[1], table)
+        tr = last[3].truth(t - max(last[1], 0.0))
+        tr.t = t
+        return tr
+
+    def joins(self, until: float) -> list[float]:
+        self.locate(until)
+        return [s for s in self.starts[1:] if s <= until]

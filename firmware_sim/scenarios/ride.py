@@ -20,24 +20,29 @@ Physics (point mass at the IMU, rigid bike, no tyre slip, flat track):
   ``f_y = cos(phi) (V psi_dot - g tan phi) = 0``: an accelerometer alone sees "upright" at any lean, which is what
   defeats accel-only roll estimates. The pitch adds a few thousandths of a g.
 
-The trajectory is built once on a fine grid (1 kHz by default): ``V`` and ``psi`` are cumulative trapezoid
+The trajectory is built lap by lap on a fine grid (1 kHz by default): ``V`` and ``psi`` are cumulative trapezoid
 integrals of their analytic rates, every other quantity is analytic on the grid. ``sample(t)`` interpolates the
-stored table linearly (a few microseconds).
+stored table linearly (a few microseconds). The ride never ends: every lap ends upright on a straight at constant
+speed, and the next lap (seeded by the seed and its number) starts from that state, with the heading, position and
+speed carried on, so the truth stays physically consistent for any duration (a few laps are kept in memory).
 
 The seed varies the track: the order of the corners (a 15 m/s hairpin at 50-55 deg, a deep corner at 45-55 deg, a
 chicane, then random corners, sweepers and chicanes), their speeds, leans, turn angles, roll rates (corner entry
 35-60 deg/s, chicane flicks 70-90 deg/s), straight lengths and top speeds, and the initial heading. Every seed
 reaches 60 m/s on the first straight and 15 m/s in the hairpin, and leans past 50 deg; with the default 120 s the
-ride always holds the hairpin, the deep corner and the chicane (they come first, in a seeded order).
+ride always holds the hairpin, the deep corner and the chicane (they come first, in a seeded order). The later laps
+draw corners, sweepers and chicanes from the same ranges.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from firmware_sim.kinematics import body_rates_v, specific_force_v
-from firmware_sim.scenarios.base import Scenario, Truth, TruthTable
+from firmware_sim.scenarios.base import ChunkedTruth, Scenario, Truth, TruthTable
 from firmware_sim.units import DEG, G0
 
 __all__ = ["Ride", "Knots"]
@@ -118,8 +123,27 @@ def _pulse(acc: Knots, t0: float, dv: float, a_peak: float, ramp: float) -> floa
     return acc.to(t + ramp, 0.0)
 
 
+@dataclass(frozen=True)
+class _LapStart:
+    """Where a lap starts: the bike upright on a straight at constant speed (the state every lap ends in)."""
+
+    t: float
+    speed: float
+    heading: float  # unwrapped, rad
+    position: tuple[float, float, float]
+
+
 class Ride(Scenario):
-    """A seeded ride of ``duration`` seconds (see the module docstring for the physics)."""
+    """A seeded ride that goes on for ever (see the module docstring for the physics).
+
+    ``duration`` is the length of the first lap, what ``vimu simulate`` runs by default. The ride is tabulated lap
+    by lap (:class:`ChunkedTruth`): each lap is a seeded chain of straights and corners that starts from the state
+    the previous one ended in (upright, on a straight, at constant speed: throttle, lean and their rates all zero,
+    so the join is C2), with the heading, the position and the speed carried on. The first lap holds the hairpin,
+    the deep corner and the chicane and reaches 60 m/s; the later ones are drawn from the seed and the lap number.
+    The arrays ``t_grid``, ``speed``, ``accel_long``, ``accel_ned``, ``position_ned``, ``euler_unwrapped``,
+    ``table`` and ``plan`` describe the first lap (from 0 to its end ``lap_end``, at or after ``duration``).
+    """
 
     name = "ride"
     duration: float
@@ -127,51 +151,101 @@ class Ride(Scenario):
     def __init__(self, seed: int = 0, duration: float = 120.0, dt: float = 0.001, pitch_per_g_deg: float = 0.5,
                  ambient_c: float = 25.0) -> None:
         super().__init__(seed)
-        if duration <= 0 or dt <= 0:
+        if not (duration > 0 and dt > 0):
             raise ValueError("duration and dt must be positive")
         self.duration = float(duration)
         self.dt = float(dt)
-        rng = np.random.default_rng(seed)
-        acc, lean, v0, psi0, self.plan = _plan(rng, self.duration)
-        n = int(math.ceil(self.duration / self.dt - 1e-9)) + 1
-        t = np.arange(n) * self.dt
+        self.pitch_k = pitch_per_g_deg * DEG / G0
+        self.ambient_c = float(ambient_c)
+        self._starts: list[_LapStart] = []
+        self.plans: list[list[str]] = []
+        self._chunks = ChunkedTruth(self._build_lap)
+        lap = self._lap(0)
+        self.t_grid = lap["t"]
+        self.speed = lap["speed"]
+        self.accel_long = lap["a"]
+        self.accel_ned = lap["accel_ned"]
+        self.position_ned = lap["position"]
+        self.euler_unwrapped = lap["euler"]
+        self.table = lap["table"]
+        self.plan = self.plans[0]
+        self.lap_end = float(self.t_grid[-1])
+
+    def sample(self, t: float) -> Truth:
+        return self._chunks.truth(t)
+
+    def joins(self, until: float) -> list[float]:
+        return self._chunks.joins(until)
+
+    # --- laps ---------------------------------------------------------------------------------------------
+    def _build_lap(self, k: int) -> tuple[TruthTable, float]:
+        lap = self._lap(k)
+        return lap["table"], float(lap["t"][-1])
+
+    def _lap(self, k: int) -> dict[str, Any]:
+        """Lap ``k`` on its own grid (time 0 at its start); records where lap ``k + 1`` starts."""
+        if k == 0:
+            rng = np.random.default_rng(self.seed)  # the first lap: the same stream as ever
+            acc, lean, v0, psi0, plan = _plan(rng, self.duration)
+            start = _LapStart(0.0, v0, psi0, (0.0, 0.0, 0.0))
+        else:
+            start = self._starts[k]
+            rng = np.random.default_rng([self.seed, k])
+            acc, lean, _, _, plan = _plan(rng, self.duration, v_start=start.speed, first=False)
+            psi0 = start.heading
+        if len(self._starts) == k:
+            self._starts.append(start)
+        if len(self.plans) == k:
+            self.plans.append(plan)
+        dt = self.dt
+        end = max(acc.end, lean.end)  # both profiles hold their last value (0) from here on: a quiet straight
+        n = int(math.ceil(end / dt - 1e-9)) + 1
+        t = np.arange(n) * dt
         a, a_dot = acc.eval(t)
         phi, phi_dot = lean.eval(t)
-        speed = cumtrapz(a, self.dt, v0)
+        speed = cumtrapz(a, dt, start.speed)
         psi_dot = G0 * np.tan(phi) / speed
-        psi = cumtrapz(psi_dot, self.dt, psi0)
-        k = pitch_per_g_deg * DEG / G0
-        theta, theta_dot = k * a, k * a_dot
+        psi = cumtrapz(psi_dot, dt, start.heading)
+        theta, theta_dot = self.pitch_k * a, self.pitch_k * a_dot
         cpsi, spsi = np.cos(psi), np.sin(psi)
         vel = np.column_stack((speed * cpsi, speed * spsi, np.zeros(n)))
         centripetal = speed * psi_dot
         acc_ned = np.column_stack((a * cpsi - centripetal * spsi, a * spsi + centripetal * cpsi, np.zeros(n)))
         omega = body_rates_v(phi, theta, phi_dot, theta_dot, psi_dot)
         f = specific_force_v(phi, theta, psi, acc_ned)
-        self.t_grid = t
-        self.speed = speed
-        self.accel_long = a
-        self.accel_ned = acc_ned
-        self.position_ned = np.column_stack((cumtrapz(vel[:, 0], self.dt), cumtrapz(vel[:, 1], self.dt), np.zeros(n)))
-        self.euler_unwrapped = np.column_stack((phi, theta, psi))
-        self.table = TruthTable(self.dt, np.column_stack((phi, theta, psi, omega, f, vel)), ambient_c)
+        p0 = start.position
+        position = np.column_stack((cumtrapz(vel[:, 0], dt, p0[0]), cumtrapz(vel[:, 1], dt, p0[1]),
+                                    np.full(n, p0[2])))
+        if len(self._starts) == k + 1:
+            self._starts.append(_LapStart(start.t + float(t[-1]), float(speed[-1]), float(psi[-1]),
+                                          (float(position[-1, 0]), float(position[-1, 1]), float(position[-1, 2]))))
+        table = TruthTable(dt, np.column_stack((phi, theta, psi, omega, f, vel)), self.ambient_c)
+        return {"t": t, "speed": speed, "a": a, "accel_ned": acc_ned, "position": position,
+                "euler": np.column_stack((phi, theta, psi)), "table": table}
 
-    def sample(self, t: float) -> Truth:
-        return self.table.truth(t)
+    def lap_start(self, k: int) -> _LapStart:
+        """Where lap ``k`` starts (building the laps before it)."""
+        self._chunks.chunk(max(0, k - 1))
+        return self._starts[k]
 
 
-def _plan(rng: np.random.Generator, duration: float) -> tuple[Knots, Knots, float, float, list[str]]:
-    """The acceleration and lean profiles of a seeded ride; also the start speed, heading and the element list."""
+def _plan(rng: np.random.Generator, duration: float, v_start: float | None = None, first: bool = True
+          ) -> tuple[Knots, Knots, float, float, list[str]]:
+    """The acceleration and lean profiles of a seeded lap of at least ``duration`` seconds; also the start speed,
+    heading and the element list. The first lap starts at 25-35 m/s and holds the mandatory corners; a later one
+    (``first=False``) starts at ``v_start`` and draws all its elements. Both profiles end at 0 (upright, no
+    throttle) at the end of the last element."""
     g = G0
     acc, lean = Knots(), Knots()
-    v = v_start = float(rng.uniform(25.0, 35.0))
+    drawn = float(rng.uniform(25.0, 35.0))
+    v = v_start = drawn if v_start is None else float(v_start)
     psi0 = float(rng.uniform(-math.pi, math.pi))
-    mandatory = ["hairpin", "deep", "chicane"]
+    mandatory = ["hairpin", "deep", "chicane"] if first else []
     rng.shuffle(mandatory)
     plan: list[str] = []
     t_throttle = float(rng.uniform(1.0, 2.0))  # when the next acceleration may start
     t_free = 0.0  # when the bike is upright again
-    first = True
+    top_first = first  # the first straight of the ride reaches 60 m/s
     while min(acc.end, lean.end) < duration:
         kind = mandatory.pop(0) if mandatory else str(rng.choice(["corner", "corner", "sweeper", "chicane"]))
         plan.append(kind)
@@ -188,8 +262,8 @@ def _plan(rng: np.random.Generator, duration: float) -> tuple[Knots, Knots, floa
             v_c = rng.uniform(22.0, 32.0)
             lean_deg, turn_deg = 0.0, 0.0
         # the straight: throttle from the previous exit up to the top speed, hold, then brake to the corner speed
-        v_top = 60.0 if first else float(rng.uniform(max(45.0, v_c + 10.0), 60.0))
-        first = False
+        v_top = 60.0 if top_first else float(rng.uniform(max(45.0, v_c + 10.0), 60.0))
+        top_first = False
         t_acc_end = _pulse(acc, t_throttle, v_top - v, rng.uniform(0.3, 0.5) * g, 0.5)
         t_brake = max(t_acc_end + rng.uniform(0.5, 2.5), t_free + 1.0)
         t_brake_end = _pulse(acc, t_brake, v_c - v_top, rng.uniform(0.8, 1.0) * g, 0.3)

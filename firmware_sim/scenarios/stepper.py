@@ -13,6 +13,9 @@ The motion is smooth (C1 at the ramp ends, C-infinity in between).
 
 Roll only, about an axis through the IMU, the rig at rest: ``theta = psi = 0``, velocity 0, body rates
 ``[phi_dot, 0, 0]``, specific force ``R(phi) (-g) = [0, -g sin(phi), -g cos(phi)]`` exactly (no lever arm).
+
+The sequence starts and ends level and at rest in a dwell, so the rig repeats it for ever: the truth at ``t`` is
+the sequence's at ``t mod duration`` (the joins fall in the middle of a dwell at 0 deg).
 """
 from __future__ import annotations
 
@@ -102,8 +105,11 @@ class Stepper(Scenario):
         tau = t - t0
         return c0 + v0 * tau + 0.5 * a * tau * tau, v0 + a * tau
 
+    def joins(self, until: float) -> list[float]:
+        return [k * self.duration for k in range(1, int(until / self.duration) + 1)]
+
     def sample(self, t: float) -> Truth:
-        c, cdot = self.command(t)
+        c, cdot = self.command(t % self.duration if t > self.duration else t)
         k = math.floor(c + 1e-9)
         u = max(0.0, c - k)
         w = 2.0 * math.pi * u

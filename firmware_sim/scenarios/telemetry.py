@@ -25,6 +25,10 @@ Replay: the node's time ``t`` starts at 0, the file's at its first row: ``readin
 ``t_file - t_file[0]`` is the latest <= ``t + 1e-6`` (zero-order hold; the first row before it, the last after the
 end). A GPS fix is delivered exactly once: on the first call that reaches its row; when the calls skip rows, the
 latest fix among the skipped rows comes with the row reached. ``rewind()`` starts the delivery over.
+
+A recording ends: ``end`` is its duration, and ``vimu run`` stops there. With ``loop=True`` it starts again from its
+first row after its last (``t`` modulo the duration; the GPS fixes are delivered again each time round) and has no
+end.
 """
 from __future__ import annotations
 
@@ -66,9 +70,10 @@ class Telemetry(Scenario):
     duration: float
     recorded = True
 
-    def __init__(self, path: str | os.PathLike[str], seed: int = 0) -> None:
+    def __init__(self, path: str | os.PathLike[str], seed: int = 0, loop: bool = False) -> None:
         super().__init__(seed)
         self.path = os.fspath(path)
+        self.loop = bool(loop)
         cols = _read(self.path)
         t = cols["t"]
         self.t_file = t
@@ -98,8 +103,21 @@ class Telemetry(Scenario):
         self._delivered = -1  # the last row whose fix (if any) has been delivered
 
     # --- replay ---------------------------------------------------------------------------------------------
+    @property
+    def end(self) -> float | None:
+        return None if self.loop else self.duration
+
+    def joins(self, until: float) -> list[float]:
+        if not self.loop:
+            return []
+        return [k * self.duration for k in range(1, int(until / self.duration) + 1)]
+
     def row_at(self, t: float) -> int:
         """The index of the row replayed at node time ``t``."""
+        if self.loop and t >= self.duration:
+            t = t % self.duration
+            if self.duration - t < TIME_TOLERANCE_S:
+                t = 0.0
         return max(0, bisect.bisect_right(self._t_list, t + TIME_TOLERANCE_S) - 1)
 
     def rewind(self) -> None:

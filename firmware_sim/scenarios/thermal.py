@@ -4,6 +4,9 @@ Ambient ``T(t)``: ``dwell_s`` at ``start_c``, a linear ramp to ``end_c`` over th
 final dwell, ``dwell_s`` at ``end_c`` (the defaults: 0 -> 80 degC over 2400 s with 120 s dwells, 2.2 degC/min,
 slow enough for the die to follow). The sensor model adds the die's self-heating on top of the ambient.
 
+After ``duration`` the chamber cycles back: the ambient runs the same profile backwards (dwell at ``end_c``, ramp
+down, dwell at ``start_c``), then forwards again, a triangle of period ``2 duration`` with no step anywhere.
+
 Kinematics: level and at rest (or at the fixed ``roll``/``pitch``/``yaw`` given), body rates 0, velocity 0,
 specific force ``R(Theta) (-g)`` (level: ``[0, 0, -g]``).
 """
@@ -38,12 +41,19 @@ class Thermal(Scenario):
 
     def ambient(self, t: float) -> float:
         """The chamber temperature at ``t``, degC."""
+        if t > self.duration:  # the cycle goes on: backwards on odd sweeps, forwards on even ones
+            t = t % (2.0 * self.duration)
+            if t > self.duration:
+                t = 2.0 * self.duration - t
         x = t - self.dwell_s
         if x <= 0.0:
             return self.start_c
         if x >= self._ramp_s:
             return self.end_c
         return self.start_c + self.rate_c_per_s * x
+
+    def joins(self, until: float) -> list[float]:
+        return [k * self.duration for k in range(1, int(until / self.duration) + 1)]
 
     def sample(self, t: float) -> Truth:
         return Truth(t, self.euler, _ZERO, self._f, _ZERO, self.ambient(t))

@@ -37,11 +37,15 @@ class SensorBoard:
     @classmethod
     def default(cls, rng: np.random.Generator, noise: Bmi160Noise | None = None, gps_sigma: float = 0.1,
                 mag_sigma: float = 0.3, field_ned: np.ndarray | None = None,
-                hard_iron: np.ndarray | None = None, gps_lean_degraded: bool = False) -> "SensorBoard":
+                hard_iron: np.ndarray | None = None, gps_lean_degraded: bool = False,
+                soft_iron: np.ndarray | None = None) -> "SensorBoard":
         """The board with the Magneto 7 click and an external 10 Hz GPS; ``noise=Bmi160Noise.none()`` and zero
-        sigmas give ideal sensors (still quantised)."""
+        sigmas give ideal sensors (still quantised). ``hard_iron`` (uT) and ``soft_iron`` (3x3) are the
+        magnetometer's iron (default none)."""
         board = cls(rng, noise)
         kw = {} if field_ned is None else {"field_ned": np.asarray(field_ned, dtype=float)}
+        if soft_iron is not None:
+            kw["soft_iron"] = np.asarray(soft_iron, dtype=float).reshape(3, 3)
         board.mag = Bm1422(rng, hard_iron=np.zeros(3) if hard_iron is None else np.asarray(hard_iron, float),
                            white_ut=mag_sigma, **kw)  # type: ignore[arg-type]
         board.gps = Gps(rng, vel_sigma=gps_sigma, lean_degraded=gps_lean_degraded)

@@ -1,0 +1,136 @@
+"""Command-line parsing shared by ``vimu`` and ``python -m firmware_sim``: argparse, with one-line errors and
+value types that name what they expect.
+
+* :class:`ArgumentParser` is argparse's, with two changes: an error is one line (``vimu run: error: argument
+  --duration: -1 is not a positive number of seconds``, exit code 2; no usage block), and a value that starts with
+  a minus sign and is made of numbers (``-60,-40,-60``, ``-1e-3``) is a value, not an option, so that vector
+  options take negative components as written: ``--hard-iron -60,-40,-60``.
+* The ``type=`` functions below raise ``argparse.ArgumentTypeError`` with a sentence, which argparse prints after
+  the option's name.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from typing import Callable, NoReturn
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+#: a negative number or a comma-separated list of numbers whose first one is negative
+NEGATIVE_VALUE = re.compile(rf"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?:\s*[,;]\s*{_NUMBER})*$")
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors; numbers and number lists with a leading minus are values."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        # argparse decides "option or value?" for a leading '-' with this pattern (only plain negative numbers)
+        self._negative_number_matcher = NEGATIVE_VALUE
+
+    def error(self, message: str) -> NoReturn:
+        message = " ".join(message.split())
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# --- value types ---------------------------------------------------------------------------------------------
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def positive_seconds(text: str) -> float:
+    """A duration or timeout in seconds, > 0."""
+    value = _number(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number of seconds")
+    return value
+
+
+def nonnegative_seconds(text: str) -> float:
+    value = _number(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a number of seconds >= 0")
+    return value
+
+
+def positive_number(text: str) -> float:
+    value = _number(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number")
+    return value
+
+
+def seed(text: str) -> int:
+    """A random seed: an integer >= 0 (numpy's generators take no negative seed)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} is negative: a seed is an integer >= 0")
+    return value
+
+
+def count(minimum: int = 1) -> Callable[[str], int]:
+    """An integer >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text, 0)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{text} is below {minimum}")
+        return value
+
+    parse.__name__ = "count"
+    return parse
+
+
+def vector(n: int, what: str = "numbers") -> Callable[[str], tuple[float, ...]]:
+    """``n`` comma-separated finite numbers (``-60,-40,-60``); ``what`` names them in the error."""
+
+    def parse(text: str) -> tuple[float, ...]:
+        parts = [p.strip() for p in text.replace(";", ",").split(",")]
+        try:
+            values = tuple(float(p) for p in parts)
+        except ValueError:
+            values = ()
+        if len(values) != n or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {n} comma-separated {what}")
+        return values
+
+    parse.__name__ = "vector"
+    return parse
+
+
+def spin_us(text: str) -> int | None:
+    """``auto`` (None) or a number of microseconds >= 0."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is neither auto nor a whole number of microseconds") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text} is negative: the spin margin is auto or microseconds >= 0")
+    return value
+
+
+def node_id(text: str) -> str:
+    """A node name for its store: 1-32 letters, digits, '-', '_' or '.'."""
+    if not re.fullmatch(r"[A-Za-z0-9._-]{1,32}", text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a node ID (1-32 letters, digits, '-', '_', '.')")
+    return text
+
+
+def print_error(prog: str, message: str) -> None:
+    """The one-line error every vimu program prints on bad input."""
+    print(f"{prog}: error: {' '.join(str(message).split())}", file=sys.stderr)
