@@ -1,15 +1,20 @@
 """Shared helpers of the file and send tools: can-utils frame syntax, candump-like lines, ID filters, log files.
 
 Everything on the wire and in files goes through python-can (buses, ``can.LogReader``, ``can.Logger``); this module
-only parses and formats text.
+parses and formats text, and tells a complete log file from a truncated one (:func:`load_log`: python-can's
+readers plus checks of the file size against the BLF header, of the last line, of the ASC trailer).
 """
 from __future__ import annotations
 
+import io
+import locale
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import can
+import can.io.blf
 import can.io.logger
 import can.io.player
 
@@ -17,6 +22,7 @@ from firmware_sim.errors import VimuError
 
 MAX_STD_ID = 0x7FF
 MAX_EXT_ID = 0x1FFFFFFF
+BLF_FILE_HEADER_SIZE = can.io.blf.FILE_HEADER_SIZE  # 144: what BLFWriter's first, unfinalised header says
 
 
 class BadInput(VimuError, ValueError):
@@ -137,31 +143,158 @@ def reader_suffixes() -> list[str]:
     return sorted(can.io.player.MESSAGE_READERS)
 
 
-def read_log(path: str | Path) -> list[can.Message]:
-    """Every message of a log file, read with ``can.LogReader`` (format by suffix, ``.gz`` allowed).
+@dataclass
+class LogContents:
+    """What :func:`load_log` read: the messages and, when the file is incomplete, why (else None)."""
 
-    A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message.
+    path: Path
+    messages: list[can.Message]
+    #: e.g. "truncated: 1594 of the 2658 bytes its BLF header gives"; None for a complete file
+    problem: str | None = None
+
+    def warning(self) -> str:
+        """The one-line warning for an incomplete file: the file, why, and how many frames were read."""
+        return f"{self.path}: {self.problem}; {len(self.messages)} frames read"
+
+
+TEXT_SUFFIXES = (".asc", ".trc", ".log", ".csv")
+_ASC_BEGIN = re.compile(rb"^\s*begin\s+triggerblock\b", re.IGNORECASE | re.MULTILINE)
+_ASC_END = re.compile(rb"^\s*end\s+triggerblock\s*$", re.IGNORECASE)
+_PROBE = 64 * 1024  # bytes read from the start and the end of a text log for the checks below
+
+
+def _format_suffix(p: Path) -> tuple[str, bool]:
+    """The format's suffix (``.log`` for ``x.log.gz``) and whether the file is gzip-compressed."""
+    suffixes = [s.lower() for s in p.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        return (suffixes[-2] if len(suffixes) >= 2 else ""), True
+    return (suffixes[-1] if suffixes else ""), False
+
+
+def _text_checks(p: Path, suffix: str) -> tuple[str | None, int | None]:
+    """(problem, length of the complete lines) of an uncompressed text log, from its first and last bytes.
+
+    A file that does not end in a newline was cut in the middle of a line: every writer (python-can, candump,
+    PCAN-View, Vector) ends its lines; the cut line is not handed to python-can's reader (a candump line cut in
+    its data would read as a shorter frame). A Vector ASCII file with a ``Begin Triggerblock`` must end with
+    ``End TriggerBlock`` (python-can's ASCWriter writes it on stop). Other text formats have no trailer: a file cut
+    exactly at the end of a line cannot be told from a complete one.
+    """
+    size = p.stat().st_size
+    if size == 0:
+        return None, None
+    with open(p, "rb") as fh:
+        head = fh.read(_PROBE)
+        fh.seek(max(0, size - _PROBE))
+        tail = fh.read()
+    if not tail.endswith(b"\n"):
+        last_newline = tail.rfind(b"\n")
+        complete = 0 if last_newline < 0 else size - len(tail) + last_newline + 1
+        if last_newline < 0 and size > len(tail):  # one line longer than the probe: find its start
+            with open(p, "rb") as fh:
+                data = fh.read()
+            complete = data.rfind(b"\n") + 1
+        return "truncated: the last line is cut off", complete
+    if suffix == ".asc" and _ASC_BEGIN.search(head):
+        lines = [line for line in tail.splitlines() if line.strip()]
+        if not lines or not _ASC_END.match(lines[-1]):
+            return "truncated: no End TriggerBlock at the end (cut off, or the recorder did not stop)", None
+    return None, None
+
+
+def _blf_checks(p: Path, reader: can.BLFReader) -> str | None:
+    """Compare the BLF file header with the file on disk.
+
+    python-can's BLFWriter writes a header with file size 0x90 (the header alone) and 0 objects at the start and
+    the real sizes on ``stop()``: a file whose header still says so has not been finalised (a killed recorder). A
+    finalised file shorter than its header's size was truncated; one longer was written on after finalising.
+    """
+    header_size = getattr(reader, "file_size", None)
+    objects = getattr(reader, "object_count", None)
+    actual = p.stat().st_size
+    if not isinstance(header_size, int):
+        return None
+    if header_size <= BLF_FILE_HEADER_SIZE and not objects:
+        if actual > BLF_FILE_HEADER_SIZE:
+            return "not finalised: its BLF header gives no size or object count (the recorder did not stop)"
+        return None
+    if actual < header_size:
+        return f"truncated: {actual} of the {header_size} bytes its BLF header gives"
+    if actual > header_size:
+        return f"not finalised: {actual} bytes, its BLF header gives {header_size}"
+    return None
+
+
+def load_log(path: str | Path) -> LogContents:
+    """Every message of a log file, read with python-can's readers (format by suffix, ``.gz`` allowed), and
+    whether the file is complete.
+
+    Incomplete (``problem`` set, the messages are the frames before the damage, in order):
+
+    * ``.blf``: the file is shorter than its header says, or the header was never finalised (see
+      :func:`_blf_checks`); python-can reads such a file partially without a word;
+    * ``.asc .trc .log .csv``: the last line is cut off (it is left out), or an ASC file lacks its
+      ``End TriggerBlock`` (see :func:`_text_checks`);
+    * ``.gz``: the compressed stream ends early.
+
+    A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message; so is an
+    incomplete file with no frame at all.
     """
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"cannot read {str(p)!r}: no such file")
+    suffix, gzipped = _format_suffix(p)
+    problem: str | None = None
+    complete_bytes: int | None = None
     try:
-        reader = can.LogReader(str(p))
-    except ValueError as exc:  # unknown suffix
+        if suffix in TEXT_SUFFIXES and not gzipped:
+            problem, complete_bytes = _text_checks(p, suffix)
+        if complete_bytes is not None:
+            # the complete lines only, to python-can's reader for the suffix (decoded as it decodes a file)
+            with open(p, "rb") as fh:
+                text = fh.read(complete_bytes).decode(locale.getpreferredencoding(False))
+            reader = can.io.player.MESSAGE_READERS[suffix](io.StringIO(text))
+        else:
+            reader = can.LogReader(str(p))
+    except ValueError as exc:  # unknown suffix (UnicodeDecodeError is a ValueError too: see below)
+        if isinstance(exc, UnicodeDecodeError):
+            raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix} file ({exc})") from exc
         raise BadInput(f"cannot read {str(p)!r}: {exc} (known: {', '.join(reader_suffixes())})") from exc
     except (OSError, ImportError) as exc:
         raise BadInput(f"cannot read {str(p)!r}: {exc}") from exc
     except Exception as exc:  # noqa: BLE001 - a reader that checks the header at once (BLFParseError, ...)
         raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file ({exc})") from exc
+    messages: list[can.Message] = []
+    error: Exception | None = None
     try:
         with reader:
-            messages = list(reader)
+            for msg in reader:
+                messages.append(msg)
+    except EOFError:  # gzip: "Compressed file ended before the end-of-stream marker was reached"
+        problem = problem or "truncated: the compressed stream ends early"
     except Exception as exc:  # noqa: BLE001 - every reader has its own parse errors (BLFParseError, ValueError, ...)
+        error = exc
+    blf_problem = _blf_checks(p, reader) if isinstance(reader, can.BLFReader) and not gzipped else None
+    problem = problem or blf_problem
+    if error is not None and blf_problem is None:
+        # a BLF shorter than its header says may end inside an object (struct.error, BLFParseError): that is the
+        # truncation; a parse error in the complete lines of a text log is a corrupt file
         raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file "
-                       f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no detail'})") from exc
+                       f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else 'no detail'})"
+                       ) from error
     if not messages:
+        if problem is not None:
+            raise BadInput(f"cannot read {str(p)!r}: {problem}; no frames in it")
         raise BadInput(f"cannot read {str(p)!r}: no CAN frames in it (empty, or not a {p.suffix} log)")
-    return messages
+    return LogContents(p, messages, problem)
+
+
+def read_log(path: str | Path) -> list[can.Message]:
+    """Every message of a complete log file (:func:`load_log`); an incomplete file is a :class:`BadInput` too."""
+    log = load_log(path)
+    if log.problem is not None:
+        raise BadInput(f"cannot read {str(log.path)!r}: {log.problem}; {len(log.messages)} frames read")
+    return log.messages
 
 
 def iter_data_frames(messages: Iterable[can.Message]) -> Iterable[can.Message]:

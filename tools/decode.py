@@ -7,7 +7,12 @@ raw (candump-like). ``--base-id`` is the node's output base ID when it was moved
 ``--csv OUT`` writes the signals over time instead: columns ``t`` (seconds since the first frame), then
 ``Message.Signal`` for every signal seen in the file (in DBC order); one row per decoded frame with the values
 of that frame's signals (physical values, numbers: choices are not replaced by names), the other cells empty.
-Exit codes: 0 done; 2 bad input (missing/corrupt file).
+An incomplete file (a ``.blf`` shorter than its header says or whose header was never finalised, as after a
+killed recorder; a text log cut in the middle of a line, whose cut line is left out; an ASC file without its
+``End TriggerBlock``; a ``.gz`` whose stream ends early) is decoded as far as it goes, with a one-line warning on
+stderr naming the file and the number of frames read, and exit 1.
+Exit codes: 0 done; 1 the file is incomplete (what could be read was printed or written); 2 bad input
+(missing/corrupt/empty file).
 """
 from __future__ import annotations
 
@@ -20,7 +25,7 @@ from typing import Any, Iterator
 import can
 
 from firmware_sim.frames import DBC_BASE_ID, Frames
-from tools.canutils import BadInput, format_frame, read_log
+from tools.canutils import BadInput, format_frame, load_log
 from tools.common import int_auto
 
 
@@ -97,15 +102,19 @@ def write_csv(out: Path, messages: list[can.Message], frames: Frames) -> tuple[i
 
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
-    messages = read_log(args.file)
+    log = load_log(args.file)
+    messages = log.messages
     if args.csv and not Path(args.csv).resolve().parent.is_dir():
         raise BadInput(f"cannot write {args.csv!r}: no such directory")
     frames = Frames(args.base_id)
+    if log.problem is not None:  # first: `vimu decode x.blf | head` shows it too
+        print(f"vimu decode: warning: {log.warning()}", file=sys.stderr, flush=True)
+    rc = 0 if log.problem is None else 1
     if args.csv:
         n, columns = write_csv(Path(args.csv), messages, frames)
         print(f"vimu decode: {n} decoded frames of {len(messages)}, {len(columns) - 1} signals -> {args.csv}",
               file=sys.stderr)
-        return 0
+        return rc
     for t, m, name, signals, error in decoded_frames(messages, frames):
         print(format_line(t, m, name, signals, error, frames))
-    return 0
+    return rc

@@ -4,7 +4,10 @@
 messages must be qualified) or as ``Message.Signal`` (``IMU_Angles.Roll``). The x axis is seconds since the first
 frame of the file. ``-o`` picks the image format by its extension (png, svg, pdf). ``--base-id`` as in
 ``vimu decode``. matplotlib is imported only here; without it the command says so and exits 2.
-Exit codes: 0 written; 2 bad input (unknown signal, missing/corrupt file, no samples, no matplotlib).
+An incomplete log file (truncated or not finalised, as ``vimu decode`` reports it) is plotted as far as it goes,
+with a one-line warning on stderr naming the file and the number of frames read, and exit 1.
+Exit codes: 0 written; 1 written from an incomplete file; 2 bad input (unknown signal, missing/corrupt file, no
+samples, no matplotlib).
 """
 from __future__ import annotations
 
@@ -14,7 +17,7 @@ import sys
 from pathlib import Path
 
 from firmware_sim.frames import DBC_BASE_ID, Frames
-from tools.canutils import BadInput, read_log
+from tools.canutils import BadInput, load_log
 from tools.decode import decoded_frames
 from tools.common import int_auto
 
@@ -71,7 +74,8 @@ def main(args: argparse.Namespace) -> int:
         import matplotlib.pyplot as plt
     except ImportError as exc:
         raise BadInput(f"vimu plot needs matplotlib ({exc}): pip install matplotlib") from exc
-    messages = read_log(args.file)
+    log = load_log(args.file)
+    messages = log.messages
     series: dict[tuple[str, str], tuple[list[float], list[float]]] = {w: ([], []) for w in wanted}
     for t, _m, name, signals, _err in decoded_frames(messages, frames, decode_choices=False):
         if signals is None:
@@ -82,7 +86,10 @@ def main(args: argparse.Namespace) -> int:
                 vs.append(float(signals[sname]))
     empty = [f"{m}.{s}" for (m, s), (ts, _) in series.items() if not ts]
     if len(empty) == len(series):
-        raise BadInput(f"no samples of {', '.join(empty)} in {args.file!r}")
+        raise BadInput(f"no samples of {', '.join(empty)} in {args.file!r}"
+                       + (f" ({log.problem}; {len(messages)} frames read)" if log.problem else ""))
+    if log.problem is not None:
+        print(f"vimu plot: warning: {log.warning()}", file=sys.stderr, flush=True)
     for name in empty:
         print(f"vimu plot: warning: no samples of {name} in {args.file}", file=sys.stderr)
     fig, ax = plt.subplots(figsize=(10, 5))
@@ -100,4 +107,4 @@ def main(args: argparse.Namespace) -> int:
     finally:
         plt.close(fig)
     print(f"vimu plot: {', '.join(f'{m}.{s}' for m, s in wanted)} -> {out}", file=sys.stderr)
-    return 0
+    return 0 if log.problem is None else 1

@@ -5,22 +5,31 @@ Vector ASCII, ``.blf`` Vector binary, ``.log`` candump log, ``.csv``; also ``.tx
 others python-can knows. ``-f FORMAT`` picks the format when the name has no extension (the extension is added);
 a name without extension and without ``-f`` records PEAK ``.trc`` 2.1 (``.trc`` is added).
 
-``--max-bytes N`` rotates the file when it grows past about N bytes (python-can's ``can.SizedRotatingLogger``:
-the first file gets the given name, the following ones ``NAME_<date>_#001.EXT``, ...).
-Recording stops after ``--duration`` seconds or on Ctrl-C; the file is flushed and closed either way.
-The bus and the file are printed on stderr at start, the frame count at the end.
+``--max-bytes N`` rotates the file when it has grown to about N bytes, with python-can's
+``can.SizedRotatingLogger`` (formats ``.asc .blf .csv .log .txt``; not ``.trc``): the given name FILE always holds
+the current, newest part; each time FILE is full it is closed and renamed ``NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT``
+(the local time of the rollover; ``#001``, ``#002``, ... for the following ones) in the same directory, and a new
+FILE is started. In time order the parts are ``NAME_..._#000.EXT``, ``NAME_..._#001.EXT``, ..., FILE; the summary
+at the end lists them in that order. (NAME is FILE's name up to its first dot, EXT its last one or two suffixes:
+``lap.log`` rolls over to ``lap_2025-01-31T142501_#000.log``.)
+Recording stops after ``--duration`` seconds or on Ctrl-C; the file is flushed and closed either way (a ``.blf``
+gets its final header only then: a killed recorder leaves a file ``vimu decode`` reports as not finalised).
+The bus and the file are printed on stderr at start, the frame count and the files at the end.
 Exit codes: 0 recorded; 2 bad input or no bus.
 """
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
 import can.util
 from can.io.trc import TRCFileVersion, TRCWriter
+from can.typechecking import StringPathLike
 
 from firmware_sim.bus import add_bus_arguments
 from tools.canutils import BadInput, writer_suffixes
@@ -38,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                           "blf, log, csv, ...")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
     p.add_argument("--max-bytes", type=int, default=0, metavar="N",
-                   help="rotate to a new file when the current one exceeds about N bytes")
+                   help="rotate when FILE has about N bytes (.asc .blf .csv .log .txt): FILE keeps the newest part, "
+                        "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first)")
     p.set_defaults(func=main)
 
 
@@ -65,14 +75,19 @@ def resolve_path(output: str, fmt: str | None) -> Path:
     return path
 
 
+def rotation_suffix_ok(path: Path) -> bool:
+    """Whether python-can's SizedRotatingLogger writes this format (it picks the writer by the same suffixes)."""
+    supported = getattr(can.SizedRotatingLogger, "_supported_formats", None)
+    if not supported:
+        return True  # a python-can that does not say: let it decide
+    suffixes = [s.lower() for s in path.suffixes]
+    return any("".join(suffixes[-n:]) in supported for n in range(len(suffixes), 0, -1))
+
+
 def open_writer(path: Path, max_bytes: int = 0) -> can.Listener:
-    """A python-can writer for ``path``; a .trc writer writes PEAK version 2.1."""
+    """A python-can writer for ``path`` (rotating with ``max_bytes`` > 0); a .trc writer writes PEAK version 2.1."""
     if max_bytes > 0:
-        writer: can.Listener = can.SizedRotatingLogger(str(path), max_bytes=max_bytes)
-        inner = getattr(writer, "writer", None)
-        if isinstance(inner, TRCWriter):
-            inner.file_version = TRCFileVersion.V2_1
-        return writer
+        return can.SizedRotatingLogger(str(path), max_bytes=max_bytes)
     writer = can.Logger(str(path))
     if isinstance(writer, TRCWriter):
         writer.file_version = TRCFileVersion.V2_1  # python-can's default; stated so a new default cannot change it
@@ -80,11 +95,24 @@ def open_writer(path: Path, max_bytes: int = 0) -> can.Listener:
 
 
 def rotated_files(path: Path) -> list[Path]:
-    """The files a (rotating) recording to ``path`` wrote, the first one first."""
-    stem = path.name[: -len("".join(path.suffixes))] if path.suffixes else path.name
-    stem = stem.split(".")[0]
-    more = sorted(p for p in path.parent.glob(f"{stem}_*_#*{''.join(path.suffixes[-2:])}") if p != path)
-    return ([path] if path.exists() else []) + more
+    """The files a rotating recording to ``path`` wrote, oldest first: the rolled-over parts
+    ``NAME_<YYYY-MM-DDTHHMMSS>_#NNN.EXT`` by their time and number, then ``path`` itself (the newest part).
+
+    The names are python-can's (``SizedRotatingLogger._default_name``: NAME is the name up to its first dot, EXT
+    the last one or two suffixes). Parts left in the directory by an earlier recording to the same name are
+    listed too (older, so first); :func:`record` reports exactly its own parts, in the order python-can wrote them.
+    """
+    path = Path(path)
+    name = path.stem.split(".")[0]
+    ext = "".join(path.suffixes[-2:])
+    pattern = re.compile(re.escape(name) + r"_(\d{4}-\d{2}-\d{2}T\d{6})_#(\d+)" + re.escape(ext))
+    rolled: list[tuple[str, int, Path]] = []
+    for p in path.parent.iterdir() if path.parent.is_dir() else ():
+        m = pattern.fullmatch(p.name)
+        if m and p != path and p.is_file():
+            rolled.append((m.group(1), int(m.group(2)), p))
+    rolled.sort(key=lambda r: (r[0], r[1]))
+    return [p for _, _, p in rolled] + ([path] if path.exists() else [])
 
 
 def _file_channel(msg: can.Message) -> can.Message:
@@ -97,9 +125,26 @@ def _file_channel(msg: can.Message) -> can.Message:
     return msg
 
 
-def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes: int = 0) -> int:
-    """Record until ``duration`` seconds passed or Ctrl-C; the number of frames written."""
+@dataclass
+class Recording:
+    """What :func:`record` wrote."""
+
+    frames: int
+    #: the files written, oldest first (the given name last)
+    files: list[Path]
+
+
+def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes: int = 0) -> Recording:
+    """Record until ``duration`` seconds passed or Ctrl-C: the number of frames written and the files."""
     writer = open_writer(path, max_bytes)
+    rolled: list[Path] = []
+    if isinstance(writer, can.SizedRotatingLogger):
+        def remember(default_name: StringPathLike) -> StringPathLike:
+            """python-can's own name, unchanged; noted so that the summary lists exactly this recording's parts."""
+            rolled.append(path.parent / Path(default_name).name)  # python-can's name is absolute
+            return default_name
+
+        writer.namer = remember
     count = 0
     end = None if duration is None else time.monotonic() + duration
     try:
@@ -115,7 +160,7 @@ def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes
         pass
     finally:
         writer.stop()  # flushes and closes
-    return count
+    return Recording(count, [p for p in rolled if p.exists()] + [path])
 
 
 def main(args: argparse.Namespace) -> int:
@@ -125,6 +170,9 @@ def main(args: argparse.Namespace) -> int:
         raise BadInput(f"--duration {args.duration:g}: must be > 0 s")
     if args.max_bytes < 0:
         raise BadInput(f"--max-bytes {args.max_bytes}: must be >= 0")
+    if args.max_bytes and not rotation_suffix_ok(path):
+        raise BadInput(f"--max-bytes: python-can rotates .asc .blf .csv .log .txt files, not {path.suffix or 'this'} "
+                       f"({str(path)!r})")
     if not path.parent.is_dir():
         raise BadInput(f"cannot write {str(path)!r}: no directory {str(path.parent)!r}")
     opened = open_bus_or_report(args, "record")
@@ -135,13 +183,13 @@ def main(args: argparse.Namespace) -> int:
     print(f"vimu record: recording to {path}{rot} ({'Ctrl-C' if args.duration is None else f'{args.duration:g} s'})",
           file=sys.stderr, flush=True)
     try:
-        count = record(bus, path, args.duration, args.max_bytes)
+        rec = record(bus, path, args.duration, args.max_bytes)
     except OSError as exc:
         print(f"vimu record: error: cannot write {str(path)!r}: {exc}", file=sys.stderr)
         return 2
     finally:
         bus.shutdown()
-    files = rotated_files(path) if args.max_bytes else [path]
-    where = str(path) if len(files) <= 1 else f"{len(files)} files: {', '.join(str(f) for f in files)}"
-    print(f"vimu record: {count} frames -> {where}", file=sys.stderr)
+    files = rec.files
+    where = str(path) if len(files) <= 1 else f"{len(files)} files, oldest first: {', '.join(str(f) for f in files)}"
+    print(f"vimu record: {rec.frames} frames -> {where}", file=sys.stderr)
     return 0
