@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test test-vcan bench venv clean
+.PHONY: run test test-unit test-vcan bench venv clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)

@@ -61,6 +61,9 @@ def make_source(args: argparse.Namespace) -> scenarios.Scenario:
 
 def make_board(args: argparse.Namespace) -> SensorBoard:
     """The board of the world options (the same random stream for the same ``--seed``)."""
+    if args.mag_field is not None and not 1.0 <= float(np.linalg.norm(args.mag_field)) <= 200.0:
+        raise ConfigError(f"--mag-field {','.join(f'{v:g}' for v in args.mag_field)}: an Earth field is 25-65 uT "
+                          f"strong (1..200 uT accepted)")
     soft = None
     if args.soft_iron is not None:
         soft = np.array(args.soft_iron, dtype=float).reshape(3, 3)
@@ -105,6 +108,11 @@ def run(args: argparse.Namespace) -> int:
         source = make_source(args)
         board = make_board(args)
         choice = choose(args.interface, args.channel, args.bitrate)
+        if args.config_store is not None:
+            explicit = Path(args.config_store)
+            if explicit.is_dir() or not explicit.resolve().parent.is_dir():
+                raise ConfigError(f"--config-store {explicit}: " + ("a directory, not a file" if explicit.is_dir()
+                                                                   else f"no directory {explicit.parent}"))
         store = NvStore(args.config_store if args.config_store is not None
                         else default_path(choice.interface, choice.channel, args.node_id))
         store.acquire()

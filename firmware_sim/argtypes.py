@@ -134,3 +134,14 @@ def node_id(text: str) -> str:
 def print_error(prog: str, message: str) -> None:
     """The one-line error every vimu program prints on bad input."""
     print(f"{prog}: error: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def base_id(text: str) -> int:
+    """A node's output base ID, as the parameter can-id takes it (0x100, 256): 11 bits, clear of 0x0E5 and
+    0x7F0."""
+    from firmware_sim import params  # the parameter table: its range and its checks
+
+    try:
+        return params.get("can-id").parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("can-id: ")) from None

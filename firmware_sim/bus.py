@@ -11,6 +11,8 @@ explicitly: python-can's own default (1) would put the traffic on the local netw
 from __future__ import annotations
 
 import argparse
+import gc
+import logging
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,11 +42,25 @@ class BusChoice:
         return {"interface": self.interface, "channel": self.channel, **self.options}
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+def add_bus_arguments(parser: argparse.ArgumentParser, again: bool = False) -> None:
+    """``-i/-c/-b``. ``again=True`` adds them to a sub-command's parser as well (``vimu config get rate -c X``):
+    there they set nothing unless given, so that the parent's values stand."""
     g = parser.add_argument_group("bus (python-can)")
-    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, virtual, udp_multicast")
-    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, PCAN_USBBUS1, 239.74.163.2")
-    g.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s, e.g. 500000")
+    kw: dict[str, Any] = {"default": argparse.SUPPRESS} if again else {}
+    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, virtual, udp_multicast",
+                   **kw)
+    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, PCAN_USBBUS1, 239.74.163.2", **kw)
+    g.add_argument("-b", "--bitrate", type=_bitrate, help="bit rate in bit/s, e.g. 500000", **kw)
+
+
+def _bitrate(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of bit/s, e.g. 500000") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number of bit/s")
+    return value
 
 
 def vcan0_exists() -> bool:
@@ -80,6 +96,13 @@ def choose(interface: str | None = None, channel: str | None = None, bitrate: in
         raise BusSelectionError(f"bad bus configuration {merged}: {exc}") from exc
     iface = cfg.pop("interface")
     chan = cfg.pop("channel", None)
+    if "bitrate" in cfg:
+        try:
+            cfg["bitrate"] = int(cfg["bitrate"])
+        except (TypeError, ValueError):
+            raise BusSelectionError(f"bad bit rate {cfg['bitrate']!r}: a number of bit/s, e.g. 500000") from None
+        if cfg["bitrate"] <= 0:
+            raise BusSelectionError(f"bad bit rate {cfg['bitrate']}: a positive number of bit/s, e.g. 500000")
     if iface == "udp_multicast":
         cfg.setdefault("hop_limit", 0)
         if chan is None:
@@ -87,13 +110,32 @@ def choose(interface: str | None = None, channel: str | None = None, bitrate: in
     return BusChoice(iface, chan, cfg, source)
 
 
+class _HalfOpenedBus(logging.Filter):
+    """Drops python-can's "... was not properly shut down" for a bus whose constructor failed half-way: there is
+    no bus to shut down, and the user already has the one-line error."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "was not properly shut down" not in str(record.msg)
+
+
 def open_bus(choice: BusChoice, **extra: Any) -> can.BusABC:
     """Open the chosen bus; a missing interface or channel is a BusSelectionError with a clear message."""
     kw = {**choice.kwargs(), **extra}
+    error = None
+    quiet = _HalfOpenedBus()
+    can_log = logging.getLogger("can.bus")
+    can_log.addFilter(quiet)
     try:
-        bus = can.Bus(**kw)
-    except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
-        raise BusSelectionError(f"cannot open the CAN bus {choice.describe()}: {exc}") from exc
+        try:
+            bus = can.Bus(**kw)
+        except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
+            error = str(exc)
+        if error is not None:
+            # the half-built bus lived in the exception's traceback, gone now: collect it while the filter is on
+            gc.collect()
+            raise BusSelectionError(f"cannot open the CAN bus {choice.describe()}: {error}")
+    finally:
+        can_log.removeFilter(quiet)
     if choice.interface == "udp_multicast":
         isolate_multicast_group(bus)
     return bus

@@ -98,7 +98,8 @@ class Param:
         raw_f = (float(value) - float(sig.offset)) / self.scale
         raw = round(raw_f)
         if abs(raw - raw_f) > 1e-6 * max(1.0, abs(raw_f)):
-            raise ParamError(f"{self.name}: {value} is not a multiple of the resolution {self.scale:g} {self.unit}")
+            raise ParamError(f"{self.name}: {value:g} is not a multiple of the resolution "
+                             f"{f'{self.scale:g} {self.unit}'.strip()}")
         self.check_raw(raw)
         return raw
 
@@ -150,12 +151,19 @@ class Param:
         raise ParamError(f"{self.name}: cannot read {text!r}{hint}")
 
     def format_raw(self, raw: int) -> str:
+        """The value as a person writes it, exactly (every digit of the resolution: -1199.995 uT, not
+        -1199.99 uT): what `vimu config export` writes and `import` reads back."""
         if raw in self.choices:
             return self.choices[raw]
         if self.signal == "CanBaseId":
-            return f"0x{raw:03X}"
+            return f"0x{raw:03X}" if raw >= 0 else f"-0x{-raw:03X}"
         value = self.from_raw(raw)
-        text = f"{value:g}" if isinstance(value, float) else str(value)
+        if isinstance(value, float):
+            text = f"{value:.{resolution_digits(self.scale)}f}"
+            text = text.rstrip("0").rstrip(".") if "." in text else text
+            text = "0" if text in ("-0", "") else text
+        else:
+            text = str(value)
         return f"{text} {self.unit}".strip()
 
     def describe_range(self) -> str:

@@ -312,7 +312,8 @@ def test_upload_temperature_compensation_over_a_virtual_bus(tmp_path: Path) -> N
     for u in ups:
         r = TC_RANGES[u["quantity"]].index(u["range"])
         stored = node.config.tc_get(u["quantity"], r, TC_AXES.index(u["axis"]), TC_COEFS.index(u["coef"]))
-        assert stored == u["value"] == float(np.float32(u["value"]))
+        assert stored == float(np.float32(u["value"]))  # the JSON holds the float32's shortest form
+        assert u["value"] == float(str(np.float32(stored)))
         fitted = result["fits"][u["quantity"]]["coefficients"][u["axis"]][u["coef"]]
         assert stored == float(np.float32(fitted))
     assert any(u["value"] != 0.0 for u in ups)
@@ -360,7 +361,7 @@ def test_telemetry_csv(tmp_path: Path) -> None:
     result = json.loads(out)
     fit = cal.fit_temperature(temps, values, quantity="accel", range_value=8)
     got = result["fits"]["accel"]["coefficients"]
-    assert [got[a][c] for a in TC_AXES for c in TC_COEFS] == [u[4] for u in fit.uploads()]
+    assert [float(np.float32(got[a][c])) for a in TC_AXES for c in TC_COEFS] == [u[4] for u in fit.uploads()]
     assert "truth" not in result
     code, out, err = run_cli("mag", "--telemetry", str(path), "--json")
     assert code == 0, err

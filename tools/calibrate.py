@@ -44,7 +44,7 @@ from firmware_sim.sensors.bmi160 import drift_at
 from firmware_sim.sensors.board import SensorBoard
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
 from hil.recorder import collect
-from tools.common import int_auto, open_bus_or_report
+from tools.common import open_bus_or_report
 
 PROG = "vimu calibrate"
 SCENARIO = {"temp": "thermal", "mag": "magcal"}
@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--verify", type=argtypes.nonnegative_seconds, default=10.0, metavar="S",
                    help="mag from the bus, after --upload: seconds of compensated frames to check (default 10; 0: "
                         "no check)")
-    p.add_argument("--base-id", type=int_auto, default=DBC_BASE_ID, metavar="ID",
+    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="the node's output base ID (parameter can-id; default 0x100)")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="the emulated device and scenario (as vimu run --seed)")
     p.add_argument("--scenario-duration", type=argtypes.positive_seconds, metavar="S",
@@ -155,6 +155,25 @@ def _iter_bar(items: list[Any], desc: str) -> Iterator[Any]:
         bar.close()
 
 
+def _json_figures(value: Any, key: str = "") -> Any:
+    """The result for JSON, each figure at its resolution: float32 coefficients in their shortest form (the same
+    float32 when written back; what `vimu config tempcomp get` prints), other figures to 6 significant digits
+    (uT to the 0.001 of the offsets and better): no 47.00580659962948."""
+    if isinstance(value, dict):
+        return {k: _json_figures(v, k if key not in ("coefficients",) else key) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_figures(v, key) for v in value]
+    if isinstance(value, float):
+        if key in ("coefficients", "value"):
+            return float(str(np.float32(value)))
+        return float(f"{value:.6g}")
+    return value
+
+
+def _dump(result: dict[str, Any]) -> str:
+    return json.dumps(_json_figures({k: v for k, v in result.items() if not k.startswith("_")}))
+
+
 def _err(text: str) -> None:
     print(f"{PROG}: error: {text}", file=sys.stderr)
 
@@ -164,10 +183,16 @@ def _record(args: argparse.Namespace, hard_iron: np.ndarray, soft_iron: np.ndarr
             ) -> tuple[cal.Recording, SensorBoard | None]:
     if args.telemetry:
         return cal.load_recording_csv(args.telemetry, need=("temp",) if args.kind == "temp" else ("mag",)), None
-    sc = calibration_scenario(SCENARIO[args.kind], args.seed, args.scenario_duration)
+    try:
+        sc = calibration_scenario(SCENARIO[args.kind], args.seed, args.scenario_duration)
+    except ValueError as exc:
+        raise InputError(f"--scenario-duration {args.scenario_duration:g}: {exc}") from None
     board = emulated_board(args.seed, hard_iron, soft_iron)
     duration = cal.scenario_duration(sc)
     n = cal.samples(duration, args.every)
+    if n < MIN_SAMPLES:
+        raise InputError(f"--every {args.every}: {n} samples of the {duration:g} s {sc.name} scenario, at least "
+                         f"{MIN_SAMPLES} are needed (a smaller --every, or a longer --scenario-duration)")
     bar = _Bar(n, f"{sc.name} scenario")
     try:
         if args.read_path == "node":
@@ -468,7 +493,7 @@ def _mag_from_bus(args: argparse.Namespace) -> int:
             if not args.json:
                 print(f"plot: {args.plot}")
         if args.json:
-            print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
+            print(_dump(result))
         return code
     except ProtocolError as exc:  # no node, a NACK
         _err(str(exc))
@@ -517,5 +542,5 @@ def main(args: argparse.Namespace) -> int:
             print(f"plot: {args.plot}")
     code = _upload(args, result) if args.upload else 0
     if args.json:
-        print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
+        print(_dump(result))
     return code

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import traceback
-from typing import Sequence
+from typing import Any, Sequence
 
 from firmware_sim import __version__, argtypes
 from tools import calibrate, config, monitor, observability, run, simulate, send, record, replay, decode, plot
@@ -28,6 +29,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # bad options (one line, 2), --help, --version: the code, also when called in-process
         return exc.code if isinstance(exc.code, int) else 2
+    old_term = _terminate_like_ctrl_c()
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
@@ -43,6 +45,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         argtypes.print_error(f"vimu {args.command}", str(exc) or type(exc).__name__)
         return 2
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _on_term(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _terminate_like_ctrl_c() -> Any:
+    """SIGTERM (a service manager, `timeout`, `kill`) ends a tool as Ctrl-C does: a recording is flushed and
+    closed, a replay says how many frames it sent. ``vimu run`` installs its own handlers. Returns the handler
+    that was there (None when not in the main thread: no signals there)."""
+    try:
+        return signal.signal(signal.SIGTERM, _on_term)
+    except ValueError:
+        return None
 
 
 if __name__ == "__main__":

@@ -87,6 +87,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
     i.add_argument("file", type=Path)
     i.add_argument("--save", action="store_true", help="save to non-volatile memory afterwards")
+    # the options may come after the operation too, as people type them: vimu config get rate -c vcan1 --json
+    leaves = [sp for name, sp in ops.choices.items() if name != "tempcomp"] + list(tc_ops.choices.values())
+    for leaf in leaves:
+        add_bus_arguments(leaf, again=True)
+        leaf.add_argument("--timeout", type=argtypes.positive_seconds, default=argparse.SUPPRESS,
+                          help="seconds to wait for each response")
+        leaf.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print the result as JSON")
     p.set_defaults(func=main)
 
 
@@ -191,6 +198,9 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
     text = "# vimu node configuration (vimu config export); vimu config import restores it\n" + tomli_w.dumps(doc)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # an ordinary file, not mkstemp's 0600
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
         os.replace(tmp, path)
@@ -230,6 +240,8 @@ def _prepare(args: argparse.Namespace) -> Any:
         return read_export(args.file)
     if args.op == "export":
         directory = args.file.resolve().parent
+        if args.file.is_dir():
+            raise ConfigError(f"cannot write {args.file}: it is a directory")
         if not directory.is_dir():
             raise ConfigError(f"cannot write {args.file}: no directory {args.file.parent}")
         if not os.access(directory, os.W_OK):

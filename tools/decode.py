@@ -24,9 +24,9 @@ from typing import Any, Iterator
 
 import can
 
+from firmware_sim import argtypes
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, format_frame, load_log
-from tools.common import int_auto
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
     p.add_argument("--csv", metavar="OUT", help="write the signals over time to OUT (CSV)")
-    p.add_argument("--base-id", type=int_auto, default=DBC_BASE_ID, metavar="ID",
+    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages in the file (default 0x100)")
     p.set_defaults(func=main)
 

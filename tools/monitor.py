@@ -40,6 +40,7 @@ from typing import Any, Callable, TextIO
 
 import can
 
+from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.common import open_bus_or_report
@@ -294,19 +295,15 @@ def render(rows: list[RowView], header: str, highlight: bool, width: int = 120) 
 
 
 # --- the command ---------------------------------------------------------------------------------------------
-def _int0(text: str) -> int:
-    return int(text, 0)
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("monitor", help="live receive list: one row per ID, cycle times, decoded signals, bus load",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
-    p.add_argument("--base-id", type=_int0, default=DBC_BASE_ID, metavar="ID",
+    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="the node's base ID for decoding (default 0x100)")
-    p.add_argument("--bitrate-for-load", type=int, metavar="BIT/S",
+    p.add_argument("--bitrate-for-load", type=argtypes.count(1), metavar="BIT/S",
                    help="bit rate for the bus load (default: -b, else the configured bit rate, else 1000000)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true", help="print the final list as JSON (nothing live)")
     p.set_defaults(func=main)
 
@@ -353,9 +350,9 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
 
     def header(load: float) -> str:
         state = bus_state_of(bus)
-        return (f"vimu monitor  {choice.describe()}  {time.monotonic() - start:7.1f} s  bus load {load:5.1f} % "
-                f"of {bitrate} bit/s  frames {rl.frames_total}  error frames {rl.error_frames}"
-                + (f"  state {state}" if state else ""))
+        return (f"vimu monitor | {choice.describe()} | {time.monotonic() - start:.1f} s | bus load {load:.1f} % "
+                f"of {bitrate} bit/s | frames {rl.frames_total} | error frames {rl.error_frames}"
+                + (f" | state {state}" if state else ""))
 
     def tick() -> None:
         now = time.monotonic()

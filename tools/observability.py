@@ -6,28 +6,48 @@ import argparse
 import json
 from pathlib import Path
 
-from firmware_sim import observability, scenarios
+from firmware_sim import argtypes, observability, scenarios
+from tools.canutils import BadInput
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("observability", help="observability of a sensor setup along a scenario", description=__doc__)
     p.add_argument("--setup", required=True, choices=list(observability.SETUPS))
     p.add_argument("--scenario", default="ride", choices=scenarios.NAMES)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--duration", type=float, metavar="S")
-    p.add_argument("--window", type=float, default=1.0, metavar="S", help="observability window (default 1 s)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                   help="seconds (default: the scenario's nominal length)")
+    p.add_argument("--window", type=argtypes.positive_seconds, default=1.0, metavar="S",
+                   help="observability window (default 1 s)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", type=Path, metavar="OUT.png")
     p.set_defaults(func=main)
 
 
+def _rounded(value: object) -> object:
+    """JSON figures at a meaningful resolution: shares to 0.001, eigenvalues to 4 significant digits."""
+    if isinstance(value, float):
+        return float(f"{value:.4g}")
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_rounded(v) for v in value]
+    return value
+
+
 def main(args: argparse.Namespace) -> int:
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2
     sc = scenarios.make(args.scenario, seed=args.seed)
-    res = observability.observability(sc, args.setup, args.duration, window_s=args.window, seed=args.seed)
+    duration = args.duration if args.duration is not None else (sc.duration or 60.0)
+    if args.window >= duration:
+        raise BadInput(f"--window {args.window:g}: must be shorter than the run ({duration:g} s)")
+    if args.plot is not None and not args.plot.resolve().parent.is_dir():
+        raise BadInput(f"--plot {args.plot}: no directory {args.plot.parent}")
+    res = observability.observability(sc, args.setup, duration, window_s=args.window, seed=args.seed)
     summ = res.summary()
     summ["scenario"] = args.scenario
     if args.json:
-        print(json.dumps(summ))
+        print(json.dumps(_rounded(summ)))
     else:
         print(f"{args.setup} on {args.scenario}: rank of the observability matrix (6 states, {args.window:g} s "
               f"windows): min {summ['rank_min']}, median {summ['rank_median']:g}, max {summ['rank_max']}; "

@@ -16,10 +16,10 @@ import difflib
 import sys
 from pathlib import Path
 
+from firmware_sim import argtypes
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, load_log
 from tools.decode import decoded_frames
-from tools.common import int_auto
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
     p.add_argument("--signals", required=True, metavar="LIST", help="comma-separated: Roll,Pitch or IMU_Angles.Roll")
     p.add_argument("-o", "--output", required=True, metavar="IMAGE", help="the image to write, e.g. fig.png")
-    p.add_argument("--base-id", type=int_auto, default=DBC_BASE_ID, metavar="ID",
+    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages in the file (default 0x100)")
     p.add_argument("--title", help="figure title (default: the file name)")
     p.set_defaults(func=main)

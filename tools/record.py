@@ -31,6 +31,7 @@ import can.util
 from can.io.trc import TRCFileVersion, TRCWriter
 from can.typechecking import StringPathLike
 
+from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from tools.canutils import BadInput, writer_suffixes
 from tools.common import open_bus_or_report
@@ -45,8 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="the log file; its extension picks the format")
     p.add_argument("-f", "--format", metavar="FMT", help="format when FILE has no extension: trc (default), asc, "
                                                           "blf, log, csv, ...")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
-    p.add_argument("--max-bytes", type=int, default=0, metavar="N",
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
+    p.add_argument("--max-bytes", type=argtypes.count(0), default=0, metavar="N",
                    help="rotate when FILE has about N bytes (.asc .blf .csv .log .txt): FILE keeps the newest part, "
                         "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first)")
     p.set_defaults(func=main)

@@ -27,6 +27,7 @@ from typing import Iterable, Sequence
 
 import can
 
+from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import CONFIG_ID
 from tools.canutils import BadInput, format_frame, id_matches, load_log, parse_id_filter
@@ -42,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
-    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="replay X times as fast (default 1)")
+    p.add_argument("--speed", type=argtypes.positive_number, default=1.0, metavar="X", help="replay X times as fast (default 1)")
     p.add_argument("--loop", action="store_true", help="start again after the last frame, until Ctrl-C")
     p.add_argument("--id-filter", metavar="IDS", help="only these IDs (hex), ranges allowed: 100,102-104")
     p.add_argument("--include-config", action="store_true",
@@ -108,22 +109,23 @@ def live_ids(bus: can.BusABC, seconds: float, max_frames: int = MAX_LISTEN_FRAME
     return heard
 
 
-def replay(bus: can.BusABC, frames: Sequence[can.Message], loop: bool = False, verbose: bool = False) -> int:
-    sent = 0
+def replay(bus: can.BusABC, frames: Sequence[can.Message], loop: bool = False, verbose: bool = False,
+           counter: list[int] | None = None) -> int:
+    """Send ``frames`` with their timing (once, or ``loop`` for ever); the number sent. ``counter[0]`` counts them
+    as they go, so that an interrupted replay still knows how many left."""
+    count = counter if counter is not None else [0]
     while True:
         for msg in can.MessageSync(frames, timestamps=True):
             bus.send(msg)
-            sent += 1
+            count[0] += 1
             if verbose:
                 print(format_frame(msg), flush=True)
         if not loop:
-            return sent
+            return count[0]
 
 
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
-    if not args.speed > 0:
-        raise BadInput(f"--speed {args.speed:g}: must be > 0")
     if not 0 <= args.listen <= MAX_LISTEN_S:
         raise BadInput(f"--listen {args.listen:g}: must be 0 to {MAX_LISTEN_S:g} s")
     ranges = parse_id_filter(args.id_filter) if args.id_filter else None
@@ -143,7 +145,7 @@ def main(args: argparse.Namespace) -> int:
     if opened is None:
         return 2
     bus, choice = opened
-    sent = 0
+    sent = [0]
     try:
         if left_out:
             print(f"vimu replay: {left_out} frames on the configuration ID 0x{CONFIG_ID:03X} left out "
@@ -157,7 +159,7 @@ def main(args: argparse.Namespace) -> int:
         span = frames[-1].timestamp - frames[0].timestamp
         print(f"vimu replay: {len(frames)} frames, {span:.3f} s at speed {args.speed:g}"
               f"{', looping until Ctrl-C' if args.loop else ''}", file=sys.stderr, flush=True)
-        sent = replay(bus, frames, args.loop, args.verbose)
+        replay(bus, frames, args.loop, args.verbose, sent)
     except KeyboardInterrupt:
         pass
     except can.CanError as exc:
@@ -167,5 +169,5 @@ def main(args: argparse.Namespace) -> int:
         return 1
     finally:
         bus.shutdown()
-    print(f"vimu replay: {sent} frames sent", file=sys.stderr)
+    print(f"vimu replay: {sent[0]} frames sent", file=sys.stderr)
     return 0

@@ -33,6 +33,7 @@ from typing import Any
 import can
 from cantools.database.can import Message as DbcMessage
 
+from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, format_frame, parse_frame
@@ -45,12 +46,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(p)
     p.add_argument("frame", metavar="FRAME|MESSAGE", help="ID#DATA (can-utils syntax) or a DBC message name")
     p.add_argument("signals", nargs="*", metavar="SIGNAL=VALUE", help="signal values of a DBC message")
-    p.add_argument("--period", type=float, metavar="MS", help="send cyclically, one frame every MS milliseconds")
-    p.add_argument("--count", type=int, metavar="N", help="number of frames to send (default 1; with --period: "
+    p.add_argument("--period", type=_period, metavar="MS", help="send cyclically, one frame every MS milliseconds")
+    p.add_argument("--count", type=argtypes.count(1), metavar="N", help="number of frames to send (default 1; with --period: "
                                                            "until Ctrl-C)")
-    p.add_argument("--base-id", type=int_auto, default=DBC_BASE_ID, metavar="ID",
+    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages (default 0x100)")
     p.set_defaults(func=main)
+
+
+#: the shortest cycle time (ms), as in PCAN-View: below it a cyclic transmit is a flood, not a message
+MIN_PERIOD_MS = 1.0
+
+
+def _period(text: str) -> float:
+    value = argtypes.positive_number(text)
+    if value < MIN_PERIOD_MS:
+        raise argparse.ArgumentTypeError(f"{text} ms is below the shortest cycle time, {MIN_PERIOD_MS:g} ms")
+    return value
 
 
 # --- building the frame --------------------------------------------------------------------------------------
@@ -90,7 +102,16 @@ def _check_range(msg: DbcMessage, sig_name: str, value: Any) -> None:
     lo, hi = sig.minimum, sig.maximum
     if (lo is not None and value < lo) or (hi is not None and value > hi):
         unit = f" {sig.unit}" if sig.unit else ""
-        raise BadInput(f"{msg.name}.{sig_name}: value {value:g}{unit} out of range [{lo:g}, {hi:g}]{unit}")
+        raise BadInput(f"{msg.name}.{sig_name}: value {_number(value)}{unit} out of range "
+                       f"[{_number(lo)}, {_number(hi)}]{unit}")
+
+
+def _number(value: Any) -> str:
+    """A limit or value as written: integers in full (and in hex when large: keys, IDs), others as %g."""
+    if isinstance(value, int) or (isinstance(value, float) and value.is_integer() and abs(value) < 2 ** 53):
+        n = int(value)
+        return f"{n} (0x{n:X})" if abs(n) >= 0x10000 else str(n)
+    return f"{value:g}"
 
 
 def _mux_value(msg: DbcMessage, mux_name: str, value: Any) -> int:
@@ -186,10 +207,6 @@ def _send(bus: can.BusABC, msg: can.Message) -> None:
 
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
-    if args.period is not None and not args.period > 0:
-        raise BadInput(f"--period {args.period:g}: must be > 0 ms")
-    if args.count is not None and args.count < 1:
-        raise BadInput(f"--count {args.count}: must be >= 1")
     msg = build_frame(args.frame, args.signals, args.base_id)
     opened = open_bus_or_report(args, "send")
     if opened is None:
