@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -64,6 +65,62 @@ def test_export_import_round_trip(node: NodeProcess, tmp_path: Path) -> None:
     node.stop()
     stored = NvStore(node_store(node)).load().config
     assert stored.raw["GyroRange"] == 1000 and stored.tc_get("accel", 2, 1, 3) == pytest.approx(0.0125)
+
+
+def test_zero_offsets_and_coefficients_read_back(node: NodeProcess, tmp_path: Path) -> None:
+    """The zero offsets and the temperature coefficients: in list and export, restored by import, readable one
+    by one (tempcomp get) and per active range (tempcomp list)."""
+    g = node.group
+    time.sleep(0.5)  # Zero needs the last 32 readings (0.32 s) of a running node
+    assert _vimu(g, "zero").returncode == 0  # the node's board has offsets: Zero captures them
+    listed = json.loads(_vimu(g, "--json", "list").stdout)
+    zero = listed["zero"]
+    assert max(abs(v) for v in zero["gyro"]) > 0.01 and max(abs(v) for v in zero["accel"]) > 1e-4
+    text = _vimu(g, "list").stdout
+    assert "zero offsets" in text and f"{zero['gyro'][0]:+.6g}" in text
+    tc = tmp_path / "tc.csv"
+    tc.write_text("quantity,range,axis,coef,value\naccel,8,y,D,0.0125\ngyro,500,x,A,1e-7\n")
+    assert _vimu(g, "tempcomp", "load", str(tc)).returncode == 0
+    r = _vimu(g, "tempcomp", "get", "accel", "8", "y", "D")
+    assert r.returncode == 0 and r.stdout.strip() == "tempcomp accel 8 y D = 0.0125", r.stdout
+    r = _vimu(g, "--json", "tempcomp", "get", "gyro", "500", "x", "A")
+    assert json.loads(r.stdout)["value"] == 1e-7  # the float32's shortest form, not 1.0000000116860974e-07
+    active = json.loads(_vimu(g, "--json", "tempcomp", "list").stdout)["tempcomp"]
+    assert set(active["accel"]) == {"8"} and active["accel"]["8"]["y"] == [0.0, 0.0, 0.0, 0.0125]
+    every = json.loads(_vimu(g, "--json", "tempcomp", "list", "--all").stdout)["tempcomp"]
+    assert set(every["gyro"]) == {"125", "250", "500", "1000", "2000"} and every["gyro"]["500"]["x"][0] == 1e-7
+    exp = tmp_path / "node.toml"
+    assert _vimu(g, "export", str(exp)).returncode == 0
+    doc = tomllib.loads(exp.read_text())
+    assert doc["zero"] == zero
+    assert _vimu(g, "defaults").returncode == 0
+    assert json.loads(_vimu(g, "--json", "list").stdout)["zero"]["gyro"] == [0.0, 0.0, 0.0]
+    r = _vimu(g, "import", str(exp))
+    assert r.returncode == 0 and "6 zero offsets" in r.stdout, r.stderr
+    assert json.loads(_vimu(g, "--json", "list").stdout)["zero"] == zero
+
+
+def test_export_without_a_node_leaves_no_file(tmp_path: Path) -> None:
+    out = tmp_path / "n.toml"
+    r = _vimu(_group(), "--timeout", "0.3", "export", str(out))
+    assert r.returncode == 1 and "no response" in r.stderr
+    assert not out.exists() and not list(tmp_path.iterdir())  # no empty file, no temporary one
+    out.write_text("# an earlier export\n")
+    assert _vimu(_group(), "--timeout", "0.3", "export", str(out)).returncode == 1
+    assert out.read_text() == "# an earlier export\n"  # and an existing one is left as it was
+    r = _vimu(_group(), "export", str(tmp_path / "missing" / "n.toml"))
+    assert r.returncode == 2 and "no directory" in r.stderr and not (tmp_path / "missing").exists()
+    r = _vimu(_group(), "export", str(tmp_path))
+    assert r.returncode == 2 and "is a directory" in r.stderr
+
+
+def test_config_get_unknown_name_is_one_line_with_a_suggestion() -> None:
+    r = _vimu(_group(), "get", "rat")
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == ["vimu config: error: no parameter 'rat'; did you mean 'rate' or "
+                                             "'bitrate'? (vimu config list shows them all)"]
+    r = _vimu(_group(), "set", "foo", "1")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "no parameter 'foo'" in r.stderr
 
 
 def node_store(node: NodeProcess) -> Path:

@@ -115,3 +115,58 @@ def test_batch_ekf_is_the_same_filter(kind: str) -> None:
         batch.step(rep(s.accel_g), rep(s.gyro_dps), dt, rep(s.gps_vel), rep(s.mag_ut))
     assert batch.x == pytest.approx(np.tile(ekf.x, (3, 1)), abs=1e-8)
     assert batch.P[1] == pytest.approx(ekf.P, rel=1e-9, abs=1e-12)
+
+
+# --- the Euler angles stay canonical: roll and yaw wrapped, pitch within +-90 deg ----------------------------------
+def _attitude_matrix(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    return rotation_ned_to_body(*np.radians([roll_deg, pitch_deg, yaw_deg]))
+
+
+def test_ekf_angles_stay_canonical_through_the_wrap_and_past_90_deg_of_pitch() -> None:
+    from firmware_sim.filters.base import ImuSample
+    from firmware_sim.filters.ekf_mag import EkfMag
+
+    ekf = EkfMag(gyro_bias=False, accel_bias=False)
+    # the board at 89.5 deg of pitch, rolled to 179.5 deg (upside down), its body pitch rate q = -100 deg/s
+    # raising the Euler pitch (theta_dot = q cos(phi)): one step of 10 ms goes past 90 deg
+    phi, theta, psi = np.radians([179.5, 89.5, 10.0])
+    ekf.initialised, ekf.yaw_known = True, True
+    ekf.x[3:6] = (phi, theta, psi)
+    ekf.P = np.eye(ekf.n) * 1e-4
+    ekf.P[3, 4] = ekf.P[4, 3] = 2e-5
+    f = -np.array([np.sin(-theta), np.cos(-theta) * np.sin(phi), np.cos(-theta) * np.cos(phi)])  # at rest
+    q = -100.0
+    s = ImuSample(0.01, f, np.array([0.0, q, 0.0]), 25.0)
+    ekf.predict(s, 0.01)
+    att = ekf.attitude()
+    assert -180.0 <= att.roll < 180.0 and -90.0 <= att.pitch <= 90.0 and -180.0 <= att.yaw < 180.0
+    # the same attitude as the plain integral (eq. 2.2), which has left the canonical range
+    sr, cr = np.sin(phi), np.cos(phi)
+    w = np.radians(q)
+    plain = np.degrees([phi + 0.01 * w * sr * np.tan(theta), theta + 0.01 * w * cr, psi + 0.01 * w * sr / np.cos(theta)])
+    assert plain[1] > 90.0 and att.pitch < 90.0  # it did cross, and came back as the equivalent attitude
+    assert np.allclose(_attitude_matrix(att.roll, att.pitch, att.yaw), _attitude_matrix(*plain), atol=1e-9)
+    assert np.allclose(ekf.P, ekf.P.T) and np.all(np.linalg.eigvalsh(ekf.P) > 0)
+    # roll alone across +-180 deg: wrapped, not 180.5
+    ekf.x[3:6] = np.radians([179.9, 10.0, 0.0])
+    ekf.predict(ImuSample(0.02, np.array([0.0, 0.0, -1.0]), np.array([100.0, 0.0, 0.0]), 25.0), 0.01)
+    assert ekf.attitude().roll == pytest.approx(-179.1, abs=0.05)
+
+
+def test_cf_blends_across_the_roll_wrap() -> None:
+    """Upside down, rolling through +-180 deg: the CF's accelerometer correction takes the short way round."""
+    from firmware_sim.filters.base import ImuSample
+    from firmware_sim.filters.complementary import ComplementaryFilter
+
+    cf = ComplementaryFilter(0.98)
+    rate = 20.0  # deg/s
+    worst = 0.0
+    for k in range(300):  # 170 -> 230 (= -130) deg in 3 s
+        roll = 170.0 + rate * 0.01 * k
+        r = np.radians(roll)
+        s = ImuSample(0.01 * k, np.array([0.0, -np.sin(r), -np.cos(r)]), np.array([rate, 0.0, 0.0]), 25.0)
+        out = cf.step(s, 0.01)
+        err = (out.roll - roll + 180.0) % 360.0 - 180.0
+        worst = max(worst, abs(err))
+        assert -180.0 <= out.roll < 180.0
+    assert worst < 0.5

@@ -188,6 +188,71 @@ def test_zero_captures_offsets(tmp_path: Path) -> None:
     assert s.accel_g == pytest.approx([0.0, 0.0, -1.0], abs=0.0005)
 
 
+def test_zero_offsets_read_back_and_restore(tmp_path: Path) -> None:
+    """What Zero captured can be read back (ZeroOffset), written (an import restores it), and is saved."""
+    from firmware_sim.sensors.bmi160 import Bmi160Noise
+
+    h = Harness(store=NvStore(tmp_path / "ee.json"),
+                noise=Bmi160Noise(accel_white_g=0.0, gyro_white_dps=0.0, accel_offset_g=0.02, gyro_offset_dps=0.5),
+                seed=3)
+    h.cycles(50)
+    assert [h.request("ZeroOffset", ZoQuantity=1, ZoAxis=a)["ZoValue"] for a in range(3)] == [0.0, 0.0, 0.0]
+    h.unlock()
+    assert h.request("Zero")["error"] == "Ack"
+    got = {(q, a): h.request("ZeroOffset", ZoQuantity=q, ZoAxis=a)["ZoValue"] for q in (0, 1) for a in range(3)}
+    assert [got[(0, a)] for a in range(3)] == h.node.config.zero_accel  # float32 both ways: exact
+    assert [got[(1, a)] for a in range(3)] == h.node.config.zero_gyro
+    assert max(abs(got[(1, a)]) for a in range(3)) > 0.1  # a real capture, not zeros
+    # written back (e.g. by vimu config import) after Defaults: the same readings as after the capture
+    h.cycles(2)
+    captured = h.node.sample
+    assert h.request("Defaults")["error"] == "Ack" and h.node.config.zero_gyro == [0.0, 0.0, 0.0]
+    for (q, a), v in got.items():
+        r = h.request("ZeroOffset", write=True, ZoQuantity=q, ZoAxis=a, ZoValue=v)
+        assert r["error"] == "Ack" and r["ZoValue"] == v
+    h.cycles(2)
+    assert captured is not None and h.node.sample is not None
+    assert h.node.sample.gyro_dps == pytest.approx(captured.gyro_dps, abs=1e-9)
+    assert h.request("Save")["error"] == "Ack"
+    assert NvStore(tmp_path / "ee.json").load().config.zero_gyro == h.node.config.zero_gyro
+    # out of range, wrong axis, locked: NACK, nothing changes
+    assert h.request("ZeroOffset", write=True, ZoQuantity=0, ZoAxis=0, ZoValue=7.0)["error"] == "OutOfRange"
+    assert h.request("ZeroOffset", write=True, ZoQuantity=0, ZoAxis=3, ZoValue=0.1)["error"] == "OutOfRange"
+    assert h.request("ZeroOffset", write=True, ZoQuantity=1, ZoAxis=0, ZoValue=float("nan"))["error"] == "OutOfRange"
+    h.request("Lock")
+    assert h.request("ZeroOffset", write=True, ZoQuantity=1, ZoAxis=0, ZoValue=0.0)["error"] == "Locked"
+    assert h.node.config.zero_gyro[0] == got[(1, 0)]
+
+
+def test_magnetometer_frames_raw_and_compensated(h: Harness) -> None:
+    """IMU_Mag (base+5) is the reading less the hard-iron offsets, IMU_MagRaw (base+6) the registers."""
+    import numpy as np
+
+    from firmware_sim.sensors.board import SensorBoard
+
+    hh = Harness(board=SensorBoard.default(np.random.default_rng(0), hard_iron=np.array([-60.0, -40.0, -60.0]),
+                                           mag_sigma=0.0))
+    hh.unlock()
+    for axis, value in zip("XYZ", (-60.0, -40.0, -60.0)):
+        hh.request(f"MagOffset{axis}", write=True, **{f"MagOffset{axis}": round(value * 1000)})
+    hh.sent.clear()
+    hh.cycles(5)
+    mag = [FRAMES.decode(m) for m in hh.sent if m.arbitration_id == 0x105]
+    raw = [FRAMES.decode(m) for m in hh.sent if m.arbitration_id == 0x106]
+    assert len(mag) == len(raw) == 5
+    m, r = mag[-1].signals, raw[-1].signals
+    field = np.array([m["MagX"], m["MagY"], m["MagZ"]])
+    registers = np.array([r["MagRawX"], r["MagRawY"], r["MagRawZ"]])
+    assert np.linalg.norm(field) == pytest.approx(47.0, abs=0.1)  # the Earth field at Bologna
+    assert registers - field == pytest.approx([-60.0, -40.0, -60.0], abs=0.03)  # the hard iron, in the raw
+    assert m["MagValid"] == 1 and m["MagDisturbed"] == 0 and m["MagSaturated"] == 0
+    assert [d.signals["MagCounter"] for d in mag] == [d.signals["MagRawCounter"] for d in raw]
+    hh.request("CanBaseId", write=True, CanBaseId=0x300)
+    hh.sent.clear()
+    hh.cycles(1)
+    assert {m.arbitration_id for m in hh.sent} >= {0x305, 0x306}
+
+
 def test_zero_input_pin(tmp_path: Path) -> None:
     from firmware_sim.sensors.bmi160 import Bmi160Noise
 

@@ -128,3 +128,101 @@ def test_real_time_median_period_is_10_ms() -> None:
     assert len(periods) > 100
     assert statistics.median(periods) == pytest.approx(0.010, abs=0.0005)
     assert statistics.median(node.scheduler.stats.periods_ns) == pytest.approx(10 * MS, abs=0.5 * MS)
+
+
+# --- host stalls are not firmware overruns ---------------------------------------------------------------------
+class StallingClock(VirtualClock):
+    """Virtual time in which the host can stall: ``stall_ns`` passes on the clock but is no work of the firmware
+    (as a preempted process or a late wake-up on the real clock). ``oversleep_ns`` is added to every sleep."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._host_ns = 0
+        self.oversleep_ns = 0
+
+    def stall(self, ns: int) -> None:
+        self._t += ns
+        self._host_ns += ns
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        before = self._t
+        super().sleep_until_ns(deadline_ns)
+        if self._t > before and self.oversleep_ns:
+            self.stall(self.oversleep_ns)
+
+    def work_ns(self) -> int:
+        return self._t - self._host_ns
+
+
+def test_a_host_stall_is_counted_apart_from_the_firmware_overruns() -> None:
+    clock = StallingClock()
+    stalls = {5: 30 * MS, 9: 12 * MS}  # the host preempts the filter task of cycles 5 and 9
+
+    def costs(cycle: int, task: str) -> int:
+        if task == "filter" and cycle in stalls:
+            clock.stall(stalls[cycle])
+        if task == "filter" and cycle == 15:
+            return 14 * MS  # the firmware itself overruns once
+        return 1 * MS
+
+    sched, starts = _recording(clock, costs)
+    sched.run(cycles=30)
+    st = sched.stats
+    assert st.overruns == 1 and st.host_stalls == 2
+    assert st.last_host_stall_ns == 12 * MS and st.max_host_stall_ns == 30 * MS
+    # the loop's semantics are the same either way: the stalled cycle stretches and the next starts at once
+    assert starts[6] - starts[5] == 33 * MS
+    assert max(b - a for a, b in zip(starts, starts[1:])) == 33 * MS
+
+
+def test_a_late_wake_up_is_the_host_and_a_firmware_overrun_stays_one() -> None:
+    clock = StallingClock()
+    clock.oversleep_ns = 9 * MS  # every sleep wakes 9 ms late: with 3 ms of work each cycle ends at +12 ms
+    sched, _ = _recording(clock, lambda c, t: 1 * MS)
+    sched.run(cycles=20)
+    assert sched.stats.overruns == 0 and sched.stats.host_stalls >= 9
+    assert sched.stats.max_lateness_ns >= 9 * MS
+    clock2 = StallingClock()
+    clock2.oversleep_ns = 2 * MS  # late too, but 12 ms of work of its own overruns regardless of the host
+    sched2, _ = _recording(clock2, lambda c, t: 10 * MS if t == "filter" else 1 * MS)
+    sched2.run(cycles=20)
+    assert sched2.stats.host_stalls == 0 and sched2.stats.overruns == 20
+    clock3 = StallingClock()
+    clock3.oversleep_ns = 2 * MS  # 9 ms of work fits the budget: only the late wake-up makes it overrun
+    sched3, _ = _recording(clock3, lambda c, t: 7 * MS if t == "filter" else 1 * MS)
+    sched3.run(cycles=20)
+    assert sched3.stats.overruns == 0 and sched3.stats.host_stalls >= 5
+
+
+def test_real_clock_work_is_cpu_time_not_wall_time() -> None:
+    import time
+
+    clock = RealClock(spin_ns=0)
+    w0, t0 = clock.work_ns(), clock.now_ns()
+    time.sleep(0.05)  # the thread waits: the host's time, not work
+    assert clock.now_ns() - t0 >= 45 * MS and clock.work_ns() - w0 < 20 * MS
+    w1 = clock.work_ns()
+    clock.consume_ns(20 * MS)  # emulated execution time is work, even when the clock waits it out
+    assert 19 * MS <= clock.work_ns() - w1 <= 21 * MS
+
+
+def test_the_status_frames_carry_both_counters() -> None:
+    clock = StallingClock()
+    calls = {"n": 0}
+    node = Node(clock, noise=Bmi160Noise.none(), sink=(sent := []).append)
+    read = node.read_sensors
+
+    def stalled_read() -> None:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            clock.stall(25 * MS)
+        read()
+
+    node.scheduler.tasks[0] = ("read", stalled_read)
+    node.run(cycles=40)
+    status = [FRAMES.decode(m) for m in sent if m.arbitration_id == 0x103]
+    host = [FRAMES.decode(m) for m in sent if m.arbitration_id == 0x107]
+    assert status and host
+    assert status[-1].signals["OverrunCount"] == 0
+    assert host[-1].signals["HostStallCount"] == 1
+    assert host[-1].signals["HostStallMax"] == pytest.approx(25.0, abs=0.5)

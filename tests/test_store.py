@@ -113,3 +113,50 @@ def test_kill_mid_write_never_loses_the_store(tmp_path: Path) -> None:
         seen.add(r.config.raw["AccelRange"])
     assert seen <= {4, 16}
     assert not list(tmp_path.glob("*.corrupt-*"))
+
+
+# --- one node, one EEPROM -----------------------------------------------------------------------------------------
+def test_the_default_store_is_the_nodes_own(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from firmware_sim.store import default_path
+
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
+    a = default_path("udp_multicast", "239.74.163.2")
+    assert a == default_path("udp_multicast", "239.74.163.2") and a.parent == tmp_path / "vimu"
+    others = {default_path("udp_multicast", "239.74.163.3"), default_path("socketcan", "vcan0"),
+              default_path("socketcan", "vcan1"), default_path("socketcan", "vcan0", "left"),
+              default_path("socketcan", "vcan0", "right"), default_path("pcan", "PCAN_USBBUS1")}
+    assert a not in others and len(others) == 6
+    assert default_path("socketcan", "vcan0").name == "eeprom-socketcan-vcan0.json"
+    assert default_path("socketcan", "vcan0", "left").name == "eeprom-socketcan-vcan0-left.json"
+    assert "/" not in default_path("serial", "/dev/ttyUSB0").name
+
+
+def _node(env: dict[str, str], *argv: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "firmware_sim", "-i", "virtual", "--quiet", *argv], cwd=REPO,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_a_second_node_on_the_same_store_is_refused(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
+    first = _node(env, "-c", "bench-a", "--duration", "30")
+    try:
+        end = time.monotonic() + 20
+        lock = tmp_path / "vimu" / "eeprom-virtual-bench-a.json.lock"
+        while not (lock.exists() and lock.read_text().strip()) and time.monotonic() < end:
+            assert first.poll() is None, first.communicate()
+            time.sleep(0.02)
+        second = subprocess.run(first.args, env=env, cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2, second
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and "is in use by another node" in lines[0] and f"pid {first.pid}" in lines[0], lines
+        assert "--node-id" in lines[0]
+        # another node ID, or another bus: a store of its own, and it runs
+        other = subprocess.run([*first.args[:-2], "--duration", "0.3", "--node-id", "b"], env=env, cwd=REPO,
+                               capture_output=True, text=True, timeout=60)
+        assert other.returncode == 0, other.stderr
+        assert f"configuration store {tmp_path / 'vimu' / 'eeprom-virtual-bench-a-b.json'}" in other.stderr
+    finally:
+        first.send_signal(signal.SIGTERM)
+        out, err = first.communicate(timeout=20)
+    assert first.returncode == 0, err
+    assert f"vimu run: configuration store {tmp_path / 'vimu' / 'eeprom-virtual-bench-a.json'}" in err

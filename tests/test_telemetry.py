@@ -228,3 +228,64 @@ def test_node_replays_the_file(rec_path: tuple[Path, dict[str, np.ndarray]]) -> 
             np.testing.assert_array_equal(s.gps_vel, rec["gps"][j])
             fixes.append(i)
     assert fixes == FIX_ROWS
+
+
+# --- a recording ends; --loop replays it again -------------------------------------------------------------------
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _run_node(tmp_path: Path, *argv: str, timeout: float = 60.0) -> "subprocess.CompletedProcess[str]":
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "-c", f"tel-{tmp_path.name}",
+                           "--config-store", str(tmp_path / "ee.json"), "--quiet", *argv], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_run_stops_at_the_end_of_the_file(rec_path: tuple[Path, dict[str, np.ndarray]], tmp_path: Path) -> None:
+    path, _ = rec_path
+    for timing in (["--virtual-time"], []):
+        r = _run_node(tmp_path, "--telemetry", str(path), *timing)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout == ""
+        ends = [ln for ln in r.stderr.splitlines() if "end of the telemetry file" in ln]
+        assert len(ends) == 1 and str(path) in ends[0] and "--loop" in ends[0], r.stderr
+        assert f"stopped after {N} cycles" in r.stderr, r.stderr  # one cycle per row, no more
+
+
+def test_run_loops_the_file_with_loop(rec_path: tuple[Path, dict[str, np.ndarray]], tmp_path: Path) -> None:
+    path, _ = rec_path
+    r = _run_node(tmp_path, "--telemetry", str(path), "--loop", "--virtual-time", "--duration", "3")
+    assert r.returncode == 0, r.stderr
+    assert "stopped after 300 cycles" in r.stderr and "end of the telemetry file" not in r.stderr
+
+
+def test_a_looped_recording_starts_again_and_delivers_its_fixes_again(
+        rec_path: tuple[Path, dict[str, np.ndarray]]) -> None:
+    path, rec = rec_path
+    tel = Telemetry(path, loop=True)
+    assert tel.end is None and Telemetry(path).end == pytest.approx(N * 0.01)
+    fixes = []
+    for k in range(3 * N):
+        r = tel.readings(0.01 * k)
+        np.testing.assert_array_equal(r.accel_g, rec["accel_g"][k % N])
+        if r.gps_vel is not None:
+            fixes.append(k)
+    assert fixes == [lap * N + i for lap in range(3) for i in FIX_ROWS]
+
+
+def test_simulate_stops_at_the_end_of_the_file(rec_path: tuple[Path, dict[str, np.ndarray]], tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from tools import cli
+
+    path, _ = rec_path
+    out = tmp_path / "est.csv"
+    assert cli.main(["simulate", "--telemetry", str(path), "--filter", "cf", "--duration", "100",
+                     "--out", str(out)]) == 0
+    assert "ends after 0.6 s" in capsys.readouterr().err
+    assert len(out.read_text().splitlines()) == N + 1
+    assert cli.main(["simulate", "--scenario", "ride", "--loop", "--filter", "cf", "--out", str(out)]) == 2
+    assert "--loop replays a --telemetry file" in capsys.readouterr().err

@@ -114,7 +114,7 @@ class Telemetry(Scenario):
 
     def row_at(self, t: float) -> int:
         """The index of the row replayed at node time ``t``."""
-        if self.loop and t >= self.duration:
+        if self.loop and t >= self.duration - TIME_TOLERANCE_S:
             t = t % self.duration
             if self.duration - t < TIME_TOLERANCE_S:
                 t = 0.0

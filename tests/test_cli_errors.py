@@ -1,0 +1,157 @@
+"""The error paths of the command line: bad options are one line naming the option with exit code 2, the bus
+banner goes to stderr, no python-can shutdown warning, JSON figures at their resolution, messages without double
+spaces and with CAN IDs in hex, vector options with negative components."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from firmware_sim import params
+from firmware_sim.frames import Frames
+from tools import cli
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _vimu(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env["PYTHONPATH"] = str(REPO)
+    return subprocess.run([sys.executable, "-m", "tools.cli", *argv], capture_output=True, text=True, env=env,
+                          cwd=REPO, timeout=timeout)
+
+
+def _virtual() -> list[str]:
+    return ["-i", "virtual", "-c", f"errors-{uuid.uuid4().hex[:8]}"]
+
+
+@pytest.mark.parametrize("argv,option", [
+    (["run", "--duration", "-1"], "--duration"),
+    (["run", "--duration", "0"], "--duration"),
+    (["run", "--duration", "nan"], "--duration"),
+    (["run", "--seed", "-1"], "--seed"),
+    (["run", "--spin-us", "abc"], "--spin-us"),
+    (["run", "--spin-us", "-5"], "--spin-us"),
+    (["run", "--hard-iron", "1,2"], "--hard-iron"),
+    (["run", "-b", "0"], "--bitrate"),
+    (["simulate", "--scenario", "ride", "--filter", "cf", "--out", "x.csv", "--duration", "-3"], "--duration"),
+    (["simulate", "--scenario", "ride", "--filter", "cf", "--out", "x.csv", "--duration", "0"], "--duration"),
+    (["simulate", "--scenario", "ride", "--filter", "ekf-gps", "--batch", "0"], "--batch"),
+    (["config", "--timeout", "0", "get", "rate"], "--timeout"),
+    (["config", "--timeout", "-1", "get", "rate"], "--timeout"),
+    (["monitor", "--duration", "-1"], "--duration"),
+    (["monitor", "--base-id", "zz"], "--base-id"),
+    (["record", "-o", "x.trc", "--duration", "0"], "--duration"),
+    (["replay", "x.trc", "--speed", "0"], "--speed"),
+    (["send", "123#00", "--period", "0.001"], "--period"),
+    (["send", "IMU_Angles", "Roll=1", "--base-id", "0xE4"], "--base-id"),
+    (["observability", "--setup", "imu", "--duration", "-1"], "--duration"),
+    (["observability", "--setup", "imu", "--seed", "-1"], "--seed"),
+    (["calibrate", "mag", "--emulated", "--hard-iron", "-60,x,-60"], "--hard-iron"),
+    (["calibrate", "mag", "--timeout", "0"], "--timeout"),
+])
+def test_bad_options_are_one_line_naming_the_option(argv: list[str], option: str,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(argv) == 2
+    io = capsys.readouterr()
+    lines = io.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"vimu {argv[0]}: error: argument ") and option in lines[0], lines
+    assert "usage:" not in io.err and "  " not in lines[0] and io.out == ""
+
+
+def test_debug_keeps_exit_2_for_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["--debug", "config", "set", "rate", "9999"]) == 2
+    assert cli.main(["--debug", "run", "--duration", "-1"]) == 2
+    assert cli.main(["--debug", "replay", "/nonexistent/lap.trc"]) == 2
+    assert "Traceback" in capsys.readouterr().err  # --debug shows where, the exit code stays 2
+
+
+@pytest.mark.parametrize("vector", [["run", "--mag-field", "-20,1,40", "--hard-iron", "-60,-40,-60",
+                                     "--soft-iron", "1,0,0,0,1,0,0,0,1", "--duration", "0.2", "--quiet"]])
+def test_vector_options_take_negative_components(vector: list[str], tmp_path: Path) -> None:
+    r = _vimu(*vector, *_virtual(), "--config-store", str(tmp_path / "ee.json"))
+    assert r.returncode == 0, r.stderr
+    r = _vimu("calibrate", "mag", "--emulated", "--hard-iron", "-60,-40,-60", "--scenario-duration", "20", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["truth"]["hard_iron"] == [-60.0, -40.0, -60.0]
+    r = _vimu("simulate", "--scenario", "magcal", "--filter", "ekf-mag", "--duration", "6", "--hard-iron",
+              "-60,-40,-60", "--out", str(tmp_path / "m.csv"))
+    assert r.returncode == 0, r.stderr
+
+
+def test_the_bus_banner_goes_to_stderr_and_no_shutdown_warning(tmp_path: Path) -> None:
+    r = _vimu("run", *_virtual(), "--duration", "0.2", "--quiet", "--config-store", str(tmp_path / "ee.json"))
+    assert r.returncode == 0 and r.stdout == "", r
+    assert r.stderr.startswith("vimu run: bus virtual channel errors-")
+    # a bus that cannot be opened (10.0.0.1 is no multicast group: the socket is refused, nothing is sent)
+    for argv in (["send", "123#00"], ["run", "--duration", "1"], ["config", "get", "rate"],
+                 ["monitor", "--duration", "1"], ["record", "-o", str(tmp_path / "x.trc"), "--duration", "1"]):
+        r = _vimu(*argv, "-i", "udp_multicast", "-c", "10.0.0.1")
+        assert r.returncode == 2, r
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and "cannot open the CAN bus udp_multicast channel 10.0.0.1" in lines[0], lines
+        assert "not properly shut down" not in r.stderr
+
+
+def test_bad_bit_rate_from_the_configuration_is_one_line() -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "CAN_INTERFACE": "virtual", "CAN_CHANNEL": "x",
+           "CAN_BITRATE": "abc"}
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "monitor", "--duration", "0.5"], capture_output=True,
+                       text=True, env=env, cwd=REPO, timeout=60)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "vimu monitor: error: bad bit rate 'abc': a number of bit/s, e.g. 500000"]
+
+
+def test_messages_name_can_ids_in_hex_and_have_no_double_spaces() -> None:
+    cases = {"can-id": ["0x7FF", "2044", "-1", "0xE4", "0x7EC"]}
+    for p in params.PARAMS:
+        if p.choices:
+            cases.setdefault(p.name, []).append("nonsense")
+        else:
+            cases.setdefault(p.name, []).extend([str(p.maximum * 2 + 1), str(p.minimum - 1), "1e-9"])
+    seen = 0
+    for name, texts in cases.items():
+        for text in texts:
+            try:
+                params.get(name).parse(text)
+            except ValueError as exc:
+                msg = str(exc)
+                seen += 1
+                assert "  " not in msg and not msg.endswith(" "), msg
+                if name == "can-id":
+                    assert "0x" in msg and "2044" not in msg and "0x-" not in msg, msg
+    assert seen > 40
+    with pytest.raises(ValueError, match=r"0x7FC is outside 0x000\.\.0x7F8"):
+        params.get("can-id").parse("2044")
+
+
+def test_values_are_rounded_to_their_resolution() -> None:
+    # 0.1 x 3, 0.0001 x 9800, 0.01 x 1012: the parameter's value, not the float product
+    assert params.get("ekf-timeout").from_raw(3) == 0.3 and json.dumps(params.get("ekf-timeout").from_raw(7)) == "0.7"
+    assert params.get("cf-alpha").from_raw(9800) == 0.98 and params.get("accel-cutoff").from_raw(1012) == 10.12
+    assert params.get("mag-offset-y").format_raw(-1199995) == "-1199.995 uT"  # every digit: export/import exact
+    assert params.get("mag-offset-y").parse(params.get("mag-offset-y").format_raw(-1199995)) == -1199995
+    f = Frames()
+    d = f.decode(f.encode("IMU_Gyro", {"GyroX": 0.3, "GyroY": -6.8, "GyroZ": 0.0, "Temperature": 27.4}))
+    assert d is not None and json.dumps(d.signals) == \
+        '{"GyroX": 0.3, "GyroY": -6.8, "GyroZ": 0.0, "Temperature": 27.4}'
+
+
+def test_simulate_batch_writes_its_csv_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, png = tmp_path / "b.csv", tmp_path / "b.png"
+    assert cli.main(["simulate", "--batch", "6", "--duration", "8", "--scenario", "ride", "--filter", "ekf-gps",
+                     "--out", str(out), "--plot", str(png), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    rows = out.read_text().splitlines()
+    assert rows[0] == "seed,roll_rms,roll_max,pitch_rms" and len(rows) == 7
+    assert doc["out"] == str(out) and png.stat().st_size > 5000
+    assert max(float(r.split(",")[1]) for r in rows[1:]) == pytest.approx(doc["roll_rms"]["max"], abs=1e-4)
+    assert all(len(repr(v).split(".")[-1]) <= 4 for v in doc["roll_rms"].values())  # rounded figures
+    assert cli.main(["simulate", "--batch", "6", "--duration", "8", "--scenario", "ride", "--filter", "ekf-gps",
+                     "--out", str(tmp_path / "no" / "b.csv")]) == 2
+    assert "no directory" in capsys.readouterr().err
