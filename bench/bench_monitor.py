@@ -11,8 +11,9 @@ the live refresh (snapshot + decode + render, to a null stream) every 0.25 s as 
    last frame received; the bus seen through a thin wrapper noting that time, ~0.1 us per frame).
 3. Live, virtual: a producer thread sends on the virtual bus at full speed for ``--seconds`` while the loop
    consumes (producer and consumer share the GIL: both rates are lower than alone).
-4. Live, udp_multicast (hop_limit=0, random host-local group): a producer process sends at full speed for
-   ``--seconds``; frames sent, received and processed (UDP may drop what the consumer does not read in time).
+4. Live, SocketCAN vcan0 (in the VM of ../shared/vcan-vm: ``bash bench/in-vm.sh bench/bench_monitor.py``): a
+   producer process sends at full speed for ``--seconds`` (at most ``--frames`` frames); frames sent, received and
+   processed. Skipped where there is no vcan0: a flood never runs on udp_multicast (IP traffic, even host-local).
 
 Each rate is printed with its ratio to 8,000 frames/s. Figures only, nothing asserted; exit 0.
 """
@@ -136,34 +137,43 @@ def bench_live_virtual(seconds: float) -> None:
           f"  ({rl.frames_total / max(sent[0], 1):.1%} of sent)")
 
 
-def _udp_producer(group: str, seconds: float, ready: Any, count: Any) -> None:
+VCAN = "vcan0"
+
+
+def _vcan_producer(seconds: float, limit: int, ready: Any, count: Any) -> None:
     msgs = _messages(5000)
-    with can.Bus(interface="udp_multicast", channel=group, hop_limit=0) as tx:
+    with can.Bus(interface="socketcan", channel=VCAN) as tx:
         ready.wait(10)
         end = time.monotonic() + seconds
         i = 0
-        while time.monotonic() < end:
-            tx.send(msgs[i % len(msgs)])
+        while i < limit and time.monotonic() < end:  # bounded in count and in time
+            try:
+                tx.send(msgs[i % len(msgs)])
+            except can.CanOperationError:  # the TX queue is full: give the consumer a moment
+                time.sleep(0.0005)
+                continue
             i += 1
         count.value = i
 
 
-def bench_live_udp(seconds: float) -> None:
-    group = f"239.74.163.{random.randint(10, 250)}"
+def bench_live_vcan(seconds: float, limit: int) -> None:
+    if not Path("/sys/class/net", VCAN).exists():
+        print(f"4. live, SocketCAN {VCAN}: skipped, no {VCAN} here (run it in the vcan VM: "
+              f"bash bench/in-vm.sh bench/bench_monitor.py)")
+        return
     ctx = mp.get_context("spawn")
     ready = ctx.Event()
     count = ctx.Value("q", 0)
-    proc = ctx.Process(target=_udp_producer, args=(group, seconds, ready, count))
-    with can.Bus(interface="udp_multicast", channel=group, hop_limit=0) as rx:
+    proc = ctx.Process(target=_vcan_producer, args=(seconds, limit, ready, count))
+    with can.Bus(interface="socketcan", channel=VCAN, receive_own_messages=False) as rx:
         proc.start()
         time.sleep(1.0)  # the producer's interpreter starts
         ready.set()
         rl, dt = _consume(rx, seconds + 0.5)
         proc.join(10)
-    sent_dt = seconds
-    print(f"4. live, udp_multicast hop_limit=0, producer process at full speed for {seconds:g} s:")
-    _line("sent", count.value / sent_dt)
-    _line(f"received and processed ({rl.frames_total})", rl.frames_total / sent_dt,
+    print(f"4. live, SocketCAN {VCAN}, producer process at full speed for {seconds:g} s (at most {limit} frames):")
+    _line("sent", count.value / seconds)
+    _line(f"received and processed ({rl.frames_total})", rl.frames_total / seconds,
           f"  ({rl.frames_total / max(count.value, 1):.1%} of sent)")
 
 
@@ -177,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     bench_add(200_000)
     bench_backlog(args.frames)
     bench_live_virtual(args.seconds)
-    bench_live_udp(args.seconds)
+    bench_live_vcan(args.seconds, args.frames)
     return 0
 
 

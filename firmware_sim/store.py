@@ -33,6 +33,36 @@ FORMAT_VERSION = 1
 log = logging.getLogger("vimu.store")
 
 
+def write_atomically(path: Path, blob: bytes, mode: int | None = None) -> None:
+    """Replace ``path`` with ``blob`` so that a crash at any moment leaves the old file or the new one, never a mix
+    nor an empty file: a temporary file in the same directory, fsync, rename over, fsync the directory. ``mode``:
+    the new file's permissions (default: the umask's, not the temporary file's 0600). Raises OSError."""
+    directory = path.parent
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        if mode is None:
+            umask = os.umask(0)
+            os.umask(umask)
+            mode = 0o666 & ~umask
+        os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(blob)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    dfd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
 def data_dir() -> Path:
     import platformdirs
 
@@ -158,26 +188,8 @@ class NvStore:
         body = config.to_dict()
         crc = zlib.crc32(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
         blob = json.dumps({"format": FORMAT_VERSION, "crc32": crc, "config": body}, indent=1).encode()
-        directory = self.path.parent
         try:
-            directory.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=directory)
-            try:
-                with os.fdopen(fd, "wb") as fh:
-                    fh.write(blob)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, self.path)
-            except BaseException:
-                try:
-                    os.unlink(tmp)
-                except OSError:
-                    pass
-                raise
-            dfd = os.open(directory, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            write_atomically(self.path, blob)
         except OSError as exc:
             raise StoreError(f"cannot save the configuration to {self.path}: {exc}") from exc

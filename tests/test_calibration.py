@@ -233,6 +233,10 @@ def test_magcal_scenario_recovers_hard_and_soft_iron() -> None:
 
 # --- (d) vimu calibrate -----------------------------------------------------------------------------------------
 def run_cli(*argv: str) -> tuple[int, str, str]:
+    """``vimu calibrate ARGV`` in-process; without a bus of the test's own it gets a virtual one nobody is on, so
+    that it never reaches a shared bus."""
+    if "-i" not in argv:
+        argv = (*argv, "-i", "virtual", "-c", f"calib-none-{uuid.uuid4().hex[:8]}")
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
         code = cli.main(["calibrate", *argv])

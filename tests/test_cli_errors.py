@@ -55,8 +55,19 @@ def _virtual() -> list[str]:
     (["calibrate", "mag", "--emulated", "--hard-iron", "-60,x,-60"], "--hard-iron"),
     (["calibrate", "mag", "--timeout", "0"], "--timeout"),
 ])
-def test_bad_options_are_one_line_naming_the_option(argv: list[str], option: str,
+def test_bad_options_are_one_line_naming_the_option(argv: list[str], option: str, tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    # every program that takes a bus gets a virtual one of its own and a bound in time, so that a wrong
+    # acceptance of the bad option ends by itself and never reaches a shared bus
+    prog, rest = argv[0], argv[1:]
+    bounded = {"run": ["--config-store", str(tmp_path / "ee.json")] + ([] if "--duration" in rest else
+                                                                       ["--duration", "0.3"]),
+               "config": [] if "--timeout" in rest else ["--timeout", "0.2"],
+               "monitor": [] if "--duration" in rest else ["--duration", "0.3"],
+               "send": ["--count", "3"], "calibrate": ["--duration", "0.5"]}
+    if prog in ("run", "config", "monitor", "record", "replay", "send", "calibrate"):
+        rest = _virtual() + bounded.get(prog, []) + rest
+    argv = [prog, *rest]
     assert cli.main(argv) == 2
     io = capsys.readouterr()
     lines = io.err.strip().splitlines()
@@ -65,9 +76,9 @@ def test_bad_options_are_one_line_naming_the_option(argv: list[str], option: str
 
 
 def test_debug_keeps_exit_2_for_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["--debug", "config", "set", "rate", "9999"]) == 2
-    assert cli.main(["--debug", "run", "--duration", "-1"]) == 2
-    assert cli.main(["--debug", "replay", "/nonexistent/lap.trc"]) == 2
+    assert cli.main(["--debug", "config", *_virtual(), "--timeout", "0.2", "set", "rate", "9999"]) == 2
+    assert cli.main(["--debug", "run", *_virtual(), "--duration", "-1"]) == 2
+    assert cli.main(["--debug", "replay", *_virtual(), "/nonexistent/lap.trc"]) == 2
     assert "Traceback" in capsys.readouterr().err  # --debug shows where, the exit code stays 2
 
 

@@ -23,7 +23,6 @@ import difflib
 import json
 import os
 import sys
-import tempfile
 import time
 import tomllib
 from pathlib import Path
@@ -35,6 +34,7 @@ from firmware_sim import argtypes, params
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, NackError, ProtocolError
+from firmware_sim.store import write_atomically
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
 from tools.common import open_bus_or_report
@@ -196,20 +196,7 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
     doc["tempcomp"] = {q: {str(r): {a: [f32(tc[(q, r, a, c)]) for c in TC_COEFS] for a in TC_AXES}
                            for r in TC_RANGES[q]} for q in TC_QUANTITIES}
     text = "# vimu node configuration (vimu config export); vimu config import restores it\n" + tomli_w.dumps(doc)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # an ordinary file, not mkstemp's 0600
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_atomically(path, text.encode("utf-8"))
 
 
 # --- the command ---------------------------------------------------------------------------------------------------
