@@ -49,10 +49,10 @@ class NodeProcess:
     """``python -m firmware_sim`` on a group of its own; its stderr (the banner, the log) in a file beside the
     store. Ready when the banner says which bus and store it uses."""
 
-    def __init__(self, group: str, store: Path, *extra: str) -> None:
+    def __init__(self, group: str, store: Path, *extra: str, log_dir: Path | None = None) -> None:
         self.group = group
         env = {**os.environ, "PYTHONPATH": str(REPO)}
-        self.log_path = store.parent.parent / f"{store.parent.name}-{store.stem}.log"
+        self.log_path = (log_dir or store.parent.parent) / f"{store.parent.name}-{store.stem}.log"
         self.log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
@@ -215,9 +215,9 @@ def test_zero_pin_from_the_cli_zeroes_the_offsets(group: str, tmp_path: Path, cl
 
 
 def test_a_nack_from_the_node_is_printed_in_words(group: str, tmp_path: Path) -> None:
-    blocker = tmp_path / "not-a-dir"
-    blocker.write_text("")
-    node = NodeProcess(group, blocker / "ee.json")  # the store cannot be written
+    # a store on a file system nobody can write, root included (an EEPROM that fails): the node runs on it,
+    # unlocked, and answers Save with StoreFailed
+    node = NodeProcess(group, Path("/proc/vimu-readonly-ee.json"), log_dir=tmp_path)
     try:
         r = _vimu(group, "save")
         assert r.returncode == 1 and "NACK 8 (StoreFailed)" in r.stderr, r.stderr
