@@ -19,6 +19,7 @@ goes on past ``duration`` with the same functions (the yaw keeps turning at the 
 from __future__ import annotations
 
 import math
+from functools import cached_property
 
 import numpy as np
 
@@ -26,11 +27,14 @@ from firmware_sim.kinematics import body_rates_v, specific_force_v
 from firmware_sim.scenarios.base import ChunkedTruth, Scenario, Truth, TruthTable
 from firmware_sim.units import DEG
 
+#: tabulated this many samples at a time (5 s at 1 kHz)
+PIECE_SAMPLES = 5000
+
 
 class Magcal(Scenario):
-    """The hand-turned board; every function of time is analytic, so it goes on for ever (tabulated ``duration``
-    seconds at a time, :class:`ChunkedTruth`). ``t_grid``, ``accel_ned``, ``euler_unwrapped`` and ``table`` hold
-    the first ``duration`` seconds."""
+    """The hand-turned board; every function of time is analytic, so it goes on for ever (tabulated 5 s at a time,
+    :class:`ChunkedTruth`). ``t_grid``, ``accel_ned``, ``euler_unwrapped`` and ``table`` hold the first
+    ``duration`` seconds."""
 
     name = "magcal"
     duration: float
@@ -58,16 +62,12 @@ class Magcal(Scenario):
         # the hand: a few centimetres of smooth translation per NED axis, (amplitude, rad/s, phase) per term
         self._hand = [[(rng.uniform(0.01, 0.025), two_pi * rng.uniform(0.15, 0.5), rng.uniform(0, two_pi))
                        for _ in range(2)] for _axis in range(3)]
-        self._n = int(math.ceil(self.duration / self.dt - 1e-9)) + 1
-        self._chunks = ChunkedTruth(self._chunk)
-        t, euler, acc, self.table = self._tabulate(0)
-        self.t_grid = t
-        self.accel_ned = acc
-        self.euler_unwrapped = euler
+        self._n = int(math.ceil(self.duration / self.dt - 1e-9))  # samples in the first duration
+        self._chunks = ChunkedTruth(self._chunk, keep=4)
 
-    def _tabulate(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, TruthTable]:
-        """Seconds ``k duration .. (k + 1) duration`` on the grid (the table's time 0 at the chunk's start)."""
-        t = k * self.duration + np.arange(self._n) * self.dt
+    def _tabulate(self, first: int, samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, TruthTable]:
+        """Samples ``first .. first + samples`` of the grid (the table's time 0 at ``first``)."""
+        t = (first + np.arange(samples + 1)) * self.dt
         a_r, a_r_dot = self._roll_phase(t)
         a_p, a_p_dot = self._pitch_phase(t)
         phi, phi_dot = math.pi * np.sin(a_r), math.pi * np.cos(a_r) * a_r_dot
@@ -87,13 +87,35 @@ class Magcal(Scenario):
         return t, np.column_stack((phi, theta, psi)), acc, table
 
     def _chunk(self, k: int) -> tuple[TruthTable, float]:
-        return (self.table if k == 0 else self._tabulate(k)[3]), (self._n - 1) * self.dt
+        """Piece ``k``: ``PIECE_SAMPLES`` samples (5 s), a few milliseconds of numpy."""
+        return self._tabulate(k * PIECE_SAMPLES, PIECE_SAMPLES)[3], PIECE_SAMPLES * self.dt
+
+    @cached_property
+    def _first(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, TruthTable]:
+        return self._tabulate(0, self._n)
+
+    @property
+    def t_grid(self) -> np.ndarray:
+        return self._first[0]
+
+    @property
+    def euler_unwrapped(self) -> np.ndarray:
+        return self._first[1]
+
+    @property
+    def accel_ned(self) -> np.ndarray:
+        return self._first[2]
+
+    @property
+    def table(self) -> TruthTable:
+        return self._first[3]
+
+    def joins(self, until: float) -> list[float]:
+        """Where the first ``duration`` ends and the motion goes on (the same functions of time: no join at all)."""
+        return [k * self.duration for k in range(1, int(until / self.duration) + 1)]
 
     def sample(self, t: float) -> Truth:
         return self._chunks.truth(t)
-
-    def joins(self, until: float) -> list[float]:
-        return self._chunks.joins(until)
 
 
 class _Phase:

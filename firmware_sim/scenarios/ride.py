@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -123,26 +124,47 @@ def _pulse(acc: Knots, t0: float, dv: float, a_peak: float, ramp: float) -> floa
     return acc.to(t + ramp, 0.0)
 
 
-@dataclass(frozen=True)
-class _LapStart:
-    """Where a lap starts: the bike upright on a straight at constant speed (the state every lap ends in)."""
+#: the ride is tabulated this many samples at a time (5 s at 1 kHz: a few milliseconds of numpy, within one cycle)
+PIECE_SAMPLES = 5000
 
-    t: float
+
+@dataclass(frozen=True)
+class _Lap:
+    """One lap's rider inputs: the throttle/brake and lean profiles on the lap's own time, and where it starts."""
+
+    index: int
+    start: int  # first sample of the lap on the ride's grid
+    samples: int  # the lap's length in samples; both profiles are at rest (0) from there on
+    acc: Knots
+    lean: Knots
+    plan: list[str]
+    v_end: float  # the speed the lap ends at (its last corner's), where the next lap's plan starts
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """A piece of the table: ``samples`` intervals of lap ``lap`` from its sample ``offset``, and the state it starts
+    from (speed, unwrapped heading, position), carried on from the piece before."""
+
+    lap: int
+    offset: int
+    samples: int
     speed: float
-    heading: float  # unwrapped, rad
-    position: tuple[float, float, float]
+    heading: float
+    position: tuple[float, float]
 
 
 class Ride(Scenario):
     """A seeded ride that goes on for ever (see the module docstring for the physics).
 
-    ``duration`` is the length of the first lap, what ``vimu simulate`` runs by default. The ride is tabulated lap
-    by lap (:class:`ChunkedTruth`): each lap is a seeded chain of straights and corners that starts from the state
-    the previous one ended in (upright, on a straight, at constant speed: throttle, lean and their rates all zero,
-    so the join is C2), with the heading, the position and the speed carried on. The first lap holds the hairpin,
-    the deep corner and the chicane and reaches 60 m/s; the later ones are drawn from the seed and the lap number.
-    The arrays ``t_grid``, ``speed``, ``accel_long``, ``accel_ned``, ``position_ned``, ``euler_unwrapped``,
-    ``table`` and ``plan`` describe the first lap (from 0 to its end ``lap_end``, at or after ``duration``).
+    ``duration`` is the length of the first lap, what ``vimu simulate`` runs by default. Each lap is a seeded chain
+    of straights and corners whose rider inputs start from the state the previous lap ended in (upright, on a
+    straight, at constant speed: throttle, lean and their rates all zero, so the join is C2). The first lap holds the
+    hairpin, the deep corner and the chicane and reaches 60 m/s; the later ones are drawn from the seed and the lap
+    number. The truth is tabulated in pieces of 5 s (:class:`ChunkedTruth`), each integrating the speed, heading and
+    position on from where the piece before ended, so that a run of hours never pauses to build a lap. The arrays
+    ``t_grid``, ``speed``, ``accel_long``, ``accel_ned``, ``position_ned``, ``euler_unwrapped``, ``table`` and
+    ``plan`` describe the first lap (0 to ``lap_end``, at or after ``duration``), computed when first asked for.
     """
 
     name = "ride"
@@ -157,55 +179,66 @@ class Ride(Scenario):
         self.dt = float(dt)
         self.pitch_k = pitch_per_g_deg * DEG / G0
         self.ambient_c = float(ambient_c)
-        self._starts: list[_LapStart] = []
-        self.plans: list[list[str]] = []
-        self._chunks = ChunkedTruth(self._build_lap)
-        lap = self._lap(0)
-        self.t_grid = lap["t"]
-        self.speed = lap["speed"]
-        self.accel_long = lap["a"]
-        self.accel_ned = lap["accel_ned"]
-        self.position_ned = lap["position"]
-        self.euler_unwrapped = lap["euler"]
-        self.table = lap["table"]
-        self.plan = self.plans[0]
-        self.lap_end = float(self.t_grid[-1])
+        rng = np.random.default_rng(seed)  # the first lap: the same stream as ever
+        acc, lean, v0, psi0, plan, v_end = _plan(rng, self.duration)
+        self._laps = [_Lap(0, 0, self._samples(acc, lean), acc, lean, plan, v_end)]
+        self._pieces = [_Piece(0, 0, min(PIECE_SAMPLES, self._laps[0].samples), v0, psi0, (0.0, 0.0))]
+        self._chunks = ChunkedTruth(self._build_piece, keep=4)
+        self.lap_end = self._laps[0].samples * self.dt
 
     def sample(self, t: float) -> Truth:
         return self._chunks.truth(t)
 
     def joins(self, until: float) -> list[float]:
-        return self._chunks.joins(until)
+        """The starts of the laps after the first, up to ``until``."""
+        while self._laps[-1].start * self.dt <= until:
+            self._lap(len(self._laps))
+        return [lap.start * self.dt for lap in self._laps[1:] if lap.start * self.dt <= until]
 
-    # --- laps ---------------------------------------------------------------------------------------------
-    def _build_lap(self, k: int) -> tuple[TruthTable, float]:
-        lap = self._lap(k)
-        return lap["table"], float(lap["t"][-1])
+    @property
+    def plans(self) -> list[list[str]]:
+        """The element lists of the laps planned so far."""
+        return [lap.plan for lap in self._laps]
 
-    def _lap(self, k: int) -> dict[str, Any]:
-        """Lap ``k`` on its own grid (time 0 at its start); records where lap ``k + 1`` starts."""
-        if k == 0:
-            rng = np.random.default_rng(self.seed)  # the first lap: the same stream as ever
-            acc, lean, v0, psi0, plan = _plan(rng, self.duration)
-            start = _LapStart(0.0, v0, psi0, (0.0, 0.0, 0.0))
-        else:
-            start = self._starts[k]
-            rng = np.random.default_rng([self.seed, k])
-            acc, lean, _, _, plan = _plan(rng, self.duration, v_start=start.speed, first=False)
-            psi0 = start.heading
-        if len(self._starts) == k:
-            self._starts.append(start)
-        if len(self.plans) == k:
-            self.plans.append(plan)
+    # --- laps and pieces ----------------------------------------------------------------------------------
+    def _samples(self, acc: Knots, lean: Knots) -> int:
+        return int(math.ceil(max(acc.end, lean.end) / self.dt - 1e-9))
+
+    def _lap(self, k: int) -> _Lap:
+        """Lap ``k`` (planning the laps before it first)."""
+        while len(self._laps) <= k:
+            prev = self._laps[-1]
+            n = len(self._laps)
+            acc, lean, _, _, plan, v_end = _plan(np.random.default_rng([self.seed, n]), self.duration,
+                                                 v_start=prev.v_end, first=False)
+            self._laps.append(_Lap(n, prev.start + prev.samples, self._samples(acc, lean), acc, lean, plan, v_end))
+        return self._laps[k]
+
+    def _build_piece(self, n: int) -> tuple[TruthTable, float]:
+        piece = self._pieces[n]
+        arrays = self._evaluate(piece)
+        if len(self._pieces) == n + 1:  # where the next piece starts: the state this one ends in
+            lap = self._lap(piece.lap)
+            offset = piece.offset + piece.samples
+            k = piece.lap if offset < lap.samples else piece.lap + 1
+            offset = offset if k == piece.lap else 0
+            left = self._lap(k).samples - offset
+            pos = arrays["position"][-1]
+            self._pieces.append(_Piece(k, offset, min(PIECE_SAMPLES, left), float(arrays["speed"][-1]),
+                                       float(arrays["euler"][-1, 2]), (float(pos[0]), float(pos[1]))))
+        return arrays["table"], piece.samples * self.dt
+
+    def _evaluate(self, piece: _Piece) -> dict[str, Any]:
+        """The truth of a piece on its grid (time 0 at its start), integrated from its start state."""
+        lap = self._lap(piece.lap)
         dt = self.dt
-        end = max(acc.end, lean.end)  # both profiles hold their last value (0) from here on: a quiet straight
-        n = int(math.ceil(end / dt - 1e-9)) + 1
-        t = np.arange(n) * dt
-        a, a_dot = acc.eval(t)
-        phi, phi_dot = lean.eval(t)
-        speed = cumtrapz(a, dt, start.speed)
+        n = piece.samples + 1
+        t_lap = (piece.offset + np.arange(n)) * dt
+        a, a_dot = lap.acc.eval(t_lap)
+        phi, phi_dot = lap.lean.eval(t_lap)
+        speed = cumtrapz(a, dt, piece.speed)
         psi_dot = G0 * np.tan(phi) / speed
-        psi = cumtrapz(psi_dot, dt, start.heading)
+        psi = cumtrapz(psi_dot, dt, piece.heading)
         theta, theta_dot = self.pitch_k * a, self.pitch_k * a_dot
         cpsi, spsi = np.cos(psi), np.sin(psi)
         vel = np.column_stack((speed * cpsi, speed * spsi, np.zeros(n)))
@@ -213,28 +246,58 @@ class Ride(Scenario):
         acc_ned = np.column_stack((a * cpsi - centripetal * spsi, a * spsi + centripetal * cpsi, np.zeros(n)))
         omega = body_rates_v(phi, theta, phi_dot, theta_dot, psi_dot)
         f = specific_force_v(phi, theta, psi, acc_ned)
-        p0 = start.position
-        position = np.column_stack((cumtrapz(vel[:, 0], dt, p0[0]), cumtrapz(vel[:, 1], dt, p0[1]),
-                                    np.full(n, p0[2])))
-        if len(self._starts) == k + 1:
-            self._starts.append(_LapStart(start.t + float(t[-1]), float(speed[-1]), float(psi[-1]),
-                                          (float(position[-1, 0]), float(position[-1, 1]), float(position[-1, 2]))))
+        p0 = piece.position
+        position = np.column_stack((cumtrapz(vel[:, 0], dt, p0[0]), cumtrapz(vel[:, 1], dt, p0[1]), np.zeros(n)))
         table = TruthTable(dt, np.column_stack((phi, theta, psi, omega, f, vel)), self.ambient_c)
-        return {"t": t, "speed": speed, "a": a, "accel_ned": acc_ned, "position": position,
+        return {"t": t_lap, "speed": speed, "a": a, "accel_ned": acc_ned, "position": position,
                 "euler": np.column_stack((phi, theta, psi)), "table": table}
 
-    def lap_start(self, k: int) -> _LapStart:
-        """Where lap ``k`` starts (building the laps before it)."""
-        self._chunks.chunk(max(0, k - 1))
-        return self._starts[k]
+    # --- the first lap as whole arrays (tests, benchmarks, plots) -----------------------------------------
+    @cached_property
+    def _first_lap(self) -> dict[str, Any]:
+        first = self._pieces[0]
+        return self._evaluate(_Piece(0, 0, self._laps[0].samples, first.speed, first.heading, (0.0, 0.0)))
+
+    @property
+    def t_grid(self) -> np.ndarray:
+        return self._first_lap["t"]
+
+    @property
+    def speed(self) -> np.ndarray:
+        return self._first_lap["speed"]
+
+    @property
+    def accel_long(self) -> np.ndarray:
+        return self._first_lap["a"]
+
+    @property
+    def accel_ned(self) -> np.ndarray:
+        return self._first_lap["accel_ned"]
+
+    @property
+    def position_ned(self) -> np.ndarray:
+        return self._first_lap["position"]
+
+    @property
+    def euler_unwrapped(self) -> np.ndarray:
+        return self._first_lap["euler"]
+
+    @property
+    def table(self) -> TruthTable:
+        return self._first_lap["table"]
+
+    @property
+    def plan(self) -> list[str]:
+        return self._laps[0].plan
 
 
 def _plan(rng: np.random.Generator, duration: float, v_start: float | None = None, first: bool = True
-          ) -> tuple[Knots, Knots, float, float, list[str]]:
+          ) -> tuple[Knots, Knots, float, float, list[str], float]:
     """The acceleration and lean profiles of a seeded lap of at least ``duration`` seconds; also the start speed,
-    heading and the element list. The first lap starts at 25-35 m/s and holds the mandatory corners; a later one
-    (``first=False``) starts at ``v_start`` and draws all its elements. Both profiles end at 0 (upright, no
-    throttle) at the end of the last element."""
+    heading, the element list and the end speed. The first lap starts at 25-35 m/s and holds the mandatory corners;
+    a later one (``first=False``) starts at ``v_start`` and draws all its elements. Both profiles end at 0
+    (upright, no throttle) at the end of the last element; every pulse changes the speed by exactly its share, so
+    the lap ends at its last corner's speed."""
     g = G0
     acc, lean = Knots(), Knots()
     drawn = float(rng.uniform(25.0, 35.0))
@@ -287,4 +350,4 @@ def _plan(rng: np.random.Generator, duration: float, v_start: float | None = Non
         acc.hold_until(t_exit)
         t_free = lean.to(t_exit + t_out, 0.0)
         t_throttle = t_exit + 0.3 * t_out
-    return acc, lean, v_start, psi0, plan
+    return acc, lean, v_start, psi0, plan, v
