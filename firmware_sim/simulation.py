@@ -48,9 +48,15 @@ class SimResult:
         """Roll and pitch RMS / max / p99 error (deg) after the convergence window, and the fallback share."""
         out: dict[str, float] = {"cycles": float(len(self.t)), "fallback_share": float(np.mean(self.fallback))}
         e = self.errors(after_s)
-        if e is not None and len(e) and np.all(np.isfinite(e[:, :2])):
+        if e is not None:
+            e = e[np.all(np.isfinite(e[:, :2]), axis=1)]  # a recording's reference may have gaps (empty cells)
+            out["compared"] = float(len(e))
+        if e is not None and len(e):
             for i, name in ((0, "roll"), (1, "pitch"), (2, "yaw")):
                 a = np.abs(e[:, i])
+                a = a[np.isfinite(a)]
+                if not len(a):
+                    continue
                 out[f"{name}_rms"] = float(math.sqrt(float(np.mean(a * a))))
                 out[f"{name}_max"] = float(a.max())
                 out[f"{name}_p99"] = float(np.percentile(a, 99))

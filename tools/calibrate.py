@@ -136,7 +136,7 @@ class _Bar:
         else:
             self._bar = tqdm(total=total, desc=desc, unit="sample", leave=False, disable=None, file=sys.stderr)
 
-    def __call__(self, n: int) -> None:
+    def __call__(self, n: float) -> None:
         if self._bar is not None:
             self._bar.update(n)
 

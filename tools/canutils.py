@@ -253,7 +253,8 @@ def load_log(path: str | Path) -> LogContents:
             # the complete lines only, to python-can's reader for the suffix (decoded as it decodes a file)
             with open(p, "rb") as fh:
                 text = fh.read(complete_bytes).decode(locale.getpreferredencoding(False))
-            reader = can.io.player.MESSAGE_READERS[suffix](io.StringIO(text))
+            # python-can's text readers take an open file as well as a path (their own docs); the stubs say path
+            reader = can.io.player.MESSAGE_READERS[suffix](io.StringIO(text))  # type: ignore[arg-type]
         else:
             reader = can.LogReader(str(p))
     except ValueError as exc:  # unknown suffix (UnicodeDecodeError is a ValueError too: see below)

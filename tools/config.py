@@ -271,25 +271,25 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
             line += " (takes effect after reset)"
         return {"op": op, "name": p.name, "raw": raw, "value": p.from_raw(raw), "text": p.format_raw(raw)}, line
     if op == "list":
-        rows = []
+        param_rows: list[dict[str, Any]] = []
         for p in params.PARAMS:
             raw = client.get_raw(p.name)
-            rows.append({"name": p.name, "value": p.from_raw(raw), "text": p.format_raw(raw), "unit": p.unit,
+            param_rows.append({"name": p.name, "value": p.from_raw(raw), "text": p.format_raw(raw), "unit": p.unit,
                          "range": p.describe_range(), "default": p.format_raw(p.default_raw), "effect": p.effect})
-        width = max(len(r["name"]) for r in rows)
+        width = max(len(r["name"]) for r in param_rows)
         lines = [f"{'parameter':<{width}}  {'value':<12} {'default':<12} range"]
         lines += [f"{r['name']:<{width}}  {r['text']:<12} {r['default']:<12} {r['range']}"
-                  + (" (after reset)" if r["effect"] == "reset" else "") for r in rows]
+                  + (" (after reset)" if r["effect"] == "reset" else "") for r in param_rows]
         zero = _read_zero(client)
         lines.append("zero offsets (Zero command; subtracted from the readings):")
         for q, unit in (("accel", "g"), ("gyro", "deg/s")):
             lines.append(f"  {q:<5} " + ", ".join(f"{a} {zero[(q, a)]:+.6g}" for a in TC_AXES) + f" {unit}")
-        ranges = {"accel": int(params.get("accel-range").from_raw(client.get_raw("accel-range"))),
-                  "gyro": int(params.get("gyro-range").from_raw(client.get_raw("gyro-range")))}
+        ranges: dict[str, Any] = {"accel": int(params.get("accel-range").from_raw(client.get_raw("accel-range"))),
+                                  "gyro": int(params.get("gyro-range").from_raw(client.get_raw("gyro-range")))}
         tc = _read_tc(client, ranges)
         lines.append("temperature compensation, active ranges (Comp(T) = A T^3 + B T^2 + C T + D, T in degC):")
         lines += _tc_lines(tc)
-        doc = {"params": rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
+        doc = {"params": param_rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
                "tempcomp": _tc_json(tc)}
         return doc, "\n".join(lines)
     if op == "mag-offset":
@@ -307,7 +307,7 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
                 f"tempcomp {q} {r} {a} {c} = {value!r}")
     if op == "tempcomp" and args.tc_op == "list":
         if args.all:
-            ranges: dict[str, Any] = dict(TC_RANGES)
+            ranges = dict(TC_RANGES)
         else:
             ranges = {"accel": int(params.get("accel-range").from_raw(client.get_raw("accel-range"))),
                       "gyro": int(params.get("gyro-range").from_raw(client.get_raw("gyro-range")))}

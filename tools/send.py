@@ -174,9 +174,9 @@ def build_dbc_frame(name: str, assignments: list[str], base_id: int = DBC_BASE_I
     for key in given:
         sig = msg.get_signal_by_name(key)
         if not active(sig):
-            owner = sig.multiplexer_signal
-            groups = ", ".join(str(msg.get_signal_by_name(owner).choices.get(i, i)) if
-                               msg.get_signal_by_name(owner).choices else str(i) for i in sig.multiplexer_ids)
+            owner = str(sig.multiplexer_signal)
+            owner_choices: dict[Any, Any] = dict(msg.get_signal_by_name(owner).choices or {})
+            groups = ", ".join(str(owner_choices.get(i, i)) for i in (sig.multiplexer_ids or []))
             raise BadInput(f"{name}.{key} belongs to {owner}={groups}, not to the selected "
                            f"{owner}={given[owner]}")
     values = {s.name: given.get(s.name, _default(s)) for s in msg.signals if active(s)}

@@ -202,7 +202,7 @@ def main(args: argparse.Namespace) -> int:
         plot(args.plot, result, f"{args.filter} on {name}")
     metrics = result.metrics()
     if args.json:
-        figures = {k: (int(v) if k == "cycles" else _round(v)) for k, v in metrics.items()}
+        figures = {k: (int(v) if k in ("cycles", "compared") else _round(v)) for k, v in metrics.items()}
         print(json.dumps({"filter": args.filter, "source": name, "duration_s": _round(duration, 3), **figures,
                           "cycles_per_s": round(result.cycles_per_s)}))
     elif "roll_rms" in metrics:
@@ -210,8 +210,11 @@ def main(args: argparse.Namespace) -> int:
               f"{metrics['roll_max']:.3f} deg; pitch RMS {metrics['pitch_rms']:.3f} deg, max "
               f"{metrics['pitch_max']:.3f} deg (after {simulation.CONVERGENCE_S:g} s); fallback "
               f"{100 * metrics['fallback_share']:.1f} % of the time; {result.cycles_per_s:,.0f} cycles/s")
-    elif result.true is not None:
+    elif result.true is not None and duration <= simulation.CONVERGENCE_S:
         print(f"{args.filter} on {name}, {duration:g} s: no figures (they start after the "
+              f"{simulation.CONVERGENCE_S:g} s convergence window); angles in {args.out}")
+    elif result.true is not None:
+        print(f"{args.filter} on {name}, {duration:g} s: no figures (the reference angles are empty after the "
               f"{simulation.CONVERGENCE_S:g} s convergence window); angles in {args.out}")
     else:
         print(f"{args.filter} on {name}, {duration:g} s: no truth to compare with; angles in {args.out}")

@@ -150,13 +150,13 @@ class ChunkedTruth:
             table, length = self._build(n)
             self.starts.append(self.starts[-1] + length)
             self._remember(n, table)
-        table = self._tables.get(k)
-        if table is None:
-            table, _ = self._build(k)
-            self._remember(k, table)
+        kept = self._tables.get(k)
+        if kept is None:
+            kept, _ = self._build(k)
+            self._remember(k, kept)
         else:
             self._tables.move_to_end(k)
-        return table
+        return kept
 
     def _remember(self, k: int, table: TruthTable) -> None:
         self._tables[k] = table
