@@ -115,23 +115,24 @@ def run(args: argparse.Namespace) -> int:
                                                                    else f"no directory {explicit.parent}"))
         store = NvStore(args.config_store if args.config_store is not None
                         else default_path(choice.interface, choice.channel, args.node_id))
-        store.acquire()
+        bus = open_bus(choice)  # before the store is taken: a bus that cannot be opened leaves nothing behind
     except (VimuError, OSError) as exc:
         argtypes.print_error(PROG, str(exc))
         return 2
     try:
-        return _run(args, source, board, choice, store)
+        store.acquire()
+    except VimuError as exc:  # another node holds this store: nothing was sent yet
+        bus.shutdown()
+        argtypes.print_error(PROG, str(exc))
+        return 2
+    try:
+        return _run(args, source, board, choice, store, bus)
     finally:
         store.release()
 
 
 def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
-         store: NvStore) -> int:
-    try:
-        bus = open_bus(choice)
-    except VimuError as exc:
-        argtypes.print_error(PROG, str(exc))
-        return 2
+         store: NvStore, bus: can.BusABC) -> int:
     print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
     print(f"{PROG}: configuration store {store.path}", file=sys.stderr, flush=True)
     stop = {"flag": False}

@@ -19,9 +19,11 @@ from tools import cli
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _vimu(*argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+def _vimu(*argv: str, timeout: float = 60.0, data: Path | None = None) -> subprocess.CompletedProcess[str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["PYTHONPATH"] = str(REPO)
+    if data is not None:  # the user's data directory (the default stores): the test's own
+        env["XDG_DATA_HOME"] = str(data)
     return subprocess.run([sys.executable, "-m", "tools.cli", *argv], capture_output=True, text=True, env=env,
                           cwd=REPO, timeout=timeout)
 
@@ -102,11 +104,12 @@ def test_the_bus_banner_goes_to_stderr_and_no_shutdown_warning(tmp_path: Path) -
     # a bus that cannot be opened (10.0.0.1 is no multicast group: the socket is refused, nothing is sent)
     for argv in (["send", "123#00"], ["run", "--duration", "1"], ["config", "get", "rate"],
                  ["monitor", "--duration", "1"], ["record", "-o", str(tmp_path / "x.trc"), "--duration", "1"]):
-        r = _vimu(*argv, "-i", "udp_multicast", "-c", "10.0.0.1")
+        r = _vimu(*argv, "-i", "udp_multicast", "-c", "10.0.0.1", data=tmp_path / "data")
         assert r.returncode == 2, r
         lines = r.stderr.strip().splitlines()
         assert len(lines) == 1 and "cannot open the CAN bus udp_multicast channel 10.0.0.1" in lines[0], lines
         assert "not properly shut down" not in r.stderr
+    assert not (tmp_path / "data").exists()  # and no store or lock file was made for a node that never ran
 
 
 def test_bad_bit_rate_from_the_configuration_is_one_line() -> None:
