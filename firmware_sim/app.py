@@ -20,6 +20,7 @@ from firmware_sim.node import Node
 from firmware_sim.scheduler import Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.sensors.board import SensorBoard
+from firmware_sim.sensors.pil import MODES
 from firmware_sim.store import NvStore, default_path
 
 STATUS_EVERY_S = 0.5
@@ -91,15 +92,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spin-us", type=argtypes.spin_us, default=None, metavar="auto|US",
                         help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
                              "only; auto (default): a margin that follows the host's sleep overshoot")
+    parser.add_argument("--pil", choices=("lockstep", "realtime"),
+                        help="start in a processor-in-the-loop mode: the readings come from the PIL frames (`vimu pil` "
+                             "sends them); 0x0E5 parameter mode switches too, a Reset returns to normal")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
 
 
 def status_line(node: Node) -> str:
     st = node.scheduler.stats
     p50 = float(np.median(st.periods_ns)) * 1e-6 if st.periods_ns else 0.0
-    return (f"cycle p50 {p50:.3f} ms max {st.max_period_ns * 1e-6:.3f} ms | overruns {st.overruns} | host stalls "
+    line = (f"cycle p50 {p50:.3f} ms max {st.max_period_ns * 1e-6:.3f} ms | overruns {st.overruns} | host stalls "
             f"{st.host_stalls} (max {st.max_host_stall_ns * 1e-6:.1f} ms) | frames {node.frames_sent} | send errors "
             f"{node.send_errors} | base 0x{node.frames.base_id:03X}")
+    c = node.pil.counters
+    if node.mode:
+        mode = {v: k for k, v in MODES.items()}[node.mode]
+        line += (f" | {mode}: steps {c.steps}, lost {c.lost}, repeated {c.repeated}, late {c.late}, rejected "
+                 f"{c.total_rejected()}")
+    return line
 
 
 def run(args: argparse.Namespace) -> int:
@@ -146,6 +156,9 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
         node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board)
+        if args.pil is not None:
+            node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
+            node.apply_config()
         tty = sys.stderr.isatty()
         last = {"t": time.monotonic()}
 

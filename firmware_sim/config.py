@@ -123,6 +123,15 @@ class Config:
             raise ConfigError(f"malformed configuration: {exc!r}") from exc
         return cfg
 
+    def persisted(self) -> "Config":
+        """What a Save keeps: this configuration with the parameters that are not saved (``mode``) at their
+        defaults."""
+        out = self.copy()
+        for p in PARAMS:
+            if not p.persist:
+                out.raw[p.signal] = p.default_raw
+        return out
+
     def canonical_bytes(self) -> bytes:
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
 

@@ -2,7 +2,8 @@
 
 The DBC defines the output frames at the default base ID 0x100 (``IMU_Accel`` = base+0 ... ``SIM_HostStatus`` =
 base+7). When the configured base ID moves, every output frame moves by the same offset; ``IMU_Config`` (0x0E5,
-reserved by the datasheet) and the emulated pin frame ``SIM_Pins`` never move.
+reserved by the datasheet), the emulated pin frame ``SIM_Pins`` (0x7F0) and the processor-in-the-loop frames
+(``PIL_*``, 0x7F1-0x7FC) never move.
 """
 from __future__ import annotations
 
@@ -18,7 +19,12 @@ DBC_BASE_ID = 0x100
 CONFIG_ID = 0x0E5
 OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_StatusTasks", "IMU_Mag", "IMU_MagRaw",
                 "SIM_HostStatus")
-FIXED_NAMES = ("IMU_Config", "SIM_Pins")
+#: the processor-in-the-loop frames: inputs the host sends (the step last), outputs the node answers each step
+PIL_INPUT_NAMES = ("PIL_Accel", "PIL_Gyro", "PIL_Mag", "PIL_Gps", "PIL_Step")
+PIL_OUTPUT_NAMES = ("PIL_Attitude", "PIL_State", "PIL_Filter", "PIL_Bias", "PIL_Status")
+FIXED_NAMES = ("IMU_Config", "SIM_Pins") + PIL_INPUT_NAMES + PIL_OUTPUT_NAMES
+#: the IDs from here up (SIM_Pins 0x7F0, the PIL frames 0x7F1-0x7FC) never move; the output block stays below
+RESERVED_TOP_ID = 0x7F0
 
 
 def resolution_digits(scale: float) -> int:

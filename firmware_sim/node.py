@@ -30,7 +30,7 @@ from firmware_sim.clock import Clock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
 from firmware_sim.filters.base import Attitude, ImuSample
-from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, Frames
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
 from firmware_sim.scenarios.base import Truth
@@ -38,7 +38,8 @@ from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
-from firmware_sim.sensors.board import SensorBoard
+from firmware_sim.sensors.board import Readings, SensorBoard
+from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
 from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg
 
@@ -109,6 +110,15 @@ class Node:
         self._zero_input = False
         self._reset_pending = False
         self._inbox: deque[can.Message] = deque()
+        # processor in the loop: the inputs from the bus, the step being run, the virtual time of lockstep
+        self.pil = PilInputs(self.frames)
+        self.mode = NORMAL
+        self._pil_step: StepFrame | None = None
+        self._pil_last_counter: int | None = None
+        self._pil_time_ns = 0
+        self._pil_step_lost = False
+        self._pil_corrections = [0, 0, 0, 0]
+        self._pil_last_outputs: list[can.Message] = []
         self._aiding: deque[tuple[np.ndarray | None, np.ndarray | None]] = deque()
         self.store_status = "none"
         self.store_write_failed = False
@@ -161,6 +171,9 @@ class Node:
         self._tc_active = bool(np.any(self._tc6))
         self._zero6 = np.array(cfg.zero_accel + cfg.zero_gyro)
         self._lag_comp = bool(cfg.raw["LagCompensation"])
+        mode = int(cfg.raw["Mode"])
+        if mode != self.mode:
+            self._enter_mode(mode)
         self._mag_offset = np.array([cfg.value("mag-offset-x"), cfg.value("mag-offset-y"), cfg.value("mag-offset-z")],
                                     dtype=float)
         self._mag_field_norm = math.sqrt(sum(float(cfg.value(f"mag-field-{a}")) ** 2 for a in "ned"))
@@ -170,7 +183,7 @@ class Node:
     def _filter_key(cfg: Config) -> tuple[int, ...]:
         """The parameters the filter is built from: a change of any restarts the filter."""
         names = ("FilterType", "CfAlpha", "MagFieldN", "MagFieldE", "MagFieldD", "EkfTimeout", "EkfRollVarMax",
-                 "EkfAccelNoise", "EkfGyroNoise", "EkfGpsNoise", "EkfMagNoise", "EkfBiasStates")
+                 "EkfAccelNoise", "EkfGyroNoise", "EkfGpsNoise", "EkfMagNoise", "EkfBiasStates", "Mode")
         return tuple(cfg.raw[n] for n in names)
 
     # --- Device interface of the config protocol -------------------------------------------------------------
@@ -216,11 +229,112 @@ class Node:
         """Queue a received frame (offline runs and tests without a bus)."""
         self._inbox.append(msg)
 
+    # --- processor in the loop -----------------------------------------------------------------------------
+    def _enter_mode(self, mode: int) -> None:
+        """Readings from the sensors (normal) or from the PIL frames; the filter starts again (apply_config builds
+        it anew: the mode is part of its key), and so do the PIL step count and time."""
+        name = {v: k for k, v in MODES.items()}.get(mode, str(mode))
+        log.info("mode %s", name)
+        self.mode = mode
+        self.pil.reset()
+        self._pil_step = None
+        self._pil_last_counter = None
+        self._pil_time_ns = 0
+        self._prev_sample_t = None
+        self._aiding.clear()
+        self.scheduler.restart()
+
+    def lockstep(self, msg: can.Message) -> bool:
+        """pil-lockstep: run one cycle for a PIL_Step frame (True), with its dt. A step that repeats the last is not
+        run again (its outputs are sent again); a jump in the counter counts the steps lost. The offline
+        reference of a PIL session drives its node with the same call."""
+        step = self.pil.step(msg)
+        if step is None:
+            return False
+        last = self._pil_last_counter
+        c = self.pil.counters
+        if last is not None and step.counter == last:
+            c.repeated += 1
+            for out in self._pil_last_outputs:
+                self._send(out)
+            return False
+        self._pil_step_lost = last is not None and step.counter != (last + 1) & 0xFFFF
+        if last is not None and self._pil_step_lost:
+            c.lost += (step.counter - last - 1) & 0xFFFF
+        self._pil_last_counter = step.counter
+        c.steps += 1
+        self._pil_step = step
+        self._pil_time_ns += step.dt_ns
+        self.scheduler.period_ns = step.dt_ns
+        self.scheduler.run_now()
+        return True
+
+    def _on_frame(self, msg: can.Message, now: int) -> None:
+        """A received frame: configuration and pins answered or applied, PIL inputs taken (or ignored outside a
+        PIL mode), a PIL step run (lockstep) or noted (real time)."""
+        fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or fid not in self._rx_ids:
+            return
+        if fid == CONFIG_ID:
+            response = self.server.handle(msg, now)
+            if response is not None:
+                self._send(response)
+        elif fid == PIN_ID:
+            if len(msg.data) >= 1 and not msg.is_remote_frame:
+                self.set_zero_input(bool(msg.data[0] & 0x01))
+        elif self.mode == NORMAL or msg.is_remote_frame:
+            self.pil.counters.ignored += 1
+        elif fid == self._pil_step_id:
+            if self.mode == LOCKSTEP:
+                self.lockstep(msg)
+            else:
+                step = self.pil.step(msg)
+                if step is not None:
+                    self.pil.note_step(step)
+        else:
+            self.pil.accept(msg, int(self.config.value("accel-range")), int(self.config.value("gyro-range")))
+
+    def _pil_readings(self) -> tuple[float, Readings]:
+        accel_range, gyro_range = int(self.config.value("accel-range")), int(self.config.value("gyro-range"))
+        if self.mode == LOCKSTEP:
+            assert self._pil_step is not None, "a lockstep cycle runs for a step"
+            r = self.pil.readings_lockstep(self._pil_step, accel_range, gyro_range)
+            t = self._pil_time_ns * 1e-9
+        else:
+            self._receive()  # the RX FIFO: the inputs that arrived since the last cycle
+            r = self.pil.readings_realtime(accel_range, gyro_range)
+            t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
+        r.delay_s = self.imu.gyro_delay_s  # the firmware knows its own low-pass
+        return t, r
+
+    def _receive(self) -> None:
+        """Empty the controller's RX FIFO into the firmware (configuration requests are answered in the CAN task)."""
+        while self._inbox and self._inbox[0].arbitration_id not in (CONFIG_ID, PIN_ID):
+            self._on_frame(self._inbox.popleft(), self.clock.now_ns())
+        if self.port is None:
+            return
+        for _ in range(RX_FIFO_DEPTH):
+            try:
+                msg = self.port.recv(0.0)
+            except (can.CanError, OSError, ValueError) as exc:
+                self.rx_errors += 1
+                log.warning("receive error: %s", exc)
+                continue
+            if msg is None:
+                return
+            if msg.arbitration_id in (CONFIG_ID, PIN_ID):
+                self._inbox.append(msg)
+            else:
+                self._on_frame(msg, self.clock.now_ns())
+
     # --- the three tasks -------------------------------------------------------------------------------------
     def read_sensors(self) -> None:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
-        if sc.recorded:
+        if self.mode != NORMAL:  # processor in the loop: the host's readings, not the chips'
+            t, r = self._pil_readings()
+            self.truth = None
+        elif sc.recorded:
             r = sc.readings(t)
             self.truth = None
         else:
@@ -258,7 +372,11 @@ class Node:
         assert s is not None and self.filter is not None
         dt = self.scheduler.period_ns * 1e-9 if self._prev_sample_t is None else s.t - self._prev_sample_t
         self._prev_sample_t = s.t
+        before = self._corrections() if self.mode != NORMAL else None
         att = self.filter.step(s, dt)
+        if before is not None:
+            after = self._corrections()
+            self._pil_corrections = [int(a > b) for a, b in zip(after, before)]
         if s.delay_s and self._lag_comp:
             att = lag_compensated(att, s.gyro_dps, s.delay_s)
         self.attitude = att
@@ -278,6 +396,8 @@ class Node:
             "AngleValid": int(a.valid), "AngleFallback": int(a.fallback), "AngleCounter": self._angle_counter}))
         if self.board.mag is not None:
             self._send_mag()
+        if self.mode == LOCKSTEP or (self.mode != NORMAL and self.pil.used_counter is not None):
+            self._send_pil()  # in real time from the first step the node used
         now = self.clock.now_ns()
         if now >= self._next_status_ns:
             self._next_status_ns += STATUS_PERIOD_NS
@@ -294,7 +414,8 @@ class Node:
         them (SocketCAN); elsewhere the node filters by itself, so that ``recv(0)`` returning None always means
         an empty FIFO."""
         self.port = port
-        self._rx_ids = {CONFIG_ID, PIN_ID}
+        self._pil_step_id = self.frames.frame_id("PIL_Step")
+        self._rx_ids = {CONFIG_ID, PIN_ID} | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
         if self.port is None:
             return
         try:
@@ -309,7 +430,7 @@ class Node:
         for _ in range(RX_FIFO_DEPTH):
             if self._inbox:
                 msg: can.Message | None = self._inbox.popleft()
-            elif self.port is not None:
+            elif self.port is not None and self.mode != LOCKSTEP:  # in lockstep the main loop reads the bus
                 try:
                     msg = self.port.recv(0.0)
                 except (can.CanError, OSError, ValueError) as exc:  # a malformed packet must not stop the node
@@ -320,14 +441,9 @@ class Node:
                 msg = None
             if msg is None:
                 break
-            if msg.arbitration_id not in self._rx_ids or msg.is_extended_id:
-                continue
-            if msg.arbitration_id == CONFIG_ID:
-                response = self.server.handle(msg, now)
-                if response is not None:
-                    self._send(response)
-            elif msg.arbitration_id == PIN_ID and len(msg.data) >= 1 and not msg.is_remote_frame:
-                self.set_zero_input(bool(msg.data[0] & 0x01))
+            if self.mode == LOCKSTEP and msg.arbitration_id == self._pil_step_id:
+                continue  # a step frame is the main loop's, never run from inside a cycle
+            self._on_frame(msg, now)
 
     def _send(self, msg: can.Message) -> None:
         if self.sink is not None:
@@ -344,6 +460,44 @@ class Node:
             self._last_send_error_ns = self.clock.now_ns()
             return
         self.frames_sent += 1
+
+    def _corrections(self) -> tuple[int, int, int, int]:
+        """The EKF's accepted and rejected GPS and magnetometer updates so far (zeros for the CF)."""
+        ekf = getattr(self.filter, "ekf", self.filter)
+        acc, rej = getattr(ekf, "accepted", None), getattr(ekf, "rejected", None)
+        if acc is None or rej is None:
+            return 0, 0, 0, 0
+        return acc.get("gps", 0), rej.get("gps", 0), acc.get("mag", 0), rej.get("mag", 0)
+
+    def _send_pil(self) -> None:
+        """The PIL state of this cycle: angles in float32, the step echoed, the filter's flags, its task time."""
+        a, f = self.attitude, self.frames
+        step = self._pil_last_counter if self.mode == LOCKSTEP else self.pil.used_counter
+        counter = (step or 0) & 0xFFFF
+        gps_acc, gps_rej, mag_acc, mag_rej = self._pil_corrections
+        flags = self.pil.last_flags
+        ekf = getattr(self.filter, "ekf", self.filter)
+        var = ekf.roll_variance_deg2() if hasattr(ekf, "roll_variance_deg2") and getattr(ekf, "initialised", False) \
+            else 0.0
+        outs = [
+            f.encode("PIL_Attitude", {"PilRoll": a.roll, "PilPitch": a.pitch}),
+            f.encode("PIL_State", {
+                "PilYaw": a.yaw, "PilStepEcho": counter, "PilValid": int(a.valid), "PilFallback": int(a.fallback),
+                "PilGpsAccepted": gps_acc, "PilGpsRejected": gps_rej, "PilMagAccepted": mag_acc,
+                "PilMagRejected": mag_rej, "PilInputStale": flags.get("stale", 0),
+                "PilInputSaturated": flags.get("saturated", 0), "PilInputsFresh": flags.get("fresh", 0),
+                "PilStepLost": int(self._pil_step_lost)}),
+            f.encode("PIL_Filter", {"PilFilterTime": self.scheduler.stats.last_task_ns.get("filter", 0) * 1e-6,
+                                    "PilRollVar": min(float(var), 3.4e38), "PilFilterStep": counter}),
+        ]
+        n_bg = getattr(ekf, "n_bg", 0)
+        if n_bg and getattr(ekf, "initialised", False):
+            bx, by, bz = (float(v) * RAD for v in ekf.x[6:9])
+            outs.append(f.encode("PIL_Bias", {"PilBiasGx": bx, "PilBiasGy": by, "PilBiasGz": bz,
+                                              "PilBiasStep": counter}))
+        for out in outs:
+            self._send(out)
+        self._pil_last_outputs = outs
 
     def _send_mag(self) -> None:
         raw, comp = self.mag_raw, self.mag_comp
@@ -376,11 +530,17 @@ class Node:
             "OverrunCount": min(st.overruns, 65535), "ActiveFilter": code,
             "FallbackActive": int(self.attitude.fallback), "ErrSendFailed": int(send_failed),
             "ErrStoreCorrupt": int(self.store_status == "corrupt"), "ErrStoreWrite": int(self.store_write_failed),
-            "ConfigUnlocked": int(self.server.unlocked(now)), "FrameCounter": self._status_counter}))
+            "ConfigUnlocked": int(self.server.unlocked(now)), "FrameCounter": self._status_counter & 0x3F,
+            "Mode": self.mode}))
         tasks = st.last_task_ns
         self._send(self.frames.encode("IMU_StatusTasks", {
             "TaskReadTime": tasks.get("read", 0) * 1e-6, "TaskFilterTime": tasks.get("filter", 0) * 1e-6,
             "TaskTransmitTime": tasks.get("transmit", 0) * 1e-6, "ConfigCrc": self.config_crc}))
+        if self.mode != NORMAL or self.pil.counters.total_rejected():
+            c = self.pil.counters
+            self._send(self.frames.encode("PIL_Status", {
+                "PilStepsLost": min(c.lost, 65535), "PilStepsRepeated": min(c.repeated, 65535),
+                "PilInputsLate": min(c.late, 65535), "PilFramesRejected": min(c.total_rejected(), 65535)}))
         self._send(self.frames.encode("SIM_HostStatus", {
             "HostStallCount": min(st.host_stalls, 65535), "HostStallLast": st.last_host_stall_ns * 1e-6,
             "HostStallMax": st.max_host_stall_ns * 1e-6, "HostLatenessMax": st.max_lateness_ns * 1e-6}))
@@ -388,5 +548,40 @@ class Node:
     # --- running ---------------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None) -> None:
+        """Run until ``duration_s`` passed, ``cycles`` cycles ran, or ``should_stop()``. On the timer in normal and
+        pil-realtime mode; in pil-lockstep (with a bus) one cycle per step frame as they arrive."""
         until = None if duration_s is None else self.clock.now_ns() + int(duration_s * 1e9)
-        self.scheduler.run(cycles=cycles, until_ns=until, should_stop=should_stop)
+        st = self.scheduler.stats
+        start = st.cycles
+
+        def stop() -> bool:
+            return should_stop is not None and should_stop()
+
+        while not stop():
+            left = None if cycles is None else cycles - (st.cycles - start)
+            if left is not None and left <= 0:
+                break
+            if until is not None and self.clock.now_ns() >= until:
+                break
+            if self.mode == LOCKSTEP and self.port is not None:
+                self._lockstep_wait(0.05)
+                continue
+            self.scheduler.run(cycles=left, until_ns=until,
+                               should_stop=lambda: stop() or (self.mode == LOCKSTEP and self.port is not None))
+            if not (self.mode == LOCKSTEP and self.port is not None):
+                break
+
+    def _lockstep_wait(self, timeout: float) -> None:
+        """pil-lockstep: wait for a frame; a step runs its cycle, a configuration request is answered at once."""
+        assert self.port is not None
+        try:
+            msg = self.port.recv(timeout)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.rx_errors += 1
+            log.warning("receive error: %s", exc)
+            return
+        if msg is not None:
+            self._on_frame(msg, self.clock.now_ns())
+            if self._reset_pending:  # a Reset answered between steps
+                self._reset_pending = False
+                self.boot()

@@ -16,11 +16,9 @@ from cantools.database.can import Signal
 
 import dbc
 from firmware_sim.errors import ConfigError
-from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, resolution_digits
+from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, resolution_digits
 
 CONFIG_MESSAGE = "IMU_Config"
-#: first ID after the output block, and the emulated pin frame: the base ID must keep clear of them
-_PIN_ID = 0x7F0
 
 
 class ParamError(ConfigError):
@@ -35,8 +33,9 @@ def _check_base_id(raw: int) -> None:
     block = range(raw, raw + len(OUTPUT_NAMES))
     if CONFIG_ID in block:
         raise ParamError(f"base ID 0x{raw:03X} would put an output frame on the reserved ID 0x0E5")
-    if _PIN_ID in block:
-        raise ParamError(f"base ID 0x{raw:03X} would put an output frame on the pin frame 0x{_PIN_ID:03X}")
+    if block[-1] >= RESERVED_TOP_ID:
+        raise ParamError(f"base ID 0x{raw:03X} would put an output frame on the reserved IDs 0x{RESERVED_TOP_ID:03X}"
+                         f"..0x7FF (SIM_Pins, the PIL frames): at most 0x{RESERVED_TOP_ID - len(OUTPUT_NAMES):03X}")
 
 
 @dataclass(frozen=True)
@@ -46,6 +45,8 @@ class Param:
     default: float
     effect: str = "immediate"  # or "reset"
     doc: str = ""
+    #: False: a Save does not keep it (the store holds the default; every boot starts with the default)
+    persist: bool = True
     check: Callable[[int], None] | None = field(default=None, compare=False)
 
     # --- from the DBC ----------------------------------------------------------------------------------------
@@ -205,6 +206,8 @@ PARAMS: tuple[Param, ...] = (
     Param("ekf-mag-noise", "EkfMagNoise", 0.3, doc="EKF R: magnetometer noise per axis"),
     Param("ekf-bias", "EkfBiasStates", 3, doc="EKF bias states beyond the thesis"),
     Param("lag-comp", "LagCompensation", 1, doc="advance the angles by the sensor low-pass group delay"),
+    Param("mode", "Mode", 0, doc="readings from the sensors (normal) or the PIL frames (pil-lockstep, pil-realtime)",
+          persist=False),
 )
 
 BY_NAME: dict[str, Param] = {p.name: p for p in PARAMS}

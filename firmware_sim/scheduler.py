@@ -129,6 +129,35 @@ class Scheduler:
         if self.on_cycle is not None:
             self.on_cycle(self)
 
+    def restart(self) -> None:
+        """The timer grid starts again at the next cycle (no period is measured across the pause)."""
+        self.next_tick_ns = None
+        self._prev_start_ns = None
+
+    def run_now(self) -> None:
+        """One cycle at once, off the timer grid (the node in pil-lockstep: a cycle per step frame, as fast as the
+        host sends them): the three tasks in order, timed; no deadline, so no overrun. The grid starts again at
+        the next ``run_cycle``."""
+        clock = self.clock
+        start = clock.now_ns()
+        self.cycle_start_ns = start
+        task_ns = self.stats.last_task_ns
+        for name, task in self.tasks:
+            t0 = clock.now_ns()
+            task()
+            if self.cost_model is not None:
+                clock.consume_ns(self.cost_model(name))
+            task_ns[name] = clock.now_ns() - t0
+        st = self.stats
+        st.cycles += 1
+        st.last_busy_ns = clock.now_ns() - start
+        if self._prev_start_ns is not None:
+            st.last_period_ns = start - self._prev_start_ns
+        self._prev_start_ns = start
+        self.next_tick_ns = None
+        if self.on_cycle is not None:
+            self.on_cycle(self)
+
     def run(self, cycles: int | None = None, until_ns: int | None = None,
             should_stop: Callable[[], bool] | None = None) -> None:
         """Run until ``cycles`` cycles ran, the clock passed ``until_ns``, ``stop()`` or ``should_stop()``."""

@@ -153,7 +153,7 @@ class NvStore:
                 msg += f", the corrupt file kept as {aside}"
             log.error(msg)
             return LoadResult(Config(), "corrupt", msg, aside)
-        return LoadResult(cfg, "ok", f"configuration loaded from {self.path}")
+        return LoadResult(cfg.persisted(), "ok", f"configuration loaded from {self.path}")
 
     @staticmethod
     def _parse(blob: bytes) -> Config:
@@ -185,7 +185,7 @@ class NvStore:
 
     def save(self, config: Config) -> None:
         """Atomically replace the image. Raises StoreError; the old image is then still intact."""
-        body = config.to_dict()
+        body = config.persisted().to_dict()
         crc = zlib.crc32(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
         blob = json.dumps({"format": FORMAT_VERSION, "crc32": crc, "config": body}, indent=1).encode()
         try:

@@ -13,6 +13,7 @@ from typing import Any, Mapping
 import can
 
 from firmware_sim import params
+from firmware_sim.config import Config
 from firmware_sim.errors import NackError, ResponseTimeoutError
 from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
@@ -118,6 +119,23 @@ class ConfigClient:
         p = params.get(name)
         raw = p.parse(value) if isinstance(value, str) else p.to_raw(value)
         return self.set_raw(name, raw, unlock)
+
+    def read_config(self, all_ranges: bool = False) -> Config:
+        """The node's active configuration as far as the protocol shows it: every parameter, the zero offsets and
+        the temperature coefficients of the active ranges (of every range with ``all_ranges``)."""
+        cfg = Config()
+        for p in params.PARAMS:
+            cfg.raw[p.signal] = self.get_raw(p.name)
+        for q in TC_QUANTITIES:
+            for a, axis in enumerate(TC_AXES):
+                (cfg.zero_accel if q == "accel" else cfg.zero_gyro)[a] = self.zero_get(q, axis)
+        active = {"accel": int(cfg.value("accel-range")), "gyro": int(cfg.value("gyro-range"))}
+        for q in TC_QUANTITIES:
+            for r in (TC_RANGES[q] if all_ranges else (active[q],)):
+                for a, axis in enumerate(TC_AXES):
+                    for c, coef in enumerate(TC_COEFS):
+                        cfg.tc_set(q, TC_RANGES[q].index(r), a, c, self.tc_get(q, r, axis, coef))
+        return cfg
 
     def tc_address(self, quantity: str, range_value: int, axis: str, coef: str) -> dict[str, int]:
         return {"TcQuantity": TC_QUANTITIES.index(quantity), "TcAxis": TC_AXES.index(axis),

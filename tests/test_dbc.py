@@ -55,8 +55,9 @@ def test_every_plain_frame_round_trips(name: str) -> None:
         values[s.name] = lo + (hi - lo) * (i + 1) / (len(msg.signals) + 2)
     data = f.encode_data(name, values)
     decoded = msg.decode(data, decode_choices=False)
-    for s in msg.signals:
-        assert decoded[s.name] == pytest.approx(values[s.name], abs=s.scale)
+    for s in msg.signals:  # integers to their resolution, float32 signals to float32's
+        tol = {"rel": 1e-6} if s.is_float else {"abs": s.scale}
+        assert decoded[s.name] == pytest.approx(values[s.name], **tol)
 
 
 @pytest.mark.parametrize("command", sorted(COMMANDS))

@@ -8,9 +8,9 @@ import traceback
 from typing import Any, Sequence
 
 from firmware_sim import __version__, argtypes
-from tools import calibrate, config, monitor, observability, run, simulate, send, record, replay, decode, plot
+from tools import calibrate, config, monitor, observability, pil, run, simulate, send, record, replay, decode, plot
 
-SUBCOMMANDS = (run, config, simulate, calibrate, observability, monitor, send, record, replay, decode, plot)
+SUBCOMMANDS = (run, config, simulate, pil, calibrate, observability, monitor, send, record, replay, decode, plot)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,424 @@
+"""Processor in the loop over CAN, the host side (thesis sections 4.2.3 and 4.3.3).
+
+The host runs the simulation: the motion (any scenario, or a telemetry CSV) through the sensor models (the board
+``vimu simulate`` emulates: BMI160, BM1422, GPS), and sends every step's readings to the node as PIL frames
+(``firmware_sim.sensors.pil``: the sensors' own registers), the step frame last. The node, in a PIL mode, ignores its
+own sensors, runs its filter on the received readings and answers every cycle with its state in float32
+(``PIL_Attitude``, ``PIL_State``, ``PIL_Filter``, ``PIL_Bias``). Beside it the host runs the reference in-process
+(model in the loop): the firmware's own Node, offline, in float64, fed with exactly the frames the node received,
+so node and reference differ by what the transport and the state frames' float32 leave, nothing else.
+
+Pacing: ``lockstep`` (the node runs one cycle per step frame, with the frame's dt; the host sends the next steps as
+the answers come, a few in flight: deterministic, as fast as host and bus allow) or ``realtime`` (the node keeps its
+own 10 ms tick and uses the newest readings it has; the host sends on a 10 ms grid; late inputs are counted).
+
+    with can.Bus(...) as bus:
+        session = PilSession(bus, scenarios.make("sine"), "ekf-gps")
+        result = session.run(30.0)
+        print(result.deviation())          # node vs reference, deg: {"roll": {"max": ..., "rms": ...}, ...}
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from firmware_sim import filters
+from firmware_sim.clock import VirtualClock
+from firmware_sim.config import Config
+from firmware_sim.errors import ProtocolError, ResponseTimeoutError
+from firmware_sim.frames import Frames
+from firmware_sim.node import Node
+from firmware_sim.scenarios import Scenario
+from firmware_sim.sensors.bm1422 import UT_PER_LSB
+from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, TEMP_LSB_PER_K, TEMP_ZERO_C, Bmi160Noise
+from firmware_sim.sensors.board import SensorBoard
+from firmware_sim.sensors.pil import GYRO_RANGE_CODES, MODES, SATURATED_LSB
+from firmware_sim.units import RAD, wrap_deg
+from hil.client import ConfigClient
+
+PACINGS = {"lockstep": "pil-lockstep", "realtime": "pil-realtime"}
+#: lockstep: steps sent ahead of the node's answers (the bus and the node's RX FIFO hold them)
+WINDOW = 4
+#: no answer for this long: the node is not there (or not in PIL mode)
+ANSWER_TIMEOUT_S = 2.0
+CONVERGENCE_S = 5.0
+GPS_STEP_HZ = 10.0
+
+
+class PilError(ProtocolError):
+    """A PIL session that cannot go on: no node, no answers."""
+
+
+# --- the host's sensors: a step's readings as the PIL frames -----------------------------------------------------
+def _registers(values: np.ndarray, lsb_per_unit: float) -> list[int]:
+    """Physical values to int16 registers; -32768 is reserved for 'no sample', so full scale goes as +-32767."""
+    return [int(v) for v in np.clip(np.rint(np.asarray(values, dtype=float) * lsb_per_unit), -SATURATED_LSB,
+                                    SATURATED_LSB)]
+
+
+class HostSensors:
+    """The readings of each step of a source as PIL frames: a scenario through the sensor models of the board
+    ``vimu simulate --seed N`` emulates, or a recording's readings quantised to the registers."""
+
+    def __init__(self, source: Scenario, config: Config, seed: int = 0, noise: Bmi160Noise | None = None,
+                 board: SensorBoard | None = None) -> None:
+        self.source = source
+        self.frames = Frames()
+        self.accel_range = int(config.value("accel-range"))
+        self.gyro_range = int(config.value("gyro-range"))
+        self.rate_hz = float(config.value("rate"))
+        self.dt_ns = round(1e9 / self.rate_hz)
+        self.board = board if board is not None else SensorBoard.default(np.random.default_rng(seed), noise)
+        self.board.imu.configure(self.accel_range, self.gyro_range, float(config.value("accel-cutoff")),
+                                 float(config.value("gyro-cutoff")), self.rate_hz)
+        self.has_mag = (self.board.mag is not None) if not source.recorded else bool(getattr(source, "has_mag", 0))
+        self.has_gps = (self.board.gps is not None) if not source.recorded else bool(getattr(source, "has_gps", 0))
+
+    def step(self, k: int) -> tuple[list[can.Message], np.ndarray | None]:
+        """The frames of step ``k`` (inputs, then the step frame) and the true Euler angles (deg) if known."""
+        t = k * self.dt_ns * 1e-9
+        f = self.frames
+        low = k & 0xFF
+        sc = self.source
+        truth_deg = None
+        if sc.recorded:
+            r = sc.readings(t)
+            accel = _registers(r.accel_g, ACCEL_LSB_PER_G[self.accel_range])
+            gyro = _registers(r.gyro_dps, GYRO_LSB_PER_DPS[self.gyro_range])
+            temp_lsb = int(round((r.temp_c - TEMP_ZERO_C) * TEMP_LSB_PER_K))
+            mag = None if r.mag_ut is None else _registers(r.mag_ut, 1.0 / UT_PER_LSB)
+            gps = r.gps_vel
+            e = sc.sample(t).euler
+            if np.all(np.isfinite(e)):
+                truth_deg = np.array([wrap_deg(e[0] * RAD), e[1] * RAD, wrap_deg(e[2] * RAD)])
+        else:
+            period = self.dt_ns * 1e-9
+            if sc.bandwidth_hz is not None and sc.bandwidth_hz * period > 0.5:  # as the node's front end does
+                n = min(32, int(math.ceil(2.0 * sc.bandwidth_hz * period)))
+                truth = sc.sample_mean(t - period, t, n)
+            else:
+                truth = sc.sample(t)
+            reading = self.board.imu.read(truth)
+            accel = [max(int(v), -SATURATED_LSB) for v in reading.accel_lsb]
+            gyro = [max(int(v), -SATURATED_LSB) for v in reading.gyro_lsb]
+            temp_lsb = int(reading.temp_lsb)
+            mag = None if self.board.mag is None else \
+                [max(int(v), -SATURATED_LSB) for v in self.board.mag.read_lsb(truth)]
+            gps = None if self.board.gps is None else self.board.gps.read(truth)
+            e = truth.euler
+            truth_deg = np.array([wrap_deg(e[0] * RAD), e[1] * RAD, wrap_deg(e[2] * RAD)])
+        out = [
+            f.encode("PIL_Accel", {"PilAccelX": accel[0], "PilAccelY": accel[1], "PilAccelZ": accel[2],
+                                   "PilAccelRange": self.accel_range, "PilAccelStep": low}),
+            f.encode("PIL_Gyro", {"PilGyroX": gyro[0], "PilGyroY": gyro[1], "PilGyroZ": gyro[2],
+                                  "PilGyroRange": GYRO_RANGE_CODES.index(self.gyro_range), "PilGyroStep": low}),
+        ]
+        if mag is not None:
+            out.append(f.encode("PIL_Mag", {"PilMagX": mag[0], "PilMagY": mag[1], "PilMagZ": mag[2],
+                                            "PilMagStep": low}))
+        if gps is not None:
+            out.append(f.encode("PIL_Gps", {"PilVelN": float(gps[0]), "PilVelE": float(gps[1]),
+                                            "PilVelD": float(gps[2]), "PilGpsValid": 1, "PilGpsStep": low}))
+        out.append(f.encode("PIL_Step", {"PilStep": k & 0xFFFF, "PilDt": self.dt_ns * 1e-9,
+                                         "PilTemp": max(min(temp_lsb, 32767), -32768)}))
+        return out, truth_deg
+
+
+# --- the result ---------------------------------------------------------------------------------------------------
+@dataclass
+class PilResult:
+    """Per step: time, the node's angles (float32 from the state frames; NaN where no answer came), the
+    reference's (float64), the truth (NaN where unknown), the node's filter-task time (ms)."""
+
+    filter_name: str
+    pacing: str
+    t: np.ndarray
+    node: np.ndarray
+    ref: np.ndarray
+    truth: np.ndarray
+    filter_ms: np.ndarray
+    sent: int
+    answered: int
+    lost: int
+    late: int
+    node_status: dict[str, int] = field(default_factory=dict)
+    steps_per_s: float = 0.0
+
+    def _diff(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d = a - b
+        d[:, 0] = (d[:, 0] + 180.0) % 360.0 - 180.0
+        d[:, 2] = (d[:, 2] + 180.0) % 360.0 - 180.0
+        return d
+
+    def deviation(self) -> dict[str, dict[str, float]]:
+        """Node vs reference per angle, deg: max and RMS over the answered steps."""
+        ok = np.all(np.isfinite(self.node), axis=1)
+        d = self._diff(self.node[ok], self.ref[ok])
+        return {name: {"max": float(np.max(np.abs(d[:, i]))) if len(d) else math.nan,
+                       "rms": float(np.sqrt(np.mean(d[:, i] ** 2))) if len(d) else math.nan}
+                for i, name in enumerate(("roll", "pitch", "yaw"))}
+
+    def accuracy(self, after_s: float = CONVERGENCE_S) -> dict[str, dict[str, float]] | None:
+        """The node against the truth, deg: RMS and max after the convergence window (None without a truth)."""
+        ok = np.all(np.isfinite(self.node), axis=1) & np.all(np.isfinite(self.truth[:, :2]), axis=1) & \
+            (self.t >= after_s)
+        if not ok.any():
+            return None
+        d = self._diff(self.node[ok], self.truth[ok])
+        return {name: {"rms": float(np.sqrt(np.nanmean(d[:, i] ** 2))), "max": float(np.nanmax(np.abs(d[:, i])))}
+                for i, name in enumerate(("roll", "pitch", "yaw"))}
+
+    def summary(self) -> dict[str, Any]:
+        fm = self.filter_ms[np.isfinite(self.filter_ms)]
+        return {"filter": self.filter_name, "pacing": self.pacing, "steps_sent": self.sent,
+                "steps_answered": self.answered, "steps_lost": self.lost, "inputs_late": self.late,
+                "node_status": self.node_status, "steps_per_s": round(self.steps_per_s, 1),
+                "deviation_deg": self.deviation(), "accuracy_deg": self.accuracy(),
+                "filter_task_ms": {"median": float(np.median(fm)) if len(fm) else math.nan,
+                                   "max": float(np.max(fm)) if len(fm) else math.nan}}
+
+
+# --- the session --------------------------------------------------------------------------------------------------
+class PilSession:
+    """One PIL run against the node on ``bus``: sets its filter and mode over 0x0E5, streams the source, collects
+    the states, runs the reference beside it; leaves the node in normal mode when done (also on errors)."""
+
+    def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str, pacing: str = "lockstep",
+                 seed: int = 0, noise: Bmi160Noise | None = None, board: SensorBoard | None = None,
+                 timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW) -> None:
+        if filter_name not in filters.CODES:
+            raise ValueError(f"unknown filter {filter_name!r}; known: {', '.join(filters.CODES)}")
+        if pacing not in PACINGS:
+            raise ValueError(f"pacing is lockstep or realtime, not {pacing!r}")
+        self.bus = bus
+        self.source = source
+        self.filter_name = filter_name
+        self.pacing = pacing
+        self.seed = seed
+        self.noise = noise
+        self.board = board
+        self.timeout = float(timeout)
+        self.window = max(1, int(window))
+        self.client = ConfigClient(bus, timeout=min(1.0, self.timeout))
+        self.frames = Frames()
+        self.config: Config | None = None
+        self._ids = {name: self.frames.frame_id(name) for name in ("PIL_Attitude", "PIL_State", "PIL_Filter",
+                                                                    "PIL_Status")}
+
+    # --- node set-up ------------------------------------------------------------------------------------------
+    def start(self) -> Config:
+        """Put the node in the PIL mode with the filter; its configuration (for the reference). PilError when no
+        node answers."""
+        c = self.client
+        try:
+            c.unlock()
+            c.set("filter", self.filter_name, unlock=False)
+            c.set("mode", "normal", unlock=False)  # leave any earlier session: the filter starts afresh
+            cfg = c.read_config()
+            c.set("mode", PACINGS[self.pacing], unlock=False)
+        except ResponseTimeoutError as exc:
+            raise PilError(f"no node answers on 0x0E5 ({exc}); start one: vimu run") from None
+        cfg.raw["Mode"] = MODES[PACINGS[self.pacing]]
+        self.config = cfg
+        return cfg
+
+    def stop(self) -> None:
+        """Back to normal mode (best effort)."""
+        try:
+            self.client.unlock()
+            self.client.set("mode", "normal", unlock=False)
+        except ProtocolError:
+            pass
+
+    def reference(self) -> Node:
+        """The model in the loop: the firmware's Node offline, in lockstep, with the node's configuration."""
+        assert self.config is not None
+        ref = Node(VirtualClock(), transmit=False, noise=Bmi160Noise.none())
+        ref.config = self.config.copy()
+        ref.config.raw["Mode"] = MODES["pil-lockstep"]
+        ref.apply_config()
+        return ref
+
+    # --- the run ------------------------------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None, steps: int | None = None,
+            progress: Callable[[int], None] | None = None) -> PilResult:
+        cfg = self.start()
+        try:
+            host = HostSensors(self.source, cfg, self.seed, self.noise, self.board)
+            n = steps if steps is not None else int(round((duration_s or self.source.duration or 60.0)
+                                                          * host.rate_hz))
+            end = getattr(self.source, "end", None)
+            if end is not None:
+                n = min(n, int(round(end * host.rate_hz)))
+            if self.pacing == "lockstep":
+                return self._lockstep(host, n, progress)
+            return self._realtime(host, n, progress)
+        finally:
+            self.stop()
+
+    def _arrays(self, n: int) -> dict[str, np.ndarray]:
+        return {"t": np.arange(n) * 0.0, "node": np.full((n, 3), np.nan), "ref": np.full((n, 3), np.nan),
+                "truth": np.full((n, 3), np.nan), "filter_ms": np.full(n, np.nan)}
+
+    def _drain(self) -> None:
+        for _ in range(100_000):
+            if self.bus.recv(0.0) is None:
+                return
+
+    def _lockstep(self, host: HostSensors, n: int, progress: Callable[[int], None] | None) -> PilResult:
+        a = self._arrays(n)
+        ref = self.reference()
+        pending: deque[int] = deque()
+        answered = 0
+        attitude: tuple[float, float] | None = None
+        status: dict[str, int] = {}
+        self._drain()
+        k_next = 0
+        t0 = time.perf_counter()
+        last_answer = time.monotonic()
+        while answered < n:
+            while k_next < n and len(pending) < self.window:  # keep a few steps in flight
+                frames, truth = host.step(k_next)
+                for m in frames:
+                    self.bus.send(m)
+                for m in frames:  # the reference gets exactly what the node gets
+                    ref._on_frame(m, 0)
+                a["t"][k_next] = ref._pil_time_ns * 1e-9
+                a["ref"][k_next] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
+                if truth is not None:
+                    a["truth"][k_next] = truth
+                pending.append(k_next)
+                k_next += 1
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                if time.monotonic() - last_answer > self.timeout:
+                    raise PilError(f"the node did not answer step {pending[0]} within {self.timeout:g} s (is it in "
+                                   f"PIL mode? a node on this bus? {answered} of {n} steps answered)")
+                continue
+            fid = msg.arbitration_id
+            if fid == self._ids["PIL_Attitude"]:
+                d = self.frames.decode(msg, decode_choices=False)
+                if d is not None:
+                    attitude = (float(d.signals["PilRoll"]), float(d.signals["PilPitch"]))
+            elif fid == self._ids["PIL_State"]:
+                d = self.frames.decode(msg, decode_choices=False)
+                if d is None or attitude is None:
+                    continue
+                echo = int(d.signals["PilStepEcho"])
+                while pending and (pending[0] & 0xFFFF) != echo:
+                    pending.popleft()  # a step the node never answered (its frames were lost)
+                if not pending:
+                    continue
+                k = pending.popleft()
+                a["node"][k] = (attitude[0], attitude[1], float(d.signals["PilYaw"]))
+                answered += 1
+                last_answer = time.monotonic()
+                if progress is not None:
+                    progress(1)
+                if k == n - 1:
+                    break
+            elif fid == self._ids["PIL_Filter"]:
+                d = self.frames.decode(msg, decode_choices=False)
+                if d is not None:
+                    k = int(d.signals["PilFilterStep"])
+                    if k < n:
+                        a["filter_ms"][k] = float(d.signals["PilFilterTime"])
+            elif fid == self._ids["PIL_Status"]:
+                d = self.frames.decode(msg, decode_choices=False)
+                if d is not None:
+                    status = {k: int(v) for k, v in d.signals.items()}
+        elapsed = time.perf_counter() - t0
+        status = self._final_status(status)
+        lost = n - int(np.sum(np.all(np.isfinite(a["node"]), axis=1)))
+        return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
+                         n, n - lost, lost, status.get("PilInputsLate", 0), status, n / elapsed if elapsed else 0.0)
+
+    def _final_status(self, status: dict[str, int]) -> dict[str, int]:
+        """The node's PIL counters: wait for its next PIL_Status (10 Hz) after the run."""
+        end = time.monotonic() + 0.3
+        while time.monotonic() < end:
+            msg = self.bus.recv(0.05)
+            if msg is not None and msg.arbitration_id == self._ids["PIL_Status"]:
+                d = self.frames.decode(msg, decode_choices=False)
+                if d is not None:
+                    return {k: int(v) for k, v in d.signals.items()}
+        return status
+
+    def _realtime(self, host: HostSensors, n: int, progress: Callable[[int], None] | None) -> PilResult:
+        """The host sends on its own 10 ms grid; the node runs on its tick and echoes the step it used. Each node
+        state is compared with the reference at the step it echoes."""
+        a = self._arrays(n)
+        ref = self.reference()
+        ref_at: dict[int, tuple[float, float, float]] = {}
+        attitude: tuple[float, float] | None = None
+        status: dict[str, int] = {}
+        node_states: list[tuple[int, float, float, float, float]] = []
+        self._drain()
+        period = host.dt_ns * 1e-9
+        start = time.perf_counter()
+        for k in range(n):
+            frames, truth = host.step(k)
+            deadline = start + k * period
+            while True:  # collect the node's answers while waiting for the next send time
+                left = deadline - time.perf_counter()
+                msg = self.bus.recv(max(0.0, min(left, 0.002))) if left > 0 else self.bus.recv(0.0)
+                if msg is not None:
+                    attitude = self._rt_frame(msg, attitude, node_states, status)
+                if left <= 0 and msg is None:
+                    break
+            for m in frames:
+                self.bus.send(m)
+            for m in frames:
+                ref._on_frame(m, 0)
+            a["t"][k] = ref._pil_time_ns * 1e-9
+            ref_at[k & 0xFFFF] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
+            a["ref"][k] = ref_at[k & 0xFFFF]
+            if truth is not None:
+                a["truth"][k] = truth
+            if progress is not None:
+                progress(1)
+        end = time.perf_counter() + 0.1
+        while time.perf_counter() < end:
+            msg = self.bus.recv(0.01)
+            if msg is not None:
+                attitude = self._rt_frame(msg, attitude, node_states, status)
+        status.update(self._final_status(status))
+        answered = set()
+        for echo, roll, pitch, yaw, filter_ms in node_states:  # the cycle that used the step first (a late cycle
+            if echo < n and echo not in answered:              # runs on with the same readings: not this step's)
+                a["node"][echo] = (roll, pitch, yaw)
+                a["filter_ms"][echo] = filter_ms
+                answered.add(echo)
+        elapsed = time.perf_counter() - start
+        return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
+                         n, len(answered), n - len(answered), status.get("PilInputsLate", 0), status,
+                         n / elapsed if elapsed else 0.0)
+
+    def _rt_frame(self, msg: can.Message, attitude: tuple[float, float] | None,
+                  states: list[tuple[int, float, float, float, float]], status: dict[str, int]
+                  ) -> tuple[float, float] | None:
+        fid = msg.arbitration_id
+        if fid == self._ids["PIL_Attitude"]:
+            d = self.frames.decode(msg, decode_choices=False)
+            return None if d is None else (float(d.signals["PilRoll"]), float(d.signals["PilPitch"]))
+        if fid == self._ids["PIL_State"] and attitude is not None:
+            d = self.frames.decode(msg, decode_choices=False)
+            if d is not None:
+                states.append((int(d.signals["PilStepEcho"]), attitude[0], attitude[1], float(d.signals["PilYaw"]),
+                               math.nan))
+        elif fid == self._ids["PIL_Filter"] and states:
+            d = self.frames.decode(msg, decode_choices=False)
+            if d is not None and int(d.signals["PilFilterStep"]) == states[-1][0]:
+                states[-1] = states[-1][:4] + (float(d.signals["PilFilterTime"]),)
+        elif fid == self._ids["PIL_Status"]:
+            d = self.frames.decode(msg, decode_choices=False)
+            if d is not None:
+                status.update({k: int(v) for k, v in d.signals.items()})
+        return attitude
+

@@ -1,0 +1,180 @@
+"""``vimu pil``: processor in the loop over CAN (thesis 4.2.3, 4.3.3) against a running node.
+
+    vimu run &                                              # the node (any bus)
+    vimu pil --scenario sine --filter ekf-gps               # lockstep: one cycle per step, as fast as it goes
+    vimu pil --scenario ride --filter ekf-gps-mag --realtime --duration 60 --out pil_ride
+
+Sets the node's filter and its PIL mode over 0x0E5, streams the source's sensor readings as PIL frames (the
+registers the board's drivers read), collects the node's float32 states, and runs the reference beside it (the same
+firmware code offline, float64, on exactly those frames). Reports per angle the max and RMS deviation node vs
+reference, the steps sent / answered / lost / late, the node's filter-task time per step, and the accuracy against
+the truth where the source has it; ``--out DIR`` writes pil.csv (per step), pil.png (node and reference overlaid,
+and their difference) and pil.json. The node is left in normal mode.
+
+Exit codes: 0 within ``--tolerance``; 1 the deviation exceeds it; 2 bad input, or no node answering (within 2 s).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from firmware_sim import argtypes, filters
+from firmware_sim.app import add_source_arguments, make_board, make_source
+from firmware_sim.bus import add_bus_arguments
+from hil.pil import ANSWER_TIMEOUT_S, PilError, PilResult, PilSession
+from tools.canutils import BadInput
+from tools.common import open_bus_or_report
+
+#: default tolerances (deg): lockstep leaves the float32 of the state frames (~1e-5 deg at 180 deg); real time the
+#: jitter of the node's own tick against the host's
+TOLERANCE = {"lockstep": 1e-3, "realtime": 0.5}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pil", help="processor in the loop: stream a source to the node, compare with the model",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bus_arguments(p)
+    add_source_arguments(p, required=True)
+    p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--lockstep", dest="pacing", action="store_const", const="lockstep",
+                      help="one node cycle per step frame, as fast as the host and the bus allow (default)")
+    pace.add_argument("--realtime", dest="pacing", action="store_const", const="realtime",
+                      help="the node on its own 10 ms tick, the host sending on a 10 ms grid")
+    p.set_defaults(pacing="lockstep")
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                   help="seconds of the source (default: its nominal length)")
+    p.add_argument("--tolerance", type=argtypes.positive_number, metavar="DEG",
+                   help=f"largest node-vs-reference deviation accepted (default {TOLERANCE['lockstep']:g} deg "
+                        f"lockstep, {TOLERANCE['realtime']:g} deg real time)")
+    p.add_argument("--timeout", type=argtypes.positive_seconds, default=ANSWER_TIMEOUT_S, metavar="S",
+                   help=f"no answer for this long: no node (default {ANSWER_TIMEOUT_S:g} s)")
+    p.add_argument("--out", type=Path, metavar="DIR", help="write pil.csv, pil.png and pil.json there")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=main)
+
+
+def _fig(value: float) -> float:
+    """A figure for the report: 3 significant digits (deviations span 1e-7 .. 1e1 deg)."""
+    return float(f"{value:.3g}") if math.isfinite(value) else value
+
+
+def _rounded(doc: Any) -> Any:
+    if isinstance(doc, float):
+        return _fig(doc)
+    if isinstance(doc, dict):
+        return {k: _rounded(v) for k, v in doc.items()}
+    return doc
+
+
+def write_csv(path: Path, r: PilResult) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["step", "t", "roll_node", "pitch_node", "yaw_node", "roll_ref", "pitch_ref", "yaw_ref",
+                    "roll_true", "pitch_true", "yaw_true", "filter_ms"])
+        for k in range(len(r.t)):
+            vals = [*r.node[k], *r.ref[k], *r.truth[k]]
+            w.writerow([k, f"{r.t[k]:.6f}"] + ["" if not math.isfinite(v) else repr(float(v)) for v in vals]
+                       + ["" if not math.isfinite(r.filter_ms[k]) else f"{r.filter_ms[k]:.3f}"])
+
+
+def plot(path: Path, r: PilResult, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    axes[0].plot(r.t, r.ref[:, 0], lw=1.6, label="model (reference, float64)")
+    axes[0].plot(r.t, r.node[:, 0], lw=0.9, ls="--", label="node (PIL, float32 state frames)")
+    if np.isfinite(r.truth[:, 0]).any():
+        axes[0].plot(r.t, r.truth[:, 0], lw=0.7, color="0.5", alpha=0.7, label="truth")
+    axes[0].set_ylabel("roll (deg)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title)
+    d = r.node - r.ref
+    for i, name in enumerate(("roll", "pitch", "yaw")):
+        di = d[:, i] if i == 1 else (d[:, i] + 180.0) % 360.0 - 180.0
+        axes[1].plot(r.t, di, lw=0.8, label=name)
+    axes[1].set_ylabel("node - model (deg)")
+    axes[1].set_xlabel("t (s)")
+    axes[1].legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(args: argparse.Namespace) -> int:
+    # bad input raises BadInput: tools.cli prints it in one line and exits 2
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise BadInput(f"--out {args.out}: not a directory")
+    if args.out is not None and not args.out.resolve().parent.is_dir():
+        raise BadInput(f"--out {args.out}: no directory {args.out.parent}")
+    if args.out is not None:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise BadInput("--out writes a plot: it needs matplotlib (pip install 'vimu[plot]')") from None
+    source = make_source(args)
+    board = make_board(args)
+    tolerance = args.tolerance if args.tolerance is not None else TOLERANCE[args.pacing]
+    opened = open_bus_or_report(args, "pil")
+    if opened is None:
+        return 2
+    bus, choice = opened
+    bar = None
+    try:
+        session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
+                             timeout=args.timeout)
+        duration = args.duration if args.duration is not None else (source.duration or 60.0)
+        steps = int(round(duration * 100.0))
+        progress = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps, unit="step", desc=f"pil {args.pacing}", file=sys.stderr)
+            progress = bar.update
+        result = session.run(duration, progress=progress)
+    except PilError as exc:
+        print(f"vimu pil: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if bar is not None:
+            bar.close()
+        bus.shutdown()
+    name = f"telemetry {args.telemetry}" if args.telemetry is not None else f"scenario {args.scenario}"
+    summary = _rounded(result.summary())
+    dev = result.deviation()
+    worst = max(v["max"] for v in dev.values())
+    ok = math.isfinite(worst) and worst <= tolerance and result.answered > 0
+    summary.update({"source": name, "tolerance_deg": tolerance, "within_tolerance": ok})
+    if args.out is not None:
+        args.out.mkdir(exist_ok=True)
+        write_csv(args.out / "pil.csv", result)
+        plot(args.out / "pil.png", result, f"PIL {args.pacing}: {args.filter} on {name}")
+        (args.out / "pil.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"PIL {args.pacing}, {args.filter} on {name}: {result.sent} steps sent, {result.answered} answered, "
+              f"{result.lost} lost, {result.late} inputs late; {result.steps_per_s:,.0f} steps/s")
+        print("node vs model (deg): " + "; ".join(f"{k} max {_fig(v['max']):g} RMS {_fig(v['rms']):g}"
+                                                  for k, v in dev.items()))
+        acc = result.accuracy()
+        if acc is not None:
+            print("node vs truth after 5 s (deg): " + "; ".join(f"{k} RMS {v['rms']:.3f} max {v['max']:.3f}"
+                                                               for k, v in acc.items()))
+        fm = summary["filter_task_ms"]
+        print(f"node filter task per step: median {fm['median']:g} ms, max {fm['max']:g} ms")
+        print(f"{'within' if ok else 'OUTSIDE'} the tolerance of {tolerance:g} deg"
+              + (f"; {args.out}/pil.csv, pil.png, pil.json" if args.out is not None else ""))
+    return 0 if ok else 1
