@@ -30,6 +30,8 @@ from firmware_sim.clock import Clock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
 from firmware_sim.filters.base import Attitude, ImuSample
+from firmware_sim.filters.ekf import Ekf
+from firmware_sim.filters.supervisor import Supervised
 from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, Frames
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
@@ -376,7 +378,7 @@ class Node:
         att = self.filter.step(s, dt)
         if before is not None:
             after = self._corrections()
-            self._pil_corrections = [int(a > b) for a, b in zip(after, before)]
+            self._pil_corrections = [int(x > y) for x, y in zip(after, before)]
         if s.delay_s and self._lag_comp:
             att = lag_compensated(att, s.gyro_dps, s.delay_s)
         self.attitude = att
@@ -461,12 +463,18 @@ class Node:
             return
         self.frames_sent += 1
 
+    def _ekf(self) -> Ekf | None:
+        """The EKF the filter runs (inside its CF-backup supervisor), None for the CF."""
+        f = self.filter
+        inner = f.ekf if isinstance(f, Supervised) else f
+        return inner if isinstance(inner, Ekf) else None
+
     def _corrections(self) -> tuple[int, int, int, int]:
         """The EKF's accepted and rejected GPS and magnetometer updates so far (zeros for the CF)."""
-        ekf = getattr(self.filter, "ekf", self.filter)
-        acc, rej = getattr(ekf, "accepted", None), getattr(ekf, "rejected", None)
-        if acc is None or rej is None:
+        ekf = self._ekf()
+        if ekf is None:
             return 0, 0, 0, 0
+        acc, rej = ekf.accepted, ekf.rejected
         return acc.get("gps", 0), rej.get("gps", 0), acc.get("mag", 0), rej.get("mag", 0)
 
     def _send_pil(self) -> None:
@@ -476,9 +484,8 @@ class Node:
         counter = (step or 0) & 0xFFFF
         gps_acc, gps_rej, mag_acc, mag_rej = self._pil_corrections
         flags = self.pil.last_flags
-        ekf = getattr(self.filter, "ekf", self.filter)
-        var = ekf.roll_variance_deg2() if hasattr(ekf, "roll_variance_deg2") and getattr(ekf, "initialised", False) \
-            else 0.0
+        ekf = self._ekf()
+        var = ekf.roll_variance_deg2() if ekf is not None and ekf.initialised else 0.0
         outs = [
             f.encode("PIL_Attitude", {"PilRoll": a.roll, "PilPitch": a.pitch}),
             f.encode("PIL_State", {
@@ -490,8 +497,7 @@ class Node:
             f.encode("PIL_Filter", {"PilFilterTime": self.scheduler.stats.last_task_ns.get("filter", 0) * 1e-6,
                                     "PilRollVar": min(float(var), 3.4e38), "PilFilterStep": counter}),
         ]
-        n_bg = getattr(ekf, "n_bg", 0)
-        if n_bg and getattr(ekf, "initialised", False):
+        if ekf is not None and ekf.n_bg and ekf.initialised:
             bx, by, bz = (float(v) * RAD for v in ekf.x[6:9])
             outs.append(f.encode("PIL_Bias", {"PilBiasGx": bx, "PilBiasGy": by, "PilBiasGz": bz,
                                               "PilBiasStep": counter}))
@@ -549,7 +555,8 @@ class Node:
     def run(self, duration_s: float | None = None, cycles: int | None = None,
             should_stop: Callable[[], bool] | None = None) -> None:
         """Run until ``duration_s`` passed, ``cycles`` cycles ran, or ``should_stop()``. On the timer in normal and
-        pil-realtime mode; in pil-lockstep (with a bus) one cycle per step frame as they arrive."""
+        pil-realtime mode; in pil-lockstep one cycle per step frame as they arrive (offline: as they were injected,
+        and no longer than there are frames)."""
         until = None if duration_s is None else self.clock.now_ns() + int(duration_s * 1e9)
         st = self.scheduler.stats
         start = st.cycles
@@ -563,12 +570,19 @@ class Node:
                 break
             if until is not None and self.clock.now_ns() >= until:
                 break
-            if self.mode == LOCKSTEP and self.port is not None:
-                self._lockstep_wait(0.05)
+            if self.mode == LOCKSTEP:
+                if self.port is not None:
+                    self._lockstep_wait(0.05)
+                    continue
+                if not self._inbox:  # offline: the frames injected are all there is to wait for
+                    break
+                self._on_frame(self._inbox.popleft(), self.clock.now_ns())
+                if self._reset_pending:
+                    self._reset_pending = False
+                    self.boot()
                 continue
-            self.scheduler.run(cycles=left, until_ns=until,
-                               should_stop=lambda: stop() or (self.mode == LOCKSTEP and self.port is not None))
-            if not (self.mode == LOCKSTEP and self.port is not None):
+            self.scheduler.run(cycles=left, until_ns=until, should_stop=lambda: stop() or self.mode == LOCKSTEP)
+            if self.mode != LOCKSTEP:
                 break
 
     def _lockstep_wait(self, timeout: float) -> None:

@@ -296,10 +296,10 @@ class PilSession:
                 pending.append(k_next)
                 k_next += 1
             msg = self.bus.recv(0.05)
+            if time.monotonic() - last_answer > self.timeout:  # other traffic may go on: time, not silence
+                raise PilError(f"the node did not answer step {pending[0]} within {self.timeout:g} s (is it in "
+                               f"PIL mode? a node on this bus? {answered} of {n} steps answered)")
             if msg is None:
-                if time.monotonic() - last_answer > self.timeout:
-                    raise PilError(f"the node did not answer step {pending[0]} within {self.timeout:g} s (is it in "
-                                   f"PIL mode? a node on this bus? {answered} of {n} steps answered)")
                 continue
             fid = msg.arbitration_id
             if fid == self._ids["PIL_Attitude"]:
@@ -334,20 +334,26 @@ class PilSession:
                 if d is not None:
                     status = {k: int(v) for k, v in d.signals.items()}
         elapsed = time.perf_counter() - t0
-        status = self._final_status(status)
+        status = self._final_status(status, a["filter_ms"])
         lost = n - int(np.sum(np.all(np.isfinite(a["node"]), axis=1)))
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
                          n, n - lost, lost, status.get("PilInputsLate", 0), status, n / elapsed if elapsed else 0.0)
 
-    def _final_status(self, status: dict[str, int]) -> dict[str, int]:
-        """The node's PIL counters: wait for its next PIL_Status (10 Hz) after the run."""
+    def _final_status(self, status: dict[str, int], filter_ms: np.ndarray | None = None) -> dict[str, int]:
+        """The node's PIL counters: wait for its next PIL_Status (10 Hz) after the run (and take the last steps'
+        PIL_Filter frames that come before it)."""
         end = time.monotonic() + 0.3
         while time.monotonic() < end:
             msg = self.bus.recv(0.05)
-            if msg is not None and msg.arbitration_id == self._ids["PIL_Status"]:
-                d = self.frames.decode(msg, decode_choices=False)
-                if d is not None:
-                    return {k: int(v) for k, v in d.signals.items()}
+            if msg is None:
+                continue
+            d = self.frames.decode(msg, decode_choices=False) if msg.arbitration_id in self._ids.values() else None
+            if d is None:
+                continue
+            if d.name == "PIL_Status":
+                return {k: int(v) for k, v in d.signals.items()}
+            if d.name == "PIL_Filter" and filter_ms is not None and int(d.signals["PilFilterStep"]) < len(filter_ms):
+                filter_ms[int(d.signals["PilFilterStep"])] = float(d.signals["PilFilterTime"])
         return status
 
     def _realtime(self, host: HostSensors, n: int, progress: Callable[[int], None] | None) -> PilResult:
@@ -388,7 +394,7 @@ class PilSession:
             msg = self.bus.recv(0.01)
             if msg is not None:
                 attitude = self._rt_frame(msg, attitude, node_states, status)
-        status.update(self._final_status(status))
+        status.update(self._final_status(status, None))
         answered = set()
         for echo, roll, pitch, yaw, filter_ms in node_states:  # the cycle that used the step first (a late cycle
             if echo < n and echo not in answered:              # runs on with the same readings: not this step's)

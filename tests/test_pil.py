@@ -1,0 +1,256 @@
+"""Processor in the loop: the node on PIL frames (lockstep and real time), its answer to bad PIL input, and the host
+session against the in-process reference."""
+from __future__ import annotations
+
+import threading
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim import scenarios
+from firmware_sim.clock import RealClock, VirtualClock
+from firmware_sim.config import Config
+from firmware_sim.frames import Frames
+from firmware_sim.node import Node
+from firmware_sim.sensors.bmi160 import Bmi160Noise
+from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL
+from firmware_sim.store import NvStore
+from hil.pil import HostSensors, PilError, PilSession
+from nodeutil import Harness
+
+FRAMES = Frames()
+
+
+# --- the node, offline: frames in, one cycle per step -------------------------------------------------------------
+def pil_node(mode: str = "pil-lockstep", **kw: Any) -> Harness:
+    h = Harness(**kw)
+    h.node.config.raw["Mode"] = MODES[mode]
+    h.node.config.raw["FilterType"] = 1  # ekf-gps
+    h.node.apply_config()
+    return h
+
+
+def host_for(h: Harness, scenario: str = "sine", seed: int = 0) -> HostSensors:
+    return HostSensors(scenarios.make(scenario, seed=seed), h.node.config, seed=seed, noise=Bmi160Noise.none())
+
+
+def feed(h: Harness, frames: list[can.Message]) -> None:
+    for m in frames:
+        h.node._on_frame(m, h.clock.now_ns())
+
+
+def states(h: Harness) -> list[dict[str, Any]]:
+    out = []
+    for m in h.sent:
+        d = FRAMES.decode(m, decode_choices=False) if m.arbitration_id >= 0x7F0 else None
+        if d is not None and d.name == "PIL_State":
+            out.append(d.signals)
+    return out
+
+
+def test_one_cycle_per_step_with_the_steps_dt() -> None:
+    h = pil_node()
+    host = host_for(h)
+    frames, _ = host.step(0)
+    feed(h, frames[:-1])  # inputs without their step: no cycle
+    assert h.node.scheduler.stats.cycles == 0 and not states(h)
+    feed(h, frames[-1:])
+    assert h.node.scheduler.stats.cycles == 1
+    for k in range(1, 50):
+        feed(h, host.step(k)[0])
+    assert h.node.scheduler.stats.cycles == 50 and h.node._pil_time_ns == 50 * 10_000_000
+    st = states(h)
+    assert [s["PilStepEcho"] for s in st] == list(range(50))
+    assert all(s["PilInputsFresh"] & 3 == 3 and s["PilInputStale"] == 0 for s in st)
+    assert any(s["PilInputsFresh"] & 8 for s in st)  # the GPS on its 10 Hz steps
+    assert h.node.sample is not None and h.node.sample.t == pytest.approx(0.5)
+    assert h.node.pil.counters.lost == h.node.pil.counters.repeated == h.node.pil.counters.rejected == 0
+
+
+def test_the_readings_are_the_registers_the_host_sent() -> None:
+    h = pil_node()
+    host = host_for(h, "ride")
+    frames, _ = host.step(0)
+    feed(h, frames)
+    accel = FRAMES.decode(frames[0]).signals
+    s = h.node.sample
+    assert s is not None
+    np.testing.assert_array_equal(s.accel_g, np.array([accel["PilAccelX"], accel["PilAccelY"], accel["PilAccelZ"]])
+                                  / 4096.0)  # 8 g range: 4096 LSB/g, the driver's conversion
+
+
+def test_step_counter_jumps_and_repeats() -> None:
+    h = pil_node()
+    host = host_for(h)
+    for k in (0, 1, 2):
+        feed(h, host.step(k)[0])
+    feed(h, host.step(2)[0][-1:])  # the same step again: not run twice, its answer sent again
+    assert h.node.pil.counters.repeated == 1 and h.node.scheduler.stats.cycles == 3
+    assert [s["PilStepEcho"] for s in states(h)] == [0, 1, 2, 2]
+    feed(h, host.step(6)[0])  # 3, 4, 5 never came
+    assert h.node.pil.counters.lost == 3 and states(h)[-1]["PilStepLost"] == 1
+    feed(h, host.step(7)[0])
+    assert states(h)[-1]["PilStepLost"] == 0 and h.node.scheduler.stats.cycles == 5
+
+
+def test_bad_pil_input_is_counted_and_never_stops_the_node() -> None:
+    h = pil_node()
+    host = host_for(h)
+    feed(h, host.step(0)[0])
+    c = h.node.pil.counters
+    accel_id = FRAMES.frame_id("PIL_Accel")
+    frames, _ = host.step(1)
+    bad = [can.Message(arbitration_id=accel_id, data=b"\x01\x02\x03", is_extended_id=False),  # wrong DLC
+           FRAMES.encode("PIL_Accel", {"PilAccelX": -32768, "PilAccelY": 0, "PilAccelZ": -4096,  # no valid sample
+                                       "PilAccelRange": 8, "PilAccelStep": 1}),
+           FRAMES.encode("PIL_Accel", {"PilAccelX": 0, "PilAccelY": 0, "PilAccelZ": -2048,  # at another range
+                                       "PilAccelRange": 16, "PilAccelStep": 1}),
+           can.Message(arbitration_id=FRAMES.frame_id("PIL_Step"), data=b"\x02", is_extended_id=False)]
+    feed(h, bad)
+    assert c.rejected == 4 and h.node.scheduler.stats.cycles == 1
+    feed(h, frames[1:])  # the step without its accelerometer: run with the last one, flagged stale and late
+    st = states(h)[-1]
+    assert st["PilStepEcho"] == 1 and st["PilInputStale"] == 1 and st["PilInputsFresh"] & 1 == 0
+    assert c.late == 1 and h.node.scheduler.stats.cycles == 2
+    # a saturated sample is used and flagged
+    sat = FRAMES.encode("PIL_Gyro", {"PilGyroX": 32767, "PilGyroY": 0, "PilGyroZ": 0, "PilGyroRange": 1,
+                                     "PilGyroStep": 2})
+    frames, _ = host.step(2)
+    feed(h, [frames[0], sat, *frames[2:]])
+    assert states(h)[-1]["PilInputSaturated"] == 1
+    assert h.node.sample is not None and h.node.sample.gyro_dps[0] == pytest.approx(32767 / 131.2)
+    # the status frame counts them; the node went on
+    h.sent.clear()
+    h.clock.advance_ns(200_000_000)
+    feed(h, host.step(3)[0])
+    status = [FRAMES.decode(m) for m in h.sent if m.arbitration_id == FRAMES.frame_id("PIL_Status")]
+    assert status and status[-1].signals["PilFramesRejected"] == 4 and status[-1].signals["PilInputsLate"] == 1
+    imu_status = [FRAMES.decode(m) for m in h.sent if m.arbitration_id == 0x103]
+    assert imu_status[-1].signals["Mode"] == "pil-lockstep"
+
+
+def test_gps_without_a_fix_and_invalid_gps() -> None:
+    h = pil_node()
+    host = host_for(h)
+    feed(h, host.step(0)[0])  # step 0 carries a fix
+    no_fix = FRAMES.encode("PIL_Gps", {"PilVelN": 0.0, "PilVelE": 0.0, "PilVelD": 0.0, "PilGpsValid": 0,
+                                       "PilGpsStep": 10})
+    frames, _ = host.step(10)
+    frames = [m for m in frames if m.arbitration_id != FRAMES.frame_id("PIL_Gps")]
+    for k in range(1, 10):
+        feed(h, host.step(k)[0])
+    feed(h, [no_fix, *frames])
+    assert states(h)[-1]["PilInputsFresh"] & 8 == 0 and h.node.pil.counters.rejected == 0
+    invalid = FRAMES.encode("PIL_Gps", {"PilVelN": -327.68, "PilVelE": 0.0, "PilVelD": 0.0, "PilGpsValid": 1,
+                                        "PilGpsStep": 11})
+    feed(h, [invalid])
+    assert h.node.pil.counters.rejected == 1
+
+
+def test_pil_frames_in_normal_mode_are_ignored_and_counted() -> None:
+    h = Harness()
+    host = HostSensors(scenarios.make("sine"), h.node.config, noise=Bmi160Noise.none())
+    sent = [m for k in range(3) for m in host.step(k)[0]]
+    for m in sent:
+        h.node.inject(m)
+    h.cycles(15)
+    c = h.node.pil.counters
+    assert c.ignored == len(sent) >= 9
+    assert c.steps == 0 and not states(h) and h.node.mode == NORMAL
+    status = [FRAMES.decode(m) for m in h.sent if m.arbitration_id == FRAMES.frame_id("PIL_Status")]
+    assert status and status[-1].signals["PilFramesRejected"] == c.ignored  # visible in vimu monitor
+
+
+def test_the_mode_is_not_saved_and_a_reset_returns_to_normal(tmp_path: Path) -> None:
+    h = Harness(store=NvStore(tmp_path / "ee.json"))
+    h.unlock()
+    assert h.request("Mode", write=True, Mode=1)["error"] == "Ack" and h.node.mode == LOCKSTEP
+    assert h.request("AccelRange", write=True, AccelRange=4)["error"] == "Ack"
+    assert h.request("Save")["error"] == "Ack"
+    saved = NvStore(tmp_path / "ee.json").load().config
+    assert saved.raw["Mode"] == 0 and saved.raw["AccelRange"] == 4
+    assert h.request("Reset")["error"] == "Ack"  # answered between steps, the reboot at once
+    assert h.node.mode == NORMAL and h.node.config.raw["AccelRange"] == 4
+    assert h.request("Mode", write=True, Mode=3)["error"] != "Ack"
+
+
+def test_realtime_uses_the_newest_inputs_on_its_own_tick() -> None:
+    h = pil_node("pil-realtime")
+    host = host_for(h)
+    h.cycles(3)  # no step yet: late, and no PIL state sent
+    assert h.node.pil.counters.late == 3 and not states(h)
+    feed(h, host.step(0)[0])
+    feed(h, host.step(1)[0])  # two steps before the next tick: the first is superseded
+    h.cycles(1)
+    assert h.node.pil.counters.skipped == 1 and states(h)[-1]["PilStepEcho"] == 1
+    h.cycles(1)  # no new step: late, the same readings again
+    assert h.node.pil.counters.late == 4 and states(h)[-1]["PilInputStale"] == 1
+
+
+# --- the session, against a node on a virtual bus ----------------------------------------------------------------
+@contextmanager
+def node_on_virtual_bus() -> Iterator[tuple[Node, can.BusABC]]:
+    channel = f"pil-{uuid.uuid4().hex[:8]}"
+    stop = threading.Event()
+    with can.Bus(interface="virtual", channel=channel) as port, can.Bus(interface="virtual", channel=channel) as host:
+        node = Node(RealClock(), port=port)
+        thread = threading.Thread(target=node.run, kwargs={"should_stop": stop.is_set}, daemon=True)
+        thread.start()
+        try:
+            yield node, host
+        finally:
+            stop.set()
+            thread.join(5.0)
+            assert not thread.is_alive()
+
+
+@pytest.mark.parametrize("filt,scenario", [("ekf-gps", "sine"), ("ekf-gps-mag", "ride"), ("cf", "stepper")])
+def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scenario: str) -> None:
+    with node_on_virtual_bus() as (node, bus):
+        r = PilSession(bus, scenarios.make(scenario, seed=2), filt, seed=2).run(steps=800)
+        assert node.mode == NORMAL  # the session leaves the node as it found it
+    assert r.sent == r.answered == 800 and r.lost == 0 and r.late == 0
+    # the only difference: the state frames carry float32 (the reference is the same code on the same frames)
+    np.testing.assert_array_equal(r.node, r.ref.astype(np.float32).astype(float))
+    dev = r.deviation()
+    assert 0 < max(v["max"] for v in dev.values()) < 1e-5
+    acc = r.accuracy()
+    assert acc is not None and acc["roll"]["rms"] < (1.0 if filt != "cf" else 2.0)
+    assert np.all(np.isfinite(r.filter_ms)) and np.median(r.filter_ms) > 0
+
+
+def test_realtime_session_counts_late_inputs_and_stays_close() -> None:
+    with node_on_virtual_bus() as (node, bus):
+        r = PilSession(bus, scenarios.make("sine"), "ekf-gps", pacing="realtime").run(3.0)
+    assert r.sent == 300 and r.answered >= 270
+    assert r.late == r.node_status.get("PilInputsLate", r.late)
+    assert max(v["max"] for v in r.deviation().values()) < 0.5
+
+
+def test_no_node_is_a_clear_error_within_two_seconds() -> None:
+    import time
+
+    with can.Bus(interface="virtual", channel=f"pil-none-{uuid.uuid4().hex[:8]}") as bus:
+        t0 = time.monotonic()
+        with pytest.raises(PilError, match="no node answers"):
+            PilSession(bus, scenarios.make("sine"), "cf").run(1.0)
+        assert time.monotonic() - t0 < 2.5
+
+
+def test_a_node_that_stops_answering_is_an_error_not_a_hang() -> None:
+    import time
+
+    with node_on_virtual_bus() as (node, bus):
+        session = PilSession(bus, scenarios.make("sine"), "cf", timeout=0.5)
+        session.start()
+        node.config.raw["Mode"] = 0  # the node leaves PIL behind the host's back
+        node.apply_config()
+        t0 = time.monotonic()
+        with pytest.raises(PilError, match="did not answer"):
+            session._lockstep(HostSensors(session.source, session.config or Config()), 100, None)
+        assert time.monotonic() - t0 < 2.0
