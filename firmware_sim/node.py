@@ -120,6 +120,9 @@ class Node:
         self._pil_time_ns = 0
         self._pil_step_lost = False
         self._pil_corrections = [0, 0, 0, 0]
+        #: this cycle has no readings (a PIL mode before its first input): no filter step, no data frames
+        self._idle = False
+        self._pil_cycle = False
         self._pil_last_outputs: list[can.Message] = []
         self._aiding: deque[tuple[np.ndarray | None, np.ndarray | None]] = deque()
         self.store_status = "none"
@@ -296,7 +299,7 @@ class Node:
         else:
             self.pil.accept(msg, int(self.config.value("accel-range")), int(self.config.value("gyro-range")))
 
-    def _pil_readings(self) -> tuple[float, Readings]:
+    def _pil_readings(self) -> tuple[float, Readings | None]:
         accel_range, gyro_range = int(self.config.value("accel-range")), int(self.config.value("gyro-range"))
         if self.mode == LOCKSTEP:
             assert self._pil_step is not None, "a lockstep cycle runs for a step"
@@ -306,7 +309,8 @@ class Node:
             self._receive()  # the RX FIFO: the inputs that arrived since the last cycle
             r = self.pil.readings_realtime(accel_range, gyro_range)
             t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
-        r.delay_s = self.imu.gyro_delay_s  # the firmware knows its own low-pass
+        if r is not None:
+            r.delay_s = self.imu.gyro_delay_s  # the firmware knows its own low-pass
         return t, r
 
     def _receive(self) -> None:
@@ -333,9 +337,15 @@ class Node:
     def read_sensors(self) -> None:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
+        self._idle = False
+        self._pil_cycle = self.mode != NORMAL  # this cycle runs on PIL readings: the CAN task answers with its state
         if self.mode != NORMAL:  # processor in the loop: the host's readings, not the chips'
-            t, r = self._pil_readings()
+            t, pil = self._pil_readings()
             self.truth = None
+            if pil is None:  # no readings yet: the filter waits, the CAN task sends only its status
+                self._idle = True
+                return
+            r = pil
         elif sc.recorded:
             r = sc.readings(t)
             self.truth = None
@@ -370,6 +380,8 @@ class Node:
         self.saturated = r.saturated
 
     def run_filter(self) -> None:
+        if self._idle:
+            return
         s = self.sample
         assert s is not None and self.filter is not None
         dt = self.scheduler.period_ns * 1e-9 if self._prev_sample_t is None else s.t - self._prev_sample_t
@@ -385,6 +397,11 @@ class Node:
 
     def transmit(self) -> None:
         self._service_rx()
+        if self._idle:  # lockstep still answers the step (its state says stale and not valid)
+            if self._pil_cycle and self.mode == LOCKSTEP:
+                self._send_pil()
+            self._status_if_due()
+            return
         s, a = self.sample, self.attitude
         assert s is not None and self.filter is not None
         f = self.frames
@@ -398,8 +415,11 @@ class Node:
             "AngleValid": int(a.valid), "AngleFallback": int(a.fallback), "AngleCounter": self._angle_counter}))
         if self.board.mag is not None:
             self._send_mag()
-        if self.mode == LOCKSTEP or (self.mode != NORMAL and self.pil.used_counter is not None):
-            self._send_pil()  # in real time from the first step the node used
+        if self._pil_cycle and self.mode != NORMAL:  # a cycle on PIL readings (not one that entered the mode)
+            self._send_pil()
+        self._status_if_due()
+
+    def _status_if_due(self) -> None:
         now = self.clock.now_ns()
         if now >= self._next_status_ns:
             self._next_status_ns += STATUS_PERIOD_NS

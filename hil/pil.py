@@ -297,8 +297,11 @@ class PilSession:
                 k_next += 1
             msg = self.bus.recv(0.05)
             if time.monotonic() - last_answer > self.timeout:  # other traffic may go on: time, not silence
-                raise PilError(f"the node did not answer step {pending[0]} within {self.timeout:g} s (is it in "
-                               f"PIL mode? a node on this bus? {answered} of {n} steps answered)")
+                waiting = f"step {pending[0]}" if pending else "the last steps"
+                raise PilError(f"the node did not answer {waiting} within {self.timeout:g} s (is it in PIL mode? a "
+                               f"node on this bus? {answered} of {n} steps answered)")
+            if not pending and k_next >= n:
+                break  # every step answered or given up as lost
             if msg is None:
                 continue
             fid = msg.arbitration_id
@@ -311,10 +314,11 @@ class PilSession:
                 if d is None or attitude is None:
                     continue
                 echo = int(d.signals["PilStepEcho"])
-                while pending and (pending[0] & 0xFFFF) != echo:
-                    pending.popleft()  # a step the node never answered (its frames were lost)
-                if not pending:
-                    continue
+                ahead = (echo - pending[0]) & 0xFFFF if pending else 0xFFFF
+                if ahead >= len(pending):
+                    continue  # not a step in flight: an old or repeated answer
+                for _ in range(ahead):
+                    pending.popleft()  # steps the node never answered (their frames were lost)
                 k = pending.popleft()
                 a["node"][k] = (attitude[0], attitude[1], float(d.signals["PilYaw"]))
                 answered += 1

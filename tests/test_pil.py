@@ -2,21 +2,17 @@
 session against the in-process reference."""
 from __future__ import annotations
 
-import threading
 import uuid
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import can
 import numpy as np
 import pytest
 
 from firmware_sim import scenarios
-from firmware_sim.clock import RealClock, VirtualClock
 from firmware_sim.config import Config
 from firmware_sim.frames import Frames
-from firmware_sim.node import Node
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL
 from firmware_sim.store import NvStore
@@ -182,38 +178,23 @@ def test_the_mode_is_not_saved_and_a_reset_returns_to_normal(tmp_path: Path) -> 
 def test_realtime_uses_the_newest_inputs_on_its_own_tick() -> None:
     h = pil_node("pil-realtime")
     host = host_for(h)
-    h.cycles(3)  # no step yet: late, and no PIL state sent
-    assert h.node.pil.counters.late == 3 and not states(h)
+    h.cycles(3)  # no step yet: the filter waits (not late: the stream has not begun), no PIL state sent
+    assert h.node.pil.counters.late == 0 and not states(h) and h.node.sample is None
     feed(h, host.step(0)[0])
     feed(h, host.step(1)[0])  # two steps before the next tick: the first is superseded
     h.cycles(1)
     assert h.node.pil.counters.skipped == 1 and states(h)[-1]["PilStepEcho"] == 1
     h.cycles(1)  # no new step: late, the same readings again
-    assert h.node.pil.counters.late == 4 and states(h)[-1]["PilInputStale"] == 1
+    assert h.node.pil.counters.late == 1 and states(h)[-1]["PilInputStale"] == 1
 
 
-# --- the session, against a node on a virtual bus ----------------------------------------------------------------
-@contextmanager
-def node_on_virtual_bus() -> Iterator[tuple[Node, can.BusABC]]:
-    channel = f"pil-{uuid.uuid4().hex[:8]}"
-    stop = threading.Event()
-    with can.Bus(interface="virtual", channel=channel) as port, can.Bus(interface="virtual", channel=channel) as host:
-        node = Node(RealClock(), port=port)
-        thread = threading.Thread(target=node.run, kwargs={"should_stop": stop.is_set}, daemon=True)
-        thread.start()
-        try:
-            yield node, host
-        finally:
-            stop.set()
-            thread.join(5.0)
-            assert not thread.is_alive()
-
-
+# --- the session, against a node in another process (the plugin's fixtures: udp_multicast, a group of its own) ---
+@pytest.mark.crossprocess
 @pytest.mark.parametrize("filt,scenario", [("ekf-gps", "sine"), ("ekf-gps-mag", "ride"), ("cf", "stepper")])
-def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scenario: str) -> None:
-    with node_on_virtual_bus() as (node, bus):
-        r = PilSession(bus, scenarios.make(scenario, seed=2), filt, seed=2).run(steps=800)
-        assert node.mode == NORMAL  # the session leaves the node as it found it
+def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scenario: str, vimu_pil: Any,
+                                                                  vimu_client: Any) -> None:
+    r = vimu_pil(scenario=scenario, filter=filt, seed=2).run(steps=800)
+    assert vimu_client.get("mode") == 0  # the session leaves the node as it found it
     assert r.sent == r.answered == 800 and r.lost == 0 and r.late == 0
     # the only difference: the state frames carry float32 (the reference is the same code on the same frames)
     np.testing.assert_array_equal(r.node, r.ref.astype(np.float32).astype(float))
@@ -224,12 +205,15 @@ def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scena
     assert np.all(np.isfinite(r.filter_ms)) and np.median(r.filter_ms) > 0
 
 
-def test_realtime_session_counts_late_inputs_and_stays_close() -> None:
-    with node_on_virtual_bus() as (node, bus):
-        r = PilSession(bus, scenarios.make("sine"), "ekf-gps", pacing="realtime").run(3.0)
-    assert r.sent == 300 and r.answered >= 270
+@pytest.mark.crossprocess
+@pytest.mark.vimu_pil(pacing="realtime")
+def test_realtime_session_counts_late_inputs_and_stays_close(vimu_pil: Any) -> None:
+    r = vimu_pil(scenario="sine", filter="ekf-gps").run(3.0)
+    assert r.pacing == "realtime" and r.sent == 300 and r.answered >= 270
     assert r.late == r.node_status.get("PilInputsLate", r.late)
-    assert max(v["max"] for v in r.deviation().values()) < 0.5
+    # the node runs on its own tick: its dt jitters and a late cycle reuses a reading; close, not equal
+    dev = r.deviation()
+    assert max(v["rms"] for v in dev.values()) < 0.2 and max(v["max"] for v in dev.values()) < 5.0
 
 
 def test_no_node_is_a_clear_error_within_two_seconds() -> None:
@@ -242,15 +226,88 @@ def test_no_node_is_a_clear_error_within_two_seconds() -> None:
         assert time.monotonic() - t0 < 2.5
 
 
-def test_a_node_that_stops_answering_is_an_error_not_a_hang() -> None:
+@pytest.mark.crossprocess
+def test_a_node_that_stops_answering_is_an_error_not_a_hang(vimu_node: Any, vimu_bus: can.BusABC,
+                                                            vimu_client: Any) -> None:
     import time
 
-    with node_on_virtual_bus() as (node, bus):
-        session = PilSession(bus, scenarios.make("sine"), "cf", timeout=0.5)
-        session.start()
-        node.config.raw["Mode"] = 0  # the node leaves PIL behind the host's back
-        node.apply_config()
-        t0 = time.monotonic()
-        with pytest.raises(PilError, match="did not answer"):
-            session._lockstep(HostSensors(session.source, session.config or Config()), 100, None)
-        assert time.monotonic() - t0 < 2.0
+    session = PilSession(vimu_bus, scenarios.make("sine"), "cf", timeout=0.5)
+    session.start()
+    vimu_client.set("mode", "normal")  # the node leaves PIL behind the session's back
+    t0 = time.monotonic()
+    with pytest.raises(PilError, match="did not answer"):
+        session._lockstep(HostSensors(session.source, session.config or Config()), 100, None)
+    assert time.monotonic() - t0 < 2.0
+
+
+def _vimu_pil(choice: Any, *argv: str) -> "subprocess.CompletedProcess[str]":
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    return subprocess.run([sys.executable, "-m", "tools.cli", "pil", "-i", choice.interface, "-c", str(choice.channel),
+                           *argv], capture_output=True, text=True, env=env, timeout=120)
+
+
+@pytest.mark.crossprocess
+@pytest.mark.vimu_node()
+def test_vimu_pil_against_a_node_in_another_process(vimu_node: Any, vimu_bus_choice: Any, tmp_path: Path) -> None:
+    import json
+
+    out = tmp_path / "run"
+    r = _vimu_pil(vimu_bus_choice, "--scenario", "sine", "--filter", "ekf-gps", "--duration", "8", "--out", str(out),
+                  "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["steps_answered"] == 800 and doc["within_tolerance"] and doc["tolerance_deg"] == 1e-3
+    assert doc["deviation_deg"]["roll"]["max"] < 1e-5 and doc["accuracy_deg"]["roll"]["rms"] < 1.0
+    assert (out / "pil.png").stat().st_size > 10_000 and json.loads((out / "pil.json").read_text()) == doc
+    rows = (out / "pil.csv").read_text().splitlines()
+    assert len(rows) == 801 and rows[0].startswith("step,t,roll_node")
+    # the same run with a tolerance below what float32 leaves: exit 1, said in words
+    r = _vimu_pil(vimu_bus_choice, "--scenario", "sine", "--filter", "ekf-gps", "--duration", "2",
+                  "--tolerance", "1e-9")
+    assert r.returncode == 1 and "OUTSIDE the tolerance of 1e-09 deg" in r.stdout, r.stdout + r.stderr
+
+
+@pytest.mark.crossprocess
+def test_vimu_pil_without_a_node_or_with_bad_input(tmp_path: Path) -> None:
+    import time
+    from types import SimpleNamespace
+
+    nobody = SimpleNamespace(interface="udp_multicast", channel=f"239.74.{163 + 81}.{uuid.uuid4().int % 250 + 1}")
+    t0 = time.monotonic()
+    r = _vimu_pil(nobody, "--scenario", "sine", "--filter", "cf")
+    assert r.returncode == 2 and "no node answers" in r.stderr and time.monotonic() - t0 < 10.0
+    assert r.stderr.strip().splitlines()[-1].startswith("vimu pil: error:")
+    for argv in (["--scenario", "sine", "--filter", "cf", "--duration", "-1"],
+                 ["--scenario", "sine", "--filter", "nope"],
+                 ["--scenario", "sine", "--filter", "cf", "--out", str(tmp_path / "no" / "dir")]):
+        r = _vimu_pil(nobody, *argv)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) <= 2, r.stderr
+
+
+def test_a_lockstep_step_without_any_reading_is_answered_not_valid() -> None:
+    h = pil_node()
+    host = host_for(h)
+    frames, _ = host.step(0)
+    feed(h, frames[2:])  # the first step without accelerometer and gyroscope: no readings at all
+    st = states(h)
+    assert len(st) == 1 and st[0]["PilStepEcho"] == 0 and st[0]["PilValid"] == 0 and st[0]["PilInputStale"] == 1
+    feed(h, host.step(1)[0])
+    assert states(h)[-1]["PilInputStale"] == 0 and h.node.pil.counters.late == 1
+
+
+def test_entering_pil_sends_no_state_before_the_first_step() -> None:
+    """The cycle whose CAN task switches the mode ran on the sensors: it must not answer as if it were step 0."""
+    h = Harness()
+    h.cycles(5)
+    h.unlock()
+    for mode in ("pil-lockstep", "pil-realtime"):
+        h.sent.clear()
+        assert h.request("Mode", write=True, Mode=MODES[mode])["error"] == "Ack"
+        h.cycles(3)
+        assert not states(h), mode
+        assert h.request("Mode", write=True, Mode=0)["error"] == "Ack"

@@ -150,7 +150,7 @@ class PilInputs:
         self.counters.steps += 1
 
     # --- readings -----------------------------------------------------------------------------------------
-    def readings_lockstep(self, step: StepFrame, accel_range: int, gyro_range: int) -> Readings:
+    def readings_lockstep(self, step: StepFrame, accel_range: int, gyro_range: int) -> Readings | None:
         """The readings of the cycle of ``step``: its inputs (matched by the low byte of its counter). An
         accelerometer or gyroscope input of another step is late: the last one received is used and the cycle is
         flagged stale. The magnetometer and the GPS count only when they belong to the step."""
@@ -158,10 +158,13 @@ class PilInputs:
         low = step.counter & 0xFF
         return self._readings(accel_range, gyro_range, lambda inp: inp.step_low == low and inp.fresh)
 
-    def readings_realtime(self, accel_range: int, gyro_range: int) -> Readings:
+    def readings_realtime(self, accel_range: int, gyro_range: int) -> Readings | None:
         """The readings of a cycle on the node's own tick: the newest inputs, the magnetometer and the GPS once
-        each. A cycle without a new step is late (the last readings are used again)."""
+        each. A cycle without a new step is late (the last readings are used again). None before the first
+        step: there are no readings yet, and the filter waits."""
         step, self._pending_step = self._pending_step, None
+        if step is None and self.used_counter is None:
+            return None
         if step is None:
             self.counters.late += 1
         else:
@@ -169,7 +172,12 @@ class PilInputs:
             self.used_counter = step.counter
         return self._readings(accel_range, gyro_range, lambda inp: inp.fresh, late_counted=step is None)
 
-    def _readings(self, accel_range: int, gyro_range: int, is_fresh: Any, late_counted: bool = False) -> Readings:
+    def _readings(self, accel_range: int, gyro_range: int, is_fresh: Any, late_counted: bool = False
+                  ) -> Readings | None:
+        if "PIL_Accel" not in self._latest or "PIL_Gyro" not in self._latest:
+            self.counters.late += 1  # a step with no accelerometer or gyroscope reading ever: nothing to filter
+            self.last_flags = {"fresh": 0, "stale": 1, "saturated": 0}
+            return None
         fresh = 0
         stale = False
         imu = []

@@ -1,0 +1,68 @@
+"""vimu's pytest plugin, in a project that is not vimu (pytester: a fresh directory, a separate pytest process that
+finds the plugin through its pytest11 entry point, as after `pip install vimu`)."""
+from __future__ import annotations
+
+import pytest
+
+pytestmark = pytest.mark.crossprocess
+
+PIL_TEST = '''
+import pytest
+
+@pytest.mark.vimu_node(filter="ekf-gps")
+def test_pil_session(vimu_pil, vimu_client, vimu_bus_choice):
+    print("BUS", vimu_bus_choice.interface, vimu_bus_choice.channel, vimu_bus_choice.options.get("hop_limit"))
+    assert vimu_client.get("filter") == 1
+    result = vimu_pil(scenario="sine").run(steps=300)
+    assert result.answered == 300 and result.lost == 0
+    assert max(v["max"] for v in result.deviation().values()) < 1e-5
+    assert vimu_client.get("mode") == 0  # the session left the node in normal mode
+
+def test_node_frames(vimu_node, vimu_bus):
+    ids = set()
+    for _ in range(200):
+        msg = vimu_bus.recv(1.0)
+        assert msg is not None
+        ids.add(msg.arbitration_id)
+    assert {0x100, 0x101, 0x102} <= ids
+'''
+
+
+def test_the_fixtures_work_in_another_project(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_user=PIL_TEST)
+    r = pytester.runpytest_subprocess("-q", "-s", "-p", "no:cacheprovider")
+    r.assert_outcomes(passed=2)
+    bus = [line for line in r.outlines if line.startswith("BUS ")]
+    # nothing configured: a udp_multicast group of the run's own, host-local, never the machine-wide default
+    assert bus and bus[0].startswith("BUS udp_multicast 239.74.") and bus[0].endswith(" 0")
+    assert "239.74.163.2 " not in bus[0]
+
+
+def test_a_failing_test_shows_the_node_log(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_user='''
+def test_fails(vimu_node, vimu_client):
+    vimu_client.set("accel-range", "4g")
+    assert False, "the user's check"
+''')
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    r.assert_outcomes(failed=1)
+    text = r.stdout.str()
+    assert "vimu node log" in text and "vimu run: bus udp_multicast" in text and "configuration store" in text
+
+
+def test_a_virtual_bus_runs_the_node_in_process(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_user='''
+def test_in_process(vimu_node, vimu_client, vimu_pil):
+    assert vimu_node.node is not None and vimu_node.proc is None  # a virtual bus lives in one process
+    result = vimu_pil(scenario="static", filter="cf").run(steps=100)
+    assert result.answered == 100
+''')
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-interface", "virtual")
+    r.assert_outcomes(passed=1)
+
+
+def test_the_options_and_the_markers_are_registered(pytester: pytest.Pytester) -> None:
+    r = pytester.runpytest_subprocess("--help")
+    assert "--vimu-interface" in r.stdout.str() and "--vimu-pacing" in r.stdout.str()
+    r = pytester.runpytest_subprocess("--markers")
+    assert "vimu_node(" in r.stdout.str() and "vimu_pil(" in r.stdout.str()
