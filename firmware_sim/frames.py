@@ -103,14 +103,15 @@ class Frames:
         msg = self._msgs[name]
         if not scaling or not clamp:
             return bytes(msg.encode(dict(signals), scaling=scaling, padding=False, strict=True))
-        limits = self._limits[name]
-        data: dict[str, Any] = {}
-        for key, value in signals.items():
-            lim = limits.get(key)
-            if lim is not None and not isinstance(value, str):
-                lo, hi = lim
-                value = lo if value < lo else hi if value > hi else value
-            data[key] = value
+        data = dict(signals)
+        for key, (lo, hi) in self._limits[name].items():  # only the signals that have a range
+            value = data.get(key)
+            if value is None or isinstance(value, str):
+                continue
+            if value < lo:
+                data[key] = lo
+            elif value > hi:
+                data[key] = hi
         # every numeric value is inside its DBC range now; cantools still checks that every signal is given
         return bytes(msg.encode(data, scaling=True, padding=False, strict=False))
 
@@ -138,7 +139,7 @@ class Frames:
                             allow_truncated=False)
         if not isinstance(values, dict):
             raise TypeError(f"{msg.name} is a container message")
-        if scaling:
-            digits = self._digits[msg.name]
+        digits = self._digits[msg.name] if scaling else None
+        if digits:
             values = {k: round(v, digits[k]) if k in digits and isinstance(v, float) else v for k, v in values.items()}
         return Decoded(msg.name, values, message)

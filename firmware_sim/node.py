@@ -165,8 +165,9 @@ class Node:
         self.frames.set_base(cfg.raw["CanBaseId"])
         rate = float(cfg.value("rate"))
         self.scheduler.period_ns = round(1e9 / rate)
-        self.imu.configure(int(cfg.value("accel-range")), int(cfg.value("gyro-range")),
-                           float(cfg.value("accel-cutoff")), float(cfg.value("gyro-cutoff")), rate)
+        self._accel_range, self._gyro_range = int(cfg.value("accel-range")), int(cfg.value("gyro-range"))
+        self.imu.configure(self._accel_range, self._gyro_range, float(cfg.value("accel-cutoff")),
+                           float(cfg.value("gyro-cutoff")), rate)
         key = self._filter_key(cfg)
         if self.filter is None or key != self._filter_built_from:
             self.filter = filters.make(cfg.raw["FilterType"], cfg)
@@ -297,10 +298,10 @@ class Node:
                 if step is not None:
                     self.pil.note_step(step)
         else:
-            self.pil.accept(msg, int(self.config.value("accel-range")), int(self.config.value("gyro-range")))
+            self.pil.accept(msg, self._accel_range, self._gyro_range)
 
     def _pil_readings(self) -> tuple[float, Readings | None]:
-        accel_range, gyro_range = int(self.config.value("accel-range")), int(self.config.value("gyro-range"))
+        accel_range, gyro_range = self._accel_range, self._gyro_range
         if self.mode == LOCKSTEP:
             assert self._pil_step is not None, "a lockstep cycle runs for a step"
             r = self.pil.readings_lockstep(self._pil_step, accel_range, gyro_range)

@@ -43,8 +43,11 @@ from firmware_sim.units import RAD, wrap_deg
 from hil.client import ConfigClient
 
 PACINGS = {"lockstep": "pil-lockstep", "realtime": "pil-realtime"}
-#: lockstep: steps sent ahead of the node's answers (the bus and the node's RX FIFO hold them)
-WINDOW = 4
+#: lockstep: steps sent ahead of the node's answers, topped up in bursts when half are answered (fewer hand-overs
+#: between host and node). 8 steps are 40 input frames in flight; over udp_multicast each socket also receives its
+#: own frames (python-can's multicast loops back), and 16 steps overflowed the default 208 KiB socket buffer now and
+#: then (5-11 of 6,000 steps lost, measured); a small hardware FIFO may want fewer (``vimu pil --window``).
+WINDOW = 8
 #: no answer for this long: the node is not there (or not in PIL mode)
 ANSWER_TIMEOUT_S = 2.0
 CONVERGENCE_S = 5.0
@@ -184,6 +187,60 @@ class PilResult:
                                    "max": float(np.max(fm)) if len(fm) else math.nan}}
 
 
+def realtime_states(states: list[tuple[int, float, float, float, float]], n: int, node: np.ndarray,
+                    filter_ms: np.ndarray) -> tuple[int, int]:
+    """Real time: the node's states in the order they came, (step echo, roll, pitch, yaw, filter ms), into the
+    per-step arrays (the cycle that used a step first: a late cycle runs on the same readings, not this step's).
+    Returns (steps answered, late cycles): a cycle of the run (before the last step was used) that found no new
+    step. The 16-bit echo is unwrapped, so runs longer than 65,536 steps map right."""
+    answered: set[int] = set()
+    late = 0
+    prev: int | None = None
+    for echo, roll, pitch, yaw, ms in states:
+        k = echo if prev is None else prev + ((echo - prev + 0x8000) & 0xFFFF) - 0x8000
+        if prev is not None and k == prev and prev < n - 1:
+            late += 1
+        prev = k
+        if 0 <= k < n and k not in answered:
+            node[k] = (roll, pitch, yaw)
+            filter_ms[k] = ms
+            answered.add(k)
+    return len(answered), late
+
+
+class PhaseLock:
+    """Real-time pacing: where in the host's send period the node's answers arrive, and the shift of the host's
+    grid that brings them to half a period after its sends (the node's tick in the middle between two sends).
+    The arrival phase is averaged on the circle (a node ticking right at the sends scatters to both ends)."""
+
+    def __init__(self, period_s: float, max_step_s: float = 0.5e-3, gain: float = 0.5) -> None:
+        self.period = period_s
+        self.max_step = max_step_s
+        self.gain = gain
+        self._angles: deque[complex] = deque(maxlen=20)
+
+    def note(self, since_grid_start_s: float) -> None:
+        """An answer of the node, ``since_grid_start_s`` after the host's grid origin."""
+        self._angles.append(complex(math.cos(2 * math.pi * since_grid_start_s / self.period),
+                                    math.sin(2 * math.pi * since_grid_start_s / self.period)))
+
+    def error(self) -> float | None:
+        """Seconds the answers come after half a period after the sends (-P/2 ... P/2); None with too few."""
+        if len(self._angles) < 5:
+            return None
+        mean = sum(self._angles) / len(self._angles)
+        after_send = (math.atan2(mean.imag, mean.real) / (2 * math.pi)) % 1.0 * self.period
+        return after_send - self.period / 2
+
+    def correction(self) -> float:
+        """Seconds to add to the grid origin now (negative: send earlier); 0 until enough answers came."""
+        err = self.error()
+        if err is None:
+            return 0.0
+        self._angles.clear()
+        return max(-self.max_step, min(self.max_step, self.gain * err))
+
+
 # --- the session --------------------------------------------------------------------------------------------------
 class PilSession:
     """One PIL run against the node on ``bus``: sets its filter and mode over 0x0E5, streams the source, collects
@@ -191,7 +248,7 @@ class PilSession:
 
     def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str, pacing: str = "lockstep",
                  seed: int = 0, noise: Bmi160Noise | None = None, board: SensorBoard | None = None,
-                 timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW) -> None:
+                 timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW, max_rate: float | None = None) -> None:
         if filter_name not in filters.CODES:
             raise ValueError(f"unknown filter {filter_name!r}; known: {', '.join(filters.CODES)}")
         if pacing not in PACINGS:
@@ -205,6 +262,9 @@ class PilSession:
         self.board = board
         self.timeout = float(timeout)
         self.window = max(1, int(window))
+        #: lockstep: at most this many steps per second (None: as fast as host and bus allow), for ECU code under
+        #: test that reads the bus in the same busy process and must not fall behind
+        self.max_rate = None if max_rate is None else float(max_rate)
         self.client = ConfigClient(bus, timeout=min(1.0, self.timeout))
         self.frames = Frames()
         self.config: Config | None = None
@@ -283,7 +343,14 @@ class PilSession:
         t0 = time.perf_counter()
         last_answer = time.monotonic()
         while answered < n:
-            while k_next < n and len(pending) < self.window:  # keep a few steps in flight
+            refill = len(pending) <= self.window // 2  # in bursts: fewer hand-overs between host and node
+            wait = 0.05
+            while refill and k_next < n and len(pending) < self.window:  # keep a few steps in flight
+                if self.max_rate is not None:
+                    due = t0 + k_next / self.max_rate - time.perf_counter()
+                    if due > 0:
+                        wait = min(wait, due)
+                        break
                 frames, truth = host.step(k_next)
                 for m in frames:
                     self.bus.send(m)
@@ -295,7 +362,9 @@ class PilSession:
                     a["truth"][k_next] = truth
                 pending.append(k_next)
                 k_next += 1
-            msg = self.bus.recv(0.05)
+            if not pending:
+                last_answer = time.monotonic()  # nothing in flight (held back by max_rate): nothing to answer
+            msg = self.bus.recv(wait)
             if time.monotonic() - last_answer > self.timeout:  # other traffic may go on: time, not silence
                 waiting = f"step {pending[0]}" if pending else "the last steps"
                 raise PilError(f"the node did not answer {waiting} within {self.timeout:g} s (is it in PIL mode? a "
@@ -362,7 +431,12 @@ class PilSession:
 
     def _realtime(self, host: HostSensors, n: int, progress: Callable[[int], None] | None) -> PilResult:
         """The host sends on its own 10 ms grid; the node runs on its tick and echoes the step it used. Each node
-        state is compared with the reference at the step it echoes."""
+        state is compared with the reference at the step it echoes.
+
+        The two grids have the same period but any phase: a step sent just before the node's tick is late whenever
+        either side jitters. The host locks its phase to the node's: it measures when the node's answers come after
+        its sends and moves its grid (at most 0.5 ms per 10 steps) until they come half a period after, the
+        largest margin both ways; this also follows a board whose crystal runs off the host's clock."""
         a = self._arrays(n)
         ref = self.reference()
         ref_at: dict[int, tuple[float, float, float]] = {}
@@ -372,13 +446,19 @@ class PilSession:
         self._drain()
         period = host.dt_ns * 1e-9
         start = time.perf_counter()
+        phase = PhaseLock(period)
+        attitude_id = self._ids["PIL_Attitude"]
         for k in range(n):
             frames, truth = host.step(k)
+            if k % 10 == 0:
+                start += phase.correction()
             deadline = start + k * period
             while True:  # collect the node's answers while waiting for the next send time
                 left = deadline - time.perf_counter()
                 msg = self.bus.recv(max(0.0, min(left, 0.002))) if left > 0 else self.bus.recv(0.0)
                 if msg is not None:
+                    if msg.arbitration_id == attitude_id:
+                        phase.note(time.perf_counter() - start)
                     attitude = self._rt_frame(msg, attitude, node_states, status)
                 if left <= 0 and msg is None:
                     break
@@ -399,16 +479,11 @@ class PilSession:
             if msg is not None:
                 attitude = self._rt_frame(msg, attitude, node_states, status)
         status.update(self._final_status(status, None))
-        answered = set()
-        for echo, roll, pitch, yaw, filter_ms in node_states:  # the cycle that used the step first (a late cycle
-            if echo < n and echo not in answered:              # runs on with the same readings: not this step's)
-                a["node"][echo] = (roll, pitch, yaw)
-                a["filter_ms"][echo] = filter_ms
-                answered.add(echo)
+        answered, late = realtime_states(node_states, n, a["node"], a["filter_ms"])
         elapsed = time.perf_counter() - start
+        # late inputs from the run's own cycles: the node's PilInputsLate also counts its cycles after the last step
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
-                         n, len(answered), n - len(answered), status.get("PilInputsLate", 0), status,
-                         n / elapsed if elapsed else 0.0)
+                         n, answered, n - answered, late, status, n / elapsed if elapsed else 0.0)
 
     def _rt_frame(self, msg: can.Message, attitude: tuple[float, float] | None,
                   states: list[tuple[int, float, float, float, float]], status: dict[str, int]

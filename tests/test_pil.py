@@ -16,7 +16,7 @@ from firmware_sim.frames import Frames
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL
 from firmware_sim.store import NvStore
-from hil.pil import HostSensors, PilError, PilSession
+from hil.pil import HostSensors, PhaseLock, PilError, PilSession, realtime_states
 from nodeutil import Harness
 
 FRAMES = Frames()
@@ -206,11 +206,21 @@ def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scena
 
 
 @pytest.mark.crossprocess
+def test_lockstep_max_rate_holds_the_steps_back_and_changes_nothing_else(vimu_pil: Any) -> None:
+    free = vimu_pil(scenario="sine", filter="ekf-gps").run(steps=300)
+    capped = vimu_pil(scenario="sine", filter="ekf-gps", max_rate=400.0).run(steps=300)
+    assert capped.answered == capped.sent == 300 and capped.lost == 0
+    assert capped.steps_per_s <= 400.0 * 1.05  # never faster than the cap (slower is the host's business)
+    np.testing.assert_array_equal(capped.node, free.node)  # the pacing does not change a lockstep result
+
+
+@pytest.mark.crossprocess
 @pytest.mark.vimu_pil(pacing="realtime")
 def test_realtime_session_counts_late_inputs_and_stays_close(vimu_pil: Any) -> None:
     r = vimu_pil(scenario="sine", filter="ekf-gps").run(3.0)
     assert r.pacing == "realtime" and r.sent == 300 and r.answered >= 270
-    assert r.late == r.node_status.get("PilInputsLate", r.late)
+    # the run's late cycles; the node's own counter also has its cycles after the last step, before normal mode
+    assert r.late <= r.node_status.get("PilInputsLate", r.late) and r.late <= 15
     # the node runs on its own tick: its dt jitters and a late cycle reuses a reading; close, not equal
     dev = r.deviation()
     assert max(v["rms"] for v in dev.values()) < 0.2 and max(v["max"] for v in dev.values()) < 5.0
@@ -311,3 +321,46 @@ def test_entering_pil_sends_no_state_before_the_first_step() -> None:
         h.cycles(3)
         assert not states(h), mode
         assert h.request("Mode", write=True, Mode=0)["error"] == "Ack"
+
+
+# --- real-time bookkeeping on the host ----------------------------------------------------------------------------
+def _states(echoes: list[int]) -> list[tuple[int, float, float, float, float]]:
+    return [(e & 0xFFFF, float(i), 0.0, 0.0, 0.1) for i, e in enumerate(echoes)]
+
+
+def test_realtime_states_count_the_runs_late_cycles_not_the_tail() -> None:
+    n = 6
+    node, ms = np.full((n, 3), np.nan), np.full(n, np.nan)
+    # step 2 came late (cycle 3 ran on step 1 again), step 4 was superseded (cycle 5 took step 5); after the
+    # last step the node ticks on: those cycles are not the run's
+    answered, late = realtime_states(_states([0, 1, 1, 2, 3, 5, 5, 5, 5]), n, node, ms)
+    assert (answered, late) == (5, 1)
+    assert node[1, 0] == 1.0  # the first cycle that used step 1, not the late one
+    assert node[2, 0] == 3.0 and np.isnan(node[4, 0]) and node[5, 0] == 5.0
+
+
+def test_realtime_states_unwrap_the_16_bit_echo() -> None:
+    n = 70_000
+    echoes = list(range(65_530, 65_540)) + [65_539]
+    node, ms = np.full((n, 3), np.nan), np.full(n, np.nan)
+    answered, late = realtime_states(_states(echoes), n, node, ms)
+    assert (answered, late) == (10, 1)
+    assert np.isfinite(node[65_539, 0]) and np.isnan(node[3, 0])  # 65,536 + 3 is not step 3
+
+
+def test_phase_lock_moves_the_sends_half_a_period_from_the_nodes_tick() -> None:
+    p = 0.010
+    for tick_after_send in (0.0003, 0.0049, 0.0099, 0.0):  # incl. a tick right at the sends (scatters both ends)
+        lock = PhaseLock(p)
+        offset = 0.0
+        rng = np.random.default_rng(1)
+        for k in range(400):
+            # the node answers tick_after_send after the host's send k, jittered; the host's grid moves by offset
+            lock.note((k * p + tick_after_send - offset + rng.normal(0, 0.0003)) % (1000 * p))
+            if k % 10 == 9:
+                offset += lock.correction()
+        lock2 = PhaseLock(p)
+        for k in range(20):
+            lock2.note(k * p + tick_after_send - offset)
+        err = lock2.error()
+        assert err is not None and abs(err) < 0.0005, (tick_after_send, err)

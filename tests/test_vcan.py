@@ -396,3 +396,33 @@ def test_malformed_requests_get_nacks_and_the_node_keeps_sending(start: StartFn)
     assert unknown_cmd["RejectedCommand"] == unknown
     after = [f for f in ids_at(frames, 0x100) if t_nack < f.t <= t_nack + AFTER_S]
     assert len(after) >= MIN_FRAME_FRACTION_AFTER * AFTER_S / PERIOD_S, f"{len(after)} IMU_Accel frames after the NACKs"
+
+
+@pytest.mark.vcan
+def test_a_lockstep_pil_session_on_vcan0_between_two_processes(start: StartFn) -> None:
+    """``hil.pil.PilSession`` in this process against the node in another, on SocketCAN vcan0: every step answered,
+    the node's states the model's rounded to float32 (as on the virtual bus and udp_multicast), and candump sees the
+    PIL frames on the wire, each decoding through the DBC."""
+    import numpy as np
+
+    from firmware_sim import scenarios
+    from hil.pil import PilSession
+
+    steps = 400
+    dump, node = start(["100:7FF", "7F0:7F0"])  # candump: 0x100 (the start) and 0x7F0-0x7FF, the PIL block
+    with can.Bus(interface="socketcan", channel=IFACE) as bus:
+        session = PilSession(bus, scenarios.make("sine"), "ekf-gps", timeout=RESPONSE_TIMEOUT_S)
+        t0 = time.monotonic()
+        result = session.run(steps=steps)
+        elapsed = time.monotonic() - t0
+    time.sleep(0.3)
+    frames = stop_both(dump, node)
+    print(f"PIL lockstep on vcan0 (emulated VM): {steps} steps, {result.steps_per_s:.0f} steps/s in the loop, "
+          f"{elapsed:.1f} s with set-up; deviation {result.deviation()}")
+    assert result.sent == result.answered == steps and result.lost == 0, result.summary()
+    np.testing.assert_array_equal(result.node, result.ref.astype(np.float32).astype(float))
+    states = [FRAMES.decode(f.message()) for f in ids_at(frames, FRAMES.frame_id("PIL_State"))]
+    echoes = [int(d.signals["PilStepEcho"]) for d in states if d is not None]
+    assert echoes[:steps] == list(range(steps)), "the node's PIL_State on the wire does not echo every step in order"
+    inputs = ids_at(frames, FRAMES.frame_id("PIL_Step"))
+    assert len(inputs) == steps and all(FRAMES.decode(f.message()) is not None for f in inputs)

@@ -28,7 +28,7 @@ import numpy as np
 from firmware_sim import argtypes, filters
 from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.bus import add_bus_arguments
-from hil.pil import ANSWER_TIMEOUT_S, PilError, PilResult, PilSession
+from hil.pil import ANSWER_TIMEOUT_S, WINDOW, PilError, PilResult, PilSession
 from tools.canutils import BadInput
 from tools.common import open_bus_or_report
 
@@ -56,6 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         f"lockstep, {TOLERANCE['realtime']:g} deg real time)")
     p.add_argument("--timeout", type=argtypes.positive_seconds, default=ANSWER_TIMEOUT_S, metavar="S",
                    help=f"no answer for this long: no node (default {ANSWER_TIMEOUT_S:g} s)")
+    p.add_argument("--window", type=argtypes.count(1), default=WINDOW, metavar="N",
+                   help=f"lockstep: steps in flight ahead of the node's answers (default {WINDOW})")
+    p.add_argument("--max-rate", type=argtypes.positive_number, metavar="STEPS_PER_S",
+                   help="lockstep: at most this many steps per second (default: as fast as it goes; 100 = real time)")
     p.add_argument("--out", type=Path, metavar="DIR", help="write pil.csv, pil.png and pil.json there")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=main)
@@ -134,7 +138,8 @@ def main(args: argparse.Namespace) -> int:
     bar = None
     try:
         session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
-                             timeout=args.timeout)
+                             timeout=args.timeout, window=args.window,
+                             max_rate=args.max_rate)
         duration = args.duration if args.duration is not None else (source.duration or 60.0)
         steps = int(round(duration * 100.0))
         progress = None

@@ -23,7 +23,7 @@ def test_the_gate_cuts_torque_above_the_lean_limit_on_a_ride(vimu_pil, vimu_open
     ecu_bus = vimu_open_bus()  # the ECU's own connection to the bus, as on the bike
     gate = LeanGate(limit_deg=LIMIT)
     by_step: dict[int, float] = {}
-    state_id = dbc.load().get_message_by_name("PIL_State").frame_id
+    state = dbc.load().get_message_by_name("PIL_State")
 
     class Ecu(can.Listener):
         """The ECU's receive path: every frame to the gate. The test also notes which PIL step each angle frame
@@ -36,19 +36,20 @@ def test_the_gate_cuts_torque_above_the_lean_limit_on_a_ride(vimu_pil, vimu_open
             gate.on_frame(msg, msg.timestamp)
             if msg.arbitration_id == 0x102:
                 self.factor = gate.torque_factor(msg.timestamp)
-            elif msg.arbitration_id == state_id and self.factor is not None:
-                echo = int.from_bytes(bytes(msg.data[4:6]), "little")  # PilStepEcho
+            elif msg.arbitration_id == state.frame_id and self.factor is not None:
+                echo = int(state.decode(bytes(msg.data), decode_choices=False)["PilStepEcho"])
                 by_step.setdefault(echo, self.factor)
 
     notifier = can.Notifier(ecu_bus, [Ecu()], timeout=0.1)
     try:
-        result = vimu_pil(scenario="ride", filter="ekf-gps", seed=1).run(60.0)
+        # 10x real time: the gate is Python in this busy process, reading its own socket; faster, it falls behind
+        result = vimu_pil(scenario="ride", filter="ekf-gps", seed=1, max_rate=1000).run(60.0)
     finally:
         notifier.stop()
     assert result.answered == result.sent == 6000 and result.lost == 0
     steps = np.array(sorted(k for k in by_step if k < 6000))
     # the ECU heard the angle frame of nearly every step (udp_multicast drops what a reader in a busy process takes
-    # too late: lockstep runs at 15-20 times real time; a CAN controller would keep them all)
+    # too late; a CAN controller would keep them all)
     assert len(steps) > 0.9 * 6000
     factors = np.array([by_step[k] for k in steps])
     lean = np.abs(result.truth[steps, 0])

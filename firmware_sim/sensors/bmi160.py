@@ -13,8 +13,10 @@ by ``self_heating_c`` above ambient with a time constant ``heating_tau_s``.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -67,11 +69,16 @@ def drift_at(coefs: np.ndarray, temp_c: float) -> np.ndarray:
     return coefs @ np.array([temp_c ** 3, temp_c ** 2, temp_c, 1.0])
 
 
-def registers_to_physical(accel_lsb: np.ndarray, gyro_lsb: np.ndarray, accel_range: int,
-                          gyro_range: int) -> np.ndarray:
+@functools.lru_cache(maxsize=None)
+def _lsb_scale6(accel_range: int, gyro_range: int) -> np.ndarray:
+    return np.array([1.0 / ACCEL_LSB_PER_G[accel_range]] * 3 + [1.0 / GYRO_LSB_PER_DPS[gyro_range]] * 3)
+
+
+def registers_to_physical(accel_lsb: np.ndarray | Sequence[int], gyro_lsb: np.ndarray | Sequence[int],
+                          accel_range: int, gyro_range: int) -> np.ndarray:
     """The driver's conversion of the data registers: [accel g, gyro deg/s] from int16 LSB at the ranges."""
     lsb6 = np.concatenate((np.asarray(accel_lsb, dtype=float), np.asarray(gyro_lsb, dtype=float)))
-    return lsb6 * np.array([1.0 / ACCEL_LSB_PER_G[accel_range]] * 3 + [1.0 / GYRO_LSB_PER_DPS[gyro_range]] * 3)
+    return lsb6 * _lsb_scale6(accel_range, gyro_range)
 
 
 @dataclass

@@ -36,7 +36,7 @@ INPUT_BITS = {"PIL_Accel": 1, "PIL_Gyro": 2, "PIL_Mag": 4, "PIL_Gps": 8}
 GYRO_RANGE_CODES = (125, 250, 500, 1000, 2000)
 INVALID_LSB = -32768
 SATURATED_LSB = 32767
-_AXES = ("X", "Y", "Z")
+_PREFIX = {"PIL_Accel": "PilAccel", "PIL_Gyro": "PilGyro", "PIL_Mag": "PilMag"}
 
 
 @dataclass
@@ -106,15 +106,15 @@ class PilInputs:
             return False
         s = d.signals
         if d.name == "PIL_Gps":
-            vel = np.array([s["PilVelN"], s["PilVelE"], s["PilVelD"]], dtype=float)
-            if s["PilGpsValid"] and bool(np.any(vel <= -327.68)):
+            vel = (float(s["PilVelN"]), float(s["PilVelE"]), float(s["PilVelD"]))
+            if s["PilGpsValid"] and min(vel) <= -327.68:
                 self.counters.rejected += 1
                 return False
             self._latest[d.name] = _Input(vel if s["PilGpsValid"] else None, int(s["PilGpsStep"]))
             return True
-        prefix = {"PIL_Accel": "PilAccel", "PIL_Gyro": "PilGyro", "PIL_Mag": "PilMag"}[d.name]
-        lsb = np.array([s[f"{prefix}{a}"] for a in _AXES], dtype=np.int64)
-        if bool(np.any(lsb == INVALID_LSB)):
+        prefix = _PREFIX[d.name]
+        lsb = (int(s[prefix + "X"]), int(s[prefix + "Y"]), int(s[prefix + "Z"]))
+        if INVALID_LSB in lsb:
             self.counters.rejected += 1
             return False
         if d.name == "PIL_Accel" and int(s["PilAccelRange"]) != accel_range:
@@ -184,7 +184,7 @@ class PilInputs:
         for name in ("PIL_Accel", "PIL_Gyro"):
             inp = self._latest.get(name)
             if inp is None:
-                imu.append(np.zeros(3, dtype=np.int64))
+                imu.append((0, 0, 0))
                 stale = True
                 continue
             if is_fresh(inp):
@@ -209,7 +209,7 @@ class PilInputs:
             else:
                 gps = np.asarray(inp.values, dtype=float)
         accel_lsb, gyro_lsb = imu
-        saturated = bool(np.any(np.abs(accel_lsb) >= SATURATED_LSB) or np.any(np.abs(gyro_lsb) >= SATURATED_LSB))
+        saturated = max(max(accel_lsb), -min(accel_lsb), max(gyro_lsb), -min(gyro_lsb)) >= SATURATED_LSB
         phys = registers_to_physical(accel_lsb, gyro_lsb, accel_range, gyro_range)
         temp = TEMP_ZERO_C + self._temp_lsb / TEMP_LSB_PER_K
         self.last_flags = {"fresh": fresh, "stale": int(stale or late_counted), "saturated": int(saturated)}
