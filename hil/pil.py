@@ -268,6 +268,7 @@ class PilSession:
         self.client = ConfigClient(bus, timeout=min(1.0, self.timeout))
         self.frames = Frames()
         self.config: Config | None = None
+        self._tick_phase: float | None = None
         self._ids = {name: self.frames.frame_id(name) for name in ("PIL_Attitude", "PIL_State", "PIL_Filter",
                                                                     "PIL_Status")}
 
@@ -281,12 +282,30 @@ class PilSession:
             c.set("filter", self.filter_name, unlock=False)
             c.set("mode", "normal", unlock=False)  # leave any earlier session: the filter starts afresh
             cfg = c.read_config()
+            if self.pacing == "realtime":  # the node's tick, from its frames in normal mode: lock before step 0
+                self._tick_phase = self._measure_tick_phase(cfg)
             c.set("mode", PACINGS[self.pacing], unlock=False)
         except ResponseTimeoutError as exc:
             raise PilError(f"no node answers on 0x0E5 ({exc}); start one: vimu run") from None
         cfg.raw["Mode"] = MODES[PACINGS[self.pacing]]
         self.config = cfg
         return cfg
+
+    def _measure_tick_phase(self, cfg: Config, frames: int = 10, limit_s: float = 0.5) -> float | None:
+        """When the node's cycles end, as ``time.perf_counter() % period``: the arrival of its IMU_Accel frames
+        (one per cycle, in normal mode) averaged on the circle; None when too few came (another rate, a busy bus)."""
+        period = 1.0 / float(cfg.value("rate"))
+        accel_id = int(cfg.raw["CanBaseId"])  # IMU_Accel is base+0
+        lock = PhaseLock(period)
+        end = time.monotonic() + limit_s
+        seen = 0
+        while seen < frames and time.monotonic() < end:
+            msg = self.bus.recv(0.02)
+            if msg is not None and msg.arbitration_id == accel_id and not msg.is_extended_id:
+                lock.note(time.perf_counter())
+                seen += 1
+        err = lock.error()
+        return None if err is None else (err + period / 2) % period
 
     def stop(self) -> None:
         """Back to normal mode (best effort)."""
@@ -446,6 +465,8 @@ class PilSession:
         self._drain()
         period = host.dt_ns * 1e-9
         start = time.perf_counter()
+        if self._tick_phase is not None:  # the first send half a period before a tick of the node
+            start += (self._tick_phase - period / 2 - start) % period
         phase = PhaseLock(period)
         attitude_id = self._ids["PIL_Attitude"]
         for k in range(n):
