@@ -11,7 +11,8 @@ Fixtures:
   (an ECU under test on its own connection, as on a real bus).
 * ``vimu_node``: a running node on the bus, in a separate process (``python -m firmware_sim``; in-process on a
   ``virtual`` bus, which only lives in one process), with a temporary configuration store; its log is attached to
-  the report of a failing test; stopped at teardown (SIGTERM, then SIGKILL), also on Ctrl-C.
+  the report of a failing test; stopped at teardown (SIGTERM, then SIGKILL), also on Ctrl-C; on Linux it also
+  dies with the pytest process when that is killed (a CI timeout).
   ``@pytest.mark.vimu_node(scenario="ride", filter="ekf-gps", args=[...])`` sets its options.
 * ``vimu_client``: the node's :class:`~hil.client.ConfigClient` (0x0E5).
 * ``vimu_pil``: a factory of :class:`~hil.pil.PilSession` on the bus (the node started first):
@@ -124,7 +125,7 @@ class NodeHandle:
             env.pop(key, None)  # the flags say it all; hop_limit=0 is added for udp_multicast
         with open(self.log, "wb") as log:
             self.proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", *bus, *argv], stdout=log,
-                                         stderr=subprocess.STDOUT, env=env)
+                                         stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent())
         _RUNNING.add(self.proc)
         end = time.monotonic() + NODE_START_TIMEOUT_S
         while time.monotonic() < end:
@@ -185,6 +186,27 @@ class NodeHandle:
 
 
 _RUNNING: set[subprocess.Popen[bytes]] = set()
+
+
+def _die_with_parent() -> Callable[[], None] | None:
+    """Linux: the node gets SIGTERM when the pytest process dies, even by SIGTERM or SIGKILL (which run no
+    teardown and no atexit): no node outlives its test run. Elsewhere teardown and atexit do it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        libc.prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os._exit(1)
+
+    return preexec
 
 
 @atexit.register

@@ -66,3 +66,58 @@ def test_the_options_and_the_markers_are_registered(pytester: pytest.Pytester) -
     assert "--vimu-interface" in r.stdout.str() and "--vimu-pacing" in r.stdout.str()
     r = pytester.runpytest_subprocess("--markers")
     assert "vimu_node(" in r.stdout.str() and "vimu_pil(" in r.stdout.str()
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+def test_no_node_outlives_its_test_run(pytester: pytest.Pytester, how: str) -> None:
+    """Ctrl-C runs the teardown; a pytest killed outright (a CI timeout: SIGKILL, no teardown, no atexit) takes
+    its node with it (Linux: the node dies with its parent)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    pytester.makepyfile(test_user='''
+import time
+def test_long(vimu_node):
+    print("NODE", vimu_node.proc.pid, flush=True)
+    time.sleep(60)
+''')
+    proc = subprocess.Popen([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", "test_user.py"],
+                            cwd=pytester.path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert proc.stdout is not None
+    pid = None
+    end = time.monotonic() + 60
+    while pid is None and time.monotonic() < end:
+        line = proc.stdout.readline()
+        if line.startswith("NODE "):
+            pid = int(line.split()[1])
+        elif not line and proc.poll() is not None:
+            break
+    assert pid is not None, "the node did not start"
+    assert Path(f"/proc/{pid}").exists()
+    proc.send_signal(getattr(signal, how))
+    proc.communicate(timeout=30)
+    end = time.monotonic() + 10
+    while Path(f"/proc/{pid}").exists() and time.monotonic() < end:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":
+                break  # a zombie of the dead parent: it has exited
+        except OSError:
+            break
+        time.sleep(0.05)
+    alive = Path(f"/proc/{pid}").exists() and Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    if alive:
+        os_kill(pid)
+    assert not alive, f"the node {pid} outlived pytest after {how}"
+
+
+def os_kill(pid: int) -> None:
+    import os
+    import signal
+
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except OSError:
+        pass
