@@ -494,6 +494,7 @@ class PilSession:
                 a["truth"][k] = truth
             if progress is not None:
                 progress(1)
+        elapsed = time.perf_counter() - start + period  # n sends, one period each (the answers' tail aside)
         end = time.perf_counter() + 0.1
         while time.perf_counter() < end:
             msg = self.bus.recv(0.01)
@@ -501,7 +502,6 @@ class PilSession:
                 attitude = self._rt_frame(msg, attitude, node_states, status)
         status.update(self._final_status(status, None))
         answered, late = realtime_states(node_states, n, a["node"], a["filter_ms"])
-        elapsed = time.perf_counter() - start
         # late inputs from the run's own cycles: the node's PilInputsLate also counts its cycles after the last step
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
                          n, answered, n - answered, late, status, n / elapsed if elapsed else 0.0)

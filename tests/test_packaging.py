@@ -33,3 +33,17 @@ def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path)
     assert r.returncode == 0, r.stderr
     path, fid = r.stdout.split()
     assert Path(path).is_relative_to(site) and int(fid) == 0x0E5
+
+
+def test_the_vm_image_has_every_runtime_dependency() -> None:
+    """.ci/vcan-tests installs the node's dependencies into the VM image by name (the VM has no network): each of
+    pyproject's runtime dependencies must be there, or a tool fails in the VM only (vimu pil without tqdm did)."""
+    import re
+    import tomllib
+
+    repo = Path(__file__).resolve().parents[1]
+    deps = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["dependencies"]
+    names = {re.split(r"[<>=!~ \[;]", d, maxsplit=1)[0].strip().lower().replace("_", "-") for d in deps}
+    line = next(ln for ln in (repo / ".ci" / "vcan-tests").read_text().splitlines() if ln.startswith("EXTRA_PIP="))
+    vm = {re.split(r"[<>=!~]", w, maxsplit=1)[0].lower().replace("_", "-") for w in line.split("=", 1)[1].strip('"').split()}
+    assert names <= vm, f"missing from the VM image (.ci/vcan-tests EXTRA_PIP): {sorted(names - vm)}"

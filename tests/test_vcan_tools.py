@@ -53,3 +53,30 @@ def test_candump_sees_what_vimu_send_sends(vcan0: str, tmp_path) -> None:  # typ
     finally:
         frames = dump.stop()
     assert [f.can_id for f in frames if f.can_id == 0x123] == [0x123]
+
+
+def test_vimu_pil_against_the_node_on_vcan0(start: StartFn, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """``vimu pil`` (lockstep, then real time) against the node in another process, both on vcan0 by default."""
+    dump, node = start(["100:7FF"])
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:  # the VM image has no plot extra: --out says so, sends nothing
+        r = vimu("pil", "--scenario", "sine", "--filter", "ekf-gps", "--out", str(tmp_path / "pil"))
+        assert r.returncode == 2 and "needs matplotlib" in r.stderr, r.stdout + r.stderr
+    r = vimu("pil", "--scenario", "sine", "--filter", "ekf-gps", "--duration", "3", "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "socketcan channel vcan0" in r.stderr
+    rep = json.loads(r.stdout)
+    print("vimu pil lockstep on vcan0:", rep["steps_per_s"], "steps/s, deviation", rep["deviation_deg"])
+    assert rep["steps_sent"] == rep["steps_answered"] == 300 and rep["steps_lost"] == 0
+    assert 0 < max(v["max"] for v in rep["deviation_deg"].values()) < 1e-5
+    # real time in the emulated VM: the node and the host each need several ms per step; inputs come late, the
+    # report says so, the node keeps running
+    r = vimu("pil", "--scenario", "sine", "--filter", "cf", "--realtime", "--duration", "3", "--tolerance", "30",
+             "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = json.loads(r.stdout)
+    print("vimu pil real time on vcan0:", rep["inputs_late"], "late of", rep["steps_sent"])
+    assert rep["steps_sent"] == 300 and rep["steps_answered"] > 150
+    assert vimu("config", "get", "mode").stdout.strip() == "mode = normal"
+    stop_both(dump, node)

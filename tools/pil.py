@@ -162,6 +162,10 @@ def main(args: argparse.Namespace) -> int:
     worst = max(v["max"] for v in dev.values())
     ok = math.isfinite(worst) and worst <= tolerance and result.answered > 0
     summary.update({"source": name, "tolerance_deg": tolerance, "within_tolerance": ok})
+    rate = float(session.config.value("rate")) if session.config is not None else 100.0
+    behind = args.pacing == "realtime" and result.steps_per_s < 0.98 * rate
+    if args.pacing == "realtime":
+        summary["host_kept_real_time"] = not behind
     if args.out is not None:
         args.out.mkdir(exist_ok=True)
         write_csv(args.out / "pil.csv", result)
@@ -180,6 +184,9 @@ def main(args: argparse.Namespace) -> int:
                                                                for k, v in acc.items()))
         fm = summary["filter_task_ms"]
         print(f"node filter task per step: median {fm['median']:g} ms, max {fm['max']:g} ms")
+        if behind:
+            print(f"warning: the host sent {result.steps_per_s:.0f} steps/s, not {rate:.0f}: it fell behind real time, "
+                  "while the node integrates its own clock; this comparison says more about the host than the node")
         print(f"{'within' if ok else 'OUTSIDE'} the tolerance of {tolerance:g} deg"
               + (f"; {args.out}/pil.csv, pil.png, pil.json" if args.out is not None else ""))
     return 0 if ok else 1
