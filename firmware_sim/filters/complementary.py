@@ -71,6 +71,10 @@ class ComplementaryFilter(Filter):
         phi = math.remainder(phi + (1 - a) * math.remainder(phi_a - phi, 2 * math.pi), 2 * math.pi)
         theta = a * (theta + dt * theta_dot) + (1 - a) * theta_a
         psi = psi + dt * psi_dot
+        if abs(theta) > math.pi / 2:  # through the vertical: the same attitude as (phi + pi, pi - theta, psi + pi)
+            phi = math.remainder(phi + math.pi, 2 * math.pi)
+            theta = math.copysign(math.pi, theta) - theta
+            psi = psi + math.pi
         self._x = (phi, theta, math.remainder(psi, 2 * math.pi))
         return self._output()
 

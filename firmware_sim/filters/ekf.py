@@ -142,10 +142,13 @@ def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int
 
 
 def _inv3(a: float, b: float, c: float, d: float, e: float, f: float, g: float, h: float, i: float
-          ) -> list[list[float]]:
-    """Inverse of [[a, b, c], [d, e, f], [g, h, i]] by cofactors."""
+          ) -> list[list[float]] | None:
+    """Inverse of [[a, b, c], [d, e, f], [g, h, i]] by cofactors; None when it is singular, not finite, or (for
+    an innovation covariance, which must be positive definite) has a determinant <= 0."""
     co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * co_a + b * co_b + c * co_c
+    if not math.isfinite(det) or det <= 1e-300 or a <= 0.0 or e <= 0.0 or i <= 0.0:
+        return None
     k = 1.0 / det
     return [[co_a * k, (c * h - b * i) * k, (b * f - c * e) * k],
             [co_b * k, (a * i - c * g) * k, (c * d - a * f) * k],
@@ -201,6 +204,10 @@ class Ekf(Filter):
         self.t = 0.0
         self.rejected = {"gps": 0, "mag": 0}
         self.accepted = {"gps": 0, "mag": 0}
+        #: updates skipped because the innovation covariance was singular or the innovation not finite
+        self.skipped: dict[str, int] = {}
+        #: the state went non-finite and the filter started again (counted; survives the reset)
+        self.resets = getattr(self, "resets", 0)
         self._streak = {"gps": 0, "mag": 0}
         self._period_s = {"gps": 0.1, "mag": 0.01}
 
@@ -257,6 +264,11 @@ class Ekf(Filter):
                 self.update_course(np.asarray(sample.gps_vel, dtype=float))
         if self.use_mag and sample.mag_ut is not None:
             self.update_mag(np.asarray(sample.mag_ut, dtype=float))
+        if not (np.isfinite(self.x).all() and np.isfinite(self.P).all()):
+            # a non-finite state cannot recover by itself: start again from the next sample (the supervisor
+            # outputs its backup meanwhile), counted in ``resets``
+            self.resets += 1
+            self.reset()
         return self.attitude()
 
     def _layout(self) -> None:
@@ -369,7 +381,13 @@ class Ekf(Filter):
         s33 += r
         s_inv = _inv3(s11, s12, s13, s21, s22, s23, s31, s32, s33)
         y0, y1, y2 = y.tolist()
+        if s_inv is None or not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
+            self.skipped[kind] = self.skipped.get(kind, 0) + 1  # a singular S or a non-finite innovation
+            return False
         d2 = _quad3(s_inv, y0, y1, y2)
+        if not math.isfinite(d2) or d2 < 0.0:
+            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+            return False
         if d2 > CHI2_3_999:
             self.rejected[kind] += 1
             self._streak[kind] += 1
@@ -379,6 +397,9 @@ class Ekf(Filter):
             # its innovation sits on the gate (no lock-out, no jump)
             extra = (d2 / CHI2_3_999 - 1.0) * r
             s_inv = _inv3(s11 + extra, s12, s13, s21, s22 + extra, s23, s31, s32, s33 + extra)
+            if s_inv is None:
+                self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                return False
         self._streak[kind] = 0
         k = ph @ np.array(s_inv)
         self.x = self.x + k @ y
