@@ -14,7 +14,7 @@ if TYPE_CHECKING:
 
 __all__ = ["Attitude", "Filter", "ImuSample", "CODES", "available", "make"]
 
-CODES = {"cf": 0, "ekf-gps": 1, "ekf-mag": 2, "ekf-gps-mag": 3}
+CODES = {"cf": 0, "ekf-gps": 1, "ekf-mag": 2, "ekf-gps-mag": 3, "ahrs": 4}
 NAMES = {v: k for k, v in CODES.items()}
 
 
@@ -37,6 +37,11 @@ def make(code: int, config: "Config | None" = None) -> Filter:
     cf = ComplementaryFilter(alpha=float(cfg.value("cf-alpha")))
     if code == 0:
         return cf
+    if code == 4:
+        from firmware_sim.filters.ahrs import Ahrs
+
+        ref = (float(cfg.value("mag-field-n")), float(cfg.value("mag-field-e")), float(cfg.value("mag-field-d")))
+        return Ahrs(ref if any(ref) else None)
     from firmware_sim.filters.ekf import EkfNoise
     from firmware_sim.filters.ekf_gps import EkfGps
     from firmware_sim.filters.ekf_gps_mag import EkfGpsMag

@@ -1,0 +1,285 @@
+r"""``ahrs``: a quaternion attitude filter for the case without aiding, after VQF (D. Laidig and T. Seel, "VQF:
+Highly accurate IMU orientation estimation with bias estimation and magnetic disturbance rejection", Information
+Fusion 91, 2023), with the gyro-bias idea of Mahony et al. (IEEE TAC 53(5), 2008) and the motorbike's centripetal
+compensation of the thesis' section 5.2.
+
+Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``v_E = q v_b q*``. Quantities:
+``u = -f`` is the specific force negated (g units), the gravity direction "down" at rest (|u| = 1 g).
+
+1. **Strapdown** (no gimbal lock, unlike the Euler rates of thesis eq. 2.2):
+
+       q_gyr(k) = q_gyr(k-1) (x) exp(0.5 dt (omega_k - b))                  (omega: body rates, b: bias)
+
+2. **Inclination from the accelerometer, in an almost inertial frame** (VQF's core): the accelerometer's
+   direction is rotated by the gyro quaternion into the frame ``I`` that only the gyro's drift moves, and low-passed
+   there (second-order Butterworth, time constant ``tau_acc`` = 3 s):
+
+       u_I = q_gyr u_b q_gyr*,     u_I_lp = LP(u_I)
+
+   In ``I`` a linear acceleration integrates to a velocity change, which is bounded: it averages out, while gravity
+   stays. A fixed-gain filter (the thesis' CF, eq. 3.5, Mahony, Madgwick) trusts every sample instead, and
+   is pulled by every acceleration. ``q_acc`` is then the smallest rotation that takes ``q_acc u_I_lp q_acc*`` onto
+   the down axis (0, 0, 1), applied in full every cycle (the low-pass is the filtering). The 6D attitude is
+   ``q6 = q_acc (x) q_gyr``.
+
+3. **Rest and gyro bias**: at rest (the gyro within 2 deg/s and the accelerometer within 0.05 g of their 1 s means,
+   for ``rest_s`` = 1.5 s) the bias follows the low-passed gyro with a 1 s time constant (a rest is the one time the
+   gyro reads its bias alone).
+
+4. **Heading from the magnetometer, heading only**: the field in the 6D frame, ``m6 = q6 m q6*``, gives an azimuth;
+   the heading offset ``delta`` (a rotation about the down axis) brings it onto the configured field's azimuth,
+   low-passed with ``tau_mag`` = 9 s. A sample whose magnitude is off the configured field by more than 20 % or
+   whose dip is off by more than 10 deg is a disturbance and skipped (the inclination never sees the magnetometer).
+
+       q = R_z(delta) (x) q6
+
+5. **Centripetal compensation** (the motorbike: in a balanced turn the accelerometer reads no lean): with the speed
+   ``v`` along the body x axis, the linear acceleration of the turn is ``a_c = omega x (v, 0, 0)``, and the gravity
+   direction is ``u = -f + a_c / g0``. The speed comes from the GPS (the horizontal speed of the last fix) or from a
+   wheel-speed frame (``ImuSample.speed_ms``), the latter first.
+
+Outputs: ZYX Euler angles of ``q`` (roll positive right side down, pitch nose up, yaw clockwise from north);
+``valid`` from the first sample on.
+"""
+from __future__ import annotations
+
+import math
+
+from firmware_sim.filters.base import Attitude, Filter, ImuSample
+from firmware_sim.units import DEG, G0, RAD
+
+Quat = tuple[float, float, float, float]
+
+
+def qmul(a: Quat, b: Quat) -> Quat:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def qrot(q: Quat, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """q v q* for a unit quaternion."""
+    w, a, b, c = q
+    # t = 2 (q_vec x v); v' = v + w t + q_vec x t
+    tx, ty, tz = 2 * (b * z - c * y), 2 * (c * x - a * z), 2 * (a * y - b * x)
+    return (x + w * tx + b * tz - c * ty, y + w * ty + c * tx - a * tz, z + w * tz + a * ty - b * tx)
+
+
+def qnorm(q: Quat) -> Quat:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not n > 0.0 or not math.isfinite(n):
+        return (1.0, 0.0, 0.0, 0.0)
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def to_down(x: float, y: float, z: float) -> Quat:
+    """The smallest rotation taking the direction (x, y, z) onto (0, 0, 1)."""
+    n = math.sqrt(x * x + y * y + z * z)
+    if not n > 0.0:
+        return (1.0, 0.0, 0.0, 0.0)
+    x, y, z = x / n, y / n, z / n
+    w2 = 0.5 * (1.0 + z)
+    if w2 < 1e-12:  # pointing straight up: any horizontal axis
+        return (0.0, 1.0, 0.0, 0.0)
+    w = math.sqrt(w2)
+    return (w, 0.5 * y / w, -0.5 * x / w, 0.0)
+
+
+def euler(q: Quat) -> tuple[float, float, float]:
+    """ZYX roll, pitch, yaw (rad) of a body-to-NED quaternion."""
+    w, x, y, z = q
+    r20 = 2 * (x * z - w * y)
+    r21 = 2 * (y * z + w * x)
+    r22 = 1 - 2 * (x * x + y * y)
+    r10 = 2 * (x * y + w * z)
+    r00 = 1 - 2 * (y * y + z * z)
+    return math.atan2(r21, r22), -math.asin(max(-1.0, min(1.0, r20))), math.atan2(r10, r00)
+
+
+class _Butter2:
+    """Second-order Butterworth low-pass with cut-off sqrt(2) / (2 pi tau) (VQF's choice), per axis, transposed
+    direct form II; started at steady state on its first input."""
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau = tau_s
+        self.dt = -1.0
+        self.s: list[list[float]] | None = None
+
+    def _coefficients(self, dt: float) -> None:
+        fc = math.sqrt(2.0) / (2.0 * math.pi * self.tau)
+        c = math.tan(math.pi * fc * dt)
+        d = c * c + math.sqrt(2.0) * c + 1.0
+        b0 = c * c / d
+        self.b = (b0, 2 * b0, b0)
+        self.a = (2 * (c * c - 1.0) / d, (1.0 - math.sqrt(2.0) * c + c * c) / d)
+        self.dt = dt
+
+    def __call__(self, x: tuple[float, float, float], dt: float) -> tuple[float, float, float]:
+        if abs(dt - self.dt) > 1e-3 * max(dt, 1e-9):
+            self._coefficients(dt)
+        b0, b1, b2 = self.b
+        a1, a2 = self.a
+        if self.s is None:
+            self.s = [[v * (1.0 - b0), v * (b2 - a2)] for v in x]
+        out = []
+        for i, v in enumerate(x):
+            s = self.s[i]
+            y = b0 * v + s[0]
+            s[0] = b1 * v - a1 * y + s[1]
+            s[1] = b2 * v - a2 * y
+            out.append(y)
+        return out[0], out[1], out[2]
+
+
+class Ahrs(Filter):
+    name = "ahrs"
+    code = 4
+
+    def __init__(self, field_ned_ut: tuple[float, float, float] | None = None, tau_acc_s: float = 3.0,
+                 tau_mag_s: float = 9.0, rest_s: float = 1.5, use_mag: bool = True) -> None:
+        self.field = field_ned_ut
+        self.tau_acc = tau_acc_s
+        self.tau_mag = tau_mag_s
+        self.rest_s = rest_s
+        self.use_mag = use_mag and field_ned_ut is not None
+        if self.field is not None:
+            n, e, d = self.field
+            self._field_norm = math.sqrt(n * n + e * e + d * d)
+            self._field_dip = math.atan2(d, math.hypot(n, e))
+            self._field_az = math.atan2(e, n)
+        self.reset()
+
+    def reset(self, attitude: Attitude | None = None) -> None:
+        self.q_gyr: Quat = (1.0, 0.0, 0.0, 0.0)
+        self.q_acc: Quat = (1.0, 0.0, 0.0, 0.0)
+        self.delta = 0.0
+        self.heading_known = False
+        self.bias = [0.0, 0.0, 0.0]
+        self._lp = _Butter2(self.tau_acc)
+        self._rest_lp_g: list[float] | None = None
+        self._rest_lp_a: list[float] | None = None
+        self._rest_t = 0.0
+        self.at_rest = False
+        self.speed_ms: float | None = None
+        self._speed_t: float | None = None
+        self.accel_long = 0.0
+        self.mag_disturbed = 0
+        self._started = False
+        self._start = attitude
+
+    # --- the filter ----------------------------------------------------------------------------------------------
+    def step(self, sample: ImuSample, dt: float) -> Attitude:
+        fx, fy, fz = (float(v) for v in sample.accel_g)
+        gx, gy, gz = (float(v) * DEG for v in sample.gyro_dps)
+        if not all(math.isfinite(v) for v in (fx, fy, fz, gx, gy, gz)) or not dt > 0.0 or not math.isfinite(dt):
+            return self.attitude()  # nothing usable this cycle: hold
+        dt = min(dt, 1.0)
+        self._rest(gx, gy, gz, fx, fy, fz, dt)
+        wx, wy, wz = gx - self.bias[0], gy - self.bias[1], gz - self.bias[2]
+        speed = getattr(sample, "speed_ms", None)
+        new_speed = None
+        if speed is not None and math.isfinite(float(speed)):
+            new_speed = float(speed)
+        elif sample.gps_vel is not None:
+            vel = sample.gps_vel
+            new_speed = math.hypot(float(vel[0]), float(vel[1]))
+        if new_speed is not None and math.isfinite(new_speed):
+            if self.speed_ms is not None and self._speed_t is not None and sample.t - self._speed_t > 0.0:
+                # the longitudinal acceleration between two speed readings (braking, accelerating)
+                self.accel_long = (new_speed - self.speed_ms) / (sample.t - self._speed_t)
+            self.speed_ms, self._speed_t = new_speed, sample.t
+        ux, uy, uz = -fx, -fy, -fz
+        if self.speed_ms:  # the linear acceleration of the ride, dv/dt x + omega x (v, 0, 0), in g
+            v = self.speed_ms / G0
+            ux += self.accel_long / G0
+            uy += wz * v
+            uz -= wy * v
+        if not self._started:
+            self._started = True
+            self.q_acc = to_down(ux, uy, uz)
+            if self._start is not None:
+                self.q_acc = _from_euler(self._start.roll * DEG, self._start.pitch * DEG, 0.0)
+                self.delta = self._start.yaw * DEG
+                self.heading_known = True
+            self._lp((ux, uy, uz), dt)
+        else:
+            # 1. strapdown
+            half = 0.5 * dt
+            ang = math.sqrt(wx * wx + wy * wy + wz * wz) * half
+            if ang > 1e-12:
+                k = math.sin(ang) / (ang / half)
+                dq = (math.cos(ang), wx * k, wy * k, wz * k)
+            else:
+                dq = (1.0, wx * half, wy * half, wz * half)
+            self.q_gyr = qnorm(qmul(self.q_gyr, dq))
+            # 2. inclination: the down direction low-passed in the gyro's frame, brought onto the down axis
+            lx, ly, lz = self._lp(qrot(self.q_gyr, ux, uy, uz), dt)
+            ex, ey, ez = qrot(self.q_acc, lx, ly, lz)
+            self.q_acc = qnorm(qmul(to_down(ex, ey, ez), self.q_acc))
+        # 4. heading
+        if self.use_mag and sample.mag_ut is not None:
+            self._mag(sample.mag_ut, dt)
+        return self.attitude()
+
+    def _rest(self, gx: float, gy: float, gz: float, fx: float, fy: float, fz: float, dt: float) -> None:
+        """Rest detection and, at rest, the gyro bias."""
+        k = min(1.0, dt / 1.0)
+        g, a = (gx, gy, gz), (fx, fy, fz)
+        if self._rest_lp_g is None or self._rest_lp_a is None:
+            self._rest_lp_g, self._rest_lp_a = list(g), list(a)
+            return
+        lg, la = self._rest_lp_g, self._rest_lp_a
+        for i in range(3):
+            lg[i] += k * (g[i] - lg[i])
+            la[i] += k * (a[i] - la[i])
+        dg = math.sqrt(sum((g[i] - lg[i]) ** 2 for i in range(3)))
+        da = math.sqrt(sum((a[i] - la[i]) ** 2 for i in range(3)))
+        still = dg < 2.0 * DEG and da < 0.05 and math.sqrt(sum(v * v for v in g)) < 10.0 * DEG
+        self._rest_t = self._rest_t + dt if still else 0.0
+        self.at_rest = self._rest_t >= self.rest_s
+        if self.at_rest:
+            for i in range(3):
+                self.bias[i] += k * (lg[i] - self.bias[i])
+
+    def _mag(self, m: object, dt: float) -> None:
+        mx, my, mz = (float(v) for v in m)  # type: ignore[attr-defined]
+        if not all(math.isfinite(v) for v in (mx, my, mz)):
+            return
+        q6 = qmul(self.q_acc, self.q_gyr)
+        ex, ey, ez = qrot(q6, mx, my, mz)
+        norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+        dip = math.atan2(ez, math.hypot(ex, ey))
+        if abs(norm - self._field_norm) > 0.2 * self._field_norm or abs(dip - self._field_dip) > 10.0 * DEG:
+            self.mag_disturbed += 1
+            return
+        target = math.remainder(self._field_az - math.atan2(ey, ex), 2 * math.pi)
+        if not self.heading_known:
+            self.delta = target
+            self.heading_known = True
+            return
+        self.delta = math.remainder(self.delta + min(1.0, dt / self.tau_mag)
+                                    * math.remainder(target - self.delta, 2 * math.pi), 2 * math.pi)
+
+    # --- outputs ---------------------------------------------------------------------------------------------
+    def quaternion(self) -> Quat:
+        half = 0.5 * self.delta
+        return qnorm(qmul((math.cos(half), 0.0, 0.0, math.sin(half)), qmul(self.q_acc, self.q_gyr)))
+
+    def attitude(self) -> Attitude:
+        if not self._started:
+            return Attitude(0.0, 0.0, 0.0, valid=False)
+        roll, pitch, yaw = euler(self.quaternion())
+        return Attitude(roll * RAD, pitch * RAD, yaw * RAD, valid=True)
+
+    def set_yaw(self, yaw_deg: float) -> None:
+        _, _, yaw = euler(self.quaternion())
+        self.delta = math.remainder(self.delta + yaw_deg * DEG - yaw, 2 * math.pi)
+
+
+def _from_euler(phi: float, theta: float, psi: float) -> Quat:
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
