@@ -106,3 +106,23 @@ def test_the_ride_leans_with_the_speed() -> None:
     m = r.metrics()
     assert m["roll_rms"] < 1.0 and m["roll_max"] < 3.0, m
     assert filters.CODES["ahrs"] == 4 and filters.make(4).name == "ahrs"
+
+
+def test_the_ekfs_fall_back_to_ahrs_unless_told_to_reproduce_the_thesis() -> None:
+    from firmware_sim.config import Config
+    from firmware_sim.filters.complementary import ComplementaryFilter
+    from firmware_sim.filters.supervisor import Supervised
+
+    cfg = Config()
+    f = filters.make(filters.CODES["ekf-gps"], cfg)
+    assert isinstance(f, Supervised) and isinstance(f.backup, Ahrs)
+    cfg.set("ekf-backup", 0)
+    f = filters.make(filters.CODES["ekf-gps"], cfg)
+    assert isinstance(f, Supervised) and isinstance(f.backup, ComplementaryFilter)
+    # without GPS (a static bench: no fix ever) ekf-gps outputs its backup, flagged: ahrs's shaken-level answer
+    # stays level where the CF's swings (the test above), here simply the backup's own angles
+    cfg.set("ekf-backup", 1)
+    f = filters.make(filters.CODES["ekf-gps"], cfg)
+    for k in range(500):
+        a = f.step(sample(k * DT, 15 * DEG, 0.0, 0.0, mag=False), DT)
+    assert a.fallback and a.roll == pytest.approx(15.0, abs=0.05)

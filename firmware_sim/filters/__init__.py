@@ -66,5 +66,11 @@ def make(code: int, config: "Config | None" = None) -> Filter:
         noise.gyro_rads = math.hypot(noise.gyro_rads, noise.init_gyro_bias * stretch)
     field = np.array([cfg.value("mag-field-n"), cfg.value("mag-field-e"), cfg.value("mag-field-d")], dtype=float)
     ekf = classes[code](noise, field, gyro_bias=bool(bias & 1), accel_bias=bool(bias & 2))
-    return Supervised(ekf, cf, timeout_s=float(cfg.value("ekf-timeout")),
+    from firmware_sim.filters.ahrs import Ahrs
+
+    backup: ComplementaryFilter | Ahrs = cf
+    if int(cfg.value("ekf-backup")) == 1:  # the best no-aiding estimate; cf reproduces the thesis' section 4.1
+        ref = (float(field[0]), float(field[1]), float(field[2]))
+        backup = Ahrs(ref if any(ref) else None)
+    return Supervised(ekf, backup, timeout_s=float(cfg.value("ekf-timeout")),
                       roll_var_max_deg2=float(cfg.value("ekf-roll-var-max")))

@@ -272,6 +272,9 @@ class Ahrs(Filter):
         roll, pitch, yaw = euler(self.quaternion())
         return Attitude(roll * RAD, pitch * RAD, yaw * RAD, valid=True)
 
+    def output(self) -> Attitude:
+        return self.attitude()
+
     def set_yaw(self, yaw_deg: float) -> None:
         _, _, yaw = euler(self.quaternion())
         self.delta = math.remainder(self.delta + yaw_deg * DEG - yaw, 2 * math.pi)

@@ -1,5 +1,6 @@
-"""The fallback of the thesis' section 4.1: with an EKF selected, the complementary filter always runs as the
-backup. The node outputs the EKF's angles while the EKF is healthy, and the CF's (flagged ``fallback``) when
+"""The fallback of the thesis' section 4.1: with an EKF selected, a backup filter always runs beside it: by default
+``ahrs`` (the best estimate without aiding), or the thesis' complementary filter (``ekf-backup cf``). The node
+outputs the EKF's angles while the EKF is healthy, and the backup's (flagged ``fallback``) when
 
 * its corrections have been missing for longer than ``timeout_s`` (a GPS outage beyond a short gap, a magnetometer
   disturbed for long: the EKF coasts on the gyro through shorter gaps), or
@@ -12,12 +13,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 from firmware_sim.filters.base import Attitude, Filter, ImuSample
+from firmware_sim.filters.ahrs import Ahrs
 from firmware_sim.filters.complementary import ComplementaryFilter
 from firmware_sim.filters.ekf import Ekf
 
 
 class Supervised(Filter):
-    def __init__(self, ekf: Ekf, backup: ComplementaryFilter, timeout_s: float = 5.0,
+    def __init__(self, ekf: Ekf, backup: ComplementaryFilter | Ahrs, timeout_s: float = 5.0,
                  roll_var_max_deg2: float = 4.0) -> None:
         self.ekf = ekf
         self.backup = backup
@@ -27,14 +29,6 @@ class Supervised(Filter):
         self.code = ekf.code
         self.fallback = False
         self.fallbacks = 0
-
-    @property
-    def alpha(self) -> float:
-        return self.backup.alpha
-
-    @alpha.setter
-    def alpha(self, value: float) -> None:
-        self.backup.alpha = value
 
     def reset(self, attitude: Attitude | None = None) -> None:
         self.ekf.reset(attitude)
@@ -53,7 +47,7 @@ class Supervised(Filter):
         healthy = self.healthy(sample.t)
         if not healthy and not self.fallback:
             self.fallbacks += 1
-            self.backup.set_yaw(ekf.yaw)  # the CF has no heading reference: carry the EKF's on
+            self.backup.set_yaw(ekf.yaw)  # carry the EKF's heading on (the CF has no reference of its own)
             cf = self.backup.output()
         self.fallback = not healthy
         return ekf if healthy else replace(cf, fallback=True)
