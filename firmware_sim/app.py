@@ -15,6 +15,7 @@ import numpy as np
 from firmware_sim import argtypes, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus
 from firmware_sim.clock import RealClock, VirtualClock
+from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.node import Node
 from firmware_sim.scheduler import Scheduler
@@ -27,6 +28,19 @@ STATUS_EVERY_S = 0.5
 #: interfaces where python-can sets no bit rate (virtual buses; SocketCAN's is set with `ip link`)
 NO_BITRATE_INTERFACES = ("virtual", "udp_multicast", "socketcan")
 PROG = "vimu run"
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    """--set NAME=VALUE: the board's configuration for this run (``vimu run``: in RAM over the stored one, not
+    saved; ``vimu simulate``: over the defaults)."""
+    p.add_argument("--set", dest="settings", action="append", type=argtypes.setting, default=[],
+                   metavar="NAME=VALUE", help="a configuration parameter for this run, as vimu config set takes it "
+                   "(repeatable), e.g. --set gyro-range=2000 --set accel-range=16g")
+
+
+def apply_settings(config: Config, settings: list[tuple[str, int]]) -> None:
+    for name, raw in settings:
+        config.set_raw(name, raw)
 
 
 def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> None:
@@ -80,6 +94,7 @@ def make_board(args: argparse.Namespace) -> SensorBoard:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     add_source_arguments(parser)
+    add_config_arguments(parser)
     parser.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                         help="stop after S seconds (default: until Ctrl-C, or the end of a --telemetry file)")
     parser.add_argument("--virtual-time", action="store_true",
@@ -156,6 +171,9 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
         node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board)
+        if args.settings:
+            apply_settings(node.config, args.settings)
+            node.apply_config()
         if args.pil is not None:
             node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
             node.apply_config()

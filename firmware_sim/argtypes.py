@@ -145,3 +145,27 @@ def base_id(text: str) -> int:
         return params.get("can-id").parse(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("can-id: ")) from None
+
+
+def setting(text: str) -> tuple[str, int]:
+    """``NAME=VALUE`` of a configuration parameter, validated as ``vimu config set NAME VALUE`` validates it:
+    (name, raw value)."""
+    import difflib
+
+    from firmware_sim import params
+
+    name, sep, value = text.partition("=")
+    name, value = name.strip(), value.strip()
+    if not sep or not name or not value:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE (e.g. gyro-range=2000)")
+    p = params.BY_NAME.get(name)
+    if p is None:
+        close = difflib.get_close_matches(name, list(params.BY_NAME), n=3, cutoff=0.5)
+        hint = f"; did you mean {' or '.join(close)}?" if close else ""
+        raise argparse.ArgumentTypeError(f"no parameter {name!r}{hint} (vimu config list shows them all)")
+    try:
+        raw = p.parse(value)
+        p.check_raw(raw)
+    except params.ParamError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return name, raw

@@ -40,7 +40,7 @@ from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
-from firmware_sim.sensors.board import Readings, SensorBoard
+from firmware_sim.sensors.board import Readings, SensorBoard, clip_to_ranges
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
 from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg
@@ -348,7 +348,7 @@ class Node:
                 return
             r = pil
         elif sc.recorded:
-            r = sc.readings(t)
+            r = clip_to_ranges(sc.readings(t), self._accel_range, self._gyro_range)
             self.truth = None
         else:
             period = self.scheduler.period_ns * 1e-9

@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from firmware_sim import argtypes, filters, simulation
-from firmware_sim.app import add_source_arguments, make_board, make_source
+from firmware_sim.app import add_config_arguments, add_source_arguments, apply_settings, make_board, make_source
+from firmware_sim.config import Config
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from tools.canutils import BadInput
 
@@ -27,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="run the firmware's sensor and filter code in virtual time (SIL)",
                        description=__doc__)
     add_source_arguments(p, required=True)
+    add_config_arguments(p)
     p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length, one lap; the scenario goes on past it)")
@@ -181,7 +183,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"vimu simulate: the telemetry file ends after {end:g} s: simulating {end:g} s, not {duration:g} "
               f"(--loop replays it again)", file=sys.stderr)
         duration = end
-    node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board)
+    config = Config()
+    apply_settings(config, args.settings)
+    node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
+                                config=config)
     progress = None
     bar = None
     cycles = int(round(duration / (node.scheduler.period_ns * 1e-9)))

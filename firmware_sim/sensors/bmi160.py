@@ -69,6 +69,11 @@ def drift_at(coefs: np.ndarray, temp_c: float) -> np.ndarray:
     return coefs @ np.array([temp_c ** 3, temp_c ** 2, temp_c, 1.0])
 
 
+def full_scale(accel_range: int, gyro_range: int) -> tuple[float, float]:
+    """The largest reading of each at the ranges: +32767 LSB (g, deg/s)."""
+    return INT16_MAX / ACCEL_LSB_PER_G[accel_range], INT16_MAX / GYRO_LSB_PER_DPS[gyro_range]
+
+
 @functools.lru_cache(maxsize=None)
 def _lsb_scale6(accel_range: int, gyro_range: int) -> np.ndarray:
     return np.array([1.0 / ACCEL_LSB_PER_G[accel_range]] * 3 + [1.0 / GYRO_LSB_PER_DPS[gyro_range]] * 3)

@@ -7,7 +7,7 @@ import numpy as np
 
 from firmware_sim.scenarios.base import Truth
 from firmware_sim.sensors.bm1422 import Bm1422
-from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
 from firmware_sim.sensors.gps import Gps
 
 
@@ -59,3 +59,18 @@ class SensorBoard:
             mag_ut=self.mag.read(truth) if self.mag is not None else None,
             gps_vel=self.gps.read(truth) if self.gps is not None else None,
             saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys, delay_s=self.imu.gyro_delay_s)
+
+
+def clip_to_ranges(r: Readings, accel_range: int, gyro_range: int) -> Readings:
+    """A recording's readings as the board's BMI160 would deliver them at its configured ranges: what lies beyond
+    full scale is clipped (and the cycle flagged saturated). A hand-held or track recording may need 16 g and
+    2000 deg/s (``vimu config set accel-range 16g``, ``gyro-range 2000``)."""
+    fa, fg = full_scale(accel_range, gyro_range)
+    a, g = r.accel_g, r.gyro_dps
+    if float(np.max(np.abs(a))) <= fa and float(np.max(np.abs(g))) <= fg:
+        return r
+    r.accel_g = np.clip(a, -fa, fa)
+    r.gyro_dps = np.clip(g, -fg, fg)
+    r.imu6 = None
+    r.saturated = True
+    return r
