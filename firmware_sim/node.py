@@ -377,7 +377,7 @@ class Node:
                     mag, gps = None, None
                 else:
                     mag, gps = self._aiding.popleft()
-        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s)
+        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s, r.speed_ms)
         self.saturated = r.saturated
 
     def run_filter(self) -> None:

@@ -126,3 +126,24 @@ def test_the_ekfs_fall_back_to_ahrs_unless_told_to_reproduce_the_thesis() -> Non
     for k in range(500):
         a = f.step(sample(k * DT, 15 * DEG, 0.0, 0.0, mag=False), DT)
     assert a.fallback and a.roll == pytest.approx(15.0, abs=0.05)
+
+
+def test_a_balanced_turn_leans_with_the_recordings_speed_column(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A steady balanced turn at 40 deg of lean, 30 m/s: the accelerometer reads 1.31 g straight down the body z
+    axis (no lean in it). With the recording's ``speed`` column ahrs finds the lean; without, it is far off (only
+    the slow turn of the measured vertical about the true one, averaged in the inertial frame, gives a part back)."""
+    from firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
+
+    phi, v, n = 40 * DEG, 30.0, 3000
+    psi_dot = G0 * math.tan(phi) / v
+    t = np.arange(n) * DT
+    accel = np.tile([0.0, 0.0, -1.0 / math.cos(phi)], (n, 1))
+    gyro = np.tile([0.0, psi_dot * math.sin(phi) * RAD, psi_dot * math.cos(phi) * RAD], (n, 1))
+    rolls = {}
+    for with_speed in (True, False):
+        path = tmp_path / f"turn-{with_speed}.csv"
+        write_telemetry(path, t, accel, gyro, speed=np.full(n, v) if with_speed else None)
+        r = simulate(Telemetry(path), "ahrs")
+        rolls[with_speed] = float(np.median(r.est[-500:, 0]))
+    assert rolls[True] == pytest.approx(40.0, abs=0.3)
+    assert abs(rolls[False] - 40.0) > 20.0

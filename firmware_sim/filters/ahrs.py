@@ -177,7 +177,7 @@ class Ahrs(Filter):
         dt = min(dt, 1.0)
         self._rest(gx, gy, gz, fx, fy, fz, dt)
         wx, wy, wz = gx - self.bias[0], gy - self.bias[1], gz - self.bias[2]
-        speed = getattr(sample, "speed_ms", None)
+        speed = sample.speed_ms
         new_speed = None
         if speed is not None and math.isfinite(float(speed)):
             new_speed = float(speed)

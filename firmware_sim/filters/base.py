@@ -21,6 +21,8 @@ class ImuSample:
     gps_vel: np.ndarray | None = None
     #: how much the IMU readings lag the motion (the BMI160 low-pass group delay), s
     delay_s: float = 0.0
+    #: wheel speed, m/s, on the cycles a reading came (the ECU's wheel-speed frame, a recording's speed column)
+    speed_ms: float | None = None
 
 
 @dataclass(slots=True)

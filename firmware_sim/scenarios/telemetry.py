@@ -54,6 +54,7 @@ GROUPS = {
     "gps": ("vn", "ve", "vd"),
     "temp": ("temp",),
     "truth": ("roll_true", "pitch_true", "yaw_true"),
+    "speed": ("speed",),
 }
 DEFAULT_TEMP_C = 25.0
 TIME_TOLERANCE_S = 1e-6
@@ -100,6 +101,9 @@ class Telemetry(Scenario):
         self.n_fixes = len(self._fix_list)
         self.truth_deg = (np.column_stack([cols[c] for c in GROUPS["truth"]]) if self.has_truth else None)
         self._euler = None if self.truth_deg is None else self.truth_deg * DEG
+        self.has_speed = "speed" in cols
+        #: wheel speed, m/s (NaN on rows without a reading), or None without the column
+        self.speed_ms: np.ndarray | None = cols["speed"] if self.has_speed else None
         self._delivered = -1  # the last row whose fix (if any) has been delivered
 
     # --- replay ---------------------------------------------------------------------------------------------
@@ -136,7 +140,10 @@ class Telemetry(Scenario):
                     gps = self.gps_vel[self._fix_list[k]].copy()
                 self._delivered = i
         mag = None if self.mag_ut is None else self.mag_ut[i].copy()
-        return Readings(self.accel_g[i].copy(), self.gyro_dps[i].copy(), self._temp_list[i], mag, gps, False)
+        r = Readings(self.accel_g[i].copy(), self.gyro_dps[i].copy(), self._temp_list[i], mag, gps, False)
+        if self.speed_ms is not None and math.isfinite(float(self.speed_ms[i])):
+            r.speed_ms = float(self.speed_ms[i])
+        return r
 
     def sample(self, t: float) -> Truth:
         """The recorded reference: Euler angles from the truth columns (NaN without them); the body rates,
@@ -148,7 +155,7 @@ class Telemetry(Scenario):
     # --- writing --------------------------------------------------------------------------------------------
     @staticmethod
     def write(path: str | os.PathLike[str], t: Sequence[float] | np.ndarray, accel_g: Any, gyro_dps: Any,
-              mag: Any = None, gps: Any = None, temp: Any = None, truth_deg: Any = None) -> None:
+              mag: Any = None, gps: Any = None, temp: Any = None, truth_deg: Any = None, speed: Any = None) -> None:
         """Write a telemetry file in the format above. ``t`` (N,); ``accel_g``, ``gyro_dps``, ``mag``,
         ``truth_deg`` (N, 3); ``temp`` (N,); ``gps`` (N, 3) with NaN rows where no fix arrives, or a length-N
         sequence of None / 3-vectors. Floats are written in their shortest round-trip form (exact replay)."""
@@ -165,6 +172,8 @@ class Telemetry(Scenario):
             columns.append((GROUPS["temp"], np.asarray(temp, dtype=float).reshape(n, 1)))
         if truth_deg is not None:
             columns.append((GROUPS["truth"], _nx3(truth_deg, n, "truth_deg")))
+        if speed is not None:
+            columns.append((GROUPS["speed"], np.asarray(speed, dtype=float).reshape(n, 1)))
         header = [name for names, _ in columns for name in names]
         data = np.hstack([block for _, block in columns]).tolist()
         with open(path, "w", newline="", encoding="utf-8") as fh:
@@ -174,9 +183,10 @@ class Telemetry(Scenario):
 
 
 def write_telemetry(path: str | os.PathLike[str], t: Sequence[float] | np.ndarray, accel_g: Any, gyro_dps: Any,
-                    mag: Any = None, gps: Any = None, temp: Any = None, truth_deg: Any = None) -> None:
+                    mag: Any = None, gps: Any = None, temp: Any = None, truth_deg: Any = None, speed: Any = None
+                    ) -> None:
     """``Telemetry.write``."""
-    Telemetry.write(path, t, accel_g, gyro_dps, mag=mag, gps=gps, temp=temp, truth_deg=truth_deg)
+    Telemetry.write(path, t, accel_g, gyro_dps, mag=mag, gps=gps, temp=temp, truth_deg=truth_deg, speed=speed)
 
 
 def _nx3(values: Any, n: int, what: str) -> np.ndarray:
@@ -227,7 +237,7 @@ def _read(path: str) -> dict[str, np.ndarray]:
                                          f"(the {'/'.join(group)} columns come together)")
                 wanted.extend(present)
             gps_cols = [c for c in GROUPS["gps"] if c in index]
-            optional_cells = set(GROUPS["truth"]) | set(gps_cols)
+            optional_cells = set(GROUPS["truth"]) | set(gps_cols) | set(GROUPS["speed"])
             width = len(names)
             values: dict[str, list[float]] = {c: [] for c in wanted}
             prev_t = -math.inf
@@ -249,6 +259,8 @@ def _read(path: str) -> dict[str, np.ndarray]:
                         raise TelemetryError(f"{path}: line {line}: column {c!r}: {what}") from None
                     if c not in GROUPS["truth"] and not math.isfinite(v):
                         raise TelemetryError(f"{path}: line {line}: column {c!r}: {cell!r} is not a finite number")
+                    if c == "speed" and v < 0.0:
+                        raise TelemetryError(f"{path}: line {line}: column 'speed': {cell!r} is negative (m/s)")
                     values[c].append(v)
                 if gps_cols:
                     filled = [not math.isnan(values[c][-1]) for c in gps_cols]

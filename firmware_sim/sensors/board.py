@@ -25,6 +25,8 @@ class Readings:
     imu6: np.ndarray | None = None
     #: the low-pass group delay of the chain that produced the rates (0 when unknown, e.g. a recording)
     delay_s: float = 0.0
+    #: wheel speed, m/s, when a reading came this cycle (a recording's speed column)
+    speed_ms: float | None = None
 
 
 class SensorBoard:
