@@ -358,7 +358,8 @@ class Ekf(Filter):
         +-90 deg is the same attitude as (phi + pi, pi - theta, psi + pi) (ZYX); the covariance follows the
         map's Jacobian, which only flips the sign of the pitch row and column."""
         x = self.x
-        theta = float(x[4])
+        theta = math.remainder(float(x[4]), 2 * math.pi)  # a whole turn of pitch is no rotation (a huge step)
+        x[4] = theta
         if abs(theta) > HALF_PI:
             x[3] = math.remainder(float(x[3]) + math.pi, 2 * math.pi)
             x[4] = math.copysign(math.pi, theta) - theta
