@@ -142,10 +142,6 @@ def run_leg(transport: str, source: str, filter_name: str, pacing: str, steps: i
             node.stop()
 
 
-def _dev(result: PilResult) -> dict[str, dict[str, float]]:
-    return result.deviation()
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=30_000, help="lockstep steps per transport (default 30,000)")
@@ -170,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     nodes: dict[str, np.ndarray] = {}
     for transport in wanted:
         r = run_leg(transport, "ride", args.filter, "lockstep", args.steps)
-        d = _dev(r)
+        d = r.deviation()
         nodes[transport] = r.node
         target = TARGET.get(transport)
         out["lockstep"][transport] = {"steps_per_s": round(r.steps_per_s, 1), "sent": r.sent, "answered": r.answered,
@@ -199,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         n = int(round(args.realtime_s * REAL_TIME_STEPS_S))
         r = run_leg(rt_transport, "sine", args.filter, "realtime", n)
         late_pct = 100.0 * r.late / max(1, r.sent)
-        d = _dev(r)
+        d = r.deviation()
         out["realtime"] = {"transport": rt_transport, "seconds": args.realtime_s, "sent": r.sent,
                            "answered": r.answered, "late": r.late, "late_pct": round(late_pct, 3),
                            "node_status": r.node_status, "deviation_deg": d}

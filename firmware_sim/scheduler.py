@@ -90,13 +90,7 @@ class Scheduler:
         start = clock.now_ns()
         work0 = clock.work_ns()
         self.cycle_start_ns = start
-        task_ns = self.stats.last_task_ns
-        for name, task in self.tasks:
-            t0 = clock.now_ns()
-            task()
-            if self.cost_model is not None:
-                clock.consume_ns(self.cost_model(name))
-            task_ns[name] = clock.now_ns() - t0
+        self._run_tasks()
         end = clock.now_ns()
         work = clock.work_ns() - work0
         st = self.stats
@@ -134,13 +128,9 @@ class Scheduler:
         self.next_tick_ns = None
         self._prev_start_ns = None
 
-    def run_now(self) -> None:
-        """One cycle at once, off the timer grid (the node in pil-lockstep: a cycle per step frame, as fast as the
-        host sends them): the three tasks in order, timed; no deadline, so no overrun. The grid starts again at
-        the next ``run_cycle``."""
+    def _run_tasks(self) -> None:
+        """The three tasks in order, each timed (and charged by the cost model)."""
         clock = self.clock
-        start = clock.now_ns()
-        self.cycle_start_ns = start
         task_ns = self.stats.last_task_ns
         for name, task in self.tasks:
             t0 = clock.now_ns()
@@ -148,6 +138,15 @@ class Scheduler:
             if self.cost_model is not None:
                 clock.consume_ns(self.cost_model(name))
             task_ns[name] = clock.now_ns() - t0
+
+    def run_now(self) -> None:
+        """One cycle at once, off the timer grid (the node in pil-lockstep: a cycle per step frame, as fast as the
+        host sends them): the three tasks in order, timed; no deadline, so no overrun. The grid starts again at
+        the next ``run_cycle``."""
+        clock = self.clock
+        start = clock.now_ns()
+        self.cycle_start_ns = start
+        self._run_tasks()
         st = self.stats
         st.cycles += 1
         st.last_busy_ns = clock.now_ns() - start
