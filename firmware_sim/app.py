@@ -52,6 +52,9 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> 
     p.add_argument("--loop", action="store_true",
                    help="with --telemetry: start the file again after its last row (default: stop at its end)")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
+    p.add_argument("--no-gps", action="store_true",
+                   help="a board without its GPS (and a recording's fixes left out): what the filters do without a "
+                        "fix; the ride still has the ECU's wheel speed (--set wheel-source=off for none)")
     p.add_argument("--gps-degraded", action="store_true",
                    help="GPS noise x10 and dropouts above 40 deg of lean (the thesis' finding)")
     p.add_argument("--mag-field", type=argtypes.vector(3, "numbers N,E,D"), metavar="N,E,D",
@@ -68,7 +71,10 @@ def make_source(args: argparse.Namespace) -> scenarios.Scenario:
     if args.telemetry is not None:
         from firmware_sim.scenarios.telemetry import Telemetry
 
-        return Telemetry(args.telemetry, loop=args.loop)
+        telemetry = Telemetry(args.telemetry, loop=args.loop)
+        if getattr(args, "no_gps", False):
+            telemetry.drop_gps()
+        return telemetry
     if args.loop:
         raise ConfigError("--loop replays a --telemetry file; a generated scenario goes on by itself")
     return scenarios.make(args.scenario or "static", seed=args.seed)
@@ -84,11 +90,14 @@ def make_board(args: argparse.Namespace) -> SensorBoard:
         soft = np.array(args.soft_iron, dtype=float).reshape(3, 3)
         if not np.linalg.det(soft) > 0:
             raise ConfigError("--soft-iron: the matrix must have a positive determinant (a real magnetometer's)")
-    return SensorBoard.default(np.random.default_rng(args.seed), Bmi160Noise.none() if args.no_noise else None,
-                               field_ned=None if args.mag_field is None else np.array(args.mag_field),
-                               hard_iron=None if args.hard_iron is None else np.array(args.hard_iron),
-                               soft_iron=soft, gps_lean_degraded=args.gps_degraded,
-                               gps_sigma=0.0 if args.no_noise else 0.1, mag_sigma=0.0 if args.no_noise else 0.3)
+    board = SensorBoard.default(np.random.default_rng(args.seed), Bmi160Noise.none() if args.no_noise else None,
+                                field_ned=None if args.mag_field is None else np.array(args.mag_field),
+                                hard_iron=None if args.hard_iron is None else np.array(args.hard_iron),
+                                soft_iron=soft, gps_lean_degraded=args.gps_degraded,
+                                gps_sigma=0.0 if args.no_noise else 0.1, mag_sigma=0.0 if args.no_noise else 0.3)
+    if getattr(args, "no_gps", False):
+        board.gps = None
+    return board
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

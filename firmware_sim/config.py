@@ -42,6 +42,9 @@ class Config:
     def set_raw(self, name: str, raw: int) -> None:
         p = params.get(name)
         p.check_raw(int(raw))
+        if p.signal in params.ID_SIGNALS:
+            ids = {**self.raw, p.signal: int(raw)}
+            params.check_ids(ids["CanBaseId"], ids["WheelSpeedId"])
         self.raw[p.signal] = int(raw)
 
     def set(self, name: str, value: float) -> None:

@@ -23,6 +23,9 @@ OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_Status
 PIL_INPUT_NAMES = ("PIL_Accel", "PIL_Gyro", "PIL_Mag", "PIL_Gps", "PIL_Step")
 PIL_OUTPUT_NAMES = ("PIL_Attitude", "PIL_State", "PIL_Filter", "PIL_Bias", "PIL_Status")
 FIXED_NAMES = ("IMU_Config", "SIM_Pins") + PIL_INPUT_NAMES + PIL_OUTPUT_NAMES
+#: the ECU's wheel-speed frame the node listens to (parameter wheel-id moves it)
+WHEEL_SPEED_NAME = "ECU_WheelSpeed"
+WHEEL_SPEED_ID = 0x0F0
 #: the IDs from here up (SIM_Pins 0x7F0, the PIL frames 0x7F1-0x7FC) never move; the output block stays below
 RESERVED_TOP_ID = 0x7F0
 
@@ -54,7 +57,8 @@ class Decoded:
 class Frames:
     """The DBC at a given base ID: encode by message name, decode any received frame."""
 
-    def __init__(self, base_id: int = DBC_BASE_ID, database: Database | None = None) -> None:
+    def __init__(self, base_id: int = DBC_BASE_ID, database: Database | None = None,
+                 wheel_id: int = WHEEL_SPEED_ID) -> None:
         self.db = database if database is not None else dbc.load()
         self._msgs: dict[str, Message] = {m.name: m for m in self.db.messages}
         # the decimals of each scaled integer signal, for rounding decoded values (floats are left as they are)
@@ -73,11 +77,14 @@ class Frames:
             for m in self.db.messages
         }
         self.base_id = DBC_BASE_ID
+        self.wheel_id = int(wheel_id)
         self.set_base(base_id)
 
     # --- IDs -----------------------------------------------------------------------------------------------
-    def set_base(self, base_id: int) -> None:
+    def set_base(self, base_id: int, wheel_id: int | None = None) -> None:
         self.base_id = int(base_id)
+        if wheel_id is not None:
+            self.wheel_id = int(wheel_id)
         self._ids = {name: self.frame_id(name) for name in self._msgs}
         self._by_id = {fid: self._msgs[name] for name, fid in self._ids.items()}
 
@@ -86,6 +93,8 @@ class Frames:
         dbc_id = self._msgs[name].frame_id
         if name in OUTPUT_NAMES:
             return dbc_id - DBC_BASE_ID + self.base_id
+        if name == WHEEL_SPEED_NAME:
+            return self.wheel_id
         return dbc_id
 
     def message(self, name: str) -> Message:

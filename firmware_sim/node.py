@@ -32,7 +32,8 @@ from firmware_sim.errors import ConfigError, StoreError
 from firmware_sim.filters.base import Attitude, ImuSample
 from firmware_sim.filters.ekf import Ekf
 from firmware_sim.filters.supervisor import Supervised
-from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, Frames
+from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames
+from firmware_sim.frames import decode_raw as frames_decode_raw
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
 from firmware_sim.scenarios.base import Truth
@@ -65,6 +66,9 @@ ZERO_SAMPLES = 32
 RX_FIFO_DEPTH = 64
 SEND_TIMEOUT_S = 0.002
 PIN_ID = 0x7F0
+#: the scenario's own wheel speeds (or a recording's speed) come back this long (s) after the last frame on the bus
+WHEEL_TIMEOUT_S = 0.5
+WHEEL_INVALID_RAW = 0xFFFF
 
 
 class Node:
@@ -125,6 +129,13 @@ class Node:
         self._pil_cycle = False
         self._pil_last_outputs: list[can.Message] = []
         self._aiding: deque[tuple[np.ndarray | None, np.ndarray | None]] = deque()
+        #: the ECU's wheel speeds from the bus (front, rear, m/s; NaN: no reading), new since the last cycle
+        self._wheel_rx: tuple[float, float] | None = None
+        self._wheel_rx_ns: int | None = None
+        #: the cycle time (s) of the last wheel-speed frame from the bus
+        self._wheel_bus_t: float | None = None
+        self.wheel_frames = 0
+        self._wheel_source = 1
         self.store_status = "none"
         self.store_write_failed = False
         self.active_bitrate = 0
@@ -162,7 +173,12 @@ class Node:
     def apply_config(self) -> None:
         """Make the RAM configuration effective (all parameters but the bit rate act at once)."""
         cfg = self.config
-        self.frames.set_base(cfg.raw["CanBaseId"])
+        wheel_id = self.frames.wheel_id
+        self.frames.set_base(cfg.raw["CanBaseId"], cfg.raw["WheelSpeedId"])
+        if self.frames.wheel_id != wheel_id:
+            self._install_rx_filters()
+        self._wheel_source = int(cfg.raw["WheelSpeedSource"])
+        self._wheel_crown = float(cfg.value("wheel-crown"))
         rate = float(cfg.value("rate"))
         self.scheduler.period_ns = round(1e9 / rate)
         self._accel_range, self._gyro_range = int(cfg.value("accel-range")), int(cfg.value("gyro-range"))
@@ -248,6 +264,8 @@ class Node:
         self._pil_time_ns = 0
         self._prev_sample_t = None
         self._aiding.clear()
+        self._wheel_rx, self._wheel_bus_t = None, None
+        self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)  # the filter starts again: so does its output
         self.scheduler.restart()
 
     def lockstep(self, msg: can.Message) -> bool:
@@ -288,6 +306,8 @@ class Node:
         elif fid == PIN_ID:
             if len(msg.data) >= 1 and not msg.is_remote_frame:
                 self.set_zero_input(bool(msg.data[0] & 0x01))
+        elif fid == self.frames.wheel_id:
+            self._on_wheel_speed(msg, now)
         elif self.mode == NORMAL or msg.is_remote_frame:
             self.pil.counters.ignored += 1
         elif fid == self._pil_step_id:
@@ -299,6 +319,50 @@ class Node:
                     self.pil.note_step(step)
         else:
             self.pil.accept(msg, self._accel_range, self._gyro_range)
+
+    def _on_wheel_speed(self, msg: can.Message, now: int) -> None:
+        """The ECU's wheel-speed frame (in every mode: the ECU sends it whatever the node does). A frame too short
+        for the DBC layout, or a remote frame, is counted as a receive error and ignored."""
+        if msg.is_remote_frame:
+            return
+        message = self.frames.message(WHEEL_SPEED_NAME)
+        try:
+            raw = frames_decode_raw(message, bytes(msg.data[:message.length]))
+        except Exception:  # cantools' DecodeError (too short) and friends: one bad frame, not a stopped node
+            self.rx_errors += 1
+            return
+        speeds = []
+        for name in ("WheelSpeedFront", "WheelSpeedRear"):
+            value = int(raw[name])
+            speeds.append(math.nan if value == WHEEL_INVALID_RAW
+                          else value * float(message.get_signal_by_name(name).scale) / 3.6)
+        self._wheel_rx = (speeds[0], speeds[1])
+        self._wheel_rx_ns = now
+        self.wheel_frames += 1
+
+    def _speed(self, r: Readings, t: float) -> float | None:
+        """The speed the filters get this cycle (m/s along the body x axis) or None. The ECU's frame from the bus
+        when one came since the last cycle; while the bus had one in the last 0.5 s, nothing else (the bus wins
+        over the scenario's own wheel model); else the scenario's wheel model or the recording's speed column.
+        The wheel of parameter wheel-source (none when off), corrected for the tyre's lean (wheel-crown)."""
+        wheels, self._wheel_rx = self._wheel_rx, None  # each frame's reading counts once
+        source = self._wheel_source
+        if source == 0:
+            return None
+        if wheels is not None:
+            self._wheel_bus_t = t
+        elif self._wheel_bus_t is None or not t - self._wheel_bus_t <= WHEEL_TIMEOUT_S:
+            wheels = r.wheels_ms
+            if wheels is None:
+                return r.speed_ms  # a recording's speed column: a vehicle speed already
+        if wheels is None:
+            return None
+        value = wheels[source - 1]
+        if not math.isfinite(value):
+            return None
+        # a leaned motorcycle tyre rolls on r0 (1 - k (1 - cos phi)): the wheel reads v / that; the roll is the last
+        # output (the correction is 6 % at 50 deg, and the roll a cycle old is within a fraction of a degree)
+        return value * (1.0 - self._wheel_crown * (1.0 - math.cos(self.attitude.roll * DEG)))
 
     def _pil_readings(self) -> tuple[float, Readings | None]:
         accel_range, gyro_range = self._accel_range, self._gyro_range
@@ -357,7 +421,7 @@ class Node:
                 self.truth = sc.sample_mean(t - period, t, k)
             else:
                 self.truth = sc.sample(t)
-            r = self.board.read(self.truth)
+            r = self.board.read(self.truth, wheels=sc.wheels)
         temp = r.temp_c
         phys = r.imu6 if r.imu6 is not None else np.concatenate((r.accel_g, r.gyro_dps))  # [accel g, gyro deg/s]
         if self._tc_active:  # eqs. 3.14-3.15: CompensatedValue(T) = SensorValue - Comp(T)
@@ -377,7 +441,8 @@ class Node:
                     mag, gps = None, None
                 else:
                     mag, gps = self._aiding.popleft()
-        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s, r.speed_ms)
+        speed = self._speed(r, t)
+        self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s, speed)
         self.saturated = r.saturated
 
     def run_filter(self) -> None:
@@ -438,7 +503,11 @@ class Node:
         an empty FIFO."""
         self.port = port
         self._pil_step_id = self.frames.frame_id("PIL_Step")
-        self._rx_ids = {CONFIG_ID, PIN_ID} | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
+        self._install_rx_filters()
+
+    def _install_rx_filters(self) -> None:
+        self._rx_ids = ({CONFIG_ID, PIN_ID, self.frames.wheel_id}
+                        | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES})
         if self.port is None:
             return
         try:

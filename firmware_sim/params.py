@@ -16,9 +16,12 @@ from cantools.database.can import Signal
 
 import dbc
 from firmware_sim.errors import ConfigError
-from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, resolution_digits
+from firmware_sim.frames import (CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, WHEEL_SPEED_ID,
+                                  resolution_digits)
 
 CONFIG_MESSAGE = "IMU_Config"
+#: the parameters that are CAN IDs (written and read as 0x...)
+ID_SIGNALS = ("CanBaseId", "WheelSpeedId")
 
 
 class ParamError(ConfigError):
@@ -36,6 +39,21 @@ def _check_base_id(raw: int) -> None:
     if block[-1] >= RESERVED_TOP_ID:
         raise ParamError(f"base ID 0x{raw:03X} would put an output frame on the reserved IDs 0x{RESERVED_TOP_ID:03X}"
                          f"..0x7FF (SIM_Pins, the PIL frames): at most 0x{RESERVED_TOP_ID - len(OUTPUT_NAMES):03X}")
+
+
+def _check_wheel_id(raw: int) -> None:
+    if raw == CONFIG_ID:
+        raise ParamError("wheel-id 0x0E5 is the reserved configuration ID")
+    if raw >= RESERVED_TOP_ID:
+        raise ParamError(f"wheel-id 0x{raw:03X} is one of the reserved IDs 0x{RESERVED_TOP_ID:03X}..0x7FF (SIM_Pins, "
+                         f"the PIL frames)")
+
+
+def check_ids(base_id: int, wheel_id: int) -> None:
+    """The IDs of two parameters that must not meet: the node's output block and the frame it listens to."""
+    if base_id <= wheel_id < base_id + len(OUTPUT_NAMES):
+        raise ParamError(f"wheel-id 0x{wheel_id:03X} would be one of the node's own output IDs 0x{base_id:03X}.."
+                         f"0x{base_id + len(OUTPUT_NAMES) - 1:03X} (can-id)")
 
 
 @dataclass(frozen=True)
@@ -156,7 +174,7 @@ class Param:
         -1199.99 uT): what `vimu config export` writes and `import` reads back."""
         if raw in self.choices:
             return self.choices[raw]
-        if self.signal == "CanBaseId":
+        if self.signal in ID_SIGNALS:
             return f"0x{raw:03X}" if raw >= 0 else f"-0x{-raw:03X}"
         value = self.from_raw(raw)
         if isinstance(value, float):
@@ -170,7 +188,7 @@ class Param:
     def describe_range(self) -> str:
         if self.choices:
             return "|".join(self.choices.values())
-        if self.signal == "CanBaseId":
+        if self.signal in ID_SIGNALS:
             return f"0x000..0x{int(self.maximum):03X}"
         return f"{self.minimum:g}..{self.maximum:g} {self.unit}".strip()
 
@@ -206,6 +224,11 @@ PARAMS: tuple[Param, ...] = (
     Param("ekf-mag-noise", "EkfMagNoise", 0.3, doc="EKF R: magnetometer noise per axis"),
     Param("ekf-bias", "EkfBiasStates", 3, doc="EKF bias states beyond the thesis"),
     Param("lag-comp", "LagCompensation", 1, doc="advance the angles by the sensor low-pass group delay"),
+    Param("wheel-id", "WheelSpeedId", WHEEL_SPEED_ID, doc="CAN ID of the ECU's wheel-speed frame the node listens to",
+          check=_check_wheel_id),
+    Param("wheel-source", "WheelSpeedSource", 1, doc="which wheel speed of that frame the filters take: off, front, rear"),
+    Param("wheel-crown", "WheelCrownRatio", 0.2, doc="tyre crown radius / rolling radius: the lean correction of the "
+          "wheel speed"),
     Param("ekf-backup", "EkfBackup", 1, doc="what an EKF falls back to: ahrs, or cf as in the thesis (4.1)"),
     Param("mode", "Mode", 0, doc="readings from the sensors (normal) or the PIL frames (pil-lockstep, pil-realtime)",
           persist=False),

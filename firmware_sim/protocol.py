@@ -168,11 +168,10 @@ class ConfigServer:
                 return self._reply(command, "Locked", 1, {p.signal: current})
             raw = int(req[p.signal])
             try:
-                p.check_raw(raw)
+                dev.config.set_raw(p.name, raw)  # checked: its range, and against the others (the IDs)
             except ParamError as exc:
                 log.info("NACK %s: %s", name, exc)
                 return self._reply(command, exc.reason, 1, {p.signal: current})
-            dev.config.raw[p.signal] = raw
             dev.apply_config()
             self._touch(now_ns)
             return self._reply(command, write=1, values={p.signal: raw})

@@ -72,7 +72,7 @@ class HostSensors:
     def __init__(self, source: Scenario, config: Config, seed: int = 0, noise: Bmi160Noise | None = None,
                  board: SensorBoard | None = None) -> None:
         self.source = source
-        self.frames = Frames()
+        self.frames = Frames(wheel_id=int(config.raw["WheelSpeedId"]))
         self.accel_range = int(config.value("accel-range"))
         self.gyro_range = int(config.value("gyro-range"))
         self.rate_hz = float(config.value("rate"))
@@ -90,6 +90,7 @@ class HostSensors:
         low = k & 0xFF
         sc = self.source
         truth_deg = None
+        wheels = None
         if sc.recorded:
             r = sc.readings(t)
             accel = _registers(r.accel_g, ACCEL_LSB_PER_G[self.accel_range])
@@ -114,6 +115,8 @@ class HostSensors:
             mag = None if self.board.mag is None else \
                 [max(int(v), -SATURATED_LSB) for v in self.board.mag.read_lsb(truth)]
             gps = None if self.board.gps is None else self.board.gps.read(truth)
+            if sc.wheels and self.board.wheels is not None:  # the ECU's wheel-speed frame, as it sends it
+                wheels = self.board.wheels.read(truth)
             e = truth.euler
             truth_deg = np.array([wrap_deg(e[0] * RAD), e[1] * RAD, wrap_deg(e[2] * RAD)])
         out = [
@@ -128,6 +131,9 @@ class HostSensors:
         if gps is not None:
             out.append(f.encode("PIL_Gps", {"PilVelN": float(gps[0]), "PilVelE": float(gps[1]),
                                             "PilVelD": float(gps[2]), "PilGpsValid": 1, "PilGpsStep": low}))
+        if wheels is not None:
+            out.append(f.encode("ECU_WheelSpeed", {"WheelSpeedFront": wheels[0] * 3.6,
+                                                   "WheelSpeedRear": wheels[1] * 3.6}))
         out.append(f.encode("PIL_Step", {"PilStep": k & 0xFFFF, "PilDt": self.dt_ns * 1e-9,
                                          "PilTemp": max(min(temp_lsb, 32767), -32768)}))
         return out, truth_deg

@@ -23,7 +23,8 @@ Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``
    ``q6 = q_acc (x) q_gyr``.
 
 3. **Rest and gyro bias**: at rest (the gyro within 2 deg/s and the accelerometer within 0.05 g of their 1 s means,
-   for ``rest_s`` = 1.5 s) the bias follows the low-passed gyro with a 1 s time constant (a rest is the one time the
+   the rates under 3 deg/s, the specific force within 0.02 g of 1 g and no speed, for ``rest_s`` = 1.5 s: a long
+   steady corner is as steady as a rest, but it turns, reads 1/cos(lean) g and moves) the bias follows the low-passed gyro with a 1 s time constant (a rest is the one time the
    gyro reads its bias alone).
 
 4. **Heading from the magnetometer, heading only**: the field in the 6D frame, ``m6 = q6 m q6*``, gives an azimuth;
@@ -35,8 +36,9 @@ Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``
 
 5. **Centripetal compensation** (the motorbike: in a balanced turn the accelerometer reads no lean): with the speed
    ``v`` along the body x axis, the linear acceleration of the turn is ``a_c = omega x (v, 0, 0)``, and the gravity
-   direction is ``u = -f + a_c / g0``. The speed comes from the GPS (the horizontal speed of the last fix) or from a
-   wheel-speed frame (``ImuSample.speed_ms``), the latter first.
+   direction is ``u = -f + a_c / g0``, with ``dv/dt`` along x added for braking and drive. The speed comes from
+   the GPS (the horizontal speed of the last fix) or, without a fix, from the ECU's wheel-speed frame
+   (``ImuSample.speed_ms``); a reading is held for ``SPEED_HOLD_S``, then the compensation stops.
 
 Outputs: ZYX Euler angles of ``q`` (roll positive right side down, pitch nose up, yaw clockwise from north);
 ``valid`` from the first sample on.
@@ -49,6 +51,15 @@ from firmware_sim.filters.base import Attitude, Filter, ImuSample
 from firmware_sim.units import DEG, G0, RAD
 
 Quat = tuple[float, float, float, float]
+#: a rest: rates below the gyro's zero-rate offset (BMI160 datasheet: +-3 deg/s), |f| within 0.02 g of 1 g (a
+#: balanced turn at 11 deg of lean reads 1.02 g), no speed above 0.5 m/s
+REST_MAX_RATE = 3.0 * DEG
+REST_NORM_TOL_G = 0.02
+REST_MAX_SPEED = 0.5
+#: a speed reading is used this long after it came (a wheel-speed frame at 50 Hz, a GPS fix at 10 Hz), then none
+SPEED_HOLD_S = 1.0
+#: the GPS's speed is used while its last fix is younger than this (10 Hz fixes: three missed), then the wheel's
+GPS_STALE_S = 0.3
 
 
 def qmul(a: Quat, b: Quat) -> Quat:
@@ -163,6 +174,7 @@ class Ahrs(Filter):
         self.at_rest = False
         self.speed_ms: float | None = None
         self._speed_t: float | None = None
+        self._speed_source: str | None = None
         self.accel_long = 0.0
         self.mag_disturbed = 0
         self._started = False
@@ -175,20 +187,9 @@ class Ahrs(Filter):
         if not all(math.isfinite(v) for v in (fx, fy, fz, gx, gy, gz)) or not dt > 0.0 or not math.isfinite(dt):
             return self.attitude()  # nothing usable this cycle: hold
         dt = min(dt, 1.0)
+        self._update_speed(sample)
         self._rest(gx, gy, gz, fx, fy, fz, dt)
         wx, wy, wz = gx - self.bias[0], gy - self.bias[1], gz - self.bias[2]
-        speed = sample.speed_ms
-        new_speed = None
-        if speed is not None and math.isfinite(float(speed)):
-            new_speed = float(speed)
-        elif sample.gps_vel is not None:
-            vel = sample.gps_vel
-            new_speed = math.hypot(float(vel[0]), float(vel[1]))
-        if new_speed is not None and math.isfinite(new_speed):
-            if self.speed_ms is not None and self._speed_t is not None and sample.t - self._speed_t > 0.0:
-                # the longitudinal acceleration between two speed readings (braking, accelerating)
-                self.accel_long = (new_speed - self.speed_ms) / (sample.t - self._speed_t)
-            self.speed_ms, self._speed_t = new_speed, sample.t
         ux, uy, uz = -fx, -fy, -fz
         if self.speed_ms:  # the linear acceleration of the ride, dv/dt x + omega x (v, 0, 0), in g
             v = self.speed_ms / G0
@@ -222,6 +223,31 @@ class Ahrs(Filter):
             self._mag(sample.mag_ut, dt)
         return self.attitude()
 
+    def _update_speed(self, sample: ImuSample) -> None:
+        """The speed along the body x axis and its rate: the GPS's horizontal speed while it has a fix (ground
+        speed, 0.1 m/s), else a wheel-speed reading (at 50 deg of lean a motorcycle tyre rolls on a smaller radius
+        and the wheel reads about 6 % high: the second choice) once no fix came for ``GPS_STALE_S``. The last
+        reading is held for ``SPEED_HOLD_S``, then the compensation stops. The rate is the difference of two
+        readings of one source."""
+        new, source = None, None
+        speed = sample.speed_ms
+        if sample.gps_vel is not None:
+            vel = sample.gps_vel
+            new, source = math.hypot(float(vel[0]), float(vel[1])), "gps"
+        elif speed is not None and math.isfinite(float(speed)) and (
+                self._speed_source != "gps" or self._speed_t is None or sample.t - self._speed_t > GPS_STALE_S):
+            new, source = float(speed), "wheel"
+        if new is not None and math.isfinite(new):
+            if (self.speed_ms is not None and self._speed_t is not None and source == self._speed_source
+                    and sample.t - self._speed_t > 0.0):
+                # noisy (0.1 m/s over 0.1 s is 1.4 m/s^2), but the inclination's low-pass averages it; a low-pass
+                # here would add a lag the braking shows as pitch error
+                self.accel_long = (new - self.speed_ms) / (sample.t - self._speed_t)
+            self.speed_ms, self._speed_t, self._speed_source = new, sample.t, source
+        elif self._speed_t is not None and sample.t - self._speed_t > SPEED_HOLD_S:
+            self.speed_ms, self._speed_t, self._speed_source = None, None, None
+            self.accel_long = 0.0
+
     def _rest(self, gx: float, gy: float, gz: float, fx: float, fy: float, fz: float, dt: float) -> None:
         """Rest detection and, at rest, the gyro bias."""
         k = min(1.0, dt / 1.0)
@@ -235,7 +261,12 @@ class Ahrs(Filter):
             la[i] += k * (a[i] - la[i])
         dg = math.sqrt(sum((g[i] - lg[i]) ** 2 for i in range(3)))
         da = math.sqrt(sum((a[i] - la[i]) ** 2 for i in range(3)))
-        still = dg < 2.0 * DEG and da < 0.05 and math.sqrt(sum(v * v for v in g)) < 10.0 * DEG
+        # a steady corner is steady too: its rates and specific force hold for seconds. What tells a rest from it:
+        # the rates within the gyro's offset (BMI160: +-3 deg/s), a specific force of 1 g (a balanced turn at phi
+        # reads 1/cos phi), and no speed when one is known
+        norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        still = (dg < 2.0 * DEG and da < 0.05 and math.sqrt(sum(v * v for v in g)) < REST_MAX_RATE
+                 and abs(norm - 1.0) < REST_NORM_TOL_G and not (self.speed_ms or 0.0) > REST_MAX_SPEED)
         self._rest_t = self._rest_t + dt if still else 0.0
         self.at_rest = self._rest_t >= self.rest_s
         if self.at_rest:

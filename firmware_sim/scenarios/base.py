@@ -48,6 +48,8 @@ class Scenario(ABC):
     duration: float | None = None
     #: True for a recording (telemetry): it has readings, not a motion model
     recorded: bool = False
+    #: True for a vehicle on wheels (the ride): the ECU reports its wheel speeds (``ECU_WheelSpeed``)
+    wheels: bool = False
     #: the highest frequency in the motion, Hz, when it may exceed the loop's Nyquist (None: it does not)
     bandwidth_hz: float | None = None
 

@@ -168,6 +168,7 @@ class Ride(Scenario):
     """
 
     name = "ride"
+    wheels = True
     duration: float
 
     def __init__(self, seed: int = 0, duration: float = 120.0, dt: float = 0.001, pitch_per_g_deg: float = 0.5,

@@ -124,6 +124,12 @@ class Telemetry(Scenario):
                 t = 0.0
         return max(0, bisect.bisect_right(self._t_list, t + TIME_TOLERANCE_S) - 1)
 
+    def drop_gps(self) -> None:
+        """Replay as if the board had no GPS (``--no-gps``): the file's fixes are not delivered."""
+        self.gps_vel, self.has_gps = None, False
+        self.fix_rows = np.zeros(0, dtype=int)
+        self._fix_list, self.n_fixes = [], 0
+
     def rewind(self) -> None:
         """Deliver the GPS fixes again from the start."""
         self._delivered = -1

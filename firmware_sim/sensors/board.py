@@ -9,6 +9,7 @@ from firmware_sim.scenarios.base import Truth
 from firmware_sim.sensors.bm1422 import Bm1422
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
 from firmware_sim.sensors.gps import Gps
+from firmware_sim.sensors.wheel import WheelSpeed
 
 
 @dataclass(slots=True)
@@ -27,14 +28,18 @@ class Readings:
     delay_s: float = 0.0
     #: wheel speed, m/s, when a reading came this cycle (a recording's speed column)
     speed_ms: float | None = None
+    #: the ECU's wheel speeds (front, rear), m/s, when its frame came this cycle (a scenario on wheels)
+    wheels_ms: tuple[float, float] | None = None
 
 
 class SensorBoard:
     def __init__(self, rng: np.random.Generator, noise: Bmi160Noise | None = None, mag: Bm1422 | None = None,
-                 gps: Gps | None = None) -> None:
+                 gps: Gps | None = None, wheels: WheelSpeed | None = None) -> None:
         self.imu = Bmi160(rng, noise if noise is not None else Bmi160Noise())
         self.mag = mag
         self.gps = gps
+        #: the bike's wheel-speed sensors as the ECU reports them (read for a scenario on wheels)
+        self.wheels = wheels
 
     @classmethod
     def default(cls, rng: np.random.Generator, noise: Bmi160Noise | None = None, gps_sigma: float = 0.1,
@@ -51,16 +56,22 @@ class SensorBoard:
         board.mag = Bm1422(rng, hard_iron=np.zeros(3) if hard_iron is None else np.asarray(hard_iron, float),
                            white_ut=mag_sigma, **kw)  # type: ignore[arg-type]
         board.gps = Gps(rng, vel_sigma=gps_sigma, lean_degraded=gps_lean_degraded)
+        ideal = noise == Bmi160Noise.none()
+        # a stream of its own (spawned: the board's other draws stay as they were without wheels)
+        board.wheels = WheelSpeed(rng.spawn(1)[0], scale_sigma=0.0 if ideal else 0.005,
+                                  noise_ms=0.0 if ideal else 0.02)
         return board
 
-    def read(self, truth: Truth) -> Readings:
+    def read(self, truth: Truth, wheels: bool = False) -> Readings:
+        """One cycle's readings; ``wheels``: the scenario is a vehicle on wheels (its ECU's wheel speeds too)."""
         reading = self.imu.read(truth)
         phys = self.imu.physical(reading)
         return Readings(
             accel_g=phys[:3], gyro_dps=phys[3:], temp_c=self.imu.temperature_c(reading),
             mag_ut=self.mag.read(truth) if self.mag is not None else None,
             gps_vel=self.gps.read(truth) if self.gps is not None else None,
-            saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys, delay_s=self.imu.gyro_delay_s)
+            saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys, delay_s=self.imu.gyro_delay_s,
+            wheels_ms=self.wheels.read(truth) if wheels and self.wheels is not None else None)
 
 
 def clip_to_ranges(r: Readings, accel_range: int, gyro_range: int) -> Readings:
