@@ -21,7 +21,6 @@ import gzip
 import json
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -61,20 +60,18 @@ def inclination_rmse(est_down: np.ndarray, true_down: np.ndarray, movement: np.n
     return float(math.sqrt(float(np.mean(err * err)))) if len(err) else math.nan
 
 
-def load(path: Path, tmp: Path) -> tuple[Path, dict[str, np.ndarray]]:
-    """The trial decompressed (the telemetry reader takes plain CSV) and its extra columns."""
-    out = tmp / path.name.removesuffix(".gz")
+def load(path: Path) -> dict[str, np.ndarray]:
+    """The trial's columns, the extra ones (movement, the reference quaternion) included; the telemetry reader
+    takes the .csv.gz itself."""
     with gzip.open(path, "rt", newline="") as src:
-        text = src.read()
-    out.write_text(text)
-    rows = list(csv.DictReader(text.splitlines()))
+        rows = list(csv.DictReader(src))
 
     def col(name: str) -> np.ndarray:
         return np.array([float(r[name]) if r[name] not in ("", None) else math.nan for r in rows])
 
     cols = {k: col(k) for k in ("movement", "qw", "qx", "qy", "qz", "ax", "ay", "az", "gx", "gy", "gz",
                                 "mx", "my", "mz")}
-    return out, cols
+    return cols
 
 
 def run_vqf(cols: dict[str, np.ndarray]) -> np.ndarray | None:
@@ -104,33 +101,32 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     table: dict[str, dict[str, Any]] = {}
     speed: dict[str, list[float]] = {n: [] for n in names}
-    with tempfile.TemporaryDirectory(prefix="vimu-broad-") as tmpdir:
-        for path in paths:
-            trial = path.name.removesuffix(".csv.gz")
-            csv_path, cols = load(path, Path(tmpdir))
-            true_down = down_from_quat(np.column_stack([cols[k] for k in ("qw", "qx", "qy", "qz")]))
-            row: dict[str, Any] = {}
-            vqf_down = run_vqf(cols)
-            row["vqf"] = inclination_rmse(vqf_down, true_down, cols["movement"]) if vqf_down is not None else None
-            for name in names:
-                cfg = Config()
-                cfg.set("gyro-range", 2000)
-                cfg.set("accel-range", 16)
-                for axis, value in zip("ned", FIELDS[trial[:2]]):
-                    cfg.set(f"mag-field-{axis}", value)
-                try:
-                    node = make_node(Telemetry(csv_path), name, config=cfg)
-                    t0 = time.perf_counter()
-                    res = run(node, Telemetry(csv_path).duration)
-                    speed[name].append(len(res.t) / (time.perf_counter() - t0))
-                    n = min(len(res.est), len(true_down))
-                    est = res.est[:n]
-                    nan = int(np.sum(~np.all(np.isfinite(est), axis=1)))
-                    row[name] = {"rmse": inclination_rmse(down_from_euler(est), true_down[:n], cols["movement"][:n]),
-                                 "nan_rows": nan, "fallback_share": float(np.mean(res.fallback))}
-                except Exception as exc:  # a crash is a figure here
-                    row[name] = {"error": f"{type(exc).__name__}: {exc}"}
-            table[trial] = row
+    for path in paths:
+        trial = path.name.removesuffix(".csv.gz")
+        cols = load(path)
+        true_down = down_from_quat(np.column_stack([cols[k] for k in ("qw", "qx", "qy", "qz")]))
+        row: dict[str, Any] = {}
+        vqf_down = run_vqf(cols)
+        row["vqf"] = inclination_rmse(vqf_down, true_down, cols["movement"]) if vqf_down is not None else None
+        for name in names:
+            cfg = Config()
+            cfg.set("gyro-range", 2000)
+            cfg.set("accel-range", 16)
+            for axis, value in zip("ned", FIELDS[trial[:2]]):
+                cfg.set(f"mag-field-{axis}", value)
+            try:
+                node = make_node(Telemetry(path), name, config=cfg)
+                t0 = time.perf_counter()
+                res = run(node, Telemetry(path).duration)
+                speed[name].append(len(res.t) / (time.perf_counter() - t0))
+                n = min(len(res.est), len(true_down))
+                est = res.est[:n]
+                nan = int(np.sum(~np.all(np.isfinite(est), axis=1)))
+                row[name] = {"rmse": inclination_rmse(down_from_euler(est), true_down[:n], cols["movement"][:n]),
+                             "nan_rows": nan, "fallback_share": float(np.mean(res.fallback))}
+            except Exception as exc:  # a crash is a figure here
+                row[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        table[trial] = row
     vqf_ok = all(r["vqf"] is not None for r in table.values())
     print("Inclination RMSE over the motion phases, deg (ratio to VQF); BROAD trials as vimu telemetry")
     head = f"  {'trial':<36}" + ("  VQF 2.1.2" if vqf_ok else "") + "".join(f"  {n:>16}" for n in names)

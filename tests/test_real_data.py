@@ -2,7 +2,6 @@
 no crash, no NaN, and no worse than the thesis' CF where the motion is slow. Skipped without the shared data."""
 from __future__ import annotations
 
-import gzip
 from pathlib import Path
 
 import numpy as np
@@ -19,18 +18,11 @@ SECONDS = 200.0  # whole trials (about 190 s): the EKF crashed 150 s into trial 
 
 
 @pytest.fixture(scope="module")
-def trials(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+def trials() -> list[Path]:
+    """The trials' .csv.gz files: the telemetry reader decompresses them itself."""
     if not TRIALS:
         pytest.skip(f"no BROAD trials in {DATA}")
-    out = tmp_path_factory.mktemp("broad")
-    paths = []
-    for src in TRIALS:
-        dst = out / src.name.removesuffix(".gz")
-        with gzip.open(src, "rt", newline="") as fh:
-            lines = fh.read().splitlines(keepends=True)
-        dst.write_text("".join(lines[: int(SECONDS * 100) + 1]))
-        paths.append(dst)
-    return paths
+    return TRIALS
 
 
 @pytest.mark.parametrize("name", list(filters.CODES))
@@ -41,7 +33,7 @@ def test_every_filter_runs_every_trial_finite(trials: list[Path], name: str, ran
         cfg.set("accel-range", ranges[0])
         cfg.set("gyro-range", ranges[1])
         scenario = Telemetry(path)
-        res = run(make_node(scenario, name, config=cfg), scenario.duration)
+        res = run(make_node(scenario, name, config=cfg), min(scenario.duration, SECONDS))
         assert len(res.t) >= min(SECONDS * 100, scenario.n) - 2, path.name
         assert np.all(np.isfinite(res.est)), f"{name} on {path.name}: non-finite angles"
         assert np.all(np.abs(res.est[:, 1]) <= 90.0 + 1e-9) and np.all(np.abs(res.est[:, [0, 2]]) <= 180.0)

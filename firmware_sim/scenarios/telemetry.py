@@ -1,6 +1,7 @@
 """Replay of recorded board readings from a CSV file (a recorded scenario: ``recorded = True``).
 
-Format: a header row, then one row per 10 ms sample; columns in any order, names matched without surrounding
+Format: a CSV file, plain or gzip-compressed (``.csv.gz``, recognised by its magic bytes whatever its name): a
+header row, then one row per 10 ms sample; columns in any order, names matched without surrounding
 blanks and case, unknown columns ignored.
 
 ========================  ========================================================================  ==========
@@ -34,9 +35,12 @@ from __future__ import annotations
 
 import bisect
 import csv
+import gzip
+import io
 import math
 import os
-from typing import Any, Iterable, Iterator, Sequence
+import zlib
+from typing import IO, Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -45,7 +49,7 @@ from firmware_sim.scenarios.base import Scenario, Truth
 from firmware_sim.sensors.board import Readings
 from firmware_sim.units import DEG
 
-__all__ = ["Telemetry", "write_telemetry", "REQUIRED", "GROUPS"]
+__all__ = ["Telemetry", "write_telemetry", "open_text", "open_for_writing", "REQUIRED", "GROUPS"]
 
 REQUIRED = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 #: optional column groups (all or none), in the order the writer puts them
@@ -59,6 +63,9 @@ GROUPS = {
 DEFAULT_TEMP_C = 25.0
 TIME_TOLERANCE_S = 1e-6
 _NAN3 = np.full(3, np.nan)
+GZIP_MAGIC = b"\x1f\x8b"
+#: what a damaged or cut gzip stream raises while it is read
+GZIP_ERRORS = (gzip.BadGzipFile, EOFError, zlib.error)
 
 
 class Telemetry(Scenario):
@@ -176,7 +183,7 @@ class Telemetry(Scenario):
             columns.append((GROUPS["speed"], np.asarray(speed, dtype=float).reshape(n, 1)))
         header = [name for names, _ in columns for name in names]
         data = np.hstack([block for _, block in columns]).tolist()
-        with open(path, "w", newline="", encoding="utf-8") as fh:
+        with open_for_writing(path) as fh:
             w = csv.writer(fh, lineterminator="\n")
             w.writerow(header)
             w.writerows([["" if v != v else repr(v) for v in row] for row in data])
@@ -205,10 +212,28 @@ def _gps_rows(gps: Any, n: int) -> np.ndarray:
     return np.array([_NAN3 if r is None else np.asarray(r, dtype=float).reshape(3) for r in rows])
 
 
+def open_text(path: str | os.PathLike[str]) -> IO[str]:
+    """A CSV file opened for reading as text (UTF-8, a BOM skipped), decompressed on the fly when it starts with
+    gzip's magic bytes. Raises ``OSError`` when it cannot be opened; a damaged gzip stream raises one of
+    ``GZIP_ERRORS`` while it is read."""
+    with open(path, "rb") as probe:
+        magic = probe.read(2)
+    if magic == GZIP_MAGIC:
+        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8-sig", newline="")
+    return open(path, newline="", encoding="utf-8-sig")
+
+
+def open_for_writing(path: str | os.PathLike[str]) -> IO[str]:
+    """A text file for CSV output: gzip-compressed when its name ends in ``.gz``."""
+    if os.fspath(path).lower().endswith(".gz"):
+        return io.TextIOWrapper(gzip.open(path, "wb"), encoding="utf-8", newline="")
+    return open(path, "w", newline="", encoding="utf-8")
+
+
 def _read(path: str) -> dict[str, np.ndarray]:
     """The known columns of a telemetry file as float arrays (NaN for the empty GPS and truth cells)."""
     try:
-        fh = open(path, newline="", encoding="utf-8-sig")
+        fh = open_text(path)
     except OSError as exc:
         raise TelemetryError(f"{path}: cannot read telemetry: {exc.strerror or exc}") from exc
     with fh:
@@ -277,9 +302,19 @@ def _read(path: str) -> dict[str, np.ndarray]:
             raise TelemetryError(f"{path}: line {reader.line_num}: {exc}") from None
         except UnicodeDecodeError as exc:
             raise TelemetryError(f"{path}: not a text file ({exc.reason})") from None
+        except GZIP_ERRORS as exc:
+            raise TelemetryError(f"{path}: line {reader.line_num + 1}: corrupt gzip stream "
+                                 f"({_gzip_problem(exc)})") from None
     if not values["t"]:
         raise TelemetryError(f"{path}: no data rows after the header")
     return {c: np.array(v, dtype=float) for c, v in values.items()}
+
+
+def _gzip_problem(exc: BaseException) -> str:
+    """A gzip read error in a few words."""
+    if isinstance(exc, EOFError):
+        return "the file ends before the end of the compressed stream: cut short?"
+    return str(exc) or type(exc).__name__
 
 
 def _nonblank(reader: Iterable[list[str]]) -> Iterator[list[str]]:
