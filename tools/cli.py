@@ -8,9 +8,11 @@ import traceback
 from typing import Any, Sequence
 
 from firmware_sim import __version__, argtypes
-from tools import calibrate, config, monitor, observability, pil, run, simulate, send, record, replay, decode, plot
+from tools import (calibrate, config, monitor, observability, pil, run, simulate, send, record, replay, decode, plot,
+                   telemetry)
 
-SUBCOMMANDS = (run, config, simulate, pil, calibrate, observability, monitor, send, record, replay, decode, plot)
+SUBCOMMANDS = (run, config, simulate, pil, calibrate, observability, monitor, send, record, replay, decode, plot,
+               telemetry)
 
 
 def build_parser() -> argparse.ArgumentParser:
