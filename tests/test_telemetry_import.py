@@ -373,3 +373,23 @@ def test_header_less_file_by_column_numbers(tmp_path: Path, capsys: pytest.Captu
     assert rc == 0, err
     tel = Telemetry(out)
     assert tel.n == 3 and list(tel.gyro_dps[:, 2]) == [0.0, 5.0, 10.0] and list(tel.accel_g[0]) == [0.0, 0.0, -1.0]
+
+
+def test_the_readme_example_runs_as_written(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """README's "Importing your own logs" commands, on a FLU phone log in ms, m/s^2 and rad/s."""
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = text.split("**Importing your own logs**", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    commands = [shlex.split(c) for c in block.replace("\\\n", " ").splitlines() if c.startswith("vimu ")]
+    assert [c[1] for c in commands] == ["telemetry", "simulate"]
+    log = foreign_log(tmp_path / "log.csv", A_FLU)
+    (tmp_path / "phone.csv").write_text(log.read_text().replace("time_ms", "time"))
+    monkeypatch.chdir(tmp_path)
+    for argv in commands:
+        rc, _, err = vimu(capsys, *argv[1:])
+        assert rc == 0, (argv, err)
+    tel = Telemetry(tmp_path / "phone.csv.gz")
+    assert math.degrees(accel_angles(*tel.accel_g[0])[0]) == pytest.approx(ROLL, abs=1e-4)
+    assert (tmp_path / "phone_est.csv").stat().st_size > 100
