@@ -131,17 +131,46 @@ def test_without_the_axis_mapping_the_tilt_is_wrong(tmp_path: Path, capsys: pyte
 def test_gravity_sign_and_other_units(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     frd = at_rest_frd(50)
     g = -frd["accel"] * 1000.0  # gravity, mg, FRD
-    rows = [[k * 10_000_000, *g[k], *(frd["gyro"][k] * 1000.0), 3.6 * 12.5, ""] for k in range(50)]
-    src = write_csv(tmp_path / "g.csv", ["t", "ax", "ay", "az", "gx", "gy", "gz", "speed", "empty"], rows)
+    t0 = 1_700_000_000_000_000_000  # ns since 1970: kept exact relative to the first row
+    rows = [[t0 + k * 10_000_000, *g[k], *(frd["gyro"][k] * 1000.0), 3.6 * 12.5, "", ROLL * DEG, PITCH * DEG, ""]
+            for k in range(50)]
+    src = write_csv(tmp_path / "g.csv", ["t", "ax", "ay", "az", "gx", "gy", "gz", "speed", "empty", "roll", "pitch",
+                                         "yaw"], rows)
     out = tmp_path / "o.csv"
     rc, _, err = vimu(capsys, "telemetry", "convert", str(src), "-o", str(out), "--units",
-                      "t=ns,accel=mg,gyro=mdps,speed=km/h", "--accel-sign", "gravity")
+                      "t=ns,accel=mg,gyro=mdps,speed=km/h,angles=rad", "--accel-sign", "gravity",
+                      "--columns", "roll=roll,pitch=pitch,yaw=yaw")
     assert rc == 0, err
     tel = Telemetry(out)
     assert tel.n == 50 and tel.speed_ms is not None
     np.testing.assert_allclose(tel.accel_g, frd["accel"], atol=1e-7)
     np.testing.assert_allclose(tel.gyro_dps, frd["gyro"], atol=1e-6)
     np.testing.assert_allclose(tel.speed_ms, 12.5)
+    np.testing.assert_allclose(tel.t_rel, np.arange(50) * 0.01, atol=1e-12)
+    assert tel.truth_deg is not None and np.isnan(tel.truth_deg[:, 2]).all()  # an empty cell: unknown
+    np.testing.assert_allclose(tel.truth_deg[:, :2], np.tile([ROLL, PITCH], (50, 1)), atol=1e-6)
+
+
+def test_mag_axes_and_left_handed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A magnetometer whose axes differ from the IMU's (x, y swapped, z negated: ENU-like, as an AK8963 beside an
+    MPU6500), and a left-handed mapping accepted only when told."""
+    frd = at_rest_frd(20)
+    mag_in = frd["mag"] @ A_ENU
+    rows = [[k * 0.01, *frd["accel"][k], *frd["gyro"][k], *mag_in[k]] for k in range(20)]
+    src = write_csv(tmp_path / "m.csv", ["t", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz"], rows)
+    out = tmp_path / "o.csv"
+    rc, _, err = vimu(capsys, "telemetry", "import", str(src), "-o", str(out), "--mag-axes", "ENU")
+    assert rc == 0, err
+    tel = Telemetry(out)
+    assert tel.mag_ut is not None
+    np.testing.assert_allclose(tel.mag_ut, frd["mag"], atol=1e-4)
+    np.testing.assert_allclose(tel.accel_g, frd["accel"], atol=1e-6)
+    rc, _, err = vimu(capsys, "telemetry", "import", str(src), "-o", str(out), "--mag-axes", "x=y,y=x,z=z")
+    assert_one_line_error(rc, err, "--mag-axes", "left-handed")
+    rc, _, err = vimu(capsys, "telemetry", "import", str(src), "-o", str(out), "--mag-axes", "x=y,y=x,z=z",
+                      "--left-handed")
+    assert rc == 0, err
+    assert Telemetry(out).mag_ut[0, 2] == pytest.approx(mag_in[0, 2], abs=1e-4)  # type: ignore[index]
 
 
 def test_axes_parsing() -> None:

@@ -51,7 +51,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Callable, Iterator
+from typing import IO, Any, Iterator
 
 import numpy as np
 
@@ -328,20 +328,31 @@ def _detect_delimiter(line: str) -> str:
     return best if counts[best] else ","
 
 
-def _progress(path: Path) -> Callable[[int], None] | None:
-    """A row counter on stderr for a large file read at a terminal (tqdm), else None."""
-    try:
-        large = path.stat().st_size >= LARGE_FILE_BYTES
-    except OSError:
-        return None
-    if not (large and sys.stderr.isatty()):
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        return None
-    bar = tqdm(unit=" rows", desc="import", file=sys.stderr, leave=False)
-    return bar.update
+class _Progress:
+    """Rows read, on stderr (tqdm), for a large file read at a terminal; else nothing."""
+
+    STEP = 10_000
+
+    def __init__(self, path: Path) -> None:
+        self._bar: Any = None
+        try:
+            large = path.stat().st_size >= LARGE_FILE_BYTES
+        except OSError:
+            return
+        if large and sys.stderr.isatty():
+            try:
+                from tqdm import tqdm
+            except ImportError:
+                return
+            self._bar = tqdm(unit=" rows", desc="import", file=sys.stderr, leave=False)
+
+    def __call__(self, rows: int) -> None:
+        if self._bar is not None and rows % self.STEP == 0:
+            self._bar.update(self.STEP)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
 
 
 def read_log(path: Path, mapping: dict[str, str], delim: str | None = None, no_header: bool = False) -> RawLog:
@@ -378,7 +389,7 @@ def read_log(path: Path, mapping: dict[str, str], delim: str | None = None, no_h
             t0: int | float | None = None
             prev = -math.inf
             need = max(index.values()) + 1
-            update = _progress(path)
+            progress = _Progress(path)
             for row in reader:
                 line = lines.line
                 if len(row) < need:
@@ -410,8 +421,8 @@ def read_log(path: Path, mapping: dict[str, str], delim: str | None = None, no_h
                                        f"a finite number")
                     cols[k].append(v)
                 line_list.append(line)
-                if update is not None and len(t_list) % 10_000 == 0:
-                    update(10_000)
+                progress(len(line_list))
+            progress.close()
     except csv.Error as exc:
         raise BadInput(f"{path}: line {lines.line}: {exc}") from None
     except UnicodeDecodeError as exc:
