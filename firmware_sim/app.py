@@ -12,7 +12,7 @@ from typing import Sequence
 import can
 import numpy as np
 
-from firmware_sim import argtypes, scenarios
+from firmware_sim import argtypes, params, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus
 from firmware_sim.clock import RealClock, VirtualClock
 from firmware_sim.config import Config
@@ -31,16 +31,24 @@ PROG = "vimu run"
 
 
 def add_config_arguments(p: argparse.ArgumentParser) -> None:
-    """--set NAME=VALUE: the board's configuration for this run (``vimu run``: in RAM over the stored one, not
-    saved; ``vimu simulate``: over the defaults)."""
+    """--config FILE.toml and --set NAME=VALUE: the board's configuration for this run (``vimu run``: in RAM over
+    the stored one, not saved; ``vimu simulate``: over the defaults); the file first, then the settings."""
+    p.add_argument("--config", type=Path, metavar="FILE.toml", dest="config_file",
+                   help="a configuration file as `vimu config export` writes it (parameters, zero offsets, "
+                        "temperature coefficients), checked as `vimu config import` checks it")
     p.add_argument("--set", dest="settings", action="append", type=argtypes.setting, default=[],
                    metavar="NAME=VALUE", help="a configuration parameter for this run, as vimu config set takes it "
                    "(repeatable), e.g. --set gyro-range=2000 --set accel-range=16g")
 
 
-def apply_settings(config: Config, settings: list[tuple[str, int]]) -> None:
-    for name, raw in settings:
-        config.set_raw(name, raw)
+def apply_settings(config: Config, settings: list[tuple[str, int]], config_file: Path | None = None) -> None:
+    """``--config`` then ``--set`` into ``config`` (all or nothing; a ConfigError names what is wrong)."""
+    if config_file is not None:
+        from firmware_sim.configfile import apply_export
+
+        apply_export(config, config_file)
+    if settings:
+        config.update_raw(dict(settings))
 
 
 def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> None:
@@ -180,9 +188,13 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
         node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board)
-        if args.settings:
-            apply_settings(node.config, args.settings)
+        if args.settings or args.config_file is not None:
+            apply_settings(node.config, args.settings, args.config_file)
             node.apply_config()
+            given = ([str(args.config_file)] if args.config_file is not None else []) + \
+                [f"{name}={params.get(name).format_raw(raw).replace(' ', '')}" for name, raw in args.settings]
+            print(f"{PROG}: configuration in RAM over the stored one (not saved): {', '.join(given)}",
+                  file=sys.stderr, flush=True)
         if args.pil is not None:
             node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
             node.apply_config()

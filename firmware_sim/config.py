@@ -47,6 +47,17 @@ class Config:
             params.check_ids(ids["CanBaseId"], ids["WheelSpeedId"])
         self.raw[p.signal] = int(raw)
 
+    def update_raw(self, values: dict[str, int]) -> None:
+        """Several parameters at once (a configuration file, ``--set``), all or nothing: each checked, then the
+        combination (the IDs against each other), so that the order they come in does not matter."""
+        new = dict(self.raw)
+        for name, raw in values.items():
+            p = params.get(name)
+            p.check_raw(int(raw))
+            new[p.signal] = int(raw)
+        params.check_ids(new["CanBaseId"], new["WheelSpeedId"])
+        self.raw = new
+
     def set(self, name: str, value: float) -> None:
         p = params.get(name)
         self.raw[p.signal] = p.to_raw(value)
@@ -103,12 +114,14 @@ class Config:
         """Validate every value; raises ConfigError on anything unexpected (never a partial config)."""
         cfg = cls()
         try:
+            values: dict[str, int] = {}
             for name, raw in dict(data["params"]).items():
                 if name not in params.BY_NAME:
                     continue  # a parameter of a newer firmware: ignore
                 if not isinstance(raw, int) or isinstance(raw, bool):
                     raise ParamError(f"{name}: raw value {raw!r} is not an integer")
-                cfg.set_raw(name, raw)
+                values[name] = raw
+            cfg.update_raw(values)  # as a whole: the IDs are checked against each other, in any order
             tc = data.get("tempcomp", {})
             for q in TC_QUANTITIES:
                 for r in range(len(TC_RANGES[q])):

@@ -60,3 +60,66 @@ def test_set_gives_the_board_its_configuration_and_checks_it(tmp_path: Path) -> 
     assert r.returncode == 0, r.stderr
     rows = out.read_text().splitlines()
     assert abs(len(rows) - 1 - 100) <= 1  # 2 s at 50 Hz
+
+
+def _export(path: Path, params: dict[str, str], zero_gyro: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Path:
+    lines = ["format = 1", "[params]"] + [f'{k} = "{v}"' for k, v in params.items()]
+    lines += ["[zero]", f"gyro = [{', '.join(str(v) for v in zero_gyro)}]"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_config_file_gives_the_board_its_configuration_then_set_over_it(tmp_path: Path) -> None:
+    """--config FILE.toml (the export format): parameters and zero offsets for the run, then --set over it; the
+    IDs checked as a whole (can-id 0x0EC alone would cover the wheel-speed ID 0x0F0; with wheel-id 0x300 it does
+    not), whatever the order in the file."""
+    rec = _recording(tmp_path / "rec.csv")
+    out = tmp_path / "o.csv"
+    cfg = _export(tmp_path / "board.toml", {"can-id": "0x0EC", "wheel-id": "0x300", "gyro-range": "2000dps",
+                                            "rate": "50Hz"}, zero_gyro=(0.0, 0.0, 5.0))
+    base = ["--telemetry", str(rec), "--filter", "ahrs", "--out", str(out), "--json", "--duration", "2"]
+    r = _simulate(*base, "--config", str(cfg))
+    assert r.returncode == 0, r.stderr
+    assert abs(len(out.read_text().splitlines()) - 1 - 100) <= 1  # 50 Hz from the file
+    r = _simulate(*base, "--config", str(cfg), "--set", "rate=100")
+    assert r.returncode == 0, r.stderr
+    assert abs(len(out.read_text().splitlines()) - 1 - 200) <= 1  # --set wins over the file
+    # the zero offset of the file is subtracted: a board at rest turns at -5 deg/s about z
+    from firmware_sim.configfile import apply_export
+
+    config = Config()
+    apply_export(config, cfg)
+    node = make_node(Telemetry(rec), "ahrs", config=config)
+    node.run(cycles=20)
+    assert node.sample is not None and float(node.sample.gyro_dps[2]) == pytest.approx(-5.0, abs=0.01)
+    assert node.frames.base_id == 0x0EC and node.frames.wheel_id == 0x300
+
+
+@pytest.mark.parametrize("text,error", [
+    ('format = 1\n[params]\ngyro-range = "3000"\n', "board.toml: gyro-range: 3000"),
+    ('format = 1\n[params]\ncan-id = "0x0EC"\n', "board.toml: wheel-id 0x0F0 would be one of the node's own"),
+    ('format = 1\n[params]\ngyro-rnage = "2000"\n', "unknown parameter 'gyro-rnage'"),
+    ("format = 2\n", "unknown export format 2"),
+    ("format = [1\n", "not TOML"),
+])
+def test_a_bad_config_file_is_one_line_and_exit_2(tmp_path: Path, text: str, error: str) -> None:
+    rec = _recording(tmp_path / "rec.csv")
+    bad = tmp_path / "board.toml"
+    bad.write_text(text)
+    r = _simulate("--telemetry", str(rec), "--filter", "ahrs", "--out", str(tmp_path / "o.csv"), "--config", str(bad))
+    assert r.returncode == 2 and error in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_run_takes_the_config_file_in_ram_and_says_so(tmp_path: Path) -> None:
+    cfg = _export(tmp_path / "board.toml", {"rate": "50Hz", "filter": "ahrs"})
+    store = tmp_path / "ee.json"
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "-i", "virtual", "-c", f"cfg-{tmp_path.name}",
+                        "--duration", "0.5", "--quiet", "--config-store", str(store), "--config", str(cfg)],
+                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert f"configuration in RAM over the stored one (not saved): {cfg}" in r.stderr
+    assert "cycle p50 20.0" in r.stderr  # 50 Hz
+    assert not store.exists()  # nothing saved
+    help_text = _simulate("--help").stdout
+    assert "--config FILE.toml" in help_text and "--set NAME=VALUE" in help_text

@@ -200,3 +200,20 @@ def test_pil_host_sends_the_ecus_wheel_speed_frame_for_the_ride() -> None:
     assert 60.0 < float(speed) < 200.0  # km/h: the ride starts at 25-35 m/s
     static = HostSensors(scenarios.make("static"), cfg)
     assert not [m for m in static.step(0)[0] if m.arbitration_id == 0x321]  # no wheels on a bench
+
+
+def test_a_stored_configuration_with_both_ids_moved_loads(tmp_path: Path) -> None:
+    """can-id 0x0EC covers 0x0F0, the default wheel-speed ID: with wheel-id moved first it is a valid pair, and the
+    store must load it whatever order its keys come in (not call it corrupt and boot on defaults)."""
+    from firmware_sim.store import NvStore
+
+    h = Harness(store=NvStore(tmp_path / "ee.json"))
+    h.unlock()
+    assert h.request("CanBaseId", write=True, CanBaseId=0x0EC)["ErrorCode"] != 0  # 0x0F0 is in 0x0EC..0x0F3
+    assert h.request("WheelSpeedId", write=True, WheelSpeedId=0x300)["ErrorCode"] == 0
+    assert h.request("CanBaseId", write=True, CanBaseId=0x0EC)["ErrorCode"] == 0
+    assert h.request("Save")["ErrorCode"] == 0
+    loaded = NvStore(tmp_path / "ee.json").load()
+    assert loaded.status == "ok", loaded.message
+    assert loaded.config.raw["CanBaseId"] == 0x0EC and loaded.config.raw["WheelSpeedId"] == 0x300
+    assert loaded.config.copy().raw == loaded.config.raw

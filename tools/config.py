@@ -24,7 +24,6 @@ import json
 import os
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,7 @@ import numpy as np
 
 from firmware_sim import argtypes, params
 from firmware_sim.bus import add_bus_arguments
-from firmware_sim.config import Config
+from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
 from firmware_sim.errors import ConfigError, NackError, ProtocolError
 from firmware_sim.store import write_atomically
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
@@ -41,9 +40,6 @@ from tools.common import open_bus_or_report
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
-EXPORT_FORMAT = 1
-
-TcRow = tuple[str, int, str, str, float]
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -98,20 +94,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # --- files (checked completely before anything is sent) ------------------------------------------------------------
-def _tc_row(quantity: str, rng: Any, axis: str, coef: str, value: Any, where: str) -> TcRow:
-    try:
-        q = str(quantity).strip()
-        r = int(str(rng).strip().removesuffix("g").removesuffix("dps"))
-        a, c, v = str(axis).strip(), str(coef).strip(), float(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
-    if q not in TC_QUANTITIES or r not in TC_RANGES[q] or a not in TC_AXES or c not in TC_COEFS:
-        raise ConfigError(f"{where}: no coefficient {q} range {r} axis {a} coef {c}")
-    if v != v or abs(v) > 3.4e38:
-        raise ConfigError(f"{where}: {value!r} is not a float32 value")
-    return q, r, a, c, v
-
-
 def read_tempcomp(path: Path) -> list[TcRow]:
     """Rows from `vimu calibrate temp --json` output (its "uploads") or a CSV quantity,range,axis,coef,value."""
     try:
@@ -131,46 +113,6 @@ def read_tempcomp(path: Path) -> list[TcRow]:
         raise ConfigError(f"{path}: expected a CSV header with {', '.join(sorted(need))}")
     return [_tc_row(r["quantity"], r["range"], r["axis"], r["coef"], r["value"], f"{path} line {k + 2}")
             for k, r in enumerate(rows)]
-
-
-def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str, str], float]]:
-    """An export file -> raw parameter values, coefficient rows and zero offsets; raises ConfigError naming what is
-    wrong."""
-    try:
-        doc = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not TOML: {exc}") from None
-    if doc.get("format") != EXPORT_FORMAT:
-        raise ConfigError(f"{path}: unknown export format {doc.get('format')!r} (expected {EXPORT_FORMAT})")
-    raw: dict[str, int] = {}
-    for name, value in dict(doc.get("params", {})).items():
-        if name not in params.BY_NAME:
-            raise ConfigError(f"{path}: unknown parameter {name!r}")
-        raw[name] = params.get(name).parse(str(value))
-    zero: dict[tuple[str, str], float] = {}
-    for q, vec in dict(doc.get("zero", {})).items():
-        if q not in TC_QUANTITIES or not isinstance(vec, list) or len(vec) != len(TC_AXES):
-            raise ConfigError(f"{path}: zero.{q} must be accel or gyro = [x, y, z]")
-        for a, v in zip(TC_AXES, vec):
-            try:
-                value = float(v)
-            except (TypeError, ValueError):
-                raise ConfigError(f"{path}: zero.{q}: {v!r} is not a number") from None
-            limit = Config.ZERO_LIMITS[q]
-            if value != value or abs(value) > limit:
-                raise ConfigError(f"{path}: zero.{q}.{a} = {v!r} is outside +-{limit:g}")
-            zero[(q, a)] = value
-    rows: list[TcRow] = []
-    for q, ranges in dict(doc.get("tempcomp", {})).items():
-        for rng, axes in dict(ranges).items():
-            for axis, coefs in dict(axes).items():
-                if not isinstance(coefs, list) or len(coefs) != len(TC_COEFS):
-                    raise ConfigError(f"{path}: tempcomp.{q}.{rng}.{axis} must be [A, B, C, D]")
-                rows += [_tc_row(q, rng, axis, c, v, f"{path} tempcomp.{q}.{rng}.{axis}")
-                         for c, v in zip(TC_COEFS, coefs)]
-    return raw, rows, zero
 
 
 def f32(value: float) -> float:

@@ -184,7 +184,7 @@ def main(args: argparse.Namespace) -> int:
               f"(--loop replays it again)", file=sys.stderr)
         duration = end
     config = Config()
-    apply_settings(config, args.settings)
+    apply_settings(config, args.settings, args.config_file)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
                                 config=config)
     progress = None
