@@ -152,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {'mean ratio / worst ratio':<36}  {'':9}" + "".join(
             f"  x{np.mean(ratios[n]):5.2f} / x{np.max(ratios[n]):5.2f}" if ratios[n] else f"  {'-':>16}"
             for n in names))
+    print("  fallback share (the node output the EKF's backup, ahrs by default): " + "; ".join(
+        f"{n} " + "/".join(f"{100 * row[n]['fallback_share']:.0f}%" for row in table.values() if "error" not in row[n])
+        for n in names if n.startswith("ekf")))
     print("  cycles/s (offline node, this host): " + ", ".join(
         f"{n} {np.median(v):,.0f}" for n, v in speed.items() if v))
     for trial, row in table.items():

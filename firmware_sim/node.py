@@ -189,7 +189,8 @@ class Node:
     def _filter_key(cfg: Config) -> tuple[int, ...]:
         """The parameters the filter is built from: a change of any restarts the filter."""
         names = ("FilterType", "CfAlpha", "MagFieldN", "MagFieldE", "MagFieldD", "EkfTimeout", "EkfRollVarMax",
-                 "EkfAccelNoise", "EkfGyroNoise", "EkfGpsNoise", "EkfMagNoise", "EkfBiasStates", "EkfBackup", "Mode")
+                 "EkfAccelNoise", "EkfGyroNoise", "EkfGpsNoise", "EkfMagNoise", "EkfBiasStates", "EkfBackup",
+                 "EkfFallbackRule", "Mode")
         return tuple(cfg.raw[n] for n in names)
 
     # --- Device interface of the config protocol -------------------------------------------------------------

@@ -207,6 +207,8 @@ PARAMS: tuple[Param, ...] = (
     Param("ekf-bias", "EkfBiasStates", 3, doc="EKF bias states beyond the thesis"),
     Param("lag-comp", "LagCompensation", 1, doc="advance the angles by the sensor low-pass group delay"),
     Param("ekf-backup", "EkfBackup", 1, doc="what an EKF falls back to: ahrs, or cf as in the thesis (4.1)"),
+    Param("ekf-fallback", "EkfFallbackRule", 1,
+          doc="when an EKF falls back: thesis (4.1), or observability (also while the inclination is unobservable)"),
     Param("mode", "Mode", 0, doc="readings from the sensors (normal) or the PIL frames (pil-lockstep, pil-realtime)",
           persist=False),
 )

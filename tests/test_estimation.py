@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -141,3 +142,76 @@ def test_monte_carlo_batch_matches_the_single_runs_statistically() -> None:
     assert np.max(r.roll_max) < 2.0
     again = batch.monte_carlo(sc, "ekf-gps-mag", 40, 30.0, seed=1)
     assert np.array_equal(again.roll_rms, r.roll_rms)  # seeded and reproducible
+
+
+def _fallback_entries(name: str, scenario: scenarios.Scenario, seconds: float, rule: int | None = None
+                      ) -> tuple[int, float, list[tuple[float, bool]], object]:
+    from firmware_sim.config import Config
+
+    cfg = Config()
+    if rule is not None:
+        cfg.set("ekf-fallback", rule)
+    node = simulation.make_node(scenario, name, seed=0, config=cfg)
+    sup = node.filter
+    edges: list[tuple[float, bool]] = []
+    prev = None
+    for k in range(int(seconds * 100)):
+        node.scheduler.run_cycle()
+        fb = bool(sup.fallback)  # type: ignore[union-attr]
+        if fb != prev:
+            edges.append((round(k * 0.01, 2), fb))
+            prev = fb
+    return sup.fallbacks, sum(1 for _, f in edges if f), edges, sup  # type: ignore[union-attr]
+
+
+def test_static_ekf_mag_says_once_that_it_cannot_observe_the_inclination(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 9 (b): a static bench, 60 s. The thesis' ekf-mag has no velocity measurement, so nothing corrects the
+    rotation about the field, which tilts the vertical: by default the node outputs ahrs, flagged, from the start, and
+    stays (it was in fallback 94.7 % of the time, with a return to the EKF between 5 and 8 s, as its roll variance
+    crossed the bound). Logged once. The thesis' rule (``ekf-fallback thesis``) still does what the thesis did."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="firmware_sim.filters.supervisor"):
+        entries, _, edges, sup = _fallback_entries("ekf-mag", scenarios.make("static"), 60.0)
+    assert entries == 1 and edges == [(0.0, True)]  # in fallback from the first cycle to the last
+    assert "inclination unobservable" in sup.reason  # type: ignore[attr-defined]
+    assert sum("inclination unobservable" in r.getMessage() for r in caplog.records) == 1
+    entries, _, edges, _ = _fallback_entries("ekf-mag", scenarios.make("static"), 60.0, rule=0)
+    assert entries >= 2 and any(not f for _, f in edges)  # the thesis: back on the EKF while its variance is low
+
+
+def test_the_fallback_does_not_flap_when_the_roll_variance_hovers_at_the_bound() -> None:
+    """Hysteresis of the observability rule: a roll variance oscillating about ``ekf-roll-var-max`` enters the
+    fallback once; the thesis' rule flaps at every crossing."""
+    from firmware_sim.filters import make
+    from firmware_sim.config import Config
+    from firmware_sim.filters.base import ImuSample
+    from firmware_sim.units import DEG
+
+    counts = {}
+    for rule in (0, 1):
+        cfg = Config()
+        cfg.set("ekf-fallback", rule)
+        f = make(1, cfg)  # ekf-gps
+        n_entries = 0
+        prev = False
+        for k in range(3000):
+            t = k * 0.01
+            s = ImuSample(t, np.array([0.0, 0.0, -1.0]), np.zeros(3), 25.0,
+                          gps_vel=np.zeros(3) if k % 10 == 0 else None)
+            f.step(s, 0.01)
+            ekf = f.ekf  # type: ignore[attr-defined]
+            if t > 2.0:  # force the roll variance about the 4 deg^2 bound, 3.6 .. 4.4, period 1 s
+                ekf.P[3, 3] = (4.0 + 0.4 * math.sin(2 * math.pi * t)) * DEG * DEG
+            n_entries += f.fallback and not prev  # type: ignore[attr-defined]
+            prev = f.fallback  # type: ignore[attr-defined]
+        counts[rule] = n_entries
+    assert counts[1] == 2  # the start-up (no fix yet), then once for good
+    assert counts[0] >= 20
+
+
+@pytest.mark.parametrize("name", ["ekf-gps", "ekf-gps-mag"])
+def test_gps_aided_ekfs_see_the_inclination_and_stay_on_the_ekf(ride: scenarios.Scenario, name: str) -> None:
+    entries, _, edges, sup = _fallback_entries(name, ride, 40.0)
+    assert entries == 1 and edges[-1][1] is False and edges[-1][0] <= 2.0  # the start-up only
+    assert sup.ekf.inclination_observable(40.0, 5.0)  # type: ignore[attr-defined]

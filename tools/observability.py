@@ -56,10 +56,25 @@ def main(args: argparse.Namespace) -> int:
         if unobs:
             print("unobservable directions (share of windows): " +
                   ", ".join(f"{k} {100 * v:.0f} %" for k, v in unobs.items()))
+        run: list[str] = summ["run_unobservable"]  # type: ignore[assignment]
+        axis: list[float] | None = summ["run_unobservable_axis_ned"]  # type: ignore[assignment]
+        print(f"over the whole run: rank {summ['run_rank']}; unobservable: {', '.join(run) or 'nothing'}"
+              + (f"; the attitude about the axis N,E,D = {', '.join(f'{v:.3f}' for v in axis)}"
+                 if axis is not None else "")
+              + ("; the INCLINATION is unobservable" if "inclination" in run else ""))
         eig: list[float] = summ["p_attitude_eig_deg2_end"]  # type: ignore[assignment]
         att = ", ".join(f"{v:.3g}" for v in eig)
         print(f"smallest eigenvalue of P (angles scaled by g0): {summ['p_min_eig_start']:.3g} at the start, "
-              f"{summ['p_min_eig_end']:.3g} at the end; attitude block at the end: {att} deg^2")
+              f"{summ['p_min_eig_end']:.3g} at the end; attitude block at the end: eigenvalues {att} deg^2, roll "
+              f"variance {summ['p_roll_var_deg2_end']:.3g} deg^2, inclination variance "
+              f"{summ['p_inclination_var_deg2_end']:.3g} deg^2"
+              + (f", along the unobservable axis {summ['p_unobservable_axis_var_deg2_end']:.3g} deg^2"
+                 if summ["p_unobservable_axis_var_deg2_end"] is not None else ""))
+        f: dict[str, object] = summ["filter"]  # type: ignore[assignment]
+        print(f"the node ({f['name']}, default configuration): fallback {100 * float(f['fallback_share']):.1f} % "  # type: ignore[arg-type]
+              f"of the time, entered {f['fallbacks']} time(s)"
+              + (f", now because: {f['reason']}" if f["reason"] else ", now on the EKF")
+              + f"; inclination observable to the filter: {'yes' if f['inclination_observable'] else 'no'}")
     if args.plot is not None:
         import matplotlib
 

@@ -1,7 +1,8 @@
 """Attitude filters, one module each, behind one interface (:class:`firmware_sim.filters.base.Filter`).
 
-Codes are the DBC's FilterType / AngleFilter values. An EKF runs supervised, with the complementary filter as its
-backup (:mod:`firmware_sim.filters.supervisor`).
+Codes are the DBC's FilterType / AngleFilter values. An EKF runs supervised, with a backup filter (``ekf-backup``: ahrs,
+or the thesis' CF) that the node outputs when the EKF is unhealthy (``ekf-fallback``: the thesis' rule of 4.1, or
+by default also while it cannot observe the inclination; :mod:`firmware_sim.filters.supervisor`).
 """
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ def make(code: int, config: "Config | None" = None) -> Filter:
     from firmware_sim.filters.ekf_gps import EkfGps
     from firmware_sim.filters.ekf_gps_mag import EkfGpsMag
     from firmware_sim.filters.ekf_mag import EkfMag
-    from firmware_sim.filters.supervisor import Supervised
+    from firmware_sim.filters.supervisor import RULES, Supervised
 
     classes = {1: EkfGps, 2: EkfMag, 3: EkfGpsMag}
     if code not in classes:
@@ -73,4 +74,5 @@ def make(code: int, config: "Config | None" = None) -> Filter:
         ref = (float(field[0]), float(field[1]), float(field[2]))
         backup = Ahrs(ref if any(ref) else None)
     return Supervised(ekf, backup, timeout_s=float(cfg.value("ekf-timeout")),
-                      roll_var_max_deg2=float(cfg.value("ekf-roll-var-max")))
+                      roll_var_max_deg2=float(cfg.value("ekf-roll-var-max")),
+                      rule=RULES[int(cfg.value("ekf-fallback"))])

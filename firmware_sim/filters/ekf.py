@@ -119,6 +119,38 @@ def mag_model(phi: float, theta: float, psi: float, m_ned: np.ndarray) -> tuple[
     return h, dh
 
 
+def world_rotation(phi: float, theta: float, psi: float) -> np.ndarray:
+    """E(Theta): the small world-frame (NED) rotation of a change of the ZYX Euler angles, ``delta = E dTheta``
+    (columns: the roll axis R_z R_y e_x, the pitch axis R_z e_y, the yaw axis e_z). Invertible away from pitch
+    +-90 deg; the attitude error in these coordinates is what the observability analysis reports."""
+    ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    return np.array([[ct * cp, -sp, 0.0], [ct * sp, cp, 0.0], [-st, 0.0, 1.0]])
+
+
+def inclination_variance(p_att: np.ndarray, theta: float) -> float:
+    """Variance (rad^2) of the inclination, the angle between the true and the estimated vertical in body axes,
+    from the Euler block of P: the body-axes down vector (-sin theta, sin phi cos theta, cos phi cos theta) moves
+    by cos(theta) per radian of roll and by 1 per radian of pitch, in orthogonal directions, and not with yaw, so
+    ``var = cos^2(theta) P_phiphi + P_thetatheta``. Heading-independent (unlike the roll variance, which a single
+    unobservable direction fixed in the world shares out between roll and pitch as the heading turns)."""
+    ct = math.cos(theta)
+    return float(ct * ct * p_att[0, 0] + p_att[1, 1])
+
+
+def field_null_axis(m_ned: np.ndarray) -> np.ndarray:
+    """The attitude direction a magnetometer cannot see (thesis 2.4): a rotation about the field itself leaves
+    ``R(Theta) m`` unchanged, for any trajectory and gyro (``R' = Exp(a m) R`` obeys the same kinematics). The unit
+    rotation axis (NED), sign chosen with a positive down component."""
+    m = np.asarray(m_ned, dtype=float)
+    u = m / float(np.linalg.norm(m))
+    return u if u[2] >= 0.0 else -u
+
+
+#: an unobservable attitude axis whose horizontal part is below this (tilts the vertical by less than a tenth of
+#: the angle about it) still leaves the inclination observable: only a vertical field (the magnetic poles) does
+INCLINATION_SHARE_MIN = 0.1
+
+
 def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int, n_ba: int
                ) -> tuple[np.ndarray, np.ndarray]:
     """One forward-Euler step (eq. 3.4) and its Jacobian A_k (eq. 3.13) for a state of 6 + n_bg + n_ba."""
@@ -201,6 +233,8 @@ class Ekf(Filter):
         self._start = attitude
         self.yaw_known = False
         self.last_correction_t: float | None = None
+        #: the last accepted correction of each kind ("gps", "mag"): which directions the EKF can currently see
+        self.last_update_t: dict[str, float] = {}
         self.t = 0.0
         self.rejected = {"gps": 0, "mag": 0}
         self.accepted = {"gps": 0, "mag": 0}
@@ -409,6 +443,7 @@ class Ekf(Filter):
         self._canonical()
         self.accepted[kind] += 1
         self.last_correction_t = self.t
+        self.last_update_t[kind] = self.t
         return True
 
     def update_velocity(self, v: np.ndarray) -> bool:
@@ -457,3 +492,35 @@ class Ekf(Filter):
 
     def roll_variance_deg2(self) -> float:
         return float(self.P[3, 3]) * RAD * RAD
+
+    def inclination_variance_deg2(self) -> float:
+        """:func:`inclination_variance` of the current P, deg^2."""
+        return inclination_variance(self.P[3:6, 3:6], float(self.x[4])) * RAD * RAD
+
+    def unobservable_attitude_axis(self, t: float, window_s: float) -> np.ndarray | None:
+        """The attitude direction the corrections accepted in the last ``window_s`` cannot reveal, as a unit
+        rotation axis (NED); None when every direction is seen; ``nan`` x3 when no correction came at all.
+
+        The structure of the measurements (thesis 2.4; ``firmware_sim.observability`` computes the same
+        numerically from the model, eqs. 2.6 and 2.3): a velocity measurement reaches the attitude through the
+        accelerometer (the ``dC/dTheta f`` block of eq. 2.20), which reveals every rotation but the one about the
+        specific force, i.e. the vertical (the yaw) while the vehicle does not accelerate horizontally; the
+        magnetometer reveals every rotation but the one about the field (:func:`field_null_axis`); both together
+        all three. Without a velocity measurement (the thesis' ``ekf-mag``) the velocities are unobservable, the
+        accelerometer never corrects the attitude, and the rotation about the field, which tilts the vertical by
+        ``|m_h| / |m|`` of its angle (0.5 at Bologna, 0.36 on the BROAD trials), is never corrected: the
+        inclination then comes from nothing but the prior and the gyro."""
+        seen = {k for k, tk in self.last_update_t.items() if t - tk <= window_s}
+        if "gps" in seen and "mag" in seen:
+            return None
+        if "gps" in seen:
+            return np.array([0.0, 0.0, 1.0])
+        if "mag" in seen:
+            return field_null_axis(self.m_ref)
+        return np.full(3, math.nan)
+
+    def inclination_observable(self, t: float, window_s: float) -> bool:
+        """Whether the recent corrections can reveal the vertical (see :meth:`unobservable_attitude_axis`): its
+        unobservable axis, if any, is (near) vertical, so that a rotation about it does not tilt the vertical."""
+        axis = self.unobservable_attitude_axis(t, window_s)
+        return axis is None or bool(math.hypot(float(axis[0]), float(axis[1])) < INCLINATION_SHARE_MIN)

@@ -1,15 +1,31 @@
 """The fallback of the thesis' section 4.1: with an EKF selected, a backup filter always runs beside it: by default
 ``ahrs`` (the best estimate without aiding), or the thesis' complementary filter (``ekf-backup cf``). The node
-outputs the EKF's angles while the EKF is healthy, and the backup's (flagged ``fallback``) when
+outputs the EKF's angles while the EKF is healthy, and the backup's (flagged ``fallback``) otherwise. Two rules
+(parameter ``ekf-fallback``):
 
-* its corrections have been missing for longer than ``timeout_s`` (a GPS outage beyond a short gap, a magnetometer
-  disturbed for long: the EKF coasts on the gyro through shorter gaps), or
-* its roll variance exceeds ``roll_var_max_deg2``;
+``thesis`` (section 4.1 as built): fall back while
 
-and returns to the EKF as soon as a correction is accepted again and the variance is back under the bound.
+* the EKF's corrections have been missing for longer than ``timeout_s`` (a GPS outage beyond a short gap, a
+  magnetometer disturbed for long: the EKF coasts on the gyro through shorter gaps), or
+* its roll variance exceeds ``roll_var_max_deg2``,
+
+and return as soon as neither holds (so a variance hovering at the bound flaps at every crossing).
+
+``observability`` (the default): fall back when either of the above holds, or when the EKF **cannot observe the
+inclination**: the corrections of the last ``timeout_s`` leave an attitude direction unobservable that tilts the
+vertical (:meth:`firmware_sim.filters.ekf.Ekf.unobservable_attitude_axis`, the structure that
+``vimu observability`` finds numerically, thesis 2.4). That is the thesis' ``ekf-mag`` always (no velocity
+measurement: the accelerometer never corrects the attitude, and the magnetometer leaves the rotation about the
+field unobservable), and an ``ekf-gps`` without a fix. Its covariance says nothing there: no innovation can reveal
+an error along that direction, so the variance is the prior plus the gyro's random walk, and the EKF's own
+linearisation even shrinks it spuriously (on the ride ekf-mag's roll variance stays under 0.2 deg^2 at a roll
+error of 2-4 deg RMS). Hysteresis: the EKF is output again only when the inclination is observable, a correction
+is recent, the roll variance is under a quarter of the bound (half its standard deviation), and the fallback has
+lasted ``MIN_DWELL_S``. The reason is kept in ``reason`` and logged once per entry (``fallbacks`` counts entries).
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 from firmware_sim.filters.base import Attitude, Filter, ImuSample
@@ -17,37 +33,77 @@ from firmware_sim.filters.ahrs import Ahrs
 from firmware_sim.filters.complementary import ComplementaryFilter
 from firmware_sim.filters.ekf import Ekf
 
+log = logging.getLogger(__name__)
+
+RULES = ("thesis", "observability")
+#: the observability rule leaves a fallback only once the roll variance is under this share of the bound
+LEAVE_VARIANCE_SHARE = 0.25
+#: ... and the fallback has lasted this long (s)
+MIN_DWELL_S = 1.0
+
 
 class Supervised(Filter):
     def __init__(self, ekf: Ekf, backup: ComplementaryFilter | Ahrs, timeout_s: float = 5.0,
-                 roll_var_max_deg2: float = 4.0) -> None:
+                 roll_var_max_deg2: float = 4.0, rule: str = "observability") -> None:
+        if rule not in RULES:
+            raise ValueError(f"fallback rule {rule!r}; known: {', '.join(RULES)}")
         self.ekf = ekf
         self.backup = backup
         self.timeout_s = timeout_s
         self.roll_var_max_deg2 = roll_var_max_deg2
+        self.rule = rule
         self.name = ekf.name
         self.code = ekf.code
         self.fallback = False
         self.fallbacks = 0
+        #: why the node outputs the backup ("" while it outputs the EKF)
+        self.reason = ""
+        self._since = 0.0
 
     def reset(self, attitude: Attitude | None = None) -> None:
         self.ekf.reset(attitude)
         self.backup.reset(attitude)
         self.fallback = False
+        self.reason = ""
 
-    def healthy(self, t: float) -> bool:
+    def unhealthy_reason(self, t: float, leaving: bool = False) -> str:
+        """Why the EKF's angles should not be output at ``t`` ("" when they should). ``leaving``: the stricter
+        test of the observability rule's hysteresis (variance under ``LEAVE_VARIANCE_SHARE`` of the bound)."""
         e = self.ekf
         if not e.initialised or e.last_correction_t is None:
-            return False
-        return t - e.last_correction_t <= self.timeout_s and e.roll_variance_deg2() <= self.roll_var_max_deg2
+            return "EKF not initialised"
+        if t - e.last_correction_t > self.timeout_s:
+            return f"no correction for {self.timeout_s:g} s"
+        if self.rule == "observability" and not e.inclination_observable(t, self.timeout_s):
+            return "inclination unobservable (no velocity measurement: the accelerometer cannot correct the attitude)"
+        bound = self.roll_var_max_deg2 * (LEAVE_VARIANCE_SHARE if leaving and self.rule == "observability" else 1.0)
+        if e.roll_variance_deg2() > bound:
+            return f"roll variance over {bound:g} deg^2"
+        return ""
+
+    def healthy(self, t: float) -> bool:
+        return not self.unhealthy_reason(t)
 
     def step(self, sample: ImuSample, dt: float) -> Attitude:
         cf = self.backup.step(sample, dt)
         ekf = self.ekf.step(sample, dt)
-        healthy = self.healthy(sample.t)
-        if not healthy and not self.fallback:
+        t = sample.t
+        if self.fallback:
+            reason = self.unhealthy_reason(t, leaving=True)
+            if self.rule == "observability" and not reason and t - self._since < MIN_DWELL_S:
+                reason = self.reason  # the minimum dwell
+        else:
+            reason = self.unhealthy_reason(t)
+        if reason and not self.fallback:
             self.fallbacks += 1
+            self._since = t
             self.backup.set_yaw(ekf.yaw)  # carry the EKF's heading on (the CF has no reference of its own)
             cf = self.backup.output()
-        self.fallback = not healthy
-        return ekf if healthy else replace(cf, fallback=True)
+            if self.ekf.initialised:  # the start-up (waiting for the first fix) is no event
+                log.info("%s: falling back to %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
+        elif reason and reason != self.reason and self.rule == "observability" and self.ekf.initialised \
+                and self.reason == "EKF not initialised":
+            log.info("%s: staying on %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
+        self.fallback = bool(reason)
+        self.reason = reason
+        return replace(cf, fallback=True) if self.fallback else ekf
