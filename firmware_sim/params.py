@@ -230,6 +230,8 @@ PARAMS: tuple[Param, ...] = (
     Param("wheel-crown", "WheelCrownRatio", 0.2, doc="tyre crown radius / rolling radius: the lean correction of the "
           "wheel speed"),
     Param("ekf-backup", "EkfBackup", 1, doc="what an EKF falls back to: ahrs, or cf as in the thesis (4.1)"),
+    Param("ekf-fallback", "EkfFallbackRule", 1,
+          doc="when an EKF falls back: thesis (4.1), or observability (also while the inclination is unobservable)"),
     Param("mode", "Mode", 0, doc="readings from the sensors (normal) or the PIL frames (pil-lockstep, pil-realtime)",
           persist=False),
 )
