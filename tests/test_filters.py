@@ -77,6 +77,8 @@ def test_sine_scenario_is_kinematically_consistent() -> None:
 def test_node_cf_tracks_rotations_and_is_fooled_by_lateral_acceleration() -> None:
     def roll_rms(sc: Sine) -> float:
         node = Node(VirtualClock(), scenario=sc, noise=Bmi160Noise())
+        node.config.set("filter", 0)  # cf (the default is ekf-gps-mag)
+        node.apply_config()
         errs = []
         for _ in range(2000):
             node.run(cycles=1)
@@ -88,6 +90,8 @@ def test_node_cf_tracks_rotations_and_is_fooled_by_lateral_acceleration() -> Non
     # with 20 m/s and a yaw oscillation the centripetal acceleration tilts the accelerometer's vertical
     assert roll_rms(Sine(seed=2)) > 5.0
     node_static = Node(VirtualClock(), scenario=Static(roll=10 * DEG), noise=Bmi160Noise.none())
+    node_static.config.set("filter", 0)
+    node_static.apply_config()
     node_static.run(cycles=300)
     assert node_static.attitude.roll == pytest.approx(10.0, abs=0.05)
 

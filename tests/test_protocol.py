@@ -290,7 +290,7 @@ def test_status_frames_report_state(h: Harness) -> None:
     assert 9 <= len(out[0x103]) <= 11 and len(out[0x104]) == len(out[0x103])
     st = FRAMES.decode(out[0x103][-1]).signals
     assert st["CycleTimeLast"] == pytest.approx(10.0) and st["OverrunCount"] == 0
-    assert st["ActiveFilter"] == "cf" and st["ConfigUnlocked"] == 0
+    assert st["ActiveFilter"] == "ekf-gps-mag" and st["ConfigUnlocked"] == 0  # the default filter
     tasks = FRAMES.decode(out[0x104][-1]).signals
     assert tasks["ConfigCrc"] == h.node.config.crc16()
     counters = [FRAMES.decode(m).signals["AngleCounter"] for m in out[0x102]]

@@ -2,6 +2,7 @@
 no crash, no NaN, and no worse than the thesis' CF where the motion is slow. Skipped without the shared data."""
 from __future__ import annotations
 
+import gzip
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +55,8 @@ def _inclination_rmse(path: Path, name: str) -> tuple[float, float]:
     ``bench/bench_broad.py`` does (hand-held ranges, the trial's field)."""
     import csv
 
-    rows = list(csv.DictReader(path.read_text().splitlines()))
+    with gzip.open(path, "rt", newline="") as f:
+        rows = list(csv.DictReader(f))
     w, x, y, z = (np.array([float(r[k]) if r[k] else np.nan for r in rows]) for k in ("qw", "qx", "qy", "qz"))
     true = np.column_stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
     move = np.array([float(r["movement"]) for r in rows])
