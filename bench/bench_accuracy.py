@@ -45,7 +45,7 @@ from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise  # noqa: E402
 from firmware_sim.sensors.gps import Gps  # noqa: E402
 
 SCENARIOS = ("sine", "ride", "stepper")
-FILTERS = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag")
+FILTERS = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag", "ahrs")
 BASELINES = ("accel-only", "gyro-only")
 ALL = FILTERS + BASELINES
 PLOTTED = ("ride", "stepper")
@@ -649,7 +649,8 @@ def report(out: Path, data: dict[str, Any], agg: dict, tg: list[dict[str, Any]],
       "in virtual time (`firmware_sim.simulation`, thesis 4.2.2) on the scenarios' truth, as in the thesis' figures "
       f"4.4-4.16. Errors are estimated minus true, after the {simulation.CONVERGENCE_S:g} s convergence window. Cells "
       "are `mean / worst` over the seeds, in degrees; \"fallback\" is the share of the time the node output the "
-      "CF's angles because the EKF was unhealthy (section 4.1's supervisor).\n")
+      "backup's angles (`ekf-backup`, ahrs by default) because the EKF was unhealthy or could not observe the "
+      "inclination (section 4.1's supervisor, `ekf-fallback`).\n")
     a("## How to regenerate\n")
     a(f"```sh\n{cmd}    # from the repository root; exits 0 whatever the results\n```\n")
     a(f"`--quick`: a 1-seed smoke run (written to a temporary directory unless `--out` is given); `--seeds N`; "
