@@ -479,7 +479,8 @@ class Node:
         self._angle_counter = (self._angle_counter + 1) & 0xFF
         self._send(f.encode("IMU_Angles", {
             "Roll": a.roll, "Pitch": a.pitch, "Yaw": a.yaw, "AngleFilter": self.filter.code,
-            "AngleValid": int(a.valid), "AngleFallback": int(a.fallback), "AngleCounter": self._angle_counter}))
+            "AngleValid": int(a.valid), "AngleFallback": int(a.fallback),
+            "AngleSpeedAided": int(self.filter.speed_aided()), "AngleCounter": self._angle_counter}))
         if self.board.mag is not None:
             self._send_mag()
         if self._pil_cycle and self.mode != NORMAL:  # a cycle on PIL readings (not one that entered the mode)

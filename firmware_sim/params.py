@@ -226,7 +226,8 @@ PARAMS: tuple[Param, ...] = (
     Param("lag-comp", "LagCompensation", 1, doc="advance the angles by the sensor low-pass group delay"),
     Param("wheel-id", "WheelSpeedId", WHEEL_SPEED_ID, doc="CAN ID of the ECU's wheel-speed frame the node listens to",
           check=_check_wheel_id),
-    Param("wheel-source", "WheelSpeedSource", 1, doc="which wheel speed of that frame the filters take: off, front, rear"),
+    Param("wheel-source", "WheelSpeedSource", 1,
+          doc="which wheel speed of that frame the filters take: off, front, rear"),
     Param("wheel-crown", "WheelCrownRatio", 0.2, doc="tyre crown radius / rolling radius: the lean correction of the "
           "wheel speed"),
     Param("ekf-backup", "EkfBackup", 1, doc="what an EKF falls back to: ahrs, or cf as in the thesis (4.1)"),

@@ -182,7 +182,7 @@ def median_period_s(frames: list[Frame]) -> float:
 class NodeProcess:
     """``python -m firmware_sim`` on the default bus, with its own configuration store."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, args: tuple[str, ...] = ()) -> None:
         self.stdout_path = tmp / "node.stdout"
         self.stderr_path = tmp / "node.stderr"
         env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}  # no python-can bus config
@@ -190,7 +190,7 @@ class NodeProcess:
         env["PYTHONDONTWRITEBYTECODE"] = "1"
         with self.stdout_path.open("wb") as out, self.stderr_path.open("wb") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "firmware_sim", "--config-store", str(tmp / "ee.json"), "--quiet"],
+                [sys.executable, "-m", "firmware_sim", "--config-store", str(tmp / "ee.json"), "--quiet", *args],
                 cwd=REPO, env=env, stdout=out, stderr=err)
 
     def output(self) -> str:
@@ -232,7 +232,7 @@ def vcan0() -> str:
     return IFACE
 
 
-StartFn = Callable[[list[str]], tuple[Candump, NodeProcess]]
+StartFn = Callable[..., tuple[Candump, NodeProcess]]
 
 
 @pytest.fixture
@@ -240,10 +240,10 @@ def start(vcan0: str, tmp_path: Path) -> Iterator[StartFn]:
     """Start candump (with the given filters), then the node; return once candump logged the node's 0x100."""
     started: list[Candump | NodeProcess] = []
 
-    def _start(filters: list[str]) -> tuple[Candump, NodeProcess]:
+    def _start(filters: list[str], args: tuple[str, ...] = ()) -> tuple[Candump, NodeProcess]:
         dump = Candump(tmp_path / "candump.log", filters)
         started.append(dump)
-        node = NodeProcess(tmp_path)
+        node = NodeProcess(tmp_path, args)
         started.append(node)
         try:
             dump.wait_for("IMU_Accel on 0x100", lambda f: f.can_id == 0x100, NODE_START_TIMEOUT_S)
@@ -426,3 +426,36 @@ def test_a_lockstep_pil_session_on_vcan0_between_two_processes(start: StartFn) -
     assert echoes[:steps] == list(range(steps)), "the node's PIL_State on the wire does not echo every step in order"
     inputs = ids_at(frames, FRAMES.frame_id("PIL_Step"))
     assert len(inputs) == steps and all(FRAMES.decode(f.message()) is not None for f in inputs)
+
+
+@pytest.mark.vcan
+def test_the_node_takes_the_ecus_wheel_speed_from_vcan0(start: StartFn) -> None:
+    """An ECU's wheel-speed frames (cansend, 0x0F0) reach ahrs: IMU_Angles.AngleSpeedAided goes to 1 while they come
+    and back to 0 a second after the last; frames on another ID do nothing. The node runs without its GPS."""
+    dump, node = start(["0E5:7FF", "100:7FF", "102:7FF"], ("--no-gps", "--set", "filter=ahrs"))
+
+    def aided(frames: list[Frame]) -> list[tuple[float, int]]:
+        out = []
+        for f in ids_at(frames, 0x102):
+            d = FRAMES.decode(can.Message(arbitration_id=0x102, data=f.data, is_extended_id=False))
+            assert d is not None
+            out.append((f.t, int(d.signals["AngleSpeedAided"])))
+        return out
+
+    def wheel(frame_id: int) -> can.Message:
+        data = FRAMES.message("ECU_WheelSpeed").encode({"WheelSpeedFront": 72.0, "WheelSpeedRear": 72.0})
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+
+    time.sleep(0.5)
+    for _ in range(10):
+        cansend(wheel(0x0F1))  # not the wheel-speed ID
+    t_start = time.time()  # candump -L stamps frames with the same wall clock
+    for _ in range(30):
+        cansend(wheel(0x0F0))
+    t_end = time.time()
+    time.sleep(1.6)
+    frames = stop_both(dump, node)
+    flags = aided(frames)
+    assert flags and all(v == 0 for t, v in flags if t < t_start), "aided before any wheel-speed frame"
+    assert any(v == 1 for t, v in flags if t_start < t <= t_end + 0.2), "the wheel speed never reached the filter"
+    assert all(v == 0 for t, v in flags if t > t_end + 1.3), "still aided 1.3 s after the last wheel-speed frame"

@@ -217,3 +217,32 @@ def test_a_stored_configuration_with_both_ids_moved_loads(tmp_path: Path) -> Non
     assert loaded.status == "ok", loaded.message
     assert loaded.config.raw["CanBaseId"] == 0x0EC and loaded.config.raw["WheelSpeedId"] == 0x300
     assert loaded.config.copy().raw == loaded.config.raw
+
+
+def test_the_angle_frame_says_when_the_speed_is_taken_into_account(tmp_path: Path) -> None:
+    """AngleSpeedAided (IMU_Angles bit 53): 1 while ahrs has a wheel speed, 0 when the frames stop (after the
+    hold) and with the CF; an EKF with GPS fixes says 1."""
+    from firmware_sim.simulation import make_node as mk
+
+    h = Harness(scenario=steady_turn(tmp_path)[0])
+    h.unlock()
+    assert h.request("FilterType", write=True, FilterType=4)["ErrorCode"] == 0
+
+    def flags() -> list[int]:
+        return [int(FRAMES.decode(m).signals["AngleSpeedAided"]) for m in h.sent if m.arbitration_id == 0x102]
+
+    h.sent.clear()
+    for k in range(100):
+        if k % 2 == 0:
+            h.node.inject(wheel_frame(108.0, 108.0))
+        h.cycles(1)
+    assert flags()[-90:] == [1] * 90
+    h.sent.clear()
+    h.cycles(150)  # no frames: held for 1 s, then not aided
+    assert flags()[:90] == [1] * 90 and flags()[-40:] == [0] * 40
+    node = mk(scenarios.make("ride"), "ekf-gps")
+    node.run(cycles=1000)
+    assert node.filter is not None and node.filter.speed_aided()
+    node = mk(scenarios.make("ride"), "cf")
+    node.run(cycles=100)
+    assert node.filter is not None and not node.filter.speed_aided()

@@ -24,8 +24,8 @@ Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``
 
 3. **Rest and gyro bias**: at rest (the gyro within 2 deg/s and the accelerometer within 0.05 g of their 1 s means,
    the rates under 3 deg/s, the specific force within 0.02 g of 1 g and no speed, for ``rest_s`` = 1.5 s: a long
-   steady corner is as steady as a rest, but it turns, reads 1/cos(lean) g and moves) the bias follows the low-passed gyro with a 1 s time constant (a rest is the one time the
-   gyro reads its bias alone).
+   steady corner is as steady as a rest, but it turns, reads 1/cos(lean) g and moves) the bias follows the
+   low-passed gyro with a 1 s time constant (a rest is the one time the gyro reads its bias alone).
 
 4. **Heading from the magnetometer, heading only**: the field in the 6D frame, ``m6 = q6 m q6*``, gives an azimuth;
    the heading offset ``delta`` (a rotation about the down axis) brings it onto the configured field's azimuth,
@@ -302,6 +302,9 @@ class Ahrs(Filter):
             return Attitude(0.0, 0.0, 0.0, valid=False)
         roll, pitch, yaw = euler(self.quaternion())
         return Attitude(roll * RAD, pitch * RAD, yaw * RAD, valid=True)
+
+    def speed_aided(self) -> bool:
+        return self.speed_ms is not None
 
     def output(self) -> Attitude:
         return self.attitude()

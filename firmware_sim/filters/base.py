@@ -47,3 +47,8 @@ class Filter(ABC):
     @abstractmethod
     def reset(self, attitude: Attitude | None = None) -> None:
         """Forget the state; start from ``attitude`` (or initialise from the next sample)."""
+
+    def speed_aided(self) -> bool:
+        """The output takes the vehicle's speed into account this cycle (the centripetal and braking acceleration
+        of a ride: ``IMU_Angles.AngleSpeedAided``); a filter that never does says False."""
+        return False

@@ -446,6 +446,11 @@ class Ekf(Filter):
         self.last_update_t[kind] = self.t
         return True
 
+    def speed_aided(self) -> bool:
+        """A GPS velocity accepted in the last second: the velocity states carry the ride's accelerations."""
+        last = self.last_update_t.get("gps")
+        return self.use_gps and last is not None and self.t - last <= 1.0
+
     def update_velocity(self, v: np.ndarray) -> bool:
         """GPS velocity update, H = [I 0] (eqs. 3.8-3.12)."""
         return self._update(v - self.x[0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")

@@ -81,6 +81,9 @@ class Supervised(Filter):
             return f"roll variance over {bound:g} deg^2"
         return ""
 
+    def speed_aided(self) -> bool:
+        return self.backup.speed_aided() if self.fallback else self.ekf.speed_aided()
+
     def healthy(self, t: float) -> bool:
         return not self.unhealthy_reason(t)
 
