@@ -3,6 +3,14 @@ Highly accurate IMU orientation estimation with bias estimation and magnetic dis
 Fusion 91, 2023), with the gyro-bias idea of Mahony et al. (IEEE TAC 53(5), 2008) and the motorbike's centripetal
 compensation of the thesis' section 5.2.
 
+Why a module of our own and not the ``vqf`` package behind the Filter interface (measured side by side,
+``bench/bench_broad.py``): the accuracy is the same (inclination 1.00x VQF 2.1.2's on the five BROAD trials, 1.02x at
+worst), and VQF's compiled update is faster (1.2 M updates/s against 73 k steps/s here, both far beyond the loop's
+100 Hz). But this is the firmware's code: it must be the arithmetic the board's MCU runs (plain float operations,
+portable to C, countable by an MCU cost model, computable in float32), take the bike's speed inside the filter (the
+centripetal term before the low-pass, the rest detector told by the speed), and show its state (rest, bias, skipped
+magnetometer samples); and the firmware stays pure Python and numpy, with ``vqf`` only in the ``bench`` extra.
+
 Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``v_E = q v_b q*``. Quantities:
 ``u = -f`` is the specific force negated (g units), the gravity direction "down" at rest (|u| = 1 g).
 
