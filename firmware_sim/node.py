@@ -36,12 +36,13 @@ from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Fr
 from firmware_sim.frames import decode_raw as frames_decode_raw
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Truth
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
-from firmware_sim.sensors.board import Readings, SensorBoard, clip_to_ranges
+from firmware_sim.samples import Readings
+from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
 from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg

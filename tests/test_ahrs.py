@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from firmware_sim import filters, scenarios
+from firmware_sim.config import Config
 from firmware_sim.filters.ahrs import Ahrs, euler, qrot
 from firmware_sim.filters.base import ImuSample
 from firmware_sim.kinematics import rotation_ned_to_body, specific_force
@@ -105,7 +106,7 @@ def test_the_ride_leans_with_the_speed() -> None:
     r = simulate(scenarios.make("ride"), "ahrs", duration_s=60.0)
     m = r.metrics()
     assert m["roll_rms"] < 1.0 and m["roll_max"] < 3.0, m
-    assert filters.CODES["ahrs"] == 4 and filters.make(4).name == "ahrs"
+    assert filters.CODES["ahrs"] == 4 and filters.make(4, Config()).name == "ahrs"
 
 
 def test_the_ekfs_fall_back_to_ahrs_unless_told_to_reproduce_the_thesis() -> None:

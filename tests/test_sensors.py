@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Truth
 from firmware_sim.scenarios.static import Static
 from firmware_sim.sensors.bmi160 import (ACCEL_CUTOFFS_HZ, ACCEL_LSB_PER_G, GYRO_CUTOFFS_HZ, GYRO_LSB_PER_DPS,
                                          Bmi160, Bmi160Noise)

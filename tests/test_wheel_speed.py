@@ -14,7 +14,7 @@ from firmware_sim.config import Config
 from firmware_sim.filters.ahrs import Ahrs
 from firmware_sim.filters.base import ImuSample
 from firmware_sim.frames import Frames
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Truth
 from firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
 from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.sensors.wheel import WheelSpeed

@@ -6,12 +6,7 @@ by default also while it cannot observe the inclination; :mod:`firmware_sim.filt
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
-from firmware_sim.filters.base import Attitude, Filter, ImuSample
-
-if TYPE_CHECKING:
-    from firmware_sim.config import Config
+from firmware_sim.filters.base import Attitude, Filter, ImuSample, Settings
 
 __all__ = ["Attitude", "Filter", "ImuSample", "CODES", "available", "make"]
 
@@ -24,17 +19,17 @@ def available() -> dict[int, str]:
     return dict(NAMES)
 
 
-def make(code: int, config: "Config | None" = None) -> Filter:
-    """The filter ``code`` with its options from ``config`` (the defaults without one)."""
+def make(code: int, config: Settings) -> Filter:
+    """The filter ``code`` with its options from ``config`` (``Config()`` for the defaults; the configuration is
+    passed in, not imported: the filters sit below the configuration, which checks its codes with :func:`available`)."""
     import math
 
     import numpy as np
 
-    from firmware_sim.config import Config
     from firmware_sim.filters.complementary import ComplementaryFilter
     from firmware_sim.units import DEG, G0
 
-    cfg = config if config is not None else Config()
+    cfg = config
     cf = ComplementaryFilter(alpha=float(cfg.value("cf-alpha")))
     if code == 0:
         return cf

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -34,6 +35,13 @@ class Attitude:
     yaw: float
     valid: bool = True
     fallback: bool = False
+
+
+class Settings(Protocol):
+    """What a filter is built from: the node's configuration (``firmware_sim.config.Config``), by parameter name.
+    A protocol, so that the filters sit below the configuration and never import it."""
+
+    def value(self, name: str) -> float: ...
 
 
 class Filter(ABC):

@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import importlib
 
-from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.samples import Truth
+from firmware_sim.scenarios.base import Scenario
 
 __all__ = ["Scenario", "Truth", "NAMES", "make"]
 

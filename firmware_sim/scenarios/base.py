@@ -11,28 +11,12 @@ import bisect
 import math
 from abc import ABC, abstractmethod
 from collections import OrderedDict
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from firmware_sim.sensors.board import Readings
+from firmware_sim.samples import Readings, Truth
 
-
-@dataclass(slots=True)
-class Truth:
-    t: float
-    #: Euler angles ZYX [phi, theta, psi], rad
-    euler: np.ndarray
-    #: body rates [p, q, r] FRD, rad/s
-    omega: np.ndarray
-    #: specific force in body FRD, m/s^2 (level at rest: [0, 0, -g0])
-    specific_force: np.ndarray
-    #: velocity NED, m/s
-    velocity: np.ndarray
-    #: ambient temperature around the board, degC
-    ambient_c: float = 25.0
 
 
 class Scenario(ABC):

@@ -24,7 +24,8 @@ from functools import cached_property
 import numpy as np
 
 from firmware_sim.kinematics import body_rates_v, specific_force_v
-from firmware_sim.scenarios.base import ChunkedTruth, Scenario, Truth, TruthTable
+from firmware_sim.samples import Truth
+from firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
 from firmware_sim.units import DEG
 
 #: tabulated this many samples at a time (5 s at 1 kHz)

@@ -43,7 +43,8 @@ from typing import Any
 import numpy as np
 
 from firmware_sim.kinematics import body_rates_v, specific_force_v
-from firmware_sim.scenarios.base import ChunkedTruth, Scenario, Truth, TruthTable
+from firmware_sim.samples import Truth
+from firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
 from firmware_sim.units import DEG, G0
 
 __all__ = ["Ride", "Knots"]

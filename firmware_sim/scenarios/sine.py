@@ -11,7 +11,8 @@ import math
 import numpy as np
 
 from firmware_sim.kinematics import body_rates, specific_force
-from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.samples import Truth
+from firmware_sim.scenarios.base import Scenario
 from firmware_sim.units import DEG
 
 

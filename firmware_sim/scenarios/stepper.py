@@ -24,7 +24,8 @@ import math
 
 import numpy as np
 
-from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.samples import Truth
+from firmware_sim.scenarios.base import Scenario
 from firmware_sim.units import DEG, G0
 
 FULL_STEP_DEG = 1.8

@@ -45,8 +45,8 @@ from typing import IO, Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from firmware_sim.errors import TelemetryError
-from firmware_sim.scenarios.base import Scenario, Truth
-from firmware_sim.sensors.board import Readings
+from firmware_sim.samples import Readings, Truth
+from firmware_sim.scenarios.base import Scenario
 from firmware_sim.units import DEG
 
 __all__ = ["Telemetry", "write_telemetry", "open_text", "open_for_writing", "REQUIRED", "GROUPS"]

@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from firmware_sim.kinematics import specific_force
-from firmware_sim.scenarios.base import Scenario, Truth
+from firmware_sim.samples import Truth
+from firmware_sim.scenarios.base import Scenario
 
 _ZERO = np.zeros(3)
 _ZERO.setflags(write=False)  # shared by every Truth: read-only

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_sim.kinematics import ned_to_body
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Truth
 
 UT_PER_LSB = 0.042
 FULL_SCALE_UT = 1200.0

@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Truth
 from firmware_sim.sensors.lowpass import Butterworth2, group_delay_s
 from firmware_sim.units import G0, RAD
 

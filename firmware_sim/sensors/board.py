@@ -1,35 +1,14 @@
 """The chips the read-sensors task talks to: BMI160 (SPI), BM1422 magnetometer (I2C), and the GPS receiver."""
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Readings, Truth
 from firmware_sim.sensors.bm1422 import Bm1422
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
 from firmware_sim.sensors.gps import Gps
 from firmware_sim.sensors.wheel import WheelSpeed
-
-
-@dataclass(slots=True)
-class Readings:
-    """One cycle's readings in physical units, before the firmware's compensation (temperature, zero, hard iron)."""
-
-    accel_g: np.ndarray
-    gyro_dps: np.ndarray
-    temp_c: float
-    mag_ut: np.ndarray | None = None
-    gps_vel: np.ndarray | None = None
-    saturated: bool = False
-    #: accel and gyro as one 6-vector, when the source has it at hand
-    imu6: np.ndarray | None = None
-    #: the low-pass group delay of the chain that produced the rates (0 when unknown, e.g. a recording)
-    delay_s: float = 0.0
-    #: wheel speed, m/s, when a reading came this cycle (a recording's speed column)
-    speed_ms: float | None = None
-    #: the ECU's wheel speeds (front, rear), m/s, when its frame came this cycle (a scenario on wheels)
-    wheels_ms: tuple[float, float] | None = None
 
 
 class SensorBoard:

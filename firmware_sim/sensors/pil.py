@@ -27,7 +27,7 @@ import numpy as np
 from firmware_sim.frames import Frames
 from firmware_sim.sensors.bm1422 import UT_PER_LSB
 from firmware_sim.sensors.bmi160 import TEMP_LSB_PER_K, TEMP_ZERO_C, registers_to_physical
-from firmware_sim.sensors.board import Readings
+from firmware_sim.samples import Readings
 
 MODES = {"normal": 0, "pil-lockstep": 1, "pil-realtime": 2}
 NORMAL, LOCKSTEP, REALTIME = 0, 1, 2

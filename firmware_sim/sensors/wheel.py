@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from firmware_sim.scenarios.base import Truth
+from firmware_sim.samples import Truth
 from firmware_sim.units import G0
 
 KMH = 1.0 / 3.6
