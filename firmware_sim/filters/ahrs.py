@@ -190,10 +190,18 @@ class Ahrs(Filter):
 
     # --- the filter ----------------------------------------------------------------------------------------------
     def step(self, sample: ImuSample, dt: float) -> Attitude:
-        fx, fy, fz = (float(v) for v in sample.accel_g)
-        gx, gy, gz = (float(v) * DEG for v in sample.gyro_dps)
-        if not all(math.isfinite(v) for v in (fx, fy, fz, gx, gy, gz)) or not dt > 0.0 or not math.isfinite(dt):
-            return self.attitude()  # nothing usable this cycle: hold
+        self.advance(sample, dt)
+        return self.attitude()
+
+    def advance(self, sample: ImuSample, dt: float) -> None:
+        """The step without its output (an EKF's backup: the angles are needed only in a fallback)."""
+        fx, fy, fz = sample.accel_g.tolist()
+        gx, gy, gz = sample.gyro_dps.tolist()
+        gx, gy, gz = gx * DEG, gy * DEG, gz * DEG
+        isfinite = math.isfinite
+        if not (isfinite(fx) and isfinite(fy) and isfinite(fz) and isfinite(gx) and isfinite(gy) and isfinite(gz)
+                and dt > 0.0 and isfinite(dt)):
+            return  # nothing usable this cycle: hold
         dt = min(dt, 1.0)
         self._update_speed(sample)
         self._rest(gx, gy, gz, fx, fy, fz, dt)
@@ -229,7 +237,6 @@ class Ahrs(Filter):
         # 4. heading
         if self.use_mag and sample.mag_ut is not None:
             self._mag(sample.mag_ut, dt)
-        return self.attitude()
 
     def _update_speed(self, sample: ImuSample) -> None:
         """The speed along the body x axis and its rate: the GPS's horizontal speed while it has a fix (ground
@@ -259,21 +266,25 @@ class Ahrs(Filter):
     def _rest(self, gx: float, gy: float, gz: float, fx: float, fy: float, fz: float, dt: float) -> None:
         """Rest detection and, at rest, the gyro bias."""
         k = min(1.0, dt / 1.0)
-        g, a = (gx, gy, gz), (fx, fy, fz)
         if self._rest_lp_g is None or self._rest_lp_a is None:
-            self._rest_lp_g, self._rest_lp_a = list(g), list(a)
+            self._rest_lp_g, self._rest_lp_a = [gx, gy, gz], [fx, fy, fz]
             return
         lg, la = self._rest_lp_g, self._rest_lp_a
-        for i in range(3):
-            lg[i] += k * (g[i] - lg[i])
-            la[i] += k * (a[i] - la[i])
-        dg = math.sqrt(sum((g[i] - lg[i]) ** 2 for i in range(3)))
-        da = math.sqrt(sum((a[i] - la[i]) ** 2 for i in range(3)))
+        lg[0] += k * (gx - lg[0])
+        lg[1] += k * (gy - lg[1])
+        lg[2] += k * (gz - lg[2])
+        la[0] += k * (fx - la[0])
+        la[1] += k * (fy - la[1])
+        la[2] += k * (fz - la[2])
+        d0, d1, d2 = gx - lg[0], gy - lg[1], gz - lg[2]
+        dg = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0, d1, d2 = fx - la[0], fy - la[1], fz - la[2]
+        da = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         # a steady corner is steady too: its rates and specific force hold for seconds. What tells a rest from it:
         # the rates within the gyro's offset (BMI160: +-3 deg/s), a specific force of 1 g (a balanced turn at phi
         # reads 1/cos phi), and no speed when one is known
         norm = math.sqrt(fx * fx + fy * fy + fz * fz)
-        still = (dg < 2.0 * DEG and da < 0.05 and math.sqrt(sum(v * v for v in g)) < REST_MAX_RATE
+        still = (dg < 2.0 * DEG and da < 0.05 and math.sqrt(gx * gx + gy * gy + gz * gz) < REST_MAX_RATE
                  and abs(norm - 1.0) < REST_NORM_TOL_G and not (self.speed_ms or 0.0) > REST_MAX_SPEED)
         self._rest_t = self._rest_t + dt if still else 0.0
         self.at_rest = self._rest_t >= self.rest_s
@@ -283,7 +294,7 @@ class Ahrs(Filter):
 
     def _mag(self, m: object, dt: float) -> None:
         mx, my, mz = (float(v) for v in m)  # type: ignore[attr-defined]
-        if not all(math.isfinite(v) for v in (mx, my, mz)):
+        if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
             return
         q6 = qmul(self.q_acc, self.q_gyr)
         ex, ey, ez = qrot(q6, mx, my, mz)

@@ -78,6 +78,10 @@ class ComplementaryFilter(Filter):
         self._x = (phi, theta, math.remainder(psi, 2 * math.pi))
         return self._output()
 
+    def advance(self, sample: ImuSample, dt: float) -> None:
+        """The step without its output (as an EKF's backup)."""
+        self.step(sample, dt)
+
     def set_yaw(self, yaw_deg: float) -> None:
         if self._x is not None:
             self._x = (self._x[0], self._x[1], yaw_deg * DEG)

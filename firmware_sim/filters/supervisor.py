@@ -88,7 +88,7 @@ class Supervised(Filter):
         return not self.unhealthy_reason(t)
 
     def step(self, sample: ImuSample, dt: float) -> Attitude:
-        cf = self.backup.step(sample, dt)
+        self.backup.advance(sample, dt)  # its angles are computed only when output
         ekf = self.ekf.step(sample, dt)
         t = sample.t
         if self.fallback:
@@ -101,7 +101,6 @@ class Supervised(Filter):
             self.fallbacks += 1
             self._since = t
             self.backup.set_yaw(ekf.yaw)  # carry the EKF's heading on (the CF has no reference of its own)
-            cf = self.backup.output()
             if self.ekf.initialised:  # the start-up (waiting for the first fix) is no event
                 log.info("%s: falling back to %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
         elif reason and reason != self.reason and self.rule == "observability" and self.ekf.initialised \
@@ -109,4 +108,4 @@ class Supervised(Filter):
             log.info("%s: staying on %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
         self.fallback = bool(reason)
         self.reason = reason
-        return replace(cf, fallback=True) if self.fallback else ekf
+        return replace(self.backup.output(), fallback=True) if self.fallback else ekf
