@@ -127,6 +127,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pil", choices=("lockstep", "realtime"),
                         help="start in a processor-in-the-loop mode: the readings come from the PIL frames (`vimu pil` "
                              "sends them); 0x0E5 parameter mode switches too, a Reset returns to normal")
+    parser.add_argument("--role", choices=("board", "sensor", "estimator"), default="board",
+                        help="board (default): sensors and filter on one board; sensor: the IMU board of the "
+                             "thesis' two-board setup (3.6), sending its readings, no filter; estimator: the STM32G4 "
+                             "board, the filter on the sensor board's frames, its angles on its own base ID")
+    parser.add_argument("--sensor-base-id", type=argtypes.base_id, default=0x100, metavar="ID",
+                        help="with --role estimator: the sensor board's base ID (default 0x100)")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
 
 
@@ -136,6 +142,9 @@ def status_line(node: Node) -> str:
     line = (f"cycle p50 {p50:.3f} ms max {st.max_period_ns * 1e-6:.3f} ms | overruns {st.overruns} | host stalls "
             f"{st.host_stalls} (max {st.max_host_stall_ns * 1e-6:.1f} ms) | frames {node.frames_sent} | send errors "
             f"{node.send_errors} | base 0x{node.frames.base_id:03X}")
+    if node.remote is not None:
+        r = node.remote.counters
+        line += f" | from the sensor board: frames {r.frames}, missing cycles {r.missing}, rejected {r.rejected}"
     c = node.pil.counters
     if node.mode:
         mode = {v: k for k, v in MODES.items()}[node.mode]
@@ -187,7 +196,11 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
     try:
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
-        node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board)
+        node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board, role=args.role,
+                    sensor_base_id=args.sensor_base_id)
+        if args.role != "board":
+            print(f"{PROG}: role {args.role}" + (f", the sensor board at base 0x{args.sensor_base_id:03X}"
+                                                 if args.role == "estimator" else ""), file=sys.stderr, flush=True)
         if args.settings or args.config_file is not None:
             apply_settings(node.config, args.settings, args.config_file)
             node.apply_config()
@@ -198,6 +211,10 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         if args.pil is not None:
             node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
             node.apply_config()
+        if args.role == "estimator" and abs(node.frames.base_id - args.sensor_base_id) < 8:
+            raise ConfigError(f"the estimator's base ID 0x{node.frames.base_id:03X} overlaps the sensor board's "
+                              f"0x{args.sensor_base_id:03X}: give it its own (--set can-id=0x"
+                              f"{args.sensor_base_id + 0x100:03X})")
         tty = sys.stderr.isatty()
         last = {"t": time.monotonic()}
 

@@ -44,6 +44,7 @@ from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
 from firmware_sim.samples import Readings
 from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
+from firmware_sim.sensors.remote import RemoteImu
 from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg
 
@@ -67,6 +68,7 @@ ZERO_SAMPLES = 32
 RX_FIFO_DEPTH = 64
 SEND_TIMEOUT_S = 0.002
 PIN_ID = 0x7F0
+ROLES = ("board", "sensor", "estimator")
 #: the scenario's own wheel speeds (or a recording's speed) come back this long (s) after the last frame on the bus
 WHEEL_TIMEOUT_S = 0.5
 WHEEL_INVALID_RAW = 0xFFFF
@@ -77,7 +79,14 @@ class Node:
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,
                  sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
-                 transmit: bool = True) -> None:
+                 transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100) -> None:
+        if role not in ROLES:
+            raise ValueError(f"role {role!r}; known: {', '.join(ROLES)}")
+        #: board (sensors and filter, the thesis' single board), sensor (the IMU board sending its readings, no
+        #: filter) or estimator (the STM32G4 of section 3.6: the filter on the sensor board's frames)
+        self.role = role
+        self.remote = RemoteImu(sensor_base_id) if role == "estimator" else None
+        self._input_late = False
         self.clock = clock
         self.port = port
         self.store = store
@@ -310,6 +319,8 @@ class Node:
                 self.set_zero_input(bool(msg.data[0] & 0x01))
         elif fid == self.frames.wheel_id:
             self._on_wheel_speed(msg, now)
+        elif self.remote is not None and fid in self.remote.ids:
+            self.remote.accept(msg)
         elif self.mode == NORMAL or msg.is_remote_frame:
             self.pil.counters.ignored += 1
         elif fid == self._pil_step_id:
@@ -413,6 +424,17 @@ class Node:
                 self._idle = True
                 return
             r = pil
+        elif self.remote is not None:  # the estimator: the sensor board's frames
+            remote, fresh = self.remote.readings()
+            self.truth = None
+            if remote is None:
+                self._idle = True
+                return
+            self._input_late = not fresh
+            # how old the readings are: the sensor board's low-pass (configured alike) and the cycle they waited in
+            # the RX FIFO; lag-comp advances the angles by that
+            remote.delay_s = self.imu.gyro_delay_s + self.scheduler.period_ns * 1e-9
+            r = remote
         elif sc.recorded:
             r = clip_to_ranges(sc.readings(t), self._accel_range, self._gyro_range)
             self.truth = None
@@ -448,7 +470,7 @@ class Node:
         self.saturated = r.saturated
 
     def run_filter(self) -> None:
-        if self._idle:
+        if self._idle or self.role == "sensor":  # the sensor board sends its readings; the filter is elsewhere
             return
         s = self.sample
         assert s is not None and self.filter is not None
@@ -473,16 +495,20 @@ class Node:
         s, a = self.sample, self.attitude
         assert s is not None and self.filter is not None
         f = self.frames
-        ax, ay, az = s.accel_g.tolist()
-        gx, gy, gz = s.gyro_dps.tolist()
-        self._send(f.encode("IMU_Accel", {"AccelX": ax, "AccelY": ay, "AccelZ": az}))
-        self._send(f.encode("IMU_Gyro", {"GyroX": gx, "GyroY": gy, "GyroZ": gz, "Temperature": s.temp_c}))
-        self._angle_counter = (self._angle_counter + 1) & 0xFF
-        self._send(f.encode("IMU_Angles", {
-            "Roll": a.roll, "Pitch": a.pitch, "Yaw": a.yaw, "AngleFilter": self.filter.code,
-            "AngleValid": int(a.valid), "AngleFallback": int(a.fallback),
-            "AngleSpeedAided": int(self.filter.speed_aided()), "AngleCounter": self._angle_counter}))
-        if self.board.mag is not None:
+        if self.role != "estimator":  # the estimator has no sensors of its own: it sends the angles
+            ax, ay, az = s.accel_g.tolist()
+            gx, gy, gz = s.gyro_dps.tolist()
+            self._send(f.encode("IMU_Accel", {"AccelX": ax, "AccelY": ay, "AccelZ": az}))
+            self._send(f.encode("IMU_Gyro", {"GyroX": gx, "GyroY": gy, "GyroZ": gz, "Temperature": s.temp_c}))
+        if self.role != "sensor":
+            self._angle_counter = (self._angle_counter + 1) & 0xFF
+            stale = self.remote is not None and self.remote.stale
+            self._send(f.encode("IMU_Angles", {
+                "Roll": a.roll, "Pitch": a.pitch, "Yaw": a.yaw, "AngleFilter": self.filter.code,
+                "AngleValid": int(a.valid and not stale), "AngleFallback": int(a.fallback),
+                "AngleSpeedAided": int(self.filter.speed_aided()), "AngleInputLate": int(self._input_late),
+                "AngleCounter": self._angle_counter}))
+        if self.board.mag is not None and self.role != "estimator":
             self._send_mag()
         if self._pil_cycle and self.mode != NORMAL:  # a cycle on PIL readings (not one that entered the mode)
             self._send_pil()
@@ -510,7 +536,8 @@ class Node:
 
     def _install_rx_filters(self) -> None:
         self._rx_ids = ({CONFIG_ID, PIN_ID, self.frames.wheel_id}
-                        | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES})
+                        | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
+                        | (set(self.remote.ids) if self.remote is not None else set()))
         if self.port is None:
             return
         try:

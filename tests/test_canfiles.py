@@ -40,6 +40,7 @@ def _sample_frames() -> list[can.Message]:
     for i in range(20):
         out.append(frames.encode("IMU_Angles", {"Roll": i * 0.5, "Pitch": -i * 0.1, "Yaw": 10.0, "AngleFilter": 0,
                                                 "AngleValid": 1, "AngleFallback": 0, "AngleSpeedAided": 0,
+                                                "AngleInputLate": 0,
                                                 "AngleCounter": i}))
         out.append(can.Message(arbitration_id=0x333, is_extended_id=False, data=bytes([i, 2, 3])))
         out.append(can.Message(arbitration_id=0x1ABCDE0 + i, is_extended_id=True, data=b""))
@@ -182,7 +183,8 @@ def _imu_log(path: Path, base: int = 0x100) -> None:
     t0 = 1_700_000_000.0
     for i in range(10):
         a = frames.encode("IMU_Angles", {"Roll": i * 1.5, "Pitch": -2.0, "Yaw": 0, "AngleFilter": 1,
-                                         "AngleValid": 1, "AngleFallback": 0, "AngleSpeedAided": 0, "AngleCounter": i})
+                                         "AngleValid": 1, "AngleFallback": 0, "AngleSpeedAided": 0,
+                                         "AngleInputLate": 0, "AngleCounter": i})
         a.timestamp = t0 + i * 0.01
         w.on_message_received(a)
         g = frames.encode("IMU_Gyro", {"GyroX": 0.1 * i, "GyroY": 0, "GyroZ": 0, "Temperature": 25.0})
@@ -216,6 +218,7 @@ def test_decode_csv(tmp_path: Path) -> None:
     assert header[1:] == ["IMU_Gyro.GyroX", "IMU_Gyro.GyroY", "IMU_Gyro.GyroZ", "IMU_Gyro.Temperature",
                           "IMU_Angles.Roll", "IMU_Angles.Pitch", "IMU_Angles.Yaw", "IMU_Angles.AngleFilter",
                           "IMU_Angles.AngleValid", "IMU_Angles.AngleFallback", "IMU_Angles.AngleSpeedAided",
+                          "IMU_Angles.AngleInputLate",
                           "IMU_Angles.AngleCounter"]
     assert len(rows) == 20
     assert float(rows[2]["t"]) == pytest.approx(0.01, abs=1e-5)

@@ -223,3 +223,31 @@ def test_a_nack_from_the_node_is_printed_in_words(group: str, tmp_path: Path) ->
         assert r.returncode == 1 and "NACK 8 (StoreFailed)" in r.stderr, r.stderr
     finally:
         node.stop()
+
+
+def test_two_boards_sensor_and_estimator_in_two_processes(group: str, tmp_path: Path,
+                                                          client_bus: can.BusABC) -> None:
+    """The thesis' two-board setup (3.6) as two processes coupled only through CAN: the sensor board's readings
+    every 10 ms, the estimator's angles on its own base ID every 10 ms, valid; no angle frame from the sensor."""
+    (tmp_path / "s").mkdir()
+    (tmp_path / "e").mkdir()
+    sensor = NodeProcess(group, tmp_path / "s" / "ee.json", "--role", "sensor", "--scenario", "sine")
+    estimator = NodeProcess(group, tmp_path / "e" / "ee.json", "--role", "estimator", "--set", "can-id=0x200",
+                            "--set", "filter=ahrs")
+    try:
+        time.sleep(1.0)
+        frames = _collect(client_bus, 3.0)
+    finally:
+        assert estimator.stop() == 0 and sensor.stop() == 0
+    assert 0x102 not in frames and 0x100 in frames and 0x105 in frames
+    angles = frames.get(0x202, [])
+    assert len(angles) > 200, sorted(frames)
+    periods = [b.timestamp - a.timestamp for a, b in zip(angles, angles[1:])]
+    assert statistics.median(periods) == pytest.approx(0.010, abs=0.002)
+    from firmware_sim.frames import Frames
+
+    at_200 = Frames(0x200)
+    valid = [at_200.decode(m).signals["AngleValid"] for m in angles]  # type: ignore[union-attr]
+    assert sum(valid) >= 0.95 * len(valid)
+    final = [ln for ln in estimator.log_path.read_text().splitlines() if "stopped after" in ln]
+    assert final and "from the sensor board: frames" in final[-1], estimator.log_path.read_text()

@@ -86,7 +86,7 @@ def test_output_ids_move_with_base_and_config_id_never() -> None:
     assert f.output_ids() == list(range(0x300, 0x308))
     assert f.frame_id("IMU_Config") == CONFIG_ID
     m = f.encode("IMU_Angles", {"Roll": 12.3, "Pitch": -4.5, "Yaw": 170.0, "AngleFilter": 0, "AngleValid": 1,
-                                "AngleFallback": 0, "AngleSpeedAided": 0, "AngleCounter": 7})
+                                "AngleFallback": 0, "AngleSpeedAided": 0, "AngleInputLate": 0, "AngleCounter": 7})
     assert m.arbitration_id == 0x302
     d = f.decode(m)
     assert d is not None and d.name == "IMU_Angles" and d.signals["Roll"] == pytest.approx(12.3)

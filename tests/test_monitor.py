@@ -122,6 +122,7 @@ def test_lazy_decode_with_units_and_moved_base() -> None:
     rl.add(FRAMES_AT_200.encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.5, "AccelZ": -1.0}))
     rl.add(FRAMES_AT_200.encode("IMU_Angles", {"Roll": 1.5, "Pitch": 0.0, "Yaw": 0.0, "AngleFilter": 1,
                                                "AngleValid": 1, "AngleFallback": 0, "AngleSpeedAided": 0,
+                                               "AngleInputLate": 0,
                                                "AngleCounter": 7}))
     rl.add(_msg(0x201, b"\x00", 0.0))  # IMU_Gyro at the moved base, too short: a decode error, not a crash
     rows = {r.arbitration_id: r for r in rl.snapshot()}

@@ -49,6 +49,7 @@ POLL_S = 0.1
 NEW_BASE = 0x200
 
 FRAMES = Frames()
+FRAMES_200 = Frames(0x200)
 CONFIG = FRAMES.message("IMU_Config")
 CANDUMP_LINE = re.compile(r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(?P<data>[0-9A-Fa-f]*)$")
 
@@ -459,3 +460,26 @@ def test_the_node_takes_the_ecus_wheel_speed_from_vcan0(start: StartFn) -> None:
     assert flags and all(v == 0 for t, v in flags if t < t_start), "aided before any wheel-speed frame"
     assert any(v == 1 for t, v in flags if t_start < t <= t_end + 0.2), "the wheel speed never reached the filter"
     assert all(v == 0 for t, v in flags if t > t_end + 1.3), "still aided 1.3 s after the last wheel-speed frame"
+
+
+@pytest.mark.vcan
+def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
+    """The thesis' two-board setup on a real SocketCAN bus: the sensor board and the estimator in two processes,
+    both at 100 Hz in candump's own timestamps; the angles only from the estimator, on its base ID, valid."""
+    dump, sensor = start(["100:7FF", "102:7FF", "202:7FF"], ("--role", "sensor", "--scenario", "sine"))
+    (tmp_path / "est").mkdir()
+    estimator = NodeProcess(tmp_path / "est", ("--role", "estimator", "--set", "can-id=0x200", "--set", "filter=ahrs"))
+    try:
+        dump.wait_for("the estimator's angles on 0x202", lambda f: f.can_id == 0x202, NODE_START_TIMEOUT_S)
+        time.sleep(WINDOW_S)
+    finally:
+        assert estimator.stop() == 0, estimator.output()
+    frames = stop_both(dump, sensor)
+    assert not ids_at(frames, 0x102), "the sensor board sent angles"
+    for can_id in (0x100, 0x202):
+        got = ids_at(frames, can_id)
+        assert len(got) > 0.8 * WINDOW_S / PERIOD_S, f"0x{can_id:03X}: {len(got)} frames"
+        assert median_period_s(got) == pytest.approx(PERIOD_S, rel=0.1), f"0x{can_id:03X}"
+    valid = [FRAMES_200.decode(can.Message(arbitration_id=0x202, data=f.data, is_extended_id=False))
+             for f in ids_at(frames, 0x202)]
+    assert sum(int(d.signals["AngleValid"]) for d in valid if d is not None) >= 0.95 * len(valid)

@@ -65,7 +65,7 @@ def test_the_gate_fails_safe_without_valid_angles() -> None:
 
     def frame(roll: float, valid: int) -> can.Message:
         data = msg_db.encode({"Roll": roll, "Pitch": 0.0, "Yaw": 0.0, "AngleFilter": 1, "AngleValid": valid,
-                              "AngleFallback": 0, "AngleSpeedAided": 0, "AngleCounter": 0})
+                              "AngleFallback": 0, "AngleSpeedAided": 0, "AngleInputLate": 0, "AngleCounter": 0})
         return can.Message(arbitration_id=0x102, data=data, is_extended_id=False)
 
     gate = LeanGate(limit_deg=LIMIT, fallback=0.3, timeout_s=0.05)

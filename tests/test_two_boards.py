@@ -1,0 +1,99 @@
+"""The two-board setup of the thesis' section 3.6: the IMU board sends its readings (``--role sensor``), the STM32G4
+board runs the filter on what it receives and sends the angles on its own base ID (``--role estimator``), coupled
+only through CAN. Missing input frames are counted and flagged."""
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim.clock import VirtualClock
+from firmware_sim.frames import Frames
+from firmware_sim.node import Node
+from firmware_sim.scenarios.sine import Sine
+from firmware_sim.units import RAD
+from tools import cli
+
+FRAMES = Frames(0x200)
+
+
+def _node(role: str, bus: can.BusABC | None = None, sink: list[can.Message] | None = None, seed: int = 1) -> Node:
+    """On the thesis' MIL sine without translation (the estimator has no speed to compensate a turn with, and
+    neither has the single board here: no GPS)."""
+    node = Node(VirtualClock(), port=bus, scenario=Sine(seed=seed, speed=0.0, surge_amp=0.0, heave_amp=0.0),
+                seed=seed, role=role, sink=None if sink is None else sink.append)
+    node.board.gps = None
+    node.config.set("filter", 4)  # ahrs
+    if role == "estimator":
+        node.config.set_raw("can-id", 0x200)
+    node.apply_config()
+    return node
+
+
+def test_the_estimator_on_the_sensor_boards_frames_tracks_like_the_single_board() -> None:
+    """Over a virtual bus: the estimator's roll follows the truth as the single board's does, within what the CAN
+    quantisation (0.001 g, 0.1 deg/s) costs; the cycle of latency is compensated; the sensor board sends no
+    angles."""
+    channel = f"two-boards-{uuid.uuid4().hex}"
+    with can.Bus(interface="virtual", channel=channel) as b1, can.Bus(interface="virtual", channel=channel) as b2, \
+            can.Bus(interface="virtual", channel=channel) as spy:
+        sensor, estimator = _node("sensor", b1), _node("estimator", b2)
+        board = _node("board")
+        truth, est, ref, ids = [], [], [], set()
+        for _ in range(3000):
+            sensor.run(cycles=1)
+            estimator.run(cycles=1)
+            board.run(cycles=1)
+            assert sensor.sample is not None
+            truth.append(sensor.scenario.sample(sensor.sample.t).euler[0] * RAD)
+            est.append(estimator.attitude.roll)
+            ref.append(board.attitude.roll)
+            while (m := spy.recv(0.0)) is not None:
+                ids.add(m.arbitration_id)
+    truth_a, est_a, ref_a = (np.array(v[500:]) for v in (truth, est, ref))
+    rms_est = float(np.sqrt(np.mean((est_a - truth_a) ** 2)))
+    rms_ref = float(np.sqrt(np.mean((ref_a - truth_a) ** 2)))
+    assert rms_est < 1.0 and abs(rms_est - rms_ref) < 0.02, (rms_est, rms_ref)
+    # what is left between the two: the frames' quantisation; the cycle the frames waited is compensated (without:
+    # 0.27 deg RMS at the sine's 38 deg/s)
+    assert float(np.sqrt(np.mean((est_a - ref_a) ** 2))) < 0.05
+    assert 0x102 not in ids and 0x202 in ids and 0x100 in ids and 0x200 not in ids  # angles only from the estimator
+    assert estimator.remote is not None and estimator.remote.counters.missing <= 2
+
+
+def test_missing_sensor_frames_are_counted_flagged_and_end_the_validity_after_three_cycles() -> None:
+    sent: list[can.Message] = []
+    sensor = _node("sensor", sink=sent)
+    estimator_out: list[can.Message] = []
+    estimator = _node("estimator", sink=estimator_out)
+    flags = []
+    for k in range(200):
+        sent.clear()
+        sensor.run(cycles=1)
+        if not 100 <= k < 105:  # five cycles of the sensor board's frames lost
+            for m in sent:
+                estimator.inject(m)
+        estimator_out.clear()
+        estimator.run(cycles=1)
+        if k == 0:  # the first frames are read at the end of the first cycle: nothing to filter yet, no angles
+            assert not [m for m in estimator_out if m.arbitration_id == 0x202]
+            flags.append((0, 0))
+            continue
+        (angles,) = [FRAMES.decode(m) for m in estimator_out if m.arbitration_id == 0x202]
+        assert angles is not None
+        flags.append((int(angles.signals["AngleInputLate"]), int(angles.signals["AngleValid"])))
+    assert estimator.remote is not None and estimator.remote.counters.missing == 5
+    # the frames of a cycle are used in the next one: the gap shows one cycle later
+    assert flags[100] == (0, 1) and flags[101] == (1, 1) and flags[102] == (1, 1)
+    assert flags[103] == (1, 0) and flags[105] == (1, 0)  # three in a row: not valid
+    assert flags[106] == (0, 1) and all(f == (0, 1) for f in flags[106:])
+
+
+def test_the_estimator_needs_a_base_id_of_its_own(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    rc = cli.main(["run", "-i", "virtual", "-c", f"est-{uuid.uuid4().hex}", "--role", "estimator", "--duration",
+                   "0.1", "--quiet", "--virtual-time", "--config-store", str(tmp_path / "ee.json")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "overlaps the sensor board's 0x100" in err and "--set can-id=0x200" in err
