@@ -1,0 +1,96 @@
+"""The two-board setup of thesis 3.6 against the single board, in virtual time: what the CAN quantisation of the
+sensor board's frames (0.001 g, 0.1 deg/s, 0.01 uT) and their cycle of latency cost the estimator.
+
+    python bench/bench_two_boards.py [--scenario ride] [--duration 120] [--filters ahrs,ekf-mag,cf] [--json]
+
+The sensor board (``--role sensor``) and the estimator (``--role estimator``) run on python-can's virtual bus, the
+single board (``--role board``) beside them on the same scenario and seed. None of them has a GPS or a wheel speed
+(the estimator has neither in this setup; the single board is given the same), so the difference between the two
+is the link alone. Printed: roll error RMS / max of each against the truth after the 5 s convergence window, and
+the RMS of estimator minus single board.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import can  # noqa: E402
+
+from firmware_sim import filters, scenarios  # noqa: E402
+from firmware_sim.clock import VirtualClock  # noqa: E402
+from firmware_sim.node import Node  # noqa: E402
+from firmware_sim.units import RAD  # noqa: E402
+
+
+def _node(role: str, scenario: str, seed: int, code: int, bus: can.BusABC | None = None) -> Node:
+    node = Node(VirtualClock(), port=bus, scenario=scenarios.make(scenario, seed=seed), seed=seed, role=role)
+    node.board.gps = None
+    node.config.set("filter", code)
+    node.config.set_raw("wheel-source", 0)
+    if role == "estimator":
+        node.config.set_raw("can-id", 0x200)
+    node.apply_config()
+    return node
+
+
+def one(scenario: str, name: str, duration: float, seed: int = 0) -> dict[str, Any]:
+    channel = f"bench-two-boards-{uuid.uuid4().hex}"
+    code = filters.CODES[name]
+    with can.Bus(interface="virtual", channel=channel) as b1, can.Bus(interface="virtual", channel=channel) as b2:
+        sensor = _node("sensor", scenario, seed, code, b1)
+        estimator = _node("estimator", scenario, seed, code, b2)
+        board = _node("board", scenario, seed, code)
+        n = int(round(duration / 0.01))
+        truth, est, ref = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+        for k in range(n):
+            sensor.run(cycles=1)
+            estimator.run(cycles=1)
+            board.run(cycles=1)
+            assert sensor.sample is not None
+            truth[k] = sensor.scenario.sample(sensor.sample.t).euler[0] * RAD
+            est[k], ref[k] = estimator.attitude.roll, board.attitude.roll
+    keep = slice(500, None)
+
+    def err(a: np.ndarray) -> np.ndarray:
+        return (a[keep] - truth[keep] + 180.0) % 360.0 - 180.0
+
+    e_est, e_ref = err(est), err(ref)
+    diff = (est[keep] - ref[keep] + 180.0) % 360.0 - 180.0
+    assert estimator.remote is not None
+    return {"scenario": scenario, "filter": name, "estimator_rms": float(np.sqrt(np.mean(e_est ** 2))),
+            "estimator_max": float(np.max(np.abs(e_est))), "board_rms": float(np.sqrt(np.mean(e_ref ** 2))),
+            "board_max": float(np.max(np.abs(e_ref))), "difference_rms": float(np.sqrt(np.mean(diff ** 2))),
+            "difference_max": float(np.max(np.abs(diff))), "missing_cycles": estimator.remote.counters.missing}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", default="ride", choices=scenarios.NAMES)
+    p.add_argument("--duration", type=float, default=120.0)
+    p.add_argument("--filters", default="ahrs,ekf-mag,cf")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    rows = [one(args.scenario, name, args.duration) for name in args.filters.split(",") if name]
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"Two boards vs one on the {args.scenario}, {args.duration:g} s, no GPS, no wheel speed: roll error, deg")
+    print(f"  {'filter':<12}{'estimator RMS / max':>22}{'single board RMS / max':>26}{'difference RMS / max':>24}"
+          f"{'missing':>9}")
+    for r in rows:
+        print(f"  {r['filter']:<12}{r['estimator_rms']:>12.3f} / {r['estimator_max']:<7.2f}"
+              f"{r['board_rms']:>16.3f} / {r['board_max']:<7.2f}{r['difference_rms']:>14.4f} / "
+              f"{r['difference_max']:<7.3f}{r['missing_cycles']:>7d}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
