@@ -14,7 +14,7 @@ import numpy as np
 
 from firmware_sim import argtypes, params, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus
-from firmware_sim.clock import RealClock, VirtualClock
+from firmware_sim.clock import Clock, RealClock, VirtualClock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.node import Node
@@ -80,7 +80,7 @@ def make_source(args: argparse.Namespace) -> scenarios.Scenario:
         from firmware_sim.scenarios.telemetry import Telemetry
 
         telemetry = Telemetry(args.telemetry, loop=args.loop)
-        if getattr(args, "no_gps", False):
+        if args.no_gps:
             telemetry.drop_gps()
         return telemetry
     if args.loop:
@@ -103,7 +103,7 @@ def make_board(args: argparse.Namespace) -> SensorBoard:
                                 hard_iron=None if args.hard_iron is None else np.array(args.hard_iron),
                                 soft_iron=soft, gps_lean_degraded=args.gps_degraded,
                                 gps_sigma=0.0 if args.no_noise else 0.1, mag_sigma=0.0 if args.no_noise else 0.3)
-    if getattr(args, "no_gps", False):
+    if args.no_gps:
         board.gps = None
     return board
 
@@ -182,6 +182,33 @@ def run(args: argparse.Namespace) -> int:
         store.release()
 
 
+def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, store: NvStore | None,
+               source: scenarios.Scenario, board: SensorBoard) -> Node:
+    """The node of ``vimu run``'s options (role, --config, --set, --pil) on ``bus``: what the command runs, and
+    what the pytest plugin runs in its own process on a virtual bus. Says on stderr what it applied; raises
+    ConfigError on a bad setting or an estimator on its sensor board's IDs."""
+    node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board, role=args.role,
+                sensor_base_id=args.sensor_base_id)
+    if args.role != "board":
+        print(f"{PROG}: role {args.role}" + (f", the sensor board at base 0x{args.sensor_base_id:03X}"
+                                             if args.role == "estimator" else ""), file=sys.stderr, flush=True)
+    if args.settings or args.config_file is not None:
+        apply_settings(node.config, args.settings, args.config_file)
+        node.apply_config()
+        given = ([str(args.config_file)] if args.config_file is not None else []) + \
+            [f"{name}={params.get(name).format_raw(raw).replace(' ', '')}" for name, raw in args.settings]
+        print(f"{PROG}: configuration in RAM over the stored one (not saved): {', '.join(given)}",
+              file=sys.stderr, flush=True)
+    if args.pil is not None:
+        node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
+        node.apply_config()
+    if args.role == "estimator" and abs(node.frames.base_id - args.sensor_base_id) < 8:
+        raise ConfigError(f"the estimator's base ID 0x{node.frames.base_id:03X} overlaps the sensor board's "
+                          f"0x{args.sensor_base_id:03X}: give it its own (--set can-id=0x"
+                          f"{args.sensor_base_id + 0x100:03X})")
+    return node
+
+
 def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
          store: NvStore, bus: can.BusABC) -> int:
     print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
@@ -196,25 +223,7 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
     try:
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
-        node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board, role=args.role,
-                    sensor_base_id=args.sensor_base_id)
-        if args.role != "board":
-            print(f"{PROG}: role {args.role}" + (f", the sensor board at base 0x{args.sensor_base_id:03X}"
-                                                 if args.role == "estimator" else ""), file=sys.stderr, flush=True)
-        if args.settings or args.config_file is not None:
-            apply_settings(node.config, args.settings, args.config_file)
-            node.apply_config()
-            given = ([str(args.config_file)] if args.config_file is not None else []) + \
-                [f"{name}={params.get(name).format_raw(raw).replace(' ', '')}" for name, raw in args.settings]
-            print(f"{PROG}: configuration in RAM over the stored one (not saved): {', '.join(given)}",
-                  file=sys.stderr, flush=True)
-        if args.pil is not None:
-            node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
-            node.apply_config()
-        if args.role == "estimator" and abs(node.frames.base_id - args.sensor_base_id) < 8:
-            raise ConfigError(f"the estimator's base ID 0x{node.frames.base_id:03X} overlaps the sensor board's "
-                              f"0x{args.sensor_base_id:03X}: give it its own (--set can-id=0x"
-                              f"{args.sensor_base_id + 0x100:03X})")
+        node = build_node(args, clock, bus, store, source, board)
         tty = sys.stderr.isatty()
         last = {"t": time.monotonic()}
 

@@ -40,12 +40,7 @@ class Config:
         return p.from_raw(self.raw[p.signal])
 
     def set_raw(self, name: str, raw: int) -> None:
-        p = params.get(name)
-        p.check_raw(int(raw))
-        if p.signal in params.ID_SIGNALS:
-            ids = {**self.raw, p.signal: int(raw)}
-            params.check_ids(ids["CanBaseId"], ids["WheelSpeedId"])
-        self.raw[p.signal] = int(raw)
+        self.update_raw({name: raw})
 
     def update_raw(self, values: dict[str, int]) -> None:
         """Several parameters at once (a configuration file, ``--set``), all or nothing: each checked, then the

@@ -23,9 +23,9 @@ OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_Status
 PIL_INPUT_NAMES = ("PIL_Accel", "PIL_Gyro", "PIL_Mag", "PIL_Gps", "PIL_Step")
 PIL_OUTPUT_NAMES = ("PIL_Attitude", "PIL_State", "PIL_Filter", "PIL_Bias", "PIL_Status")
 FIXED_NAMES = ("IMU_Config", "SIM_Pins") + PIL_INPUT_NAMES + PIL_OUTPUT_NAMES
-#: the ECU's wheel-speed frame the node listens to (parameter wheel-id moves it)
+#: the ECU's wheel-speed frame the node listens to, at the DBC's ID by default (parameter wheel-id moves it)
 WHEEL_SPEED_NAME = "ECU_WheelSpeed"
-WHEEL_SPEED_ID = 0x0F0
+WHEEL_SPEED_ID: int = dbc.load().get_message_by_name(WHEEL_SPEED_NAME).frame_id
 #: the IDs from here up (SIM_Pins 0x7F0, the PIL frames 0x7F1-0x7FC) never move; the output block stays below
 RESERVED_TOP_ID = 0x7F0
 

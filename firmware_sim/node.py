@@ -32,16 +32,14 @@ from firmware_sim.errors import ConfigError, StoreError
 from firmware_sim.filters.base import Attitude, ImuSample
 from firmware_sim.filters.ekf import Ekf
 from firmware_sim.filters.supervisor import Supervised
-from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames
-from firmware_sim.frames import decode_raw as frames_decode_raw
+from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, decode_raw
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
-from firmware_sim.samples import Truth
+from firmware_sim.samples import Readings, Truth
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
-from firmware_sim.samples import Readings
 from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
 from firmware_sim.sensors.remote import RemoteImu
@@ -141,7 +139,6 @@ class Node:
         self._aiding: deque[tuple[np.ndarray | None, np.ndarray | None]] = deque()
         #: the ECU's wheel speeds from the bus (front, rear, m/s; NaN: no reading), new since the last cycle
         self._wheel_rx: tuple[float, float] | None = None
-        self._wheel_rx_ns: int | None = None
         #: the cycle time (s) of the last wheel-speed frame from the bus
         self._wheel_bus_t: float | None = None
         self.wheel_frames = 0
@@ -318,7 +315,7 @@ class Node:
             if len(msg.data) >= 1 and not msg.is_remote_frame:
                 self.set_zero_input(bool(msg.data[0] & 0x01))
         elif fid == self.frames.wheel_id:
-            self._on_wheel_speed(msg, now)
+            self._on_wheel_speed(msg)
         elif self.remote is not None and fid in self.remote.ids:
             self.remote.accept(msg)
         elif self.mode == NORMAL or msg.is_remote_frame:
@@ -333,14 +330,14 @@ class Node:
         else:
             self.pil.accept(msg, self._accel_range, self._gyro_range)
 
-    def _on_wheel_speed(self, msg: can.Message, now: int) -> None:
+    def _on_wheel_speed(self, msg: can.Message) -> None:
         """The ECU's wheel-speed frame (in every mode: the ECU sends it whatever the node does). A frame too short
         for the DBC layout, or a remote frame, is counted as a receive error and ignored."""
         if msg.is_remote_frame:
             return
         message = self.frames.message(WHEEL_SPEED_NAME)
         try:
-            raw = frames_decode_raw(message, bytes(msg.data[:message.length]))
+            raw = decode_raw(message, bytes(msg.data[:message.length]))
         except Exception:  # cantools' DecodeError (too short) and friends: one bad frame, not a stopped node
             self.rx_errors += 1
             return
@@ -350,7 +347,6 @@ class Node:
             speeds.append(math.nan if value == WHEEL_INVALID_RAW
                           else value * float(message.get_signal_by_name(name).scale) / 3.6)
         self._wheel_rx = (speeds[0], speeds[1])
-        self._wheel_rx_ns = now
         self.wheel_frames += 1
 
     def _speed(self, r: Readings, t: float) -> float | None:

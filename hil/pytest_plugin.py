@@ -144,7 +144,6 @@ class NodeHandle:
         from firmware_sim import app
         from firmware_sim.argtypes import ArgumentParser
         from firmware_sim.clock import RealClock
-        from firmware_sim.node import Node
         from firmware_sim.store import NvStore
 
         parser = ArgumentParser(prog="vimu node")
@@ -154,8 +153,8 @@ class NodeHandle:
         handler = logging.FileHandler(self.log)
         logging.getLogger("vimu").addHandler(handler)
         self._handler = handler
-        self.node = Node(RealClock(), port=self._bus, store=NvStore(self.store), scenario=app.make_source(args),
-                         seed=args.seed, board=app.make_board(args))
+        self.node = app.build_node(args, RealClock(), self._bus, NvStore(self.store), app.make_source(args),
+                                   app.make_board(args))
         self._thread = threading.Thread(target=self.node.run, kwargs={"should_stop": self._stop.is_set},
                                         name="vimu-node", daemon=True)
         self._thread.start()

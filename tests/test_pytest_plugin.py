@@ -61,6 +61,21 @@ def test_in_process(vimu_node, vimu_client, vimu_pil):
     r.assert_outcomes(passed=1)
 
 
+def test_the_in_process_node_takes_the_options_vimu_run_takes(pytester: pytest.Pytester) -> None:
+    """The marker's args go through the same node builder as `vimu run`: --set and --role apply in process too."""
+    pytester.makepyfile(test_user='''
+import pytest
+
+@pytest.mark.vimu_node(args=["--set", "rate=50", "--set", "filter=ahrs", "--role", "sensor"])
+def test_in_process(vimu_node, vimu_client):
+    node = vimu_node.node
+    assert node is not None and node.role == "sensor"
+    assert node.scheduler.period_ns == 20_000_000 and vimu_client.get("filter") == 4
+''')
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-interface", "virtual")
+    r.assert_outcomes(passed=1)
+
+
 def test_the_options_and_the_markers_are_registered(pytester: pytest.Pytester) -> None:
     r = pytester.runpytest_subprocess("--help")
     assert "--vimu-interface" in r.stdout.str() and "--vimu-pacing" in r.stdout.str()

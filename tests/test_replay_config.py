@@ -2,6 +2,7 @@
 saturated), and the board's configuration for a run from the command line (``--set NAME=VALUE``)."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -119,7 +120,8 @@ def test_run_takes_the_config_file_in_ram_and_says_so(tmp_path: Path) -> None:
                        capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 0, r.stderr
     assert f"configuration in RAM over the stored one (not saved): {cfg}" in r.stderr
-    assert "cycle p50 20.0" in r.stderr  # 50 Hz
+    p50 = re.search(r"cycle p50 ([0-9.]+) ms", r.stderr)
+    assert p50 is not None and float(p50.group(1)) == pytest.approx(20.0, abs=0.5)  # 50 Hz (a median, real time)
     assert not store.exists()  # nothing saved
     help_text = _simulate("--help").stdout
     assert "--config FILE.toml" in help_text and "--set NAME=VALUE" in help_text

@@ -56,7 +56,7 @@ from typing import IO, Any, Iterator
 import numpy as np
 
 from firmware_sim import argtypes, params
-from firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, open_text
+from firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
 from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, full_scale
 from firmware_sim.units import G0, RAD
 from tools.canutils import BadInput
@@ -408,18 +408,11 @@ def read_log(path: Path, mapping: dict[str, str], delim: str | None = None, no_h
                         prev = rel
                         t_list.append(rel)
                         continue
-                    if not cell and k in SPARSE_KEYS:
-                        cols[k].append(math.nan)
-                        continue
+                    sparse = k in SPARSE_KEYS
                     try:
-                        v = float(cell)
-                    except ValueError:
-                        what = "empty cell" if not cell else f"{cell!r} is not a number"
-                        raise BadInput(f"{path}: line {line}: column {_label(k, index, header)}: {what}") from None
-                    if not math.isfinite(v) and k not in SPARSE_KEYS:
-                        raise BadInput(f"{path}: line {line}: column {_label(k, index, header)}: {cell!r} is not "
-                                       f"a finite number")
-                    cols[k].append(v)
+                        cols[k].append(number(cell, empty_ok=sparse, nonfinite_ok=sparse))
+                    except ValueError as exc:
+                        raise BadInput(f"{path}: line {line}: column {_label(k, index, header)}: {exc}") from None
                 line_list.append(line)
                 progress(len(line_list))
             progress.close()
@@ -451,19 +444,15 @@ def _time_cell(cell: str, line: int, path: Path, index: dict[str, int], header: 
     except ValueError:
         pass
     try:
-        v = float(cell)
-    except ValueError:
-        what = "empty cell" if not cell else f"{cell!r} is not a number"
-        raise BadInput(f"{path}: line {line}: column {_label('t', index, header)}: {what}") from None
-    if not math.isfinite(v):
-        raise BadInput(f"{path}: line {line}: column {_label('t', index, header)}: {cell!r} is not a finite number")
-    return v
+        return number(cell)
+    except ValueError as exc:
+        raise BadInput(f"{path}: line {line}: column {_label('t', index, header)}: {exc}") from None
 
 
 # --- conversion ----------------------------------------------------------------------------------------------
 @dataclass
-class Converted:
-    """The log in vimu's units and axes, at its own times ``t`` (s from its first row)."""
+class Channels:
+    """The log's channels in vimu's units and axes, at the times ``t`` (s from its first row)."""
     t: np.ndarray
     accel: np.ndarray
     gyro: np.ndarray
@@ -472,6 +461,11 @@ class Converted:
     temp: np.ndarray | None
     speed: np.ndarray | None
     truth: np.ndarray | None
+
+
+@dataclass
+class Converted(Channels):
+    """At the log's own times; where the reference came from (Euler columns or a quaternion)."""
     truth_source: str | None
 
 
@@ -526,15 +520,8 @@ def convert(raw: RawLog, unit: dict[str, float], body: Axes, mag_axes: Axes, wor
 
 # --- resampling ----------------------------------------------------------------------------------------------
 @dataclass
-class Resampled:
-    t: np.ndarray
-    accel: np.ndarray
-    gyro: np.ndarray
-    mag: np.ndarray | None
-    gps: np.ndarray | None
-    temp: np.ndarray | None
-    speed: np.ndarray | None
-    truth: np.ndarray | None
+class Resampled(Channels):
+    """On the node's grid; GPS fixes that fell on one row (the later kept)."""
     merged_fixes: int
 
 

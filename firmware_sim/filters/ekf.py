@@ -219,6 +219,7 @@ class Ekf(Filter):
         self.noise = noise if noise is not None else EkfNoise()
         self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=float)
         self._m_ref_norm = float(np.linalg.norm(self.m_ref))
+        self._field_axis = field_null_axis(self.m_ref)  # what the magnetometer cannot see: fixed with the field
         self.n_bg = 3 if gyro_bias else 0
         self.n_ba = 3 if accel_bias else 0
         self.n = 6 + self.n_bg + self.n_ba
@@ -521,7 +522,7 @@ class Ekf(Filter):
         if "gps" in seen:
             return np.array([0.0, 0.0, 1.0])
         if "mag" in seen:
-            return field_null_axis(self.m_ref)
+            return self._field_axis.copy()
         return np.full(3, math.nan)
 
     def inclination_observable(self, t: float, window_s: float) -> bool:

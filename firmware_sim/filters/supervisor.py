@@ -84,9 +84,6 @@ class Supervised(Filter):
     def speed_aided(self) -> bool:
         return self.backup.speed_aided() if self.fallback else self.ekf.speed_aided()
 
-    def healthy(self, t: float) -> bool:
-        return not self.unhealthy_reason(t)
-
     def step(self, sample: ImuSample, dt: float) -> Attitude:
         self.backup.advance(sample, dt)  # its angles are computed only when output
         ekf = self.ekf.step(sample, dt)

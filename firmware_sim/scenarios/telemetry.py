@@ -49,7 +49,7 @@ from firmware_sim.samples import Readings, Truth
 from firmware_sim.scenarios.base import Scenario
 from firmware_sim.units import DEG
 
-__all__ = ["Telemetry", "write_telemetry", "open_text", "open_for_writing", "REQUIRED", "GROUPS"]
+__all__ = ["Telemetry", "write_telemetry", "open_text", "open_for_writing", "number", "REQUIRED", "GROUPS"]
 
 REQUIRED = ("t", "ax", "ay", "az", "gx", "gy", "gz")
 #: optional column groups (all or none), in the order the writer puts them
@@ -218,6 +218,20 @@ def _gps_rows(gps: Any, n: int) -> np.ndarray:
     return np.array([_NAN3 if r is None else np.asarray(r, dtype=float).reshape(3) for r in rows])
 
 
+def number(cell: str, empty_ok: bool = False, nonfinite_ok: bool = False) -> float:
+    """A CSV cell as a number: NaN for an empty cell where that is allowed; raises ValueError saying what is
+    wrong ("empty cell", "'x' is not a number", "'inf' is not a finite number")."""
+    if not cell and empty_ok:
+        return math.nan
+    try:
+        v = float(cell)
+    except ValueError:
+        raise ValueError("empty cell" if not cell else f"{cell!r} is not a number") from None
+    if not nonfinite_ok and not math.isfinite(v):
+        raise ValueError(f"{cell!r} is not a finite number")
+    return v
+
+
 def open_text(path: str | os.PathLike[str]) -> IO[str]:
     """A CSV file opened for reading as text (UTF-8, a BOM skipped), decompressed on the fly when it starts with
     gzip's magic bytes. Raises ``OSError`` when it cannot be opened; a damaged gzip stream raises one of
@@ -268,7 +282,8 @@ def _read(path: str) -> dict[str, np.ndarray]:
                                          f"(the {'/'.join(group)} columns come together)")
                 wanted.extend(present)
             gps_cols = [c for c in GROUPS["gps"] if c in index]
-            optional_cells = set(GROUPS["truth"]) | set(gps_cols) | set(GROUPS["speed"])
+            truth_cols = set(GROUPS["truth"])
+            optional_cells = truth_cols | set(gps_cols) | set(GROUPS["speed"])
             width = len(names)
             values: dict[str, list[float]] = {c: [] for c in wanted}
             prev_t = -math.inf
@@ -280,16 +295,10 @@ def _read(path: str) -> dict[str, np.ndarray]:
                     raise TelemetryError(f"{path}: line {line}: {len(row)} cells, the header has {width}{detail}")
                 for c in wanted:
                     cell = row[index[c]].strip()
-                    if not cell and c in optional_cells:
-                        values[c].append(math.nan)
-                        continue
                     try:
-                        v = float(cell)
-                    except ValueError:
-                        what = "empty cell" if not cell else f"{cell!r} is not a number"
-                        raise TelemetryError(f"{path}: line {line}: column {c!r}: {what}") from None
-                    if c not in GROUPS["truth"] and not math.isfinite(v):
-                        raise TelemetryError(f"{path}: line {line}: column {c!r}: {cell!r} is not a finite number")
+                        v = number(cell, empty_ok=c in optional_cells, nonfinite_ok=c in truth_cols)
+                    except ValueError as exc:
+                        raise TelemetryError(f"{path}: line {line}: column {c!r}: {exc}") from None
                     if c == "speed" and v < 0.0:
                         raise TelemetryError(f"{path}: line {line}: column 'speed': {cell!r} is negative (m/s)")
                     values[c].append(v)

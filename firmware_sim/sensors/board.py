@@ -1,7 +1,6 @@
 """The chips the read-sensors task talks to: BMI160 (SPI), BM1422 magnetometer (I2C), and the GPS receiver."""
 from __future__ import annotations
 
-
 import numpy as np
 
 from firmware_sim.samples import Readings, Truth
