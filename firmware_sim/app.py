@@ -12,7 +12,7 @@ from typing import Sequence
 import can
 import numpy as np
 
-from firmware_sim import argtypes, params, scenarios
+from firmware_sim import argtypes, filters, mcu, params, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus
 from firmware_sim.clock import Clock, RealClock, VirtualClock
 from firmware_sim.config import Config
@@ -133,7 +133,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "board, the filter on the sensor board's frames, its angles on its own base ID")
     parser.add_argument("--sensor-base-id", type=argtypes.base_id, default=0x100, metavar="ID",
                         help="with --role estimator: the sensor board's base ID (default 0x100)")
+    add_mcu_arguments(parser)
+    parser.add_argument("--filter", choices=list(filters.CODES),
+                        help="the filter to run (in RAM, over the stored one: as --set filter=NAME)")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def add_mcu_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mcu", choices=mcu.NAMES, default="host",
+                   help="the processor whose execution time the tasks take: host (default, the host's own), "
+                        "dspic33ep (the thesis' board as first built), dspic33ep-opt (after its optimisation), "
+                        "stm32g4 (the STM32G491RE of the two-board setup); see `vimu mcu`")
 
 
 def status_line(node: Node) -> str:
@@ -188,15 +198,22 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     what the pytest plugin runs in its own process on a virtual bus. Says on stderr what it applied; raises
     ConfigError on a bad setting or an estimator on its sensor board's IDs."""
     node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board, role=args.role,
-                sensor_base_id=args.sensor_base_id)
+                sensor_base_id=args.sensor_base_id, mcu=args.mcu)
+    if node.mcu.emulated:
+        built = ", ".join(f"{k}={v}" for k, v in node.mcu.defaults.items())
+        print(f"{PROG}: mcu {node.mcu.describe()}: the tasks take its execution time"
+              + (f"; its firmware's defaults {built}" if built else ""), file=sys.stderr, flush=True)
+    settings = list(args.settings)
+    if getattr(args, "filter", None) is not None:
+        settings.append(("filter", filters.CODES[args.filter]))
     if args.role != "board":
         print(f"{PROG}: role {args.role}" + (f", the sensor board at base 0x{args.sensor_base_id:03X}"
                                              if args.role == "estimator" else ""), file=sys.stderr, flush=True)
-    if args.settings or args.config_file is not None:
-        apply_settings(node.config, args.settings, args.config_file)
+    if settings or args.config_file is not None:
+        apply_settings(node.config, settings, args.config_file)
         node.apply_config()
         given = ([str(args.config_file)] if args.config_file is not None else []) + \
-            [f"{name}={params.get(name).format_raw(raw).replace(' ', '')}" for name, raw in args.settings]
+            [f"{name}={params.get(name).format_raw(raw).replace(' ', '')}" for name, raw in settings]
         print(f"{PROG}: configuration in RAM over the stored one (not saved): {', '.join(given)}",
               file=sys.stderr, flush=True)
     if args.pil is not None:

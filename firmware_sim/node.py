@@ -33,6 +33,8 @@ from firmware_sim.filters.base import Attitude, ImuSample
 from firmware_sim.filters.ekf import Ekf
 from firmware_sim.filters.supervisor import Supervised
 from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, decode_raw
+from firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
+from firmware_sim.mcu import get as get_mcu
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
 from firmware_sim.samples import Readings, Truth
@@ -77,7 +79,8 @@ class Node:
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,
                  sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
-                 transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100) -> None:
+                 transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100,
+                 mcu: Mcu | str = "host") -> None:
         if role not in ROLES:
             raise ValueError(f"role {role!r}; known: {', '.join(ROLES)}")
         #: board (sensors and filter, the thesis' single board), sensor (the IMU board sending its readings, no
@@ -98,6 +101,18 @@ class Node:
         tasks = [("read", self.read_sensors), ("filter", self.run_filter)]
         if transmit:  # an offline simulation may leave the CAN task out: it does not touch the angles
             tasks.append(("transmit", self.transmit))
+        #: the processor emulated (its execution time per task, the Identify answer, the build's defaults)
+        self.mcu = get_mcu(mcu) if isinstance(mcu, str) else mcu
+        self.hw_revision = self.mcu.hw_revision
+        self.frames_sent = 0
+        self._inputs = CycleInputs(idle=True)
+        #: data frames taken from the CAN controller (wheel speed, the sensor board's, PIL inputs), and at the last read
+        self._rx_data_frames = 0
+        self._rx_data_frames_read = 0
+        self.task_costs: TaskCosts | None = None
+        if cost_model is None and self.mcu.emulated:
+            self.task_costs = TaskCosts(self.mcu, self)
+            cost_model = self.task_costs
         self.scheduler = Scheduler(clock, 10_000_000, tasks, cost_model)
         self.config = Config()
         self.filter: filters.Filter | None = None
@@ -108,7 +123,6 @@ class Node:
         self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)
         self.t0_ns = clock.now_ns()
         # counters
-        self.frames_sent = 0
         self.send_errors = 0
         self.rx_errors = 0
         self._last_send_error_ns: int | None = None
@@ -157,11 +171,11 @@ class Node:
         """Power-on or reset: load the non-volatile store, apply it, lock the configuration."""
         if self.store is not None:
             result = self.store.load()
-            self.config = result.config
+            self.config = result.config if result.status not in ("missing", "corrupt") else self.defaults()
             self.store_status = result.status
             (log.error if result.status == "corrupt" else log.info)("%s", result.message)
         else:
-            self.config = Config()
+            self.config = self.defaults()
             self.store_status = "none"
         self.server.lock()
         self.filter = None
@@ -228,9 +242,18 @@ class Node:
             raise
         self.store_write_failed = False
 
+    def defaults(self) -> Config:
+        """The firmware build's defaults: the parameter table's, with the MCU build's own (the dsPIC builds run the
+        thesis' 6-state filters with the complementary filter as backup)."""
+        return self.mcu.config()
+
     def restore_defaults(self) -> None:
-        self.config = Config()
+        self.config = self.defaults()
         self.apply_config()
+
+    def cycle_inputs(self) -> CycleInputs:
+        """What this cycle's read-sensors task fetched (for the MCU's execution-time model)."""
+        return self._inputs
 
     def request_reset(self) -> None:
         self._reset_pending = True
@@ -315,8 +338,10 @@ class Node:
             if len(msg.data) >= 1 and not msg.is_remote_frame:
                 self.set_zero_input(bool(msg.data[0] & 0x01))
         elif fid == self.frames.wheel_id:
+            self._rx_data_frames += 1
             self._on_wheel_speed(msg)
         elif self.remote is not None and fid in self.remote.ids:
+            self._rx_data_frames += 1
             self.remote.accept(msg)
         elif self.mode == NORMAL or msg.is_remote_frame:
             self.pil.counters.ignored += 1
@@ -328,6 +353,7 @@ class Node:
                 if step is not None:
                     self.pil.note_step(step)
         else:
+            self._rx_data_frames += 1
             self.pil.accept(msg, self._accel_range, self._gyro_range)
 
     def _on_wheel_speed(self, msg: can.Message) -> None:
@@ -412,19 +438,22 @@ class Node:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
         self._idle = False
+        inputs = self._inputs = CycleInputs()
         self._pil_cycle = self.mode != NORMAL  # this cycle runs on PIL readings: the CAN task answers with its state
         if self.mode != NORMAL:  # processor in the loop: the host's readings, not the chips'
             t, pil = self._pil_readings()
             self.truth = None
             if pil is None:  # no readings yet: the filter waits, the CAN task sends only its status
-                self._idle = True
+                self._idle = inputs.idle = True
+                self._count_rx(inputs)
                 return
             r = pil
         elif self.remote is not None:  # the estimator: the sensor board's frames
             remote, fresh = self.remote.readings()
             self.truth = None
             if remote is None:
-                self._idle = True
+                self._idle = inputs.idle = True
+                self._count_rx(inputs)
                 return
             self._input_late = not fresh
             # how old the readings are: the sensor board's low-pass (configured alike) and the cycle they waited in
@@ -442,6 +471,15 @@ class Node:
             else:
                 self.truth = sc.sample(t)
             r = self.board.read(self.truth, wheels=sc.wheels)
+            inputs.imu = True
+            inputs.mag = r.mag_ut is not None
+            if r.gps_vel is not None:  # the external GPS's velocity frame
+                inputs.rx_frames += 1
+        if sc.recorded and self.mode == NORMAL and self.remote is None:  # a recording stands for the chips' reads
+            inputs.imu = True
+            inputs.mag = r.mag_ut is not None
+        inputs.temp_comp = self._tc_active
+        self._count_rx(inputs)
         temp = r.temp_c
         phys = r.imu6 if r.imu6 is not None else np.concatenate((r.accel_g, r.gyro_dps))  # [accel g, gyro deg/s]
         if self._tc_active:  # eqs. 3.14-3.15: CompensatedValue(T) = SensorValue - Comp(T)
@@ -464,6 +502,10 @@ class Node:
         speed = self._speed(r, t)
         self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s, speed)
         self.saturated = r.saturated
+
+    def _count_rx(self, inputs: CycleInputs) -> None:
+        inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read
+        self._rx_data_frames_read = self._rx_data_frames
 
     def run_filter(self) -> None:
         if self._idle or self.role == "sensor":  # the sensor board sends its readings; the filter is elsewhere

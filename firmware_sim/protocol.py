@@ -72,6 +72,8 @@ class Device(Protocol):
     """What the protocol needs from the board."""
 
     config: Config
+    #: the Identify answer's HwRevision: the processor (DBC value table)
+    hw_revision: int
 
     def apply_config(self) -> None: ...
     def save(self) -> None: ...  # raises StoreError
@@ -192,7 +194,8 @@ class ConfigServer:
         if name == "Identify":
             major, minor, patch = FIRMWARE_VERSION
             return self._reply(command, values={"ProtocolVersion": PROTOCOL_VERSION, "FwMajor": major,
-                                               "FwMinor": minor, "FwPatch": patch, "HwRevision": HARDWARE_REVISION})
+                                               "FwMinor": minor, "FwPatch": patch,
+                                               "HwRevision": getattr(dev, "hw_revision", HARDWARE_REVISION)})
         if name == "Reset":
             dev.request_reset()
             return self._reply(command)

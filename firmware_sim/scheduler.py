@@ -18,8 +18,9 @@ it and runs the three tasks in order, timing each one.
   budget without the host's time is a host stall (``host_stalls``), not a firmware overrun (``overruns``, the
   status frame's OverrunCount): the board itself would not have overrun.
 
-The loop is the same under the real and the virtual clock; a cost model can add emulated execution time per task
-(a slower CPU than the host), which the clock consumes.
+The loop is the same under the real and the virtual clock; a cost model gives each task the execution time it
+takes on an emulated MCU (:mod:`firmware_sim.mcu`: a slower CPU than the host), and the clock is held until the
+task has taken that long.
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ from typing import Callable, Sequence
 from firmware_sim.clock import Clock
 
 Task = Callable[[], None]
-#: extra emulated execution time of a task, in ns, asked for after the task ran
+#: a task's execution time on the emulated MCU, in ns, asked for after the task ran; the clock is held until the task
+#: has taken that long (the host's own work for it, its CPU time, counts toward it; on the virtual clock that is none)
 CostModel = Callable[[str], int]
 
 
@@ -134,9 +136,10 @@ class Scheduler:
         task_ns = self.stats.last_task_ns
         for name, task in self.tasks:
             t0 = clock.now_ns()
+            w0 = clock.work_ns()
             task()
-            if self.cost_model is not None:
-                clock.consume_ns(self.cost_model(name))
+            if self.cost_model is not None:  # the host's own work for the task counts toward it, a preemption not
+                clock.consume_ns(self.cost_model(name) - (clock.work_ns() - w0))
             task_ns[name] = clock.now_ns() - t0
 
     def run_now(self) -> None:

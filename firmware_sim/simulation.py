@@ -15,6 +15,7 @@ import numpy as np
 from firmware_sim import filters
 from firmware_sim.clock import VirtualClock
 from firmware_sim.config import Config
+from firmware_sim.mcu import Mcu
 from firmware_sim.node import Node
 from firmware_sim.scenarios import Scenario
 from firmware_sim.scheduler import Scheduler
@@ -66,15 +67,17 @@ class SimResult:
 def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160Noise | None = None,
               config: Config | None = None, board: SensorBoard | None = None,
               mag_field: tuple[float, float, float] | None = None, transmit: bool = False,
-              gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False) -> Node:
+              gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False,
+              mcu: Mcu | str = "host") -> Node:
     """A node in virtual time running ``filter_name`` on ``scenario``, offline; the board options go to
-    :meth:`SensorBoard.default` when no ``board`` is given."""
+    :meth:`SensorBoard.default` when no ``board`` is given. ``mcu``: the processor whose execution time the tasks
+    take (its firmware build's defaults under ``config``'s values when ``config`` is None)."""
     rng = np.random.default_rng(seed)
     if board is None:
         board = SensorBoard.default(rng, noise, gps_sigma=gps_sigma, mag_sigma=mag_sigma,
                                     field_ned=None if mag_field is None else np.array(mag_field),
                                     gps_lean_degraded=gps_lean_degraded)
-    node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit)
+    node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit, mcu=mcu)
     if config is not None:
         node.config = config.copy()
     node.config.raw["FilterType"] = filters.CODES[filter_name]
@@ -86,11 +89,15 @@ def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160
 
 
 def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = None) -> SimResult:
-    """Run ``node`` for ``duration_s`` of virtual time and record every cycle."""
+    """Run ``node`` for ``duration_s`` of virtual time and record every cycle (fewer than ``duration_s`` over the
+    period when the MCU's execution time stretches the cycles). ``extra`` has the cycle timing: the mean and
+    median start-to-start period, the overruns, the tasks' mean time (ms)."""
     import time
 
     period = node.scheduler.period_ns * 1e-9
     n = int(round(duration_s / period))
+    periods = np.zeros(n)
+    tasks = {name: np.zeros(n) for name, _ in node.scheduler.tasks}
     t = np.empty(n)
     est = np.empty((n, 3))
     true = np.full((n, 3), np.nan)
@@ -106,6 +113,10 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
         t[k] = s.t
         est[k] = (a.roll, a.pitch, a.yaw)
         fb[k] = a.fallback
+        st = node.scheduler.stats
+        periods[k] = st.last_period_ns * 1e-6
+        for name, ns in st.last_task_ns.items():
+            tasks[name][k] = ns * 1e-6
         tr = node.truth
         if tr is not None:
             true[k] = (wrap_deg(tr.euler[0] * RAD), tr.euler[1] * RAD, wrap_deg(tr.euler[2] * RAD))
@@ -118,20 +129,30 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
 
     node.scheduler.on_cycle = record
     t0 = time.perf_counter()
-    node.scheduler.run(cycles=n)
+    start_ns = node.clock.now_ns() if node.scheduler.next_tick_ns is None else node.scheduler.next_tick_ns
+    node.scheduler.run(cycles=n, until_ns=start_ns + int(round(duration_s * 1e9)))
     elapsed = time.perf_counter() - t0
     node.scheduler.on_cycle = None
+    k = state["k"]
+    t, est, true, fb, periods = t[:k], est[:k], true[:k], fb[:k], periods[1:k]
     has_truth = bool(np.isfinite(true[:, 0]).any())
     name = node.filter.name if node.filter is not None else "?"
-    return SimResult(t, est, true if has_truth else None, fb, name, n / elapsed if elapsed > 0 else 0.0)
+    extra: dict[str, float] = {"overruns": float(node.scheduler.stats.overruns)}
+    if len(periods):
+        extra.update(period_mean_ms=float(np.mean(periods)), period_median_ms=float(np.median(periods)),
+                     period_max_ms=float(np.max(periods)))
+    for task, arr in tasks.items():
+        if k:
+            extra[f"task_{task}_ms"] = float(np.mean(arr[:k]))
+    return SimResult(t, est, true if has_truth else None, fb, name, k / elapsed if elapsed > 0 else 0.0, extra)
 
 
 def simulate(scenario: Scenario, filter_name: str, duration_s: float | None = None, seed: int = 0,
              noise: Bmi160Noise | None = None, config: Config | None = None,
              mag_field: tuple[float, float, float] | None = None,
              progress: Callable[[int], None] | None = None, gps_sigma: float = 0.1, mag_sigma: float = 0.3,
-             gps_lean_degraded: bool = False) -> SimResult:
+             gps_lean_degraded: bool = False, mcu: Mcu | str = "host") -> SimResult:
     duration = duration_s if duration_s is not None else (scenario.duration or 60.0)
     node = make_node(scenario, filter_name, seed, noise, config, mag_field=mag_field, gps_sigma=gps_sigma,
-                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded)
+                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded, mcu=mcu)
     return run(node, duration, progress)

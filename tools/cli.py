@@ -8,10 +8,10 @@ import traceback
 from typing import Any, Sequence
 
 from firmware_sim import __version__, argtypes
-from tools import (calibrate, config, monitor, observability, pil, run, simulate, send, record, replay, decode, plot,
-                   telemetry)
+from tools import (calibrate, config, mcu, monitor, observability, pil, run, simulate, send, record, replay, decode,
+                   plot, telemetry)
 
-SUBCOMMANDS = (run, config, simulate, pil, calibrate, observability, monitor, send, record, replay, decode, plot,
+SUBCOMMANDS = (run, config, simulate, pil, calibrate, observability, mcu, monitor, send, record, replay, decode, plot,
                telemetry)
 
 

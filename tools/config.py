@@ -285,8 +285,11 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         return {"op": op, "hold_s": args.hold}, f"zero input grounded for {args.hold:g} s"
     if op == "identify":
         ident = client.identify()
-        return ({"op": op, **ident}, f"vimu firmware {ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}, "
-                f"hardware rev {ident['HwRevision']}, protocol {ident['ProtocolVersion']}")
+        choices = client.frames.message("IMU_Config").get_signal_by_name("HwRevision").choices
+        mcu = str(choices.get(ident["HwRevision"], "unknown")) if choices else "unknown"
+        return ({"op": op, **ident, "mcu": mcu},
+                f"vimu firmware {ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}, hardware rev "
+                f"{ident['HwRevision']} ({mcu}), protocol {ident['ProtocolVersion']}")
     if op in WRITES:
         client.unlock()
     getattr(client, op)()

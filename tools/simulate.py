@@ -14,8 +14,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from firmware_sim import argtypes, filters, simulation
-from firmware_sim.app import add_config_arguments, add_source_arguments, apply_settings, make_board, make_source
+from firmware_sim import argtypes, filters, mcu, simulation
+from firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
+                              make_board, make_source)
 from firmware_sim.config import Config
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from tools.canutils import BadInput
@@ -30,6 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_source_arguments(p, required=True)
     add_config_arguments(p)
     p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
+    add_mcu_arguments(p)
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length, one lap; the scenario goes on past it)")
     p.add_argument("--out", type=Path, metavar="OUT.csv",
@@ -183,10 +185,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"vimu simulate: the telemetry file ends after {end:g} s: simulating {end:g} s, not {duration:g} "
               f"(--loop replays it again)", file=sys.stderr)
         duration = end
-    config = Config()
+    config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
     apply_settings(config, args.settings, args.config_file)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
-                                config=config)
+                                config=config, mcu=args.mcu)
     progress = None
     bar = None
     cycles = int(round(duration / (node.scheduler.period_ns * 1e-9)))

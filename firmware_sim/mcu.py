@@ -1,0 +1,375 @@
+r"""The processor's execution time: what each of the three tasks costs on the board's MCU (thesis section 3.6).
+
+On the host the tasks take microseconds; on the thesis' dsPIC33EP (16-bit, 70 MIPS, no FPU) the EKF+GPS cycle took
+35 ms (frames at about 28 Hz instead of 100) and the EKF+magnetometer cycle up to 100 ms (10 Hz); the filter moved to
+an STM32G4 (32-bit, 170 MHz, single-precision FPU) fed with the IMU board's readings over CAN. This module gives the
+scheduler's cost hook (:data:`firmware_sim.scheduler.CostModel`) a model of that: the emulated execution time of a
+task is *derived* from what the task did this cycle, not tabled per configuration:
+
+* **read**: the sensor transfers at their bus clock (BMI160 on SPI: a 12-byte burst of accel and gyro and the
+  2-byte temperature; the BM1422 magnetometer on I2C: register address, repeated start, 6 bytes; a GPS velocity
+  or the sensor board's frames from the CAN controller's RX buffers), the raw-to-physical conversions, the
+  temperature compensation (eq. 3.15, when set) and the zero offsets;
+* **filter**: the floating-point operations of the step that ran (:func:`filter_ops`): the EKF's prediction every
+  cycle (state dimension ``n``), each measurement update that ran (dimension ``m``: the GPS velocity on its 10 Hz
+  cycles, the GPS course above 5 m/s, the magnetometer on every cycle with a reading), the backup filter beside it;
+* **transmit**: the frames queued to the CAN controller (a transmit buffer each, its signals scaled to int16).
+
+Operation counts (:class:`Ops`). The matrix expressions are counted as code generated from them runs them: dense,
+``n x n`` by ``n x n`` products at ``n^3`` multiply-adds, whatever zeros they hold (Embedded Coder does not exploit
+the structure of a Jacobian). One prediction (eq. 3.7, A_k of eq. 3.13):
+
+    4 n^3 (A P A^T) + 2 n^2 (A = I + dt F, P + Q) + 3 nnz(F) + 114 (x + dt f(x, u), Q's M M^T) flops,
+    7 trig (sin and cos of the three angles, tan theta), 2 divisions
+
+One update of dimension ``m`` (eqs. 3.8-3.12, ``P = (I - K H) P^-`` then symmetrised, as the firmware does):
+
+    H P: 2 m n^2, (H P) H^T: 2 m^2 n, S^-1: 2 m^3 (+ m divisions), P H^T: 2 m n^2, K: 2 m^2 n, h and y~: 2 m n + m,
+    the chi-square gate: 2 m^2 + 2 m, x: 2 n m + n, K H: 2 m n^2, I - K H: n^2, (I - K H) P: 2 n^3, symmetrise 2 n^2
+
+The magnetometer's model ``h = R(Theta) m`` and its Jacobian (eq. 2.28) are counted as the expanded symbolic
+expressions (:data:`MAG_MODEL_TERMS`), every sine and cosine evaluated where it appears, as a symbolic toolbox
+writes them out without common subexpressions: 98 trig calls per update (29 for h, 69 for the three partial
+derivatives). The prediction's A_k, by contrast, is written in closed form over shared sines and cosines (thesis
+eq. 3.13, and the Simulink model's rotation blocks): 7 calls.
+
+Why that asymmetry: it is the reading of the two thesis figures under which both come out with positive costs per
+operation. With the GPS (an update of about 1,566 flops on 10 % of the cycles of real time) the mean cycle is 35 ms,
+with the magnetometer (an update of about 1,834 flops on every cycle) 100 ms: the magnetometer cycle costs the
+prediction plus 65 ms more than the GPS configuration's average. Linear algebra of the same dimension cannot make
+that difference (the two updates are the same size); the magnetometer's trigonometry does, at about 29,000 cycles per
+call, and the prediction can then hold only a few such calls (with 98 there too, no positive cost per flop fits both
+figures). It is a hypothesis about code the thesis does not show, calibrated on the two numbers it does.
+
+The MCUs (:data:`MCUS`; cost per operation in CPU cycles, and the clock):
+
+* ``dspic33ep``: the thesis' board as first built (dsPIC33EP512MU810, 70 MIPS, no FPU: soft float). Calibrated on
+  the thesis' 6-state filters, with the complementary filter as backup (the thesis' firmware): 1,300 cycles per
+  add or multiply and 29,000 per trig call reproduce ekf-gps at 100 Hz with cycles of 25 ms (prediction only) and
+  54 ms (GPS update), a mean of 35 ms (28 Hz), and ekf-mag at 100 ms (10 Hz). These are effective costs of the
+  generated code as first compiled, about ten times a soft-float library routine alone: they include the generated
+  loops' indexing, the 16-bit core's moves of 32-bit values, the calls. A trig call at about 22 flops is a
+  polynomial with its range reduction. Division and square root: 4 flops each.
+* ``dspic33ep-opt``: the same board after the thesis' optimisation (the Performance Advisor with execution time as
+  target, and the task management redesigned): the same operations at 400 cycles per flop and 9,000 per trig call
+  (x 0.31, the factor that brings the GPS configuration's update cycle under the 20 ms the thesis reached: 17 ms;
+  prediction-only cycles 8 ms). At ``rate 50`` ekf-gps holds its 20 ms cycle; ekf-mag still needs about 31 ms
+  ("the optimizations ... were not sufficient").
+* ``stm32g4``: the STM32G491RE demo board (Cortex-M4F, 170 MHz, single-precision FPU): 3 cycles per flop (the
+  FPU's multiply-accumulate with its loads in a generated loop), 14 per division or square root (VDIV, VSQRT),
+  120 per trig call (a single-precision library sine). ekf-mag fits in well under a millisecond.
+* ``host``: no emulated time (today's behaviour: the tasks cost what they cost on the host).
+
+Bus transfers take their bit time (SPI at 10 MHz, I2C at 400 kHz: 9 bits a byte) plus a transaction's set-up; the
+CAN controller's buffers cost a fixed number of cycles per frame. The figures the model predicts for the
+configurations the thesis did not measure are in the README (``vimu mcu --table``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from firmware_sim import params
+from firmware_sim.config import Config
+
+#: the names ``--mcu`` takes, in order
+NAMES = ("host", "dspic33ep", "dspic33ep-opt", "stm32g4")
+
+
+@dataclass(frozen=True)
+class Ops:
+    """Floating-point work: adds and multiplies (``flops``), divisions, square roots, trig calls."""
+
+    flops: int = 0
+    divs: int = 0
+    sqrts: int = 0
+    trigs: int = 0
+
+    def __add__(self, other: "Ops") -> "Ops":
+        return Ops(self.flops + other.flops, self.divs + other.divs, self.sqrts + other.sqrts,
+                   self.trigs + other.trigs)
+
+    def __mul__(self, k: int) -> "Ops":
+        return Ops(self.flops * k, self.divs * k, self.sqrts * k, self.trigs * k)
+
+
+@dataclass(frozen=True)
+class Mcu:
+    """One processor: its clock and the cycles each operation costs there."""
+
+    name: str
+    part: str
+    #: the Identify answer's HwRevision (DBC value table)
+    hw_revision: int
+    clock_hz: float
+    flop_cycles: float
+    div_cycles: float
+    sqrt_cycles: float
+    trig_cycles: float
+    #: the precision its filters compute in unless told otherwise
+    precision: str = "float32"
+    spi_hz: float = 10e6
+    i2c_hz: float = 400e3
+    #: set-up of one SPI or I2C transaction (chip select, start condition, the driver's call)
+    transaction_cycles: float = 200.0
+    #: one frame into (or out of) a CAN controller buffer
+    can_frame_cycles: float = 100.0
+    #: the firmware build's defaults that differ from the parameter table's (a Defaults command restores these)
+    defaults: dict[str, str] = field(default_factory=dict)
+    summary: str = ""
+
+    @property
+    def emulated(self) -> bool:
+        """Whether tasks cost emulated time on this MCU (not on the host)."""
+        return self.clock_hz > 0
+
+    def ns(self, ops: Ops, extra_cycles: float = 0.0) -> int:
+        """The execution time of ``ops`` (plus ``extra_cycles``), in ns."""
+        if not self.emulated:
+            return 0
+        cycles = (ops.flops * self.flop_cycles + ops.divs * self.div_cycles + ops.sqrts * self.sqrt_cycles
+                  + ops.trigs * self.trig_cycles + extra_cycles)
+        return int(round(cycles * 1e9 / self.clock_hz))
+
+    def spi_ns(self, n_bytes: int) -> int:
+        return int(round(n_bytes * 8 * 1e9 / self.spi_hz + self.transaction_cycles * 1e9 / self.clock_hz))
+
+    def i2c_ns(self, n_bytes: int) -> int:
+        # 8 bits and the acknowledge per byte, the start, repeated start and stop conditions
+        return int(round((n_bytes * 9 + 3) * 1e9 / self.i2c_hz + self.transaction_cycles * 1e9 / self.clock_hz))
+
+    def describe(self) -> str:
+        return f"{self.name} ({self.summary})"
+
+    def config(self) -> Config:
+        """The firmware build's default configuration: the parameter table's, with this build's own (the dsPIC
+        builds run the thesis' 6-state filters with the complementary filter as backup)."""
+        config = Config()
+        if self.defaults:
+            config.update_raw({name: params.get(name).parse(text) for name, text in self.defaults.items()})
+        return config
+
+
+# thesis-6-state build of the dsPIC firmware: no bias states, the complementary filter as backup
+_THESIS_BUILD = {"ekf-bias": "none", "ekf-backup": "cf"}
+
+MCUS: dict[str, Mcu] = {
+    "host": Mcu("host", "the host's CPU", 1, 0.0, 0, 0, 0, 0, precision="float64",
+                summary="the host's own speed, no emulated time"),
+    "dspic33ep": Mcu("dspic33ep", "dsPIC33EP512MU810", 2, 70e6, 1200.0, 4800.0, 4800.0, 32000.0,
+                     defaults=dict(_THESIS_BUILD),
+                     summary="dsPIC33EP512MU810, 16-bit, 70 MIPS, soft float, the thesis' firmware as first built"),
+    "dspic33ep-opt": Mcu("dspic33ep-opt", "dsPIC33EP512MU810", 3, 70e6, 372.0, 1488.0, 1488.0, 9920.0,
+                         defaults=dict(_THESIS_BUILD),
+                         summary="dsPIC33EP512MU810, the thesis' optimised firmware (execution-time target)"),
+    "stm32g4": Mcu("stm32g4", "STM32G491RE", 4, 170e6, 3.0, 14.0, 14.0, 120.0, can_frame_cycles=60.0,
+                   summary="STM32G491RE, Cortex-M4F, 170 MHz, single-precision FPU"),
+}
+
+
+def get(name: str) -> Mcu:
+    try:
+        return MCUS[name]
+    except KeyError:
+        raise ValueError(f"unknown MCU {name!r}; known: {', '.join(NAMES)}") from None
+
+
+# --- operation counts ------------------------------------------------------------------------------------------
+def ekf_predict_ops(n: int, n_bg: int = 0, n_ba: int = 0) -> Ops:
+    """Eq. 3.7 with A_k of eq. 3.13, dense: see the module docstring."""
+    nnz_f = 14 + 9 * (n_bg > 0) + 9 * (n_ba > 0)
+    return Ops(flops=4 * n ** 3 + 2 * n * n + 3 * nnz_f + 114, divs=2, trigs=7)
+
+
+def ekf_update_ops(n: int, m: int) -> Ops:
+    """Eqs. 3.8-3.12 of dimension ``m`` on ``n`` states, dense: see the module docstring."""
+    flops = (2 * m * n * n + 2 * m * m * n + 2 * m ** 3 + 2 * m * n * n + 2 * m * m * n + 2 * m * n + m
+             + 2 * m * m + 2 * m + 2 * n * m + n + 2 * m * n * n + n * n + 2 * n ** 3 + 2 * n * n + m)
+    return Ops(flops=flops, divs=m)
+
+
+#: ``h = R(Theta) m`` and its three partial derivatives, expanded: per entry of R (body <- NED, ZYX) and of
+#: dR/dphi, dR/dtheta, dR/dpsi, the number of trig factors of each monomial (each multiplies one component of m)
+MAG_MODEL_TERMS: dict[str, tuple[tuple[int, ...], ...]] = {
+    # R = [[ct cp, ct sp, -st], [sf st cp - cf sp, sf st sp + cf cp, sf ct], [cf st cp + sf sp, cf st sp - sf cp, cf ct]]
+    "R": ((2,), (2,), (1,), (3, 2), (3, 2), (2,), (3, 2), (3, 2), (2,)),
+    "dR/dphi": ((), (), (), (3, 2), (3, 2), (2,), (3, 2), (3, 2), (2,)),
+    "dR/dtheta": ((2,), (2,), (1,), (3,), (3,), (2,), (3,), (3,), (2,)),
+    "dR/dpsi": ((2,), (2,), (), (3, 2), (3, 2), (), (3, 2), (3, 2), ()),
+}
+
+
+def mag_model_ops() -> Ops:
+    """h and its Jacobian as written out: each trig factor a call; a monomial of k factors is k - 1 multiplies,
+    one more by the field component and an add. 98 calls, 265 flops, plus the magnitude check (|m|, 5 flops and
+    a square root)."""
+    trigs = sum(k for terms in MAG_MODEL_TERMS.values() for entry in terms for k in entry)
+    flops = sum(k + 1 for terms in MAG_MODEL_TERMS.values() for entry in terms for k in entry)
+    return Ops(flops=flops + 5, sqrts=1, trigs=trigs)
+
+
+#: the complementary filter's step (eq. 3.5): the accelerometer angles (two atan2, a square root), the Euler rates
+#: (M omega with tan and 1/cos), the blend and the yaw integration
+CF_OPS = Ops(flops=40, divs=2, sqrts=1, trigs=4)
+#: ahrs' step: the quaternion strapdown (|omega|, sin and cos of the half angle, a product, a normalisation), the
+#: specific force rotated into the gyro frame and low-passed (a second-order section per axis), rotated onto the
+#: down axis (the correction quaternion: a square root), the rest detector, the speed's centripetal term
+AHRS_OPS = Ops(flops=260, divs=4, sqrts=4, trigs=2)
+#: ahrs' heading from the magnetometer: the field rotated into the horizontal, its norm and dip checks, atan2
+AHRS_MAG_OPS = Ops(flops=60, divs=2, sqrts=2, trigs=2)
+#: the Euler angles out of a quaternion (two atan2, an asin)
+QUAT_EULER_OPS = Ops(flops=20, trigs=3)
+#: the GPS course update's own measurement (its atan2 and the speed's square root)
+COURSE_OPS = Ops(flops=6, sqrts=1, trigs=1)
+#: BMI160 counts to g and deg/s and the temperature (6 int-to-float conversions and scales, the temperature)
+IMU_CONVERSION_OPS = Ops(flops=16)
+#: eq. 3.15 on six axes: the cubic in T (Horner: 3 multiply-adds) and the subtraction, T's powers once
+TEMP_COMP_OPS = Ops(flops=6 * 7 + 3)
+#: the zero offsets subtracted from six axes
+ZERO_OPS = Ops(flops=6)
+#: a frame's signals scaled to their raw integers (4 signals: a multiply and a rounding each)
+FRAME_OPS = Ops(flops=8)
+#: a received frame's signals to physical values (3 signals)
+RX_FRAME_OPS = Ops(flops=6)
+
+
+class _Ekf(Protocol):
+    n: int
+    n_bg: int
+    n_ba: int
+    use_gps: bool
+    use_mag: bool
+    course_aiding: bool
+    initialised: bool
+
+
+def filter_ops(filt: Any, sample: Any) -> Ops:
+    """The operations of ``filt``'s step on ``sample`` (what ran: the updates of the readings this cycle)."""
+    from firmware_sim.filters.ahrs import Ahrs
+    from firmware_sim.filters.complementary import ComplementaryFilter
+    from firmware_sim.filters.ekf import COURSE_MIN_SPEED, Ekf
+    from firmware_sim.filters.supervisor import Supervised
+
+    if isinstance(filt, Supervised):
+        ops = _backup_ops(filt.backup, sample) + _ekf_ops(filt.ekf, sample, COURSE_MIN_SPEED)
+        if filt.fallback and isinstance(filt.backup, Ahrs):
+            ops = ops + QUAT_EULER_OPS
+        return ops
+    if isinstance(filt, Ekf):
+        return _ekf_ops(filt, sample, COURSE_MIN_SPEED)
+    if isinstance(filt, Ahrs):
+        return _backup_ops(filt, sample) + QUAT_EULER_OPS
+    if isinstance(filt, ComplementaryFilter):
+        return CF_OPS
+    return Ops()
+
+
+def _backup_ops(filt: Any, sample: Any) -> Ops:
+    from firmware_sim.filters.ahrs import Ahrs
+
+    if isinstance(filt, Ahrs):
+        return AHRS_OPS + (AHRS_MAG_OPS if filt.use_mag and sample.mag_ut is not None else Ops())
+    return CF_OPS
+
+
+def _ekf_ops(e: _Ekf, sample: Any, course_min_speed: float) -> Ops:
+    n = e.n
+    if not e.initialised:  # waiting for its first fix: the initialisation only
+        return Ops(flops=4 * n * n, trigs=3)
+    ops = ekf_predict_ops(n, e.n_bg, e.n_ba)
+    gps = sample.gps_vel
+    if e.use_gps and gps is not None:
+        ops = ops + ekf_update_ops(n, 3)
+        if e.course_aiding and math.hypot(float(gps[0]), float(gps[1])) >= course_min_speed:
+            ops = ops + ekf_update_ops(n, 1) + COURSE_OPS
+    if e.use_mag and sample.mag_ut is not None:
+        ops = ops + ekf_update_ops(n, 3) + mag_model_ops()
+    return ops
+
+
+# --- the cost hook ---------------------------------------------------------------------------------------------
+class Board(Protocol):
+    """What the cost model reads of the node after each task (the node satisfies it)."""
+
+    filter: Any
+    sample: Any
+    frames_sent: int
+
+    def cycle_inputs(self) -> "CycleInputs": ...
+
+
+@dataclass
+class CycleInputs:
+    """What the read-sensors task fetched this cycle."""
+
+    #: the BMI160 was read (SPI)
+    imu: bool = False
+    #: the magnetometer was read (I2C)
+    mag: bool = False
+    #: frames taken from the CAN controller's RX buffers (GPS, wheel speed, the sensor board's, PIL inputs)
+    rx_frames: int = 0
+    #: the temperature compensation ran
+    temp_comp: bool = False
+    #: no readings this cycle (a PIL mode waiting): nothing was converted
+    idle: bool = False
+
+
+class TaskCosts:
+    """The scheduler's :data:`~firmware_sim.scheduler.CostModel` for ``mcu``: the emulated ns of the task just run
+    on ``board``. Keeps the last cycle's figures per task (``last_ns``) for reports."""
+
+    #: BMI160 burst read of accel and gyro (address + 12 bytes) and of the temperature (address + 2 bytes)
+    IMU_SPI_BYTES = (13, 3)
+    #: BM1422: register address written, repeated start, the address again and 6 data bytes
+    MAG_I2C_BYTES = 9
+
+    def __init__(self, mcu: Mcu, board: Board) -> None:
+        self.mcu = mcu
+        self.board = board
+        self._sent_before = board.frames_sent
+        self.last_ns: dict[str, int] = {}
+        self.last_ops: Ops = Ops()
+
+    def __call__(self, task: str) -> int:
+        mcu, b = self.mcu, self.board
+        if not mcu.emulated:
+            return 0
+        if task == "read":
+            ns = self._read_ns(b.cycle_inputs())
+        elif task == "filter":
+            inputs = b.cycle_inputs()
+            ops = Ops() if inputs.idle or b.filter is None or b.sample is None else filter_ops(b.filter, b.sample)
+            self.last_ops = ops
+            ns = mcu.ns(ops)
+        elif task == "transmit":
+            frames = b.frames_sent - self._sent_before
+            ns = mcu.ns(FRAME_OPS * frames, frames * mcu.can_frame_cycles)
+        else:
+            ns = 0
+        self._sent_before = b.frames_sent
+        self.last_ns[task] = ns
+        return ns
+
+    def _read_ns(self, c: CycleInputs) -> int:
+        mcu = self.mcu
+        ns = 0
+        ops = Ops()
+        if c.imu:
+            ns += sum(mcu.spi_ns(n) for n in self.IMU_SPI_BYTES)
+            ops = ops + IMU_CONVERSION_OPS
+        if c.mag:
+            ns += mcu.i2c_ns(self.MAG_I2C_BYTES)
+            ops = ops + Ops(flops=9)  # counts to uT and the hard-iron offsets
+        if c.temp_comp:
+            ops = ops + TEMP_COMP_OPS
+        if not c.idle:
+            ops = ops + ZERO_OPS
+        ops = ops + RX_FRAME_OPS * c.rx_frames
+        return ns + mcu.ns(ops, c.rx_frames * mcu.can_frame_cycles)
+
+
+def predict_cycle_ms(mcu: Mcu, ops: Ops, read_ms: float = 0.0, transmit_frames: int = 4) -> float:
+    """The busy time of one cycle of ``ops`` on ``mcu`` in ms (for tables): filter, the given read time, the frames."""
+    return (mcu.ns(ops) + mcu.ns(FRAME_OPS * transmit_frames, transmit_frames * mcu.can_frame_cycles)) * 1e-6 \
+        + read_ms

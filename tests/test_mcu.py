@@ -1,0 +1,164 @@
+"""The MCU execution-time model (firmware_sim.mcu): its calibration on the thesis' figures (section 3.6), under
+virtual time, as a CAN sniffer sees it: the frames' cycle times as medians of 1 s windows, with tolerances."""
+from __future__ import annotations
+
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+
+from firmware_sim import mcu, params
+from firmware_sim.clock import VirtualClock
+from firmware_sim.frames import Frames
+from firmware_sim.node import Node
+from firmware_sim.sensors.bmi160 import Bmi160Noise
+from tests.nodeutil import Harness
+
+FRAMES = Frames()
+
+
+class Sniffer:
+    """A node on the virtual clock whose frames are stamped with the time they were queued."""
+
+    def __init__(self, mcu_name: str, filter_name: str, rate: int | None = None, **kw: Any) -> None:
+        self.clock = VirtualClock()
+        self.frames: list[tuple[int, can.Message]] = []
+        self.node = Node(self.clock, sink=lambda m: self.frames.append((self.clock.now_ns(), m)),
+                         noise=Bmi160Noise.none(), mcu=mcu_name, **kw)
+        values = {"filter": params.get("filter").parse(filter_name)}
+        if rate is not None:
+            values["rate"] = rate
+        self.node.config.update_raw(values)
+        self.node.apply_config()
+
+    def run(self, seconds: float) -> None:
+        self.node.run(duration_s=seconds)
+
+    def stamps(self, frame_id: int, after_s: float = 2.0) -> np.ndarray:
+        t = np.array([ns for ns, m in self.frames if m.arbitration_id == frame_id], dtype=float) * 1e-9
+        return t[t >= after_s]
+
+    def window_periods_ms(self, frame_id: int = 0x100, window_s: float = 1.0) -> np.ndarray:
+        """The mean period of ``frame_id`` in each window of ``window_s`` (what PCAN-View's cycle time shows)."""
+        t = self.stamps(frame_id)
+        edges = np.arange(t[0], t[-1], window_s)
+        out = []
+        for a, b in zip(edges[:-1], edges[1:]):
+            w = t[(t >= a) & (t < b)]
+            if len(w) >= 2:
+                out.append((w[-1] - w[0]) / (len(w) - 1) * 1e3)
+        return np.array(out)
+
+    def decoded(self, name: str) -> list[dict[str, Any]]:
+        fid = FRAMES.frame_id(name)
+        return [FRAMES.message(name).decode(bytes(m.data), decode_choices=False) for _, m in self.frames
+                if m.arbitration_id == fid]
+
+
+def test_dspic_ekf_gps_at_100_hz_stretches_to_about_35_ms_and_28_hz() -> None:
+    s = Sniffer("dspic33ep", "ekf-gps")
+    s.run(20.0)
+    periods = s.window_periods_ms(0x100)
+    assert abs(float(np.median(periods)) - 35.0) < 3.0
+    for fid in (0x101, 0x102):  # every frame of the cycle at the stretched rate
+        assert abs(float(np.median(s.window_periods_ms(fid))) - 35.0) < 3.0
+    st = s.node.scheduler.stats
+    assert st.overruns > 0.9 * st.cycles  # every cycle overran its 10 ms
+    status = s.decoded("IMU_Status")[-1]
+    assert st.overruns - 1 <= status["OverrunCount"] <= st.overruns  # sent in the cycle before the last
+    assert status["CycleTimeMax"] > 45.0  # the GPS-update cycles
+    tasks = s.decoded("IMU_StatusTasks")
+    assert max(t["TaskFilterTime"] for t in tasks) > 20.0  # the filter task dominates
+
+
+def test_dspic_ekf_mag_runs_at_about_10_hz() -> None:
+    s = Sniffer("dspic33ep", "ekf-mag")
+    s.run(20.0)
+    assert abs(float(np.median(s.window_periods_ms(0x100))) - 100.0) < 8.0
+
+
+def test_dspic_cf_and_stm32g4_ekf_mag_fit_the_10_ms_budget() -> None:
+    for mcu_name, filt in (("dspic33ep", "cf"), ("stm32g4", "ekf-mag"), ("stm32g4", "ekf-gps-mag")):
+        s = Sniffer(mcu_name, filt)
+        s.run(10.0)
+        assert abs(float(np.median(s.window_periods_ms(0x100))) - 10.0) < 0.2, (mcu_name, filt)
+        assert s.node.scheduler.stats.overruns == 0, (mcu_name, filt)
+        assert s.node.scheduler.stats.last_task_ns["filter"] > 0  # the emulated time is there, within budget
+
+
+def test_the_thesis_trade_off_50_hz_on_the_optimised_dspic_holds_20_ms() -> None:
+    opt = Sniffer("dspic33ep-opt", "ekf-gps", rate=50)
+    opt.run(20.0)
+    # (a frame leaves after the filter task: a GPS cycle's frame later in its cycle than the others')
+    assert abs(float(np.median(opt.window_periods_ms(0x100))) - 20.0) < 0.4
+    assert opt.node.scheduler.stats.overruns == 0 and opt.node.scheduler.stats.max_period_ns <= 20_000_000
+    # the unoptimised build cannot: 50 Hz alone does not make it
+    base = Sniffer("dspic33ep", "ekf-gps", rate=50)
+    base.run(20.0)
+    assert float(np.median(base.window_periods_ms(0x100))) > 30.0 and base.node.scheduler.stats.overruns > 0
+
+
+def test_a_gps_update_cycle_costs_the_update_on_top_of_the_prediction() -> None:
+    s = Sniffer("dspic33ep", "ekf-gps")
+    costs = s.node.task_costs
+    assert costs is not None
+    seen: dict[bool, list[int]] = {True: [], False: []}
+
+    def record(_: object) -> None:
+        sample = s.node.sample
+        if sample is not None and s.node.filter is not None and s.node.filter.ekf.initialised:
+            seen[sample.gps_vel is not None].append(costs.last_ns["filter"])
+
+    s.node.scheduler.on_cycle = record
+    s.run(5.0)
+    m = mcu.MCUS["dspic33ep"]
+    gps, pred = float(np.median(seen[True])), float(np.median(seen[False]))
+    assert gps - pred == pytest.approx(m.ns(mcu.ekf_update_ops(6, 3)), rel=0.01)
+
+
+def test_bias_states_cost_what_the_dimension_says() -> None:
+    """The 12-state filter is predicted, not tabled: its prediction follows 4 n^3."""
+    p6, p12 = mcu.ekf_predict_ops(6), mcu.ekf_predict_ops(12, 3, 3)
+    assert 6.0 < p12.flops / p6.flops < 8.0  # 4 n^3 dominates: x8 in the limit
+    s = Sniffer("dspic33ep", "ekf-gps")
+    s.node.config.set_raw("ekf-bias", params.get("ekf-bias").parse("gyro+accel"))
+    s.node.apply_config()
+    s.run(20.0)
+    assert float(np.median(s.window_periods_ms(0x100))) > 150.0  # about 4 Hz: 12 states do not fit the dsPIC
+
+
+def test_the_magnetometer_model_is_counted_from_its_expressions() -> None:
+    ops = mcu.mag_model_ops()
+    assert ops.trigs == 29 + 24 + 21 + 24  # h, then d/dphi, d/dtheta, d/dpsi written out
+    assert 4.0 < mcu.ekf_update_ops(12, 3).flops / mcu.ekf_update_ops(6, 3).flops < 8.0
+
+
+def test_host_has_no_emulated_time() -> None:
+    s = Sniffer("host", "ekf-mag")
+    s.run(3.0)
+    assert s.node.task_costs is None
+    assert s.node.scheduler.stats.overruns == 0
+
+
+def test_identify_names_the_mcu_and_defaults_are_the_builds() -> None:
+    choices = FRAMES.message("IMU_Config").get_signal_by_name("HwRevision").choices
+    assert choices is not None
+    for name, m in mcu.MCUS.items():
+        h = Harness(mcu=name)
+        r = h.request("Identify")
+        assert r["HwRevision"] == m.hw_revision and str(choices[m.hw_revision]) == name
+    h = Harness(mcu="dspic33ep")
+    bias = h.node.config.raw["EkfBiasStates"]
+    assert bias == 0 and h.node.config.raw["EkfBackup"] == 0  # the thesis' 6 states, the CF as backup
+    h.unlock()
+    h.request("EkfBiasStates", write=True, EkfBiasStates=3)
+    assert h.node.config.raw["EkfBiasStates"] == 3
+    assert h.request("Defaults")["ErrorCode"] == 0
+    assert h.node.config.raw["EkfBiasStates"] == 0  # Defaults restores the build's, not the host table's
+    assert Harness(mcu="host").node.config.raw["EkfBiasStates"] == params.get("ekf-bias").default_raw
+
+
+def test_unknown_mcu_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="unknown MCU"):
+        mcu.get("z80")
