@@ -34,27 +34,29 @@ derivatives). The prediction's A_k, by contrast, is written in closed form over 
 eq. 3.13, and the Simulink model's rotation blocks): 7 calls.
 
 Why that asymmetry: it is the reading of the two thesis figures under which both come out with positive costs per
-operation. With the GPS (an update of about 1,566 flops on 10 % of the cycles of real time) the mean cycle is 35 ms,
-with the magnetometer (an update of about 1,834 flops on every cycle) 100 ms: the magnetometer cycle costs the
+operation. With the GPS (an update of 1,566 flops ten times a second of real time) the mean cycle is 35 ms, with the
+magnetometer (an update of 1,566 + 145 flops on every cycle) 100 ms: the magnetometer cycle costs the
 prediction plus 65 ms more than the GPS configuration's average. Linear algebra of the same dimension cannot make
-that difference (the two updates are the same size); the magnetometer's trigonometry does, at about 29,000 cycles per
+that difference (the two updates are the same size); the magnetometer's trigonometry does, at 32,000 cycles per
 call, and the prediction can then hold only a few such calls (with 98 there too, no positive cost per flop fits both
 figures). It is a hypothesis about code the thesis does not show, calibrated on the two numbers it does.
 
 The MCUs (:data:`MCUS`; cost per operation in CPU cycles, and the clock):
 
 * ``dspic33ep``: the thesis' board as first built (dsPIC33EP512MU810, 70 MIPS, no FPU: soft float). Calibrated on
-  the thesis' 6-state filters, with the complementary filter as backup (the thesis' firmware): 1,300 cycles per
-  add or multiply and 29,000 per trig call reproduce ekf-gps at 100 Hz with cycles of 25 ms (prediction only) and
-  54 ms (GPS update), a mean of 35 ms (28 Hz), and ekf-mag at 100 ms (10 Hz). These are effective costs of the
+  the thesis' 6-state filters, with the complementary filter as backup (the thesis' firmware): 1,200 cycles per
+  add or multiply and 32,000 per trig call reproduce ekf-gps at 100 Hz with cycles of 25.6 ms (prediction only)
+  and 52.6 ms (GPS update), a mean of 35.0 ms (28.5 Hz), and ekf-mag at 99.8 ms (10 Hz), on the static bench
+  (the constants are the best fit of a grid search over the node in virtual time). These are effective costs of the
   generated code as first compiled, about ten times a soft-float library routine alone: they include the generated
   loops' indexing, the 16-bit core's moves of 32-bit values, the calls. A trig call at about 22 flops is a
-  polynomial with its range reduction. Division and square root: 4 flops each.
+  polynomial with its range reduction (27 flops here). Division and square root: 4 flops each. The CF's filter
+  task takes 2.7 ms (fits 10 ms), ahrs' 9.9 ms (its cycle 10.6 ms: just does not).
 * ``dspic33ep-opt``: the same board after the thesis' optimisation (the Performance Advisor with execution time as
-  target, and the task management redesigned): the same operations at 400 cycles per flop and 9,000 per trig call
-  (x 0.31, the factor that brings the GPS configuration's update cycle under the 20 ms the thesis reached: 17 ms;
-  prediction-only cycles 8 ms). At ``rate 50`` ekf-gps holds its 20 ms cycle; ekf-mag still needs about 31 ms
-  ("the optimizations ... were not sufficient").
+  target, and the task management redesigned): the same operations at 372 cycles per flop and 9,920 per trig call
+  (x 0.31, the factor that brings the GPS configuration's update cycle under the 20 ms the thesis reached: 16.5 ms).
+  At ``rate 50`` ekf-gps holds its 20 ms cycle without an overrun; ekf-mag still needs 31 ms ("the optimizations
+  ... were not sufficient").
 * ``stm32g4``: the STM32G491RE demo board (Cortex-M4F, 170 MHz, single-precision FPU): 3 cycles per flop (the
   FPU's multiply-accumulate with its loads in a generated loop), 14 per division or square root (VDIV, VSQRT),
   120 per trig call (a single-precision library sine). ekf-mag fits in well under a millisecond.
@@ -151,8 +153,8 @@ class Mcu:
         return config
 
 
-# thesis-6-state build of the dsPIC firmware: no bias states, the complementary filter as backup
-_THESIS_BUILD = {"ekf-bias": "none", "ekf-backup": "cf"}
+# the thesis' build of the dsPIC firmware: no bias states, the complementary filter as backup, its fallback rule (4.1)
+_THESIS_BUILD = {"ekf-bias": "none", "ekf-backup": "cf", "ekf-fallback": "thesis"}
 
 MCUS: dict[str, Mcu] = {
     "host": Mcu("host", "the host's CPU", 1, 0.0, 0, 0, 0, 0, precision="float64",
@@ -202,7 +204,7 @@ MAG_MODEL_TERMS: dict[str, tuple[tuple[int, ...], ...]] = {
 
 def mag_model_ops() -> Ops:
     """h and its Jacobian as written out: each trig factor a call; a monomial of k factors is k - 1 multiplies,
-    one more by the field component and an add. 98 calls, 265 flops, plus the magnitude check (|m|, 5 flops and
+    one more by the field component and an add. 98 calls, 140 flops, plus the magnitude check (|m|, 5 flops and
     a square root)."""
     trigs = sum(k for terms in MAG_MODEL_TERMS.values() for entry in terms for k in entry)
     flops = sum(k + 1 for terms in MAG_MODEL_TERMS.values() for entry in terms for k in entry)

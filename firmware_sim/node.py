@@ -49,6 +49,8 @@ from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg
 
 log = logging.getLogger("vimu.node")
+#: after an overrun, at most this many unread BMI160 samples run through its low-pass model (1 s at 50 Hz)
+MAX_UNREAD_SAMPLES = 50
 
 
 def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Attitude:
@@ -134,6 +136,8 @@ class Node:
         self.mag_comp: np.ndarray | None = None
         self._next_status_ns = clock.now_ns()
         self._prev_sample_t: float | None = None
+        #: when the BMI160 was last read (its unread samples after an overrun are run through its low-pass)
+        self._last_read_t: float | None = None
         self._zero_buf: deque[np.ndarray] = deque(maxlen=ZERO_SAMPLES)
         self._zero_input = False
         self._reset_pending = False
@@ -180,6 +184,7 @@ class Node:
         self.server.lock()
         self.filter = None
         self._prev_sample_t = None
+        self._last_read_t = None
         self._zero_buf.clear()
         self.apply_config()
         bitrate = int(self.config.value("bitrate"))
@@ -294,6 +299,7 @@ class Node:
         self._pil_last_counter = None
         self._pil_time_ns = 0
         self._prev_sample_t = None
+        self._last_read_t = None
         self._aiding.clear()
         self._wheel_rx, self._wheel_bus_t = None, None
         self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)  # the filter starts again: so does its output
@@ -465,6 +471,14 @@ class Node:
             self.truth = None
         else:
             period = self.scheduler.period_ns * 1e-9
+            last = self._last_read_t
+            if last is not None and t - last > 1.5 * period:
+                # a cycle overran: the BMI160 went on sampling at its output data rate (the configured rate) and
+                # its low-pass ran on those samples; the firmware reads the latest (its data registers, no FIFO)
+                missed = min(MAX_UNREAD_SAMPLES, int(round((t - last) / period)) - 1)
+                for i in range(1, missed + 1):
+                    self.imu.track(sc.sample(last + i * (t - last) / (missed + 1)))
+            self._last_read_t = t
             if sc.bandwidth_hz is not None and sc.bandwidth_hz * period > 0.5:  # faster than the loop's Nyquist
                 k = min(32, int(math.ceil(2.0 * sc.bandwidth_hz * period)))
                 self.truth = sc.sample_mean(t - period, t, k)

@@ -162,3 +162,43 @@ def test_identify_names_the_mcu_and_defaults_are_the_builds() -> None:
 def test_unknown_mcu_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="unknown MCU"):
         mcu.get("z80")
+
+
+def test_after_an_overrun_the_firmware_reads_the_latest_sample_filtered_at_the_odr() -> None:
+    """The BMI160 samples on at its output data rate while a long cycle runs: its low-pass runs on the unread
+    samples, and the reading after the cycle is what a board read every 10 ms would have read at that instant."""
+    from firmware_sim import scenarios
+    from firmware_sim.sensors.bmi160 import Bmi160
+
+    sc = scenarios.make("sine", seed=0)
+    every = Bmi160(np.random.default_rng(0), Bmi160Noise.none())
+    stretched = Bmi160(np.random.default_rng(0), Bmi160Noise.none())
+    skipped = Bmi160(np.random.default_rng(0), Bmi160Noise.none())  # the samples in between simply lost
+    for k in range(1, 400):
+        truth = sc.sample(k * 0.01)
+        a = every.read(truth)
+        if k % 4:
+            stretched.track(truth)
+            continue
+        b, c = stretched.read(truth), skipped.read(truth)
+        assert np.array_equal(a.lsb6, b.lsb6)
+        last_c = c
+    assert not np.array_equal(a.lsb6, last_c.lsb6)  # the low-pass run 4x slower would have been wrong
+
+
+def test_the_filter_integrates_over_the_stretched_cycle() -> None:
+    s = Sniffer("dspic33ep", "ekf-gps")
+    dts: list[float] = []
+    assert s.node.filter is not None
+    step = s.node.filter.step
+
+    def recording_step(sample: Any, dt: float) -> Any:
+        dts.append(dt)
+        return step(sample, dt)
+
+    s.node.filter.step = recording_step  # type: ignore[method-assign]
+    s.run(10.0)
+    d = np.array(dts[1:]) * 1e3
+    assert abs(float(np.median(d)) - 25.6) < 1.5 and abs(float(np.max(d)) - 52.6) < 3.0
+    periods = np.array(s.node.scheduler.stats.periods_ns)[-len(d) + 1:] * 1e-6
+    assert np.allclose(d[1:], periods, atol=1e-6)  # the filter's dt is the start-to-start period

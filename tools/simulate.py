@@ -208,11 +208,20 @@ def main(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot(args.plot, result, f"{args.filter} on {name}")
     metrics = result.metrics()
+    timing = {"mcu": args.mcu, **{k: (int(v) if k == "overruns" else _round(v, 3)) for k, v in result.extra.items()}}
+    if "period_mean_ms" in result.extra:
+        timing["effective_rate_hz"] = _round(1e3 / result.extra["period_mean_ms"], 2)
     if args.json:
         figures = {k: (int(v) if k in ("cycles", "compared") else _round(v)) for k, v in metrics.items()}
         print(json.dumps({"filter": args.filter, "source": name, "duration_s": _round(duration, 3), **figures,
-                          "cycles_per_s": round(result.cycles_per_s)}))
-    elif "roll_rms" in metrics:
+                          "cycles_per_s": round(result.cycles_per_s), **timing}))
+        return 0
+    if node.mcu.emulated and "period_mean_ms" in result.extra:
+        e = result.extra
+        print(f"mcu {args.mcu}: cycle mean {e['period_mean_ms']:.2f} ms ({1e3 / e['period_mean_ms']:.1f} Hz), median "
+              f"{e['period_median_ms']:.2f} ms, max {e['period_max_ms']:.2f} ms; {int(e['overruns'])} overruns; "
+              f"tasks (mean) read {e.get('task_read_ms', 0.0):.2f} ms, filter {e.get('task_filter_ms', 0.0):.2f} ms")
+    if "roll_rms" in metrics:
         print(f"{args.filter} on {name}, {duration:g} s: roll RMS {metrics['roll_rms']:.3f} deg, max "
               f"{metrics['roll_max']:.3f} deg; pitch RMS {metrics['pitch_rms']:.3f} deg, max "
               f"{metrics['pitch_max']:.3f} deg (after {simulation.CONVERGENCE_S:g} s); fallback "

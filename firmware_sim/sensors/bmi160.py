@@ -172,6 +172,17 @@ class Bmi160:
         t_lsb = int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
         return Bmi160Reading(lsb[:3], lsb[3:], t_lsb, a_sat, g_sat, lsb)
 
+    def track(self, truth: Truth) -> None:
+        """A sample the chip takes at its output data rate that no one reads: its low-pass runs on it (offset,
+        drift and saturation before it, as in :meth:`read`); the data registers are overwritten by the next. After a
+        cycle that overran, the firmware reads only the latest sample, filtered over the ones in between."""
+        x = np.concatenate((truth.specific_force * (1.0 / G0), truth.omega * RAD))
+        x += self._offset6
+        if self._drifting:
+            x += self._drift_now
+        fs = self._fs6
+        self._lp(np.minimum(np.maximum(x, -fs), fs))
+
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------
     def physical(self, reading: Bmi160Reading) -> np.ndarray:
         """[accel (g), gyro (deg/s)] as one 6-vector."""
