@@ -45,6 +45,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--markdown", action="store_true", help="the table as Markdown (the README's)")
     args = ap.parse_args()
     results: dict[str, dict[str, dict[str, float]]] = {}
     t0 = time.perf_counter()
@@ -59,6 +60,13 @@ def main() -> int:
     print(f"\r{total} runs in {time.perf_counter() - t0:.0f} s" + " " * 30, file=sys.stderr)
     if args.json:
         print(json.dumps(results))
+        return 0
+    if args.markdown:
+        print("| filter | " + " | ".join(label for label, _, _ in RUNS) + " |")
+        print("|---" * (len(RUNS) + 1) + "|")
+        for f, row in results.items():
+            print(f"| {f} | " + " | ".join(f"{r['roll_rms']:.2f} / {r['roll_max']:.2f} [{r['rate_hz']:.0f}]"
+                                          for r in row.values()) + " |")
         return 0
     print(f"ride, seed {args.seed}, {args.duration:g} s, the thesis' build (6-state EKFs, CF backup): roll RMS / max "
           f"(deg) after 5 s [effective rate, Hz]")

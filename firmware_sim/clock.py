@@ -38,6 +38,10 @@ class Clock(ABC):
         return False
 
 
+#: the most a wait's overshoot is carried into the next emulated wait (a longer host stall stays the host's)
+CONSUME_CARRY_MAX_NS = 20_000_000
+
+
 class RealClock(Clock):
     """``time.perf_counter_ns`` with absolute deadlines.
 
@@ -61,6 +65,8 @@ class RealClock(Clock):
         self._overshoots: deque[int] = deque(maxlen=512)
         self._sleeps = 0
         self._consumed_ns = 0
+        #: how far the last emulated wait overshot (the next one is shorter by as much)
+        self._carry_ns = 0
 
     def now_ns(self) -> int:
         return time.perf_counter_ns()
@@ -86,11 +92,22 @@ class RealClock(Clock):
             pass
 
     def consume_ns(self, duration_ns: int) -> None:
-        if duration_ns > 0:
-            cpu0 = time.thread_time_ns()
-            self.sleep_until_ns(time.perf_counter_ns() + int(duration_ns))
-            # the emulated time counts as work; the CPU the wait itself spent spinning must not count twice
-            self._consumed_ns += int(duration_ns) - (time.thread_time_ns() - cpu0)
+        """Hold the thread for ``duration_ns`` of emulated work. A wait that overshoots (a sleep that woke late, a
+        preemption) makes the next wait shorter by as much, up to :data:`CONSUME_CARRY_MAX_NS`: the tasks of a
+        cycle take their emulated time in total, however sloppy the host's sleep is (on a slow VM's timer the
+        overshoot of every task's wait would add up otherwise)."""
+        if duration_ns <= 0:
+            return
+        wait = int(duration_ns) - self._carry_ns
+        cpu0 = time.thread_time_ns()
+        if wait <= 0:
+            self._carry_ns = -wait
+        else:
+            t0 = time.perf_counter_ns()
+            self.sleep_until_ns(t0 + wait)
+            self._carry_ns = min(CONSUME_CARRY_MAX_NS, max(0, time.perf_counter_ns() - t0 - wait))
+        # the emulated time counts as work; the CPU the wait itself spent spinning must not count twice
+        self._consumed_ns += int(duration_ns) - (time.thread_time_ns() - cpu0)
 
 
 class VirtualClock(Clock):

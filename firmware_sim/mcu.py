@@ -315,6 +315,8 @@ class CycleInputs:
     temp_comp: bool = False
     #: no readings this cycle (a PIL mode waiting): nothing was converted
     idle: bool = False
+    #: the filter task stepped the filter (not on the sensor board of the two-board setup, nor when idle)
+    filtered: bool = False
 
 
 class TaskCosts:
@@ -341,7 +343,7 @@ class TaskCosts:
             ns = self._read_ns(b.cycle_inputs())
         elif task == "filter":
             inputs = b.cycle_inputs()
-            ops = Ops() if inputs.idle or b.filter is None or b.sample is None else filter_ops(b.filter, b.sample)
+            ops = filter_ops(b.filter, b.sample) if inputs.filtered and b.filter is not None else Ops()
             self.last_ops = ops
             ns = mcu.ns(ops)
         elif task == "transmit":

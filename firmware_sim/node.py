@@ -526,6 +526,7 @@ class Node:
             return
         s = self.sample
         assert s is not None and self.filter is not None
+        self._inputs.filtered = True
         dt = self.scheduler.period_ns * 1e-9 if self._prev_sample_t is None else s.t - self._prev_sample_t
         self._prev_sample_t = s.t
         before = self._corrections() if self.mode != NORMAL else None

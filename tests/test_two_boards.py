@@ -20,13 +20,14 @@ from tools import cli
 FRAMES = Frames(0x200)
 
 
-def _node(role: str, bus: can.BusABC | None = None, sink: list[can.Message] | None = None, seed: int = 1) -> Node:
+def _node(role: str, bus: can.BusABC | None = None, sink: list[can.Message] | None = None, seed: int = 1,
+          mcu: str = "host", filter_code: int = 4) -> Node:
     """On the thesis' MIL sine without translation (the estimator has no speed to compensate a turn with, and
     neither has the single board here: no GPS)."""
     node = Node(VirtualClock(), port=bus, scenario=Sine(seed=seed, speed=0.0, surge_amp=0.0, heave_amp=0.0),
-                seed=seed, role=role, sink=None if sink is None else sink.append)
+                seed=seed, role=role, sink=None if sink is None else sink.append, mcu=mcu)
     node.board.gps = None
-    node.config.set("filter", 4)  # ahrs
+    node.config.set("filter", filter_code)  # ahrs by default
     if role == "estimator":
         node.config.set_raw("can-id", 0x200)
     node.apply_config()
@@ -62,6 +63,26 @@ def test_the_estimator_on_the_sensor_boards_frames_tracks_like_the_single_board(
     assert float(np.sqrt(np.mean((est_a - ref_a) ** 2))) < 0.05
     assert 0x102 not in ids and 0x202 in ids and 0x100 in ids and 0x200 not in ids  # angles only from the estimator
     assert estimator.remote is not None and estimator.remote.counters.missing <= 2
+
+
+def test_the_stm32g4_estimator_runs_the_magnetometer_ekf_at_100_hz_where_the_dspic_cannot() -> None:
+    """Section 3.6's move: ekf-mag on the dsPIC board stretches to 100 ms cycles; on the STM32G4 estimator, fed by
+    the dsPIC sensor board's frames, it keeps 10 ms without an overrun."""
+    channel = f"two-boards-{uuid.uuid4().hex}"
+    with can.Bus(interface="virtual", channel=channel) as b1, can.Bus(interface="virtual", channel=channel) as b2:
+        sensor = _node("sensor", b1, mcu="dspic33ep", filter_code=2)
+        estimator = _node("estimator", b2, mcu="stm32g4", filter_code=2)
+        single = _node("board", mcu="dspic33ep", filter_code=2)
+        for _ in range(500):  # the two clocks in step: 5 s
+            sensor.run(cycles=1)
+            estimator.run(cycles=1)
+        single.run(duration_s=5.0)
+    for node in (sensor, estimator):
+        periods = np.array(node.scheduler.stats.periods_ns) * 1e-6
+        assert abs(float(np.median(periods)) - 10.0) < 0.01 and node.scheduler.stats.overruns == 0
+    assert estimator.task_costs is not None and estimator.task_costs.last_ns["filter"] > 0
+    assert estimator.remote is not None and estimator.remote.counters.missing <= 2
+    assert abs(float(np.median(np.array(single.scheduler.stats.periods_ns) * 1e-6)) - 100.0) < 8.0
 
 
 def test_missing_sensor_frames_are_counted_flagged_and_end_the_validity_after_three_cycles() -> None:

@@ -463,12 +463,38 @@ def test_the_node_takes_the_ecus_wheel_speed_from_vcan0(start: StartFn) -> None:
 
 
 @pytest.mark.vcan
+def test_the_dspic_with_ekf_gps_sends_at_about_28_hz_on_vcan0(start: StartFn) -> None:
+    """Thesis 3.6 as candump sees it: `vimu run --mcu dspic33ep --filter ekf-gps`, the frames of the cycle stretched
+    (on the host 25.6 ms and 52.6 ms cycles alternating, a mean of 35 ms, tests/test_mcu.py; this VM's emulated CPU
+    is about 14x slower than the host, and where its own work for a task exceeds the dsPIC's the task takes the
+    VM's: its read task alone takes about 5 ms, so the mean here is longer), the overruns in the status frame, and
+    the cycle time the node reports is the one candump measures."""
+    dump, node = start(["100:7FF", "101:7FF", "103:7FF"], ("--mcu", "dspic33ep", "--filter", "ekf-gps"))
+    time.sleep(WINDOW_S)
+    frames = stop_both(dump, node)
+    means = []
+    for fid in (0x100, 0x101):
+        got = ids_at(frames, fid)
+        means.append((got[-1].t - got[0].t) / (len(got) - 1))
+    assert 0.030 < means[0] < 0.070 and means[1] == pytest.approx(means[0], rel=0.02), means
+    status = [FRAMES.decode(can.Message(arbitration_id=0x103, data=f.data, is_extended_id=False))
+              for f in ids_at(frames, 0x103)]
+    decoded = [d for d in status if d is not None]
+    overruns = [int(d.signals["OverrunCount"]) for d in decoded]
+    assert overruns and overruns[-1] > overruns[0] >= 0 and overruns[-1] > 0.5 * WINDOW_S / 0.07
+    reported = statistics.mean(float(d.signals["CycleTimeLast"]) for d in decoded) * 1e-3
+    assert reported == pytest.approx(means[0], rel=0.25)  # the status frame's samples of a two-valued cycle
+
+
+@pytest.mark.vcan
 def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     """The thesis' two-board setup on a real SocketCAN bus: the sensor board and the estimator in two processes,
     both at 100 Hz in candump's own timestamps; the angles only from the estimator, on its base ID, valid."""
-    dump, sensor = start(["100:7FF", "102:7FF", "202:7FF"], ("--role", "sensor", "--scenario", "sine"))
+    dump, sensor = start(["100:7FF", "102:7FF", "202:7FF"], ("--role", "sensor", "--scenario", "sine",
+                                                             "--mcu", "dspic33ep"))
     (tmp_path / "est").mkdir()
-    estimator = NodeProcess(tmp_path / "est", ("--role", "estimator", "--set", "can-id=0x200", "--set", "filter=ahrs"))
+    estimator = NodeProcess(tmp_path / "est", ("--role", "estimator", "--set", "can-id=0x200", "--set", "filter=ahrs",
+                                               "--mcu", "stm32g4"))
     try:
         dump.wait_for("the estimator's angles on 0x202", lambda f: f.can_id == 0x202, NODE_START_TIMEOUT_S)
         time.sleep(WINDOW_S)

@@ -45,9 +45,11 @@ def measure(m: mcu.Mcu, filter_name: str, bias: str, rate: float, duration_s: fl
     node = simulation.make_node(scenarios.make("static", seed=0), filter_name, seed=0, config=cfg, mcu=m)
     starts: list[int] = []
     gps_cycle: list[bool] = []
+    busy: list[int] = []
 
     def record(_: object) -> None:
         starts.append(node.scheduler.cycle_start_ns)
+        busy.append(node.scheduler.stats.last_busy_ns)
         gps_cycle.append(node.sample is not None and node.sample.gps_vel is not None)
 
     node.scheduler.on_cycle = record
@@ -65,6 +67,7 @@ def measure(m: mcu.Mcu, filter_name: str, bias: str, rate: float, duration_s: fl
             "predict_cycle_ms": med(per[~gps]) if "gps" in filter_name else None,
             "gps_cycle_ms": med(per[gps]) if "gps" in filter_name else None,
             "frame_rate_hz": round(1e3 / float(np.mean(per)), 1),
+            "busy_max_ms": round(max(busy) * 1e-6, 3),
             "overruns_per_s": round(st.overruns / span, 1)}
 
 
@@ -106,13 +109,14 @@ def main(args: argparse.Namespace) -> int:
 
     print(f"predicted on the static scenario at rate {args.rate:g} Hz ({args.duration:g} s of virtual time each; "
           f"cycle times are start-to-start, as a sniffer sees them;\n"
-          f"no GPS / GPS upd: the median cycle without and with a GPS update, for the filters that take one)")
+          f"no GPS / GPS upd: the median cycle without and with a GPS update, for the filters that take one;\n"
+          f"busy max: the longest time the three tasks took in one cycle, the budget's use)")
     print(f"{'mcu':<14} {'filter':<12} {'states':>6} {'mean ms':>8} {'median':>7} {'no GPS':>8} {'GPS upd':>8} "
-          f"{'frames Hz':>9} {'overruns/s':>10}")
+          f"{'frames Hz':>9} {'overruns/s':>10} {'busy max':>9}")
     for r in rows:
         states = str(r["states"]) if r["filter"].startswith("ekf") else "-"
         print(f"{r['mcu']:<14} {r['filter']:<12} {states:>6} {r['period_mean_ms']:>8g} "
               f"{cell(r['period_median_ms']):>7} {cell(r['predict_cycle_ms']):>8} {cell(r['gps_cycle_ms']):>8} "
-              f"{r['frame_rate_hz']:>9g} {r['overruns_per_s']:>10g}")
+              f"{r['frame_rate_hz']:>9g} {r['overruns_per_s']:>10g} {r['busy_max_ms']:>9g}")
     return 0
 
