@@ -55,13 +55,18 @@ def specific_force(phi: float, theta: float, psi: float, accel_ned: np.ndarray) 
     return rotation_ned_to_body(phi, theta, psi) @ (np.asarray(accel_ned, dtype=float) - GRAVITY_NED)
 
 
-def ned_to_body(phi: float, theta: float, psi: float, v: np.ndarray) -> np.ndarray:
-    """R(Theta) v for one vector, on scalars (faster than building R)."""
-    vn, ve, vd = v.tolist() if isinstance(v, np.ndarray) else v
+def ned_to_body3(phi: float, theta: float, psi: float, vn: float, ve: float, vd: float) -> tuple[float, float, float]:
+    """R(Theta) v for one vector, on floats in and out (the per-cycle path of the sensor models)."""
     cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
     hn = cp * vn + sp * ve
     he = -sp * vn + cp * ve
-    return np.array([ct * hn - st * vd, sf * st * hn + cf * he + sf * ct * vd, cf * st * hn - sf * he + cf * ct * vd])
+    return ct * hn - st * vd, sf * st * hn + cf * he + sf * ct * vd, cf * st * hn - sf * he + cf * ct * vd
+
+
+def ned_to_body(phi: float, theta: float, psi: float, v: np.ndarray) -> np.ndarray:
+    """R(Theta) v for one vector, on scalars (faster than building R)."""
+    vn, ve, vd = v.tolist() if isinstance(v, np.ndarray) else v
+    return np.array(ned_to_body3(phi, theta, psi, vn, ve, vd))
 
 
 # --- the same equations over arrays (tabulated scenarios) ---------------------------------------------------

@@ -17,6 +17,7 @@ import numpy as np
 
 from firmware_sim.samples import Readings, Truth
 
+_TWO_PI = 2.0 * math.pi
 
 
 class Scenario(ABC):
@@ -89,6 +90,8 @@ class TruthTable:
         self._inv_dt = 1.0 / self.dt
         self.ambient_c = float(ambient_c)
         self.wrap = tuple(wrap)
+        #: row i + 1 less row i, once for the whole table (the same differences a lookup would take: bit-identical)
+        self._step = self.table[1:] - self.table[:-1]
 
     def row(self, t: float) -> np.ndarray:
         """The interpolated row at ``t`` (a new array)."""
@@ -101,10 +104,9 @@ class TruthTable:
             if i >= self.n - 1:
                 r = tab[-1].copy()
             else:
-                a = tab[i]
-                r = a + (x - i) * (tab[i + 1] - a)
+                r = tab[i] + (x - i) * self._step[i]
         for k in self.wrap:
-            r[k] = (r[k] + math.pi) % (2.0 * math.pi) - math.pi
+            r[k] = (float(r[k]) + math.pi) % _TWO_PI - math.pi
         return r
 
     def truth(self, t: float) -> Truth:
@@ -127,7 +129,7 @@ class ChunkedTruth:
         self.keep = max(2, int(keep))
         self.starts: list[float] = [0.0]
         self._tables: OrderedDict[int, TruthTable] = OrderedDict()
-        self._last: tuple[int, float, float, TruthTable] | None = None  # chunk, start, end, table
+        self._last: tuple[int, float, float, TruthTable, float] | None = None  # chunk, start, end, table, t0
 
     def chunk(self, k: int) -> TruthTable:
         """Chunk ``k``'s table (building every chunk before it first)."""
@@ -161,10 +163,10 @@ class ChunkedTruth:
         if last is None or not last[1] <= t < last[2]:
             k = self.locate(t)
             table = self.chunk(k)
-            last = self._last = (k, self.starts[k], self.starts[k + 1], table)
+            last = self._last = (k, self.starts[k], self.starts[k + 1], table, self.starts[k])
             if k == 0:
-                last = self._last = (0, -math.inf, self.starts[1], table)
-        tr = last[3].truth(t - max(last[1], 0.0))
+                last = self._last = (0, -math.inf, self.starts[1], table, 0.0)
+        tr = last[3].truth(t - last[4])
         tr.t = t
         return tr
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.kinematics import ned_to_body
+from firmware_sim.kinematics import ned_to_body3
 from firmware_sim.samples import Truth
 
 UT_PER_LSB = 0.042
@@ -40,18 +40,26 @@ class Bm1422:
         return np.rint(self._read_ut(truth) / UT_PER_LSB).astype(np.int16)
 
     def _read_ut(self, truth: Truth) -> np.ndarray:
+        return np.array(self._read_ut3(truth))
+
+    def _read_ut3(self, truth: Truth) -> list[float]:
+        """The field in uT before the quantisation, on floats (the per-cycle path: no numpy call on three
+        elements but the draw; the same operations in the same order as on a 3-vector)."""
         phi, theta, psi = truth.euler.tolist()
-        m = ned_to_body(phi, theta, psi, self.field_ned)
+        fn, fe, fd = self.field_ned.tolist()
+        m: list[float] = list(ned_to_body3(phi, theta, psi, fn, fe, fd))
         if not self._identity:
-            m = self.soft_iron @ m
-        m = m + self.hard_iron
+            m = (self.soft_iron @ np.array(m)).tolist()
+        m = [v + h for v, h in zip(m, self.hard_iron.tolist())]
         for a, b, extra in self.disturbances:
             if a <= truth.t < b:
-                m = m + np.asarray(extra, dtype=float)
+                m = [v + float(e) for v, e in zip(m, extra)]
         if self.white_ut:
-            m = m + self.rng.standard_normal(3) * self.white_ut
-        return np.minimum(np.maximum(m, -FULL_SCALE_UT), FULL_SCALE_UT)
+            w = self.white_ut
+            m = [v + n * w for v, n in zip(m, self.rng.standard_normal(3).tolist())]
+        return [-FULL_SCALE_UT if v < -FULL_SCALE_UT else FULL_SCALE_UT if v > FULL_SCALE_UT else v for v in m]
 
     def read(self, truth: Truth) -> np.ndarray:
         """The body-frame field in uT as the firmware converts the registers (int16 LSB x 0.042 uT)."""
-        return np.rint(self._read_ut(truth) * (1.0 / UT_PER_LSB)) * UT_PER_LSB
+        c = 1.0 / UT_PER_LSB
+        return np.array([round(v * c) * UT_PER_LSB for v in self._read_ut3(truth)])

@@ -119,9 +119,12 @@ class Bmi160:
         self._drifting = bool(np.any(self._drift6))
         self._drift_at_c = float("inf")
         self._drift_now = np.zeros(6)
+        self._drift_nowl = [0.0] * 6
         # the chain runs on one 6-vector [accel x y z (g), gyro x y z (deg/s)]
         self._offset6 = np.concatenate((self.accel_offset, self.gyro_offset))
+        self._offset6l = self._offset6.tolist()
         self._sigma6 = np.array([n.accel_white_g] * 3 + [n.gyro_white_dps] * 3)
+        self._sigma6l = self._sigma6.tolist()
         self._noisy = bool(np.any(self._sigma6))
         self._lp = Butterworth2([self.accel_cutoff] * 3 + [self.gyro_cutoff] * 3, self.rate_hz, n=6)
         self._lp_key: tuple[float, float, float] | None = None
@@ -137,6 +140,8 @@ class Bmi160:
         self._fs6 = np.array([float(accel_range)] * 3 + [float(gyro_range)] * 3)
         self._sens6 = np.array([self.accel_sens] * 3 + [self.gyro_sens] * 3)
         self._inv_sens6 = 1.0 / self._sens6
+        self._fsl = (float(accel_range), float(gyro_range))
+        self._sens6l = self._sens6.tolist()
         key = (accel_cutoff, gyro_cutoff, rate_hz)
         if key != self._lp_key:
             self._lp.design([accel_cutoff] * 3 + [gyro_cutoff] * 3, rate_hz)
@@ -150,27 +155,35 @@ class Bmi160:
         return truth.ambient_c + self.self_heating_c * (1.0 - math.exp(-truth.t / self.heating_tau_s))
 
     def read(self, truth: Truth) -> Bmi160Reading:
-        x = np.concatenate((truth.specific_force * (1.0 / G0), truth.omega * RAD))
-        x += self._offset6
+        # on plain floats, channel by channel: the same operations in the same order as on a 6-vector (bit-identical
+        # to the vectorised chain), without numpy's call overhead on six elements
+        c = 1.0 / G0
+        fx, fy, fz = truth.specific_force.tolist()
+        p, q, r = truth.omega.tolist()
+        ox, oy, oz, op, oq, orr = self._offset6l
+        x = [fx * c + ox, fy * c + oy, fz * c + oz, p * RAD + op, q * RAD + oq, r * RAD + orr]
         die_c = self.die_temperature(truth)
         if self._drifting:
             if abs(die_c - self._drift_at_c) > 0.005:  # the die warms slowly: re-evaluate every 5 mK
                 self._drift_now = self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
+                self._drift_nowl = self._drift_now.tolist()
                 self._drift_at_c = die_c
-            x += self._drift_now
-        fs = self._fs6
-        over = np.abs(x) > fs
-        if over.any():  # saturated at the range's full scale
-            a_sat, g_sat = bool(over[:3].any()), bool(over[3:].any())
-            x = np.minimum(np.maximum(x, -fs), fs)
-        else:
-            a_sat = g_sat = False
-        y = self._lp(x)
+            x = [v + d for v, d in zip(x, self._drift_nowl)]
+        fa, fg = self._fsl
+        a_sat = not (-fa <= x[0] <= fa and -fa <= x[1] <= fa and -fa <= x[2] <= fa)
+        g_sat = not (-fg <= x[3] <= fg and -fg <= x[4] <= fg and -fg <= x[5] <= fg)
+        if a_sat or g_sat:  # saturated at the range's full scale
+            x = [min(max(v, -f), f) for v, f in zip(x, (fa, fa, fa, fg, fg, fg))]
+        y = self._lp.step(x)
         if self._noisy:
-            y = y + self.rng.standard_normal(6) * self._sigma6
-        lsb = np.minimum(np.maximum(np.rint(y * self._sens6), INT16_MIN), INT16_MAX).astype(np.int16)
+            y = [v + n * s for v, n, s in zip(y, self.rng.standard_normal(6).tolist(), self._sigma6l)]
+        lsb = []
+        for v, sens in zip(y, self._sens6l):
+            v *= sens
+            lsb.append(INT16_MAX if v > INT16_MAX else INT16_MIN if v < INT16_MIN else round(v))
+        lsb6 = np.array(lsb, dtype=np.int16)
         t_lsb = int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
-        return Bmi160Reading(lsb[:3], lsb[3:], t_lsb, a_sat, g_sat, lsb)
+        return Bmi160Reading(lsb6[:3], lsb6[3:], t_lsb, a_sat, g_sat, lsb6)
 
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------
     def physical(self, reading: Bmi160Reading) -> np.ndarray:
