@@ -13,6 +13,7 @@ import numpy as np
 
 from firmware_sim.kinematics import ned_to_body3
 from firmware_sim.samples import Truth
+from firmware_sim.sensors.noise import NormalRows
 
 UT_PER_LSB = 0.042
 FULL_SCALE_UT = 1200.0
@@ -35,6 +36,7 @@ class Bm1422:
         self.hard_iron = np.asarray(self.hard_iron, dtype=float)
         self.soft_iron = np.asarray(self.soft_iron, dtype=float)
         self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
+        self._white = NormalRows(self.rng, 3)
 
     def read_lsb(self, truth: Truth) -> np.ndarray:
         return np.rint(self._read_ut(truth) / UT_PER_LSB).astype(np.int16)
@@ -56,7 +58,8 @@ class Bm1422:
                 m = [v + float(e) for v, e in zip(m, extra)]
         if self.white_ut:
             w = self.white_ut
-            m = [v + n * w for v, n in zip(m, self.rng.standard_normal(3).tolist())]
+            n0, n1, n2 = self._white.next()
+            m = [m[0] + n0 * w, m[1] + n1 * w, m[2] + n2 * w]
         return [-FULL_SCALE_UT if v < -FULL_SCALE_UT else FULL_SCALE_UT if v > FULL_SCALE_UT else v for v in m]
 
     def read(self, truth: Truth) -> np.ndarray:

@@ -21,7 +21,8 @@ from typing import Sequence
 import numpy as np
 
 from firmware_sim.samples import Truth
-from firmware_sim.sensors.lowpass import Butterworth2, group_delay_s
+from firmware_sim.sensors.lowpass import design, group_delay_s
+from firmware_sim.sensors.noise import NormalRows
 from firmware_sim.units import G0, RAD
 
 ACCEL_LSB_PER_G = {2: 16384.0, 4: 8192.0, 8: 4096.0, 16: 2048.0}
@@ -86,6 +87,11 @@ def registers_to_physical(accel_lsb: np.ndarray | Sequence[int], gyro_lsb: np.nd
     return lsb6 * _lsb_scale6(accel_range, gyro_range)
 
 
+def _lsb(v: float) -> int:
+    """A reading in LSB rounded to the nearest (half to even, as np.rint) and saturated to int16."""
+    return INT16_MAX if v > INT16_MAX else INT16_MIN if v < INT16_MIN else round(v)
+
+
 @dataclass
 class Bmi160Reading:
     accel_lsb: np.ndarray  # int16[3]
@@ -124,9 +130,9 @@ class Bmi160:
         self._offset6 = np.concatenate((self.accel_offset, self.gyro_offset))
         self._offset6l = self._offset6.tolist()
         self._sigma6 = np.array([n.accel_white_g] * 3 + [n.gyro_white_dps] * 3)
-        self._sigma6l = self._sigma6.tolist()
+        self._sigmal = (float(n.accel_white_g), float(n.gyro_white_dps))
         self._noisy = bool(np.any(self._sigma6))
-        self._lp = Butterworth2([self.accel_cutoff] * 3 + [self.gyro_cutoff] * 3, self.rate_hz, n=6)
+        self._white = NormalRows(self.rng, 6)
         self._lp_key: tuple[float, float, float] | None = None
         self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
 
@@ -141,10 +147,14 @@ class Bmi160:
         self._sens6 = np.array([self.accel_sens] * 3 + [self.gyro_sens] * 3)
         self._inv_sens6 = 1.0 / self._sens6
         self._fsl = (float(accel_range), float(gyro_range))
-        self._sens6l = self._sens6.tolist()
+        self._sensl = (float(self.accel_sens), float(self.gyro_sens))
         key = (accel_cutoff, gyro_cutoff, rate_hz)
         if key != self._lp_key:
-            self._lp.design([accel_cutoff] * 3 + [gyro_cutoff] * 3, rate_hz)
+            # the 3 dB low-pass of each group (b0, b1, b2, a1, a2: lowpass.design, as Butterworth2 runs it), its state
+            # [z1 x6, z2 x6] primed at the next input (steady state, no start-up transient)
+            self._lp_accel = design(accel_cutoff, rate_hz)
+            self._lp_gyro = design(gyro_cutoff, rate_hz)
+            self._lp_z: list[float] | None = None
             self._lp_key = key
             #: how far the gyro's output lags its input at low frequency
             self.gyro_delay_s = group_delay_s(gyro_cutoff, rate_hz)
@@ -155,33 +165,50 @@ class Bmi160:
         return truth.ambient_c + self.self_heating_c * (1.0 - math.exp(-truth.t / self.heating_tau_s))
 
     def read(self, truth: Truth) -> Bmi160Reading:
-        # on plain floats, channel by channel: the same operations in the same order as on a 6-vector (bit-identical
-        # to the vectorised chain), without numpy's call overhead on six elements
+        # on plain floats, each channel written out: the same operations in the same order as the chain on one
+        # 6-vector and lowpass.Butterworth2 (bit-identical), without numpy's call overhead on six elements
         c = 1.0 / G0
         fx, fy, fz = truth.specific_force.tolist()
         p, q, r = truth.omega.tolist()
-        ox, oy, oz, op, oq, orr = self._offset6l
-        x = [fx * c + ox, fy * c + oy, fz * c + oz, p * RAD + op, q * RAD + oq, r * RAD + orr]
+        o = self._offset6l
+        x0, x1, x2 = fx * c + o[0], fy * c + o[1], fz * c + o[2]
+        x3, x4, x5 = p * RAD + o[3], q * RAD + o[4], r * RAD + o[5]
         die_c = self.die_temperature(truth)
         if self._drifting:
             if abs(die_c - self._drift_at_c) > 0.005:  # the die warms slowly: re-evaluate every 5 mK
                 self._drift_now = self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
                 self._drift_nowl = self._drift_now.tolist()
                 self._drift_at_c = die_c
-            x = [v + d for v, d in zip(x, self._drift_nowl)]
+            d = self._drift_nowl
+            x0, x1, x2, x3, x4, x5 = x0 + d[0], x1 + d[1], x2 + d[2], x3 + d[3], x4 + d[4], x5 + d[5]
         fa, fg = self._fsl
-        a_sat = not (-fa <= x[0] <= fa and -fa <= x[1] <= fa and -fa <= x[2] <= fa)
-        g_sat = not (-fg <= x[3] <= fg and -fg <= x[4] <= fg and -fg <= x[5] <= fg)
-        if a_sat or g_sat:  # saturated at the range's full scale
-            x = [min(max(v, -f), f) for v, f in zip(x, (fa, fa, fa, fg, fg, fg))]
-        y = self._lp.step(x)
+        a_sat = not (-fa <= x0 <= fa and -fa <= x1 <= fa and -fa <= x2 <= fa)
+        if a_sat:  # saturated at the range's full scale
+            x0, x1, x2 = min(max(x0, -fa), fa), min(max(x1, -fa), fa), min(max(x2, -fa), fa)
+        g_sat = not (-fg <= x3 <= fg and -fg <= x4 <= fg and -fg <= x5 <= fg)
+        if g_sat:
+            x3, x4, x5 = min(max(x3, -fg), fg), min(max(x4, -fg), fg), min(max(x5, -fg), fg)
+        # the low-pass, transposed direct form II: y = b0 x + z1; z1 = b1 x - a1 y + z2; z2 = b2 x - a2 y
+        z = self._lp_z
+        b0, b1, b2, a1, a2 = self._lp_accel
+        g0, g1, g2, h1, h2 = self._lp_gyro
+        if z is None:  # steady state at the first input: z2 = (b2 - a2) x, z1 = (b1 - a1) x + z2
+            z = [(b1 - a1) * x0 + (b2 - a2) * x0, (b1 - a1) * x1 + (b2 - a2) * x1, (b1 - a1) * x2 + (b2 - a2) * x2,
+                 (g1 - h1) * x3 + (g2 - h2) * x3, (g1 - h1) * x4 + (g2 - h2) * x4, (g1 - h1) * x5 + (g2 - h2) * x5,
+                 (b2 - a2) * x0, (b2 - a2) * x1, (b2 - a2) * x2, (g2 - h2) * x3, (g2 - h2) * x4, (g2 - h2) * x5]
+        y0, y1, y2 = b0 * x0 + z[0], b0 * x1 + z[1], b0 * x2 + z[2]
+        y3, y4, y5 = g0 * x3 + z[3], g0 * x4 + z[4], g0 * x5 + z[5]
+        self._lp_z = [b1 * x0 - a1 * y0 + z[6], b1 * x1 - a1 * y1 + z[7], b1 * x2 - a1 * y2 + z[8],
+                      g1 * x3 - h1 * y3 + z[9], g1 * x4 - h1 * y4 + z[10], g1 * x5 - h1 * y5 + z[11],
+                      b2 * x0 - a2 * y0, b2 * x1 - a2 * y1, b2 * x2 - a2 * y2,
+                      g2 * x3 - h2 * y3, g2 * x4 - h2 * y4, g2 * x5 - h2 * y5]
         if self._noisy:
-            y = [v + n * s for v, n, s in zip(y, self.rng.standard_normal(6).tolist(), self._sigma6l)]
-        lsb = []
-        for v, sens in zip(y, self._sens6l):
-            v *= sens
-            lsb.append(INT16_MAX if v > INT16_MAX else INT16_MIN if v < INT16_MIN else round(v))
-        lsb6 = np.array(lsb, dtype=np.int16)
+            n0, n1, n2, n3, n4, n5 = self._white.next()
+            sa, sg = self._sigmal
+            y0, y1, y2, y3, y4, y5 = y0 + n0 * sa, y1 + n1 * sa, y2 + n2 * sa, y3 + n3 * sg, y4 + n4 * sg, y5 + n5 * sg
+        sa, sg = self._sensl
+        lsb6 = np.array([_lsb(y0 * sa), _lsb(y1 * sa), _lsb(y2 * sa), _lsb(y3 * sg), _lsb(y4 * sg), _lsb(y5 * sg)],
+                        dtype=np.int16)
         t_lsb = int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
         return Bmi160Reading(lsb6[:3], lsb6[3:], t_lsb, a_sat, g_sat, lsb6)
 

@@ -34,12 +34,9 @@ class Butterworth2:
             raise ValueError(f"{len(fcs)} cut-offs for {self.n} channels")
         coef = np.array([design(f, fs) for f in fcs]).T
         self.b0, self.b1, self.b2, self.a1, self.a2 = (np.ascontiguousarray(c) for c in coef)
-        #: the same coefficients per channel as floats, for ``step`` (b0, b1, b2, a1, a2)
-        self._coef = [tuple(float(v) for v in row) for row in coef.T]
         self.fc: float | list[float] = fcs[0] if len(set(fcs)) == 1 else fcs
         self.fs = fs
         self._primed = False
-        self._zl: list[tuple[float, float]] | None = None
 
     def reset(self, x0: np.ndarray) -> None:
         """Steady state at input ``x0`` (no start-up transient)."""
@@ -48,22 +45,6 @@ class Butterworth2:
         self._z2 = (self.b2 - self.a2) * x0
         self._z1 = (self.b1 - self.a1) * x0 + self._z2
         self._primed = True
-
-    def step(self, x: Sequence[float]) -> list[float]:
-        """One sample of every channel on plain floats (a list in, a list out): what ``__call__`` computes on an
-        array, operation for operation (bit-identical), for the per-cycle path where numpy's call overhead on a
-        few elements costs more than the arithmetic. An instance runs on either, not both: each keeps its state."""
-        z = self._zl
-        if z is None:  # steady state at the first input, as ``reset``
-            z = [((b1 - a1) * v + (b2 - a2) * v, (b2 - a2) * v) for v, (_, b1, b2, a1, a2) in zip(x, self._coef)]
-        out = []
-        nz = []
-        for v, (b0, b1, b2, a1, a2), (z1, z2) in zip(x, self._coef, z):
-            y = b0 * v + z1
-            out.append(y)
-            nz.append((b1 * v - a1 * y + z2, b2 * v - a2 * y))
-        self._zl = nz
-        return out
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if not self._primed:
