@@ -42,7 +42,6 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.kinematics import body_rates_v, specific_force_v
 from firmware_sim.samples import Truth
 from firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
 from firmware_sim.units import DEG, G0
@@ -218,20 +217,24 @@ class Ride(Scenario):
 
     def _build_piece(self, n: int) -> tuple[TruthTable, float]:
         piece = self._pieces[n]
-        arrays = self._evaluate(piece)
+        arrays = self._evaluate(piece, full=False)
         if len(self._pieces) == n + 1:  # where the next piece starts: the state this one ends in
             lap = self._lap(piece.lap)
             offset = piece.offset + piece.samples
             k = piece.lap if offset < lap.samples else piece.lap + 1
             offset = offset if k == piece.lap else 0
             left = self._lap(k).samples - offset
-            pos = arrays["position"][-1]
+            pos = arrays["position_end"]
             self._pieces.append(_Piece(k, offset, min(PIECE_SAMPLES, left), float(arrays["speed"][-1]),
-                                       float(arrays["euler"][-1, 2]), (float(pos[0]), float(pos[1]))))
+                                       float(arrays["heading_end"]), (float(pos[0]), float(pos[1]))))
         return arrays["table"], piece.samples * self.dt
 
-    def _evaluate(self, piece: _Piece) -> dict[str, Any]:
-        """The truth of a piece on its grid (time 0 at its start), integrated from its start state."""
+    def _evaluate(self, piece: _Piece, full: bool = True) -> dict[str, Any]:
+        """The truth of a piece on its grid (time 0 at its start), integrated from its start state: the table and
+        the state it ends in; with ``full`` also the whole arrays (speed, acceleration, position, angles).
+
+        The columns are written straight into the table, each trigonometric function taken once: the same
+        operations as ``kinematics.body_rates_v`` and ``specific_force_v`` on these arrays (bit-identical)."""
         lap = self._lap(piece.lap)
         dt = self.dt
         n = piece.samples + 1
@@ -243,16 +246,34 @@ class Ride(Scenario):
         psi = cumtrapz(psi_dot, dt, piece.heading)
         theta, theta_dot = self.pitch_k * a, self.pitch_k * a_dot
         cpsi, spsi = np.cos(psi), np.sin(psi)
-        vel = np.column_stack((speed * cpsi, speed * spsi, np.zeros(n)))
+        cf, sf = np.cos(phi), np.sin(phi)
+        ct, st = np.cos(theta), np.sin(theta)
         centripetal = speed * psi_dot
-        acc_ned = np.column_stack((a * cpsi - centripetal * spsi, a * spsi + centripetal * cpsi, np.zeros(n)))
-        omega = body_rates_v(phi, theta, phi_dot, theta_dot, psi_dot)
-        f = specific_force_v(phi, theta, psi, acc_ned)
+        acc_n = a * cpsi - centripetal * spsi
+        acc_e = a * spsi + centripetal * cpsi
+        tab = np.empty((n, 12))
+        tab[:, 0], tab[:, 1], tab[:, 2] = phi, theta, psi
+        # body rates (inverse of eq. 2.2)
+        tab[:, 3] = phi_dot - st * psi_dot
+        tab[:, 4] = cf * theta_dot + sf * ct * psi_dot
+        tab[:, 5] = -sf * theta_dot + cf * ct * psi_dot
+        # specific force R(Theta) (a - g), eqs. 2.4, 2.5: a - g = [acc_n, acc_e, -g0] on the flat track
+        dd = 0.0 - G0
+        tab[:, 6] = cpsi * ct * acc_n + spsi * ct * acc_e - st * dd
+        tab[:, 7] = (cpsi * st * sf - cf * spsi) * acc_n + (cf * cpsi + sf * spsi * st) * acc_e + ct * sf * dd
+        tab[:, 8] = (sf * spsi + cf * cpsi * st) * acc_n + (cf * spsi * st - cpsi * sf) * acc_e + cf * ct * dd
+        vel_n, vel_e = speed * cpsi, speed * spsi
+        tab[:, 9], tab[:, 10], tab[:, 11] = vel_n, vel_e, 0.0
         p0 = piece.position
-        position = np.column_stack((cumtrapz(vel[:, 0], dt, p0[0]), cumtrapz(vel[:, 1], dt, p0[1]), np.zeros(n)))
-        table = TruthTable(dt, np.column_stack((phi, theta, psi, omega, f, vel)), self.ambient_c)
-        return {"t": t_lap, "speed": speed, "a": a, "accel_ned": acc_ned, "position": position,
-                "euler": np.column_stack((phi, theta, psi)), "table": table}
+        pos_n, pos_e = cumtrapz(vel_n, dt, p0[0]), cumtrapz(vel_e, dt, p0[1])
+        out: dict[str, Any] = {"speed": speed, "table": TruthTable(dt, tab, self.ambient_c),
+                               "position_end": (pos_n[-1], pos_e[-1]), "heading_end": psi[-1]}
+        if full:
+            zero = np.zeros(n)
+            out.update({"t": t_lap, "a": a, "accel_ned": np.column_stack((acc_n, acc_e, zero)),
+                        "position": np.column_stack((pos_n, pos_e, zero)),
+                        "euler": np.column_stack((phi, theta, psi))})
+        return out
 
     # --- the first lap as whole arrays (tests, benchmarks, plots) -----------------------------------------
     @cached_property
