@@ -53,7 +53,8 @@ def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Atti
     """The attitude ``delay_s`` later: the BMI160's low-pass makes the readings (and so the filter) lag the motion
     by its group delay; extrapolate with the Euler rates of eq. 2.2, Theta + delay M(Theta) omega."""
     phi, theta = att.roll * DEG, att.pitch * DEG
-    p, q, r = (float(v) * DEG for v in gyro_dps)
+    gx, gy, gz = gyro_dps.tolist()
+    p, q, r = gx * DEG, gy * DEG, gz * DEG
     sf, cf, ct = math.sin(phi), math.cos(phi), math.cos(theta)
     a = q * sf + r * cf
     return Attitude(wrap_deg(att.roll + delay_s * (p + a * math.tan(theta)) * RAD),

@@ -91,28 +91,32 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
 
     period = node.scheduler.period_ns * 1e-9
     n = int(round(duration_s / period))
-    t = np.empty(n)
-    est = np.empty((n, 3))
-    true = np.full((n, 3), np.nan)
-    fb = np.zeros(n, dtype=bool)
-    state = {"k": 0}
+    # recorded into lists (a numpy row assignment per cycle costs more than the cycle's appends), arrays at the end
+    ts: list[float] = []
+    ests: list[tuple[float, float, float]] = []
+    trues: list[tuple[float, float, float]] = []
+    fbs: list[bool] = []
+    nan3 = (math.nan, math.nan, math.nan)
+    recorded = node.scenario.recorded
 
     def record(_: Scheduler) -> None:
-        k = state["k"]
+        k = len(ts)
         if k >= n:
             return
         s, a = node.sample, node.attitude
         assert s is not None
-        t[k] = s.t
-        est[k] = (a.roll, a.pitch, a.yaw)
-        fb[k] = a.fallback
+        ts.append(s.t)
+        ests.append((a.roll, a.pitch, a.yaw))
+        fbs.append(a.fallback)
         tr = node.truth
         if tr is not None:
-            true[k] = (wrap_deg(tr.euler[0] * RAD), tr.euler[1] * RAD, wrap_deg(tr.euler[2] * RAD))
-        elif node.scenario.recorded:
+            e0, e1, e2 = tr.euler.tolist()
+            trues.append((wrap_deg(e0 * RAD), e1 * RAD, wrap_deg(e2 * RAD)))
+        elif recorded:
             e = node.scenario.sample(s.t).euler
-            true[k] = (e[0] * RAD, e[1] * RAD, wrap_deg(e[2] * RAD))
-        state["k"] = k + 1
+            trues.append((e[0] * RAD, e[1] * RAD, wrap_deg(e[2] * RAD)))
+        else:
+            trues.append(nan3)
         if progress is not None and k % 1000 == 999:
             progress(1000)
 
@@ -121,6 +125,16 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
     node.scheduler.run(cycles=n)
     elapsed = time.perf_counter() - t0
     node.scheduler.on_cycle = None
+    m = len(ts)
+    t = np.empty(n)
+    est = np.empty((n, 3))
+    true = np.full((n, 3), np.nan)
+    fb = np.zeros(n, dtype=bool)
+    if m:
+        t[:m] = ts
+        est[:m] = ests
+        true[:m] = trues
+        fb[:m] = fbs
     has_truth = bool(np.isfinite(true[:, 0]).any())
     name = node.filter.name if node.filter is not None else "?"
     return SimResult(t, est, true if has_truth else None, fb, name, n / elapsed if elapsed > 0 else 0.0)

@@ -49,20 +49,25 @@ class Bm1422:
         elements but the draw; the same operations in the same order as on a 3-vector)."""
         phi, theta, psi = truth.euler.tolist()
         fn, fe, fd = self.field_ned.tolist()
-        m: list[float] = list(ned_to_body3(phi, theta, psi, fn, fe, fd))
+        m0, m1, m2 = ned_to_body3(phi, theta, psi, fn, fe, fd)
         if not self._identity:
-            m = (self.soft_iron @ np.array(m)).tolist()
-        m = [v + h for v, h in zip(m, self.hard_iron.tolist())]
+            m0, m1, m2 = (self.soft_iron @ np.array([m0, m1, m2])).tolist()
+        h0, h1, h2 = self.hard_iron.tolist()
+        m0, m1, m2 = m0 + h0, m1 + h1, m2 + h2
         for a, b, extra in self.disturbances:
             if a <= truth.t < b:
-                m = [v + float(e) for v, e in zip(m, extra)]
+                e0, e1, e2 = (float(e) for e in extra)
+                m0, m1, m2 = m0 + e0, m1 + e1, m2 + e2
         if self.white_ut:
             w = self.white_ut
             n0, n1, n2 = self._white.next()
-            m = [m[0] + n0 * w, m[1] + n1 * w, m[2] + n2 * w]
-        return [-FULL_SCALE_UT if v < -FULL_SCALE_UT else FULL_SCALE_UT if v > FULL_SCALE_UT else v for v in m]
+            m0, m1, m2 = m0 + n0 * w, m1 + n1 * w, m2 + n2 * w
+        fs = FULL_SCALE_UT
+        return [-fs if m0 < -fs else fs if m0 > fs else m0, -fs if m1 < -fs else fs if m1 > fs else m1,
+                -fs if m2 < -fs else fs if m2 > fs else m2]
 
     def read(self, truth: Truth) -> np.ndarray:
         """The body-frame field in uT as the firmware converts the registers (int16 LSB x 0.042 uT)."""
         c = 1.0 / UT_PER_LSB
-        return np.array([round(v * c) * UT_PER_LSB for v in self._read_ut3(truth)])
+        m0, m1, m2 = self._read_ut3(truth)
+        return np.array([round(m0 * c) * UT_PER_LSB, round(m1 * c) * UT_PER_LSB, round(m2 * c) * UT_PER_LSB])

@@ -25,6 +25,7 @@ import math
 import numpy as np
 
 from firmware_sim.samples import Truth
+from firmware_sim.sensors.noise import NormalRows
 from firmware_sim.units import G0
 
 KMH = 1.0 / 3.6
@@ -45,6 +46,8 @@ class WheelSpeed:
         self.min_speed_ms = min_speed_ms
         self.scale = tuple(1.0 + scale_sigma * float(rng.standard_normal()) for _ in range(2))
         self._next_t: float | None = None
+        # the jitter of both wheels, a row a frame (the stream's own order: front, rear, front, ...)
+        self._white = NormalRows(rng, 2)
 
     def read(self, truth: Truth) -> tuple[float, float] | None:
         t = truth.t
@@ -52,18 +55,19 @@ class WheelSpeed:
             return None
         self._next_t = t + self.period_s if self._next_t is None or t - self._next_t > self.period_s \
             else self._next_t + self.period_s
-        v = math.hypot(float(truth.velocity[0]), float(truth.velocity[1]))
-        phi = float(truth.euler[0])
-        theta = float(truth.euler[1])
+        vn, ve, _ = truth.velocity.tolist()
+        v = math.hypot(vn, ve)
+        phi, theta, _ = truth.euler.tolist()
         # the longitudinal acceleration: the specific force along x less gravity's share
-        a_x = float(truth.specific_force[0]) + G0 * math.sin(theta)
+        a_x = truth.specific_force.tolist()[0] + G0 * math.sin(theta)
         slip = (-self.slip_k * max(-a_x, 0.0) / G0, self.slip_k * max(a_x, 0.0) / G0)
+        noise = self._white.next() if self.noise_ms else (0.0, 0.0)
         out = []
         for i in range(2):
             radius = self.r0[i] - self.rho[i] * (1.0 - math.cos(phi))
             reading = v * self.r0[i] / radius * (1.0 + slip[i]) * self.scale[i]
             if self.noise_ms:
-                reading += self.noise_ms * float(self.rng.standard_normal())
+                reading += self.noise_ms * noise[i]
             reading = 0.0 if reading < self.min_speed_ms else round(reading / RESOLUTION_MS) * RESOLUTION_MS
             out.append(reading)
         return out[0], out[1]
