@@ -21,6 +21,34 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return a - TWO_PI * np.round(a / TWO_PI)
 
 
+def _sym(p: np.ndarray) -> np.ndarray:
+    """0.5 (P + P^T) of (N, n, n), bit for bit: the transpose copied contiguous first (an add across a transposed view
+    runs strided and costs more than the copy)."""
+    out = np.ascontiguousarray(p.transpose(0, 2, 1))
+    out += p
+    out *= 0.5
+    return out
+
+
+def _inv3(s: np.ndarray) -> np.ndarray:
+    """The inverses of (N, 3, 3) matrices by their adjugates (numpy's batched LU costs tens of times more at 3 x 3;
+    the innovation covariances are symmetric positive definite, far from singular)."""
+    a, b, c = s[:, 0, 0], s[:, 0, 1], s[:, 0, 2]
+    d, e, f = s[:, 1, 0], s[:, 1, 1], s[:, 1, 2]
+    g, h, i = s[:, 2, 0], s[:, 2, 1], s[:, 2, 2]
+    co00, co01, co02 = e * i - f * h, f * g - d * i, d * h - e * g
+    inv_det = 1.0 / (a * co00 + b * co01 + c * co02)
+    out = np.empty_like(s)
+    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = co00 * inv_det, co01 * inv_det, co02 * inv_det
+    out[:, 0, 1] = (c * h - b * i) * inv_det
+    out[:, 1, 1] = (a * i - c * g) * inv_det
+    out[:, 2, 1] = (b * g - a * h) * inv_det
+    out[:, 0, 2] = (b * f - c * e) * inv_det
+    out[:, 1, 2] = (c * d - a * f) * inv_det
+    out[:, 2, 2] = (a * e - b * d) * inv_det
+    return out
+
+
 class BatchEkf:
     def __init__(self, n_filters: int, noise: EkfNoise | None = None, use_gps: bool = True, use_mag: bool = False,
                  gyro_bias: bool = True, accel_bias: bool = True, mag_field_ned: np.ndarray | None = None,
@@ -116,6 +144,9 @@ class BatchEkf:
             idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]
         self._a_idx = np.array(idx)
         self._eye_flat = np.eye(n).ravel()
+        self._eye_rows = self._eye_flat[:6 * n].copy()  # A's first six rows, where all of its Jacobian entries are
+        self._a_list = [int(i) for i in self._a_idx]
+        assert max(self._a_list) < 6 * n
         self._q_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
                                + [i * n + i for i in range(6, n)])
         nz = self.noise
@@ -160,54 +191,77 @@ class BatchEkf:
             cols += [-one, -m12, -m13, zero, -m22, -m23, zero, -m32, -m33]
         if self.n_ba:
             cols += [-c11, -c12, -c13, -c21, -c22, -c23, -c31, -c32, -c33]
-        a = np.tile(self._eye_flat, (N, 1))
-        a[:, self._a_idx] += dt * np.stack(cols, axis=1)
-        a = a.reshape(N, n, n)
-        pm = (a @ self.P @ a.transpose(0, 2, 1)).reshape(N, n * n)
+        # A = I + dt F differs from the identity only in its first six rows (velocity and angles): with those rows
+        # A_S (6, n), A P A^T = [[A_S P A_S^T, A_S P_R], [P_R^T A_S^T, P_RR]] (R: the bias states), and A_S P
+        # holds A_S P_R already: two products of (6, n) rows instead of two dense (n, n) ones, P_RR left in place
+        a = np.tile(self._eye_rows, (N, 1))
+        for j, col in zip(self._a_list, cols):  # a column at a time: faster than a fancy-indexed add of them all
+            a[:, j] += dt * col
+        a = a.reshape(N, 6, n)
+        p = self.P
+        ap = np.matmul(a, p)  # (N, 6, n): A_S P
+        pss = np.matmul(ap, np.ascontiguousarray(a.transpose(0, 2, 1)))
+        if n > 6:
+            p[:, :6, 6:] = ap[:, :, 6:]
+            p[:, 6:, :6] = ap[:, :, 6:].transpose(0, 2, 1)
         qa = (dt * nz.accel_ms2) ** 2
         qg = (dt * nz.gyro_rads) ** 2
         mm01 = m12 * m22 + m13 * m23
         mm02 = m12 * m32 + m13 * m33
         mm12 = m22 * m32 + m23 * m33
-        qa_col = np.full(N, qa)
-        qcols = [qa_col, qa_col, qa_col, 1.0 + m12 * m12 + m13 * m13, mm01, mm02, mm01, m22 * m22 + m23 * m23, mm12,
-                 mm02, mm12, m32 * m32 + m33 * m33]
-        q = np.stack(qcols, axis=1)
-        q[:, 3:] *= qg
-        pm[:, self._q_idx[:12]] += q
-        if len(self._q_bias):
-            pm[:, self._q_idx[12:]] += self._q_bias * dt
+        # Q: (dt sigma_a)^2 on the velocities, dt^2 sigma_g^2 M M^T on the angles, the random walks on the biases
+        pss[:, 0, 0] += qa
+        pss[:, 1, 1] += qa
+        pss[:, 2, 2] += qa
+        pss[:, 3, 3] += qg * (1.0 + m12 * m12 + m13 * m13)
+        pss[:, 4, 4] += qg * (m22 * m22 + m23 * m23)
+        pss[:, 5, 5] += qg * (m32 * m32 + m33 * m33)
+        q01, q02, q12 = qg * mm01, qg * mm02, qg * mm12
+        pss[:, 3, 4] += q01
+        pss[:, 4, 3] += q01
+        pss[:, 3, 5] += q02
+        pss[:, 5, 3] += q02
+        pss[:, 4, 5] += q12
+        pss[:, 5, 4] += q12
+        p[:, :6, :6] = pss
+        for i, qb in enumerate(self._q_bias.tolist()):
+            p[:, 6 + i, 6 + i] += qb * dt
         self.x = xn
-        self.P = pm.reshape(N, n, n)
+        self.P = p
 
     def _update3(self, y: np.ndarray, h: np.ndarray | None, cols: slice, r: float, kind: str,
                  valid: np.ndarray | None = None) -> None:
         p = self.P
-        ph = p[:, :, cols] if h is None else p[:, :, cols] @ h.transpose(0, 2, 1)
-        hph = ph[:, cols, :] if h is None else h @ ph[:, cols, :]
+        # contiguous operands throughout: numpy's stacked matmul on strided views takes a slow path
+        ph = np.ascontiguousarray(p[:, :, cols]) if h is None else \
+            np.matmul(np.ascontiguousarray(p[:, :, cols]), np.ascontiguousarray(h.transpose(0, 2, 1)))
+        hph = ph[:, cols, :] if h is None else np.matmul(h, ph[:, cols, :])
         s = hph + r * np.eye(3)
-        s_inv = np.linalg.inv(s)
-        d2 = np.einsum("ni,nij,nj->n", y, s_inv, y)
+        s_inv = _inv3(s)
+        d2 = np.einsum("ni,ni->n", y, np.matmul(s_inv, y[:, :, None])[:, :, 0])
         over = d2 > CHI2_3_999
         streak = self.streak[kind]
         take_anyway = over & ((streak + 1) * self.period_s[kind] >= REJECT_STREAK_S)
         if np.any(take_anyway):
             extra = np.where(take_anyway, d2 / CHI2_3_999 - 1.0, 0.0) * r
-            s_inv = np.linalg.inv(s + extra[:, None, None] * np.eye(3))
+            s_inv = _inv3(s + extra[:, None, None] * np.eye(3))
         accept = ~over | take_anyway
         if valid is not None:
             accept &= valid
             over &= valid
         self.rejected[kind] += int(np.sum(over))
         self.streak[kind] = np.where(accept, 0, np.where(over, streak + 1, streak))
-        k = ph @ s_inv
+        k = np.matmul(ph, s_inv)
         g = accept.astype(float)
-        x = self.x + g[:, None] * np.einsum("nij,nj->ni", k, y)
+        x = self.x + g[:, None] * np.matmul(k, y[:, :, None])[:, :, 0]
         x[:, 3] = _wrap(x[:, 3])
         x[:, 5] = _wrap(x[:, 5])
         self.x = x
-        pn = p - g[:, None, None] * (k @ ph.transpose(0, 2, 1))
-        self.P = 0.5 * (pn + pn.transpose(0, 2, 1))
+        kph = np.matmul(k, np.ascontiguousarray(ph.transpose(0, 2, 1)))
+        if not accept.all():
+            kph *= g[:, None, None]
+        pn = p - kph
+        self.P = _sym(pn)
 
     def update_velocity(self, v: np.ndarray) -> None:
         self._update3(v - self.x[:, 0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")
@@ -227,8 +281,11 @@ class BatchEkf:
         x[:, 3] = _wrap(x[:, 3])
         x[:, 5] = _wrap(x[:, 5])
         self.x = x
-        pn = self.P - g[:, None, None] * np.einsum("ni,nj->nij", k, ph)
-        self.P = 0.5 * (pn + pn.transpose(0, 2, 1))
+        kph = k[:, :, None] * ph[:, None, :]
+        if not accept.all():
+            kph *= g[:, None, None]
+        pn = self.P - kph
+        self.P = _sym(pn)
 
     def update_mag(self, m: np.ndarray) -> None:
         ref = float(np.linalg.norm(self.m_ref))
