@@ -202,7 +202,6 @@ class BatchEkf:
         ap = np.matmul(a, p)  # (N, 6, n): A_S P
         pss = np.matmul(ap, np.ascontiguousarray(a.transpose(0, 2, 1)))
         if n > 6:
-            p[:, :6, 6:] = ap[:, :, 6:]
             p[:, 6:, :6] = ap[:, :, 6:].transpose(0, 2, 1)
         qa = (dt * nz.accel_ms2) ** 2
         qg = (dt * nz.gyro_rads) ** 2
@@ -223,7 +222,8 @@ class BatchEkf:
         pss[:, 5, 3] += q02
         pss[:, 4, 5] += q12
         pss[:, 5, 4] += q12
-        p[:, :6, :6] = pss
+        ap[:, :, :6] = pss
+        p[:, :6, :] = ap  # the first six rows of each matrix: one contiguous run each
         for i, qb in enumerate(self._q_bias.tolist()):
             p[:, 6 + i, 6 + i] += qb * dt
         self.x = xn
