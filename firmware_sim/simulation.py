@@ -96,34 +96,38 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
 
     period = node.scheduler.period_ns * 1e-9
     n = int(round(duration_s / period))
-    periods = np.zeros(n)
-    tasks = {name: np.zeros(n) for name, _ in node.scheduler.tasks}
-    t = np.empty(n)
-    est = np.empty((n, 3))
-    true = np.full((n, 3), np.nan)
-    fb = np.zeros(n, dtype=bool)
-    state = {"k": 0}
+    # recorded into lists (a numpy row assignment per cycle costs more than the cycle's appends), arrays at the end
+    ts: list[float] = []
+    ests: list[tuple[float, float, float]] = []
+    trues: list[tuple[float, float, float]] = []
+    fbs: list[bool] = []
+    periods: list[int] = []
+    task_sums = {name: 0 for name, _ in node.scheduler.tasks}
+    nan3 = (math.nan, math.nan, math.nan)
+    recorded = node.scenario.recorded
+    stats = node.scheduler.stats
 
     def record(_: Scheduler) -> None:
-        k = state["k"]
+        k = len(ts)
         if k >= n:
             return
         s, a = node.sample, node.attitude
         assert s is not None
-        t[k] = s.t
-        est[k] = (a.roll, a.pitch, a.yaw)
-        fb[k] = a.fallback
-        st = node.scheduler.stats
-        periods[k] = st.last_period_ns * 1e-6
-        for name, ns in st.last_task_ns.items():
-            tasks[name][k] = ns * 1e-6
+        ts.append(s.t)
+        ests.append((a.roll, a.pitch, a.yaw))
+        fbs.append(a.fallback)
+        periods.append(stats.last_period_ns)
+        for name, ns in stats.last_task_ns.items():
+            task_sums[name] += ns
         tr = node.truth
         if tr is not None:
-            true[k] = (wrap_deg(tr.euler[0] * RAD), tr.euler[1] * RAD, wrap_deg(tr.euler[2] * RAD))
-        elif node.scenario.recorded:
+            e0, e1, e2 = tr.euler.tolist()
+            trues.append((wrap_deg(e0 * RAD), e1 * RAD, wrap_deg(e2 * RAD)))
+        elif recorded:
             e = node.scenario.sample(s.t).euler
-            true[k] = (e[0] * RAD, e[1] * RAD, wrap_deg(e[2] * RAD))
-        state["k"] = k + 1
+            trues.append((e[0] * RAD, e[1] * RAD, wrap_deg(e[2] * RAD)))
+        else:
+            trues.append(nan3)
         if progress is not None and k % 1000 == 999:
             progress(1000)
 
@@ -133,17 +137,21 @@ def run(node: Node, duration_s: float, progress: Callable[[int], None] | None = 
     node.scheduler.run(cycles=n, until_ns=start_ns + int(round(duration_s * 1e9)))
     elapsed = time.perf_counter() - t0
     node.scheduler.on_cycle = None
-    k = state["k"]
-    t, est, true, fb, periods = t[:k], est[:k], true[:k], fb[:k], periods[1:k]
+    k = len(ts)
+    t = np.array(ts, dtype=float)
+    est = np.array(ests, dtype=float).reshape(k, 3)
+    true = np.array(trues, dtype=float).reshape(k, 3)
+    fb = np.array(fbs, dtype=bool)
+    per = np.array(periods[1:], dtype=float) * 1e-6
     has_truth = bool(np.isfinite(true[:, 0]).any())
     name = node.filter.name if node.filter is not None else "?"
-    extra: dict[str, float] = {"overruns": float(node.scheduler.stats.overruns)}
-    if len(periods):
-        extra.update(period_mean_ms=float(np.mean(periods)), period_median_ms=float(np.median(periods)),
-                     period_max_ms=float(np.max(periods)))
-    for task, arr in tasks.items():
+    extra: dict[str, float] = {"overruns": float(stats.overruns)}
+    if len(per):
+        extra.update(period_mean_ms=float(np.mean(per)), period_median_ms=float(np.median(per)),
+                     period_max_ms=float(np.max(per)))
+    for task, total in task_sums.items():
         if k:
-            extra[f"task_{task}_ms"] = float(np.mean(arr[:k]))
+            extra[f"task_{task}_ms"] = total * 1e-6 / k
     return SimResult(t, est, true if has_truth else None, fb, name, k / elapsed if elapsed > 0 else 0.0, extra)
 
 

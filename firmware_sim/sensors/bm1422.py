@@ -11,8 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.kinematics import ned_to_body
+from firmware_sim.kinematics import ned_to_body3
 from firmware_sim.samples import Truth
+from firmware_sim.sensors.noise import NormalRows
 
 UT_PER_LSB = 0.042
 FULL_SCALE_UT = 1200.0
@@ -35,23 +36,38 @@ class Bm1422:
         self.hard_iron = np.asarray(self.hard_iron, dtype=float)
         self.soft_iron = np.asarray(self.soft_iron, dtype=float)
         self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
+        self._white = NormalRows(self.rng, 3)
 
     def read_lsb(self, truth: Truth) -> np.ndarray:
         return np.rint(self._read_ut(truth) / UT_PER_LSB).astype(np.int16)
 
     def _read_ut(self, truth: Truth) -> np.ndarray:
+        return np.array(self._read_ut3(truth))
+
+    def _read_ut3(self, truth: Truth) -> list[float]:
+        """The field in uT before the quantisation, on floats (the per-cycle path: no numpy call on three
+        elements but the draw; the same operations in the same order as on a 3-vector)."""
         phi, theta, psi = truth.euler.tolist()
-        m = ned_to_body(phi, theta, psi, self.field_ned)
+        fn, fe, fd = self.field_ned.tolist()
+        m0, m1, m2 = ned_to_body3(phi, theta, psi, fn, fe, fd)
         if not self._identity:
-            m = self.soft_iron @ m
-        m = m + self.hard_iron
+            m0, m1, m2 = (self.soft_iron @ np.array([m0, m1, m2])).tolist()
+        h0, h1, h2 = self.hard_iron.tolist()
+        m0, m1, m2 = m0 + h0, m1 + h1, m2 + h2
         for a, b, extra in self.disturbances:
             if a <= truth.t < b:
-                m = m + np.asarray(extra, dtype=float)
+                e0, e1, e2 = (float(e) for e in extra)
+                m0, m1, m2 = m0 + e0, m1 + e1, m2 + e2
         if self.white_ut:
-            m = m + self.rng.standard_normal(3) * self.white_ut
-        return np.minimum(np.maximum(m, -FULL_SCALE_UT), FULL_SCALE_UT)
+            w = self.white_ut
+            n0, n1, n2 = self._white.next()
+            m0, m1, m2 = m0 + n0 * w, m1 + n1 * w, m2 + n2 * w
+        fs = FULL_SCALE_UT
+        return [-fs if m0 < -fs else fs if m0 > fs else m0, -fs if m1 < -fs else fs if m1 > fs else m1,
+                -fs if m2 < -fs else fs if m2 > fs else m2]
 
     def read(self, truth: Truth) -> np.ndarray:
         """The body-frame field in uT as the firmware converts the registers (int16 LSB x 0.042 uT)."""
-        return np.rint(self._read_ut(truth) * (1.0 / UT_PER_LSB)) * UT_PER_LSB
+        c = 1.0 / UT_PER_LSB
+        m0, m1, m2 = self._read_ut3(truth)
+        return np.array([round(m0 * c) * UT_PER_LSB, round(m1 * c) * UT_PER_LSB, round(m2 * c) * UT_PER_LSB])
