@@ -254,7 +254,8 @@ class PilSession:
 
     def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str, pacing: str = "lockstep",
                  seed: int = 0, noise: Bmi160Noise | None = None, board: SensorBoard | None = None,
-                 timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW, max_rate: float | None = None) -> None:
+                 timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW, max_rate: float | None = None,
+                 mcu: str | None = None) -> None:
         if filter_name not in filters.CODES:
             raise ValueError(f"unknown filter {filter_name!r}; known: {', '.join(filters.CODES)}")
         if pacing not in PACINGS:
@@ -271,6 +272,10 @@ class PilSession:
         #: lockstep: at most this many steps per second (None: as fast as host and bus allow), for ECU code under
         #: test that reads the bus in the same busy process and must not fall behind
         self.max_rate = None if max_rate is None else float(max_rate)
+        #: the processor the reference model emulates (its precision); None: the node's, from its Identify answer
+        self.mcu = mcu
+        #: the node's processor as its Identify answer names it
+        self.node_mcu: str | None = None
         self.client = ConfigClient(bus, timeout=min(1.0, self.timeout))
         self.frames = Frames()
         self.config: Config | None = None
@@ -284,6 +289,11 @@ class PilSession:
         node answers."""
         c = self.client
         try:
+            hw = c.identify()["HwRevision"]
+            names = self.frames.message("IMU_Config").get_signal_by_name("HwRevision").choices
+            self.node_mcu = str(names[hw]) if names and hw in names else None
+            if self.mcu is None:
+                self.mcu = self.node_mcu or "host"
             c.unlock()
             c.set("filter", self.filter_name, unlock=False)
             c.set("mode", "normal", unlock=False)  # leave any earlier session: the filter starts afresh
@@ -324,7 +334,7 @@ class PilSession:
     def reference(self) -> Node:
         """The model in the loop: the firmware's Node offline, in lockstep, with the node's configuration."""
         assert self.config is not None
-        ref = Node(VirtualClock(), transmit=False, noise=Bmi160Noise.none())
+        ref = Node(VirtualClock(), transmit=False, noise=Bmi160Noise.none(), mcu=self.mcu or "host")
         ref.config = self.config.copy()
         ref.config.raw["Mode"] = MODES["pil-lockstep"]
         ref.apply_config()

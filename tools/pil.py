@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim import argtypes, filters
+from firmware_sim import argtypes, filters, mcu
 from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.bus import add_bus_arguments
 from hil.pil import ANSWER_TIMEOUT_S, WINDOW, PilError, PilResult, PilSession
@@ -60,6 +60,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"lockstep: steps in flight ahead of the node's answers (default {WINDOW})")
     p.add_argument("--max-rate", type=argtypes.positive_number, metavar="STEPS_PER_S",
                    help="lockstep: at most this many steps per second (default: as fast as it goes; 100 = real time)")
+    p.add_argument("--mcu", choices=mcu.NAMES, default=None,
+                   help="the processor the reference model emulates (its arithmetic; default: the node's, from its "
+                        "Identify answer); a node on another one is reported")
     p.add_argument("--out", type=Path, metavar="DIR", help="write pil.csv, pil.png and pil.json there")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=main)
@@ -139,7 +142,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
                              timeout=args.timeout, window=args.window,
-                             max_rate=args.max_rate)
+                             max_rate=args.max_rate, mcu=args.mcu)
         duration = args.duration if args.duration is not None else (source.duration or 60.0)
         steps = int(round(duration * 100.0))
         progress = None
@@ -161,7 +164,8 @@ def main(args: argparse.Namespace) -> int:
     dev = result.deviation()
     worst = max(v["max"] for v in dev.values())
     ok = math.isfinite(worst) and worst <= tolerance and result.answered > 0
-    summary.update({"source": name, "tolerance_deg": tolerance, "within_tolerance": ok})
+    summary.update({"source": name, "tolerance_deg": tolerance, "within_tolerance": ok, "mcu": session.mcu,
+                    "node_mcu": session.node_mcu})
     rate = float(session.config.value("rate")) if session.config is not None else 100.0
     behind = args.pacing == "realtime" and result.steps_per_s < 0.98 * rate
     if args.pacing == "realtime":
@@ -183,7 +187,10 @@ def main(args: argparse.Namespace) -> int:
             print("node vs truth after 5 s (deg): " + "; ".join(f"{k} RMS {v['rms']:.3f} max {v['max']:.3f}"
                                                                for k, v in acc.items()))
         fm = summary["filter_task_ms"]
-        print(f"node filter task per step: median {fm['median']:g} ms, max {fm['max']:g} ms")
+        print(f"node filter task per step: median {fm['median']:g} ms, max {fm['max']:g} ms (node on "
+              f"{session.node_mcu}; the model as {session.mcu})")
+        if session.node_mcu is not None and session.mcu != session.node_mcu:
+            print(f"warning: the node runs as {session.node_mcu}, the model as {session.mcu} (--mcu)")
         if behind:
             print(f"warning: the host sent {result.steps_per_s:.0f} steps/s, not {rate:.0f}: it fell behind real time, "
                   "while the node integrates its own clock; this comparison says more about the host than the node")
