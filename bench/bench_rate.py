@@ -1,6 +1,6 @@
 """What the slower cycle does to the estimate (issue 10 section 2): roll error vs the effective rate, every filter.
 
-    python bench/bench_rate.py [--duration 120] [--seed 0] [--json]
+    python bench/bench_rate.py [--duration 120] [--seeds 3] [--json] [--markdown]
 
 The ride scenario (GPS at 10 Hz, the magnetometer every cycle), the thesis' firmware build for every run (6-state
 EKFs, the complementary filter as backup: the dsPIC build's defaults, :data:`firmware_sim.mcu.MCUS`), so that only
@@ -13,7 +13,8 @@ the rate differs between the columns:
   the unread samples, the firmware reads the latest; the filter integrates over the real (stretched) dt;
 * ``dspic33ep-opt@50``: the thesis' trade-off, the optimised build at 50 Hz.
 
-Printed: roll RMS / max (deg) after 5 s, and the effective rate (cycles per second of virtual time) of each run.
+Printed: roll RMS / max (deg) after 5 s, the mean of the seeds' RMS and the worst seed's max, and the effective
+rate (cycles per second of virtual time, the mean over the seeds) of each configuration.
 """
 from __future__ import annotations
 
@@ -43,20 +44,27 @@ def run(filter_name: str, mcu_name: str, rate: int, duration: float, seed: int) 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=120.0)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 of the ride and the board (default 3)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--markdown", action="store_true", help="the table as Markdown (the README's)")
     args = ap.parse_args()
     results: dict[str, dict[str, dict[str, float]]] = {}
     t0 = time.perf_counter()
-    total = len(FILTERS) * len(RUNS)
+    total = len(FILTERS) * len(RUNS) * args.seeds
     k = 0
     for f in FILTERS:
         results[f] = {}
         for label, mcu_name, rate in RUNS:
-            k += 1
-            print(f"\r[{k}/{total}] {f} {label} ...", end="", file=sys.stderr, flush=True)
-            results[f][label] = run(f, mcu_name, rate, args.duration, args.seed)
+            runs = []
+            for seed in range(args.seeds):
+                k += 1
+                print(f"\r[{k}/{total}] {f} {label} seed {seed} ...", end="", file=sys.stderr, flush=True)
+                runs.append(run(f, mcu_name, rate, args.duration, seed))
+            results[f][label] = {"roll_rms": sum(r["roll_rms"] for r in runs) / len(runs),
+                                 "roll_max": max(r["roll_max"] for r in runs),
+                                 "rate_hz": sum(r["rate_hz"] for r in runs) / len(runs),
+                                 "overruns": sum(r["overruns"] for r in runs),
+                                 "fallback_share": sum(r["fallback_share"] for r in runs) / len(runs)}
     print(f"\r{total} runs in {time.perf_counter() - t0:.0f} s" + " " * 30, file=sys.stderr)
     if args.json:
         print(json.dumps(results))
@@ -68,7 +76,7 @@ def main() -> int:
             print(f"| {f} | " + " | ".join(f"{r['roll_rms']:.2f} / {r['roll_max']:.2f} [{r['rate_hz']:.0f}]"
                                           for r in row.values()) + " |")
         return 0
-    print(f"ride, seed {args.seed}, {args.duration:g} s, the thesis' build (6-state EKFs, CF backup): roll RMS / max "
+    print(f"ride, seeds 0-{args.seeds - 1}, {args.duration:g} s, the thesis' build (6-state EKFs, CF backup): roll RMS (mean of the seeds) / max (worst) "
           f"(deg) after 5 s [effective rate, Hz]")
     print(f"{'filter':<12}" + "".join(f"{label:>22}" for label, _, _ in RUNS))
     for f, row in results.items():

@@ -152,6 +152,8 @@ def status_line(node: Node) -> str:
     line = (f"cycle p50 {p50:.3f} ms max {st.max_period_ns * 1e-6:.3f} ms | overruns {st.overruns} | host stalls "
             f"{st.host_stalls} (max {st.max_host_stall_ns * 1e-6:.1f} ms) | frames {node.frames_sent} | send errors "
             f"{node.send_errors} | base 0x{node.frames.base_id:03X}")
+    if node.mcu.emulated:
+        line += f" | mcu {node.mcu.name}"
     if node.remote is not None:
         r = node.remote.counters
         line += f" | from the sensor board: frames {r.frames}, missing cycles {r.missing}, rejected {r.rejected}"
