@@ -77,7 +77,9 @@ class Node:
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,
                  sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
-                 transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100) -> None:
+                 transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100,
+                 precision: str = "float64") -> None:
+        self.precision = np.dtype(precision).name  #: the filter's arithmetic: float64 or float32 (the MCU's)
         if role not in ROLES:
             raise ValueError(f"role {role!r}; known: {', '.join(ROLES)}")
         #: board (sensors and filter, the thesis' single board), sensor (the IMU board sending its readings, no
@@ -193,7 +195,7 @@ class Node:
                            float(cfg.value("gyro-cutoff")), rate)
         key = self._filter_key(cfg)
         if self.filter is None or key != self._filter_built_from:
-            self.filter = filters.make(cfg.raw["FilterType"], cfg)
+            self.filter = filters.make(cfg.raw["FilterType"], cfg, dtype=self.precision)
             self._filter_built_from = key
         self._tc6 = np.vstack((cfg.tc_polynomials("accel", int(cfg.value("accel-range"))),
                                cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))))

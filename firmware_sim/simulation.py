@@ -66,7 +66,8 @@ class SimResult:
 def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160Noise | None = None,
               config: Config | None = None, board: SensorBoard | None = None,
               mag_field: tuple[float, float, float] | None = None, transmit: bool = False,
-              gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False) -> Node:
+              gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False,
+              precision: str = "float64") -> Node:
     """A node in virtual time running ``filter_name`` on ``scenario``, offline; the board options go to
     :meth:`SensorBoard.default` when no ``board`` is given."""
     rng = np.random.default_rng(seed)
@@ -74,7 +75,7 @@ def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160
         board = SensorBoard.default(rng, noise, gps_sigma=gps_sigma, mag_sigma=mag_sigma,
                                     field_ned=None if mag_field is None else np.array(mag_field),
                                     gps_lean_degraded=gps_lean_degraded)
-    node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit)
+    node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit, precision=precision)
     if config is not None:
         node.config = config.copy()
     node.config.raw["FilterType"] = filters.CODES[filter_name]
@@ -130,8 +131,8 @@ def simulate(scenario: Scenario, filter_name: str, duration_s: float | None = No
              noise: Bmi160Noise | None = None, config: Config | None = None,
              mag_field: tuple[float, float, float] | None = None,
              progress: Callable[[int], None] | None = None, gps_sigma: float = 0.1, mag_sigma: float = 0.3,
-             gps_lean_degraded: bool = False) -> SimResult:
+             gps_lean_degraded: bool = False, precision: str = "float64") -> SimResult:
     duration = duration_s if duration_s is not None else (scenario.duration or 60.0)
     node = make_node(scenario, filter_name, seed, noise, config, mag_field=mag_field, gps_sigma=gps_sigma,
-                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded)
+                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded, precision=precision)
     return run(node, duration, progress)

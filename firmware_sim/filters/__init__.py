@@ -6,9 +6,13 @@ by default also while it cannot observe the inclination; :mod:`firmware_sim.filt
 """
 from __future__ import annotations
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample, Settings
+from typing import Any
 
-__all__ = ["Attitude", "Filter", "ImuSample", "CODES", "available", "make"]
+import numpy as np
+
+from firmware_sim.filters.base import Attitude, Filter, ImuSample, Settings, Work
+
+__all__ = ["Attitude", "Filter", "ImuSample", "Work", "CODES", "available", "make"]
 
 CODES = {"cf": 0, "ekf-gps": 1, "ekf-mag": 2, "ekf-gps-mag": 3, "ahrs": 4}
 NAMES = {v: k for k, v in CODES.items()}
@@ -19,25 +23,25 @@ def available() -> dict[int, str]:
     return dict(NAMES)
 
 
-def make(code: int, config: Settings) -> Filter:
+def make(code: int, config: Settings, dtype: Any = np.float64) -> Filter:
     """The filter ``code`` with its options from ``config`` (``Config()`` for the defaults; the configuration is
-    passed in, not imported: the filters sit below the configuration, which checks its codes with :func:`available`)."""
+    passed in, not imported: the filters sit below the configuration, which checks its codes with :func:`available`).
+    ``dtype``: the arithmetic of the filter step, ``np.float64`` (the host) or ``np.float32`` (the MCU's single
+    precision: state, covariance, noise and every operation; an EKF's backup too)."""
     import math
-
-    import numpy as np
 
     from firmware_sim.filters.complementary import ComplementaryFilter
     from firmware_sim.units import DEG, G0
 
     cfg = config
-    cf = ComplementaryFilter(alpha=float(cfg.value("cf-alpha")))
+    cf = ComplementaryFilter(alpha=float(cfg.value("cf-alpha")), dtype=dtype)
     if code == 0:
         return cf
     if code == 4:
         from firmware_sim.filters.ahrs import Ahrs
 
         ref = (float(cfg.value("mag-field-n")), float(cfg.value("mag-field-e")), float(cfg.value("mag-field-d")))
-        return Ahrs(ref if any(ref) else None)
+        return Ahrs(ref if any(ref) else None, dtype=dtype)
     from firmware_sim.filters.ekf import EkfNoise
     from firmware_sim.filters.ekf_gps import EkfGps
     from firmware_sim.filters.ekf_gps_mag import EkfGpsMag
@@ -61,13 +65,13 @@ def make(code: int, config: Settings) -> Filter:
     if not bias & 1:
         noise.gyro_rads = math.hypot(noise.gyro_rads, noise.init_gyro_bias * stretch)
     field = np.array([cfg.value("mag-field-n"), cfg.value("mag-field-e"), cfg.value("mag-field-d")], dtype=float)
-    ekf = classes[code](noise, field, gyro_bias=bool(bias & 1), accel_bias=bool(bias & 2))
+    ekf = classes[code](noise, field, gyro_bias=bool(bias & 1), accel_bias=bool(bias & 2), dtype=dtype)
     from firmware_sim.filters.ahrs import Ahrs
 
     backup: ComplementaryFilter | Ahrs = cf
     if int(cfg.value("ekf-backup")) == 1:  # the best no-aiding estimate; cf reproduces the thesis' section 4.1
         ref = (float(field[0]), float(field[1]), float(field[2]))
-        backup = Ahrs(ref if any(ref) else None)
+        backup = Ahrs(ref if any(ref) else None, dtype=dtype)
     return Supervised(ekf, backup, timeout_s=float(cfg.value("ekf-timeout")),
                       roll_var_max_deg2=float(cfg.value("ekf-roll-var-max")),
                       rule=RULES[int(cfg.value("ekf-fallback"))])

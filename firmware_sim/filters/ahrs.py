@@ -54,11 +54,15 @@ Outputs: ZYX Euler angles of ``q`` (roll positive right side down, pitch nose up
 from __future__ import annotations
 
 import math
+from typing import Any
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample
+import numpy as np
+
+from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.units import DEG, G0, RAD
 
-Quat = tuple[float, float, float, float]
+Quat = tuple[Any, Any, Any, Any]  #: scalars of the filter's precision
 #: a rest: rates below the gyro's zero-rate offset (BMI160 datasheet: +-3 deg/s), |f| within 0.02 g of 1 g (a
 #: balanced turn at 11 deg of lean reads 1.02 g), no speed above 0.5 m/s
 REST_MAX_RATE = 3.0 * DEG
@@ -77,7 +81,7 @@ def qmul(a: Quat, b: Quat) -> Quat:
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
-def qrot(q: Quat, x: float, y: float, z: float) -> tuple[float, float, float]:
+def qrot(q: Quat, x: Any, y: Any, z: Any) -> tuple[Any, Any, Any]:
     """q v q* for a unit quaternion."""
     w, a, b, c = q
     # t = 2 (q_vec x v); v' = v + w t + q_vec x t
@@ -85,27 +89,27 @@ def qrot(q: Quat, x: float, y: float, z: float) -> tuple[float, float, float]:
     return (x + w * tx + b * tz - c * ty, y + w * ty + c * tx - a * tz, z + w * tz + a * ty - b * tx)
 
 
-def qnorm(q: Quat) -> Quat:
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+def qnorm(q: Quat, *, o: Arith = F64) -> Quat:
+    n = o.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if not n > 0.0 or not math.isfinite(n):
-        return (1.0, 0.0, 0.0, 0.0)
+        return (o.one, o.zero, o.zero, o.zero)
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
-def to_down(x: float, y: float, z: float) -> Quat:
+def to_down(x: Any, y: Any, z: Any, *, o: Arith = F64) -> Quat:
     """The smallest rotation taking the direction (x, y, z) onto (0, 0, 1)."""
-    n = math.sqrt(x * x + y * y + z * z)
+    n = o.sqrt(x * x + y * y + z * z)
     if not n > 0.0:
-        return (1.0, 0.0, 0.0, 0.0)
+        return (o.one, o.zero, o.zero, o.zero)
     x, y, z = x / n, y / n, z / n
     w2 = 0.5 * (1.0 + z)
     if w2 < 1e-12:  # pointing straight up: any horizontal axis
-        return (0.0, 1.0, 0.0, 0.0)
-    w = math.sqrt(w2)
-    return (w, 0.5 * y / w, -0.5 * x / w, 0.0)
+        return (o.zero, o.one, o.zero, o.zero)
+    w = o.sqrt(w2)
+    return (w, 0.5 * y / w, -0.5 * x / w, o.zero)
 
 
-def euler(q: Quat) -> tuple[float, float, float]:
+def euler(q: Quat, *, o: Arith = F64) -> tuple[Any, Any, Any]:
     """ZYX roll, pitch, yaw (rad) of a body-to-NED quaternion."""
     w, x, y, z = q
     r20 = 2 * (x * z - w * y)
@@ -113,42 +117,51 @@ def euler(q: Quat) -> tuple[float, float, float]:
     r22 = 1 - 2 * (x * x + y * y)
     r10 = 2 * (x * y + w * z)
     r00 = 1 - 2 * (y * y + z * z)
-    return math.atan2(r21, r22), -math.asin(max(-1.0, min(1.0, r20))), math.atan2(r10, r00)
+    one = o.one
+    return o.atan2(r21, r22), -o.asin(max(-one, min(one, r20))), o.atan2(r10, r00)
 
 
 class _Butter2:
     """Second-order Butterworth low-pass with cut-off sqrt(2) / (2 pi tau) (VQF's choice), per axis, transposed
     direct form II; started at steady state on its first input."""
 
-    def __init__(self, tau_s: float) -> None:
+    def __init__(self, tau_s: float, o: Arith = F64) -> None:
         self.tau = tau_s
         self.dt = -1.0
-        self.s: list[list[float]] | None = None
+        self._o = o
+        self.s: list[list[Any]] | None = None
 
     def _coefficients(self, dt: float) -> None:
+        """The coefficients (computed in double, then held in the filter's precision: constants of a rate)."""
+        dt = float(dt)
         fc = math.sqrt(2.0) / (2.0 * math.pi * self.tau)
         c = math.tan(math.pi * fc * dt)
         d = c * c + math.sqrt(2.0) * c + 1.0
         b0 = c * c / d
-        self.b = (b0, 2 * b0, b0)
-        self.a = (2 * (c * c - 1.0) / d, (1.0 - math.sqrt(2.0) * c + c * c) / d)
+        f = self._o.f
+        self.b = (f(b0), f(2 * b0), f(b0))
+        self.a = (f(2 * (c * c - 1.0) / d), f((1.0 - math.sqrt(2.0) * c + c * c) / d))
         self.dt = dt
 
-    def __call__(self, x: tuple[float, float, float], dt: float) -> tuple[float, float, float]:
+    def __call__(self, x: tuple[Any, Any, Any], dt: float) -> tuple[Any, Any, Any]:
         if abs(dt - self.dt) > 1e-3 * max(dt, 1e-9):
             self._coefficients(dt)
         b0, b1, b2 = self.b
         a1, a2 = self.a
+        x0, x1, x2 = x
         if self.s is None:
             self.s = [[v * (1.0 - b0), v * (b2 - a2)] for v in x]
-        out = []
-        for i, v in enumerate(x):
-            s = self.s[i]
-            y = b0 * v + s[0]
-            s[0] = b1 * v - a1 * y + s[1]
-            s[1] = b2 * v - a2 * y
-            out.append(y)
-        return out[0], out[1], out[2]
+        s0, s1, s2 = self.s
+        y0 = b0 * x0 + s0[0]
+        s0[0] = b1 * x0 - a1 * y0 + s0[1]
+        s0[1] = b2 * x0 - a2 * y0
+        y1 = b0 * x1 + s1[0]
+        s1[0] = b1 * x1 - a1 * y1 + s1[1]
+        s1[1] = b2 * x1 - a2 * y1
+        y2 = b0 * x2 + s2[0]
+        s2[0] = b1 * x2 - a1 * y2 + s2[1]
+        s2[1] = b2 * x2 - a2 * y2
+        return y0, y1, y2
 
 
 class Ahrs(Filter):
@@ -156,37 +169,42 @@ class Ahrs(Filter):
     code = 4
 
     def __init__(self, field_ned_ut: tuple[float, float, float] | None = None, tau_acc_s: float = 3.0,
-                 tau_mag_s: float = 9.0, rest_s: float = 1.5, use_mag: bool = True) -> None:
+                 tau_mag_s: float = 9.0, rest_s: float = 1.5, use_mag: bool = True, dtype: Any = np.float64) -> None:
         self.field = field_ned_ut
         self.tau_acc = tau_acc_s
         self.tau_mag = tau_mag_s
         self.rest_s = rest_s
         self.use_mag = use_mag and field_ned_ut is not None
+        self._o = o = arith(dtype)
+        self.dtype = o.dtype
         if self.field is not None:
-            n, e, d = self.field
-            self._field_norm = math.sqrt(n * n + e * e + d * d)
-            self._field_dip = math.atan2(d, math.hypot(n, e))
-            self._field_az = math.atan2(e, n)
+            n, e, d = (float(v) for v in self.field)
+            self._field_norm = o.f(math.sqrt(n * n + e * e + d * d))
+            self._field_dip = o.f(math.atan2(d, math.hypot(n, e)))
+            self._field_az = o.f(math.atan2(e, n))
         self.reset()
 
     def reset(self, attitude: Attitude | None = None) -> None:
-        self.q_gyr: Quat = (1.0, 0.0, 0.0, 0.0)
-        self.q_acc: Quat = (1.0, 0.0, 0.0, 0.0)
-        self.delta = 0.0
+        o = self._o
+        self.q_gyr: Quat = (o.one, o.zero, o.zero, o.zero)
+        self.q_acc: Quat = (o.one, o.zero, o.zero, o.zero)
+        self.delta = o.zero
         self.heading_known = False
-        self.bias = [0.0, 0.0, 0.0]
-        self._lp = _Butter2(self.tau_acc)
-        self._rest_lp_g: list[float] | None = None
-        self._rest_lp_a: list[float] | None = None
-        self._rest_t = 0.0
+        self.bias = [o.zero, o.zero, o.zero]
+        self._lp = _Butter2(self.tau_acc, o)
+        self._rest_lp_g: list[Any] | None = None
+        self._rest_lp_a: list[Any] | None = None
+        self._rest_t = o.zero
         self.at_rest = False
-        self.speed_ms: float | None = None
+        self.speed_ms: Any = None
         self._speed_t: float | None = None
         self._speed_source: str | None = None
-        self.accel_long = 0.0
+        self.accel_long = o.zero
         self.mag_disturbed = 0
         self._started = False
         self._start = attitude
+        self._predicted = False
+        self._mag_work: tuple[tuple[str, int], ...] = ()
 
     # --- the filter ----------------------------------------------------------------------------------------------
     def step(self, sample: ImuSample, dt: float) -> Attitude:
@@ -195,17 +213,21 @@ class Ahrs(Filter):
 
     def advance(self, sample: ImuSample, dt: float) -> None:
         """The step without its output (an EKF's backup: the angles are needed only in a fallback)."""
-        fx, fy, fz = sample.accel_g.tolist()
-        gx, gy, gz = sample.gyro_dps.tolist()
+        o = self._o
+        self._predicted = False
+        self._mag_work = ()
+        fx, fy, fz = o.vec(sample.accel_g)
+        gx, gy, gz = o.vec(sample.gyro_dps)
         gx, gy, gz = gx * DEG, gy * DEG, gz * DEG
         isfinite = math.isfinite
         if not (isfinite(fx) and isfinite(fy) and isfinite(fz) and isfinite(gx) and isfinite(gy) and isfinite(gz)
                 and dt > 0.0 and isfinite(dt)):
             return  # nothing usable this cycle: hold
-        dt = min(dt, 1.0)
+        dt = o.f(min(dt, 1.0))
         self._update_speed(sample)
         self._rest(gx, gy, gz, fx, fy, fz, dt)
-        wx, wy, wz = gx - self.bias[0], gy - self.bias[1], gz - self.bias[2]
+        bias = self.bias
+        wx, wy, wz = gx - bias[0], gy - bias[1], gz - bias[2]
         ux, uy, uz = -fx, -fy, -fz
         if self.speed_ms:  # the linear acceleration of the ride, dv/dt x + omega x (v, 0, 0), in g
             v = self.speed_ms / G0
@@ -214,26 +236,27 @@ class Ahrs(Filter):
             uz -= wy * v
         if not self._started:
             self._started = True
-            self.q_acc = to_down(ux, uy, uz)
+            self.q_acc = to_down(ux, uy, uz, o=o)
             if self._start is not None:
-                self.q_acc = _from_euler(self._start.roll * DEG, self._start.pitch * DEG, 0.0)
-                self.delta = self._start.yaw * DEG
+                self.q_acc = _from_euler(self._start.roll * DEG, self._start.pitch * DEG, 0.0, o=o)
+                self.delta = o.f(self._start.yaw * DEG)
                 self.heading_known = True
             self._lp((ux, uy, uz), dt)
         else:
+            self._predicted = True
             # 1. strapdown
             half = 0.5 * dt
-            ang = math.sqrt(wx * wx + wy * wy + wz * wz) * half
+            ang = o.sqrt(wx * wx + wy * wy + wz * wz) * half
             if ang > 1e-12:
-                k = math.sin(ang) / (ang / half)
-                dq = (math.cos(ang), wx * k, wy * k, wz * k)
+                k = o.sin(ang) / (ang / half)
+                dq = (o.cos(ang), wx * k, wy * k, wz * k)
             else:
-                dq = (1.0, wx * half, wy * half, wz * half)
-            self.q_gyr = qnorm(qmul(self.q_gyr, dq))
+                dq = (o.one, wx * half, wy * half, wz * half)
+            self.q_gyr = qnorm(qmul(self.q_gyr, dq), o=o)
             # 2. inclination: the down direction low-passed in the gyro's frame, brought onto the down axis
             lx, ly, lz = self._lp(qrot(self.q_gyr, ux, uy, uz), dt)
             ex, ey, ez = qrot(self.q_acc, lx, ly, lz)
-            self.q_acc = qnorm(qmul(to_down(ex, ey, ez), self.q_acc))
+            self.q_acc = qnorm(qmul(to_down(ex, ey, ez, o=o), self.q_acc), o=o)
         # 4. heading
         if self.use_mag and sample.mag_ut is not None:
             self._mag(sample.mag_ut, dt)
@@ -244,28 +267,30 @@ class Ahrs(Filter):
         and the wheel reads about 6 % high: the second choice) once no fix came for ``GPS_STALE_S``. The last
         reading is held for ``SPEED_HOLD_S``, then the compensation stops. The rate is the difference of two
         readings of one source."""
+        o = self._o
         new, source = None, None
         speed = sample.speed_ms
         if sample.gps_vel is not None:
-            vel = sample.gps_vel
-            new, source = math.hypot(float(vel[0]), float(vel[1])), "gps"
+            vel = o.vec(sample.gps_vel)
+            new, source = o.hypot(vel[0], vel[1]), "gps"
         elif speed is not None and math.isfinite(float(speed)) and (
                 self._speed_source != "gps" or self._speed_t is None or sample.t - self._speed_t > GPS_STALE_S):
-            new, source = float(speed), "wheel"
+            new, source = o.f(speed), "wheel"
         if new is not None and math.isfinite(new):
             if (self.speed_ms is not None and self._speed_t is not None and source == self._speed_source
                     and sample.t - self._speed_t > 0.0):
                 # noisy (0.1 m/s over 0.1 s is 1.4 m/s^2), but the inclination's low-pass averages it; a low-pass
                 # here would add a lag the braking shows as pitch error
-                self.accel_long = (new - self.speed_ms) / (sample.t - self._speed_t)
+                self.accel_long = (new - self.speed_ms) / o.f(sample.t - self._speed_t)
             self.speed_ms, self._speed_t, self._speed_source = new, sample.t, source
         elif self._speed_t is not None and sample.t - self._speed_t > SPEED_HOLD_S:
             self.speed_ms, self._speed_t, self._speed_source = None, None, None
-            self.accel_long = 0.0
+            self.accel_long = o.zero
 
-    def _rest(self, gx: float, gy: float, gz: float, fx: float, fy: float, fz: float, dt: float) -> None:
+    def _rest(self, gx: Any, gy: Any, gz: Any, fx: Any, fy: Any, fz: Any, dt: Any) -> None:
         """Rest detection and, at rest, the gyro bias."""
-        k = min(1.0, dt / 1.0)
+        o = self._o
+        k = min(o.one, dt / 1.0)
         if self._rest_lp_g is None or self._rest_lp_a is None:
             self._rest_lp_g, self._rest_lp_a = [gx, gy, gz], [fx, fy, fz]
             return
@@ -276,51 +301,68 @@ class Ahrs(Filter):
         la[0] += k * (fx - la[0])
         la[1] += k * (fy - la[1])
         la[2] += k * (fz - la[2])
+        sqrt = o.sqrt
         d0, d1, d2 = gx - lg[0], gy - lg[1], gz - lg[2]
-        dg = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        dg = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         d0, d1, d2 = fx - la[0], fy - la[1], fz - la[2]
-        da = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        da = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         # a steady corner is steady too: its rates and specific force hold for seconds. What tells a rest from it:
         # the rates within the gyro's offset (BMI160: +-3 deg/s), a specific force of 1 g (a balanced turn at phi
         # reads 1/cos phi), and no speed when one is known
-        norm = math.sqrt(fx * fx + fy * fy + fz * fz)
-        still = (dg < 2.0 * DEG and da < 0.05 and math.sqrt(gx * gx + gy * gy + gz * gz) < REST_MAX_RATE
+        norm = sqrt(fx * fx + fy * fy + fz * fz)
+        still = (dg < 2.0 * DEG and da < 0.05 and sqrt(gx * gx + gy * gy + gz * gz) < REST_MAX_RATE
                  and abs(norm - 1.0) < REST_NORM_TOL_G and not (self.speed_ms or 0.0) > REST_MAX_SPEED)
-        self._rest_t = self._rest_t + dt if still else 0.0
-        self.at_rest = self._rest_t >= self.rest_s
+        self._rest_t = self._rest_t + dt if still else o.zero
+        self.at_rest = bool(self._rest_t >= self.rest_s)
         if self.at_rest:
-            for i in range(3):
-                self.bias[i] += k * (lg[i] - self.bias[i])
+            b = self.bias
+            b[0] += k * (lg[0] - b[0])
+            b[1] += k * (lg[1] - b[1])
+            b[2] += k * (lg[2] - b[2])
 
-    def _mag(self, m: object, dt: float) -> None:
-        mx, my, mz = (float(v) for v in m)  # type: ignore[attr-defined]
+    def _mag(self, m: object, dt: Any) -> None:
+        o = self._o
+        mx, my, mz = o.vec(m)
         if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
             return
         q6 = qmul(self.q_acc, self.q_gyr)
         ex, ey, ez = qrot(q6, mx, my, mz)
-        norm = math.sqrt(ex * ex + ey * ey + ez * ez)
-        dip = math.atan2(ez, math.hypot(ex, ey))
+        norm = o.sqrt(ex * ex + ey * ey + ez * ez)
+        dip = o.atan2(ez, o.hypot(ex, ey))
         if abs(norm - self._field_norm) > 0.2 * self._field_norm or abs(dip - self._field_dip) > 10.0 * DEG:
             self.mag_disturbed += 1
+            self._mag_work = (("mag", 0),)
             return
-        target = math.remainder(self._field_az - math.atan2(ey, ex), 2 * math.pi)
+        target = o.remainder(self._field_az - o.atan2(ey, ex), TWO_PI)
+        self._mag_work = (("mag", 1),)
         if not self.heading_known:
             self.delta = target
             self.heading_known = True
             return
-        self.delta = math.remainder(self.delta + min(1.0, dt / self.tau_mag)
-                                    * math.remainder(target - self.delta, 2 * math.pi), 2 * math.pi)
+        self.delta = o.remainder(self.delta + min(o.one, dt / self.tau_mag)
+                                 * o.remainder(target - self.delta, TWO_PI), TWO_PI)
 
     # --- outputs ---------------------------------------------------------------------------------------------
     def quaternion(self) -> Quat:
+        o = self._o
         half = 0.5 * self.delta
-        return qnorm(qmul((math.cos(half), 0.0, 0.0, math.sin(half)), qmul(self.q_acc, self.q_gyr)))
+        return qnorm(qmul((o.cos(half), o.zero, o.zero, o.sin(half)), qmul(self.q_acc, self.q_gyr)), o=o)
 
     def attitude(self) -> Attitude:
         if not self._started:
             return Attitude(0.0, 0.0, 0.0, valid=False)
-        roll, pitch, yaw = euler(self.quaternion())
-        return Attitude(roll * RAD, pitch * RAD, yaw * RAD, valid=True)
+        roll, pitch, yaw = euler(self.quaternion(), o=self._o)
+        return Attitude(float(roll * RAD), float(pitch * RAD), float(yaw * RAD), valid=True)
+
+    def work(self) -> Work:
+        """The quaternion (n = 4); ``updates``: the heading correction ``("mag", 1)`` on a magnetometer sample it
+        took; ``gated``: ``("mag", 0)`` for one it skipped as disturbed (the field rotated into the 6D frame, its
+        magnitude and dip compared). The strapdown, the low-passed inclination and the rest test run whenever
+        ``predicted``."""
+        mw = self._mag_work
+        took = mw and mw[0][1] == 1
+        return Work(self.name, 4, self._predicted, updates=mw if took else (), gated=() if took else mw,
+                    precision=self._o.name)
 
     def speed_aided(self) -> bool:
         return self.speed_ms is not None
@@ -329,13 +371,15 @@ class Ahrs(Filter):
         return self.attitude()
 
     def set_yaw(self, yaw_deg: float) -> None:
-        _, _, yaw = euler(self.quaternion())
-        self.delta = math.remainder(self.delta + yaw_deg * DEG - yaw, 2 * math.pi)
+        o = self._o
+        _, _, yaw = euler(self.quaternion(), o=o)
+        self.delta = o.remainder(self.delta + yaw_deg * DEG - yaw, TWO_PI)
 
 
-def _from_euler(phi: float, theta: float, psi: float) -> Quat:
+def _from_euler(phi: float, theta: float, psi: float, *, o: Arith = F64) -> Quat:
     cr, sr = math.cos(phi / 2), math.sin(phi / 2)
     cp, sp = math.cos(theta / 2), math.sin(theta / 2)
     cy, sy = math.cos(psi / 2), math.sin(psi / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy)
+    f = o.f
+    return (f(cr * cp * cy + sr * sp * sy), f(sr * cp * cy - cr * sp * sy), f(cr * sp * cy + sr * cp * sy),
+            f(cr * cp * sy - sr * sp * cy))

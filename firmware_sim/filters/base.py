@@ -37,6 +37,37 @@ class Attitude:
     fallback: bool = False
 
 
+@dataclass(frozen=True, slots=True)
+class Work:
+    """What a filter computed in its last step, for the MCU cost model (:meth:`Filter.work`): built on request from
+    a few attributes the step sets, so that asking costs nothing in the step itself.
+
+    ``updates`` and ``gated`` name the measurement updates by kind: ``"gps"`` (the GPS velocity, dimension 3),
+    ``"course"`` (the GPS course as a yaw measurement, 1), ``"mag"`` (the magnetometer, 3; ahrs: its heading
+    correction, 1). An update in ``updates`` ran in full (innovation, S, gate, gain, state and covariance); one in
+    ``gated`` stopped at the gate (innovation, S and its inverse, the Mahalanobis distance; no gain, no covariance).
+    """
+
+    #: the filter's name (``cf``, ``ahrs``, ``ekf-gps``, ...)
+    filter: str
+    #: state dimension: an EKF's 6, 9 or 12 (its covariance is n x n); cf 3 (the Euler angles), ahrs 4 (quaternion)
+    n: int
+    #: the time update (prediction) ran; False on the initialising step or before the filter could start
+    predicted: bool
+    #: measurement updates that ran, in order, as (kind, dimension)
+    updates: tuple[tuple[str, int], ...] = ()
+    #: measurement updates rejected at the innovation gate, as (kind, dimension)
+    gated: tuple[tuple[str, int], ...] = ()
+    #: the covariance update is in Joseph form, (I - K H) P (I - K H)^T + K R K^T, rather than (I - K H) P
+    joseph: bool = False
+    #: the arithmetic: ``float64`` or ``float32``
+    precision: str = "float64"
+    #: a supervised EKF: what its backup filter computed in this step (it advances every step), else None
+    backup: Work | None = None
+    #: a supervised EKF: the node output the backup's angles this step (their Euler angles were computed)
+    fallback: bool = False
+
+
 class Settings(Protocol):
     """What a filter is built from: the node's configuration (``firmware_sim.config.Config``), by parameter name.
     A protocol, so that the filters sit below the configuration and never import it."""
@@ -55,6 +86,10 @@ class Filter(ABC):
     @abstractmethod
     def reset(self, attitude: Attitude | None = None) -> None:
         """Forget the state; start from ``attitude`` (or initialise from the next sample)."""
+
+    def work(self) -> Work:
+        """What the last step computed (:class:`Work`)."""
+        return Work(self.name, 0, True)
 
     def speed_aided(self) -> bool:
         """The output takes the vehicle's speed into account this cycle (the centripetal and braking acceleration

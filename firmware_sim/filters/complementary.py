@@ -20,15 +20,19 @@ Yaw has no accelerometer reference (eq. 2.16 needs a magnetometer): it is the gy
 from __future__ import annotations
 
 import math
+from typing import Any
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample
+import numpy as np
+
+from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.units import DEG, RAD, wrap_deg
 
 
-def accel_angles(ax: float, ay: float, az: float) -> tuple[float, float]:
-    """Roll and pitch (rad) from the specific force, eqs. 2.14-2.15."""
-    phi = math.atan2(-ay, -az)
-    theta = math.atan2(ax, -(ay * math.sin(phi) + az * math.cos(phi)))
+def accel_angles(ax: Any, ay: Any, az: Any, *, o: Arith = F64) -> tuple[Any, Any]:
+    """Roll and pitch (rad) from the specific force, eqs. 2.14-2.15 (in the precision of ``o``)."""
+    phi = o.atan2(-ay, -az)
+    theta = o.atan2(ax, -(ay * o.sin(phi) + az * o.cos(phi)))
     return phi, theta
 
 
@@ -36,31 +40,45 @@ class ComplementaryFilter(Filter):
     name = "cf"
     code = 0
 
-    def __init__(self, alpha: float = 0.98) -> None:
+    def __init__(self, alpha: float = 0.98, dtype: Any = np.float64) -> None:
         if not 0.0 <= alpha <= 1.0:
             raise ValueError("alpha must be in [0, 1]")
         self.alpha = alpha
+        self._o = arith(dtype)
+        self.dtype = self._o.dtype
+        self._predicted = False
         self.reset()
 
     def reset(self, attitude: Attitude | None = None) -> None:
+        o = self._o
         if attitude is None:
-            self._x: tuple[float, float, float] | None = None
+            self._x: tuple[Any, Any, Any] | None = None
         else:
-            self._x = (attitude.roll * DEG, attitude.pitch * DEG, attitude.yaw * DEG)
+            self._x = (o.f(attitude.roll * DEG), o.f(attitude.pitch * DEG), o.f(attitude.yaw * DEG))
 
     def step(self, sample: ImuSample, dt: float) -> Attitude:
-        ax, ay, az = (float(v) for v in sample.accel_g)
-        p, q, r = (float(v) * DEG for v in sample.gyro_dps)
-        phi_a, theta_a = accel_angles(ax, ay, az)
+        self.advance(sample, dt)
+        return self._output()
+
+    def advance(self, sample: ImuSample, dt: float) -> None:
+        """The step without its output (as an EKF's backup)."""
+        o = self._o
+        ax, ay, az = o.vec(sample.accel_g)
+        gx, gy, gz = o.vec(sample.gyro_dps)
+        p, q, r = gx * DEG, gy * DEG, gz * DEG
+        phi_a, theta_a = accel_angles(ax, ay, az, o=o)
         if self._x is None:
-            self._x = (phi_a, theta_a, 0.0)
-            return self._output()
+            self._x = (phi_a, theta_a, o.zero)
+            self._predicted = False
+            return
+        self._predicted = True
+        dt = o.f(dt)
         phi, theta, psi = self._x
-        sf, cf = math.sin(phi), math.cos(phi)
-        ct = math.cos(theta)
+        sf, cf = o.sin(phi), o.cos(phi)
+        ct = o.cos(theta)
         if abs(ct) < 1e-6:
-            ct = math.copysign(1e-6, ct)
-        tt = math.sin(theta) / ct
+            ct = o.copysign(1e-6, ct)
+        tt = o.sin(theta) / ct
         phi_dot = p + q * sf * tt + r * cf * tt
         theta_dot = q * cf - r * sf
         psi_dot = (q * sf + r * cf) / ct
@@ -68,28 +86,27 @@ class ComplementaryFilter(Filter):
         # eq. 3.5 written as prediction + (1 - alpha) x innovation, the innovation taken the short way round, so
         # that a roll through +-180 deg (the board upside down) blends across the wrap instead of through 0
         phi = phi + dt * phi_dot
-        phi = math.remainder(phi + (1 - a) * math.remainder(phi_a - phi, 2 * math.pi), 2 * math.pi)
+        phi = o.remainder(phi + (1 - a) * o.remainder(phi_a - phi, TWO_PI), TWO_PI)
         theta = a * (theta + dt * theta_dot) + (1 - a) * theta_a
         psi = psi + dt * psi_dot
         if abs(theta) > math.pi / 2:  # through the vertical: the same attitude as (phi + pi, pi - theta, psi + pi)
-            phi = math.remainder(phi + math.pi, 2 * math.pi)
-            theta = math.copysign(math.pi, theta) - theta
+            phi = o.remainder(phi + math.pi, TWO_PI)
+            theta = o.copysign(math.pi, theta) - theta
             psi = psi + math.pi
-        self._x = (phi, theta, math.remainder(psi, 2 * math.pi))
-        return self._output()
-
-    def advance(self, sample: ImuSample, dt: float) -> None:
-        """The step without its output (as an EKF's backup)."""
-        self.step(sample, dt)
+        self._x = (phi, theta, o.remainder(psi, TWO_PI))
 
     def set_yaw(self, yaw_deg: float) -> None:
         if self._x is not None:
-            self._x = (self._x[0], self._x[1], yaw_deg * DEG)
+            self._x = (self._x[0], self._x[1], self._o.f(yaw_deg * DEG))
 
     def output(self) -> Attitude:
         return self._output()
 
+    def work(self) -> Work:
+        """Roll, pitch, yaw (n = 3); no measurement update (the accelerometer angles are blended, eq. 3.5)."""
+        return Work(self.name, 3, self._predicted, precision=self._o.name)
+
     def _output(self) -> Attitude:
         assert self._x is not None
         phi, theta, psi = self._x
-        return Attitude(wrap_deg(phi * RAD), theta * RAD, wrap_deg(psi * RAD), valid=True)
+        return Attitude(wrap_deg(float(phi * RAD)), float(theta * RAD), wrap_deg(float(psi * RAD)), valid=True)

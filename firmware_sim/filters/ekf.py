@@ -39,10 +39,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample
+from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.filters.complementary import accel_angles
 from firmware_sim.units import DEG, G0, RAD, wrap_deg
 
@@ -58,14 +60,15 @@ HALF_PI = 0.5 * math.pi
 
 
 # --- the model (module functions: the filters, the tests and the observability tool share them) -----------------
-def body_to_ned(phi: float, theta: float, psi: float) -> np.ndarray:
-    """C = R(Theta)^T of eq. 2.4."""
-    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+def body_to_ned(phi: Any, theta: Any, psi: Any, *, o: Arith = F64) -> np.ndarray:
+    """C = R(Theta)^T of eq. 2.4 (in the precision of ``o``)."""
+    cos, sin = o.cos, o.sin
+    cf, sf, ct, st, cp, sp = cos(phi), sin(phi), cos(theta), sin(theta), cos(psi), sin(psi)
     return np.array([
         [ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp],
         [ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp],
         [-st, sf * ct, cf * ct],
-    ])
+    ], dtype=o.dtype)
 
 
 def dC_times(phi: float, theta: float, psi: float, f: np.ndarray) -> np.ndarray:
@@ -101,21 +104,30 @@ def euler_rates(phi: float, theta: float, w: np.ndarray) -> tuple[np.ndarray, np
     return m, rates, d
 
 
-def mag_model(phi: float, theta: float, psi: float, m_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(h = R(Theta) m, dh/d[phi, theta, psi]) of eq. 2.3, R of eq. 2.4."""
-    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
-    mn, me, md = m_ned.tolist() if isinstance(m_ned, np.ndarray) else m_ned
+def mag_model(phi: Any, theta: Any, psi: Any, m_ned: np.ndarray | tuple[Any, Any, Any], *, o: Arith = F64
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(h = R(Theta) m, dh/d[phi, theta, psi]) of eq. 2.3, R of eq. 2.4 (in the precision of ``o``)."""
+    h, dh = _mag_model(phi, theta, psi, o.vec(m_ned) if isinstance(m_ned, np.ndarray) else m_ned, o)
+    return np.array(h, dtype=o.dtype), np.array(dh, dtype=o.dtype)
+
+
+def _mag_model(phi: Any, theta: Any, psi: Any, m_ned: Any, o: Arith
+               ) -> tuple[tuple[Any, Any, Any], tuple[tuple[Any, Any, Any], ...]]:
+    """:func:`mag_model` on scalars: h and the rows of dh."""
+    cos, sin = o.cos, o.sin
+    cf, sf, ct, st, cp, sp = cos(phi), sin(phi), cos(theta), sin(theta), cos(psi), sin(psi)
+    mn, me, md = m_ned
     # R rows: r1 = [ct cp, ct sp, -st]; r2 = [sf st cp - cf sp, sf st sp + cf cp, sf ct];
     #         r3 = [cf st cp + sf sp, cf st sp - sf cp, cf ct]
     hn = cp * mn + sp * me  # the field's horizontal component along the heading
     he = -sp * mn + cp * me  # ... across it
-    h = np.array([ct * hn - st * md, sf * st * hn + cf * he + sf * ct * md, cf * st * hn - sf * he + cf * ct * md])
+    h = (ct * hn - st * md, sf * st * hn + cf * he + sf * ct * md, cf * st * hn - sf * he + cf * ct * md)
     # d(hn)/dpsi = he, d(he)/dpsi = -hn
-    dh = np.array([
-        [0.0, -st * hn - ct * md, ct * he],
-        [cf * st * hn - sf * he + cf * ct * md, sf * ct * hn - sf * st * md, sf * st * he - cf * hn],
-        [-sf * st * hn - cf * he - sf * ct * md, cf * ct * hn - cf * st * md, cf * st * he + sf * hn],
-    ])
+    dh = (
+        (o.zero, -st * hn - ct * md, ct * he),
+        (cf * st * hn - sf * he + cf * ct * md, sf * ct * hn - sf * st * md, sf * st * he - cf * hn),
+        (-sf * st * hn - cf * he - sf * ct * md, cf * ct * hn - cf * st * md, cf * st * he + sf * hn),
+    )
     return h, dh
 
 
@@ -173,8 +185,7 @@ def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int
     return x_new, a
 
 
-def _inv3(a: float, b: float, c: float, d: float, e: float, f: float, g: float, h: float, i: float
-          ) -> list[list[float]] | None:
+def _inv3(a: Any, b: Any, c: Any, d: Any, e: Any, f: Any, g: Any, h: Any, i: Any) -> list[list[Any]] | None:
     """Inverse of [[a, b, c], [d, e, f], [g, h, i]] by cofactors; None when it is singular, not finite, or (for
     an innovation covariance, which must be positive definite) has a determinant <= 0."""
     co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
@@ -187,7 +198,7 @@ def _inv3(a: float, b: float, c: float, d: float, e: float, f: float, g: float, 
             [co_c * k, (b * g - a * h) * k, (a * e - b * d) * k]]
 
 
-def _quad3(m: list[list[float]], y0: float, y1: float, y2: float) -> float:
+def _quad3(m: list[list[Any]], y0: Any, y1: Any, y2: Any) -> Any:
     """y^T M y."""
     return (y0 * (m[0][0] * y0 + m[0][1] * y1 + m[0][2] * y2) + y1 * (m[1][0] * y0 + m[1][1] * y1 + m[1][2] * y2)
             + y2 * (m[2][0] * y0 + m[2][1] * y1 + m[2][2] * y2))
@@ -208,28 +219,39 @@ class EkfNoise:
 
 
 class Ekf(Filter):
-    """The EKF core; a subclass says which updates it uses (``use_gps``, ``use_mag``)."""
+    """The EKF core; a subclass says which updates it uses (``use_gps``, ``use_mag``). ``dtype``: the precision
+    of the state, the covariance and every operation of the step (``np.float64``, or ``np.float32`` as on the
+    MCU; :mod:`firmware_sim.filters.arith`)."""
 
     use_gps = False
     use_mag = False
     course_aiding = True
+    #: the covariance update: (I - K H) P^-, symmetrised (not the Joseph form)
+    joseph = False
 
     def __init__(self, noise: EkfNoise | None = None, mag_field_ned: np.ndarray | None = None,
-                 gyro_bias: bool = True, accel_bias: bool = True) -> None:
+                 gyro_bias: bool = True, accel_bias: bool = True, dtype: Any = np.float64) -> None:
+        self._o = o = arith(dtype)
+        self.dtype = o.dtype
         self.noise = noise if noise is not None else EkfNoise()
-        self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=float)
-        self._m_ref_norm = float(np.linalg.norm(self.m_ref))
+        self.m_ref = np.array(mag_field_ned if mag_field_ned is not None else (23.8, 1.5, 40.5), dtype=o.dtype)
+        self._m_ref_s = tuple(o.vec(self.m_ref))
+        self._m_ref_norm = o.f(np.linalg.norm(self.m_ref))
         self._field_axis = field_null_axis(self.m_ref)  # what the magnetometer cannot see: fixed with the field
+        self._field_horizontal = math.hypot(float(self._field_axis[0]), float(self._field_axis[1]))
         self.n_bg = 3 if gyro_bias else 0
         self.n_ba = 3 if accel_bias else 0
         self.n = 6 + self.n_bg + self.n_ba
+        self._w_pred = False
+        self._w_up: tuple[tuple[str, int], ...] = ()
+        self._w_gated: tuple[tuple[str, int], ...] = ()
         self._layout()
         self.reset()
 
     # --- life cycle ------------------------------------------------------------------------------------------
     def reset(self, attitude: Attitude | None = None) -> None:
-        self.x = np.zeros(self.n)
-        self.P = np.eye(self.n)
+        self.x = np.zeros(self.n, dtype=self.dtype)
+        self.P = np.eye(self.n, dtype=self.dtype)
         self.initialised = False
         self._start = attitude
         self.yaw_known = False
@@ -247,76 +269,105 @@ class Ekf(Filter):
         self._period_s = {"gps": 0.1, "mag": 0.01}
 
     def _initialise(self, s: ImuSample) -> None:
+        o = self._o
         nz = self.noise
-        phi, theta = accel_angles(*(float(v) for v in s.accel_g))
-        psi, yaw_sigma = 0.0, math.pi
+        ax, ay, az = o.vec(s.accel_g)
+        phi, theta = accel_angles(ax, ay, az, o=o)
+        psi, yaw_sigma = o.zero, math.pi
         if self._start is not None:
-            phi, theta, psi = self._start.roll * DEG, self._start.pitch * DEG, self._start.yaw * DEG
+            phi, theta, psi = (o.f(self._start.roll * DEG), o.f(self._start.pitch * DEG),
+                               o.f(self._start.yaw * DEG))
         if self.use_mag and s.mag_ut is not None:
             psi, yaw_sigma = self.mag_heading(s.mag_ut, phi, theta), 10 * DEG
             self.yaw_known = True
-        v = np.zeros(3)
+        v = np.zeros(3, dtype=self.dtype)
         v_sigma = 5.0
         if s.gps_vel is not None:
-            v, v_sigma = np.asarray(s.gps_vel, dtype=float), nz.gps_ms * 3
-            if not self.use_mag and math.hypot(v[0], v[1]) > 3.0:  # a moving bike points where it goes
-                psi, yaw_sigma = math.atan2(v[1], v[0]), COURSE_SIGMA
+            v, v_sigma = o.array(s.gps_vel), nz.gps_ms * 3
+            vn, ve, _ = o.vec(v)
+            if not self.use_mag and o.hypot(vn, ve) > 3.0:  # a moving bike points where it goes
+                psi, yaw_sigma = o.atan2(ve, vn), COURSE_SIGMA
                 self.yaw_known = True
         self.x[0:3] = v
         self.x[3:6] = (phi, theta, psi)
         diag = [v_sigma ** 2] * 3 + [(5 * DEG) ** 2, (5 * DEG) ** 2, yaw_sigma ** 2]
         diag += [nz.init_gyro_bias ** 2] * self.n_bg + [nz.init_accel_bias ** 2] * self.n_ba
-        self.P = np.diag(diag)
+        self.P = np.diag(np.array(diag, dtype=self.dtype))
         self.initialised = True
         self.last_correction_t = s.t
 
-    def mag_heading(self, m: np.ndarray, phi: float, theta: float) -> float:
+    def mag_heading(self, m: np.ndarray, phi: Any, theta: Any) -> Any:
         """Tilt-compensated heading: the yaw that makes R(Theta) m_ref point along the measured field."""
-        c = body_to_ned(phi, theta, 0.0)  # level the measurement
-        h = c @ np.asarray(m, dtype=float)
-        return math.atan2(self.m_ref[1], self.m_ref[0]) - math.atan2(h[1], h[0])
+        o = self._o
+        c = body_to_ned(phi, theta, o.zero, o=o)  # level the measurement
+        h = o.vec(c @ o.array(m))
+        mn, me, _ = self._m_ref_s
+        return o.atan2(me, mn) - o.atan2(h[1], h[0])
 
     # --- the filter ------------------------------------------------------------------------------------------
     def step(self, sample: ImuSample, dt: float) -> Attitude:
+        self.advance(sample, dt)
+        return self.attitude()
+
+    def advance(self, sample: ImuSample, dt: float) -> None:
+        """The step without its output (:meth:`attitude`; the supervisor asks for it only when it outputs it)."""
         self.t = sample.t
+        self._w_pred = False
+        self._w_up = ()
+        self._w_gated = ()
         if not self.initialised:
             # start when the aiding sensors have spoken: the first GPS fix (velocity, course) and magnetometer
             # sample (heading); until then the supervisor outputs the CF
             if (self.use_gps and sample.gps_vel is None) or (self.use_mag and sample.mag_ut is None):
-                return self.attitude()
+                return
             self._initialise(sample)
-            return self.attitude()
+            return
+        o = self._o
         self.predict(sample, dt)
+        self._w_pred = True
         if self.use_gps and sample.gps_vel is not None:
-            if not self.yaw_known and math.hypot(sample.gps_vel[0], sample.gps_vel[1]) > 3.0:
-                self.x[5] = math.atan2(sample.gps_vel[1], sample.gps_vel[0])
-                self.P[5, :] = 0.0
-                self.P[:, 5] = 0.0
-                self.P[5, 5] = COURSE_SIGMA ** 2
-                self.yaw_known = True
-            self.update_velocity(np.asarray(sample.gps_vel, dtype=float))
+            v = o.array(sample.gps_vel)
+            if not self.yaw_known:
+                vn, ve, _ = o.vec(v)
+                if o.hypot(vn, ve) > 3.0:
+                    self.x[5] = o.atan2(ve, vn)
+                    self.P[5, :] = 0.0
+                    self.P[:, 5] = 0.0
+                    self.P[5, 5] = COURSE_SIGMA ** 2
+                    self.yaw_known = True
+            self.update_velocity(v)
             if self.course_aiding:
-                self.update_course(np.asarray(sample.gps_vel, dtype=float))
+                self.update_course(v)
         if self.use_mag and sample.mag_ut is not None:
-            self.update_mag(np.asarray(sample.mag_ut, dtype=float))
-        if not (np.isfinite(self.x).all() and np.isfinite(self.P).all()):
+            self.update_mag(o.array(sample.mag_ut))
+        # one sum sees any nan or inf of x and P (a sum that overflows is as lost)
+        if not math.isfinite(self.x.sum() + self.P.sum()):
             # a non-finite state cannot recover by itself: start again from the next sample (the supervisor
             # outputs its backup meanwhile), counted in ``resets``
             self.resets += 1
             self.reset()
-        return self.attitude()
+
+    def work(self) -> Work:
+        """The last step: the prediction (n x n), and the updates that ran or stopped at the gate."""
+        return Work(self.name, self.n, self._w_pred, self._w_up, self._w_gated, self.joseph, self._o.name)
 
     def _layout(self) -> None:
-        """Flat indices of the nonzero entries of F in A = I + dt F, in the order ``predict`` computes them."""
+        """Flat indices of the entries of A = I + dt F that ``predict`` writes (those of F that are not always 0;
+        the others keep the identity's values in the preallocated A), in the order ``predict`` computes them;
+        the same for Q."""
         n, ia = self.n, 6 + self.n_bg
-        idx = [r * n + c for r in range(3) for c in range(3, 6)]  # dC/dTheta f
-        idx += [3 * n + 3, 3 * n + 4, 4 * n + 3, 5 * n + 3, 5 * n + 4]  # d(M omega)/dTheta (psi column is 0)
+        idx = [r * n + c for r in range(3) for c in range(3, 6)][:8]  # dC/dTheta f (its (D, psi) entry is 0)
+        idx += [3 * n + 3, 3 * n + 4, 4 * n + 3, 5 * n + 3, 5 * n + 4]  # I + d(M omega)/dTheta (psi column: 0)
         if self.n_bg:
-            idx += [r * n + c for r in range(3, 6) for c in range(6, 9)]  # -M
+            idx += [3 * n + 6, 3 * n + 7, 3 * n + 8, 4 * n + 7, 4 * n + 8, 5 * n + 7, 5 * n + 8]  # -M (M21 = M31 = 0)
         if self.n_ba:
             idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]  # -C
         self._a_idx = np.array(idx)
-        self._eye = np.eye(n)
+        self._na = len(idx)
+        self._A = np.eye(n, dtype=self.dtype)
+        self._A_flat = self._A.reshape(-1)  # a view: writing it writes A
+        self._Q = np.zeros((n, n), dtype=self.dtype)
+        self._Q_flat = self._Q.reshape(-1)
         nz = self.noise
         self._q_all_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
                                    + [i * n + i for i in range(6, n)])
@@ -324,11 +375,15 @@ class Ekf(Filter):
 
     def predict(self, s: ImuSample, dt: float) -> None:
         """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q. The same equations as :func:`transition`, written
-        out on scalars for speed (a test checks the two agree)."""
+        out on scalars for speed (a test checks the two agree); A's nonzero entries of F written into a
+        preallocated identity, x, A's entries and Q's converted to one array at once."""
+        o = self._o
+        cos, sin = o.cos, o.sin
         nz = self.noise
-        ax, ay, az = s.accel_g.tolist()
-        gx, gy, gz = s.gyro_dps.tolist()
-        xl = self.x.tolist()
+        ax, ay, az = o.vec(s.accel_g)
+        gx, gy, gz = o.vec(s.gyro_dps)
+        xl = o.vec(self.x)
+        dt = o.f(dt)
         p_, q_, r_ = gx * DEG, gy * DEG, gz * DEG
         fx, fy, fz = ax * G0, ay * G0, az * G0
         if self.n_bg:
@@ -337,7 +392,7 @@ class Ekf(Filter):
             ia = 6 + self.n_bg
             fx, fy, fz = fx - xl[ia], fy - xl[ia + 1], fz - xl[ia + 2]
         phi, theta, psi = xl[3], xl[4], xl[5]
-        cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+        cf, sf, ct, st, cp, sp = cos(phi), sin(phi), cos(theta), sin(theta), cos(psi), sin(psi)
         # C = R^T (body -> NED)
         c11, c12, c13 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
         c21, c22, c23 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
@@ -355,25 +410,21 @@ class Ekf(Filter):
         xl[0] += dt * cfn
         xl[1] += dt * cfe
         xl[2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
-        xl[3] = math.remainder(phi + dt * (p_ + a_ * tt), 2 * math.pi)
+        xl[3] = o.remainder(phi + dt * (p_ + a_ * tt), TWO_PI)
         xl[4] += dt * b_
-        xl[5] = math.remainder(psi + dt * a_ * sec, 2 * math.pi)
+        xl[5] = o.remainder(psi + dt * a_ * sec, TWO_PI)
         vals = [
             dt * (c13 * fy - c12 * fz), dt * cp * g_, -dt * cfe,
             dt * (c23 * fy - c22 * fz), dt * sp * g_, dt * cfn,
-            dt * (c33 * fy - c32 * fz), dt * (-ct * fx - st * u), 0.0,
-            dt * b_ * tt, dt * a_ * sec * sec, -dt * a_, dt * b_ * sec, dt * a_ * sec * tt,
+            dt * (c33 * fy - c32 * fz), dt * (-ct * fx - st * u),
+            1.0 + dt * b_ * tt, dt * a_ * sec * sec, -dt * a_, dt * b_ * sec, dt * a_ * sec * tt,
         ]
         m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
         if self.n_bg:
-            vals += [-dt, -dt * m12, -dt * m13, 0.0, -dt * m22, -dt * m23, 0.0, -dt * m32, -dt * m33]
+            vals += [-dt, -dt * m12, -dt * m13, -dt * m22, -dt * m23, -dt * m32, -dt * m33]
         if self.n_ba:
             vals += [-dt * c11, -dt * c12, -dt * c13, -dt * c21, -dt * c22, -dt * c23, -dt * c31, -dt * c32,
                      -dt * c33]
-        self.x = np.array(xl)
-        a = self._eye.copy()
-        a.flat[self._a_idx] += vals
-        pm = a @ self.P @ a.T
         # Q in one go: (dt sigma_a)^2 I on the velocities, dt^2 sigma_g^2 M M^T on the angles, bias random walks
         qa = (dt * nz.accel_ms2) ** 2
         qg = (dt * nz.gyro_rads) ** 2
@@ -383,7 +434,14 @@ class Ekf(Filter):
         q = [qa, qa, qa, qg * (1.0 + m12 * m12 + m13 * m13), mm01, mm02, mm01, qg * (m22 * m22 + m23 * m23), mm12,
              mm02, mm12, qg * (m32 * m32 + m33 * m33)]
         q += [rate * dt for rate in self._q_bias_rate_list]
-        pm.flat[self._q_all_idx] += q
+        n, na = self.n, self._na
+        buf = np.array(xl + vals + q, dtype=self.dtype)
+        self.x = buf[:n]
+        a = self._A
+        self._A_flat[self._a_idx] = buf[n:n + na]
+        self._Q_flat[self._q_all_idx] = buf[n + na:]
+        pm = a.dot(self.P).dot(a.T)
+        pm += self._Q
         self.P = pm
         if abs(xl[4]) > HALF_PI:
             self._canonical()
@@ -392,42 +450,46 @@ class Ekf(Filter):
         """Keep the Euler angles canonical: roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2]. A pitch past
         +-90 deg is the same attitude as (phi + pi, pi - theta, psi + pi) (ZYX); the covariance follows the
         map's Jacobian, which only flips the sign of the pitch row and column."""
+        o = self._o
         x = self.x
-        theta = math.remainder(float(x[4]), 2 * math.pi)  # a whole turn of pitch is no rotation (a huge step)
+        phi, theta, psi = o.vec(x[3:6])
+        if abs(theta) <= HALF_PI and abs(phi) <= math.pi and abs(psi) <= math.pi:
+            return  # canonical already (the remainders below would leave these as they are)
+        theta = o.remainder(theta, TWO_PI)  # a whole turn of pitch is no rotation (a huge step)
         x[4] = theta
         if abs(theta) > HALF_PI:
-            x[3] = math.remainder(float(x[3]) + math.pi, 2 * math.pi)
-            x[4] = math.copysign(math.pi, theta) - theta
-            x[5] = math.remainder(float(x[5]) + math.pi, 2 * math.pi)
+            x[3] = o.remainder(phi + math.pi, TWO_PI)
+            x[4] = o.copysign(math.pi, theta) - theta
+            x[5] = o.remainder(psi + math.pi, TWO_PI)
             self.P[4, :] *= -1.0
             self.P[:, 4] *= -1.0
         else:
-            x[3] = math.remainder(float(x[3]), 2 * math.pi)
-            x[5] = math.remainder(float(x[5]), 2 * math.pi)
+            x[3] = o.remainder(phi, TWO_PI)
+            x[5] = o.remainder(psi, TWO_PI)
 
-    def _update(self, y: np.ndarray, h_rows: np.ndarray | None, cols: slice, r: float, kind: str) -> bool:
-        """Update (eqs. 3.8-3.12) with innovation ``y`` and a measurement Jacobian that is nonzero only in the
-        three columns ``cols`` (``h_rows``; None for the identity)."""
-        p = self.P
-        ph = p[:, cols] if h_rows is None else p[:, cols] @ h_rows.T  # P H^T (n x 3)
-        hph = ph[cols, :] if h_rows is None else h_rows @ ph[cols, :]
-        (s11, s12, s13), (s21, s22, s23), (s31, s32, s33) = hph.tolist()
+    def _update(self, y0: Any, y1: Any, y2: Any, ph: np.ndarray, hph: list[Any], r: float, kind: str) -> bool:
+        """Update (eqs. 3.8-3.12) with the innovation ``y~ = (y0, y1, y2)``, ``ph = P H^T`` (n x 3) and ``hph =
+        H P H^T`` (its 9 entries row by row): S = H P H^T + R, K = P H^T S^-1, x = x^- + K y~, P = (I - K H) P^-
+        (= P^- - K (P H^T)^T), symmetrised."""
+        s11, s12, s13, s21, s22, s23, s31, s32, s33 = hph
         s11 += r
         s22 += r
         s33 += r
         s_inv = _inv3(s11, s12, s13, s21, s22, s23, s31, s32, s33)
-        y0, y1, y2 = y.tolist()
         if s_inv is None or not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
             self.skipped[kind] = self.skipped.get(kind, 0) + 1  # a singular S or a non-finite innovation
+            self._w_gated += ((kind, 3),)
             return False
         d2 = _quad3(s_inv, y0, y1, y2)
         if not math.isfinite(d2) or d2 < 0.0:
             self.skipped[kind] = self.skipped.get(kind, 0) + 1
+            self._w_gated += ((kind, 3),)
             return False
         if d2 > CHI2_3_999:
             self.rejected[kind] += 1
             self._streak[kind] += 1
             if self._streak[kind] * self._period_s[kind] < REJECT_STREAK_S:
+                self._w_gated += ((kind, 3),)
                 return False
             # rejected for too long: the filter, not the sensor, is off. Take the measurement de-weighted so that
             # its innovation sits on the gate (no lock-out, no jump)
@@ -435,16 +497,23 @@ class Ekf(Filter):
             s_inv = _inv3(s11 + extra, s12, s13, s21, s22 + extra, s23, s31, s32, s33 + extra)
             if s_inv is None:
                 self.skipped[kind] = self.skipped.get(kind, 0) + 1
+                self._w_gated += ((kind, 3),)
                 return False
         self._streak[kind] = 0
-        k = ph @ np.array(s_inv)
-        self.x = self.x + k @ y
-        p = p - k @ ph.T
-        self.P = 0.5 * (p + p.T)
+        # K = P H^T S^-1 and K y~ = P H^T (S^-1 y~) in one product: P H^T [S^-1 | S^-1 y~]
+        (a, b, c), (d, e, f), (g, h, i) = s_inv
+        kk = ph.dot(np.array([[a, b, c, a * y0 + b * y1 + c * y2], [d, e, f, d * y0 + e * y1 + f * y2],
+                              [g, h, i, g * y0 + h * y1 + i * y2]], dtype=self.dtype))
+        self.x = self.x + kk[:, 3]
+        p = self.P - kk[:, 0:3].dot(ph.T)
+        p += p.T  # symmetrised: 0.5 (P + P^T)
+        p *= 0.5
+        self.P = p
         self._canonical()
         self.accepted[kind] += 1
         self.last_correction_t = self.t
         self.last_update_t[kind] = self.t
+        self._w_up += ((kind, 3),)
         return True
 
     def speed_aided(self) -> bool:
@@ -454,46 +523,58 @@ class Ekf(Filter):
 
     def update_velocity(self, v: np.ndarray) -> bool:
         """GPS velocity update, H = [I 0] (eqs. 3.8-3.12)."""
-        return self._update(v - self.x[0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")
+        o = self._o
+        vn, ve, vd = o.vec(v)
+        xn, xe, xd = o.vec(self.x[0:3])
+        p = self.P
+        return self._update(vn - xn, ve - xe, vd - xd, p[:, 0:3], o.vec(p[0:3, 0:3]), self.noise.gps_ms ** 2, "gps")
 
     def update_course(self, v: np.ndarray) -> bool:
         """Beyond the thesis: a motorbike goes where it points (its sideslip is a degree or two), so above
         ``COURSE_MIN_SPEED`` the GPS course is a measurement of the yaw, H = [0 0 0 0 0 1 0 ...], with variance
         ``COURSE_SIGMA^2 + (sigma_v / speed)^2``. It resolves the roll-yaw ambiguity of an accelerating straight."""
-        vn, ve = float(v[0]), float(v[1])
-        speed = math.hypot(vn, ve)
+        o = self._o
+        vn, ve, _ = o.vec(v)
+        speed = o.hypot(vn, ve)
         if speed < COURSE_MIN_SPEED:
             return False
-        y = math.remainder(math.atan2(ve, vn) - float(self.x[5]), 2 * math.pi)
+        y = o.remainder(o.atan2(ve, vn) - o.f(self.x[5]), TWO_PI)
         r = COURSE_SIGMA ** 2 + (self.noise.gps_ms / speed) ** 2
         p = self.P
         ph = p[:, 5].copy()
-        s_ = float(ph[5]) + r
+        s_ = o.f(ph[5]) + r
         if y * y / s_ > CHI2_1_999:
             self.rejected["course"] = self.rejected.get("course", 0) + 1
+            self._w_gated += (("course", 1),)
             return False
         k = ph / s_
         self.x = self.x + k * y
         p = p - np.outer(k, ph)
         self.P = 0.5 * (p + p.T)
         self._canonical()
+        self._w_up += (("course", 1),)
         return True
 
     def update_mag(self, m: np.ndarray) -> bool:
         """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""
+        o = self._o
         ref = self._m_ref_norm
-        mx, my, mz = m.tolist()
-        if abs(math.sqrt(mx * mx + my * my + mz * mz) - ref) > MAG_MAGNITUDE_TOLERANCE * ref:
+        mx, my, mz = o.vec(m)
+        if abs(o.sqrt(mx * mx + my * my + mz * mz) - ref) > MAG_MAGNITUDE_TOLERANCE * ref:
             self.rejected["mag"] += 1
+            self._w_gated += (("mag", 0),)
             return False
-        h, dh = mag_model(float(self.x[3]), float(self.x[4]), float(self.x[5]), self.m_ref)
+        phi, theta, psi = o.vec(self.x[3:6])
+        (h0, h1, h2), dh = _mag_model(phi, theta, psi, self._m_ref_s, o)
         r = self.noise.mag_ut ** 2 + 0.042 ** 2 / 12
-        return self._update(m - h, dh, slice(3, 6), r, "mag")
+        dh_a = np.array(dh, dtype=self.dtype)  # H = [0 dh 0]
+        ph = self.P[:, 3:6].dot(dh_a.T)
+        return self._update(mx - h0, my - h1, mz - h2, ph, o.vec(dh_a.dot(ph[3:6])), r, "mag")
 
     # --- outputs ---------------------------------------------------------------------------------------------
     def attitude(self) -> Attitude:
         phi, theta, psi = self.x[3], self.x[4], self.x[5]
-        return Attitude(wrap_deg(float(phi) * RAD), float(theta) * RAD, wrap_deg(float(psi) * RAD),
+        return Attitude(wrap_deg(float(phi * RAD)), float(theta * RAD), wrap_deg(float(psi * RAD)),
                         valid=self.initialised)
 
     def roll_variance_deg2(self) -> float:
@@ -528,5 +609,11 @@ class Ekf(Filter):
     def inclination_observable(self, t: float, window_s: float) -> bool:
         """Whether the recent corrections can reveal the vertical (see :meth:`unobservable_attitude_axis`): its
         unobservable axis, if any, is (near) vertical, so that a rotation about it does not tilt the vertical."""
-        axis = self.unobservable_attitude_axis(t, window_s)
-        return axis is None or bool(math.hypot(float(axis[0]), float(axis[1])) < INCLINATION_SHARE_MIN)
+        # :meth:`unobservable_attitude_axis` without its arrays (this runs every step): a recent velocity update
+        # leaves at most the vertical unseen, a magnetometer update alone the field's axis, none everything
+        lu = self.last_update_t
+        tg = lu.get("gps")
+        if tg is not None and t - tg <= window_s:
+            return True
+        tm = lu.get("mag")
+        return tm is not None and t - tm <= window_s and self._field_horizontal < INCLINATION_SHARE_MIN

@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 from dataclasses import replace
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample
+from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.filters.ahrs import Ahrs
 from firmware_sim.filters.complementary import ComplementaryFilter
 from firmware_sim.filters.ekf import Ekf
@@ -84,9 +84,15 @@ class Supervised(Filter):
     def speed_aided(self) -> bool:
         return self.backup.speed_aided() if self.fallback else self.ekf.speed_aided()
 
+    def work(self) -> Work:
+        """The EKF's :class:`Work` of the last step, with its backup's (which advances every step) and whether
+        the backup's angles were output."""
+        return replace(self.ekf.work(), backup=self.backup.work(), fallback=self.fallback)
+
     def step(self, sample: ImuSample, dt: float) -> Attitude:
-        self.backup.advance(sample, dt)  # its angles are computed only when output
-        ekf = self.ekf.step(sample, dt)
+        backup, ekf = self.backup, self.ekf
+        backup.advance(sample, dt)  # its angles are computed only when output
+        ekf.advance(sample, dt)  # and so are the EKF's
         t = sample.t
         if self.fallback:
             reason = self.unhealthy_reason(t, leaving=True)
@@ -97,12 +103,16 @@ class Supervised(Filter):
         if reason and not self.fallback:
             self.fallbacks += 1
             self._since = t
-            self.backup.set_yaw(ekf.yaw)  # carry the EKF's heading on (the CF has no reference of its own)
-            if self.ekf.initialised:  # the start-up (waiting for the first fix) is no event
+            backup.set_yaw(ekf.attitude().yaw)  # carry the EKF's heading on (the CF has no reference of its own)
+            if ekf.initialised:  # the start-up (waiting for the first fix) is no event
                 log.info("%s: falling back to %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
-        elif reason and reason != self.reason and self.rule == "observability" and self.ekf.initialised \
+        elif reason and reason != self.reason and self.rule == "observability" and ekf.initialised \
                 and self.reason == "EKF not initialised":
             log.info("%s: staying on %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
         self.fallback = bool(reason)
         self.reason = reason
-        return replace(self.backup.output(), fallback=True) if self.fallback else ekf
+        if self.fallback:
+            att = backup.output()  # a fresh Attitude
+            att.fallback = True
+            return att
+        return ekf.attitude()
