@@ -27,7 +27,9 @@ def _vec64(a: Any) -> list[Any]:
 
 
 def _vec32(a: Any) -> list[Any]:
-    return list(np.asarray(a, dtype=np.float32).ravel())
+    if isinstance(a, np.ndarray):
+        return list((a if a.dtype.type is np.float32 else a.astype(np.float32)).flat)
+    return list(np.asarray(a, dtype=np.float32).flat)
 
 
 def _remainder32(x: Any, y: Any) -> Any:
