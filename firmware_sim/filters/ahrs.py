@@ -244,17 +244,32 @@ class Ahrs(Filter):
             self._lp((ux, uy, uz), dt)
         else:
             self._predicted = True
-            # 1. strapdown
+            # 1. strapdown: q_gyr = qnorm(q_gyr (x) dq) (qmul and qnorm written out: this runs every cycle, also
+            # as an EKF's backup)
+            sqrt = o.sqrt
             half = 0.5 * dt
-            ang = o.sqrt(wx * wx + wy * wy + wz * wz) * half
+            ang = sqrt(wx * wx + wy * wy + wz * wz) * half
             if ang > 1e-12:
                 k = o.sin(ang) / (ang / half)
-                dq = (o.cos(ang), wx * k, wy * k, wz * k)
+                bw, bx, by, bz = o.cos(ang), wx * k, wy * k, wz * k
             else:
-                dq = (o.one, wx * half, wy * half, wz * half)
-            self.q_gyr = qnorm(qmul(self.q_gyr, dq), o=o)
-            # 2. inclination: the down direction low-passed in the gyro's frame, brought onto the down axis
-            lx, ly, lz = self._lp(qrot(self.q_gyr, ux, uy, uz), dt)
+                bw, bx, by, bz = o.one, wx * half, wy * half, wz * half
+            aw, ax, ay, az = self.q_gyr
+            qw = aw * bw - ax * bx - ay * by - az * bz
+            qx = aw * bx + ax * bw + ay * bz - az * by
+            qy = aw * by - ax * bz + ay * bw + az * bx
+            qz = aw * bz + ax * by - ay * bx + az * bw
+            n = sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            if n > 0.0 and isfinite(n):
+                qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+            else:
+                qw, qx, qy, qz = o.one, o.zero, o.zero, o.zero
+            self.q_gyr = (qw, qx, qy, qz)
+            # 2. inclination: the down direction low-passed in the gyro's frame (qrot(q_gyr, u)), brought onto the
+            # down axis
+            tx, ty, tz = 2 * (qy * uz - qz * uy), 2 * (qz * ux - qx * uz), 2 * (qx * uy - qy * ux)
+            lx, ly, lz = self._lp((ux + qw * tx + qy * tz - qz * ty, uy + qw * ty + qz * tx - qx * tz,
+                                   uz + qw * tz + qx * ty - qy * tx), dt)
             ex, ey, ez = qrot(self.q_acc, lx, ly, lz)
             self.q_acc = qnorm(qmul(to_down(ex, ey, ez, o=o), self.q_acc), o=o)
         # 4. heading

@@ -12,6 +12,7 @@ constants (``DEG``, ``G0``) need no conversion; what would upcast is a Python-fl
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -30,6 +31,14 @@ def _vec32(a: Any) -> list[Any]:
     if isinstance(a, np.ndarray):
         return list((a if a.dtype.type is np.float32 else a.astype(np.float32)).flat)
     return list(np.asarray(a, dtype=np.float32).flat)
+
+
+def _pack64(values: list[Any]) -> np.ndarray:
+    return np.frombuffer(array("d", values))  # faster than np.array of Python floats (writable: array's buffer)
+
+
+def _pack32(values: list[Any]) -> np.ndarray:
+    return np.array(values, dtype=np.float32)
 
 
 def _remainder32(x: Any, y: Any) -> Any:
@@ -57,6 +66,8 @@ class Arith:
         self.remainder: Callable[[Any, Any], Any]
         #: the elements of an array (flattened) as scalars of this precision, in a list
         self.vec: Callable[[Any], list[Any]]
+        #: a list of scalars as a new 1-D array of this precision
+        self.pack: Callable[[list[Any]], np.ndarray]
         if self.dtype is np.float64:
             self.f = float
             self.sin, self.cos, self.tan = math.sin, math.cos, math.tan
@@ -64,6 +75,7 @@ class Arith:
             self.copysign = math.copysign
             self.remainder = math.remainder
             self.vec = _vec64
+            self.pack = _pack64
         elif self.dtype is np.float32:
             self.f = np.float32
             self.sin, self.cos, self.tan = np.sin, np.cos, np.tan
@@ -71,6 +83,7 @@ class Arith:
             self.copysign = np.copysign
             self.remainder = _remainder32
             self.vec = _vec32
+            self.pack = _pack32
         else:
             raise ValueError(f"precision {np.dtype(dtype).name}: float64 or float32")
         self.zero = self.f(0.0)

@@ -366,6 +366,7 @@ class Ekf(Filter):
         self._na = len(idx)
         self._A = np.eye(n, dtype=self.dtype)
         self._A_flat = self._A.reshape(-1)  # a view: writing it writes A
+        self._AT = self._A.T  # a view too
         self._Q = np.zeros((n, n), dtype=self.dtype)
         self._Q_flat = self._Q.reshape(-1)
         nz = self.noise
@@ -413,7 +414,8 @@ class Ekf(Filter):
         xl[3] = o.remainder(phi + dt * (p_ + a_ * tt), TWO_PI)
         xl[4] += dt * b_
         xl[5] = o.remainder(psi + dt * a_ * sec, TWO_PI)
-        vals = [
+        # after x: A's entries, then Q's, in one list (one array below)
+        xl += [
             dt * (c13 * fy - c12 * fz), dt * cp * g_, -dt * cfe,
             dt * (c23 * fy - c22 * fz), dt * sp * g_, dt * cfn,
             dt * (c33 * fy - c32 * fz), dt * (-ct * fx - st * u),
@@ -421,9 +423,9 @@ class Ekf(Filter):
         ]
         m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
         if self.n_bg:
-            vals += [-dt, -dt * m12, -dt * m13, -dt * m22, -dt * m23, -dt * m32, -dt * m33]
+            xl += [-dt, -dt * m12, -dt * m13, -dt * m22, -dt * m23, -dt * m32, -dt * m33]
         if self.n_ba:
-            vals += [-dt * c11, -dt * c12, -dt * c13, -dt * c21, -dt * c22, -dt * c23, -dt * c31, -dt * c32,
+            xl += [-dt * c11, -dt * c12, -dt * c13, -dt * c21, -dt * c22, -dt * c23, -dt * c31, -dt * c32,
                      -dt * c33]
         # Q in one go: (dt sigma_a)^2 I on the velocities, dt^2 sigma_g^2 M M^T on the angles, bias random walks
         qa = (dt * nz.accel_ms2) ** 2
@@ -431,19 +433,20 @@ class Ekf(Filter):
         mm01 = qg * (m12 * m22 + m13 * m23)
         mm02 = qg * (m12 * m32 + m13 * m33)
         mm12 = qg * (m22 * m32 + m23 * m33)
-        q = [qa, qa, qa, qg * (1.0 + m12 * m12 + m13 * m13), mm01, mm02, mm01, qg * (m22 * m22 + m23 * m23), mm12,
-             mm02, mm12, qg * (m32 * m32 + m33 * m33)]
-        q += [rate * dt for rate in self._q_bias_rate_list]
+        xl += [qa, qa, qa, qg * (1.0 + m12 * m12 + m13 * m13), mm01, mm02, mm01, qg * (m22 * m22 + m23 * m23), mm12,
+               mm02, mm12, qg * (m32 * m32 + m33 * m33)]
+        xl += [rate * dt for rate in self._q_bias_rate_list]
         n, na = self.n, self._na
-        buf = np.array(xl + vals + q, dtype=self.dtype)
+        theta_new = xl[4]
+        buf = o.pack(xl)
         self.x = buf[:n]
         a = self._A
         self._A_flat[self._a_idx] = buf[n:n + na]
         self._Q_flat[self._q_all_idx] = buf[n + na:]
-        pm = a.dot(self.P).dot(a.T)
+        pm = a.dot(self.P).dot(self._AT)
         pm += self._Q
         self.P = pm
-        if abs(xl[4]) > HALF_PI:
+        if abs(theta_new) > HALF_PI:
             self._canonical()
 
     def _canonical(self) -> None:
@@ -502,8 +505,8 @@ class Ekf(Filter):
         self._streak[kind] = 0
         # K = P H^T S^-1 and K y~ = P H^T (S^-1 y~) in one product: P H^T [S^-1 | S^-1 y~]
         (a, b, c), (d, e, f), (g, h, i) = s_inv
-        kk = ph.dot(np.array([[a, b, c, a * y0 + b * y1 + c * y2], [d, e, f, d * y0 + e * y1 + f * y2],
-                              [g, h, i, g * y0 + h * y1 + i * y2]], dtype=self.dtype))
+        kk = ph.dot(self._o.pack([a, b, c, a * y0 + b * y1 + c * y2, d, e, f, d * y0 + e * y1 + f * y2,
+                                  g, h, i, g * y0 + h * y1 + i * y2]).reshape(3, 4))
         self.x = self.x + kk[:, 3]
         p = self.P - kk[:, 0:3].dot(ph.T)
         p += p.T  # symmetrised: 0.5 (P + P^T)
@@ -567,7 +570,7 @@ class Ekf(Filter):
         phi, theta, psi = o.vec(self.x[3:6])
         (h0, h1, h2), dh = _mag_model(phi, theta, psi, self._m_ref_s, o)
         r = self.noise.mag_ut ** 2 + 0.042 ** 2 / 12
-        dh_a = np.array(dh, dtype=self.dtype)  # H = [0 dh 0]
+        dh_a = o.pack([*dh[0], *dh[1], *dh[2]]).reshape(3, 3)  # H = [0 dh 0]
         ph = self.P[:, 3:6].dot(dh_a.T)
         return self._update(mx - h0, my - h1, mz - h2, ph, o.vec(dh_a.dot(ph[3:6])), r, "mag")
 
