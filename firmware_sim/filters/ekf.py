@@ -509,7 +509,7 @@ class Ekf(Filter):
                                   g, h, i, g * y0 + h * y1 + i * y2]).reshape(3, 4))
         self.x = self.x + kk[:, 3]
         p = self.P - kk[:, 0:3].dot(ph.T)
-        p += p.T  # symmetrised: 0.5 (P + P^T)
+        p = p + p.T  # symmetrised: 0.5 (P + P^T) (a new array: p += p.T would copy p.T first)
         p *= 0.5
         self.P = p
         self._canonical()
@@ -553,7 +553,9 @@ class Ekf(Filter):
         k = ph / s_
         self.x = self.x + k * y
         p = p - np.outer(k, ph)
-        self.P = 0.5 * (p + p.T)
+        p = p + p.T  # symmetrised: 0.5 (P + P^T)
+        p *= 0.5
+        self.P = p
         self._canonical()
         self._w_up += (("course", 1),)
         return True
