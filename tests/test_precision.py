@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -74,12 +75,13 @@ def _assert_scalars(values: list[Any], dtype: type) -> None:
 # --- the arithmetic layer ---------------------------------------------------------------------------------------
 def test_arith_float32_functions_return_float32_and_agree_with_math() -> None:
     x, y = np.float32(0.7), np.float32(-2.5)
-    for fn, args, ref in [(F32.sin, (x,), math.sin(0.7)), (F32.cos, (x,), math.cos(0.7)),
+    cases: list[tuple[Callable[..., Any], tuple[Any, ...], float]] = [(F32.sin, (x,), math.sin(0.7)), (F32.cos, (x,), math.cos(0.7)),
                           (F32.tan, (x,), math.tan(0.7)), (F32.sqrt, (x,), math.sqrt(0.7)),
                           (F32.asin, (x,), math.asin(0.7)), (F32.atan2, (x, y), math.atan2(0.7, -2.5)),
                           (F32.hypot, (x, y), math.hypot(0.7, -2.5)), (F32.copysign, (x, y), -0.7),
                           (F32.remainder, (np.float32(7.0), 2 * math.pi), math.remainder(7.0, 2 * math.pi)),
-                          (F32.remainder, (np.float32(-3.5), 2 * math.pi), math.remainder(-3.5, 2 * math.pi))]:
+                          (F32.remainder, (np.float32(-3.5), 2 * math.pi), math.remainder(-3.5, 2 * math.pi))]
+    for fn, args, ref in cases:
         r = fn(*args)
         assert type(r) is np.float32
         assert float(r) == pytest.approx(ref, rel=3e-7, abs=3e-7)
@@ -147,7 +149,8 @@ def test_node_and_simulate_pass_the_precision_to_the_filter() -> None:
     node = simulation.make_node(scenarios.make("static", seed=0), "ekf-gps", precision="float32")
     assert node.precision == "float32"
     assert isinstance(node.filter, Supervised) and node.filter.ekf.P.dtype == np.float32
-    assert node.filter.work().precision == "float32" and node.filter.work().backup.precision == "float32"  # type: ignore[union-attr]
+    w = node.filter.work()
+    assert w.precision == "float32" and w.backup is not None and w.backup.precision == "float32"
     node = simulation.make_node(scenarios.make("static", seed=0), "ahrs")
     assert node.precision == "float64" and node.filter.dtype is np.float64  # type: ignore[union-attr]
 

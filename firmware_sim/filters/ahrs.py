@@ -270,8 +270,29 @@ class Ahrs(Filter):
             tx, ty, tz = 2 * (qy * uz - qz * uy), 2 * (qz * ux - qx * uz), 2 * (qx * uy - qy * ux)
             lx, ly, lz = self._lp((ux + qw * tx + qy * tz - qz * ty, uy + qw * ty + qz * tx - qx * tz,
                                    uz + qw * tz + qx * ty - qy * tx), dt)
-            ex, ey, ez = qrot(self.q_acc, lx, ly, lz)
-            self.q_acc = qnorm(qmul(to_down(ex, ey, ez, o=o), self.q_acc), o=o)
+            # q_acc = qnorm(to_down(e) (x) q_acc), e = qrot(q_acc, l), written out (to_down's z component is 0)
+            bw, bx, by, bz = self.q_acc
+            tx, ty, tz = 2 * (by * lz - bz * ly), 2 * (bz * lx - bx * lz), 2 * (bx * ly - by * lx)
+            ex = lx + bw * tx + by * tz - bz * ty
+            ey = ly + bw * ty + bz * tx - bx * tz
+            ez = lz + bw * tz + bx * ty - by * tx
+            n = sqrt(ex * ex + ey * ey + ez * ez)
+            if n > 0.0:
+                w2 = 0.5 * (1.0 + ez / n)
+                if w2 >= 1e-12:
+                    aw = sqrt(w2)
+                    ax, ay = 0.5 * (ey / n) / aw, -0.5 * (ex / n) / aw
+                    qw = aw * bw - ax * bx - ay * by
+                    qx = aw * bx + ax * bw + ay * bz
+                    qy = aw * by - ax * bz + ay * bw
+                    qz = aw * bz + ax * by - ay * bx
+                else:  # pointing straight up: to_down's half turn about x
+                    qw, qx, qy, qz = -bx, bw, -bz, by
+                n = sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+                if n > 0.0 and isfinite(n):
+                    self.q_acc = (qw / n, qx / n, qy / n, qz / n)
+                else:
+                    self.q_acc = (o.one, o.zero, o.zero, o.zero)
         # 4. heading
         if self.use_mag and sample.mag_ut is not None:
             self._mag(sample.mag_ut, dt)

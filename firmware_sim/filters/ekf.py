@@ -578,7 +578,7 @@ class Ekf(Filter):
 
     # --- outputs ---------------------------------------------------------------------------------------------
     def attitude(self) -> Attitude:
-        phi, theta, psi = self.x[3], self.x[4], self.x[5]
+        phi, theta, psi = self._o.vec(self.x[3:6])
         return Attitude(wrap_deg(float(phi * RAD)), float(theta * RAD), wrap_deg(float(psi * RAD)),
                         valid=self.initialised)
 
