@@ -45,7 +45,11 @@ class Work:
     ``updates`` and ``gated`` name the measurement updates by kind: ``"gps"`` (the GPS velocity, dimension 3),
     ``"course"`` (the GPS course as a yaw measurement, 1), ``"mag"`` (the magnetometer, 3; ahrs: its heading
     correction, 1). An update in ``updates`` ran in full (innovation, S, gate, gain, state and covariance); one in
-    ``gated`` stopped at the gate (innovation, S and its inverse, the Mahalanobis distance; no gain, no covariance).
+    ``gated`` stopped at the gate (innovation, S and its inverse, the Mahalanobis distance; no gain, no covariance),
+    or, with dimension 0, before any innovation: a magnetometer sample whose magnitude (ahrs: or dip) is off the
+    reference field. A rejection the EKF takes de-weighted after a streak (a second inverse of S) is in ``updates``.
+    Example, ekf-gps-mag on a GPS cycle: ``Work("ekf-gps-mag", 12, True, (("gps", 3), ("course", 1), ("mag", 3)),
+    backup=Work("ahrs", 4, True, (("mag", 1),)))``.
     """
 
     #: the filter's name (``cf``, ``ahrs``, ``ekf-gps``, ...)
