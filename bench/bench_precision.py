@@ -18,7 +18,10 @@
    iff that part is), the largest asymmetry ``max |P - P^T|`` (absolute and relative to ``max |P|``), the
    smallest diagonal entry. Printed per reporting interval (``--every`` hours; default: 10 intervals) and overall,
    with the EKF's resets (a non-finite state), the updates accepted and rejected. A progress bar on stderr.
-   ``--hours 24`` is the full evidence (about an hour of CPU on this host); the default 0.5 h a quick look.
+   ``--hours 24`` is the full evidence (about 40 min of CPU on this host); the default 0.5 h a quick look.
+   ``--angle-filters`` adds, on the same readings, each named filter as the node runs it (supervised, with its
+   backup) twice, in float32 and in float64, and reports per interval the RMS and max of the difference of their
+   output angles (deg) and of their fallback flags: whether float32 drifts away from float64 over the hours.
 
 Figures are printed, never asserted (``tests/test_precision.py`` asserts the behaviour on shorter runs).
 """
@@ -132,14 +135,40 @@ def _progress(done: float, total: float, t0: float, extra: str) -> None:
     sys.stderr.flush()
 
 
-def long_run(hours: float, names: list[str], every_h: float | None = None, seed: int = 0) -> dict[str, Any]:
-    """The bare float32 EKFs of ``names`` on ``hours`` of the ride; covariance figures once a virtual second."""
+class Deviation:
+    """float32 - float64 output angles of one filter over an interval."""
+
+    def __init__(self) -> None:
+        self.sq = np.zeros(3)
+        self.max = np.zeros(3)
+        self.n = 0
+        self.fb = 0
+
+    def add(self, a: Any, b: Any) -> None:
+        d = np.abs(_wrap(np.array([a.roll - b.roll, a.pitch - b.pitch, a.yaw - b.yaw])))
+        self.sq += d * d
+        self.max = np.maximum(self.max, d)
+        self.n += 1
+        self.fb += a.fallback != b.fallback
+
+    def as_dict(self) -> dict[str, Any]:
+        rms = np.sqrt(self.sq / max(self.n, 1))
+        return {"rms": rms.tolist(), "max": self.max.tolist(), "fallback_differs": self.fb / max(self.n, 1)}
+
+
+def long_run(hours: float, names: list[str], every_h: float | None = None, seed: int = 0,
+             angle_names: list[str] | None = None) -> dict[str, Any]:
+    """The bare float32 EKFs of ``names`` on ``hours`` of the ride; covariance figures once a virtual second;
+    the filters of ``angle_names`` in float32 and float64, their output angles compared every cycle."""
     node = simulation.make_node(scenarios.make("ride", seed=seed), "cf", seed=seed)  # cf: the cheapest filter
     ekfs: dict[str, Ekf] = {}
     for name in names:
         sup = filters.make(filters.CODES[name], Config(), dtype=np.float32)
         assert isinstance(sup, Supervised)
         ekfs[name] = sup.ekf
+    pairs = {name: tuple(filters.make(filters.CODES[name], Config(), dtype=d) for d in (np.float32, np.float64))
+             for name in angle_names or []}
+    dev = {name: Deviation() for name in pairs}
     period = node.scheduler.period_ns * 1e-9
     n = int(round(hours * 3600.0 / period))
     per_check = int(round(1.0 / period))
@@ -149,7 +178,7 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
     overall = {k: Track() for k in ekfs}
     reports: list[dict[str, Any]] = []
     print(f"\n2. Long run: {hours:g} h of the ride in virtual time ({n:,} cycles), float32 EKFs {', '.join(names)}; "
-          "P checked once a second")
+          f"P checked once a second{'; float32 vs float64 outputs of ' + ', '.join(pairs) if pairs else ''}")
     print(f"{'t (h)':>6} {'filter':<12} {'min eig':>10} {'max cond':>9} {'max asym':>9} {'asym rel':>9} "
           f"{'min diag':>10} {'resets':>6} {'accepted':>16} {'rejected':>16}")
     prev: float | None = None
@@ -162,6 +191,8 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
         prev = s.t
         for e in ekfs.values():
             e.advance(s, dt)
+        for name, (f32, f64) in pairs.items():
+            dev[name].add(f32.step(s, dt), f64.step(s, dt))
         if (k + 1) % per_check == 0:
             for name, e in ekfs.items():
                 if e.initialised:
@@ -177,9 +208,16 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
                 reports.append(row)
                 acc = "/".join(str(v) for v in e.accepted.values())
                 rej = "/".join(str(v) for v in e.rejected.values())
-                print(f"{th:6.2f} {name:<12} {tr.min_eig:10.3e} {tr.max_cond:9.2e} {tr.max_asym:9.2e} "
+                print(f"{th:6.3f} {name:<12} {tr.min_eig:10.3e} {tr.max_cond:9.2e} {tr.max_asym:9.2e} "
                       f"{tr.max_asym_rel:9.2e} {tr.min_diag:10.3e} {e.resets:6d} {acc:>16} {rej:>16}", flush=True)
                 interval[name] = Track()
+            for name, dv in dev.items():
+                dd = dv.as_dict()
+                reports.append({"t_h": th, "filter": name, "angles": dd})
+                print(f"{th:6.3f} {name:<12} float32 - float64 (deg): rms roll/pitch/yaw "
+                      f"{'/'.join(f'{v:.2e}' for v in dd['rms'])}  max {'/'.join(f'{v:.2e}' for v in dd['max'])}  "
+                      f"fallback differs {dd['fallback_differs']:.4f}", flush=True)
+                dev[name] = Deviation()
         if k % 20_000 == 0:
             _progress(k * period / 3600.0, hours, t0, f"{k / max(time.perf_counter() - t0, 1e-9):,.0f} cycles/s")
     sys.stderr.write("\n")
@@ -199,6 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hours", type=float, default=0.5, help="virtual hours of the long run (24: the evidence)")
     ap.add_argument("--every", type=float, default=None, help="reporting interval of the long run, hours")
     ap.add_argument("--filters", default="ekf-gps,ekf-mag,ekf-gps-mag", help="EKFs of the long run")
+    ap.add_argument("--angle-filters", default="", help="filters run in float32 and float64 in the long run, "
+                    "their outputs compared (e.g. ahrs,ekf-gps)")
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-long", action="store_true")
     ap.add_argument("--json", help="also write the figures to this file")
@@ -207,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_table:
         out["table"] = table(args.duration)
     if not args.skip_long:
-        out["long"] = long_run(args.hours, [f for f in args.filters.split(",") if f], args.every)
+        out["long"] = long_run(args.hours, [f for f in args.filters.split(",") if f], args.every,
+                               angle_names=[f for f in args.angle_filters.split(",") if f])
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1, default=str))
     return 0
