@@ -3,6 +3,10 @@
 Codes are the DBC's FilterType / AngleFilter values. An EKF runs supervised, with a backup filter (``ekf-backup``: ahrs,
 or the thesis' CF) that the node outputs when the EKF is unhealthy (``ekf-fallback``: the thesis' rule of 4.1, or
 by default also while it cannot observe the inclination; :mod:`firmware_sim.filters.supervisor`).
+
+Every filter computes in one precision, ``make(..., dtype=)``: float64 (the host) or float32 (the MCU's single
+precision, :mod:`firmware_sim.filters.arith`); ``Filter.work()`` says what the last step computed (the MCU cost
+model's input, :class:`firmware_sim.filters.base.Work`).
 """
 from __future__ import annotations
 
