@@ -145,6 +145,74 @@ def test_cf_and_ahrs_scalars_in_the_chosen_precision(ride20: Any, name: str, dty
         assert f.attitude().yaw == pytest.approx(40.0, abs=1.0)
 
 
+def _strict_f32() -> Any:
+    """float32 arithmetic whose functions insist on float32 arguments: a Python float or a float64 reaching one is
+    a value computed in double somewhere in the step (the second argument of remainder, the first of copysign
+    are the constants 2 pi, 1e-6 and pi)."""
+    import copy
+
+    o = copy.copy(F32)
+
+    def strict(fn: Callable[..., Any], checked: tuple[int, ...]) -> Callable[..., Any]:
+        def call(*args: Any) -> Any:
+            for i in checked:
+                assert type(args[i]) is np.float32, (fn, args)
+            return fn(*args)
+        return call
+
+    for name in ("sin", "cos", "tan", "sqrt", "asin"):
+        setattr(o, name, strict(getattr(F32, name), (0,)))
+    o.atan2 = strict(F32.atan2, (0, 1))
+    o.hypot = strict(F32.hypot, (0, 1))
+    o.remainder = strict(F32.remainder, (0,))
+    o.copysign = strict(F32.copysign, (1,))
+    return o
+
+
+class _MathInDouble:
+    """``math`` for the filter modules, refusing a float32 operand (``math.sin(x)`` of a float32 computes in double
+    and returns a Python float); the tests (isfinite) and constants pass."""
+
+    def __getattr__(self, name: str) -> Any:
+        fn = getattr(math, name)
+        if not callable(fn) or name in ("isfinite", "isnan", "isinf"):
+            return fn
+
+        def call(*args: Any) -> Any:
+            assert not any(isinstance(a, np.float32) for a in args), (name, args)
+            return fn(*args)
+        return call
+
+
+@pytest.mark.parametrize("name", list(filters.CODES))
+def test_float32_step_passes_no_double_into_its_functions(ride20: Any, name: str,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every trigonometric function, root and remainder of a float32 step gets float32 operands, and no float32
+    value goes through ``math`` (a check on the scalar code paths, which the arrays' dtypes cannot see: a double
+    rounded back when stored)."""
+    import firmware_sim.filters.ahrs as ahrs_module
+    import firmware_sim.filters.complementary as cf_module
+    import firmware_sim.filters.ekf as ekf_module
+    import firmware_sim.filters.supervisor as sup_module
+
+    for module in (ahrs_module, cf_module, ekf_module, sup_module):
+        monkeypatch.setattr(module, "math", _MathInDouble(), raising=False)
+    samples, dts = ride20
+    samples = _without_gps(samples, 8.0, 15.0)
+    f = filters.make(filters.CODES[name], Config(), dtype=np.float32)
+    strict = _strict_f32()
+    parts = [f.ekf, f.backup] if isinstance(f, Supervised) else [f]
+    for part in parts:
+        part._o = strict  # type: ignore[attr-defined]
+        if isinstance(part, Ahrs):
+            part._lp._o = strict
+    for s, dt in zip(samples, dts):
+        f.step(s, dt)
+    if isinstance(f, Supervised):
+        assert f.ekf.initialised and f.fallbacks >= 1
+        f.backup.set_yaw(20.0)
+
+
 def test_node_and_simulate_pass_the_precision_to_the_filter() -> None:
     node = simulation.make_node(scenarios.make("static", seed=0), "ekf-gps", precision="float32")
     assert node.precision == "float32"
