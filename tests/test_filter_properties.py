@@ -8,6 +8,7 @@ import math
 import os
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -53,3 +54,32 @@ def test_every_filter_stays_finite_and_canonical_on_any_finite_input(code: int, 
             assert math.isfinite(a.roll) and math.isfinite(a.pitch) and math.isfinite(a.yaw), (f.name, a)
             assert abs(a.roll) <= 180.0 + 1e-9 and abs(a.yaw) <= 180.0 + 1e-9 and abs(a.pitch) <= 90.0 + 1e-9, a
             assert isinstance(a.valid, bool)
+
+
+# absurd inputs overflow float32 (its range ends at 3.4e38): the EKF then starts again (counted), numpy says so
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning",
+                            "ignore:invalid value encountered:RuntimeWarning")
+@settings(max_examples=int(os.environ.get("VIMU_HYPOTHESIS_EXAMPLES", "60")), deadline=None, database=None,
+          derandomize=os.environ.get("VIMU_HYPOTHESIS_RANDOM") != "1", suppress_health_check=[HealthCheck.too_slow])
+@given(code=st.sampled_from(sorted(filters.CODES.values())), seq=runs, start_still=st.integers(0, 300))
+def test_every_filter_in_float32_stays_finite_and_canonical_on_any_finite_input(code: int, seq: list,
+                                                                                 start_still: int) -> None:
+    """The same in float32 (the MCU's arithmetic): pi and pi/2 in float32 are a little more than their double
+    values, so the bounds hold to 2e-5 deg; the state stays float32."""
+    f = filters.make(code, Config(), dtype=np.float32)
+    t = 0.0
+    level = {"accel": (0.0, 0.0, -1.0), "gyro": (0.0, 0.0, 0.0), "mag": (23.8, 1.5, 40.5), "gps": (0.0, 0.0, 0.0),
+             "speed": None, "dt": 0.01}
+    tol = 2e-5
+    for s, repeat in [(level, start_still)] + seq:
+        for _ in range(repeat):
+            t += s["dt"]
+            sample = ImuSample(t, np.array(s["accel"]), np.array(s["gyro"]), 25.0,
+                               None if s["mag"] is None else np.array(s["mag"]),
+                               None if s["gps"] is None else np.array(s["gps"]), 0.0, s["speed"])
+            a = f.step(sample, s["dt"])
+            assert math.isfinite(a.roll) and math.isfinite(a.pitch) and math.isfinite(a.yaw), (f.name, a)
+            assert abs(a.roll) <= 180.0 + tol and abs(a.yaw) <= 180.0 + tol and abs(a.pitch) <= 90.0 + tol, a
+    ekf = getattr(f, "ekf", None)
+    if ekf is not None:
+        assert ekf.x.dtype == np.float32 and ekf.P.dtype == np.float32

@@ -318,3 +318,18 @@ def test_work_of_cf_ahrs_and_a_rejected_update(ride20: Any) -> None:
     far = ImuSample(fix.t, fix.accel_g, fix.gyro_dps, 25.0, fix.mag_ut, fix.gps_vel + 30.0, fix.delay_s)
     ekf.step(far, 0.01)
     assert ("gps", 3) in ekf.work().gated and ("gps", 3) not in ekf.work().updates
+
+
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: np.dtype(d).name)
+def test_accel_angles_without_force_across_x_say_0_or_90_not_180(dtype: type) -> None:
+    """Free fall (no specific force) and a force along x alone: the pitch is 0 and +-90 deg; rounding left the
+    denominator of eq. 2.15 at -0.0 in float32 (sin(-pi) > 0 there), and atan2 said 180 deg."""
+    from firmware_sim.filters.complementary import accel_angles
+
+    o = arith(dtype)
+    zero = o.f(0.0)
+    assert float(accel_angles(zero, zero, zero, o=o)[1]) == 0.0
+    assert float(accel_angles(o.f(1.0), zero, zero, o=o)[1]) == pytest.approx(math.pi / 2)
+    assert float(accel_angles(o.f(-1.0), o.f(-0.0), zero, o=o)[1]) == pytest.approx(-math.pi / 2)
+    cf = ComplementaryFilter(dtype=dtype)
+    assert cf.step(ImuSample(0.0, np.zeros(3), np.zeros(3), 25.0), 0.01).pitch == 0.0

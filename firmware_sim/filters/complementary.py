@@ -32,7 +32,12 @@ from firmware_sim.units import DEG, RAD, wrap_deg
 def accel_angles(ax: Any, ay: Any, az: Any, *, o: Arith = F64) -> tuple[Any, Any]:
     """Roll and pitch (rad) from the specific force, eqs. 2.14-2.15 (in the precision of ``o``)."""
     phi = o.atan2(-ay, -az)
-    theta = o.atan2(ax, -(ay * o.sin(phi) + az * o.cos(phi)))
+    # the denominator is |(ay, az)| >= 0; rounding can leave it -0.0 or a hair below 0 (no specific force across x:
+    # free fall, or exactly on the x axis), and atan2 would then say +-180 deg instead of 0 or +-90
+    den = -(ay * o.sin(phi) + az * o.cos(phi))
+    if den <= 0.0:
+        den = o.zero
+    theta = o.atan2(ax, den)
     return phi, theta
 
 
