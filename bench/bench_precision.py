@@ -180,7 +180,7 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
     print(f"\n2. Long run: {hours:g} h of the ride in virtual time ({n:,} cycles), float32 EKFs {', '.join(names)}; "
           f"P checked once a second{'; float32 vs float64 outputs of ' + ', '.join(pairs) if pairs else ''}")
     print(f"{'t (h)':>6} {'filter':<12} {'min eig':>10} {'max cond':>9} {'max asym':>9} {'asym rel':>9} "
-          f"{'min diag':>10} {'resets':>6} {'accepted':>16} {'rejected':>16}")
+          f"{'min diag':>10} {'resets':>6} {'v fgt':>5} {'accepted':>16} {'rejected':>16}")
     prev: float | None = None
     t0 = time.perf_counter()
     for k in range(n):
@@ -204,12 +204,14 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
             for name, e in ekfs.items():
                 tr = interval[name]
                 row = {"t_h": th, "filter": name, **tr.as_dict(), "resets": e.resets,
+                       "velocity_resets": e.velocity_resets,
                        "accepted": dict(e.accepted), "rejected": dict(e.rejected)}
                 reports.append(row)
                 acc = "/".join(str(v) for v in e.accepted.values())
                 rej = "/".join(str(v) for v in e.rejected.values())
                 print(f"{th:6.3f} {name:<12} {tr.min_eig:10.3e} {tr.max_cond:9.2e} {tr.max_asym:9.2e} "
-                      f"{tr.max_asym_rel:9.2e} {tr.min_diag:10.3e} {e.resets:6d} {acc:>16} {rej:>16}", flush=True)
+                      f"{tr.max_asym_rel:9.2e} {tr.min_diag:10.3e} {e.resets:6d} {e.velocity_resets:5d} {acc:>16} {rej:>16}",
+                      flush=True)
                 interval[name] = Track()
             for name, dv in dev.items():
                 dd = dv.as_dict()
@@ -225,8 +227,10 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
     for name, tr in overall.items():
         print(f"  {name:<12} min eig {tr.min_eig:.3e}  max cond {tr.max_cond:.2e}  max |P - P^T| {tr.max_asym:.2e} "
               f"({tr.max_asym_rel:.2e} of max |P|)  min diag {tr.min_diag:.3e}  resets {ekfs[name].resets}  "
+              f"velocity forgotten {ekfs[name].velocity_resets}  "
               f"({tr.checks} checks; PD throughout: {'yes' if tr.min_eig > 0 else 'NO'})")
-    print("(accepted/rejected: gps/mag[/course]; eigenvalues of P in its units: (m/s)^2, rad^2, (rad/s)^2, (m/s^2)^2)")
+    print("(accepted/rejected: gps/mag[/course]; v fgt: the velocity forgotten, its variance past (100 m/s)^2; "
+          "eigenvalues of P in its units: (m/s)^2, rad^2, (rad/s)^2, (m/s^2)^2)")
     return {"hours": hours, "reports": reports, "overall": {k: v.as_dict() for k, v in overall.items()},
             "cpu_s": time.perf_counter() - t0}
 

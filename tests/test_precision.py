@@ -15,6 +15,7 @@ from firmware_sim.filters.arith import F32, F64, arith
 from firmware_sim.filters.base import Attitude, ImuSample, Work
 from firmware_sim.filters.complementary import ComplementaryFilter
 from firmware_sim.filters.ekf import Ekf
+from firmware_sim.filters.ekf_mag import EkfMag
 from firmware_sim.filters.supervisor import Supervised
 
 DTYPES = (np.float32, np.float64)
@@ -333,3 +334,26 @@ def test_accel_angles_without_force_across_x_say_0_or_90_not_180(dtype: type) ->
     assert float(accel_angles(o.f(-1.0), o.f(-0.0), zero, o=o)[1]) == pytest.approx(-math.pi / 2)
     cf = ComplementaryFilter(dtype=dtype)
     assert cf.step(ImuSample(0.0, np.zeros(3), np.zeros(3), 25.0), 0.01).pitch == 0.0
+
+
+def test_forgetting_the_unobserved_velocity_leaves_ekf_mag_attitude_alone(ride20: Any,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """ekf-mag measures no velocity: its velocity variance grows without bound (t^3; in float32 P stops being
+    positive definite after about 12 h of the ride, bench/bench_precision.py --hours 24), and past (100 m/s)^2 the
+    velocity is forgotten. With the bound at once (1e-6, every second) and never (inf) the attitude and gyro bias
+    are the same to the last bit: nothing of them reads the velocity block; P stays symmetric positive definite."""
+    import firmware_sim.filters.ekf as ekf_module
+
+    samples, dts = ride20
+    states = {}
+    for bound in (math.inf, 1e-6):
+        monkeypatch.setattr(ekf_module, "VELOCITY_VARIANCE_MAX", bound)
+        e = EkfMag()
+        for s, dt in zip(samples, dts):
+            e.advance(s, dt)
+        states[bound] = (e.x.copy(), e.P.copy(), e.velocity_resets)
+    (x0, p0, n0), (x1, p1, n1) = states[math.inf], states[1e-6]
+    assert n0 == 0 and n1 >= 15
+    assert np.array_equal(x0[3:9], x1[3:9]) and np.array_equal(p0[3:9, 3:9], p1[3:9, 3:9])
+    assert not np.array_equal(p0[0:3, 0:3], p1[0:3, 0:3])
+    assert np.array_equal(p1, p1.T) and np.linalg.eigvalsh(p1)[0] > 0.0

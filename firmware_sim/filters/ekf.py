@@ -57,6 +57,18 @@ COURSE_SIGMA = 2.0 * DEG
 COURSE_MIN_SPEED = 5.0
 CHI2_1_999 = 10.83
 HALF_PI = 0.5 * math.pi
+#: a motorbike's velocity is within +-100 m/s: a velocity variance beyond this says nothing more. Only an EKF
+#: without a velocity measurement gets there (the thesis' ekf-mag after about 20 min: with nothing to observe them,
+#: the velocities integrate the accelerometer-bias walk and their variance grows like t^3, 5e8 (m/s)^2 after 12 h,
+#: where float32 (7 digits) can no longer hold the small variances beside it and P stops being positive definite),
+#: or ekf-gps after a GPS outage of as long. The velocity is then forgotten: its rows and columns of P zeroed (no
+#: correlation left) and its variances set to VELOCITY_VARIANCE_RESET. The attitude and the gyro bias never read
+#: the velocity block unless a velocity is measured (A's attitude rows have no velocity columns, the magnetometer's
+#: H neither), so ekf-mag's angles do not change.
+VELOCITY_VARIANCE_MAX = 100.0 ** 2
+VELOCITY_VARIANCE_RESET = 50.0 ** 2
+#: ... checked once every this many predictions (a second at 100 Hz)
+VELOCITY_CHECK_EVERY = 100
 
 
 # --- the model (module functions: the filters, the tests and the observability tool share them) -----------------
@@ -267,6 +279,9 @@ class Ekf(Filter):
         self.resets = getattr(self, "resets", 0)
         self._streak = {"gps": 0, "mag": 0}
         self._period_s = {"gps": 0.1, "mag": 0.01}
+        #: times the velocity was forgotten (its variance past VELOCITY_VARIANCE_MAX)
+        self.velocity_resets = getattr(self, "velocity_resets", 0)
+        self._check_in = VELOCITY_CHECK_EVERY
 
     def _initialise(self, s: ImuSample) -> None:
         o = self._o
@@ -448,6 +463,20 @@ class Ekf(Filter):
         self.P = pm
         if abs(theta_new) > HALF_PI:
             self._canonical()
+        self._check_in -= 1
+        if not self._check_in:
+            self._check_in = VELOCITY_CHECK_EVERY
+            if pm[0, 0] > VELOCITY_VARIANCE_MAX or pm[1, 1] > VELOCITY_VARIANCE_MAX or pm[2, 2] > VELOCITY_VARIANCE_MAX:
+                self.forget_velocity()
+
+    def forget_velocity(self) -> None:
+        """The velocity's rows and columns of P zeroed, its variances VELOCITY_VARIANCE_RESET (see
+        VELOCITY_VARIANCE_MAX): P stays positive definite (a principal block of it beside a diagonal one)."""
+        p = self.P
+        p[0:3, :] = 0.0
+        p[:, 0:3] = 0.0
+        p[0, 0] = p[1, 1] = p[2, 2] = VELOCITY_VARIANCE_RESET
+        self.velocity_resets += 1
 
     def _canonical(self) -> None:
         """Keep the Euler angles canonical: roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2]. A pitch past
