@@ -361,8 +361,15 @@ class Ahrs(Filter):
         mx, my, mz = o.vec(m)
         if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
             return
-        q6 = qmul(self.q_acc, self.q_gyr)
-        ex, ey, ez = qrot(q6, mx, my, mz)
+        # the field in the 6D frame, qrot(q_acc (x) q_gyr, m), written out
+        aw, ax, ay, az = self.q_acc
+        bw, bx, by, bz = self.q_gyr
+        w = aw * bw - ax * bx - ay * by - az * bz
+        a = aw * bx + ax * bw + ay * bz - az * by
+        b = aw * by - ax * bz + ay * bw + az * bx
+        c = aw * bz + ax * by - ay * bx + az * bw
+        tx, ty, tz = 2 * (b * mz - c * my), 2 * (c * mx - a * mz), 2 * (a * my - b * mx)
+        ex, ey, ez = mx + w * tx + b * tz - c * ty, my + w * ty + c * tx - a * tz, mz + w * tz + a * ty - b * tx
         norm = o.sqrt(ex * ex + ey * ey + ez * ez)
         dip = o.atan2(ez, o.hypot(ex, ey))
         if abs(norm - self._field_norm) > 0.2 * self._field_norm or abs(dip - self._field_dip) > 10.0 * DEG:
