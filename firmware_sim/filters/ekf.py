@@ -27,7 +27,8 @@ with ``m`` the Earth field (NED, uT) and ``H = [0, d(R m)/dTheta, 0]`` (eq. 2.28
 ``y~^T S^-1 y~`` exceeds the 99.9 % chi-square bound (16.27 for three degrees of freedom) is rejected, and so is a
 magnetometer sample whose magnitude is off the reference by more than 20 %. After a second of consecutive
 rejections the filter, not the sensor, is off: the measurement is then taken with its noise inflated so that the
-innovation sits on the gate (no lock-out, no jump).
+innovation sits on the gate (no lock-out, no jump). Without a velocity measurement for long (``ekf-mag``, a long GPS
+outage) a velocity variance past (100 m/s)^2 forgets the velocity (:data:`VELOCITY_VARIANCE_MAX`).
 
 Noise (how Q and R follow from the sensor figures): a white accelerometer noise of sigma_a (m/s^2 per sample)
 enters the velocity as ``dt C w_a``, so ``Q_vv = dt^2 sigma_a^2 C C^T = (dt sigma_a)^2 I``; a gyro noise sigma_g
