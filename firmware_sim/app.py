@@ -144,6 +144,8 @@ def add_mcu_arguments(p: argparse.ArgumentParser) -> None:
                    help="the processor whose execution time the tasks take: host (default, the host's own), "
                         "dspic33ep (the thesis' board as first built), dspic33ep-opt (after its optimisation), "
                         "stm32g4 (the STM32G491RE of the two-board setup); see `vimu mcu`")
+    p.add_argument("--precision", choices=("float32", "float64"), default=None,
+                   help="the filters' arithmetic (default: float64 on the host, float32 on an MCU)")
 
 
 def status_line(node: Node) -> str:
@@ -200,11 +202,14 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     what the pytest plugin runs in its own process on a virtual bus. Says on stderr what it applied; raises
     ConfigError on a bad setting or an estimator on its sensor board's IDs."""
     node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board, role=args.role,
-                sensor_base_id=args.sensor_base_id, mcu=args.mcu)
+                sensor_base_id=args.sensor_base_id, mcu=args.mcu, precision=args.precision)
     if node.mcu.emulated:
         built = ", ".join(f"{k}={v}" for k, v in node.mcu.defaults.items())
-        print(f"{PROG}: mcu {node.mcu.describe()}: the tasks take its execution time"
-              + (f"; its firmware's defaults {built}" if built else ""), file=sys.stderr, flush=True)
+        print(f"{PROG}: mcu {node.mcu.describe()}: the tasks take its execution time, the filters compute in "
+              f"{node.precision}" + (f"; its firmware's defaults {built}" if built else ""), file=sys.stderr,
+              flush=True)
+    elif node.precision != "float64":
+        print(f"{PROG}: the filters compute in {node.precision}", file=sys.stderr, flush=True)
     settings = list(args.settings)
     if getattr(args, "filter", None) is not None:
         settings.append(("filter", filters.CODES[args.filter]))

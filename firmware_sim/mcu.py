@@ -68,12 +68,12 @@ configurations the thesis did not measure are in the README (``vimu mcu --table`
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from firmware_sim import params
 from firmware_sim.config import Config
+from firmware_sim.filters.base import Work
 
 #: the names ``--mcu`` takes, in order
 NAMES = ("host", "dspic33ep", "dspic33ep-opt", "stm32g4")
@@ -236,58 +236,60 @@ FRAME_OPS = Ops(flops=8)
 RX_FRAME_OPS = Ops(flops=6)
 
 
-class _Ekf(Protocol):
-    n: int
-    n_bg: int
-    n_ba: int
-    use_gps: bool
-    use_mag: bool
-    course_aiding: bool
-    initialised: bool
+def ekf_gated_ops(n: int, m: int) -> Ops:
+    """An update stopped at the chi-square gate: H P, (H P) H^T, S^-1, the innovation and its distance only."""
+    return Ops(flops=2 * m * n * n + 2 * m * m * n + 2 * m ** 3 + 2 * m * n + m + 2 * m * m + 2 * m + m, divs=m)
 
 
-def filter_ops(filt: Any, sample: Any) -> Ops:
-    """The operations of ``filt``'s step on ``sample`` (what ran: the updates of the readings this cycle)."""
-    from firmware_sim.filters.ahrs import Ahrs
-    from firmware_sim.filters.complementary import ComplementaryFilter
-    from firmware_sim.filters.ekf import COURSE_MIN_SPEED, Ekf
-    from firmware_sim.filters.supervisor import Supervised
+def joseph_extra_ops(n: int, m: int) -> Ops:
+    """What the Joseph form adds to ``(I - K H) P``: the product by ``(I - K H)^T`` and ``K R K^T``."""
+    return Ops(flops=2 * n ** 3 + 2 * n * m * m + 2 * n * n * m + n * n)
 
-    if isinstance(filt, Supervised):
-        ops = _backup_ops(filt.backup, sample) + _ekf_ops(filt.ekf, sample, COURSE_MIN_SPEED)
-        if filt.fallback and isinstance(filt.backup, Ahrs):
+
+def filter_ops(filt: Any, sample: Any = None) -> Ops:
+    """The operations of ``filt``'s last step, from what it reports it computed (:meth:`Filter.work`)."""
+    return work_ops(filt.work())
+
+
+def work_ops(w: Work, output: bool = True) -> Ops:
+    """Operation counts of one :class:`~firmware_sim.filters.base.Work` record; ``output``: the step's angles
+    were computed (a backup's only in a fallback)."""
+    if w.filter == "cf":
+        ops = CF_OPS
+    elif w.filter == "ahrs":
+        ops = AHRS_OPS
+        if any(kind == "mag" and m for kind, m in w.updates + w.gated):
+            ops = ops + AHRS_MAG_OPS
+        if output:
             ops = ops + QUAT_EULER_OPS
-        return ops
-    if isinstance(filt, Ekf):
-        return _ekf_ops(filt, sample, COURSE_MIN_SPEED)
-    if isinstance(filt, Ahrs):
-        return _backup_ops(filt, sample) + QUAT_EULER_OPS
-    if isinstance(filt, ComplementaryFilter):
-        return CF_OPS
+    else:
+        n = w.n
+        if not w.predicted:  # waiting for its first fix, or initialising from it
+            ops = Ops(flops=4 * n * n, trigs=3)
+        else:
+            biases = (n - 6) // 3
+            ops = ekf_predict_ops(n, int(biases >= 1), int(biases >= 2))
+        for kind, m in w.updates:
+            ops = ops + ekf_update_ops(n, m) + _measurement_ops(kind)
+            if w.joseph:
+                ops = ops + joseph_extra_ops(n, m)
+        for kind, m in w.gated:
+            ops = ops + (ekf_gated_ops(n, m) + _measurement_ops(kind) if m else MAG_NORM_OPS)
+    if w.backup is not None:
+        ops = ops + work_ops(w.backup, output=w.fallback)
+    return ops
+
+
+def _measurement_ops(kind: str) -> Ops:
+    if kind == "mag":
+        return mag_model_ops()
+    if kind == "course":
+        return COURSE_OPS
     return Ops()
 
 
-def _backup_ops(filt: Any, sample: Any) -> Ops:
-    from firmware_sim.filters.ahrs import Ahrs
-
-    if isinstance(filt, Ahrs):
-        return AHRS_OPS + (AHRS_MAG_OPS if filt.use_mag and sample.mag_ut is not None else Ops())
-    return CF_OPS
-
-
-def _ekf_ops(e: _Ekf, sample: Any, course_min_speed: float) -> Ops:
-    n = e.n
-    if not e.initialised:  # waiting for its first fix: the initialisation only
-        return Ops(flops=4 * n * n, trigs=3)
-    ops = ekf_predict_ops(n, e.n_bg, e.n_ba)
-    gps = sample.gps_vel
-    if e.use_gps and gps is not None:
-        ops = ops + ekf_update_ops(n, 3)
-        if e.course_aiding and math.hypot(float(gps[0]), float(gps[1])) >= course_min_speed:
-            ops = ops + ekf_update_ops(n, 1) + COURSE_OPS
-    if e.use_mag and sample.mag_ut is not None:
-        ops = ops + ekf_update_ops(n, 3) + mag_model_ops()
-    return ops
+#: the magnetometer magnitude check alone (a sample off the reference field, not used)
+MAG_NORM_OPS = Ops(flops=5, sqrts=1)
 
 
 # --- the cost hook ---------------------------------------------------------------------------------------------

@@ -83,7 +83,7 @@ class Node:
                  cost_model: CostModel | None = None,
                  sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
                  transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100,
-                 mcu: Mcu | str = "host") -> None:
+                 mcu: Mcu | str = "host", precision: str | None = None) -> None:
         if role not in ROLES:
             raise ValueError(f"role {role!r}; known: {', '.join(ROLES)}")
         #: board (sensors and filter, the thesis' single board), sensor (the IMU board sending its readings, no
@@ -106,6 +106,8 @@ class Node:
             tasks.append(("transmit", self.transmit))
         #: the processor emulated (its execution time per task, the Identify answer, the build's defaults)
         self.mcu = get_mcu(mcu) if isinstance(mcu, str) else mcu
+        #: the filter's arithmetic: float64 or float32 (the MCU's; default: the MCU model's, float64 on the host)
+        self.precision = np.dtype(precision if precision is not None else self.mcu.precision).name
         self.hw_revision = self.mcu.hw_revision
         self.frames_sent = 0
         self._inputs = CycleInputs(idle=True)
@@ -213,7 +215,7 @@ class Node:
                            float(cfg.value("gyro-cutoff")), rate)
         key = self._filter_key(cfg)
         if self.filter is None or key != self._filter_built_from:
-            self.filter = filters.make(cfg.raw["FilterType"], cfg)
+            self.filter = filters.make(cfg.raw["FilterType"], cfg, dtype=self.precision)
             self._filter_built_from = key
         self._tc6 = np.vstack((cfg.tc_polynomials("accel", int(cfg.value("accel-range"))),
                                cfg.tc_polynomials("gyro", int(cfg.value("gyro-range")))))

@@ -68,7 +68,7 @@ def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160
               config: Config | None = None, board: SensorBoard | None = None,
               mag_field: tuple[float, float, float] | None = None, transmit: bool = False,
               gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False,
-              mcu: Mcu | str = "host") -> Node:
+              mcu: Mcu | str = "host", precision: str | None = None) -> Node:
     """A node in virtual time running ``filter_name`` on ``scenario``, offline; the board options go to
     :meth:`SensorBoard.default` when no ``board`` is given. ``mcu``: the processor whose execution time the tasks
     take (its firmware build's defaults under ``config``'s values when ``config`` is None)."""
@@ -77,7 +77,8 @@ def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160
         board = SensorBoard.default(rng, noise, gps_sigma=gps_sigma, mag_sigma=mag_sigma,
                                     field_ned=None if mag_field is None else np.array(mag_field),
                                     gps_lean_degraded=gps_lean_degraded)
-    node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit, mcu=mcu)
+    node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit, mcu=mcu,
+                precision=precision)
     if config is not None:
         node.config = config.copy()
     node.config.raw["FilterType"] = filters.CODES[filter_name]
@@ -159,8 +160,8 @@ def simulate(scenario: Scenario, filter_name: str, duration_s: float | None = No
              noise: Bmi160Noise | None = None, config: Config | None = None,
              mag_field: tuple[float, float, float] | None = None,
              progress: Callable[[int], None] | None = None, gps_sigma: float = 0.1, mag_sigma: float = 0.3,
-             gps_lean_degraded: bool = False, mcu: Mcu | str = "host") -> SimResult:
+             gps_lean_degraded: bool = False, mcu: Mcu | str = "host", precision: str | None = None) -> SimResult:
     duration = duration_s if duration_s is not None else (scenario.duration or 60.0)
     node = make_node(scenario, filter_name, seed, noise, config, mag_field=mag_field, gps_sigma=gps_sigma,
-                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded, mcu=mcu)
+                     mag_sigma=mag_sigma, gps_lean_degraded=gps_lean_degraded, mcu=mcu, precision=precision)
     return run(node, duration, progress)

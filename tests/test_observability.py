@@ -56,8 +56,11 @@ def test_magnetometer_leaves_the_rotation_about_the_field_and_so_the_inclination
     assert f["inclination_observable"] is False  # type: ignore[index]
     assert f["unobservable_axis_ned"] == pytest.approx(list(axis), abs=1e-3)  # type: ignore[index]
     assert f["fallbacks"] == 1 and f["fallback_share"] == 1.0 and "inclination" in f["reason"]  # type: ignore[index]
-    # the roll variance the analysis reports is the filter's (P[3, 3]), not the smallest eigenvalue
-    assert s["p_roll_var_deg2_end"] > 10 * min(s["p_attitude_eig_deg2_end"])  # type: ignore[operator, type-var]
+    # the roll variance the analysis reports is the filter's (P[3, 3]: at least the smallest eigenvalue, which is
+    # what the issue had quoted as the roll variance), and the variance along the unobservable axis is the large one
+    smallest = min(s["p_attitude_eig_deg2_end"])  # type: ignore[type-var]
+    assert s["p_roll_var_deg2_end"] >= smallest  # type: ignore[operator]
+    assert s["p_unobservable_axis_var_deg2_end"] > 100 * smallest  # type: ignore[operator]
 
 
 def test_imu_alone_observes_nothing(ride: scenarios.Scenario) -> None:

@@ -82,7 +82,9 @@ def test_the_stm32g4_estimator_runs_the_magnetometer_ekf_at_100_hz_where_the_dsp
         assert abs(float(np.median(periods)) - 10.0) < 0.01 and node.scheduler.stats.overruns == 0
     assert estimator.task_costs is not None and estimator.task_costs.last_ns["filter"] > 0
     assert estimator.remote is not None and estimator.remote.counters.missing <= 2
-    assert abs(float(np.median(np.array(single.scheduler.stats.periods_ns) * 1e-6)) - 100.0) < 8.0
+    # 100 ms with every magnetometer update taken (the static bench); on the sine some are rejected at the gate,
+    # which costs less (no gain, no covariance update): 80-100 ms
+    assert 75.0 < float(np.median(np.array(single.scheduler.stats.periods_ns) * 1e-6)) < 105.0
 
 
 def test_missing_sensor_frames_are_counted_flagged_and_end_the_validity_after_three_cycles() -> None:

@@ -188,7 +188,7 @@ def main(args: argparse.Namespace) -> int:
     config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
     apply_settings(config, args.settings, args.config_file)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
-                                config=config, mcu=args.mcu)
+                                config=config, mcu=args.mcu, precision=args.precision)
     progress = None
     bar = None
     cycles = int(round(duration / (node.scheduler.period_ns * 1e-9)))
@@ -208,7 +208,7 @@ def main(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot(args.plot, result, f"{args.filter} on {name}")
     metrics = result.metrics()
-    timing = {"mcu": args.mcu, **{k: (int(v) if k == "overruns" else _round(v, 3)) for k, v in result.extra.items()}}
+    timing = {"mcu": args.mcu, "precision": node.precision, **{k: (int(v) if k == "overruns" else _round(v, 3)) for k, v in result.extra.items()}}
     if "period_mean_ms" in result.extra:
         timing["effective_rate_hz"] = _round(1e3 / result.extra["period_mean_ms"], 2)
     if args.json:
