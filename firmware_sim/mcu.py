@@ -46,7 +46,7 @@ The MCUs (:data:`MCUS`; cost per operation in CPU cycles, and the clock):
 * ``dspic33ep``: the thesis' board as first built (dsPIC33EP512MU810, 70 MIPS, no FPU: soft float). Calibrated on
   the thesis' 6-state filters, with the complementary filter as backup (the thesis' firmware): 1,200 cycles per
   add or multiply and 32,000 per trig call reproduce ekf-gps at 100 Hz with cycles of 25.6 ms (prediction only)
-  and 52.6 ms (GPS update), a mean of 35.0 ms (28.5 Hz), and ekf-mag at 99.8 ms (10 Hz), on the static bench
+  and 52.6 ms (GPS update), a mean of 35.0 ms (28.5 Hz), and ekf-mag at 99.5 ms (10 Hz), on the static bench
   (the constants are the best fit of a grid search over the node in virtual time). These are effective costs of the
   generated code as first compiled, about ten times a soft-float library routine alone: they include the generated
   loops' indexing, the 16-bit core's moves of 32-bit values, the calls. A trig call at about 22 flops is a

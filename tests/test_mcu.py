@@ -202,3 +202,14 @@ def test_the_filter_integrates_over_the_stretched_cycle() -> None:
     assert abs(float(np.median(d)) - 25.6) < 1.5 and abs(float(np.max(d)) - 52.6) < 3.0
     periods = np.array(s.node.scheduler.stats.periods_ns)[-len(d) + 1:] * 1e-6
     assert np.allclose(d[1:], periods, atol=1e-6)  # the filter's dt is the start-to-start period
+
+
+def test_an_mcu_computes_in_float32_unless_told_otherwise() -> None:
+    for name, precision, expected in (("host", None, np.float64), ("dspic33ep", None, np.float32),
+                                      ("stm32g4", None, np.float32), ("stm32g4", "float64", np.float64),
+                                      ("host", "float32", np.float32)):
+        s = Sniffer(name, "ekf-gps", precision=precision)
+        s.run(1.0)
+        f = s.node.filter
+        assert f is not None and s.node.precision == np.dtype(expected).name
+        assert f.ekf.x.dtype == expected and f.ekf.P.dtype == expected, (name, precision)  # type: ignore[attr-defined]
