@@ -200,7 +200,7 @@ class BatchEkf:
         a = a.reshape(N, 6, n)
         p = self.P
         ap = np.matmul(a, p)  # (N, 6, n): A_S P
-        pss = np.matmul(ap, np.ascontiguousarray(a.transpose(0, 2, 1)))
+        pss = np.matmul(ap, a.transpose(0, 2, 1))
         if n > 6:
             p[:, 6:, :6] = ap[:, :, 6:].transpose(0, 2, 1)
         qa = (dt * nz.accel_ms2) ** 2
