@@ -10,9 +10,11 @@ task is *derived* from what the task did this cycle, not tabled per configuratio
   2-byte temperature; the BM1422 magnetometer on I2C: register address, repeated start, 6 bytes; a GPS velocity
   or the sensor board's frames from the CAN controller's RX buffers), the raw-to-physical conversions, the
   temperature compensation (eq. 3.15, when set) and the zero offsets;
-* **filter**: the floating-point operations of the step that ran (:func:`filter_ops`): the EKF's prediction every
-  cycle (state dimension ``n``), each measurement update that ran (dimension ``m``: the GPS velocity on its 10 Hz
-  cycles, the GPS course above 5 m/s, the magnetometer on every cycle with a reading), the backup filter beside it;
+* **filter**: the floating-point operations of the step that ran (:func:`filter_ops`, from what the filter reports
+  it computed, :meth:`firmware_sim.filters.base.Filter.work`): the EKF's prediction every cycle (state dimension
+  ``n``), each measurement update that ran (dimension ``m``: the GPS velocity on its 10 Hz cycles, the GPS course
+  above 5 m/s, the magnetometer on every cycle with a reading; one rejected at the chi-square gate costs its
+  innovation, S and the gate only), the backup filter beside it (its angles only when output);
 * **transmit**: the frames queued to the CAN controller (a transmit buffer each, its signals scaled to int16).
 
 Operation counts (:class:`Ops`). The matrix expressions are counted as code generated from them runs them: dense,
@@ -48,9 +50,9 @@ The MCUs (:data:`MCUS`; cost per operation in CPU cycles, and the clock):
   add or multiply and 32,000 per trig call reproduce ekf-gps at 100 Hz with cycles of 25.6 ms (prediction only)
   and 52.6 ms (GPS update), a mean of 35.0 ms (28.5 Hz), and ekf-mag at 99.5 ms (10 Hz), on the static bench
   (the constants are the best fit of a grid search over the node in virtual time). These are effective costs of the
-  generated code as first compiled, about ten times a soft-float library routine alone: they include the generated
-  loops' indexing, the 16-bit core's moves of 32-bit values, the calls. A trig call at about 22 flops is a
-  polynomial with its range reduction (27 flops here). Division and square root: 4 flops each. The CF's filter
+  generated code as first compiled, not of a soft-float library routine alone: they include the generated loops'
+  indexing, the 16-bit core's moves of 32-bit values, the calls (a hypothesis: the thesis gives no breakdown). A
+  trig call at about 27 flops is a polynomial with its range reduction. Division and square root: 4 flops each. The CF's filter
   task takes 2.7 ms (fits 10 ms), ahrs' 9.9 ms (its cycle 10.6 ms: just does not).
 * ``dspic33ep-opt``: the same board after the thesis' optimisation (the Performance Advisor with execution time as
   target, and the task management redesigned): the same operations at 372 cycles per flop and 9,920 per trig call
