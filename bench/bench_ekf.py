@@ -99,9 +99,10 @@ class Stream:
         return np.array([s.gps_vel is not None for s in self.samples])
 
 
-def record_stream(duration_s: float, seed: int = 0) -> Stream:
-    """The node's own samples (accel_g, gyro_dps, gps_vel) of a ride, copied, with the dt the node would use."""
-    node = simulation.make_node(scenarios.make("ride", seed=seed), "ekf-gps", seed=seed)
+def record(duration_s: float, seed: int = 0, scenario: str = "ride") -> tuple[list[ImuSample], list[float]]:
+    """The node's own samples of ``scenario`` (every field a filter reads), copied, and the dt the node would use
+    (``bench_filters.py`` times every filter on them too)."""
+    node = simulation.make_node(scenarios.make(scenario, seed=seed), "ekf-gps", seed=seed)
     n = int(round(duration_s * LOOP_HZ))
     samples: list[ImuSample] = []
     dts: list[float] = []
@@ -110,11 +111,19 @@ def record_stream(duration_s: float, seed: int = 0) -> Stream:
         node.scheduler.run_cycle()
         s = node.sample
         assert s is not None
-        gps = None if s.gps_vel is None else np.array(s.gps_vel, dtype=float)
-        samples.append(ImuSample(s.t, np.array(s.accel_g, dtype=float), np.array(s.gyro_dps, dtype=float), s.temp_c,
-                                 None, gps, s.delay_s))
+        samples.append(ImuSample(
+            s.t, np.array(s.accel_g, dtype=float), np.array(s.gyro_dps, dtype=float), s.temp_c,
+            None if s.mag_ut is None else np.array(s.mag_ut, dtype=float),
+            None if s.gps_vel is None else np.array(s.gps_vel, dtype=float), s.delay_s, s.speed_ms))
         dts.append(node.scheduler.period_ns * 1e-9 if prev is None else s.t - prev)
         prev = s.t
+    return samples, dts
+
+
+def record_stream(duration_s: float, seed: int = 0) -> Stream:
+    """The node's own samples of a ride (:func:`record`), from its first GPS fix on. The GPS EKFs read no
+    magnetometer or speed field."""
+    samples, dts = record(duration_s, seed)
     # our EKF starts with its first GPS fix: start the stream there, so sample 0 initialises it
     first = next(i for i, smp in enumerate(samples) if smp.gps_vel is not None)
     return Stream(samples[first:], dts[first:])

@@ -31,31 +31,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if "firmware_sim" not in sys.modules and not any(Path(p, "firmware_sim").is_dir() for p in sys.path if p):
     sys.path.insert(0, str(ROOT))
 
-from firmware_sim import filters, scenarios, simulation  # noqa: E402
+from firmware_sim import filters  # noqa: E402
 from firmware_sim.config import Config  # noqa: E402
 from firmware_sim.filters.base import ImuSample  # noqa: E402
+from bench_ekf import record  # noqa: E402  (the node's input stream, shared with the EKF benchmark)
 
 NAMES = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag", "ahrs")
-
-
-def record(duration_s: float, seed: int = 0, scenario: str = "ride") -> tuple[list[ImuSample], list[float]]:
-    """The node's own samples of ``scenario`` (every field a filter reads), copied, and the node's dt."""
-    node = simulation.make_node(scenarios.make(scenario, seed=seed), "ekf-gps-mag", seed=seed)
-    n = int(round(duration_s / (node.scheduler.period_ns * 1e-9)))
-    samples: list[ImuSample] = []
-    dts: list[float] = []
-    prev: float | None = None
-    for _ in range(n):
-        node.scheduler.run_cycle()
-        s = node.sample
-        assert s is not None
-        samples.append(ImuSample(
-            s.t, np.array(s.accel_g, dtype=float), np.array(s.gyro_dps, dtype=float), s.temp_c,
-            None if s.mag_ut is None else np.array(s.mag_ut, dtype=float),
-            None if s.gps_vel is None else np.array(s.gps_vel, dtype=float), s.delay_s, s.speed_ms))
-        dts.append(node.scheduler.period_ns * 1e-9 if prev is None else s.t - prev)
-        prev = s.t
-    return samples, dts
 
 
 def reference_us(repeats: int = 2000) -> float:

@@ -211,7 +211,7 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     elif node.precision != "float64":
         print(f"{PROG}: the filters compute in {node.precision}", file=sys.stderr, flush=True)
     settings = list(args.settings)
-    if getattr(args, "filter", None) is not None:
+    if args.filter is not None:
         settings.append(("filter", filters.CODES[args.filter]))
     if args.role != "board":
         print(f"{PROG}: role {args.role}" + (f", the sensor board at base 0x{args.sensor_base_id:03X}"

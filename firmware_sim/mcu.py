@@ -73,13 +73,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from firmware_sim import params
+from firmware_sim import HARDWARE_REVISION, params
 from firmware_sim.config import Config
 from firmware_sim.filters.base import Work
-
-#: the names ``--mcu`` takes, in order
-NAMES = ("host", "dspic33ep", "dspic33ep-opt", "stm32g4")
-
 
 @dataclass(frozen=True)
 class Ops:
@@ -159,7 +155,7 @@ class Mcu:
 _THESIS_BUILD = {"ekf-bias": "none", "ekf-backup": "cf", "ekf-fallback": "thesis"}
 
 MCUS: dict[str, Mcu] = {
-    "host": Mcu("host", "the host's CPU", 1, 0.0, 0, 0, 0, 0, precision="float64",
+    "host": Mcu("host", "the host's CPU", HARDWARE_REVISION, 0.0, 0, 0, 0, 0, precision="float64",
                 summary="the host's own speed, no emulated time"),
     "dspic33ep": Mcu("dspic33ep", "dsPIC33EP512MU810", 2, 70e6, 1200.0, 4800.0, 4800.0, 32000.0,
                      defaults=dict(_THESIS_BUILD),
@@ -170,6 +166,10 @@ MCUS: dict[str, Mcu] = {
     "stm32g4": Mcu("stm32g4", "STM32G491RE", 4, 170e6, 3.0, 14.0, 14.0, 120.0, can_frame_cycles=60.0,
                    summary="STM32G491RE, Cortex-M4F, 170 MHz, single-precision FPU"),
 }
+
+
+#: the names ``--mcu`` takes, in order
+NAMES = tuple(MCUS)
 
 
 def get(name: str) -> Mcu:
@@ -337,7 +337,6 @@ class TaskCosts:
         self.board = board
         self._sent_before = board.frames_sent
         self.last_ns: dict[str, int] = {}
-        self.last_ops: Ops = Ops()
 
     def __call__(self, task: str) -> int:
         mcu, b = self.mcu, self.board
@@ -348,7 +347,6 @@ class TaskCosts:
         elif task == "filter":
             inputs = b.cycle_inputs()
             ops = filter_ops(b.filter, b.sample) if inputs.filtered and b.filter is not None else Ops()
-            self.last_ops = ops
             ns = mcu.ns(ops)
         elif task == "transmit":
             frames = b.frames_sent - self._sent_before
@@ -375,9 +373,3 @@ class TaskCosts:
             ops = ops + ZERO_OPS
         ops = ops + RX_FRAME_OPS * c.rx_frames
         return ns + mcu.ns(ops, c.rx_frames * mcu.can_frame_cycles)
-
-
-def predict_cycle_ms(mcu: Mcu, ops: Ops, read_ms: float = 0.0, transmit_frames: int = 4) -> float:
-    """The busy time of one cycle of ``ops`` on ``mcu`` in ms (for tables): filter, the given read time, the frames."""
-    return (mcu.ns(ops) + mcu.ns(FRAME_OPS * transmit_frames, transmit_frames * mcu.can_frame_cycles)) * 1e-6 \
-        + read_ms

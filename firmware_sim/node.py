@@ -469,9 +469,11 @@ class Node:
             # the RX FIFO; lag-comp advances the angles by that
             remote.delay_s = self.imu.gyro_delay_s + self.scheduler.period_ns * 1e-9
             r = remote
-        elif sc.recorded:
+        elif sc.recorded:  # a recording stands for the chips' reads
             r = clip_to_ranges(sc.readings(t), self._accel_range, self._gyro_range)
             self.truth = None
+            inputs.imu = True
+            inputs.mag = r.mag_ut is not None
         else:
             period = self.scheduler.period_ns * 1e-9
             last = self._last_read_t
@@ -492,9 +494,6 @@ class Node:
             inputs.mag = r.mag_ut is not None
             if r.gps_vel is not None:  # the external GPS's velocity frame
                 inputs.rx_frames += 1
-        if sc.recorded and self.mode == NORMAL and self.remote is None:  # a recording stands for the chips' reads
-            inputs.imu = True
-            inputs.mag = r.mag_ut is not None
         inputs.temp_comp = self._tc_active
         self._count_rx(inputs)
         temp = r.temp_c

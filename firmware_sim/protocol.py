@@ -25,7 +25,7 @@ from typing import Any, Mapping, Protocol
 import can
 from cantools.database.errors import DecodeError
 
-from firmware_sim import FIRMWARE_VERSION, HARDWARE_REVISION, PROTOCOL_VERSION, params
+from firmware_sim import FIRMWARE_VERSION, PROTOCOL_VERSION, params
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
 from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
@@ -195,7 +195,7 @@ class ConfigServer:
             major, minor, patch = FIRMWARE_VERSION
             return self._reply(command, values={"ProtocolVersion": PROTOCOL_VERSION, "FwMajor": major,
                                                "FwMinor": minor, "FwPatch": patch,
-                                               "HwRevision": getattr(dev, "hw_revision", HARDWARE_REVISION)})
+                                               "HwRevision": dev.hw_revision})
         if name == "Reset":
             dev.request_reset()
             return self._reply(command)

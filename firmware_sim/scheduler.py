@@ -136,9 +136,11 @@ class Scheduler:
         task_ns = self.stats.last_task_ns
         for name, task in self.tasks:
             t0 = clock.now_ns()
-            w0 = clock.work_ns()
-            task()
-            if self.cost_model is not None:  # the host's own work for the task counts toward it, a preemption not
+            if self.cost_model is None:
+                task()
+            else:  # the host's own work for the task counts toward its emulated time, a preemption does not
+                w0 = clock.work_ns()
+                task()
                 clock.consume_ns(self.cost_model(name) - (clock.work_ns() - w0))
             task_ns[name] = clock.now_ns() - t0
 

@@ -40,11 +40,15 @@ runs = st.lists(st.tuples(step, st.integers(1, 50)), min_size=1, max_size=40)
           derandomize=os.environ.get("VIMU_HYPOTHESIS_RANDOM") != "1", suppress_health_check=[HealthCheck.too_slow])
 @given(code=st.sampled_from(sorted(filters.CODES.values())), seq=runs, start_still=st.integers(0, 300))
 def test_every_filter_stays_finite_and_canonical_on_any_finite_input(code: int, seq: list, start_still: int) -> None:
-    f = filters.make(code, Config())
+    _drive(filters.make(code, Config()), seq, start_still, 1e-9)
+
+
+def _drive(f: filters.Filter, seq: list, start_still: int, tol: float) -> None:
+    """A start at rest (initialised filters), then the drawn steps: every output finite and canonical to ``tol``."""
     t = 0.0
     level = {"accel": (0.0, 0.0, -1.0), "gyro": (0.0, 0.0, 0.0), "mag": (23.8, 1.5, 40.5), "gps": (0.0, 0.0, 0.0),
              "speed": None, "dt": 0.01}
-    for s, repeat in [(level, start_still)] + seq:  # a start at rest (initialised filters), then anything
+    for s, repeat in [(level, start_still)] + seq:
         for _ in range(repeat):
             t += s["dt"]
             sample = ImuSample(t, np.array(s["accel"]), np.array(s["gyro"]), 25.0,
@@ -52,7 +56,7 @@ def test_every_filter_stays_finite_and_canonical_on_any_finite_input(code: int, 
                                None if s["gps"] is None else np.array(s["gps"]), 0.0, s["speed"])
             a = f.step(sample, s["dt"])
             assert math.isfinite(a.roll) and math.isfinite(a.pitch) and math.isfinite(a.yaw), (f.name, a)
-            assert abs(a.roll) <= 180.0 + 1e-9 and abs(a.yaw) <= 180.0 + 1e-9 and abs(a.pitch) <= 90.0 + 1e-9, a
+            assert abs(a.roll) <= 180.0 + tol and abs(a.yaw) <= 180.0 + tol and abs(a.pitch) <= 90.0 + tol, a
             assert isinstance(a.valid, bool)
 
 
@@ -67,19 +71,7 @@ def test_every_filter_in_float32_stays_finite_and_canonical_on_any_finite_input(
     """The same in float32 (the MCU's arithmetic): pi and pi/2 in float32 are a little more than their double
     values, so the bounds hold to 2e-5 deg; the state stays float32."""
     f = filters.make(code, Config(), dtype=np.float32)
-    t = 0.0
-    level = {"accel": (0.0, 0.0, -1.0), "gyro": (0.0, 0.0, 0.0), "mag": (23.8, 1.5, 40.5), "gps": (0.0, 0.0, 0.0),
-             "speed": None, "dt": 0.01}
-    tol = 2e-5
-    for s, repeat in [(level, start_still)] + seq:
-        for _ in range(repeat):
-            t += s["dt"]
-            sample = ImuSample(t, np.array(s["accel"]), np.array(s["gyro"]), 25.0,
-                               None if s["mag"] is None else np.array(s["mag"]),
-                               None if s["gps"] is None else np.array(s["gps"]), 0.0, s["speed"])
-            a = f.step(sample, s["dt"])
-            assert math.isfinite(a.roll) and math.isfinite(a.pitch) and math.isfinite(a.yaw), (f.name, a)
-            assert abs(a.roll) <= 180.0 + tol and abs(a.yaw) <= 180.0 + tol and abs(a.pitch) <= 90.0 + tol, a
+    _drive(f, seq, start_still, 2e-5)
     ekf = getattr(f, "ekf", None)
     if ekf is not None:
         assert ekf.x.dtype == np.float32 and ekf.P.dtype == np.float32

@@ -208,7 +208,8 @@ def main(args: argparse.Namespace) -> int:
     if args.plot is not None:
         plot(args.plot, result, f"{args.filter} on {name}")
     metrics = result.metrics()
-    timing = {"mcu": args.mcu, "precision": node.precision, **{k: (int(v) if k == "overruns" else _round(v, 3)) for k, v in result.extra.items()}}
+    timing = {"mcu": args.mcu, "precision": node.precision,
+              **{k: (int(v) if k == "overruns" else _round(v, 3)) for k, v in result.extra.items()}}
     if "period_mean_ms" in result.extra:
         timing["effective_rate_hz"] = _round(1e3 / result.extra["period_mean_ms"], 2)
     if args.json:
