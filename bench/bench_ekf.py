@@ -31,7 +31,8 @@
    and of ``vimu simulate --scenario ride --filter name --out ... --json`` (its ``cycles_per_s``), for ``ekf-mag``
    (the target) and for information ``cf``, ``ekf-gps``, ``ekf-gps-mag``; also as a multiple of real time (100 Hz).
    Median of ``--sim-repeats`` runs each (the best run printed beside it).
-3. The numpy-vectorised batch EKF: ``firmware_sim.batch.monte_carlo(ride, name, n_seeds=1000, duration_s=10)`` for
+3. The batch EKF: ``firmware_sim.batch.monte_carlo(ride, name, n_seeds=1000, duration_s=10)`` (the compiled
+   scalar step on each filter, ``firmware_sim.kernels``; beside it the numpy-vectorised batch, kernels off) for
    the thesis' 6-state model (``NAME/6``) and the default with bias states,
    its ``steps_per_s`` (``ekf-gps`` carries the target; ``ekf-mag``, ``ekf-gps-mag`` for information), when the
    module exists; otherwise "not available" (:func:`batch_not_available`).
@@ -356,10 +357,16 @@ def _batch_one(n_seeds: int, duration_s: float, filter_name: str) -> dict:
         bias = states != "6"
         res = fn(scenario, name, n_seeds=n_seeds, duration_s=duration_s, gyro_bias=bias, accel_bias=bias)
         steps = float(res.steps_per_s)
+        from firmware_sim import kernels
+
+        with kernels.disabled():  # the numpy-vectorised batch, as without numba
+            plain = fn(scenarios.make("ride", seed=0), name, n_seeds=n_seeds, duration_s=duration_s,
+                       gyro_bias=bias, accel_bias=bias)
     except Exception as exc:  # a module being written: report, do not fail
         return batch_not_available(f"firmware_sim.batch.monte_carlo failed: {type(exc).__name__}: {exc}")
     return {"available": True, "n_seeds": n_seeds, "duration_s": duration_s, "filter": filter_name,
-            "steps_per_s": steps, "target_met": steps >= TARGET_BATCH_STEPS}
+            "steps_per_s": steps, "numpy_steps_per_s": float(plain.steps_per_s),
+            "target_met": steps >= TARGET_BATCH_STEPS}
 
 
 # --- the report ----------------------------------------------------------------------------------------------------
@@ -421,7 +428,8 @@ def _print_batch(res: dict) -> None:
         tgt = f"   [target >= {TARGET_BATCH_STEPS:,.0f}: {_ok(r['target_met'])}]" if name.startswith("ekf-gps") \
             and "mag" not in name else ""
         label = name.replace("/6", " (6 states, thesis)") if "/6" in name else f"{name} (default, bias states)"
-        print(f"   {label:<32} {r['steps_per_s']:12,.0f} filter steps/s{tgt}")
+        print(f"   {label:<32} {r['steps_per_s']:12,.0f} filter steps/s (numpy-vectorised: "
+              f"{r['numpy_steps_per_s']:,.0f}){tgt}")
 
 
 def main() -> int:

@@ -12,7 +12,9 @@ median of ``--repeats`` runs (each on a fresh node and scenario). Beside it:
   moment both rates drop together, their ratio much less);
 * the split of one cycle, from one more run with a timer around each of the node's tasks: the read-sensors task
   (scenario truth, sensor models, the firmware's compensation), the filter task, and the rest (scheduler,
-  recording the angles, the timers themselves), in microseconds.
+  recording the angles, the timers themselves), in microseconds;
+* the same runs with the compiled kernels off (``firmware_sim.kernels.disabled()``: the filters' numpy code and
+  the sensors' Python chains, as without numba or with ``VIMU_JIT=0``), and the speed-up of the kernels.
 
 Target: >= 20,000 cycles/s for every filter. Figures are printed, never asserted; the exit status is 0.
 """
@@ -29,7 +31,7 @@ from typing import Any, Callable
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from firmware_sim import filters, scenarios, simulation  # noqa: E402
+from firmware_sim import filters, kernels, scenarios, simulation  # noqa: E402
 
 TARGET_CPS = 20_000.0
 REF_N = 200_000
@@ -74,10 +76,15 @@ def bench(name: str, duration_s: float, repeats: int) -> dict[str, Any]:
     refs = [reference_rate() for _ in range(repeats)]
     cps = [simulation.simulate(scenarios.make("ride", seed=0), name, duration_s, seed=0).cycles_per_s
            for _ in range(repeats)]
+    with kernels.disabled():
+        plain = [simulation.simulate(scenarios.make("ride", seed=0), name, duration_s, seed=0).cycles_per_s
+                 for _ in range(repeats)]
     ref = statistics.median(refs)
     med = statistics.median(cps)
+    numpy_med = statistics.median(plain)
     return {"filter": name, "cycles_per_s": med, "runs": cps, "reference_per_s": ref, "ref_per_cycle": ref / med,
-            "target_met": med >= TARGET_CPS, **split(name, duration_s)}
+            "target_met": med >= TARGET_CPS, "numpy_cycles_per_s": numpy_med, "speedup": med / numpy_med,
+            "compiled": kernels.load() is not None, **split(name, duration_s)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,12 +101,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"vimu simulate --scenario ride --duration {args.duration:g} (simulation.simulate, seed 0): cycles/s, "
           f"median of {args.repeats}; reference: a fixed pure-Python loop, iterations/s in the same process")
+    if not results or not results[0]["compiled"]:
+        print("  (the compiled kernels are off: numba missing or VIMU_JIT=0; both columns run the numpy code)")
     print(f"  {'filter':<13}{'cycles/s':>10}{'reference/s':>13}{'ref/cycle':>11}   per cycle: read + filter + rest (us)"
-          f"   >= {TARGET_CPS:,.0f} cycles/s")
+          f"   >= {TARGET_CPS:,.0f} cycles/s   numpy path  speed-up")
     for r in results:
         print(f"  {r['filter']:<13}{r['cycles_per_s']:>10,.0f}{r['reference_per_s']:>13,.0f}{r['ref_per_cycle']:>11,.0f}"
               f"   {r['read_us']:5.1f} + {r['filter_us']:5.1f} + {r['rest_us']:5.1f}"
-              f"{'':>16}{'yes' if r['target_met'] else 'NO'}")
+              f"{'':>16}{'yes' if r['target_met'] else 'NO ':<3}{r['numpy_cycles_per_s']:>14,.0f}"
+              f"{r['speedup']:>9.2f}x")
     return 0
 
 

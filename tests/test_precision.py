@@ -10,7 +10,7 @@ import pytest
 
 from firmware_sim import filters, scenarios, simulation
 from firmware_sim.config import Config
-from firmware_sim.filters.ahrs import Ahrs
+from firmware_sim.filters.ahrs import Ahrs, CompiledAhrs
 from firmware_sim.filters.arith import F32, F64, arith
 from firmware_sim.filters.base import Attitude, ImuSample, Work
 from firmware_sim.filters.complementary import ComplementaryFilter
@@ -56,6 +56,9 @@ def _scalar_state(f: Any) -> list[Any]:
         assert f._x is not None
         return list(f._x)
     assert isinstance(f, Ahrs)
+    if isinstance(f, CompiledAhrs):  # float64 with the compiled step: its state is one float64 array
+        assert f._st.dtype == np.float64
+        return [*f.q_gyr, *f.q_acc, f.delta, *f.bias, f._rest_t, f.accel_long, f.speed_ms]
     lp = f._lp.s
     assert lp is not None and f._rest_lp_g is not None and f._rest_lp_a is not None
     return [*f.q_gyr, *f.q_acc, f.delta, *f.bias, *(v for row in lp for v in row), *f._rest_lp_g,

@@ -5,11 +5,13 @@ compensation of the thesis' section 5.2.
 
 Why a module of our own and not the ``vqf`` package behind the Filter interface (measured side by side,
 ``bench/bench_broad.py``): the accuracy is the same (inclination 1.00x VQF 2.1.2's on the five BROAD trials, 1.02x at
-worst), and VQF's compiled update is faster (1.2 M updates/s against 73 k steps/s here, both far beyond the loop's
-100 Hz). But this is the firmware's code: it must be the arithmetic the board's MCU runs (plain float operations,
+worst), and VQF's compiled update is faster (1.2 M updates/s against about 110 k steps/s of this module's Python
+and 360 k of its compiled step, :class:`CompiledAhrs`; all far beyond the loop's 100 Hz). But this is the
+firmware's code: it must be the arithmetic the board's MCU runs (plain float operations,
 portable to C, countable by an MCU cost model, computable in float32), take the bike's speed inside the filter (the
 centripetal term before the low-pass, the rest detector told by the speed), and show its state (rest, bias, skipped
-magnetometer samples); and the firmware stays pure Python and numpy, with ``vqf`` only in the ``bench`` extra.
+magnetometer samples); ``vqf`` is only in the ``bench`` extra. In float64 with numba the step runs compiled
+(:mod:`firmware_sim.kernels`: the same equations, bit-identical angles).
 
 Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``v_E = q v_b q*``. Quantities:
 ``u = -f`` is the specific force negated (g units), the gravity direction "down" at rest (|u| = 1 g).
@@ -58,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim import kernels
 from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
 from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.units import DEG, G0, RAD
@@ -167,6 +170,13 @@ class _Butter2:
 class Ahrs(Filter):
     name = "ahrs"
     code = 4
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> "Ahrs":
+        # float64 with the compiled kernels: the same filter, its step compiled (CompiledAhrs)
+        dtype = kwargs.get("dtype", args[5] if len(args) > 5 else np.float64)
+        if cls is Ahrs and np.dtype(dtype).type is np.float64 and kernels.load() is not None:
+            cls = CompiledAhrs
+        return super().__new__(cls)
 
     def __init__(self, field_ned_ut: tuple[float, float, float] | None = None, tau_acc_s: float = 3.0,
                  tau_mag_s: float = 9.0, rest_s: float = 1.5, use_mag: bool = True, dtype: Any = np.float64) -> None:
@@ -417,6 +427,95 @@ class Ahrs(Filter):
         o = self._o
         _, _, yaw = euler(self.quaternion(), o=o)
         self.delta = o.remainder(self.delta + yaw_deg * DEG - yaw, TWO_PI)
+
+
+class _Slot:
+    """A scalar of CompiledAhrs' state array as an attribute (``kind``: float or bool)."""
+
+    def __init__(self, index: int, kind: type = float) -> None:
+        self.index, self.kind = index, kind
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        return self.kind(obj._st[self.index])
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        obj._st[self.index] = float(value)
+
+
+class _Slots:
+    """``size`` consecutive scalars of the state array as a tuple (``kind`` list: a list)."""
+
+    def __init__(self, index: int, size: int, kind: type = tuple) -> None:
+        self.index, self.size, self.kind = index, size, kind
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        return self.kind(obj._st[self.index:self.index + self.size].tolist())
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        obj._st[self.index:self.index + self.size] = [float(v) for v in value]
+
+
+class CompiledAhrs(Ahrs):
+    """:class:`Ahrs` in float64 with its step compiled (:mod:`firmware_sim.kernels`, ``ahrs_advance``,
+    ``ahrs_mag``, ``ahrs_euler``: the same equations, sections 1-5 above). ``Ahrs(...)`` is one when the kernels are
+    there. The state lives in one array (its layout in :mod:`~firmware_sim.kernels`); the attributes of
+    :class:`Ahrs` read and write it."""
+
+    q_gyr = _Slots(kernels.Q_GYR, 4)
+    q_acc = _Slots(kernels.Q_ACC, 4)
+    delta = _Slot(kernels.DELTA)
+    heading_known = _Slot(kernels.HEADING_KNOWN, bool)
+    bias = _Slots(kernels.BIAS, 3, list)
+    _rest_t = _Slot(kernels.REST_T)
+    at_rest = _Slot(kernels.AT_REST, bool)
+    _started = _Slot(kernels.STARTED, bool)
+
+    def reset(self, attitude: Attitude | None = None) -> None:
+        self._st = np.zeros(kernels.AHRS_STATE)
+        self._st[kernels.LP_DT] = -1.0
+        self._prm = np.array([self.rest_s, self.tau_acc, REST_MAX_RATE, REST_NORM_TOL_G, REST_MAX_SPEED], dtype=float)
+        k = kernels.load()
+        assert k is not None
+        self._k = k
+        super().reset(attitude)
+
+    def advance(self, sample: ImuSample, dt: float) -> None:
+        self._predicted = False
+        self._mag_work = ()
+        fx, fy, fz = sample.accel_g.tolist() if isinstance(sample.accel_g, np.ndarray) else map(float, sample.accel_g)
+        gx, gy, gz = sample.gyro_dps.tolist() if isinstance(sample.gyro_dps, np.ndarray) else map(float, sample.gyro_dps)
+        gx, gy, gz = gx * DEG, gy * DEG, gz * DEG
+        isfinite = math.isfinite
+        if not (isfinite(fx) and isfinite(fy) and isfinite(fz) and isfinite(gx) and isfinite(gy) and isfinite(gz)
+                and dt > 0.0 and isfinite(dt)):
+            return  # nothing usable this cycle: hold
+        dt = min(float(dt), 1.0)
+        self._update_speed(sample)
+        first = not self._st[kernels.STARTED]
+        speed = self.speed_ms
+        self._predicted = self._k.ahrs_advance(self._st, fx, fy, fz, gx, gy, gz, dt,
+                                               math.nan if speed is None else float(speed), float(self.accel_long),
+                                               self._prm)
+        if first and self._start is not None:
+            self.q_acc = _from_euler(self._start.roll * DEG, self._start.pitch * DEG, 0.0)
+            self.delta = self._start.yaw * DEG
+            self.heading_known = True
+        if self.use_mag and sample.mag_ut is not None:
+            m = sample.mag_ut
+            mx, my, mz = m.tolist() if isinstance(m, np.ndarray) else map(float, m)  # type: ignore[attr-defined]
+            took = self._k.ahrs_mag(self._st, mx, my, mz, dt, float(self._field_norm), float(self._field_dip),
+                                    float(self._field_az), float(self.tau_mag))
+            if took == 1:
+                self.mag_disturbed += 1
+                self._mag_work = (("mag", 0),)
+            elif took == 2:
+                self._mag_work = (("mag", 1),)
+
+    def attitude(self) -> Attitude:
+        if not self._st[kernels.STARTED]:
+            return Attitude(0.0, 0.0, 0.0, valid=False)
+        roll, pitch, yaw = self._k.ahrs_euler(self._st)
+        return Attitude(roll * RAD, pitch * RAD, yaw * RAD, valid=True)
 
 
 def _from_euler(phi: float, theta: float, psi: float, *, o: Arith = F64) -> Quat:

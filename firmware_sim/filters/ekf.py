@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim import kernels
 from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
 from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.filters.complementary import accel_angles
@@ -211,6 +212,13 @@ def _inv3(a: Any, b: Any, c: Any, d: Any, e: Any, f: Any, g: Any, h: Any, i: Any
             [co_c * k, (b * g - a * h) * k, (a * e - b * d) * k]]
 
 
+def _f64(v: Any) -> np.ndarray:
+    """``v`` as a contiguous float64 array (no copy when it is one): what the compiled kernels take."""
+    if type(v) is np.ndarray and v.dtype.type is np.float64 and v.flags.c_contiguous:
+        return v
+    return np.ascontiguousarray(v, dtype=np.float64)
+
+
 def _quad3(m: list[list[Any]], y0: Any, y1: Any, y2: Any) -> Any:
     """y^T M y."""
     return (y0 * (m[0][0] * y0 + m[0][1] * y1 + m[0][2] * y2) + y1 * (m[1][0] * y0 + m[1][1] * y1 + m[1][2] * y2)
@@ -259,6 +267,17 @@ class Ekf(Filter):
         self._w_up: tuple[tuple[str, int], ...] = ()
         self._w_gated: tuple[tuple[str, int], ...] = ()
         self._layout()
+        #: the compiled step (:mod:`firmware_sim.kernels`; float64 only), or None: the numpy code below
+        self._k = kernels.load() if self.dtype is np.float64 else None
+        nz = self.noise
+        #: kernels.ekf_step's parameters and its in/out flags
+        self._prm = np.array([nz.accel_ms2, nz.gyro_rads, self.n_bg, self.n_ba, nz.gps_ms ** 2,
+                              nz.mag_ut ** 2 + 0.042 ** 2 / 12, COURSE_SIGMA ** 2, nz.gps_ms, float(self._m_ref_norm),
+                              MAG_MAGNITUDE_TOLERANCE, COURSE_MIN_SPEED, VELOCITY_VARIANCE_RESET,
+                              *self._q_bias_rate_list], dtype=np.float64)
+        self._io = np.zeros(13)
+        self._none3 = np.zeros(3)
+        self._ws = kernels.workspace(self.n)
         self.reset()
 
     # --- life cycle ------------------------------------------------------------------------------------------
@@ -338,6 +357,9 @@ class Ekf(Filter):
                 return
             self._initialise(sample)
             return
+        if self._k is not None:
+            self._advance_compiled(sample, dt)
+            return
         o = self._o
         self.predict(sample, dt)
         self._w_pred = True
@@ -357,9 +379,47 @@ class Ekf(Filter):
         if self.use_mag and sample.mag_ut is not None:
             self.update_mag(o.array(sample.mag_ut))
         # one sum sees any nan or inf of x and P (a sum that overflows is as lost)
-        if not math.isfinite(self.x.sum() + self.P.sum()):
+        if not (self._k.finite(self.x, self.P) if self._k is not None else math.isfinite(self.x.sum() + self.P.sum())):
             # a non-finite state cannot recover by itself: start again from the next sample (the supervisor
             # outputs its backup meanwhile), counted in ``resets``
+            self.resets += 1
+            self.reset()
+
+    def _advance_compiled(self, sample: ImuSample, dt: float) -> None:
+        """:meth:`advance`'s step in one compiled call (kernels.ekf_step: the same equations, the same order),
+        its outcomes counted here as the numpy path counts them."""
+        io = self._io
+        assert self._k is not None
+        gps, mag = sample.gps_vel, sample.mag_ut
+        has_gps = self.use_gps and gps is not None
+        has_mag = self.use_mag and mag is not None
+        self._check_in -= 1
+        due = not self._check_in
+        if due:
+            self._check_in = VELOCITY_CHECK_EVERY
+        io[0:7] = (has_gps, has_mag, self.yaw_known, has_gps and self._deweight_allowed("gps"),
+                   has_mag and self._deweight_allowed("mag"), self.course_aiding,
+                   VELOCITY_VARIANCE_MAX if due else math.inf)
+        self.x, self.P = _f64(self.x), _f64(self.P)
+        self._k.ekf_step(self.x, self.P, self._A, _f64(sample.accel_g), _f64(sample.gyro_dps), float(dt), self._prm,
+                         _f64(gps) if has_gps else self._none3, _f64(mag) if has_mag else self._none3, self.m_ref, io,
+                         CHI2_3_999, CHI2_1_999, self._ws)
+        self._w_pred = True
+        if io[7]:
+            self.velocity_resets += 1
+        if has_gps:
+            if io[8]:
+                self.yaw_known = True
+            self._outcome("gps", int(io[9]))
+            course = io[10]
+            if course == kernels.ACCEPTED:
+                self._w_up += (("course", 1),)
+            elif course == kernels.REJECTED:
+                self.rejected["course"] = self.rejected.get("course", 0) + 1
+                self._w_gated += (("course", 1),)
+        if has_mag:
+            self._outcome("mag", int(io[11]))
+        if not io[12]:
             self.resets += 1
             self.reset()
 
@@ -389,11 +449,21 @@ class Ekf(Filter):
         self._q_all_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
                                    + [i * n + i for i in range(6, n)])
         self._q_bias_rate_list = [nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba
+        self._q_bias_rates = np.array(self._q_bias_rate_list, dtype=np.float64)
 
     def predict(self, s: ImuSample, dt: float) -> None:
         """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q. The same equations as :func:`transition`, written
         out on scalars for speed (a test checks the two agree); A's nonzero entries of F written into a
-        preallocated identity, x, A's entries and Q's converted to one array at once."""
+        preallocated identity, x, A's entries and Q's converted to one array at once (or the compiled kernel, in
+        place: :func:`firmware_sim.kernels`)."""
+        k = self._k
+        if k is not None:
+            self.x, self.P = _f64(self.x), _f64(self.P)
+            nz = self.noise
+            k.ekf_predict(self.x, self.P, self._A, _f64(s.accel_g), _f64(s.gyro_dps), float(dt), nz.accel_ms2,
+                          nz.gyro_rads, self._q_bias_rates, self.n_bg, self.n_ba, self._ws)
+            self._velocity_check()
+            return
         o = self._o
         cos, sin = o.cos, o.sin
         nz = self.noise
@@ -464,9 +534,14 @@ class Ekf(Filter):
         self.P = pm
         if abs(theta_new) > HALF_PI:
             self._canonical()
+        self._velocity_check()
+
+    def _velocity_check(self) -> None:
+        """Every VELOCITY_CHECK_EVERY predictions: a velocity variance past VELOCITY_VARIANCE_MAX forgets it."""
         self._check_in -= 1
         if not self._check_in:
             self._check_in = VELOCITY_CHECK_EVERY
+            pm = self.P
             if pm[0, 0] > VELOCITY_VARIANCE_MAX or pm[1, 1] > VELOCITY_VARIANCE_MAX or pm[2, 2] > VELOCITY_VARIANCE_MAX:
                 self.forget_velocity()
 
@@ -549,6 +624,33 @@ class Ekf(Filter):
         self._w_up += ((kind, 3),)
         return True
 
+    def _outcome(self, kind: str, outcome: int) -> bool:
+        """A compiled update's outcome (:mod:`firmware_sim.kernels`) counted as :meth:`_update` counts."""
+        if outcome == kernels.ACCEPTED or outcome == kernels.DEWEIGHTED:
+            if outcome == kernels.DEWEIGHTED:
+                self.rejected[kind] += 1
+            self._streak[kind] = 0
+            self.accepted[kind] += 1
+            self.last_correction_t = self.t
+            self.last_update_t[kind] = self.t
+            self._w_up += ((kind, 3),)
+            return True
+        if outcome == kernels.REJECTED or outcome == kernels.DEWEIGHT_SKIPPED:
+            self.rejected[kind] += 1
+            self._streak[kind] += 1
+        if outcome == kernels.SKIPPED or outcome == kernels.DEWEIGHT_SKIPPED:
+            self.skipped[kind] = self.skipped.get(kind, 0) + 1
+        if outcome == kernels.MAGNITUDE:
+            self.rejected[kind] += 1
+            self._w_gated += ((kind, 0),)
+        else:
+            self._w_gated += ((kind, 3),)
+        return False
+
+    def _deweight_allowed(self, kind: str) -> bool:
+        """Whether a rejection now would complete REJECT_STREAK_S of them (the measurement is then de-weighted)."""
+        return (self._streak[kind] + 1) * self._period_s[kind] >= REJECT_STREAK_S
+
     def speed_aided(self) -> bool:
         """A GPS velocity accepted in the last second: the velocity states carry the ride's accelerations."""
         last = self.last_update_t.get("gps")
@@ -556,6 +658,11 @@ class Ekf(Filter):
 
     def update_velocity(self, v: np.ndarray) -> bool:
         """GPS velocity update, H = [I 0] (eqs. 3.8-3.12)."""
+        k = self._k
+        if k is not None:
+            outcome, _ = k.ekf_update_velocity(self.x, self.P, _f64(v), self.noise.gps_ms ** 2, CHI2_3_999,
+                                               self._deweight_allowed("gps"), self._ws)
+            return self._outcome("gps", outcome)
         o = self._o
         vn, ve, vd = o.vec(v)
         xn, xe, xd = o.vec(self.x[0:3])
@@ -570,6 +677,15 @@ class Ekf(Filter):
         vn, ve, _ = o.vec(v)
         speed = o.hypot(vn, ve)
         if speed < COURSE_MIN_SPEED:
+            return False
+        k = self._k
+        if k is not None:
+            if k.ekf_update_course(self.x, self.P, vn, ve, COURSE_SIGMA ** 2 + (self.noise.gps_ms / speed) ** 2,
+                                   CHI2_1_999, self._ws) == kernels.ACCEPTED:
+                self._w_up += (("course", 1),)
+                return True
+            self.rejected["course"] = self.rejected.get("course", 0) + 1
+            self._w_gated += (("course", 1),)
             return False
         y = o.remainder(o.atan2(ve, vn) - o.f(self.x[5]), TWO_PI)
         r = COURSE_SIGMA ** 2 + (self.noise.gps_ms / speed) ** 2
@@ -592,6 +708,12 @@ class Ekf(Filter):
 
     def update_mag(self, m: np.ndarray) -> bool:
         """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""
+        k = self._k
+        if k is not None:
+            outcome, _ = k.ekf_update_mag(self.x, self.P, _f64(m), self.m_ref, self.noise.mag_ut ** 2 + 0.042 ** 2 / 12,
+                                          CHI2_3_999, self._deweight_allowed("mag"), float(self._m_ref_norm),
+                                          MAG_MAGNITUDE_TOLERANCE, self._ws)
+            return self._outcome("mag", outcome)
         o = self._o
         ref = self._m_ref_norm
         mx, my, mz = o.vec(m)

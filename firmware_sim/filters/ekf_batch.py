@@ -3,12 +3,17 @@
 The same equations, in the same order (prediction eq. 3.7 with A_k of eq. 3.13; GPS velocity, GPS course and
 magnetometer updates eqs. 3.8-3.12 with their gates and the de-weighting after a rejection streak), on arrays with a
 leading axis of N: ``x`` (N, n), ``P`` (N, n, n). A test runs it beside the scalar filter on the same inputs and
-finds the same states.
+finds the same states. With the compiled kernels (:mod:`firmware_sim.kernels`) a step is the scalar filter's
+compiled step (``ekf_step``) run on each of the N filters in one call (``ekf_batch_step``), the counting here.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from firmware_sim import kernels
+from firmware_sim.filters import ekf as _ekf
 from firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA, MAG_MAGNITUDE_TOLERANCE,
                                       REJECT_STREAK_S, EkfNoise)
 from firmware_sim.units import DEG, G0
@@ -67,6 +72,17 @@ class BatchEkf:
         self.streak = {"gps": np.zeros(self.N, dtype=int), "mag": np.zeros(self.N, dtype=int)}
         self.period_s = {"gps": 0.1, "mag": 0.01}
         self.rejected = {"gps": 0, "mag": 0, "course": 0}
+        #: the compiled step (:mod:`firmware_sim.kernels`), or None: the numpy code below
+        self._k = kernels.load()
+        nz = self.noise
+        self._prm = np.array([nz.accel_ms2, nz.gyro_rads, self.n_bg, self.n_ba, nz.gps_ms ** 2,
+                              nz.mag_ut ** 2 + 0.042 ** 2 / 12, COURSE_SIGMA ** 2, nz.gps_ms,
+                              float(np.linalg.norm(self.m_ref)), MAG_MAGNITUDE_TOLERANCE, COURSE_MIN_SPEED,
+                              _ekf.VELOCITY_VARIANCE_RESET, *self._q_bias.tolist()])
+        self._io = np.zeros((self.N, 13))
+        self._a_scratch = np.eye(self.n)
+        self._none = np.zeros((self.N, 3))
+        self._ws = kernels.workspace(self.n)
 
     # --- initialisation (as Ekf._initialise) -----------------------------------------------------------------
     def initialise(self, accel_g: np.ndarray, gps_vel: np.ndarray | None = None, mag_ut: np.ndarray | None = None
@@ -118,6 +134,9 @@ class BatchEkf:
                 return  # as Ekf.step: start with the first aiding
             self.initialise(accel_g, gps_vel, mag_ut)
             return
+        if self._k is not None:
+            self._step_compiled(accel_g, gyro_dps, dt, gps_vel, mag_ut)
+            return
         self.predict(accel_g * G0, gyro_dps * DEG, dt)
         if self.use_gps and gps_vel is not None:
             start = ~self.yaw_known & (np.hypot(gps_vel[:, 0], gps_vel[:, 1]) > 3.0)
@@ -132,6 +151,37 @@ class BatchEkf:
                 self.update_course(gps_vel)
         if self.use_mag and mag_ut is not None:
             self.update_mag(mag_ut)
+
+    def _step_compiled(self, accel_g: np.ndarray, gyro_dps: np.ndarray, dt: float, gps_vel: np.ndarray | None,
+                       mag_ut: np.ndarray | None) -> None:
+        """:meth:`step` through kernels.ekf_batch_step, its outcomes counted as :meth:`_update3` counts them."""
+        io = self._io
+        assert self._k is not None
+        has_gps = self.use_gps and gps_vel is not None
+        has_mag = self.use_mag and mag_ut is not None
+        io[:, 0], io[:, 1], io[:, 2], io[:, 5], io[:, 6] = has_gps, has_mag, self.yaw_known, self.course_aiding, math.inf
+        io[:, 3] = has_gps and ((self.streak["gps"] + 1) * self.period_s["gps"] >= REJECT_STREAK_S)
+        io[:, 4] = has_mag and ((self.streak["mag"] + 1) * self.period_s["mag"] >= REJECT_STREAK_S)
+        f64 = kernels.as_f64
+        self.x, self.P = f64(self.x), f64(self.P)
+        self._k.ekf_batch_step(self.x, self.P, self._a_scratch, f64(accel_g), f64(gyro_dps), float(dt), self._prm,
+                               f64(gps_vel) if has_gps else self._none, f64(mag_ut) if has_mag else self._none,
+                               self.m_ref, io, _ekf.CHI2_3_999, _ekf.CHI2_1_999, self._ws)
+        if has_gps:
+            self.yaw_known |= io[:, 8] != 0.0
+            self._count("gps", io[:, 9])
+            self.rejected["course"] += int(np.count_nonzero(io[:, 10] == kernels.REJECTED))
+        if has_mag:
+            self._count("mag", io[:, 11])
+            self.rejected["mag"] += int(np.count_nonzero(io[:, 11] == kernels.MAGNITUDE))
+
+    def _count(self, kind: str, outcome: np.ndarray) -> None:
+        """The rejections and the streaks of one update's outcomes (kernels' codes) over the N filters."""
+        over = (outcome == kernels.REJECTED) | (outcome == kernels.DEWEIGHTED) | (outcome == kernels.DEWEIGHT_SKIPPED)
+        taken = (outcome == kernels.ACCEPTED) | (outcome == kernels.DEWEIGHTED)
+        self.rejected[kind] += int(np.count_nonzero(over))
+        streak = self.streak[kind]
+        self.streak[kind] = np.where(taken, 0, np.where(over, streak + 1, streak))
 
     def _layout(self) -> None:
         """Flat indices (into n*n) of A's Jacobian entries and of Q's entries, in the order predict computes them."""

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_sim import kernels
 from firmware_sim.kinematics import ned_to_body3
 from firmware_sim.samples import Truth
 from firmware_sim.sensors.noise import NormalRows
@@ -37,6 +38,9 @@ class Bm1422:
         self.soft_iron = np.asarray(self.soft_iron, dtype=float)
         self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
         self._white = NormalRows(self.rng, 3)
+        #: the compiled read (:mod:`firmware_sim.kernels`, bit-identical), with an identity soft iron only
+        self._k = kernels.load() if self._identity else None
+        self._no_noise = np.zeros((1, 3))
 
     def read_lsb(self, truth: Truth) -> np.ndarray:
         return np.rint(self._read_ut(truth) / UT_PER_LSB).astype(np.int16)
@@ -68,6 +72,17 @@ class Bm1422:
 
     def read(self, truth: Truth) -> np.ndarray:
         """The body-frame field in uT as the firmware converts the registers (int16 LSB x 0.042 uT)."""
+        k = self._k
+        if k is not None:
+            out = np.empty(3)
+            offset = self.hard_iron
+            for a, b, extra in self.disturbances:
+                if a <= truth.t < b:
+                    offset = offset + np.asarray(extra, dtype=float)
+            noise, row = self._white.take() if self.white_ut else (self._no_noise, 0)
+            k.bm1422_read(kernels.as_f64(truth.euler), kernels.as_f64(self.field_ned), kernels.as_f64(offset), noise,
+                          row, float(self.white_ut), FULL_SCALE_UT, UT_PER_LSB, out)
+            return out
         c = 1.0 / UT_PER_LSB
         m0, m1, m2 = self._read_ut3(truth)
         return np.array([round(m0 * c) * UT_PER_LSB, round(m1 * c) * UT_PER_LSB, round(m2 * c) * UT_PER_LSB])

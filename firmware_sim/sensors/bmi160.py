@@ -20,6 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
+from firmware_sim import kernels
 from firmware_sim.samples import Truth
 from firmware_sim.sensors.lowpass import design, group_delay_s
 from firmware_sim.sensors.noise import NormalRows
@@ -134,6 +135,16 @@ class Bmi160:
         self._noisy = bool(np.any(self._sigma6))
         self._white = NormalRows(self.rng, 6)
         self._lp_key: tuple[float, float, float] | None = None
+        #: the compiled chain (:mod:`firmware_sim.kernels`) and its state array, or None: the code below
+        self._k = kernels.load()
+        if self._k is not None:
+            st = self._st = np.zeros(kernels.BMI_STATE)
+            st[kernels.B_OFF:kernels.B_OFF + 6] = self._offset6
+            st[kernels.B_DRIFTING] = float(self._drifting)
+            st[kernels.B_SIGMA:kernels.B_SIGMA + 2] = self._sigmal
+            st[kernels.B_NOISY] = float(self._noisy)
+            self._lsb_out = np.empty(6, dtype=np.int16)
+            self._no_noise = np.zeros((1, 6))
         self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
 
     def configure(self, accel_range: int, gyro_range: int, accel_cutoff: float, gyro_cutoff: float,
@@ -148,6 +159,10 @@ class Bmi160:
         self._inv_sens6 = 1.0 / self._sens6
         self._fsl = (float(accel_range), float(gyro_range))
         self._sensl = (float(self.accel_sens), float(self.gyro_sens))
+        compiled = self._k is not None
+        if compiled:
+            self._st[kernels.B_FS:kernels.B_FS + 2] = self._fsl
+            self._st[kernels.B_SENS:kernels.B_SENS + 2] = self._sensl
         key = (accel_cutoff, gyro_cutoff, rate_hz)
         if key != self._lp_key:
             # the 3 dB low-pass of each group (b0, b1, b2, a1, a2: lowpass.design, as Butterworth2 runs it), its state
@@ -156,6 +171,10 @@ class Bmi160:
             self._lp_gyro = design(gyro_cutoff, rate_hz)
             self._lp_z: list[float] | None = None
             self._lp_key = key
+            if compiled:
+                self._st[kernels.B_LPA:kernels.B_LPA + 5] = self._lp_accel
+                self._st[kernels.B_LPG:kernels.B_LPG + 5] = self._lp_gyro
+                self._st[kernels.B_PRIMED] = 0.0
             #: how far the gyro's output lags its input at low frequency
             self.gyro_delay_s = group_delay_s(gyro_cutoff, rate_hz)
         self.accel_cutoff, self.gyro_cutoff, self.rate_hz = accel_cutoff, gyro_cutoff, rate_hz
@@ -165,6 +184,10 @@ class Bmi160:
         return truth.ambient_c + self.self_heating_c * (1.0 - math.exp(-truth.t / self.heating_tau_s))
 
     def read(self, truth: Truth) -> Bmi160Reading:
+        if self._k is not None:
+            lsb6 = np.empty(6, dtype=np.int16)
+            flags, die_c = self._read_compiled(truth, lsb6, np.empty(6))
+            return Bmi160Reading(lsb6[:3], lsb6[3:], self._temp_lsb(die_c), bool(flags & 1), bool(flags & 2), lsb6)
         y0, y1, y2, y3, y4, y5, a_sat, g_sat, die_c = self._filtered(truth)
         if self._noisy:
             n0, n1, n2, n3, n4, n5 = self._white.next()
@@ -173,13 +196,52 @@ class Bmi160:
         sa, sg = self._sensl
         lsb6 = np.array([_lsb(y0 * sa), _lsb(y1 * sa), _lsb(y2 * sa), _lsb(y3 * sg), _lsb(y4 * sg), _lsb(y5 * sg)],
                         dtype=np.int16)
-        t_lsb = int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
-        return Bmi160Reading(lsb6[:3], lsb6[3:], t_lsb, a_sat, g_sat, lsb6)
+        return Bmi160Reading(lsb6[:3], lsb6[3:], self._temp_lsb(die_c), a_sat, g_sat, lsb6)
+
+    @staticmethod
+    def _temp_lsb(die_c: float) -> int:
+        return int(min(max(round((die_c - TEMP_ZERO_C) * TEMP_LSB_PER_K), INT16_MIN), INT16_MAX))
+
+    def read_physical(self, truth: Truth) -> tuple[np.ndarray, float, bool]:
+        """One read as the driver hands it on: ([accel g, gyro deg/s], the temperature in degC, saturated):
+        :meth:`read`, :meth:`physical` and :meth:`temperature_c` in one (the read task's path)."""
+        if self._k is not None:
+            phys6 = np.empty(6)
+            flags, die_c = self._read_compiled(truth, self._lsb_out, phys6)
+            return phys6, TEMP_ZERO_C + self._temp_lsb(die_c) / TEMP_LSB_PER_K, bool(flags)
+        reading = self.read(truth)
+        return (self.physical(reading), self.temperature_c(reading),
+                reading.accel_saturated or reading.gyro_saturated)
+
+    def _read_compiled(self, truth: Truth, lsb6: np.ndarray, phys6: np.ndarray) -> tuple[int, float]:
+        """The chain of :meth:`read` compiled (kernels.bmi160_read, bit-identical): (saturation flags, die degC)."""
+        die_c = self.die_temperature(truth)
+        if self._drifting:
+            self._drift_update(die_c)
+        noise, k = self._white.take() if self._noisy else (self._no_noise, 0)
+        assert self._k is not None
+        flags = self._k.bmi160_read(self._st, kernels.as_f64(truth.specific_force), kernels.as_f64(truth.omega),
+                                    noise, k, lsb6, phys6)
+        return flags, die_c
+
+    def _drift_update(self, die_c: float) -> None:
+        """The offsets' temperature drift at ``die_c`` (re-evaluated every 5 mK: the die warms slowly)."""
+        if abs(die_c - self._drift_at_c) > 0.005:
+            self._drift_now = self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
+            self._drift_nowl = self._drift_now.tolist()
+            self._drift_at_c = die_c
+            if self._k is not None:
+                self._st[kernels.B_DRIFT:kernels.B_DRIFT + 6] = self._drift_now
 
     def track(self, truth: Truth) -> None:
         """A sample the chip takes at its output data rate that no one reads: its low-pass runs on it (offset,
         drift and saturation before it, as in :meth:`read`); the data registers are overwritten by the next. After a
         cycle that overran, the firmware reads only the latest sample, filtered over the ones in between."""
+        if self._k is not None:
+            if self._drifting:
+                self._drift_update(self.die_temperature(truth))
+            self._k.bmi160_filter(self._st, kernels.as_f64(truth.specific_force), kernels.as_f64(truth.omega))
+            return
         self._filtered(truth)
 
     def _filtered(self, truth: Truth) -> tuple[float, float, float, float, float, float, bool, bool, float]:
@@ -195,10 +257,7 @@ class Bmi160:
         x3, x4, x5 = p * RAD + o[3], q * RAD + o[4], r * RAD + o[5]
         die_c = self.die_temperature(truth)
         if self._drifting:
-            if abs(die_c - self._drift_at_c) > 0.005:  # the die warms slowly: re-evaluate every 5 mK
-                self._drift_now = self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
-                self._drift_nowl = self._drift_now.tolist()
-                self._drift_at_c = die_c
+            self._drift_update(die_c)
             d = self._drift_nowl
             x0, x1, x2, x3, x4, x5 = x0 + d[0], x1 + d[1], x2 + d[2], x3 + d[3], x4 + d[4], x5 + d[5]
         fa, fg = self._fsl

@@ -42,13 +42,12 @@ class SensorBoard:
 
     def read(self, truth: Truth, wheels: bool = False) -> Readings:
         """One cycle's readings; ``wheels``: the scenario is a vehicle on wheels (its ECU's wheel speeds too)."""
-        reading = self.imu.read(truth)
-        phys = self.imu.physical(reading)
+        phys, temp_c, saturated = self.imu.read_physical(truth)
         return Readings(
-            accel_g=phys[:3], gyro_dps=phys[3:], temp_c=self.imu.temperature_c(reading),
+            accel_g=phys[:3], gyro_dps=phys[3:], temp_c=temp_c,
             mag_ut=self.mag.read(truth) if self.mag is not None else None,
             gps_vel=self.gps.read(truth) if self.gps is not None else None,
-            saturated=reading.accel_saturated or reading.gyro_saturated, imu6=phys, delay_s=self.imu.gyro_delay_s,
+            saturated=saturated, imu6=phys, delay_s=self.imu.gyro_delay_s,
             wheels_ms=self.wheels.read(truth) if wheels and self.wheels is not None else None)
 
 

@@ -16,14 +16,23 @@ class NormalRows:
         self.rng = rng
         self.width = int(width)
         self.rows = int(rows)
-        self._block: list[list[float]] = []
+        self._array = np.zeros((0, self.width))
+        self._block: list[list[float]] | None = []
         self._k = 0
 
-    def next(self) -> list[float]:
+    def take(self) -> tuple[np.ndarray, int]:
+        """The next row as (the block, its index): what a compiled model reads without a view."""
         k = self._k
-        block = self._block
-        if k >= len(block):
-            block = self._block = self.rng.standard_normal((self.rows, self.width)).tolist()
+        if k >= len(self._array):
+            self._array = self.rng.standard_normal((self.rows, self.width))
+            self._block = None
             k = 0
         self._k = k + 1
-        return block[k]
+        return self._array, k
+
+    def next(self) -> list[float]:
+        block, k = self.take()
+        rows = self._block
+        if rows is None:
+            rows = self._block = block.tolist()
+        return rows[k]
