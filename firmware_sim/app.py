@@ -59,6 +59,9 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> 
     src.add_argument("--telemetry", type=Path, metavar="FILE.csv", help="replay logged sensor readings")
     p.add_argument("--loop", action="store_true",
                    help="with --telemetry: start the file again after its last row (default: stop at its end)")
+    p.add_argument("--profile", metavar="FILE",
+                   help="with --scenario stepper: a step list (rows of angle_deg rate_dps dwell_s) instead of the "
+                        "seeded sweeps, as `vimu rig --profile` runs it")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
     p.add_argument("--no-gps", action="store_true",
                    help="a board without its GPS (and a recording's fixes left out): what the filters do without a "
@@ -85,6 +88,21 @@ def make_source(args: argparse.Namespace) -> scenarios.Scenario:
         return telemetry
     if args.loop:
         raise ConfigError("--loop replays a --telemetry file; a generated scenario goes on by itself")
+    if getattr(args, "hil", False):
+        if args.scenario is not None or getattr(args, "profile", None) is not None:
+            raise ConfigError("--hil takes the motion from the rig's frames: no --scenario or --profile")
+        from firmware_sim.scenarios.rig import RigMotion
+
+        return RigMotion(seed=args.seed)
+    if getattr(args, "profile", None) is not None:
+        if args.scenario != "stepper":
+            raise ConfigError("--profile is a step list for --scenario stepper")
+        from firmware_sim.scenarios.stepper import Stepper
+
+        try:
+            return Stepper.from_file(args.profile, seed=args.seed)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     return scenarios.make(args.scenario or "static", seed=args.seed)
 
 
@@ -105,6 +123,10 @@ def make_board(args: argparse.Namespace) -> SensorBoard:
                                 gps_sigma=0.0 if args.no_noise else 0.1, mag_sigma=0.0 if args.no_noise else 0.3)
     if args.no_gps:
         board.gps = None
+    elif getattr(args, "hil", False):  # the GPS node's fixes from the bus (vimu gps), not the board's own model
+        from firmware_sim.sensors.gps import BusGps
+
+        board.gps = BusGps()
     return board
 
 
@@ -127,6 +149,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pil", choices=("lockstep", "realtime"),
                         help="start in a processor-in-the-loop mode: the readings come from the PIL frames (`vimu pil` "
                              "sends them); 0x0E5 parameter mode switches too, a Reset returns to normal")
+    parser.add_argument("--hil", action="store_true",
+                        help="hardware in the loop (thesis 4.2.4): the sensors feel the motion the rig's RIG_State "
+                             "frames report (`vimu rig`), and the GPS fixes come from GPS_Velocity frames (`vimu "
+                             "gps`) instead of the board's GPS model")
     parser.add_argument("--role", choices=("board", "sensor", "estimator"), default="board",
                         help="board (default): sensors and filter on one board; sensor: the IMU board of the "
                              "thesis' two-board setup (3.6), sending its readings, no filter; estimator: the STM32G4 "
@@ -156,6 +182,12 @@ def status_line(node: Node) -> str:
             f"{node.send_errors} | base 0x{node.frames.base_id:03X}")
     if node.mcu.emulated:
         line += f" | mcu {node.mcu.name}"
+    if node.hil:
+        rig = node.scenario
+        line += f" | rig frames {rig.frames} (lost {rig.lost})"  # type: ignore[attr-defined]
+        gps = node.board.gps
+        if gps is not None and hasattr(gps, "no_fix"):
+            line += f", GPS fixes {gps.fixes} (no fix {gps.no_fix}, lost {gps.lost})"
     if node.remote is not None:
         r = node.remote.counters
         line += f" | from the sensor board: frames {r.frames}, missing cycles {r.missing}, rejected {r.rejected}"
@@ -213,6 +245,12 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     settings = list(args.settings)
     if args.filter is not None:
         settings.append(("filter", filters.CODES[args.filter]))
+    if node.hil:
+        print(f"{PROG}: hardware in the loop: the motion from the rig's RIG_State frames (0x"
+              f"{node.frames.frame_id('RIG_State'):03X}), " + ("no GPS" if node.board.gps is None else
+                                                             f"the GPS fixes from GPS_Velocity (0x"
+                                                             f"{node.frames.frame_id('GPS_Velocity'):03X})"),
+              file=sys.stderr, flush=True)
     if args.role != "board":
         print(f"{PROG}: role {args.role}" + (f", the sensor board at base 0x{args.sensor_base_id:03X}"
                                              if args.role == "estimator" else ""), file=sys.stderr, flush=True)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections import deque
 from typing import Callable
 
@@ -38,11 +39,13 @@ from firmware_sim.mcu import get as get_mcu
 from firmware_sim.protocol import ConfigServer
 from firmware_sim.scenarios import Scenario
 from firmware_sim.samples import Readings, Truth
+from firmware_sim.scenarios.rig import RigMotion
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
 from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
+from firmware_sim.sensors.gps import BusGps
 from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
 from firmware_sim.sensors.remote import RemoteImu
 from firmware_sim.store import NvStore
@@ -75,6 +78,11 @@ ROLES = ("board", "sensor", "estimator")
 #: the scenario's own wheel speeds (or a recording's speed) come back this long (s) after the last frame on the bus
 WHEEL_TIMEOUT_S = 0.5
 WHEEL_INVALID_RAW = 0xFFFF
+#: the HIL rig's and the GPS node's frames (fixed IDs): the motion and the fixes of a node in HIL mode
+RIG_STATE_NAME = "RIG_State"
+GPS_VELOCITY_NAME = "GPS_Velocity"
+#: a received frame's age from its timestamp is believed up to this (s); beyond, the clocks disagree: age 0
+MAX_FRAME_AGE_S = 0.1
 
 
 class Node:
@@ -352,6 +360,9 @@ class Node:
         elif self.remote is not None and fid in self.remote.ids:
             self._rx_data_frames += 1
             self.remote.accept(msg)
+        elif fid == self._rig_id or fid == self._gps_id:
+            self._rx_data_frames += 1
+            self._on_hil_frame(msg, now)
         elif self.mode == NORMAL or msg.is_remote_frame:
             self.pil.counters.ignored += 1
         elif fid == self._pil_step_id:
@@ -364,6 +375,41 @@ class Node:
         else:
             self._rx_data_frames += 1
             self.pil.accept(msg, self._accel_range, self._gyro_range)
+
+    @property
+    def hil(self) -> bool:
+        """Hardware in the loop (``vimu run --hil``): the motion comes from the rig's frames (the scenario is a
+        :class:`~firmware_sim.scenarios.rig.RigMotion`)."""
+        return isinstance(self.scenario, RigMotion)
+
+    def _on_hil_frame(self, msg: can.Message, now: int) -> None:
+        """The rig's shaft (its motion drives the sensor models) or the GPS node's fix (the board's GPS input). A
+        frame too short for the DBC, or a remote frame, counts as a receive error."""
+        if msg.is_remote_frame:
+            self.rx_errors += 1
+            return
+        name = RIG_STATE_NAME if msg.arbitration_id == self._rig_id else GPS_VELOCITY_NAME
+        message = self.frames.message(name)
+        try:
+            v = decode_raw(message, bytes(msg.data[:message.length]))
+        except Exception:  # cantools' DecodeError (too short): one bad frame, not a stopped node
+            self.rx_errors += 1
+            return
+        v = {sig.name: v[sig.name] * float(sig.scale) + float(sig.offset) for sig in message.signals}
+        if name == RIG_STATE_NAME:
+            assert isinstance(self.scenario, RigMotion)
+            # the rig's report is as old as the frame: its bus timestamp (a real clock) tells, in real time
+            age = 0.0
+            if not self.clock.is_virtual and msg.timestamp:
+                age = time.time() - float(msg.timestamp)
+                age = age if 0.0 <= age <= MAX_FRAME_AGE_S else 0.0
+            self.scenario.feed(float(v["RigAngle"]) * DEG, float(v["RigRate"]) * DEG,
+                               (now - self.t0_ns) * 1e-9 - age, int(v["RigCounter"]))
+        else:
+            gps = self.board.gps
+            assert isinstance(gps, BusGps)
+            gps.accept(float(v["GpsVelN"]), float(v["GpsVelE"]), float(v["GpsVelD"]), int(v["GpsFix"]),
+                       int(v["GpsCounter"]))
 
     def _on_wheel_speed(self, msg: can.Message) -> None:
         """The ECU's wheel-speed frame (in every mode: the ECU sends it whatever the node does). A frame too short
@@ -590,9 +636,12 @@ class Node:
         self._install_rx_filters()
 
     def _install_rx_filters(self) -> None:
+        self._rig_id = self.frames.frame_id(RIG_STATE_NAME) if self.hil else -1
+        self._gps_id = self.frames.frame_id(GPS_VELOCITY_NAME) if isinstance(self.board.gps, BusGps) else -1
         self._rx_ids = ({CONFIG_ID, PIN_ID, self.frames.wheel_id}
                         | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
-                        | (set(self.remote.ids) if self.remote is not None else set()))
+                        | (set(self.remote.ids) if self.remote is not None else set())
+                        | ({self._rig_id, self._gps_id} - {-1}))
         if self.port is None:
             return
         try:

@@ -80,3 +80,32 @@ def test_vimu_pil_against_the_node_on_vcan0(start: StartFn, tmp_path) -> None:  
     assert rep["steps_sent"] == 300 and rep["steps_answered"] > 150
     assert vimu("config", "get", "mode").stdout.strip() == "mode = normal"
     stop_both(dump, node)
+
+
+def test_vimu_hil_three_processes_on_vcan0(vcan0: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The thesis' HIL bench on a real SocketCAN bus: `vimu hil` starts the rig, the GPS node and the IMU node as
+    three processes on vcan0 and records 60 s of the rig's sweeps; candump sees the rig at 100 Hz and the GPS at
+    10 Hz in its own timestamps, and the report from the recording holds (the roll error, the latency, no frames
+    lost to speak of)."""
+    from test_vcan import ids_at, median_period_s
+
+    dump = Candump(tmp_path / "candump.log", ["6A0:7FF", "6B0:7FF", "102:7FF"])
+    out = tmp_path / "out"
+    try:
+        proc = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--filter", "ekf-mag", "--duration", "60",
+                               "--settle", "5", "--json", "--out", str(out), "--no-plot"], capture_output=True,
+                              text=True, cwd=REPO, timeout=400,
+                              env={**{k: v for k, v in os.environ.items() if not k.startswith("CAN_")},
+                                   "PYTHONPATH": str(REPO), "PYTHONDONTWRITEBYTECODE": "1"})
+    finally:
+        frames = dump.stop()
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    assert "socketcan channel vcan0" in proc.stderr
+    rep = json.loads(proc.stdout)["reports"][0]
+    rig, gps = ids_at(frames, 0x6A0), ids_at(frames, 0x6B0)
+    assert median_period_s(rig) == pytest.approx(0.010, rel=0.1) and median_period_s(gps) == pytest.approx(0.100, rel=0.1)
+    assert rep["rig_frames"] > 6000 and rep["imu_frames"] > 5000 and rep["gps_frames"] > 600
+    assert sum(rep["lost"].values()) < 0.01 * rep["rig_frames"]
+    assert rep["compared"] > 4000 and rep["rms_deg"] < 1.5 and rep["max_deg"] < 4.0, rep
+    assert -30.0 <= rep["latency_ms"] <= 60.0, rep
+    print(f"HIL on vcan0: {json.dumps({k: rep[k] for k in ('rms_deg', 'max_deg', 'p99_deg', 'latency_ms', 'lost')})}")

@@ -8,11 +8,11 @@ import traceback
 from typing import Any, Sequence
 
 from firmware_sim import __version__, argtypes
-from tools import (calibrate, config, mcu, monitor, observability, pil, run, simulate, send, record, replay, decode,
-                   plot, telemetry)
+from tools import (calibrate, config, decode, gps, hil, mcu, monitor, observability, pil, plot, record, replay, rig, run,
+                   send, simulate, telemetry)
 
-SUBCOMMANDS = (run, config, simulate, pil, calibrate, observability, mcu, monitor, send, record, replay, decode, plot,
-               telemetry)
+SUBCOMMANDS = (run, config, simulate, pil, hil, rig, gps, calibrate, observability, mcu, monitor, send, record, replay,
+               decode, plot, telemetry)
 
 
 def build_parser() -> argparse.ArgumentParser:

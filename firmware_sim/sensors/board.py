@@ -6,13 +6,13 @@ import numpy as np
 from firmware_sim.samples import Readings, Truth
 from firmware_sim.sensors.bm1422 import Bm1422
 from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
-from firmware_sim.sensors.gps import Gps
+from firmware_sim.sensors.gps import BusGps, Gps
 from firmware_sim.sensors.wheel import WheelSpeed
 
 
 class SensorBoard:
     def __init__(self, rng: np.random.Generator, noise: Bmi160Noise | None = None, mag: Bm1422 | None = None,
-                 gps: Gps | None = None, wheels: WheelSpeed | None = None) -> None:
+                 gps: Gps | BusGps | None = None, wheels: WheelSpeed | None = None) -> None:
         self.imu = Bmi160(rng, noise if noise is not None else Bmi160Noise())
         self.mag = mag
         self.gps = gps
@@ -33,11 +33,13 @@ class SensorBoard:
             kw["soft_iron"] = np.asarray(soft_iron, dtype=float).reshape(3, 3)
         board.mag = Bm1422(rng, hard_iron=np.zeros(3) if hard_iron is None else np.asarray(hard_iron, float),
                            white_ut=mag_sigma, **kw)  # type: ignore[arg-type]
-        board.gps = Gps(rng, vel_sigma=gps_sigma, lean_degraded=gps_lean_degraded)
         ideal = noise == Bmi160Noise.none()
         # a stream of its own (spawned: the board's other draws stay as they were without wheels)
         board.wheels = WheelSpeed(rng.spawn(1)[0], scale_sigma=0.0 if ideal else 0.005,
                                   noise_ms=0.0 if ideal else 0.02)
+        # the GPS receiver, a device of its own, on its own stream too (spawned after the wheels': gps.gps_stream,
+        # the stream a GPS node on the bus draws with the same seed)
+        board.gps = Gps(rng.spawn(1)[0], vel_sigma=gps_sigma, lean_degraded=gps_lean_degraded)
         return board
 
     def read(self, truth: Truth, wheels: bool = False) -> Readings:

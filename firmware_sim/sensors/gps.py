@@ -53,3 +53,43 @@ class Gps:
             return None
         self.fixes += 1
         return np.asarray(truth.velocity, dtype=float) + noise * sigma
+
+
+def gps_stream(seed: int) -> np.random.Generator:
+    """The GPS receiver's own noise stream of a board seeded ``seed``: the second child of the seed's sequence (the
+    first is the wheel-speed sensor's). A GPS node on the bus (``vimu gps --seed N``) draws the same fixes as the
+    board's own GPS model would."""
+    return np.random.default_rng(seed).spawn(2)[1]
+
+
+class BusGps:
+    """The GPS receiver's fixes from the bus (``GPS_Velocity``, sent by ``vimu gps`` or a real receiver's gateway):
+    what the board reads instead of its own GPS model in HIL mode (``vimu run --hil``). ``read`` gives each fix
+    once, in the first cycle after it came; a frame without a fix (GpsFix 0) is counted and gives nothing."""
+
+    def __init__(self) -> None:
+        self._fix: np.ndarray | None = None
+        self.frames = 0
+        self.fixes = 0
+        self.no_fix = 0
+        #: frames the counter says were lost on the bus
+        self.lost = 0
+        self.degraded = 0
+        self._counter: int | None = None
+
+    def accept(self, vn: float, ve: float, vd: float, fix: int, counter: int) -> None:
+        self.frames += 1
+        if self._counter is not None:
+            self.lost += (counter - self._counter - 1) % 256
+        self._counter = counter
+        if fix == 0:
+            self.no_fix += 1
+            return
+        if fix == 2:
+            self.degraded += 1
+        self.fixes += 1
+        self._fix = np.array([vn, ve, vd], dtype=float)
+
+    def read(self, truth: Truth) -> np.ndarray | None:
+        fix, self._fix = self._fix, None
+        return fix

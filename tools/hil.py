@@ -1,0 +1,318 @@
+"""``vimu hil``: hardware in the loop as in the thesis' lab (4.2.4, 4.3.4): the stepper rig, the GPS node and the IMU
+node on the bus as three processes coupled only through CAN (``vimu rig``, ``vimu gps``, ``vimu run --hil``), the
+bus recorded, and the IMU's angle frames reported against the rig's from the recording alone.
+
+    vimu hil [--rig stepper] [--profile FILE ...] [--seed N] --filter NAME[,NAME...] [--mcu M] [--duration S]
+             [--settle S] [--out DIR] [--json] [--join] [-i IF -c CH -b BR]
+    vimu hil --analyze REC [REC ...] [--base-id ID] [--settle S] [--out DIR] [--json]
+
+For each filter: the three processes start (the IMU node on a configuration store of its own in DIR), the bus is
+recorded to ``DIR/hil-NAME.trc`` (python-can's TRC writer), the IMU converges at rest for ``--settle`` seconds, then
+``RIG_Command start`` runs the rig's profile; the run ends when the rig reports it done (or after ``--duration``
+seconds of motion) and the processes stop. ``--join`` starts nothing: the rig, GPS and IMU (real or emulated) are
+on the bus already; it records, starts the rig and reports. Several filters are run one after the other and
+layered in one plot, ``DIR/hil.png`` (thesis Figures 4.9, 4.13, 4.16).
+
+The report (``hil.analysis``): roll error RMS / max / p99 after convergence, the IMU's latency against the rig,
+frames lost (rig, IMU angles, GPS), the share of the run on the EKF's backup. ``--analyze`` gives it from any
+recording python-can reads (a real rig's too). ``--json`` prints the reports as JSON on stdout.
+Exit codes: 0 reported; 1 a run failed (a process ended early, no frames); 2 bad input or no bus.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+from firmware_sim import argtypes, filters, mcu
+from firmware_sim.bus import add_bus_arguments
+from firmware_sim.errors import VimuError
+from firmware_sim.frames import DBC_BASE_ID, Frames
+from firmware_sim.scenarios.stepper import StepListError
+from hil import analysis
+from hil.rigs import RIG_STATE_ID, command
+from tools.common import open_bus_or_report
+from tools.gps import add_gps_arguments
+from tools.rig import add_profile_arguments, profiles_from_args
+
+PROG = "hil"
+#: how long the IMU node may take to send its first angle frame (its start-up: imports, the kernels' cache)
+START_TIMEOUT_S = 60.0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("hil", help="hardware in the loop: rig, GPS and IMU nodes on the bus, recorded and reported",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bus_arguments(p)
+    p.add_argument("--rig", choices=("stepper",), default="stepper", help="the rig (the thesis' stepper)")
+    add_profile_arguments(p)
+    gps = p.add_argument_group("the GPS node")
+    add_gps_arguments(gps)  # type: ignore[arg-type]
+    p.add_argument("--filter", type=_filters, default=[("ekf-mag", None)], metavar="NAME[@MCU][,...]",
+                   help="the IMU's filter(s), one run each, optionally on a processor of their own (default ekf-mag; "
+                        "the thesis' Figure 4.16: ekf-gps@dspic33ep,ekf-mag@stm32g4)")
+    p.add_argument("--mcu", choices=mcu.NAMES, default="host", help="the IMU node's processor (host)")
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                   help="seconds of motion per run (default: until the rig's profile is done)")
+    p.add_argument("--settle", type=argtypes.positive_seconds, default=analysis.SETTLE_S, metavar="S",
+                   help=f"seconds at rest before the rig starts, and skipped in the report ({analysis.SETTLE_S:g})")
+    p.add_argument("--out", type=Path, default=Path("hil-out"), metavar="DIR",
+                   help="recordings, logs, report and plot (default ./hil-out)")
+    p.add_argument("--json", action="store_true", help="the reports as JSON on stdout")
+    p.add_argument("--join", action="store_true", help="start nothing: record and report what is on the bus")
+    p.add_argument("--analyze", nargs="+", metavar="REC", help="report from recordings instead of running")
+    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
+                   help="the IMU node's base ID (0x100)")
+    p.add_argument("--no-plot", action="store_true", help="no PNG")
+    p.set_defaults(func=main)
+
+
+def _filters(text: str) -> list[tuple[str, str | None]]:
+    """``NAME[@MCU],...``: the filters, each on the given processor (default --mcu)."""
+    out: list[tuple[str, str | None]] = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        name, _, proc = part.partition("@")
+        if name not in filters.CODES or (proc and proc not in mcu.NAMES):
+            raise argparse.ArgumentTypeError(f"{part!r}: NAME[@MCU] with NAME from {', '.join(filters.CODES)} and MCU "
+                                             f"from {', '.join(mcu.NAMES)}")
+        out.append((name, proc or None))
+    if not out:
+        raise argparse.ArgumentTypeError(f"{text!r}: no filter")
+    return out
+
+
+def _bus_argv(args: argparse.Namespace) -> list[str]:
+    out: list[str] = []
+    for flag, value in (("-i", args.interface), ("-c", args.channel), ("-b", args.bitrate)):
+        if value is not None:
+            out += [flag, str(value)]
+    return out
+
+
+def _profile_argv(args: argparse.Namespace) -> list[str]:
+    out = ["--seed", str(args.seed), "--ripple", str(args.ripple)]
+    for f in args.profile:
+        out += ["--profile", str(f)]
+    if not args.profile:
+        out += ["--amplitude", str(args.amplitude), "--sweeps", str(args.sweeps), "--dwell", str(args.dwell)]
+        if args.rate is not None:
+            out += ["--rate", str(args.rate)]
+    return out
+
+
+def _gps_argv(args: argparse.Namespace) -> list[str]:
+    out = ["--seed", str(args.seed), "--sigma", str(args.sigma), "--dropout", str(args.dropout),
+           "--lever-arm", ",".join(str(v) for v in args.lever_arm)]
+    for a, d in args.outage:
+        out += ["--outage", f"{a}:{d}"]
+    for a, d, k in args.degraded:
+        out += ["--degraded", f"{a}:{d}:{k}"]
+    return out
+
+
+def _vimu(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "tools.cli", *argv]
+
+
+def _say(text: str) -> None:
+    print(f"vimu {PROG}: {text}", file=sys.stderr, flush=True)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.analyze:
+        return _analyze_only(args)
+    try:
+        profiles = profiles_from_args(args)
+    except (StepListError, ValueError) as exc:
+        argtypes.print_error(f"vimu {PROG}", str(exc))
+        return 2
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        argtypes.print_error(f"vimu {PROG}", f"--out {args.out}: {exc}")
+        return 2
+    opened = open_bus_or_report(args, PROG)
+    if opened is None:
+        return 2
+    bus, _ = opened
+    motion_s = args.duration if args.duration is not None else profiles[0].duration + 1.0
+    reports: list[analysis.HilReport] = []
+    failed = False
+    try:
+        for name, proc in args.filter:
+            proc = proc or args.mcu
+            label = name if proc == "host" else f"{name}@{proc}"
+            rec = args.out / f"hil-{label}.trc"
+            ok = _one_run(args, bus, name, proc, label, rec, motion_s)
+            failed |= not ok
+            try:
+                report = analysis.analyze_file(rec, base_id=args.base_id, settle_s=args.settle)
+                report.filter = label
+                reports.append(report)
+            except VimuError as exc:
+                _say(f"error: {label}: {exc}")
+                failed = True
+    finally:
+        bus.shutdown()
+    return _report(args, reports, failed)
+
+
+def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, label: str, rec: Path,
+             motion_s: float) -> bool:
+    """One filter's run: the processes started (unless --join), the bus recorded to ``rec``, the rig started after
+    the settle time, stopped when done. False when something failed (reported on stderr)."""
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    logs = []
+    frames = Frames(args.base_id)
+    angle_id = frames.frame_id("IMU_Angles")
+    seen: dict[str, Any] = {"imu": 0, "rig_done": False, "rig": 0}
+
+    class Watch(can.Listener):
+        def on_message_received(self, msg: can.Message) -> None:
+            if msg.arbitration_id == angle_id:
+                seen["imu"] += 1
+            elif msg.arbitration_id == RIG_STATE_ID:
+                seen["rig"] += 1
+                started = seen.get("started")
+                # RigDone (bit 57), once the start is 0.5 s old (a frame sent before the rig took the command)
+                if len(msg.data) >= 8 and msg.data[7] & 0x02 and started and time.monotonic() - started > 0.5:
+                    seen["rig_done"] = True
+
+    writer = can.Logger(str(rec))
+    notifier = can.Notifier(bus, [writer, Watch()])
+    try:
+        if not args.join:
+            env = dict(os.environ)
+            env.setdefault("PYTHONUNBUFFERED", "1")
+            cmds = {
+                "rig": _vimu("rig", *_profile_argv(args), *_bus_argv(args)),
+                "gps": _vimu("gps", *_gps_argv(args), *_bus_argv(args)),
+                "imu": _vimu("run", "--hil", "--quiet", "--filter", name, "--seed", str(args.seed), "--mcu", proc,
+                             "--config-store", str(args.out / f"store-{label}.json"), *_bus_argv(args)),
+            }
+            for role, cmd in cmds.items():
+                log = open(args.out / f"{role}-{label}.log", "wb")
+                logs.append(log)
+                procs[role] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+            _say(f"{label}: started the rig, the GPS node and the IMU node (logs in {args.out})")
+        t0 = time.monotonic()
+        while seen["imu"] == 0:
+            if time.monotonic() - t0 > START_TIMEOUT_S or any(p.poll() is not None for p in procs.values()):
+                _say(f"error: {label}: no angle frames from the IMU (0x{angle_id:03X}) after "
+                     f"{time.monotonic() - t0:.0f} s" + _exited(procs))
+                return False
+            time.sleep(0.05)
+        _say(f"{label}: the IMU sends; {args.settle:g} s at rest, then the rig's profile ({motion_s:.0f} s)")
+        _wait(args.settle, procs, "settling")
+        bus.send(command("rewind"))
+        bus.send(command("start"))
+        t_start = seen["started"] = time.monotonic()
+        _wait(motion_s, procs, name, done=lambda: bool(seen["rig_done"]))
+        if seen["rig"] == 0:
+            _say(f"error: {label}: no RIG_State frames on the bus" + _exited(procs))
+            return False
+        dead = [r for r, p in procs.items() if p.poll() is not None]
+        if dead:
+            _say(f"error: {label}: ended early: {', '.join(dead)}" + _exited(procs))
+            return False
+        _say(f"{label}: {time.monotonic() - t_start:.1f} s of motion recorded to {rec}")
+        return True
+    finally:
+        if args.join:
+            bus.send(command("stop"))
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(2)
+        for p in procs.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        notifier.stop()
+        writer.stop()
+        for log in logs:
+            log.close()
+
+
+def _exited(procs: dict[str, subprocess.Popen[bytes]]) -> str:
+    ended = [f"{r} exit {p.returncode}" for r, p in procs.items() if p.poll() is not None]
+    return f" ({', '.join(ended)}; see the logs)" if ended else ""
+
+
+def _wait(seconds: float, procs: dict[str, subprocess.Popen[bytes]], label: str, done: Any = None) -> None:
+    """Wait ``seconds`` (a progress bar on a terminal), less when ``done()`` or a process ends."""
+    from tqdm import tqdm
+
+    end = time.monotonic() + seconds
+    with tqdm(total=round(seconds), unit="s", desc=f"vimu hil: {label}", leave=False, file=sys.stderr,
+              disable=None) as bar:
+        shown = 0
+        while (now := time.monotonic()) < end:
+            if done is not None and done():
+                break
+            if any(p.poll() is not None for p in procs.values()):
+                break
+            k = min(round(seconds), int(seconds - (end - now)))
+            if k > shown:
+                bar.update(k - shown)
+                shown = k
+            time.sleep(0.1)
+
+
+def _analyze_only(args: argparse.Namespace) -> int:
+    reports = []
+    for rec in args.analyze:
+        try:
+            reports.append(analysis.analyze_file(rec, base_id=args.base_id, settle_s=args.settle))
+        except VimuError as exc:
+            argtypes.print_error(f"vimu {PROG}", str(exc))
+            return 2
+    return _report(args, reports, False)
+
+
+def _fmt(v: float, spec: str = ".2f") -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed: bool) -> int:
+    if not reports:
+        return 1
+    out: dict[str, Any] = {"reports": [r.as_dict() for r in reports]}
+    if not args.no_plot:
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+            png = analysis.plot(reports, args.out / "hil.png")
+            out["plot"] = str(png)
+        except ImportError:
+            _say("no plot: matplotlib is not installed (pip install -e '.[plot]')")
+        except OSError as exc:
+            _say(f"no plot: {exc}")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "hil-report.json").write_text(json.dumps(out, indent=1))
+    except OSError as exc:
+        _say(f"no report file: {exc}")
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        print(f"{'filter':<12} {'RMS':>6} {'max':>6} {'p99':>6} (deg)  {'latency':>8}  {'backup':>6}  frames rig/imu/gps"
+              f"  lost rig/imu/gps  recording")
+        for r in reports:
+            print(f"{r.filter:<12} {_fmt(r.rms_deg):>6} {_fmt(r.max_deg):>6} {_fmt(r.p99_deg):>6}        "
+                  f"{_fmt(r.latency_ms, '.0f'):>5} ms  {_fmt(100 * r.fallback_share, '.0f'):>5}%  "
+                  f"{r.rig_frames}/{r.imu_frames}/{r.gps_frames}  {r.lost['rig']}/{r.lost['imu']}/{r.lost['gps']}"
+                  f"  {r.source}")
+        if "plot" in out:
+            print(f"plot: {out['plot']}")
+    return 1 if failed else 0
