@@ -288,3 +288,38 @@ def test_vimu_hil_runs_three_processes_and_reports_from_the_recording(tmp_path: 
     rep2 = json.loads(again.stdout)["reports"][0]
     for key in ("rms_deg", "max_deg", "p99_deg", "latency_ms", "rig_frames", "imu_frames", "lost"):
         assert rep2[key] == rep[key]
+
+
+@pytest.mark.crossprocess
+def test_vimu_hil_join_records_what_is_on_the_bus(tmp_path: Path) -> None:
+    """`vimu hil --join` starts nothing: the rig, the GPS node and the IMU node started by hand (as real devices would
+    be on the bus), it records, starts the rig, reports, and stops the rig at the end."""
+    steps = tmp_path / "steps.txt"
+    steps.write_text("15 30 1\n0 30 1\n")
+    rng = np.random.default_rng()
+    group = f"239.74.{rng.integers(100, 250)}.{rng.integers(1, 250)}"
+    bus = ["-i", "udp_multicast", "-c", group]
+    base = [sys.executable, "-m", "tools.cli"]
+    procs = [subprocess.Popen(base + ["rig", "--profile", str(steps), *bus], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, cwd=ROOT),
+             subprocess.Popen(base + ["gps", *bus], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT),
+             subprocess.Popen(base + ["run", "--hil", "--quiet", "--filter", "cf", "--config-store",
+                                      str(tmp_path / "store.json"), *bus], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, cwd=ROOT)]
+    try:
+        proc = subprocess.run(base + ["hil", "--join", "--settle", "2", "--duration", "6", "--filter", "cf", "--json",
+                                      "--no-plot", "--out", str(tmp_path / "out"), *bus], capture_output=True,
+                              text=True, timeout=180, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        rep = json.loads(proc.stdout)["reports"][0]
+        assert rep["filter"] == "cf" and rep["rig_range_deg"][1] == pytest.approx(14.9625, abs=0.02)
+        assert rep["rms_deg"] < 1.5 and rep["imu_frames"] > 500
+        assert all(p.poll() is None for p in procs)  # joined, not started: they still run
+    finally:
+        for p in procs:
+            p.send_signal(2)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -3,7 +3,7 @@ node on the bus as three processes coupled only through CAN (``vimu rig``, ``vim
 bus recorded, and the IMU's angle frames reported against the rig's from the recording alone.
 
     vimu hil [--rig stepper] [--profile FILE ...] [--seed N] --filter NAME[,NAME...] [--mcu M] [--duration S]
-             [--settle S] [--out DIR] [--json] [--join] [-i IF -c CH -b BR]
+             [--settle S] [--set NAME=VALUE ...] [--out DIR] [--json] [--join] [-i IF -c CH -b BR]
     vimu hil --analyze REC [REC ...] [--base-id ID] [--settle S] [--out DIR] [--json]
 
 For each filter: the three processes start (the IMU node on a configuration store of its own in DIR), the bus is
@@ -72,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="the IMU node's base ID (0x100)")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of the IMU node in RAM, as `vimu run --set` (repeatable)")
     p.set_defaults(func=main)
 
 
@@ -198,7 +200,8 @@ def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, la
                 "rig": _vimu("rig", *_profile_argv(args), *_bus_argv(args)),
                 "gps": _vimu("gps", *_gps_argv(args), *_bus_argv(args)),
                 "imu": _vimu("run", "--hil", "--quiet", "--filter", name, "--seed", str(args.seed), "--mcu", proc,
-                             "--config-store", str(args.out / f"store-{label}.json"), *_bus_argv(args)),
+                             "--config-store", str(args.out / f"store-{label}.json"),
+                             *(a for kv in args.settings for a in ("--set", kv)), *_bus_argv(args)),
             }
             for role, cmd in cmds.items():
                 log = open(args.out / f"{role}-{label}.log", "wb")
@@ -306,10 +309,11 @@ def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed:
     if args.json:
         print(json.dumps(out, indent=1))
     else:
-        print(f"{'filter':<12} {'RMS':>6} {'max':>6} {'p99':>6} (deg)  {'latency':>8}  {'backup':>6}  frames rig/imu/gps"
-              f"  lost rig/imu/gps  recording")
+        w = max(12, *(len(r.filter) for r in reports))
+        print(f"{'filter':<{w}} {'RMS':>6} {'max':>6} {'p99':>6} (deg)  {'latency':>8}  {'backup':>6}  frames "
+              f"rig/imu/gps  lost rig/imu/gps  recording")
         for r in reports:
-            print(f"{r.filter:<12} {_fmt(r.rms_deg):>6} {_fmt(r.max_deg):>6} {_fmt(r.p99_deg):>6}        "
+            print(f"{r.filter:<{w}} {_fmt(r.rms_deg):>6} {_fmt(r.max_deg):>6} {_fmt(r.p99_deg):>6}        "
                   f"{_fmt(r.latency_ms, '.0f'):>5} ms  {_fmt(100 * r.fallback_share, '.0f'):>5}%  "
                   f"{r.rig_frames}/{r.imu_frames}/{r.gps_frames}  {r.lost['rig']}/{r.lost['imu']}/{r.lost['gps']}"
                   f"  {r.source}")
