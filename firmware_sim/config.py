@@ -23,6 +23,15 @@ def _zero_tc() -> dict[str, list[list[list[float]]]]:
     return {q: [[[0.0] * len(TC_COEFS) for _ in TC_AXES] for _ in TC_RANGES[q]] for q in TC_QUANTITIES}
 
 
+#: the unlock key a board leaves the factory with (bytes 56 49 4D 55, "VIMU"); SetKey changes it
+FACTORY_KEY = 0x554D4956
+
+
+def valid_key(key: int) -> bool:
+    """A key SetKey takes: 32 bits, not all zeros nor all ones (an erased or blank memory's)."""
+    return 0 < key < 0xFFFFFFFF
+
+
 @dataclass
 class Config:
     """Raw parameter values by DBC signal name, plus the tables that are not single parameters."""
@@ -33,6 +42,8 @@ class Config:
     #: offsets captured by the Zero command, subtracted from the readings (g and deg/s)
     zero_accel: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     zero_gyro: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    #: the 0x0E5 unlock key (not a parameter: no command reads it back)
+    unlock_key: int = FACTORY_KEY
 
     # --- parameters --------------------------------------------------------------------------------------------
     def value(self, name: str) -> float:
@@ -102,6 +113,7 @@ class Config:
             "tempcomp": self.tempcomp,
             "zero_accel": list(self.zero_accel),
             "zero_gyro": list(self.zero_gyro),
+            "unlock_key": self.unlock_key,
         }
 
     @classmethod
@@ -128,6 +140,10 @@ class Config:
                 if len(vec) != 3 or not all(math.isfinite(v) for v in vec):
                     raise ConfigError(f"{key}: expected three finite numbers")
                 setattr(cfg, key, vec)
+            k = data.get("unlock_key", FACTORY_KEY)
+            if not isinstance(k, int) or isinstance(k, bool) or not valid_key(k):
+                raise ConfigError(f"unlock_key: {k!r} is not a key (1..0xFFFFFFFE)")
+            cfg.unlock_key = k
         except ConfigError:
             raise
         except (KeyError, IndexError, TypeError, ValueError) as exc:
@@ -148,7 +164,10 @@ class Config:
 
     def crc16(self) -> int:
         """CRC-16/CCITT-FALSE of the canonical configuration (the ConfigCrc status signal)."""
-        return binascii.crc_hqx(self.canonical_bytes(), 0xFFFF)
+        # without the key: the CRC is on the bus every 100 ms, and 16 bits of a key are not to be given away
+        body = self.to_dict()
+        body.pop("unlock_key")
+        return binascii.crc_hqx(json.dumps(body, sort_keys=True, separators=(",", ":")).encode(), 0xFFFF)
 
     def copy(self) -> "Config":
         return Config.from_dict(json.loads(self.canonical_bytes()))

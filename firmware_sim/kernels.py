@@ -65,10 +65,12 @@ def workspace(n: int) -> np.ndarray:
 
 
 def as_f64(v: Any) -> np.ndarray:
-    """``v`` as a contiguous float64 array (no copy when it is one): what the kernels take."""
-    if type(v) is np.ndarray and v.dtype.type is np.float64 and v.flags.c_contiguous:
+    """``v`` as a contiguous, writeable float64 array (no copy when it is one): what the kernels take. (numba
+    compiles a read-only array as another type: a shared read-only zero vector, as the static scenario's, would
+    compile a second version in the middle of a run, a stall of a second.)"""
+    if type(v) is np.ndarray and v.dtype.type is np.float64 and v.flags.c_contiguous and v.flags.writeable:
         return v
-    return np.ascontiguousarray(v, dtype=np.float64)
+    return np.array(v, dtype=np.float64, order="C")
 
 
 def enabled() -> bool:

@@ -264,7 +264,10 @@ class Node:
         return self.mcu.config()
 
     def restore_defaults(self) -> None:
+        """The build's defaults in RAM; the unlock key stays (a security setting, not a parameter)."""
+        key = self.config.unlock_key
         self.config = self.defaults()
+        self.config.unlock_key = key
         self.apply_config()
 
     def cycle_inputs(self) -> CycleInputs:

@@ -12,7 +12,15 @@ command's own signals; all named in the DBC. Every request gets exactly one resp
   RAM; ``Save`` makes them permanent), ``Reset`` (reboot: reload the store, apply the bit rate, lock), ``Zero``
   (capture the current offsets), ``Identify`` (firmware and protocol version).
 
-Writes (parameter, TempComp and ZeroOffset writes, Save, Defaults, Zero) need an Unlock first; the lock returns on Reset, on
+**Security access** (as UDS service 0x27 does it): the key is the configuration's (``SetKey``, after an Unlock, kept
+by ``Save``; the factory key :data:`UNLOCK_KEY` until then; ``Defaults`` leaves it). After :data:`MAX_ATTEMPTS`
+wrong keys in a row every ``Unlock`` is answered ``Busy`` for :data:`LOCKOUT_S`, the right key too, and the delay
+doubles with each further lockout up to :data:`LOCKOUT_MAX_S`; a Busy answer carries the seconds left in
+``UnlockKey``. Only the right key outside a delay ends it. The delay lives in the node's RAM beside the protocol
+and survives a ``Reset`` (the command an attacker on the bus has); a power cycle clears it. The ConfigCrc on the bus
+leaves the key out; the key itself crosses the bus in the clear in every Unlock (CAN has no confidentiality). What this does and does not protect against: README.
+
+Writes (parameter, TempComp and ZeroOffset writes, Save, Defaults, Zero, SetKey) need an Unlock first; the lock returns on Reset, on
 Lock, and :data:`LOCK_TIMEOUT_S` after the last accepted write or unlock. Unknown command, wrong DLC, out-of-range
 value, write while locked: NACK, and nothing changes. A request the node cannot parse at all is answered with
 ``Command=Invalid`` and the rejected command byte.
@@ -26,13 +34,18 @@ import can
 from cantools.database.errors import DecodeError
 
 from firmware_sim import FIRMWARE_VERSION, PROTOCOL_VERSION, params
-from firmware_sim.config import Config
+from firmware_sim.config import FACTORY_KEY, Config, valid_key
 from firmware_sim.errors import ConfigError, StoreError
 from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
 from firmware_sim.params import TC_AXES, TC_QUANTITIES, ParamError
 
-UNLOCK_KEY = 0x554D4956  # bytes 56 49 4D 55, "VIMU"
+UNLOCK_KEY = FACTORY_KEY  # bytes 56 49 4D 55, "VIMU": the factory key
 LOCK_TIMEOUT_S = 30.0
+#: wrong keys in a row before a lockout
+MAX_ATTEMPTS = 3
+#: the first lockout (s), doubled with each further one up to LOCKOUT_MAX_S
+LOCKOUT_S = 10.0
+LOCKOUT_MAX_S = 320.0
 CONFIG_DLC = 8
 MESSAGE = "IMU_Config"
 
@@ -90,6 +103,10 @@ class ConfigServer:
         self.unlocked_until_ns: int | None = None
         self.requests = 0
         self.nacks = 0
+        #: wrong keys since the last lockout or right key; lockouts since the last right key; the current one's end
+        self.failed_keys = 0
+        self.lockouts = 0
+        self.busy_until_ns: int | None = None
 
     # --- lock ------------------------------------------------------------------------------------------------
     def unlocked(self, now_ns: int) -> bool:
@@ -182,12 +199,7 @@ class ConfigServer:
         if name == "ZeroOffset":
             return self._zero_offset(command, req, write, now_ns)
         if name == "Unlock":
-            key = int(req["UnlockKey"])
-            if key != UNLOCK_KEY:
-                self.lock()
-                return self._reply(command, "BadKey", values={"UnlockKey": 0})
-            self._touch(now_ns)
-            return self._reply(command, values={"UnlockKey": key})
+            return self._unlock(command, int(req["UnlockKey"]), now_ns)
         if name == "Lock":
             self.lock()
             return self._reply(command)
@@ -201,7 +213,7 @@ class ConfigServer:
             return self._reply(command)
         # the remaining commands write
         if not self.unlocked(now_ns):
-            return self._reply(command, "Locked")
+            return self._reply(command, "Locked", write, filler_values(command))
         if name == "Save":
             try:
                 dev.save()
@@ -210,6 +222,14 @@ class ConfigServer:
                 return self._reply(command, "StoreFailed")
         elif name == "Defaults":
             dev.restore_defaults()
+        elif name == "SetKey":
+            key = int(req["NewKey"])
+            if not valid_key(key):
+                return self._reply(command, "OutOfRange", 1, {"NewKey": 0})
+            dev.config.unlock_key = key
+            log.info("unlock key changed (Save keeps it)")
+            self._touch(now_ns)
+            return self._reply(command, write=1, values={"NewKey": key})
         elif name == "Zero":
             try:
                 dev.zero()
@@ -220,6 +240,28 @@ class ConfigServer:
             return self._reply(command, "NotSupported", values=filler_values(command))
         self._touch(now_ns)
         return self._reply(command)
+
+    def _unlock(self, command: int, key: int, now_ns: int) -> can.Message:
+        """Unlock with the brute-force delay (see the module docstring)."""
+        if self.busy_until_ns is not None and now_ns < self.busy_until_ns:
+            left = -(-(self.busy_until_ns - now_ns) // 1_000_000_000)  # whole seconds, rounded up
+            return self._reply(command, "Busy", values={"UnlockKey": int(left)})
+        if key != self.device.config.unlock_key:
+            self.lock()
+            self.failed_keys += 1
+            if self.failed_keys >= MAX_ATTEMPTS:
+                delay = min(LOCKOUT_S * 2.0 ** self.lockouts, LOCKOUT_MAX_S)
+                self.busy_until_ns = now_ns + int(delay * 1e9)
+                self.lockouts += 1
+                self.failed_keys = 0
+                log.warning("%d wrong unlock keys: Unlock answers Busy for %g s (lockout %d)", MAX_ATTEMPTS, delay,
+                            self.lockouts)
+            return self._reply(command, "BadKey", values={"UnlockKey": 0})
+        self.failed_keys = 0
+        self.lockouts = 0
+        self.busy_until_ns = None
+        self._touch(now_ns)
+        return self._reply(command, values={"UnlockKey": key})
 
     def _zero_offset(self, command: int, req: dict[str, Any], write: int, now_ns: int) -> can.Message:
         q, a = int(req["ZoQuantity"]), int(req["ZoAxis"])

@@ -17,15 +17,18 @@ from firmware_sim.config import Config
 from firmware_sim.errors import NackError, ResponseTimeoutError
 from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
-from firmware_sim.protocol import COMMANDS, ERROR_NAMES, MESSAGE, UNLOCK_KEY, filler_values
+from firmware_sim.protocol import COMMANDS, ERROR_NAMES, MAX_ATTEMPTS, MESSAGE, UNLOCK_KEY, filler_values
 
 DEFAULT_TIMEOUT_S = 1.0
 
 
 class ConfigClient:
-    def __init__(self, bus: can.BusABC, timeout: float = DEFAULT_TIMEOUT_S) -> None:
+    def __init__(self, bus: can.BusABC, timeout: float = DEFAULT_TIMEOUT_S, key: int = UNLOCK_KEY) -> None:
         self.bus = bus
         self.timeout = timeout
+        #: the unlock key the writes unlock with (the factory key unless the node's was changed: SetKey)
+        self.key = key
+        self.last_nack: dict[str, Any] | None = None
         self.frames = Frames()
         self._msg = self.frames.message(MESSAGE)
 
@@ -58,6 +61,7 @@ class ConfigClient:
                 continue
             err = int(resp["ErrorCode"])
             if err:
+                self.last_nack = resp
                 raise NackError(command, err, ERROR_NAMES.get(err, "unknown error"))
             return resp
 
@@ -67,8 +71,28 @@ class ConfigClient:
                 return
 
     # --- commands --------------------------------------------------------------------------------------------
-    def unlock(self, key: int = UNLOCK_KEY) -> None:
-        self.request("Unlock", {"UnlockKey": key})
+    def unlock(self, key: int | None = None) -> None:
+        """Unlock with ``key`` (default: the client's). A node locked out after wrong keys answers Busy: the
+        NackError then says for how many seconds more."""
+        try:
+            self.request("Unlock", {"UnlockKey": self.key if key is None else key})
+        except NackError as exc:
+            if exc.reason == "Busy":
+                raise NackError("Unlock", exc.code, f"Busy: locked out after {MAX_ATTEMPTS} wrong keys, "
+                                                    f"{self._busy_left()} s left") from None
+            raise
+
+    def _busy_left(self) -> str:
+        """The seconds a Busy answer to Unlock carried (its UnlockKey), as text."""
+        return "?" if self.last_nack is None else str(int(self.last_nack.get("UnlockKey", 0)))
+
+    def set_key(self, new_key: int, unlock: bool = True) -> None:
+        """SetKey (after an Unlock with the current key): the node's key in RAM; ``save`` keeps it. The client
+        then unlocks with the new one."""
+        if unlock:
+            self.unlock()
+        self.request("SetKey", {"NewKey": int(new_key)}, write=True)
+        self.key = int(new_key)
 
     def lock(self) -> None:
         self.request("Lock")

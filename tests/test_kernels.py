@@ -246,3 +246,17 @@ def test_the_cache_is_keyed_by_the_sources() -> None:
     out = subprocess.run([sys.executable, "-c", "from firmware_sim import kernels; print(kernels.cache_dir())"],
                          env=env, capture_output=True, text=True, timeout=60, check=True).stdout.strip()
     assert out == os.path.join("/tmp/vimu-numba-test", os.path.basename(d))
+
+
+def test_a_read_only_input_compiles_nothing_new() -> None:
+    """A scenario's shared read-only zero vector (static, thermal) reaches the kernels as a writeable copy: no
+    second version compiled in the middle of a run (a stall of a second on a real-time node)."""
+    k = kernels.load()
+    assert k is not None
+    before = {name: len(getattr(k, name).signatures) for name in ("bmi160_read", "bm1422_read", "bmi160_filter")}
+    node = simulation.make_node(scenarios.make("static", seed=0), "ekf-gps-mag", seed=0)
+    simulation.run(node, 2.0)
+    node = simulation.make_node(scenarios.make("thermal", seed=0), "ahrs", seed=0)
+    simulation.run(node, 2.0)
+    after = {name: len(getattr(k, name).signatures) for name in before}
+    assert after == before, (before, after)

@@ -3,6 +3,7 @@
     vimu config list                         every parameter: value read from the node, unit, range, default
     vimu config get accel-range              vimu config set accel-range 8g   (writes unlock first by themselves)
     vimu config zero | save | defaults | reset | identify | unlock | lock
+    vimu config set-key NEW [--key OLD]      a new unlock key (unlocks with the old one, then Save)
     vimu config zero-pin                     ground the emulated zero-offset input for a moment
     vimu config mag-offset -60 -40 -60       the hard-iron offsets, uT
     vimu config tempcomp load FILE           coefficients from `vimu calibrate temp --json` or a CSV
@@ -30,6 +31,8 @@ from typing import Any
 import numpy as np
 
 from firmware_sim import argtypes, params
+from firmware_sim.config import valid_key
+from firmware_sim.protocol import UNLOCK_KEY
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
 from firmware_sim.errors import ConfigError, NackError, ProtocolError
@@ -50,6 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
                    help="seconds to wait for each response")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--key", type=_key, default=UNLOCK_KEY, metavar="KEY",
+                   help="the node's unlock key for the writes (default the factory key 0x554D4956)")
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")
     for name in ACTIONS:
         ops.add_parser(name, help=f"the node's {name.capitalize()} command")
@@ -80,6 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     tc_get.add_argument("coef", choices=TC_COEFS)
     e = ops.add_parser("export", help="read every parameter and coefficient into a TOML file")
     e.add_argument("file", type=Path)
+    k = ops.add_parser("set-key", help="a new unlock key: unlock with --key, SetKey, Save (written only unlocked)")
+    k.add_argument("new_key", type=_key, metavar="NEW", help="the new key, 32 bits (0x12345678), not 0 or 0xFFFFFFFF")
     i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
     i.add_argument("file", type=Path)
     i.add_argument("--save", action="store_true", help="save to non-volatile memory afterwards")
@@ -90,7 +97,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         leaf.add_argument("--timeout", type=argtypes.positive_seconds, default=argparse.SUPPRESS,
                           help="seconds to wait for each response")
         leaf.add_argument("--json", action="store_true", default=argparse.SUPPRESS, help="print the result as JSON")
+        leaf.add_argument("--key", type=_key, default=argparse.SUPPRESS, metavar="KEY", help="the node's unlock key")
     p.set_defaults(func=main)
+
+
+def _key(text: str) -> int:
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a 32-bit key (e.g. 0x12345678)") from None
+    if not valid_key(value):
+        raise argparse.ArgumentTypeError(f"{text}: a key is 1..0xFFFFFFFE")
+    return value
 
 
 # --- files (checked completely before anything is sent) ------------------------------------------------------------
@@ -189,7 +207,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     bus, choice = opened
     try:
-        client = ConfigClient(bus, timeout=args.timeout)
+        client = ConfigClient(bus, timeout=args.timeout, key=args.key)
         result, line = _run(client, args, prepared)
         print(json.dumps(result) if args.json else line)
         return 0
@@ -205,6 +223,10 @@ def main(args: argparse.Namespace) -> int:
 
 def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple[Any, str]:
     op = args.op
+    if op == "set-key":
+        client.set_key(args.new_key)
+        client.save()
+        return {"op": op, "saved": True}, "unlock key changed and saved (the old one no longer unlocks)"
     if op in ("get", "set"):
         p = parameter(args.name)
         raw = client.get_raw(p.name) if op == "get" else client.set_raw(p.name, int(prepared))

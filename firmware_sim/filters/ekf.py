@@ -213,10 +213,9 @@ def _inv3(a: Any, b: Any, c: Any, d: Any, e: Any, f: Any, g: Any, h: Any, i: Any
 
 
 def _f64(v: Any) -> np.ndarray:
-    """``v`` as a contiguous float64 array (no copy when it is one): what the compiled kernels take."""
-    if type(v) is np.ndarray and v.dtype.type is np.float64 and v.flags.c_contiguous:
-        return v
-    return np.ascontiguousarray(v, dtype=np.float64)
+    """``v`` as a contiguous, writeable float64 array (no copy when it is one): what the compiled kernels take
+    (:func:`firmware_sim.kernels.as_f64`)."""
+    return kernels.as_f64(v)
 
 
 def _quad3(m: list[list[Any]], y0: Any, y1: Any, y2: Any) -> Any:
