@@ -505,7 +505,11 @@ def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     for can_id in (0x100, 0x202):
         got = ids_at(frames, can_id)
         assert len(got) > 0.8 * WINDOW_S / PERIOD_S, f"0x{can_id:03X}: {len(got)} frames"
-        assert median_period_s(got) == pytest.approx(PERIOD_S, rel=0.1), f"0x{can_id:03X}"
+        # the rate over the window (the mean period): the estimator, two nodes and candump share the VM's emulated
+        # CPUs, and a frame queued late and the next on time pull the median of single periods off by a tenth
+        mean = (got[-1].t - got[0].t) / (len(got) - 1)
+        assert mean == pytest.approx(PERIOD_S, rel=0.05), f"0x{can_id:03X}: mean {mean * 1e3:.2f} ms, median " \
+            f"{median_period_s(got) * 1e3:.2f} ms"
     valid = [FRAMES_200.decode(can.Message(arbitration_id=0x202, data=f.data, is_extended_id=False))
              for f in ids_at(frames, 0x202)]
     assert sum(int(d.signals["AngleValid"]) for d in valid if d is not None) >= 0.95 * len(valid)
