@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import can
 import numpy as np
@@ -45,6 +45,32 @@ RIG_COMMAND_ID = FRAMES.frame_id("RIG_Command")
 GPS_VELOCITY_ID = FRAMES.frame_id("GPS_Velocity")
 STOP, START, REWIND, SELECT = 0, 1, 2, 3
 COMMANDS = {"stop": STOP, "start": START, "rewind": REWIND, "select": SELECT}
+
+
+def received(bus: can.BusABC, limit: int = 64) -> Iterator[can.Message]:
+    """The frames waiting on ``bus`` (at most ``limit`` a period, as a controller's FIFO); a receive error skips."""
+    for _ in range(limit):
+        try:
+            msg = bus.recv(0.0)
+        except (can.CanError, OSError, ValueError):
+            continue
+        if msg is None:
+            return
+        yield msg
+
+
+def send(bus: can.BusABC | None, msg: can.Message, sent: int, errors: int, who: str) -> tuple[int, int]:
+    """``msg`` sent on ``bus`` (None: nowhere); the counts of frames sent and failed after it, the first failure
+    logged (not every frame's)."""
+    if bus is None:
+        return sent, errors
+    try:
+        bus.send(msg, timeout=0.002)
+        return sent + 1, errors
+    except (can.CanError, OSError) as exc:
+        if not errors:
+            log.warning("%s: send failed: %s", who, exc)
+        return sent, errors + 1
 
 
 def command(name: str, profile: int = 0) -> can.Message:
@@ -121,13 +147,7 @@ class StepperRig:
         """One period: the commands that came, RIG_State sent (the shaft at the profile's time), the profile
         advanced while running."""
         if self.bus is not None:
-            for _ in range(64):
-                try:
-                    msg = self.bus.recv(0.0)
-                except (can.CanError, OSError, ValueError):
-                    continue
-                if msg is None:
-                    break
+            for msg in received(self.bus):
                 self.handle(msg)
         angle, rate = self.state()  # the shaft now (the profile at t), then the profile advances a period
         if self.done:
@@ -142,15 +162,7 @@ class StepperRig:
                                           "RigCounter": self.counter, "RigRunning": int(self.running),
                                           "RigDone": int(self.done), "RigProfile": self.index})
         self.counter = (self.counter + 1) & 0xFF
-        if self.bus is None:
-            return
-        try:
-            self.bus.send(msg, timeout=0.002)
-            self.sent += 1
-        except (can.CanError, OSError) as exc:
-            self.send_errors += 1
-            if self.send_errors == 1:
-                log.warning("rig: send failed: %s", exc)
+        self.sent, self.send_errors = send(self.bus, msg, self.sent, self.send_errors, "rig")
 
 
 @dataclass
@@ -204,13 +216,7 @@ class GpsNode:
     def tick(self) -> None:
         t = (self.clock.now_ns() - self.t0_ns) * 1e-9
         if self.bus is not None and self.follows_rig:
-            for _ in range(64):
-                try:
-                    msg = self.bus.recv(0.0)
-                except (can.CanError, OSError, ValueError):
-                    continue
-                if msg is None:
-                    break
+            for msg in received(self.bus):
                 if msg.arbitration_id == RIG_STATE_ID and not msg.is_remote_frame:
                     try:
                         d = FRAMES.decode(msg, decode_choices=False)
@@ -234,15 +240,7 @@ class GpsNode:
         msg = FRAMES.encode("GPS_Velocity", {"GpsVelN": vn, "GpsVelE": ve, "GpsVelD": vd, "GpsCounter": self.counter,
                                              "GpsFix": fix})
         self.counter = (self.counter + 1) & 0xFF
-        if self.bus is None:
-            return
-        try:
-            self.bus.send(msg, timeout=0.002)
-            self.sent += 1
-        except (can.CanError, OSError) as exc:
-            self.send_errors += 1
-            if self.send_errors == 1:
-                log.warning("gps: send failed: %s", exc)
+        self.sent, self.send_errors = send(self.bus, msg, self.sent, self.send_errors, "gps")
 
 
 def stepper_profiles(seed: int = 0, files: list[str] | None = None, **options: float) -> list[Stepper]:

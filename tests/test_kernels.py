@@ -29,21 +29,10 @@ pytestmark = pytest.mark.skipif(kernels.load() is None, reason="numba not instal
 
 
 def _stream(seconds: float, seed: int = 3) -> tuple[list[ImuSample], list[float]]:
-    """A node's own samples on the ride (accelerometer, gyro, magnetometer, GPS, wheel speed)."""
-    node = simulation.make_node(scenarios.make("ride", seed=seed), "cf", seed=seed)
-    samples: list[ImuSample] = []
-    dts: list[float] = []
-    prev: float | None = None
-    for _ in range(int(round(seconds * 100))):
-        node.scheduler.run_cycle()
-        s = node.sample
-        assert s is not None
-        samples.append(ImuSample(s.t, np.array(s.accel_g), np.array(s.gyro_dps), s.temp_c,
-                                 None if s.mag_ut is None else np.array(s.mag_ut),
-                                 None if s.gps_vel is None else np.array(s.gps_vel), s.delay_s, s.speed_ms))
-        dts.append(0.01 if prev is None else s.t - prev)
-        prev = s.t
-    return samples, dts
+    """A node's own samples on the ride (test_precision's recorder)."""
+    from test_precision import _stream as record
+
+    return record(seconds, "ride", seed)
 
 
 @pytest.fixture(scope="module")

@@ -21,9 +21,9 @@ from firmware_sim.filters.supervisor import Supervised
 DTYPES = (np.float32, np.float64)
 
 
-def _stream(seconds: float, scenario: str = "ride") -> tuple[list[ImuSample], list[float]]:
+def _stream(seconds: float, scenario: str = "ride", seed: int = 0) -> tuple[list[ImuSample], list[float]]:
     """A node's own samples (accelerometer, gyro, magnetometer, GPS, wheel speed) of ``scenario``, copied."""
-    node = simulation.make_node(scenarios.make(scenario, seed=0), "cf", seed=0)
+    node = simulation.make_node(scenarios.make(scenario, seed=seed), "cf", seed=seed)
     samples: list[ImuSample] = []
     dts: list[float] = []
     prev: float | None = None
