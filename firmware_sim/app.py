@@ -13,10 +13,12 @@ import can
 import numpy as np
 
 from firmware_sim import argtypes, filters, mcu, params, scenarios
-from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus
+from firmware_sim.bus import BusChoice, add_bus_arguments, choose
 from firmware_sim.clock import Clock, RealClock, VirtualClock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, VimuError
+from firmware_sim.frames import OUTPUT_NAMES
+from firmware_sim.link import Link
 from firmware_sim.node import Node
 from firmware_sim.scheduler import Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160Noise
@@ -212,7 +214,9 @@ def run(args: argparse.Namespace) -> int:
                                                                    else f"no directory {explicit.parent}"))
         store = NvStore(args.config_store if args.config_store is not None
                         else default_path(choice.interface, choice.channel, args.node_id))
-        bus = open_bus(choice)  # before the store is taken: a bus that cannot be opened leaves nothing behind
+        # before the store is taken: a bus that cannot be opened leaves nothing behind. Once open, the link
+        # reopens it when it goes away (an interface down or deleted) and the node goes on meanwhile
+        bus = Link(choice)
     except (VimuError, OSError) as exc:
         argtypes.print_error(PROG, str(exc))
         return 2
@@ -264,7 +268,7 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     if args.pil is not None:
         node.config.set_raw("mode", MODES[f"pil-{args.pil}"])
         node.apply_config()
-    if args.role == "estimator" and abs(node.frames.base_id - args.sensor_base_id) < 8:
+    if args.role == "estimator" and abs(node.frames.base_id - args.sensor_base_id) < len(OUTPUT_NAMES):
         raise ConfigError(f"the estimator's base ID 0x{node.frames.base_id:03X} overlaps the sensor board's "
                           f"0x{args.sensor_base_id:03X}: give it its own (--set can-id=0x"
                           f"{args.sensor_base_id + 0x100:03X})")
@@ -272,7 +276,7 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
 
 
 def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
-         store: NvStore, bus: can.BusABC) -> int:
+         store: NvStore, bus: Link) -> int:
     print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
     print(f"{PROG}: configuration store {store.path}", file=sys.stderr, flush=True)
     stop = {"flag": False}
@@ -281,7 +285,6 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         stop["flag"] = True
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    port: dict[str, can.BusABC | None] = {"bus": bus}
     try:
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
@@ -304,15 +307,10 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
                 logging.getLogger("vimu.node").info(
                     "the %s interface has no bit rate of its own: the bus stays as it is", choice.interface)
                 return
-            if port["bus"] is not None:
-                port["bus"].shutdown()
-            choice.options["bitrate"] = bitrate
             try:
-                port["bus"] = open_bus(choice)
-            except VimuError as exc:
+                bus.reopen(bitrate=bitrate)
+            except VimuError as exc:  # the link retries with its back-off
                 logging.getLogger("vimu.node").error("%s", exc)
-                port["bus"] = None
-            node.attach(port["bus"])
 
         node.on_bitrate_change = _on_bitrate
         duration = args.duration
@@ -331,8 +329,7 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        if port["bus"] is not None:
-            port["bus"].shutdown()
+        bus.shutdown()
     return 0
 
 

@@ -27,8 +27,14 @@ class Clock(ABC):
 
     def work_ns(self) -> int:
         """A counter of execution time (ns) whose differences are what the firmware's code took to run: on the
-        real clock the thread's CPU time plus the emulated time consumed, on the virtual clock the time itself."""
+        real clock the thread's CPU time plus the emulated time consumed, on the virtual clock the time itself
+        (less the stalls)."""
         return self.now_ns()
+
+    @abstractmethod
+    def stall_ns(self, duration_ns: int) -> None:
+        """Let ``duration_ns`` pass that the firmware does not run: the host stalls (the clock-stall fault). Unlike
+        ``consume_ns`` it is not the firmware's work: a cycle it makes overrun is a host stall."""
 
     def now(self) -> float:
         return self.now_ns() * 1e-9
@@ -109,10 +115,16 @@ class RealClock(Clock):
         # the emulated time counts as work; the CPU the wait itself spent spinning must not count twice
         self._consumed_ns += int(duration_ns) - (time.thread_time_ns() - cpu0)
 
+    def stall_ns(self, duration_ns: int) -> None:
+        """Sleep ``duration_ns`` (wall time, no CPU: the scheduler counts it as the host's)."""
+        if duration_ns > 0:
+            time.sleep(duration_ns * 1e-9)
+
 
 class VirtualClock(Clock):
     def __init__(self, start_ns: int = 0) -> None:
         self._t = int(start_ns)
+        self._stalled_ns = 0
 
     def now_ns(self) -> int:
         return self._t
@@ -127,6 +139,14 @@ class VirtualClock(Clock):
 
     def advance_ns(self, duration_ns: int) -> None:
         self.consume_ns(duration_ns)
+
+    def stall_ns(self, duration_ns: int) -> None:
+        if duration_ns > 0:
+            self._t += int(duration_ns)
+            self._stalled_ns += int(duration_ns)
+
+    def work_ns(self) -> int:
+        return self._t - self._stalled_ns
 
     @property
     def is_virtual(self) -> bool:

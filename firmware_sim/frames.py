@@ -1,9 +1,10 @@
 """Every frame the board sends or receives, encoded and decoded through cantools and ``dbc/vimu.dbc``.
 
 The DBC defines the output frames at the default base ID 0x100 (``IMU_Accel`` = base+0 ... ``SIM_HostStatus`` =
-base+7). When the configured base ID moves, every output frame moves by the same offset; ``IMU_Config`` (0x0E5,
-reserved by the datasheet), the emulated pin frame ``SIM_Pins`` (0x7F0) and the processor-in-the-loop frames
-(``PIL_*``, 0x7F1-0x7FC) never move.
+base+7, ``IMU_Health`` = base+8, ``SIM_FaultStatus`` = base+9). When the configured base ID moves, every output
+frame moves by the same offset; ``IMU_Config`` (0x0E5, reserved by the datasheet), the emulated pin frame
+``SIM_Pins`` (0x7F0), the processor-in-the-loop frames (``PIL_*``, 0x7F1-0x7FC) and the fault injection frame
+``SIM_Fault`` (0x7FD) never move.
 """
 from __future__ import annotations
 
@@ -18,11 +19,13 @@ import dbc
 DBC_BASE_ID = 0x100
 CONFIG_ID = 0x0E5
 OUTPUT_NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status", "IMU_StatusTasks", "IMU_Mag", "IMU_MagRaw",
-                "SIM_HostStatus")
+                "SIM_HostStatus", "IMU_Health", "SIM_FaultStatus")
 #: the processor-in-the-loop frames: inputs the host sends (the step last), outputs the node answers each step
 PIL_INPUT_NAMES = ("PIL_Accel", "PIL_Gyro", "PIL_Mag", "PIL_Gps", "PIL_Step")
 PIL_OUTPUT_NAMES = ("PIL_Attitude", "PIL_State", "PIL_Filter", "PIL_Bias", "PIL_Status")
-FIXED_NAMES = ("IMU_Config", "SIM_Pins") + PIL_INPUT_NAMES + PIL_OUTPUT_NAMES
+#: the emulator's fault injection frame (host -> node, never moves)
+FAULT_NAME = "SIM_Fault"
+FIXED_NAMES = ("IMU_Config", "SIM_Pins", FAULT_NAME) + PIL_INPUT_NAMES + PIL_OUTPUT_NAMES
 #: the ECU's wheel-speed frame the node listens to, at the DBC's ID by default (parameter wheel-id moves it)
 WHEEL_SPEED_NAME = "ECU_WheelSpeed"
 WHEEL_SPEED_ID: int = dbc.load().get_message_by_name(WHEEL_SPEED_NAME).frame_id

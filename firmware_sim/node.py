@@ -30,10 +30,12 @@ from firmware_sim import filters
 from firmware_sim.clock import Clock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
+from firmware_sim.faults import FaultPlan
+from firmware_sim.faults import from_frame as fault_from_frame
 from firmware_sim.filters.base import Attitude, ImuSample
 from firmware_sim.filters.ekf import Ekf
 from firmware_sim.filters.supervisor import Supervised
-from firmware_sim.frames import CONFIG_ID, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, decode_raw
+from firmware_sim.frames import CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, decode_raw
 from firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
 from firmware_sim.mcu import get as get_mcu
 from firmware_sim.protocol import ConfigServer
@@ -42,7 +44,7 @@ from firmware_sim.samples import Readings, Truth
 from firmware_sim.scenarios.rig import RigMotion
 from firmware_sim.scenarios.static import Static
 from firmware_sim.scheduler import CostModel, Scheduler
-from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
 from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
 from firmware_sim.sensors.gps import BusGps
@@ -68,6 +70,8 @@ def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Atti
                     att.pitch + delay_s * (q * cf - r * sf) * RAD,
                     wrap_deg(att.yaw + delay_s * a / ct * RAD), att.valid, att.fallback)
 
+#: what the node's receive returns for a frame it could not read (or one the rx-loss fault dropped)
+_RX_ERROR = can.Message(arbitration_id=0x7FF, is_error_frame=True)
 STATUS_PERIOD_NS = 100_000_000
 SEND_ERROR_HOLD_NS = 1_000_000_000
 ZERO_SAMPLES = 32
@@ -83,6 +87,15 @@ RIG_STATE_NAME = "RIG_State"
 GPS_VELOCITY_NAME = "GPS_Velocity"
 #: a received frame's age from its timestamp is believed up to this (s); beyond, the clocks disagree: age 0
 MAX_FRAME_AGE_S = 0.1
+#: a sensor whose three readings have not changed for this long reads stuck (IMU_Health)
+STUCK_S = 0.25
+#: no GPS fix for this long: IMU_Health.GpsLost (5 fixes of the 10 Hz receiver missed)
+GPS_LOST_S = 0.5
+#: a read error, an RX FIFO overflow, a rejected GPS fix flags IMU_Health for this long (s)
+HEALTH_HOLD_S = 1.0
+#: at most this many frames are taken from the bus per service of the RX FIFO (the rest wait for the next cycle):
+#: the acceptance filter drops foreign IDs for free, a flood cannot hold the CAN task longer than this
+RX_DRAIN_MAX = 1024
 
 
 class Node:
@@ -91,7 +104,7 @@ class Node:
                  cost_model: CostModel | None = None,
                  sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
                  transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100,
-                 mcu: Mcu | str = "host", precision: str | None = None) -> None:
+                 mcu: Mcu | str = "host", precision: str | None = None, faults: FaultPlan | None = None) -> None:
         if role not in ROLES:
             raise ValueError(f"role {role!r}; known: {', '.join(ROLES)}")
         #: board (sensors and filter, the thesis' single board), sensor (the IMU board sending its readings, no
@@ -118,6 +131,8 @@ class Node:
         self.precision = np.dtype(precision if precision is not None else self.mcu.precision).name
         self.hw_revision = self.mcu.hw_revision
         self.frames_sent = 0
+        #: the injected faults (``--fault``, SIM_Fault): the emulator's, not the firmware's
+        self.faults = faults if faults is not None else FaultPlan(seed=seed)
         self._inputs = CycleInputs(idle=True)
         #: data frames taken from the CAN controller (wheel speed, the sensor board's, PIL inputs), and at the last read
         self._rx_data_frames = 0
@@ -139,6 +154,24 @@ class Node:
         self.send_errors = 0
         self.rx_errors = 0
         self._last_send_error_ns: int | None = None
+        self._rx_error_logged = False
+        #: sending fails since (a frame sent clears it): the rest of the cycle's frames do not wait for the queue
+        self._send_failing_since_ns: int | None = None
+        self._unsent = 0
+        #: frames lost to a full RX FIFO, failed sensor reads, and when each last happened (node time, s)
+        self.rx_overflows = 0
+        self.sensor_read_errors = 0
+        self._rx_overflow_t = -math.inf
+        self._read_error_t = -math.inf
+        self._rx_accepted = 0
+        #: the readings the read task kept last (a failed read keeps them), and when each sensor's changed last
+        self._kept: Readings | None = None
+        self._accel_bytes = self._gyro_bytes = b""
+        self._accel_since = self._gyro_since = 0.0
+        self._saturated_accel = self._saturated_gyro = False
+        self._last_fix_t: float | None = None
+        self._gps_rejected_t = -math.inf
+        self._gps_rejected_seen = 0
         self._angle_counter = 0
         self._mag_counter = 0
         self._status_counter = 0
@@ -357,6 +390,8 @@ class Node:
         elif fid == PIN_ID:
             if len(msg.data) >= 1 and not msg.is_remote_frame:
                 self.set_zero_input(bool(msg.data[0] & 0x01))
+        elif fid == self._fault_id:
+            self._on_fault_frame(msg, now)
         elif fid == self.frames.wheel_id:
             self._rx_data_frames += 1
             self._on_wheel_speed(msg)
@@ -378,6 +413,24 @@ class Node:
         else:
             self._rx_data_frames += 1
             self.pil.accept(msg, self._accel_range, self._gyro_range)
+
+    def _on_fault_frame(self, msg: can.Message, now: int) -> None:
+        """SIM_Fault: a fault injected now (or every fault cleared). A malformed frame is a receive error."""
+        message = self.frames.message(FAULT_NAME)
+        try:
+            if msg.is_remote_frame:
+                raise ValueError("a remote frame")
+            fault = fault_from_frame(decode_raw(message, bytes(msg.data[:message.length])),
+                                     (now - self.t0_ns) * 1e-9)
+        except Exception as exc:  # cantools' DecodeError (too short), a ConfigError (no such kind): one bad frame
+            self.rx_errors += 1
+            log.warning("SIM_Fault ignored: %s", exc)
+            return
+        if fault is None:
+            log.info("every fault cleared (SIM_Fault)")
+            self.faults.clear()
+        else:
+            self.faults.add(fault)
 
     @property
     def hil(self) -> bool:
@@ -477,24 +530,58 @@ class Node:
             self._on_frame(self._inbox.popleft(), self.clock.now_ns())
         if self.port is None:
             return
-        for _ in range(RX_FIFO_DEPTH):
-            try:
-                msg = self.port.recv(0.0)
-            except (can.CanError, OSError, ValueError) as exc:
-                self.rx_errors += 1
-                log.warning("receive error: %s", exc)
-                continue
+        for _ in range(RX_DRAIN_MAX):
+            msg = self._recv(0.0)
             if msg is None:
                 return
+            if msg is _RX_ERROR or not self._fifo_accepts(msg):
+                continue
             if msg.arbitration_id in (CONFIG_ID, PIN_ID):
                 self._inbox.append(msg)
             else:
                 self._on_frame(msg, self.clock.now_ns())
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        """One frame from the bus (None: none came). A receive error is counted (and logged once, until frames come
+        again) and returned as ``_RX_ERROR``; the rx-loss fault drops frames here, before the RX FIFO."""
+        assert self.port is not None
+        try:
+            msg = self.port.recv(timeout)
+        except (can.CanError, OSError, ValueError) as exc:  # a malformed packet must not stop the node
+            self.rx_errors += 1
+            if not self._rx_error_logged:
+                self._rx_error_logged = True
+                log.warning("receive error: %s (counted in IMU_Health.RxErrorCount, not logged again until frames "
+                            "come)", exc)
+            return _RX_ERROR
+        if msg is not None:
+            self._rx_error_logged = False
+            if self.faults.active and self.faults.drop_rx():
+                return _RX_ERROR
+        return msg
+
+    def _fifo_accepts(self, msg: can.Message) -> bool:
+        """The controller's acceptance filter (foreign IDs never reach the firmware), then its RX FIFO: beyond
+        RX_FIFO_DEPTH frames accepted since the CAN task last emptied it, a frame is lost and counted."""
+        if msg.is_extended_id or msg.arbitration_id not in self._rx_ids:
+            return False
+        self._rx_accepted += 1
+        if self._rx_accepted > RX_FIFO_DEPTH:
+            self.rx_overflows += 1
+            self._rx_overflow_t = (self.clock.now_ns() - self.t0_ns) * 1e-9
+            return False
+        return True
+
     # --- the three tasks -------------------------------------------------------------------------------------
     def read_sensors(self) -> None:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
+        plan = self.faults
+        plan.cycle(t)
+        if plan.active:
+            stall = plan.stall_ns()
+            if stall:  # the host stalls (clock-stall): time passes that the firmware does not run
+                self.clock.stall_ns(stall)
         self._idle = False
         inputs = self._inputs = CycleInputs()
         self._pil_cycle = self.mode != NORMAL  # this cycle runs on PIL readings: the CAN task answers with its state
@@ -538,11 +625,14 @@ class Node:
                 self.truth = sc.sample_mean(t - period, t, k)
             else:
                 self.truth = sc.sample(t)
+            if plan.active:
+                self.truth = plan.truth(self.truth)  # temp-step: the board's surroundings
             r = self.board.read(self.truth, wheels=sc.wheels)
             inputs.imu = True
             inputs.mag = r.mag_ut is not None
             if r.gps_vel is not None:  # the external GPS's velocity frame
                 inputs.rx_frames += 1
+        r = self._checked(r, t, modelled=self.truth is not None)
         inputs.temp_comp = self._tc_active
         self._count_rx(inputs)
         temp = r.temp_c
@@ -567,6 +657,35 @@ class Node:
         speed = self._speed(r, t)
         self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s, speed)
         self.saturated = r.saturated
+
+    def _checked(self, r: Readings, t: float, modelled: bool) -> Readings:
+        """The readings as the read task gets them: with the injected sensor faults (a failed read keeps the last
+        value and counts), then watched as the firmware does: a sensor stuck (no change for STUCK_S), a reading at
+        full scale, the time of the last GPS fix."""
+        plan = self.faults
+        failed: set[str] = set()
+        if plan.active:
+            sigma = float(getattr(self.board.gps, "vel_sigma", 0.1) or 0.1)
+            r, failed = plan.readings(r, self._kept, full_scale(self._accel_range, self._gyro_range), sigma,
+                                      modelled)
+            if failed:
+                self.sensor_read_errors += len(failed)
+                self._read_error_t = t
+        kept = self._kept
+        a, g = r.accel_g.tobytes(), r.gyro_dps.tobytes()
+        if "imu" in failed or kept is None or a != self._accel_bytes:
+            self._accel_since = t
+        if "imu" in failed or kept is None or g != self._gyro_bytes:
+            self._gyro_since = t
+        self._accel_bytes, self._gyro_bytes = a, g
+        if r.saturated:
+            fa, fg = full_scale(self._accel_range, self._gyro_range)
+            self._saturated_accel |= float(np.max(np.abs(r.accel_g))) >= 0.999 * fa
+            self._saturated_gyro |= float(np.max(np.abs(r.gyro_dps))) >= 0.999 * fg
+        if r.gps_vel is not None:
+            self._last_fix_t = t
+        self._kept = r
+        return r
 
     def _count_rx(self, inputs: CycleInputs) -> None:
         inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read
@@ -641,7 +760,8 @@ class Node:
     def _install_rx_filters(self) -> None:
         self._rig_id = self.frames.frame_id(RIG_STATE_NAME) if self.hil else -1
         self._gps_id = self.frames.frame_id(GPS_VELOCITY_NAME) if isinstance(self.board.gps, BusGps) else -1
-        self._rx_ids = ({CONFIG_ID, PIN_ID, self.frames.wheel_id}
+        self._fault_id = self.frames.frame_id(FAULT_NAME)
+        self._rx_ids = ({CONFIG_ID, PIN_ID, self._fault_id, self.frames.wheel_id}
                         | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
                         | (set(self.remote.ids) if self.remote is not None else set())
                         | ({self._rig_id, self._gps_id} - {-1}))
@@ -655,16 +775,15 @@ class Node:
             self.port.set_filters(None)
 
     def _service_rx(self) -> None:
+        """The CAN task empties the RX FIFO: the frames injected or kept for it, then what the bus holds (at most
+        RX_DRAIN_MAX frames a cycle, the acceptance filter and the FIFO's depth applied)."""
         now = self.clock.now_ns()
-        for _ in range(RX_FIFO_DEPTH):
+        for _ in range(RX_DRAIN_MAX):
             if self._inbox:
                 msg: can.Message | None = self._inbox.popleft()
             elif self.port is not None and self.mode != LOCKSTEP:  # in lockstep the main loop reads the bus
-                try:
-                    msg = self.port.recv(0.0)
-                except (can.CanError, OSError, ValueError) as exc:  # a malformed packet must not stop the node
-                    self.rx_errors += 1
-                    log.warning("receive error: %s", exc)
+                msg = self._recv(0.0)
+                if msg is _RX_ERROR or msg is not None and not self._fifo_accepts(msg):
                     continue
             else:
                 msg = None
@@ -673,22 +792,39 @@ class Node:
             if self.mode == LOCKSTEP and msg.arbitration_id == self._pil_step_id:
                 continue  # a step frame is the main loop's, never run from inside a cycle
             self._on_frame(msg, now)
+        self._rx_accepted = 0
 
     def _send(self, msg: can.Message) -> None:
-        if self.sink is not None:
-            self.sink(msg)
-        if self.port is None:
-            self.frames_sent += 1
-            return
+        """Hand a frame to the CAN controller. A send that raises (python-can's CanError on a full queue, bus-off,
+        an interface down; the tx-fail fault) is counted, sets ErrSendFailed, and the frame is lost: the loop goes
+        on, and while sending fails the cycle's other frames do not wait for the queue (timeout 0)."""
         try:
-            self.port.send(msg, timeout=SEND_TIMEOUT_S)
+            if self.faults.active and self.faults.tx_failing:
+                self.faults.counters.tx_failed += 1
+                raise can.CanOperationError("the transmit queue is full (injected fault tx-fail)")
+            if self.sink is not None:
+                self.sink(msg)
+            if self.port is not None:
+                self.port.send(msg, timeout=SEND_TIMEOUT_S if self._send_failing_since_ns is None else 0.0)
         except (can.CanError, OSError) as exc:
-            self.send_errors += 1
-            if self._last_send_error_ns is None:
-                log.warning("send failed: %s", exc)
-            self._last_send_error_ns = self.clock.now_ns()
+            self._send_failed(exc)
             return
+        if self._send_failing_since_ns is not None:
+            took = (self.clock.now_ns() - self._send_failing_since_ns) * 1e-9
+            log.info("sending again after %.1f s (%d frames not sent)", took, self._unsent)
+            self._send_failing_since_ns = None
         self.frames_sent += 1
+
+    def _send_failed(self, exc: BaseException) -> None:
+        self.send_errors += 1
+        self._unsent += 1
+        now = self.clock.now_ns()
+        self._last_send_error_ns = now
+        if self._send_failing_since_ns is None:
+            self._send_failing_since_ns = now
+            self._unsent = 1
+            log.warning("send failed: %s (frames counted in IMU_Health.TxFailCount, ErrSendFailed set, not logged "
+                        "each)", exc)
 
     def _ekf(self) -> Ekf | None:
         """The EKF the filter runs (inside its CF-backup supervisor), None for the CF."""
@@ -777,6 +913,36 @@ class Node:
         self._send(self.frames.encode("SIM_HostStatus", {
             "HostStallCount": min(st.host_stalls, 65535), "HostStallLast": st.last_host_stall_ns * 1e-6,
             "HostStallMax": st.max_host_stall_ns * 1e-6, "HostLatenessMax": st.max_lateness_ns * 1e-6}))
+        self._send(self.frames.encode("IMU_Health", self.health(now)))
+        self._saturated_accel = self._saturated_gyro = False
+        plan = self.faults
+        self._send(self.frames.encode("SIM_FaultStatus", {
+            "FaultActiveMask": plan.active_mask, "FaultsStarted": min(plan.counters.started, 65535),
+            "FaultsEnded": min(plan.counters.ended, 65535), "FaultRxDropped": min(plan.counters.rx_dropped, 65535)}))
+
+    def health(self, now: int) -> dict[str, int]:
+        """The IMU_Health signals at ``now`` (ns): the counters, and the flags of the sensors and the bus."""
+        t = (now - self.t0_ns) * 1e-9
+        ekf = self._ekf()
+        if ekf is not None:
+            rejected = ekf.rejected.get("gps", 0) + ekf.skipped.get("gps", 0)
+            if rejected != self._gps_rejected_seen:
+                self._gps_rejected_seen = rejected
+                self._gps_rejected_t = t
+        fix = self._last_fix_t
+        gps_expected = fix is not None or (self.board.gps is not None and self.mode == NORMAL
+                                           and self.remote is None and not self.scenario.recorded)
+        sensing = self.mode == NORMAL and self.remote is None and self._kept is not None
+        return {
+            "TxFailCount": min(self.send_errors, 65535), "RxOverflowCount": min(self.rx_overflows, 65535),
+            "SensorReadErrors": min(self.sensor_read_errors, 65535), "RxErrorCount": min(self.rx_errors, 255),
+            "AccelStuck": int(sensing and t - self._accel_since >= STUCK_S),
+            "GyroStuck": int(sensing and t - self._gyro_since >= STUCK_S),
+            "AccelSaturated": int(self._saturated_accel), "GyroSaturated": int(self._saturated_gyro),
+            "ErrSensorRead": int(t - self._read_error_t < HEALTH_HOLD_S),
+            "ErrRxOverflow": int(t - self._rx_overflow_t < HEALTH_HOLD_S),
+            "GpsLost": int(gps_expected and t - (fix if fix is not None else 0.0) > GPS_LOST_S),
+            "GpsRejected": int(t - self._gps_rejected_t < HEALTH_HOLD_S)}
 
     # --- running ---------------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, cycles: int | None = None,
@@ -814,14 +980,8 @@ class Node:
 
     def _lockstep_wait(self, timeout: float) -> None:
         """pil-lockstep: wait for a frame; a step runs its cycle, a configuration request is answered at once."""
-        assert self.port is not None
-        try:
-            msg = self.port.recv(timeout)
-        except (can.CanError, OSError, ValueError) as exc:
-            self.rx_errors += 1
-            log.warning("receive error: %s", exc)
-            return
-        if msg is not None:
+        msg = self._recv(timeout)
+        if msg is not None and msg is not _RX_ERROR:
             self._on_frame(msg, self.clock.now_ns())
             if self._reset_pending:  # a Reset answered between steps
                 self._reset_pending = False

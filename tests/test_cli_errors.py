@@ -140,7 +140,7 @@ def test_messages_name_can_ids_in_hex_and_have_no_double_spaces() -> None:
                 if name == "can-id":
                     assert "0x" in msg and "2044" not in msg and "0x-" not in msg, msg
     assert seen > 40
-    with pytest.raises(ValueError, match=r"0x7FC is outside 0x000\.\.0x7E8"):
+    with pytest.raises(ValueError, match=r"0x7FC is outside 0x000\.\.0x7E6"):
         params.get("can-id").parse("2044")
 
 

@@ -83,7 +83,7 @@ def test_every_parameter_and_error_code_is_named() -> None:
 
 def test_output_ids_move_with_base_and_config_id_never() -> None:
     f = Frames(0x300)
-    assert f.output_ids() == list(range(0x300, 0x308))
+    assert f.output_ids() == list(range(0x300, 0x30A))
     assert f.frame_id("IMU_Config") == CONFIG_ID
     m = f.encode("IMU_Angles", {"Roll": 12.3, "Pitch": -4.5, "Yaw": 170.0, "AngleFilter": 0, "AngleValid": 1,
                                 "AngleFallback": 0, "AngleSpeedAided": 0, "AngleInputLate": 0, "AngleCounter": 7})

@@ -128,7 +128,7 @@ def test_base_id_moves_all_outputs_at_once(h: Harness) -> None:
     h.sent.clear()
     h.cycles(20)
     ids = set(h.outputs())
-    assert ids == set(range(0x200, 0x208))
+    assert ids == set(range(0x200, 0x20A))
     # 0x0E5 still answers
     assert h.request("CanBaseId")["CanBaseId"] == 0x200
 
