@@ -12,7 +12,7 @@ from typing import Sequence
 import can
 import numpy as np
 
-from firmware_sim import argtypes, filters, mcu, params, scenarios
+from firmware_sim import argtypes, faults, filters, mcu, params, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose
 from firmware_sim.clock import Clock, RealClock, VirtualClock
 from firmware_sim.config import Config
@@ -78,6 +78,15 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> 
     p.add_argument("--soft-iron", type=argtypes.vector(9, "numbers, the matrix row by row"), metavar="M11,...,M33",
                    help="soft-iron matrix of the board's magnetometer, 9 numbers row by row (default identity)")
     p.add_argument("--no-noise", action="store_true", help="ideal sensors: no noise, no offsets")
+    p.add_argument("--fault", dest="faults", action="append", type=argtypes.fault, default=[],
+                   metavar="SPEC|FILE.toml",
+                   help=f"inject a fault (repeatable): {faults.SPEC_HELP}; or a TOML file of [[fault]] tables (kind, "
+                        f"start, duration, target, value). The README's fault table says what each does")
+
+
+def fault_plan(args: argparse.Namespace) -> faults.FaultPlan:
+    """The faults of ``--fault`` (specs and files, in order) for the run's seed."""
+    return faults.FaultPlan([f for group in getattr(args, "faults", []) for f in group], seed=args.seed)
 
 
 def make_source(args: argparse.Namespace) -> scenarios.Scenario:
@@ -237,8 +246,11 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     """The node of ``vimu run``'s options (role, --config, --set, --pil) on ``bus``: what the command runs, and
     what the pytest plugin runs in its own process on a virtual bus. Says on stderr what it applied; raises
     ConfigError on a bad setting or an estimator on its sensor board's IDs."""
+    plan = fault_plan(args)
     node = Node(clock, port=bus, store=store, scenario=source, seed=args.seed, board=board, role=args.role,
-                sensor_base_id=args.sensor_base_id, mcu=args.mcu, precision=args.precision)
+                sensor_base_id=args.sensor_base_id, mcu=args.mcu, precision=args.precision, faults=plan)
+    for f in plan.faults:
+        print(f"{PROG}: fault {f.describe()}", file=sys.stderr, flush=True)
     if node.mcu.emulated:
         built = ", ".join(f"{k}={v}" for k, v in node.mcu.defaults.items())
         print(f"{PROG}: mcu {node.mcu.describe()}: the tasks take its execution time, the filters compute in "

@@ -147,6 +147,17 @@ def base_id(text: str) -> int:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("can-id: ")) from None
 
 
+def fault(text: str) -> list:  # list[firmware_sim.faults.Fault]
+    """``--fault``: a fault spec (``KIND@START[+DURATION][:TARGET][=VALUE]``) or a ``.toml`` file of them."""
+    from firmware_sim.errors import ConfigError
+    from firmware_sim.faults import from_arguments
+
+    try:
+        return from_arguments([text])
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def setting(text: str) -> tuple[str, int]:
     """``NAME=VALUE`` of a configuration parameter, validated as ``vimu config set NAME VALUE`` validates it:
     (name, raw value)."""

@@ -170,6 +170,10 @@ class Node:
         self._accel_since = self._gyro_since = 0.0
         self._saturated_accel = self._saturated_gyro = False
         self._last_fix_t: float | None = None
+        self._imu_fail_since: float | None = None
+        #: the gyro's rates are wrong now (stuck, saturated, reads failing): the angles are not valid
+        self._rates_bad = False
+        self.restarts_after_fault = 0
         self._gps_rejected_t = -math.inf
         self._gps_rejected_seen = 0
         self._angle_counter = 0
@@ -421,7 +425,7 @@ class Node:
             if msg.is_remote_frame:
                 raise ValueError("a remote frame")
             fault = fault_from_frame(decode_raw(message, bytes(msg.data[:message.length])),
-                                     (now - self.t0_ns) * 1e-9)
+                                     self._fault_time((now - self.t0_ns) * 1e-9))
         except Exception as exc:  # cantools' DecodeError (too short), a ConfigError (no such kind): one bad frame
             self.rx_errors += 1
             log.warning("SIM_Fault ignored: %s", exc)
@@ -431,6 +435,11 @@ class Node:
             self.faults.clear()
         else:
             self.faults.add(fault)
+
+    def _fault_time(self, t: float) -> float:
+        """The faults' time: the node's (``t``, s since it started), in pil-lockstep the steps' (the PIL session's
+        reference model, offline, then applies a SIM_Fault at the very step the node does)."""
+        return self._pil_time_ns * 1e-9 if self.mode == LOCKSTEP else t
 
     @property
     def hil(self) -> bool:
@@ -577,7 +586,7 @@ class Node:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
         plan = self.faults
-        plan.cycle(t)
+        plan.cycle(self._fault_time(t))
         if plan.active:
             stall = plan.stall_ns()
             if stall:  # the host stalls (clock-stall): time passes that the firmware does not run
@@ -678,14 +687,41 @@ class Node:
         if "imu" in failed or kept is None or g != self._gyro_bytes:
             self._gyro_since = t
         self._accel_bytes, self._gyro_bytes = a, g
+        gyro_saturated = False
         if r.saturated:
             fa, fg = full_scale(self._accel_range, self._gyro_range)
             self._saturated_accel |= float(np.max(np.abs(r.accel_g))) >= 0.999 * fa
-            self._saturated_gyro |= float(np.max(np.abs(r.gyro_dps))) >= 0.999 * fg
+            gyro_saturated = float(np.max(np.abs(r.gyro_dps))) >= 0.999 * fg
+            self._saturated_gyro |= gyro_saturated
+        if "imu" not in failed:
+            self._imu_fail_since = None
+        elif self._imu_fail_since is None:
+            self._imu_fail_since = t
         if r.gps_vel is not None:
             self._last_fix_t = t
         self._kept = r
+        if modelled:  # the board's own chips (a recording's held values, the PIL host's inputs are theirs)
+            self._watch_rates(t, gyro_saturated)
         return r
+
+    def _watch_rates(self, t: float, gyro_saturated: bool) -> None:
+        """The rates the filter integrates are wrong while the gyro reads stuck (no change for STUCK_S while the
+        accelerometer's readings change: an ideal board at rest reads both unchanged, and rightly so), reads full
+        scale, or its reads fail for STUCK_S: the angles are flagged not valid, and once the rates are right again
+        the filter starts afresh (the angles it integrated meanwhile are off by the error's integral)."""
+        bad = (gyro_saturated or t - self._gyro_since >= STUCK_S > t - self._accel_since
+               or self._imu_fail_since is not None and t - self._imu_fail_since >= STUCK_S)
+        if bad and not self._rates_bad:
+            self._rates_bad = True
+            log.warning("the gyro's rates are wrong (%s): angles not valid until they are right again",
+                        "saturated" if gyro_saturated else "reads failing" if self._imu_fail_since is not None
+                        else "stuck")
+        elif not bad and self._rates_bad:
+            self._rates_bad = False
+            self.restarts_after_fault += 1
+            if self.filter is not None:
+                self.filter.reset()
+            log.info("the gyro's rates are right again: the filter starts afresh")
 
     def _count_rx(self, inputs: CycleInputs) -> None:
         inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read
@@ -706,6 +742,8 @@ class Node:
             self._pil_corrections = [int(x > y) for x, y in zip(after, before)]
         if s.delay_s and self._lag_comp:
             att = lag_compensated(att, s.gyro_dps, s.delay_s)
+        if self._rates_bad:
+            att = Attitude(att.roll, att.pitch, att.yaw, False, att.fallback)
         self.attitude = att
 
     def transmit(self) -> None:

@@ -14,6 +14,7 @@ import numpy as np
 
 from firmware_sim import filters
 from firmware_sim.clock import VirtualClock
+from firmware_sim.faults import FaultPlan
 from firmware_sim.config import Config
 from firmware_sim.mcu import Mcu
 from firmware_sim.node import Node
@@ -68,7 +69,7 @@ def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160
               config: Config | None = None, board: SensorBoard | None = None,
               mag_field: tuple[float, float, float] | None = None, transmit: bool = False,
               gps_sigma: float = 0.1, mag_sigma: float = 0.3, gps_lean_degraded: bool = False,
-              mcu: Mcu | str = "host", precision: str | None = None) -> Node:
+              mcu: Mcu | str = "host", precision: str | None = None, faults: FaultPlan | None = None) -> Node:
     """A node in virtual time running ``filter_name`` on ``scenario``, offline; the board options go to
     :meth:`SensorBoard.default` when no ``board`` is given. ``mcu``: the processor whose execution time the tasks
     take (its firmware build's defaults under ``config``'s values when ``config`` is None)."""
@@ -78,7 +79,7 @@ def make_node(scenario: Scenario, filter_name: str, seed: int = 0, noise: Bmi160
                                     field_ned=None if mag_field is None else np.array(mag_field),
                                     gps_lean_degraded=gps_lean_degraded)
     node = Node(VirtualClock(), scenario=scenario, seed=seed, board=board, transmit=transmit, mcu=mcu,
-                precision=precision)
+                precision=precision, faults=faults)
     if config is not None:
         node.config = config.copy()
     node.config.raw["FilterType"] = filters.CODES[filter_name]

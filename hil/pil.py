@@ -23,7 +23,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import can
 import numpy as np
@@ -32,6 +32,7 @@ from firmware_sim import filters
 from firmware_sim.clock import VirtualClock
 from firmware_sim.config import Config
 from firmware_sim.errors import ProtocolError, ResponseTimeoutError
+from firmware_sim.faults import MAX_DURATION_S, TARGETS, Fault
 from firmware_sim.frames import Frames
 from firmware_sim.node import Node
 from firmware_sim.scenarios import Scenario
@@ -255,7 +256,7 @@ class PilSession:
     def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str, pacing: str = "lockstep",
                  seed: int = 0, noise: Bmi160Noise | None = None, board: SensorBoard | None = None,
                  timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW, max_rate: float | None = None,
-                 mcu: str | None = None) -> None:
+                 mcu: str | None = None, faults: Sequence[Fault] = ()) -> None:
         if filter_name not in filters.CODES:
             raise ValueError(f"unknown filter {filter_name!r}; known: {', '.join(filters.CODES)}")
         if pacing not in PACINGS:
@@ -274,6 +275,8 @@ class PilSession:
         self.max_rate = None if max_rate is None else float(max_rate)
         #: the processor the reference model emulates (its precision); None: the node's, from its Identify answer
         self.mcu = mcu
+        #: the faults injected into the node (and the reference) over SIM_Fault, each at the step of its start
+        self.faults = sorted(faults, key=lambda f: f.start_s)
         #: the node's processor as its Identify answer names it
         self.node_mcu: str | None = None
         self.client = ConfigClient(bus, timeout=min(1.0, self.timeout))
@@ -357,6 +360,18 @@ class PilSession:
         finally:
             self.stop()
 
+    def _fault_frames(self, t: float) -> list[can.Message]:
+        """The SIM_Fault frames of the faults that start by ``t`` (sent before the step's inputs, so that the node and
+        the reference apply each from the same step on)."""
+        out = []
+        while self.faults and self.faults[0].start_s <= t + 1e-9:
+            f = self.faults.pop(0)
+            out.append(self.frames.encode("SIM_Fault", {
+                "FaultKind": f.code, "FaultTarget": TARGETS[f.target], "FaultAction": 0,
+                "FaultDuration": min(f.duration_s, MAX_DURATION_S), "FaultValue": math.nan if f.value is None
+                else f.value}, clamp=False))
+        return out
+
     def _arrays(self, n: int) -> dict[str, np.ndarray]:
         return {"t": np.arange(n) * 0.0, "node": np.full((n, 3), np.nan), "ref": np.full((n, 3), np.nan),
                 "truth": np.full((n, 3), np.nan), "filter_ms": np.full(n, np.nan)}
@@ -387,6 +402,7 @@ class PilSession:
                         wait = min(wait, due)
                         break
                 frames, truth = host.step(k_next)
+                frames = self._fault_frames(k_next / host.rate_hz) + frames
                 for m in frames:
                     self.bus.send(m)
                 for m in frames:  # the reference gets exactly what the node gets
@@ -487,6 +503,7 @@ class PilSession:
         attitude_id = self._ids["PIL_Attitude"]
         for k in range(n):
             frames, truth = host.step(k)
+            frames = self._fault_frames(k / host.rate_hz) + frames  # the node's own clock then starts them
             if k % 10 == 0:
                 start += phase.correction()
             deadline = start + k * period

@@ -142,7 +142,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
                              timeout=args.timeout, window=args.window,
-                             max_rate=args.max_rate, mcu=args.mcu)
+                             max_rate=args.max_rate, mcu=args.mcu,
+                             faults=[f for group in args.faults for f in group])
         duration = args.duration if args.duration is not None else (source.duration or 60.0)
         steps = int(round(duration * 100.0))
         progress = None

@@ -16,7 +16,7 @@ import numpy as np
 
 from firmware_sim import argtypes, filters, mcu, simulation
 from firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
-                              make_board, make_source)
+                              fault_plan, make_board, make_source)
 from firmware_sim.config import Config
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from tools.canutils import BadInput
@@ -187,8 +187,11 @@ def main(args: argparse.Namespace) -> int:
         duration = end
     config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
     apply_settings(config, args.settings, args.config_file)
+    plan = fault_plan(args)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
-                                config=config, mcu=args.mcu, precision=args.precision)
+                                config=config, mcu=args.mcu, precision=args.precision, faults=plan)
+    for f in plan.faults:
+        print(f"vimu simulate: fault {f.describe()}", file=sys.stderr)
     progress = None
     bar = None
     cycles = int(round(duration / (node.scheduler.period_ns * 1e-9)))
