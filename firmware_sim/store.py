@@ -131,6 +131,25 @@ class NvStore:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
+        self._remove_stale_temporaries()
+
+    def _remove_stale_temporaries(self) -> None:
+        """Delete the temporary files of saves cut short (a node killed inside ``write_atomically``, before its
+        rename): with the lock held no other process writes this store, and the image itself is whole either way.
+        Without this, every kill -9 in the middle of a Save would leave one more file beside the store."""
+        prefix, suffix = f".{self.path.name}.", ".tmp"
+        try:
+            names = os.listdir(self.path.parent)
+        except OSError:
+            return
+        for name in names:
+            if name.startswith(prefix) and name.endswith(suffix):
+                try:
+                    (self.path.parent / name).unlink()
+                except OSError as exc:
+                    log.warning("cannot remove the stale temporary file %s: %s", name, exc)
+                else:
+                    log.info("removed %s, the temporary file of a save cut short", name)
 
     def release(self) -> None:
         if self._lock_fd is not None:

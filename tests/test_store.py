@@ -115,6 +115,24 @@ def test_kill_mid_write_never_loses_the_store(tmp_path: Path) -> None:
     assert not list(tmp_path.glob("*.corrupt-*"))
 
 
+def test_taking_the_store_removes_the_temporaries_of_saves_cut_short(tmp_path: Path) -> None:
+    """A kill inside write_atomically leaves its temporary file (tests/test_storm.py counts them): the next node to
+    take the store deletes it, and nothing else."""
+    store = NvStore(tmp_path / "ee.json")
+    store.save(Config())
+    stale = tmp_path / ".ee.json.k3x9_a1b.tmp"
+    stale.write_bytes(b'{"format": 1, "crc')
+    others = [tmp_path / ".other.json.abc.tmp", tmp_path / "ee.json.tmp", tmp_path / ".ee.json.notes"]
+    for p in others:
+        p.write_text("keep")
+    store.acquire()
+    try:
+        assert not stale.exists() and all(p.exists() for p in others)
+        assert store.load().status == "ok"
+    finally:
+        store.release()
+
+
 # --- one node, one EEPROM -----------------------------------------------------------------------------------------
 def test_the_default_store_is_the_nodes_own(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     from firmware_sim.store import default_path
