@@ -204,6 +204,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         source = make_source(args)
         board = make_board(args)
+        if args.config_file is not None:  # the file on its own, before the bus (its values are applied below)
+            from firmware_sim.configfile import read_export
+
+            read_export(args.config_file)
         choice = choose(args.interface, args.channel, args.bitrate)
         if args.config_store is not None:
             explicit = Path(args.config_store)

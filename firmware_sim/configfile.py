@@ -39,19 +39,29 @@ def tc_row(quantity: str, rng: Any, axis: str, coef: str, value: Any, where: str
     return q, r, a, c, v
 
 
+def _table(value: Any, key: str, path: Path) -> dict[str, Any]:
+    """``value``, the TOML table at ``key``; raises ConfigError naming the key when it is not a table
+    (``params = 5``)."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path}: {key} must be a table")
+    return value
+
+
 def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str, str], float]]:
     """An export file -> raw parameter values, coefficient rows and zero offsets; raises ConfigError naming what is
     wrong."""
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:  # TOML is UTF-8
+        raise ConfigError(f"{path}: not TOML: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not TOML: {exc}") from None
     if doc.get("format") != EXPORT_FORMAT:
         raise ConfigError(f"{path}: unknown export format {doc.get('format')!r} (expected {EXPORT_FORMAT})")
     raw: dict[str, int] = {}
-    for name, value in dict(doc.get("params", {})).items():
+    for name, value in _table(doc.get("params", {}), "params", path).items():
         if name not in params.BY_NAME:
             raise ConfigError(f"{path}: unknown parameter {name!r}")
         try:
@@ -59,7 +69,7 @@ def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
     zero: dict[tuple[str, str], float] = {}
-    for q, vec in dict(doc.get("zero", {})).items():
+    for q, vec in _table(doc.get("zero", {}), "zero", path).items():
         if q not in TC_QUANTITIES or not isinstance(vec, list) or len(vec) != len(TC_AXES):
             raise ConfigError(f"{path}: zero.{q} must be accel or gyro = [x, y, z]")
         for a, v in zip(TC_AXES, vec):
@@ -72,9 +82,9 @@ def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str
                 raise ConfigError(f"{path}: zero.{q}.{a} = {v!r} is outside +-{limit:g}")
             zero[(q, a)] = value
     rows: list[TcRow] = []
-    for q, ranges in dict(doc.get("tempcomp", {})).items():
-        for rng, axes in dict(ranges).items():
-            for axis, coefs in dict(axes).items():
+    for q, ranges in _table(doc.get("tempcomp", {}), "tempcomp", path).items():
+        for rng, axes in _table(ranges, f"tempcomp.{q}", path).items():
+            for axis, coefs in _table(axes, f"tempcomp.{q}.{rng}", path).items():
                 if not isinstance(coefs, list) or len(coefs) != len(TC_COEFS):
                     raise ConfigError(f"{path}: tempcomp.{q}.{rng}.{axis} must be [A, B, C, D]")
                 rows += [tc_row(q, rng, axis, c, v, f"{path} tempcomp.{q}.{rng}.{axis}")

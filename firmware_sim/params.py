@@ -115,6 +115,8 @@ class Param:
             raise ParamError(f"{self.name}: {value!r} is not a finite number")
         sig = self.dbc_signal
         raw_f = (float(value) - float(sig.offset)) / self.scale
+        if not math.isfinite(raw_f):  # 1e308 uT in 0.001 uT steps: beyond any range (and beyond round())
+            raise ParamError(f"{self.name}: {value:g} is outside {self.describe_range()}")
         raw = round(raw_f)
         if abs(raw - raw_f) > 1e-6 * max(1.0, abs(raw_f)):
             raise ParamError(f"{self.name}: {value:g} is not a multiple of the resolution "

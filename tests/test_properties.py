@@ -532,3 +532,271 @@ RESET = ("cmd", CODES["Reset"], 0, 0, bytes(5))
               RESET, ("write", params.get("rate"), 1.0, 0), ("cycles", 1)])
 def test_config_frames_answer_once_and_change_only_what_a_valid_unlocked_write_says(seq: list[tuple]) -> None:
     _run_sequence(seq)
+
+
+# ===================================================================================================================
+# The file readers of the tools: one line naming the file and exit 2, never a traceback
+# ===================================================================================================================
+def _cli(argv: list[str]) -> tuple[int, list[str]]:
+    """``vimu ARGV`` in this process: (exit code, the lines a user sees on stderr). Warnings and log records of
+    WARNING and above count as lines too: outside pytest they reach stderr (warnings' filters, logging's
+    last-resort handler), here pytest would catch them."""
+    from tools import cli
+
+    err, out = io.StringIO(), io.StringIO()
+    records: list[logging.LogRecord] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    handler = Collect(logging.WARNING)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    import warnings
+
+    try:
+        with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stderr(err), \
+                contextlib.redirect_stdout(out):
+            warnings.simplefilter("default")
+            rc = cli.main(argv)
+    finally:
+        root.removeHandler(handler)
+    lines = err.getvalue().splitlines()
+    lines += [f"warning: {w.message}" for w in caught if not issubclass(w.category, (DeprecationWarning,
+                                                                                       PendingDeprecationWarning,
+                                                                                       ResourceWarning))]
+    lines += [f"log: {r.getMessage()}" for r in records if not r.name.startswith("vimu")]
+    return rc, lines
+
+
+def _one_line_error(rc: int, lines: list[str], path: Path, ok: tuple[int, ...] = (0,)) -> None:
+    """Exit 2 with exactly one line, an error naming the file; or one of the exit codes ``ok`` of a file that is
+    still valid. Never a traceback."""
+    text = "\n".join(lines)
+    assert "Traceback" not in text, text
+    assert rc in ok + (2,), (rc, text)
+    if rc == 2:
+        assert len(lines) == 1, lines
+        assert "error" in lines[0] and str(path) in lines[0], lines
+
+
+def _mutations(valid: bytes) -> st.SearchStrategy[bytes]:
+    """Random bytes, the valid file cut anywhere, and the valid file with a few bytes replaced, inserted or
+    deleted (of its own bytes, of separators and digits, or anything)."""
+    def mutate(draw: Callable[[st.SearchStrategy[Any]], Any]) -> bytes:
+        data = bytearray(valid)
+        for _ in range(draw(st.integers(1, 4))):
+            pos = draw(st.integers(0, max(0, len(data) - 1)))
+            byte = draw(st.sampled_from(list(b",.;:=-+e\n\r\t \"'[]{}#0123456789nNaIi\x00\xff")) | st.integers(0, 255))
+            how = draw(st.sampled_from(["replace", "insert", "delete"]))
+            if how == "replace" and data:
+                data[pos] = byte
+            elif how == "insert":
+                data.insert(pos, byte)
+            elif data:
+                del data[pos]
+        return bytes(data)
+
+    return st.one_of(st.binary(max_size=300),
+                     st.integers(0, len(valid)).map(lambda n: valid[:n]),
+                     st.composite(lambda draw: mutate(draw))())
+
+
+# --- the telemetry CSV ---------------------------------------------------------------------------------------------
+def _valid_telemetry() -> bytes:
+    import numpy as np
+
+    from firmware_sim.scenarios.telemetry import write_telemetry
+
+    n = 6
+    t = np.arange(n) * 0.01
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "t.csv"
+        gps = [None, (1.0, 2.0, 0.0), None, None, (1.5, 2.0, 0.1), None]
+        write_telemetry(path, t, np.tile([0.0, 0.01, -1.0], (n, 1)), np.tile([0.1, -0.2, 0.3], (n, 1)),
+                        mag=np.tile([23.8, 1.5, 40.5], (n, 1)), gps=gps, temp=np.full(n, 24.5),
+                        truth_deg=np.zeros((n, 3)), speed=np.full(n, 3.0))
+        return path.read_bytes()
+
+
+VALID_TELEMETRY = _valid_telemetry()
+
+
+def _gz(data: bytes) -> bytes:
+    import gzip
+
+    return gzip.compress(data, mtime=0)
+
+
+@_settings(120)
+@given(blob=_mutations(VALID_TELEMETRY) | _mutations(_gz(VALID_TELEMETRY)), tool=st.sampled_from(["simulate", "run"]))
+@example(blob=VALID_TELEMETRY, tool="simulate")
+@example(blob=VALID_TELEMETRY, tool="run")
+def test_a_bad_telemetry_file_is_one_line_and_exit_2(blob: bytes, tool: str) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "rec.csv"
+        path.write_bytes(blob)
+        if tool == "simulate":
+            argv = ["simulate", "--filter", "cf", "--telemetry", str(path), "--out", str(Path(tmp) / "out.csv"), "--duration", "0.05"]
+        else:
+            argv = ["run", "-i", "virtual", "-c", f"props-{os.getpid()}", "--telemetry", str(path), "--virtual-time",
+                    "--duration", "0.05", "--config-store", str(Path(tmp) / "ee.json"), "--quiet"]
+        rc, lines = _cli(argv)
+        _one_line_error(rc, lines, path)
+        if blob == VALID_TELEMETRY:
+            assert rc == 0, lines
+
+
+# --- the trace files of vimu decode and vimu replay ----------------------------------------------------------------
+TRACE_SUFFIXES = (".trc", ".asc", ".blf", ".log", ".csv")
+
+
+def _valid_trace(suffix: str) -> bytes:
+    frames = [can.Message(timestamp=100.0 + 0.01 * k, arbitration_id=0x100 + k % 3, data=bytes([k, 1, 2, 3, 4, 5]),
+                          is_extended_id=False) for k in range(5)]
+    frames.append(can.Message(timestamp=100.06, arbitration_id=0x1ABCDE0, data=b"\x01", is_extended_id=True))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"t{suffix}"
+        with can.Logger(str(path)) as writer:
+            for m in frames:
+                writer.on_message_received(m)
+        return path.read_bytes()
+
+
+VALID_TRACES = {s: _valid_trace(s) for s in TRACE_SUFFIXES}
+
+
+@st.composite
+def trace_files(draw: Callable[[st.SearchStrategy[Any]], Any]) -> tuple[str, bytes]:
+    suffix = draw(st.sampled_from(TRACE_SUFFIXES))
+    return suffix, draw(_mutations(VALID_TRACES[suffix]))
+
+
+@pytest.fixture
+def no_send(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """vimu replay without its sending (what is tested is what it reads; a mutated timestamp would make it wait)."""
+    from tools import replay
+
+    sent: list[int] = []
+
+    def fake_replay(bus: can.BusABC, frames: Any, loop: bool = False, verbose: bool = False,
+                    counter: list[int] | None = None) -> int:
+        sent.append(len(frames))
+        return len(frames)
+
+    monkeypatch.setattr(replay, "replay", fake_replay)
+    return sent
+
+
+@_settings(250)
+@given(trace=trace_files(), tool=st.sampled_from(["decode", "replay"]))
+@example(trace=(".blf", VALID_TRACES[".blf"][:-7]), tool="decode")
+# python-can's TRC reader logged one line per line it could not parse, on stderr beside the error (fixed in load_log)
+@example(trace=(".trc", b""), tool="decode")
+@example(trace=(".trc", VALID_TRACES[".trc"] + b"garbage line\n"), tool="decode")
+@example(trace=(".trc", VALID_TRACES[".trc"] + b"garbage line\n"), tool="replay")
+def test_a_bad_trace_file_is_one_line_and_exit_2(no_send: list[int], trace: tuple[str, bytes], tool: str) -> None:
+    suffix, blob = trace
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / f"rec{suffix}"
+        path.write_bytes(blob)
+        if tool == "decode":
+            rc, lines = _cli(["decode", str(path)])
+            # decode reads what it can of a truncated file: one warning line naming it, exit 1
+            _one_line_error(rc, lines, path, ok=(0, 1))
+            if rc == 1:
+                assert len(lines) == 1 and "warning" in lines[0] and str(path) in lines[0], lines
+        else:
+            rc, lines = _cli(["replay", "-i", "virtual", "-c", f"props-{os.getpid()}", "--listen", "0", str(path)])
+            _one_line_error(rc, lines, path)
+        if blob == VALID_TRACES[suffix]:
+            assert rc == 0, lines
+
+
+@pytest.mark.parametrize("suffix", TRACE_SUFFIXES)
+def test_the_valid_traces_are_read(no_send: list[int], suffix: str, tmp_path: Path) -> None:
+    """The files the properties mutate are valid: decode and replay take them whole."""
+    path = tmp_path / f"rec{suffix}"
+    path.write_bytes(VALID_TRACES[suffix])
+    rc, lines = _cli(["decode", str(path)])
+    assert rc == 0 and not lines, lines
+    rc, lines = _cli(["replay", "-i", "virtual", "-c", f"props-{os.getpid()}", "--listen", "0", str(path)])
+    assert rc == 0 and no_send == [6], lines
+
+
+# --- the TOML configuration ----------------------------------------------------------------------------------------
+def _valid_toml() -> bytes:
+    from firmware_sim.config import Config
+    from tools.config import write_export
+
+    cfg = Config()
+    values = {p.name: cfg.raw[p.signal] for p in params.PARAMS}
+    tc = {(q, r, a, c): 0.0 for q in ("accel", "gyro") for r in TC_RANGES[q] for a in "xyz" for c in "ABCD"}
+    tc[("accel", 8, "x", "D")] = 0.0125
+    zero = {(q, a): 0.0 for q in ("accel", "gyro") for a in "xyz"}
+    zero[("gyro", "z")] = -0.25
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "c.toml"
+        write_export(path, values, tc, {"FwMajor": 1, "FwMinor": 0, "FwPatch": 0, "HwRevision": 1}, zero)
+        return path.read_bytes()
+
+
+VALID_TOML = _valid_toml()
+# structural mutations a byte flip rarely reaches: a table where a value belongs and the reverse, wrong types
+TOML_EDITS = st.sampled_from([
+    (b"[params]", b"params = 5\n[paramz]"), (b"[zero]", b"zero = 1\n[zerO]"), (b"[tempcomp.accel.2]", b"[tempcomp]"),
+    (b"accel = [", b"accel = [[], "), (b"rate = \"100Hz\"", b"rate = 1e400"), (b"rate = \"100Hz\"", b"rate = [1]"),
+    (b"mag-offset-x = \"0uT\"", b"mag-offset-x = \"1e308\""), (b"mag-offset-x = \"0uT\"", b"mag-offset-x = 1e308"),
+    (b"cf-alpha = \"0.98\"", b"cf-alpha = \"nan\""), (b"can-id = \"0x100\"", b"can-id = \"0x\""),
+    (b"format = 1", b"format = \"1\""), (b"[tempcomp.gyro.125]", b"[tempcomp.gyro.125.x.y]"),
+    (b"x = [", b"x = 1979-05-27T07:32:00Z\nw = ["), (b"[tempcomp.accel.8]", b"[tempcomp.accel]\n8 = 1\n[q]"),
+])
+
+
+@st.composite
+def toml_files(draw: Callable[[st.SearchStrategy[Any]], Any]) -> bytes:
+    if draw(st.booleans()):
+        return draw(_mutations(VALID_TOML))
+    old, new = draw(TOML_EDITS)
+    assert old in VALID_TOML, old
+    return VALID_TOML.replace(old, new, 1)
+
+
+@_settings(200)
+@given(blob=toml_files(), tool=st.sampled_from(["import", "run"]))
+# found: an OverflowError (Param.to_raw), a TypeError (a value where a table belongs) and a UnicodeDecodeError
+# (read_export), each printed as one line that did not name the file
+@example(blob=VALID_TOML.replace(b"mag-offset-x = \"0uT\"", b"mag-offset-x = \"1e308\""), tool="import")
+@example(blob=VALID_TOML.replace(b"[params]", b"params = 5\n[paramz]"), tool="import")
+@example(blob=VALID_TOML.replace(b"[tempcomp.accel.8]", b"[tempcomp.accel]\n8 = 1\n[q]"), tool="import")
+@example(blob=VALID_TOML.replace(b"format = 1", b"format = 1\n\xff = 1"), tool="import")
+# vimu run applied --config after it had printed the bus and the store: the error was the third line
+@example(blob=VALID_TOML.replace(b"[params]", b"params = 5\n[paramz]"), tool="run")
+@example(blob=VALID_TOML.replace(b"rate = \"100Hz\"", b"rate = \"500Hz\""), tool="run")
+def test_a_bad_configuration_file_is_one_line_and_exit_2(blob: bytes, tool: str) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "node.toml"
+        path.write_bytes(blob)
+        channel = f"props-{os.getpid()}"
+        if tool == "import":
+            # no node on this bus: a valid file is sent and not answered (exit 1)
+            rc, lines = _cli(["config", "import", str(path), "-i", "virtual", "-c", channel, "--timeout", "0.01"])
+            _one_line_error(rc, lines, path, ok=(1,))
+        else:
+            rc, lines = _cli(["run", "-i", "virtual", "-c", channel, "--config", str(path), "--virtual-time",
+                              "--duration", "0.03", "--config-store", str(Path(tmp) / "ee.json"), "--quiet"])
+            _one_line_error(rc, lines, path)
+
+
+@pytest.mark.parametrize("tool", ["import", "run"])
+def test_the_valid_configuration_file_is_accepted(tool: str, tmp_path: Path) -> None:
+    path = tmp_path / "node.toml"
+    path.write_bytes(VALID_TOML)
+    if tool == "import":
+        rc, lines = _cli(["config", "import", str(path), "-i", "virtual", "-c", "props-valid", "--timeout", "0.01"])
+        assert rc == 1 and "no response" in lines[-1], lines  # checked, sent, and no node to answer
+    else:
+        rc, lines = _cli(["run", "-i", "virtual", "-c", "props-valid", "--config", str(path), "--virtual-time",
+                          "--duration", "0.03", "--config-store", str(tmp_path / "ee.json"), "--quiet"])
+        assert rc == 0 and any("configuration in RAM over the stored one" in line for line in lines), lines

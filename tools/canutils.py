@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import locale
+import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -225,6 +226,40 @@ def _blf_checks(p: Path, reader: can.BLFReader) -> str | None:
     return None
 
 
+class _ReaderWarnings(logging.Handler):
+    """The warnings python-can's readers log while they read (a TRC line they cannot parse and skip, an ASC frame
+    whose DLC disagrees with its data, a BLF object of an unknown kind): held back from stderr, where logging's
+    last-resort handler would print one line per entry, and told as one problem of the file."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.records: list[logging.LogRecord] = []
+        self._logger = logging.getLogger("can")
+        self._propagate = True
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def __enter__(self) -> "_ReaderWarnings":
+        self._propagate = self._logger.propagate
+        self._logger.addHandler(self)
+        self._logger.propagate = False
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._logger.removeHandler(self)
+        self._logger.propagate = self._propagate
+
+    def problem(self) -> str | None:
+        """``damaged: python-can's reader skipped or changed N entries (the first: ...)``, None without warnings."""
+        if not self.records:
+            return None
+        first = " ".join(self.records[0].getMessage().split())
+        first = first if len(first) <= 80 else first[:77] + "..."
+        n = len(self.records)
+        return f"damaged: python-can's reader skipped or changed {n} {'entry' if n == 1 else 'entries'} ({first})"
+
+
 def load_log(path: str | Path) -> LogContents:
     """Every message of a log file, read with python-can's readers (format by suffix, ``.gz`` allowed), and
     whether the file is complete.
@@ -235,7 +270,9 @@ def load_log(path: str | Path) -> LogContents:
       :func:`_blf_checks`); python-can reads such a file partially without a word;
     * ``.asc .trc .log .csv``: the last line is cut off (it is left out), or an ASC file lacks its
       ``End TriggerBlock`` (see :func:`_text_checks`);
-    * ``.gz``: the compressed stream ends early.
+    * ``.gz``: the compressed stream ends early;
+    * any format: python-can's reader warned while it read (an entry it skipped or changed, e.g. a TRC line it
+      cannot parse: see :class:`_ReaderWarnings`); the messages are those it read, the warnings one problem.
 
     A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message; so is an
     incomplete file with no frame at all.
@@ -267,14 +304,17 @@ def load_log(path: str | Path) -> LogContents:
         raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file ({exc})") from exc
     messages: list[can.Message] = []
     error: Exception | None = None
+    skipped = _ReaderWarnings()
     try:
-        with reader:
+        with reader, skipped:
             for msg in reader:
                 messages.append(msg)
     except EOFError:  # gzip: "Compressed file ended before the end-of-stream marker was reached"
         problem = problem or "truncated: the compressed stream ends early"
     except Exception as exc:  # noqa: BLE001 - every reader has its own parse errors (BLFParseError, ValueError, ...)
         error = exc
+    if messages:  # with no frame at all the file is no log of this format (below)
+        problem = problem or skipped.problem()
     blf_problem = _blf_checks(p, reader) if isinstance(reader, can.BLFReader) and not gzipped else None
     problem = problem or blf_problem
     if error is not None and blf_problem is None:
