@@ -1,12 +1,15 @@
 """What the node does about each injected fault: its flags, its fallback, the estimate's deviation and its recovery.
 
-    python bench/bench_faults.py [--filter ekf-gps-mag] [--scenario ride] [--start 30] [--duration 10] [--json]
+    python bench/bench_faults.py [--filter ekf-gps-mag] [--scenario ride] [--starts 20,35,50,65] [--duration 10]
+                                 [--json]
 
 For every fault kind the same ride runs twice in virtual time, with the fault and without (the faults draw from a
 random stream of their own: the two runs differ by the fault alone), the node sending its frames to a sink. Per
 kind: the IMU_Health / IMU_Status / IMU_Angles / SIM_HostStatus flags seen while the fault acts, the share of cycles
 in fallback, the largest roll deviation from the fault-free run during the fault and after it, and the recovery:
-how long after the fault ends the roll stays within 1 deg of the fault-free run (for 1 s). Figures only.
+how long after the fault ends the roll stays within 1 deg of the fault-free run (for 1 s). The fault starts at each
+of ``--starts`` in turn (the ride is in another phase at each: a straight, a corner); the table gives the worst of
+them. Figures only.
 """
 from __future__ import annotations
 
@@ -99,36 +102,54 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--filter", default="ekf-gps-mag")
     p.add_argument("--scenario", default="ride")
-    p.add_argument("--start", type=float, default=30.0)
+    p.add_argument("--starts", type=lambda t: [float(v) for v in t.split(",")], default=[20.0, 35.0, 50.0, 65.0])
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--after", type=float, default=30.0, help="seconds run after the fault ends")
     p.add_argument("--kinds", nargs="*", default=list(KINDS))
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    total = args.start + args.duration + args.after
-    base = run(None, args.filter, args.scenario, args.start, args.duration, total)
-    rows = {}
-    for i, kind in enumerate(args.kinds, 1):
-        print(f"[{i}/{len(args.kinds)}] {kind}", file=sys.stderr, flush=True)
+    total = max(args.starts) + args.duration + args.after
+    rows: dict[str, dict[str, Any]] = {}
+    base_flags: set[str] = set()
+    jobs = [(kind, start) for kind in args.kinds for start in args.starts]
+    bases = {}
+    for start in args.starts:
+        bases[start] = run(None, args.filter, args.scenario, start, args.duration, total)
+        base_flags |= set(bases[start]["flags"])
+    for i, (kind, start) in enumerate(jobs, 1):
+        print(f"[{i}/{len(jobs)}] {kind} at {start:g} s", file=sys.stderr, flush=True)
         one_cycle = kind.endswith("-spike") or kind == "clock-stall"
-        end = args.start + (0.0 if one_cycle else args.duration)
-        rows[kind] = compare(base, run(kind, args.filter, args.scenario, args.start, args.duration, total),
-                             args.start, end)
-    base_flags = sorted(base["flags"])
+        end = start + (0.0 if one_cycle else args.duration)
+        r = compare(bases[start], run(kind, args.filter, args.scenario, start, args.duration, total), start, end)
+        if kind not in rows:
+            rows[kind] = {**r, "recoveries_s": [r["recovery_s"]]}
+            continue
+        w = rows[kind]
+        w["recoveries_s"].append(r["recovery_s"])
+        for key in ("dev_during_deg", "dev_after_deg", "fallback_share_during"):
+            w[key] = max(w[key], r[key])
+        w["recovery_s"] = None if None in w["recoveries_s"] else max(w["recoveries_s"])
+        for flag, t in r["flags"].items():
+            w["flags"][flag] = min(w["flags"].get(flag, t), t)
+        for c, v in r["counts"].items():
+            w["counts"][c] = max(w["counts"].get(c, 0), v)
+    base_flags = sorted(base_flags)
     if args.json:
-        print(json.dumps({"filter": args.filter, "scenario": args.scenario, "start_s": args.start,
+        print(json.dumps({"filter": args.filter, "scenario": args.scenario, "starts_s": args.starts,
                           "duration_s": args.duration, "flags_without_fault": base_flags, "kinds": rows}))
         return 0
-    print(f"{args.filter} on the {args.scenario}, fault at {args.start:g} s for {args.duration:g} s (spikes and the "
-          f"stall: one cycle); flags the fault-free run raises in the same window: {', '.join(base_flags) or 'none'}")
-    print("| fault | flags (first, s after the start) | fallback during | roll dev during / 5 s after (deg) | "
-          "recovery (s) |")
-    print("|---|---|---|---|---|")
+    print(f"{args.filter} on the {args.scenario}, the fault at {', '.join(f'{v:g}' for v in args.starts)} s in turn "
+          f"for {args.duration:g} s (spikes and the stall: one cycle), the worst of them; flags the fault-free run "
+          f"raises in the same windows: {', '.join(base_flags) or 'none'}")
+    print("| fault | flags (first, s after the start) | counters at the end | fallback during | roll dev during / "
+          "5 s after (deg) | recovery (s) |")
+    print("|---|---|---|---|---|---|")
     for kind, r in rows.items():
         flags = ", ".join(f"{k} {v:.2f}" for k, v in r["flags"].items() if k not in base_flags) or "-"
-        rec = "never" if r["recovery_s"] is None else f"{r['recovery_s']:.2f}"
-        print(f"| {kind} | {flags} | {100 * r['fallback_share_during']:.0f} % | {r['dev_during_deg']:.2f} / "
-              f"{r['dev_after_deg']:.2f} | {rec} |")
+        rec = f"> {args.after:g}" if r["recovery_s"] is None else f"{r['recovery_s']:.2f}"
+        counts = ", ".join(f"{k} {v}" for k, v in r["counts"].items() if v) or "-"
+        print(f"| {kind} | {flags} | {counts} | {100 * r['fallback_share_during']:.0f} % | {r['dev_during_deg']:.2f} "
+              f"/ {r['dev_after_deg']:.2f} | {rec} |")
     return 0
 
 

@@ -721,6 +721,9 @@ class Node:
             self.restarts_after_fault += 1
             if self.filter is not None:
                 self.filter.reset()
+            ekf = self._ekf()
+            if ekf is not None:  # on the road: level in motion (the centripetal and the braking accelerations)
+                ekf.start_in_motion()
             log.info("the gyro's rates are right again: the filter starts afresh")
 
     def _count_rx(self, inputs: CycleInputs) -> None:

@@ -169,8 +169,8 @@ def test_a_mag_disturbance_is_flagged_and_rejected() -> None:
 def test_wrong_rates_make_the_angles_invalid_and_the_filter_start_afresh(kind: str) -> None:
     """A gyro stuck (at the ride's rate when it stuck), at full scale, or unreadable: within 0.3 s the angles are
     flagged not valid (and GyroStuck / GyroSaturated / ErrSensorRead show which); once the rates are right again the
-    filter starts afresh, its angles valid again at once; on the ride the fresh start converges (from the level the
-    accelerometer suggests in a turn) over seconds."""
+    filter starts afresh (levelling in motion: the centripetal and braking accelerations taken out or waited for),
+    its angles valid again at once and on the truth within 2 s."""
     r = Run([Fault(kind, 20.0, 5.0)], filter_name="ekf-gps-mag").run(26.0)
     invalid = r.first("IMU_Angles", "AngleValid", 0, 19.0)
     assert invalid is not None and 20.0 <= invalid <= 20.35
@@ -183,7 +183,7 @@ def test_wrong_rates_make_the_angles_invalid_and_the_filter_start_afresh(kind: s
     res = simulation.run(r.node, 14.0)  # the estimate after the restart, against the truth
     assert res.true is not None
     err = np.abs(res.est[:, 0] - res.true[:, 0])
-    assert np.max(err[res.t > 36.0]) < 0.8 * np.max(err[res.t < 30.0])
+    assert np.max(err[res.t > 27.0]) < 2.0  # levelled in motion: the corner's lean, not upright
     if kind == "read-error":
         assert r.node.sensor_read_errors == 500  # one per cycle of 5 s, counted in IMU_Health
         counts = [v for _, v in r.signal("IMU_Health", "SensorReadErrors", 26.0)]

@@ -39,6 +39,7 @@ enters the velocity as ``dt C w_a``, so ``Q_vv = dt^2 sigma_a^2 C C^T = (dt sigm
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -224,6 +225,14 @@ def _quad3(m: list[list[Any]], y0: Any, y1: Any, y2: Any) -> Any:
             + y2 * (m[2][0] * y0 + m[2][1] * y1 + m[2][2] * y2))
 
 
+#: a start above this speed (m/s) levels on the accelerometer less the centripetal acceleration (eq. 2.1's omega x v)
+INIT_COMPENSATION_MIN_SPEED = 3.0
+#: the EKF levels on a sample whose (compensated) specific force is within this of 1 g, or after INIT_WAIT_MAX_S (s)
+INIT_ACCEL_TOLERANCE_G = 0.1
+INIT_WAIT_MAX_S = 3.0
+INIT_STEADY_S = 0.4
+INIT_STEADY_MS = 0.4
+
 @dataclass
 class EkfNoise:
     """Standard deviations, per sample at the loop rate (see the module docstring)."""
@@ -285,6 +294,9 @@ class Ekf(Filter):
         self.P = np.eye(self.n, dtype=self.dtype)
         self.initialised = False
         self._start = attitude
+        self._init_wait_since: float | None = None
+        self._init_speeds: deque[tuple[float, float]] = deque()
+        self._in_motion = False
         self.yaw_known = False
         self.last_correction_t: float | None = None
         #: the last accepted correction of each kind ("gps", "mag"): which directions the EKF can currently see
@@ -306,6 +318,36 @@ class Ekf(Filter):
         o = self._o
         nz = self.noise
         ax, ay, az = o.vec(s.accel_g)
+        # a start in motion (:meth:`start_in_motion`: the node's restart after a sensor fault): in a turn the
+        # accelerometer reads the centripetal acceleration omega x v besides gravity, and levelling on it would read
+        # the lean as upright; with the speed known (the wheel, else the fix) take it out first, v along body x
+        speed = s.speed_ms if s.speed_ms is not None else (
+            math.hypot(float(s.gps_vel[0]), float(s.gps_vel[1])) if s.gps_vel is not None else 0.0)
+        if self._in_motion and speed > INIT_COMPENSATION_MIN_SPEED:
+            _gx, gy, gz = (float(v) * DEG for v in s.gyro_dps)
+            ay, az = ay - o.f(gz * speed / G0), az + o.f(gy * speed / G0)
+        # braking or accelerating, the accelerometer reads more than gravity (0.85 g of braking levels to a 40 deg
+        # pitch, and the magnetometer's heading with it off by 90): wait for a sample that reads about 1 g and,
+        # once waiting, for a speed that has stayed within INIT_STEADY_MS for INIT_STEADY_S (the norm alone misses
+        # the end of a braking: 0.27 g along x is 1.035 g in all); at most INIT_WAIT_MAX_S (a board whose
+        # accelerometer is off by more would never start)
+        norm = math.sqrt(float(ax) ** 2 + float(ay) ** 2 + float(az) ** 2)
+        if self._start is None and self._in_motion:
+            waiting = self._init_wait_since is not None
+            steady = abs(norm - 1.0) <= INIT_ACCEL_TOLERANCE_G
+            if s.speed_ms is not None or s.gps_vel is not None:
+                self._init_speeds.append((s.t, speed))
+                while self._init_speeds and s.t - self._init_speeds[0][0] > INIT_STEADY_S:
+                    self._init_speeds.popleft()
+                if waiting:
+                    span = s.t - self._init_speeds[0][0]
+                    seen = [v for _, v in self._init_speeds]
+                    steady = steady and span >= 0.75 * INIT_STEADY_S and max(seen) - min(seen) <= INIT_STEADY_MS
+            if not steady:
+                if self._init_wait_since is None:
+                    self._init_wait_since = s.t
+                if s.t - self._init_wait_since < INIT_WAIT_MAX_S:
+                    return
         phi, theta = accel_angles(ax, ay, az, o=o)
         psi, yaw_sigma = o.zero, math.pi
         if self._start is not None:
@@ -328,7 +370,14 @@ class Ekf(Filter):
         diag += [nz.init_gyro_bias ** 2] * self.n_bg + [nz.init_accel_bias ** 2] * self.n_ba
         self.P = np.diag(np.array(diag, dtype=self.dtype))
         self.initialised = True
+        self._init_wait_since = None
         self.last_correction_t = s.t
+
+    def start_in_motion(self) -> None:
+        """The next start is in motion (the node's restart after its gyro's rates were wrong): the levelling takes
+        the centripetal acceleration out and waits for a steady speed and about 1 g (the start at power-up, at
+        rest, levels on the first sample, as the thesis' and the batch EKF's do)."""
+        self._in_motion = not self.initialised
 
     def mag_heading(self, m: np.ndarray, phi: Any, theta: Any) -> Any:
         """Tilt-compensated heading: the yaw that makes R(Theta) m_ref point along the measured field."""
