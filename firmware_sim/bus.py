@@ -131,8 +131,10 @@ def open_bus(choice: BusChoice, **extra: Any) -> can.BusABC:
         except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
             error = str(exc)
         if error is not None:
-            # the half-built bus lived in the exception's traceback, gone now: collect it while the filter is on
-            gc.collect()
+            # the half-built bus lived in the exception's traceback, gone now: collect it while the filter is on (the
+            # young generations only, where it is: a full collection takes a node's whole cycle on a slow CPU, and
+            # the link retries the open while the node runs)
+            gc.collect(1)
             raise BusSelectionError(f"cannot open the CAN bus {choice.describe()}: {error}")
     finally:
         can_log.removeFilter(quiet)

@@ -36,6 +36,14 @@ BACKOFF_MAX_S = 5.0
 DOWN_WAIT_MAX_S = 0.05
 
 UP, FAILING, DOWN = "up", "failing", "down"
+#: python-can's SocketCAN logs an error of its own for every bind that fails (the interface deleted); the link
+#: says it once ("lost") and retries quietly
+_PYTHON_CAN_OPEN_LOGGERS = ("can.interfaces.socketcan.socketcan",)
+
+
+class _QuietOpenFailure(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Could not access")
 
 
 class BusDownError(can.CanOperationError):
@@ -185,5 +193,13 @@ class Link(can.BusABC):
                 log.debug("shutting the failed bus down: %s", exc)
 
     def _open(self) -> None:
-        self._bus = self._opener(self.choice)
+        quiet = _QuietOpenFailure()
+        loggers = [logging.getLogger(name) for name in _PYTHON_CAN_OPEN_LOGGERS]
+        for lg in loggers:
+            lg.addFilter(quiet)
+        try:
+            self._bus = self._opener(self.choice)
+        finally:
+            for lg in loggers:
+                lg.removeFilter(quiet)
         self._apply_filters(self._filters)

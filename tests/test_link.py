@@ -216,3 +216,29 @@ def test_rx_fifo_overflow_is_counted_and_flagged() -> None:
     finally:
         tool.shutdown()
         bus.shutdown()
+
+
+def test_python_cans_own_error_for_each_failed_reopen_is_not_logged(caplog: pytest.LogCaptureFixture) -> None:
+    """python-can's SocketCAN logs "Could not access SocketCAN device" for every bind that fails (vcan0 deleted):
+    while the link retries, only its own "lost" line says so, once."""
+    iface = Interface()
+    socketcan_log = logging.getLogger("can.interfaces.socketcan.socketcan")
+
+    def opener(choice: BusChoice) -> can.BusABC:
+        if iface.state == "gone":
+            socketcan_log.error("Could not access SocketCAN device %s (%s)", choice.channel, "[Errno 19] No such device")
+        return iface.open(choice)
+
+    clock = VirtualClock()
+    link = Link(BusChoice("virtual", iface.channel), opener=opener, clock=lambda: clock.now_ns() * 1e-9)
+    node = _node_on(link, clock)
+    caplog.set_level(logging.INFO)
+    try:
+        node.run(duration_s=0.2)
+        iface.state, iface.generation = "gone", iface.generation + 1
+        node.run(duration_s=10.0)
+        assert link.link_state == "down"
+        assert not [r for r in caplog.records if "Could not access" in r.getMessage()]
+        assert len([r for r in caplog.records if "lost" in r.getMessage()]) == 1
+    finally:
+        link.shutdown()

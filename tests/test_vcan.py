@@ -83,12 +83,12 @@ class Candump:
     """``candump -L`` with kernel filters, logging to a file that is parsed incrementally, and only while a test
     waits for something: during a timing window the test just sleeps, so that it does not load the (slow) VM."""
 
-    def __init__(self, log: Path, filters: list[str]) -> None:
+    def __init__(self, log: Path, filters: list[str], options: tuple[str, ...] = ()) -> None:
         self._out = log.open("wb")
         self._in = log.open("rb")
         self._partial = b""
         self.frames: list[Frame] = []
-        self.proc = subprocess.Popen(["candump", "-L", ",".join([IFACE, *filters])], stdout=self._out,
+        self.proc = subprocess.Popen(["candump", "-L", *options, ",".join([IFACE, *filters])], stdout=self._out,
                                      stderr=subprocess.PIPE)
 
     def poll(self) -> list[Frame]:
@@ -241,8 +241,9 @@ def start(vcan0: str, tmp_path: Path) -> Iterator[StartFn]:
     """Start candump (with the given filters), then the node; return once candump logged the node's 0x100."""
     started: list[Candump | NodeProcess] = []
 
-    def _start(filters: list[str], args: tuple[str, ...] = ()) -> tuple[Candump, NodeProcess]:
-        dump = Candump(tmp_path / "candump.log", filters)
+    def _start(filters: list[str], args: tuple[str, ...] = (),
+               dump_options: tuple[str, ...] = ()) -> tuple[Candump, NodeProcess]:
+        dump = Candump(tmp_path / "candump.log", filters, dump_options)
         started.append(dump)
         node = NodeProcess(tmp_path, args)
         started.append(node)
@@ -513,3 +514,162 @@ def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     valid = [FRAMES_200.decode(can.Message(arbitration_id=0x202, data=f.data, is_extended_id=False))
              for f in ids_at(frames, 0x202)]
     assert sum(int(d.signals["AngleValid"]) for d in valid if d is not None) >= 0.95 * len(valid)
+
+
+# --- the interface goes away (issue 12, section 2) ---------------------------------------------------------------
+#: the outages: `ip link set vcan0 down` this long, `ip link del vcan0` this long before it is added again
+DOWN_S = 2.0
+GONE_S = 2.5
+#: the node sends again within this (the link's back-off is at most 5 s; the VM is slow)
+RESUME_TIMEOUT_S = 15.0
+#: the node's log lines about the bus or sending during one outage: one per change of state (failing, reopened or
+#: lost, back; the node's "send failed" and "sending again"), never one per frame
+MAX_OUTAGE_LINES = 6
+#: IMU_Accel frames after an outage that show the node sending again (a second of them at 10 ms is 100)
+MIN_RESUMED_FRAMES = 20
+HEALTH_ID = FRAMES.frame_id("IMU_Health")
+STATUS_ID = FRAMES.frame_id("IMU_Status")
+
+
+def ip_link(*args: str) -> None:
+    subprocess.run(["ip", "link", *args], check=True, timeout=RESPONSE_TIMEOUT_S, capture_output=True)
+
+
+def restore_vcan0() -> None:
+    """vcan0 as the VM boots with it (existing, up), whatever a test did to it: the later tests need it."""
+    if not Path("/sys/class/net", IFACE).exists():
+        subprocess.run(["ip", "link", "add", "dev", IFACE, "type", "vcan"], timeout=RESPONSE_TIMEOUT_S)
+    subprocess.run(["ip", "link", "set", IFACE, "up"], timeout=RESPONSE_TIMEOUT_S)
+
+
+@pytest.fixture
+def ip_admin(vcan0: str) -> Iterator[str]:
+    """The tests that take vcan0 down need `ip` and root (the VM has both); vcan0 is restored after them."""
+    problems = [] if shutil.which("ip") is not None else ["iproute2's ip is not on PATH"]
+    problems += [] if os.geteuid() == 0 else ["not root: cannot take vcan0 down"]
+    if problems:
+        (pytest.fail if os.environ.get("VIMU_VCAN_REQUIRED") == "1" else pytest.skip)("; ".join(problems))
+    try:
+        yield vcan0
+    finally:
+        restore_vcan0()
+
+
+def outage_lines(node: NodeProcess) -> list[str]:
+    """The node's log lines about the bus or sending (its start and stop lines, `vimu run: ...`, left out)."""
+    text = node.stderr_path.read_text(errors="replace")
+    return [ln for ln in text.splitlines() if not ln.startswith("vimu run:")
+            and re.search(r"\b(bus|send|sending|sent|SocketCAN)\b", ln, re.IGNORECASE)]
+
+
+def node_p50_ms(node: NodeProcess) -> float:
+    m = re.search(r"cycle p50 (\d+\.\d+) ms", node.final_status())
+    assert m is not None, node.output()
+    return float(m[1])
+
+
+def decoded(frames: list[Frame], can_id: int) -> list[tuple[float, dict[str, Any]]]:
+    out = []
+    for f in ids_at(frames, can_id):
+        d = FRAMES.decode(f.message())
+        assert d is not None, f
+        out.append((f.t, dict(d.signals)))
+    return out
+
+
+@pytest.mark.vcan
+def test_vcan0_down_for_2s_and_up_again_the_node_goes_on(start: StartFn, ip_admin: str) -> None:
+    """`ip link set vcan0 down`, 2 s, `up`: the node process lives on, its frames come again on vcan0 within a few
+    seconds, without a restart; it logs a few lines (one per change of state), not one per frame; after the
+    outage IMU_Health.TxFailCount counts the lost frames and IMU_Status.ErrSendFailed says 1, then 0 (held 1 s
+    after the last failure). candump -D keeps running through the outage."""
+    dump, node = start(["100:7FF", f"{STATUS_ID:03X}:7FF", f"{HEALTH_ID:03X}:7FF"], dump_options=("-D",))
+    time.sleep(1.0)
+    try:
+        ip_link("set", IFACE, "down")
+        t_down = time.time()
+        time.sleep(DOWN_S)
+    finally:
+        ip_link("set", IFACE, "up")
+    t_up = time.time()
+    node.assert_running()
+    first = dump.wait_for("IMU_Accel after vcan0 came up", lambda f: f.can_id == 0x100 and f.t > t_up,
+                          RESUME_TIMEOUT_S)
+    # ErrSendFailed 1 in the first status frames after the outage, then 0 (a second after the last failure)
+    seen: list[int] = []
+    deadline = time.monotonic() + RESUME_TIMEOUT_S
+    while not (1 in seen and seen[-1] == 0) and time.monotonic() < deadline:
+        for f in dump.poll():
+            if f.can_id == STATUS_ID and f.t > t_up:
+                d = FRAMES.decode(f.message())
+                assert d is not None
+                seen.append(int(d.signals["ErrSendFailed"]))
+        time.sleep(POLL_S)
+    time.sleep(0.5)  # an IMU_Health frame after the last status frame seen
+    frames = stop_both(dump, node)
+    lines = outage_lines(node)
+    print(f"vcan0 down {DOWN_S:g} s: first IMU_Accel {first.t - t_up:.2f} s after `up`; ErrSendFailed after it "
+          f"{seen}; the node's lines about it: {lines}; {node.final_status()}")
+
+    during = [f for f in frames if t_down + 0.05 < f.t < t_up]
+    assert not during, f"{len(during)} frames on vcan0 while it was down"
+    after = [f for f in ids_at(frames, 0x100) if f.t > t_up]
+    assert len(after) >= MIN_RESUMED_FRAMES, f"only {len(after)} IMU_Accel frames after the outage"
+    status = [s for t, s in decoded(frames, STATUS_ID) if t > t_up]
+    flags = [int(s["ErrSendFailed"]) for s in status]
+    assert 1 in flags and flags[-1] == 0 and flags.index(1) < len(flags) - 1 - flags[::-1].index(0), flags
+    before = [s for t, s in decoded(frames, HEALTH_ID) if t < t_down]
+    health = [s for t, s in decoded(frames, HEALTH_ID) if t > t_up]
+    assert before and int(before[-1]["TxFailCount"]) == 0, before[-1:]
+    assert health and int(health[-1]["TxFailCount"]) > 0, health[-1:]
+    assert 1 <= len(lines) <= MAX_OUTAGE_LINES, lines
+    assert node_p50_ms(node) == pytest.approx(PERIOD_S * 1e3, abs=PERIOD_TOL_S * 1e3), node.final_status()
+
+
+@pytest.mark.vcan
+def test_vcan0_deleted_and_added_again_the_node_reopens_it(start: StartFn, ip_admin: str, tmp_path: Path) -> None:
+    """`ip link del vcan0`, 2.5 s, `ip link add dev vcan0 type vcan; ip link set vcan0 up`: the node's socket died
+    with the interface; the link reopens the new vcan0 with its back-off, the node sends on it without a restart
+    and answers an Identify (cansend) there. candump's socket died too: a new one listens on the new vcan0."""
+    dump, node = start(["100:7FF"])
+    time.sleep(1.0)
+    try:
+        ip_link("del", IFACE)
+        t_gone = time.time()
+        time.sleep(GONE_S)
+        ip_link("add", "dev", IFACE, "type", "vcan")
+        ip_link("set", IFACE, "up")
+    finally:
+        restore_vcan0()
+    t_back = time.time()
+    try:
+        dump.proc.wait(STOP_TIMEOUT_S)  # candump exits when its interface goes away (its socket is dead anyway)
+    except subprocess.TimeoutExpired:
+        dump.proc.kill()
+        dump.proc.wait()
+    dump.poll()
+    old = dump.frames
+    assert [f for f in old if f.t < t_gone], "no frames before the interface was deleted"
+    node.assert_running()
+    dump2 = Candump(tmp_path / "candump2.log", ["0E5:7FF", "100:7FF", f"{HEALTH_ID:03X}:7FF"])
+    try:
+        first = dump2.wait_for("IMU_Accel on the new vcan0", lambda f: f.can_id == 0x100, RESUME_TIMEOUT_S)
+        cansend(request("Identify"))
+        answer = dump2.wait_for("answer to Identify", lambda f: config_response(f) is not None, RESPONSE_TIMEOUT_S)
+        time.sleep(AFTER_S + 0.3)
+    finally:
+        frames = stop_both(dump2, node)
+    lines = outage_lines(node)
+    print(f"vcan0 deleted for {GONE_S:g} s: first IMU_Accel on the new vcan0 {first.t - t_back:.2f} s after it was "
+          f"added; Identify answered; the node's lines about it: {lines}; {node.final_status()}")
+    ident = config_response(answer)
+    assert ident is not None and ident["Command"] == COMMANDS["Identify"], ident
+    assert ident["ErrorCode"] == ERROR_CODES["Ack"], ERROR_NAMES.get(ident["ErrorCode"])
+    assert len(config_responses(frames)) == 1, config_responses(frames)
+    # it goes on sending (how fast is the other tests' question: here the emulated CPU is shared with the test)
+    after = [f for f in ids_at(frames, 0x100) if answer.t < f.t <= answer.t + AFTER_S]
+    assert len(after) >= MIN_RESUMED_FRAMES, f"{len(after)} IMU_Accel in {AFTER_S} s after the Identify"
+    assert any("reopened" in ln or "back after" in ln for ln in lines), lines
+    assert 1 <= len(lines) <= MAX_OUTAGE_LINES, lines
+    health = [s for t, s in decoded(frames, HEALTH_ID)]
+    assert health and int(health[-1]["TxFailCount"]) > 0, health[-1:]
