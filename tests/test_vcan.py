@@ -611,7 +611,8 @@ def test_vcan0_down_for_2s_and_up_again_the_node_goes_on(start: StartFn, ip_admi
     print(f"vcan0 down {DOWN_S:g} s: first IMU_Accel {first.t - t_up:.2f} s after `up`; ErrSendFailed after it "
           f"{seen}; the node's lines about it: {lines}; {node.final_status()}")
 
-    during = [f for f in frames if t_down + 0.05 < f.t < t_up]
+    # nothing while it was down (a margin: candump, starved of the emulated CPU, may stamp what it read late)
+    during = [f for f in frames if t_down + 0.5 < f.t < t_up]
     assert not during, f"{len(during)} frames on vcan0 while it was down"
     after = [f for f in ids_at(frames, 0x100) if f.t > t_up]
     assert len(after) >= MIN_RESUMED_FRAMES, f"only {len(after)} IMU_Accel frames after the outage"
