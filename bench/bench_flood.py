@@ -24,6 +24,9 @@ the node's own final status line). RSS at the flood's start and end (memory flat
    process of its own (python-can socketcan, pre-built frames written to its socket), the client this process
    (python-can socketcan, kernel filters 0x0E5, 0x100, IMU_Health). RSS is the node process's. The kernel's receive
    filter drops the foreign IDs before the node sees them (as the board's CAN controller does).
+   ``--cangen``: the flood from can-utils' ``cangen`` instead (C; the emulated CPU cannot run a Python flooder at
+   9,000 frames/s beside the node): four generators of 2,000 frames/s on fixed foreign IDs, and on 0x0E5 a Get and an
+   unknown command at 500 frames/s each; bounded by ``-n``. The answers are counted by this process.
 
 Figures only, nothing asserted; exit 0 (2 when the node never started). Never on udp_multicast.
 """
@@ -94,9 +97,13 @@ class Client:
         self.timeouts = 0
         self.accel_ts: list[float] = []
         self.last_health: bytes | None = None
+        #: the node's answers to other requests than this client's (the flood's, with --cangen)
+        self.flood_answers = 0
 
     def other(self, m: can.Message) -> None:
-        if m.arbitration_id == ACCEL_ID:
+        if m.arbitration_id == CONFIG_ID and len(m.data) > 1 and m.data[1] & 1:
+            self.flood_answers += 1
+        elif m.arbitration_id == ACCEL_ID:
             self.accel_ts.append(m.timestamp)
         elif m.arbitration_id == HEALTH_ID:
             self.last_health = bytes(m.data)
@@ -206,6 +213,27 @@ def _vcan_flooder(seconds: float, rates: tuple[float, float], burst: int, burst_
     bus.shutdown()
 
 
+def _cangen(seconds: float, foreign_rate: float, config_rate: float) -> tuple[list[subprocess.Popen], FloodCounts]:
+    """The flood from can-utils' cangen processes, each bounded in count (-n) to ``seconds`` at its rate."""
+    procs: list[subprocess.Popen] = []
+    ids = [i for i in (0x321, 0x456, 0x5A5, 0x6E1) if i not in FRAMES.output_ids()]
+    get = FRAMES.encode("IMU_Config", {"Command": 0x12, "Response": 0, "Write": 0, "ErrorCode": 0},
+                        scaling=False, clamp=False).data.hex()
+    unknown = "c8" + "00" * 7  # command 200: no such command (NACK UnknownCommand)
+    jobs: list[tuple[str, str | None, float]] = [(f"{i:03X}", None, foreign_rate / len(ids)) for i in ids]
+    jobs += [("0E5", get, config_rate / 2), ("0E5", unknown, config_rate / 2)]
+    for can_id, data, rate in jobs:
+        if rate <= 0:
+            continue
+        argv = ["cangen", VCAN, "-I", can_id, "-L", "8", "-D", data or "r", "-g", f"{1000.0 / rate:.3f}",
+                "-n", str(int(rate * seconds))]
+        procs.append(subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    c = FloodCounts()
+    c.config = int(config_rate * seconds)
+    c.foreign = int(foreign_rate * seconds)
+    return procs, c
+
+
 def _tx_packets() -> int:
     return int(Path(f"/sys/class/net/{VCAN}/statistics/tx_packets").read_text())
 
@@ -241,10 +269,12 @@ def bench_vcan(args: argparse.Namespace) -> dict[str, Any] | None:
         time.sleep(args.warmup)
         ctx = mp.get_context("spawn")
         ready, out = ctx.Event(), ctx.Queue()
-        proc = ctx.Process(target=_vcan_flooder, args=(args.seconds, (args.foreign_rate, args.config_rate), args.burst,
-                                                       args.burst_every, args.seed, ready, out))
-        proc.start()
-        time.sleep(5.0)  # the flooder's interpreter starts (slowly, in the VM)
+        proc = None
+        if not args.cangen:
+            proc = ctx.Process(target=_vcan_flooder, args=(args.seconds, (args.foreign_rate, args.config_rate),
+                                                           args.burst, args.burst_every, args.seed, ready, out))
+            proc.start()
+            time.sleep(5.0)  # the flooder's interpreter starts (slowly, in the VM)
         client = Client(bus, args.client_every)
         for _ in range(100_000):  # what queued up meanwhile
             if bus.recv(0.0) is None:
@@ -253,13 +283,26 @@ def bench_vcan(args: argparse.Namespace) -> dict[str, Any] | None:
         rss = [(0.0, rss_kb(node.pid))]
         t0 = time.monotonic()
         ready.set()
+        gens, gen_counts = _cangen(args.seconds, args.foreign_rate, args.config_rate) if args.cangen else ([], None)
         # the client, with an RSS sample of the node every 10 s
         end = t0 + args.seconds
         while time.monotonic() < end:
             client.run(min(end, time.monotonic() + 10.0))
             rss.append((time.monotonic() - t0, rss_kb(node.pid)))
-        flood = out.get(timeout=60.0)
-        proc.join(30.0)
+        if proc is not None:
+            flood = out.get(timeout=60.0)
+            proc.join(30.0)
+        else:
+            for g in gens:
+                try:
+                    g.wait(30.0)
+                except subprocess.TimeoutExpired:
+                    g.kill()
+            assert gen_counts is not None
+            gen_counts.expected, gen_counts.answers = gen_counts.config, client.flood_answers
+            gen_counts.seconds = time.monotonic() - t0
+            gen_counts.kinds = {"get": gen_counts.config // 2, "unknown command": gen_counts.config // 2}
+            flood = vars(gen_counts) | {"from": "cangen (nominal counts: -n of each generator)"}
         tx = _tx_packets() - tx0
         elapsed = time.monotonic() - t0
         for _ in range(50):  # the IMU_Health frames after the flood
@@ -339,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=float, default=2.0, help="seconds the node runs before the flood")
     ap.add_argument("--guard", action="store_true",
                     help="virtual: the client's request never goes out into a burst (as tests/test_flood.py)")
+    ap.add_argument("--cangen", action="store_true", help="--vcan: the flood from can-utils' cangen processes")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="the figures as JSON on stdout")
     args = ap.parse_args(argv)

@@ -206,6 +206,23 @@ def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scena
 
 
 @pytest.mark.crossprocess
+def test_faults_in_a_lockstep_session_reach_the_node_and_the_reference_alike(vimu_pil: Any) -> None:
+    """``vimu pil --fault``: each fault goes to the node as a SIM_Fault frame before the step of its start, and to the
+    reference model the same way: both apply it from the same step (the node's answer stays the model's to the last
+    float32 bit), and it changes the run."""
+    from firmware_sim.faults import Fault
+
+    faults = [Fault("gyro-stuck", 2.0, 1.0, "x", 40.0), Fault("gps-outage", 3.0, 2.0)]
+    free = vimu_pil(scenario="ride", filter="ekf-gps").run(steps=600)
+    r = vimu_pil(scenario="ride", filter="ekf-gps", faults=faults).run(steps=600)
+    assert r.sent == r.answered == 600 and r.lost == 0
+    np.testing.assert_array_equal(r.node, r.ref.astype(np.float32).astype(float))
+    before, during = r.t < 2.0, (r.t > 2.2) & (r.t < 3.0)
+    np.testing.assert_array_equal(r.node[before], free.node[before])
+    assert np.max(np.abs(r.node[during, 0] - free.node[during, 0])) > 5.0
+
+
+@pytest.mark.crossprocess
 def test_lockstep_max_rate_holds_the_steps_back_and_changes_nothing_else(vimu_pil: Any) -> None:
     free = vimu_pil(scenario="sine", filter="ekf-gps").run(steps=300)
     capped = vimu_pil(scenario="sine", filter="ekf-gps", max_rate=400.0).run(steps=300)
