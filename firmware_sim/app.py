@@ -163,6 +163,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filter", choices=list(filters.CODES),
                         help="the filter to run (in RAM, over the stored one: as --set filter=NAME)")
     parser.add_argument("--quiet", action="store_true", help="no live status line")
+    parser.add_argument("--allow-duplicate", action="store_true",
+                        help="start even when another node is on the bus at this base ID or answers 0x0E5 (the "
+                             "check before the start listens 0.4 s; without this option: an error, exit 2)")
 
 
 def add_mcu_arguments(p: argparse.ArgumentParser) -> None:
@@ -286,6 +289,10 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         spin = None if args.spin_us is None else args.spin_us * 1000
         clock = VirtualClock() if args.virtual_time else RealClock(spin_ns=spin)
         node = build_node(args, clock, bus, store, source, board)
+        from firmware_sim import presence  # before the node sends anything: is another node on its IDs?
+
+        if not presence.at_start(PROG, bus, node, choice.interface, args.allow_duplicate):
+            return 2
         tty = sys.stderr.isatty()
         last = {"t": time.monotonic()}
 

@@ -95,7 +95,8 @@ class Node:
         if role not in ROLES:
             raise ValueError(f"role {role!r}; known: {', '.join(ROLES)}")
         #: board (sensors and filter, the thesis' single board), sensor (the IMU board sending its readings, no
-        #: filter) or estimator (the STM32G4 of section 3.6: the filter on the sensor board's frames)
+        #: filter) or estimator (the STM32G4 of section 3.6: the filter on the sensor board's frames; it does not
+        #: serve 0x0E5, the IMU board's configuration protocol)
         self.role = role
         self.remote = RemoteImu(sensor_base_id) if role == "estimator" else None
         self._input_late = False
@@ -641,7 +642,8 @@ class Node:
     def _install_rx_filters(self) -> None:
         self._rig_id = self.frames.frame_id(RIG_STATE_NAME) if self.hil else -1
         self._gps_id = self.frames.frame_id(GPS_VELOCITY_NAME) if isinstance(self.board.gps, BusGps) else -1
-        self._rx_ids = ({CONFIG_ID, PIN_ID, self.frames.wheel_id}
+        # the estimator (the STM32G4 demo board, another product) does not serve 0x0E5: --set/--config configure it
+        self._rx_ids = ({PIN_ID, self.frames.wheel_id} | ({CONFIG_ID} if self.role != "estimator" else set())
                         | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
                         | (set(self.remote.ids) if self.remote is not None else set())
                         | ({self._rig_id, self._gps_id} - {-1}))

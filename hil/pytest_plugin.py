@@ -130,7 +130,9 @@ class NodeHandle:
         end = time.monotonic() + NODE_START_TIMEOUT_S
         while time.monotonic() < end:
             text = self.log.read_text(errors="replace")
-            if "vimu run: configuration store" in text:
+            # the banner, then the check for another node on the bus (0.4 s): passed, or overridden
+            if "vimu run: configuration store" in text and ("vimu run: no other node seen on this bus" in text
+                                                            or "starting anyway (--allow-duplicate)" in text):
                 return
             if self.proc.poll() is not None:
                 raise RuntimeError(f"the vimu node exited ({self.proc.returncode}) at start:\n{text}")

@@ -45,11 +45,17 @@ def wait_for_line(path: Path, needle: str, proc: subprocess.Popen, timeout: floa
     raise AssertionError(f"no {needle!r} within {timeout} s: {path.read_text()}")
 
 
+#: what ``vimu run`` says once its check for another node on the bus passed (0.4 s after the banner): it runs
+READY = "vimu run: no other node seen on this bus"
+
+
 class NodeProcess:
     """``python -m firmware_sim`` on a group of its own; its stderr (the banner, the log) in a file beside the
-    store. Ready when the banner says which bus and store it uses."""
+    store. Ready when the banner says which bus and store it uses and the check for another node passed (``ready``:
+    the line to wait for)."""
 
-    def __init__(self, group: str, store: Path, *extra: str, log_dir: Path | None = None) -> None:
+    def __init__(self, group: str, store: Path, *extra: str, log_dir: Path | None = None,
+                 ready: str = READY) -> None:
         self.group = group
         env = {**os.environ, "PYTHONPATH": str(REPO)}
         self.log_path = (log_dir or store.parent.parent) / f"{store.parent.name}-{store.stem}.log"
@@ -60,6 +66,7 @@ class NodeProcess:
         assert self.proc.stdout is not None
         self.banner = wait_for_line(self.log_path, "vimu run: bus ", self.proc)
         wait_for_line(self.log_path, "vimu run: configuration store ", self.proc)
+        wait_for_line(self.log_path, ready, self.proc)
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
         if self.proc.poll() is None:

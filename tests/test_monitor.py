@@ -177,9 +177,9 @@ def test_cli_monitor_json_against_a_node(tmp_path: Path) -> None:
         [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store",
          str(tmp_path / "ee.json"), "--quiet"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=log, text=True)
     try:
-        from test_crossprocess import wait_for_line
+        from test_crossprocess import READY, wait_for_line
 
-        wait_for_line(tmp_path / "node.log", "vimu run: configuration store ", node)  # the banner: the node is up
+        wait_for_line(tmp_path / "node.log", READY, node)  # the banner and the check for another node: it runs
         r = _monitor("-i", "udp_multicast", "-c", group, "--duration", "2", "--json")
     finally:
         node.send_signal(signal.SIGKILL)

@@ -513,3 +513,35 @@ def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     valid = [FRAMES_200.decode(can.Message(arbitration_id=0x202, data=f.data, is_extended_id=False))
              for f in ids_at(frames, 0x202)]
     assert sum(int(d.signals["AngleValid"]) for d in valid if d is not None) >= 0.95 * len(valid)
+
+
+@pytest.mark.vcan
+def test_a_second_node_on_the_same_base_exits_2_on_vcan0(start: StartFn, tmp_path: Path) -> None:
+    """Two nodes at one base ID on a real SocketCAN bus: the second one's check at start sees the first (the sensor
+    board, which sends no angles), prints one error line and exits 2; candump sees its one Identify request and the
+    first node's answer, and no angle frame: it sent nothing else. (The first node's own probe at its start went
+    unanswered: no answer but the one.)"""
+    dump, first = start(["0E5:7FF", "100:7FF", "102:7FF"], ("--role", "sensor"))
+    (tmp_path / "second").mkdir()
+    second = NodeProcess(tmp_path / "second", ("--duration", "30"))
+    try:
+        rc = second.proc.wait(NODE_START_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        second.proc.kill()
+        second.proc.wait()
+        pytest.fail(f"the second node still runs after {NODE_START_TIMEOUT_S} s\n{second.output()}")
+    time.sleep(0.3)
+    frames = stop_both(dump, first)
+    lines = second.stderr_path.read_text(errors="replace").strip().splitlines()
+    print(lines[-1])
+    assert rc == 2, second.output()
+    assert "socketcan channel vcan0" in second.bus_line()
+    assert [ln for ln in lines if "error" in ln] == [lines[-1]], second.output()
+    assert lines[-1].startswith("vimu run: error: another node is on this bus at base 0x100"), lines[-1]
+    assert lines[-1].endswith("give this one its own: --set can-id=0x200, or --allow-duplicate"), lines[-1]
+    assert not ids_at(frames, 0x102), "the second node sent angles"
+    t_up = ids_at(frames, 0x100)[0].t  # the first node runs: before, candump logged its own probe's request
+    requests = [f for f in ids_at(frames, CONFIG_ID) if config_response(f) is None and f.t > t_up]
+    assert len(requests) == 1 and requests[0].data[0] == COMMANDS["Identify"], requests
+    answers = config_responses(frames)
+    assert [v["Command"] for _, v in answers] == [COMMANDS["Identify"]] and answers[0][0].t > requests[0].t

@@ -1,0 +1,298 @@
+"""Two nodes with the same base ID, or both answering 0x0E5, on one bus (issue 12, section 2): the second one's
+check at start (``firmware_sim.presence``) sees the first, and ``vimu run`` exits 2 before it sends anything but its
+Identify request, unless ``--allow-duplicate``. In-process on python-can's virtual bus (a node in a thread), then
+``python -m firmware_sim`` in processes of their own on a private udp_multicast group (hop_limit=0)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Iterator
+
+import can
+import pytest
+
+from firmware_sim import FIRMWARE_VERSION
+from firmware_sim.bus import choose, open_bus
+from firmware_sim.clock import Clock, RealClock
+from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.node import Node
+from firmware_sim.presence import LISTEN_S, at_start, identify_request, probe
+from firmware_sim.protocol import COMMANDS
+from firmware_sim.sensors.bmi160 import Bmi160Noise
+from test_crossprocess import REPO, NodeProcess, _group
+
+IDENTIFY = COMMANDS["Identify"]
+
+
+class Running:
+    """A node on the virtual bus ``channel``, in real time in a thread (as another board on the bus)."""
+
+    def __init__(self, channel: str, role: str = "board", base: int = 0x100) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.node = Node(RealClock(), port=self.bus, role=role, noise=Bmi160Noise.none())
+        self.node.config.set_raw("can-id", base)
+        self.node.apply_config()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self.node.run, kwargs={"should_stop": self._stop.is_set}, daemon=True)
+        self._thread.start()
+        end = time.monotonic() + 10
+        while self.node.frames_sent < 10 and time.monotonic() < end:  # it sends: its status frame too
+            time.sleep(0.01)
+        assert self.node.frames_sent >= 10
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(10)
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"presence-{uuid.uuid4().hex}"
+
+
+@pytest.fixture
+def spy(channel: str) -> Iterator[can.BusABC]:
+    with can.Bus(interface="virtual", channel=channel) as b:
+        yield b
+
+
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    for _ in range(100_000):
+        m = bus.recv(0.0)
+        if m is None:
+            break
+        out.append(m)
+    return out
+
+
+def test_a_node_at_the_same_base_is_found_with_its_identify_answer(channel: str, spy: can.BusABC) -> None:
+    first = Running(channel)
+    try:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            _drain(spy)
+            t0 = time.monotonic()
+            result = probe(bus, Frames(0x100))
+            took = time.monotonic() - t0
+    finally:
+        first.stop()
+    assert LISTEN_S <= took < LISTEN_S + 0.2 and result.listened_s == pytest.approx(LISTEN_S, abs=0.1)
+    seen = {c.frame_id: c for c in result.clashes}
+    # 0.4 s: about 40 data frames on each of 0x100-0x102, 4 status frames on 0x103 and 0x104 (the magnetometer's too)
+    assert set(seen) >= {0x100, 0x101, 0x102, 0x103, 0x104, 0x107, CONFIG_ID}, sorted(seen)
+    assert seen[0x100].count > 20 and 2 <= seen[0x103].count <= 6 and seen[0x103].name == "IMU_Status"
+    answer = seen[CONFIG_ID]
+    assert answer.count == 1 and answer.identify is not None
+    assert (answer.identify["FwMajor"], answer.identify["FwMinor"], answer.identify["FwPatch"]) == FIRMWARE_VERSION
+    assert answer.identify["HwRevision"] == 1  # host
+    assert "IMU_Status 0x103 seen" in result.summary() and "Identify answered: firmware 0.1.0 on host" in \
+        result.summary()
+    assert result.headline() == "another node is on this bus at base 0x100, answering 0x0E5"
+    # what the probe sent: one Identify request, nothing else (the rest on the bus is the first node's)
+    requests = [m for m in _drain(spy) if m.arbitration_id == CONFIG_ID and not m.data[1] & 0x01]
+    assert [bytes(m.data) for m in requests] == [bytes(identify_request(Frames()).data)]
+    assert requests[0].data[0] == IDENTIFY
+
+
+def test_a_node_at_another_base_is_found_only_as_a_0x0e5_answerer(channel: str) -> None:
+    first = Running(channel)
+    try:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            answered = probe(bus, Frames(0x200))
+            quiet = probe(bus, Frames(0x200), identify=False)  # the estimator's probe: its own IDs only
+    finally:
+        first.stop()
+    assert [c.frame_id for c in answered.clashes] == [CONFIG_ID] and not answered.same_base
+    assert answered.headline() == "another node on this bus answers 0x0E5"
+    assert quiet.clashes == [] and not quiet.identify_sent
+    assert quiet.summary() == "nothing on 0x200-0x207 in 0.4 s"
+
+
+def test_the_estimator_does_not_answer_0x0e5(channel: str, spy: can.BusABC) -> None:
+    estimator = Running(channel, role="estimator", base=0x200)
+    try:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            other = probe(bus, Frames(0x300))
+            same = probe(bus, Frames(0x200))
+            _drain(spy)
+            # a request straight to it: no answer within 0.3 s (30 of its cycles)
+            bus.send(identify_request(Frames()))
+            time.sleep(0.3)
+            answers = [m for m in _drain(spy) if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
+    finally:
+        estimator.stop()
+    assert other.clashes == [] and other.identify_sent
+    assert other.summary() == "nothing on 0x300-0x307, no answer to Identify on 0x0E5 in 0.4 s"
+    # idle without a sensor board, the estimator still sends its status frames at its base
+    assert {c.frame_id for c in same.clashes} >= {0x203, 0x204} and same.config_answers is None
+    assert answers == [] and estimator.node.server.requests == 0
+
+
+def test_our_own_request_handed_back_is_not_anyone_elses(channel: str) -> None:
+    """A bus that hands the sender its frames back (here a virtual one with receive_own_messages; udp_multicast
+    always does, the cross-process tests below cover it): the probe's Identify request is neither a clash nor held
+    for the node; the same request from another bus after it is someone else's, held (the node answers it once it
+    runs)."""
+    with can.Bus(interface="virtual", channel=channel, receive_own_messages=True) as bus, \
+            can.Bus(interface="virtual", channel=channel) as other:
+        timer = threading.Timer(0.1, lambda: other.send(identify_request(Frames())))
+        timer.start()
+        result = probe(bus, Frames(0x100), listen_s=0.3)
+        timer.join()
+    assert result.clashes == [] and result.identify_sent
+    assert [bytes(m.data) for m in result.held] == [bytes(identify_request(Frames()).data)]
+
+
+class _Starting:
+    def __init__(self, base: int = 0x100, role: str = "board") -> None:
+        self.frames = Frames(base)
+        self.role = role
+        self.clock: Clock = RealClock()
+        self.t0_ns = 0
+        self.injected: list[can.Message] = []
+
+    def inject(self, msg: can.Message) -> None:
+        self.injected.append(msg)
+
+
+def test_at_start_refuses_with_one_line_and_allows_a_duplicate_when_told(channel: str,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    first = Running(channel)
+    try:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            refused = at_start("vimu run", bus, _Starting(), "socketcan")
+            err = capsys.readouterr().err
+            allowed = _Starting()
+            assert at_start("vimu run", bus, allowed, "socketcan", allow_duplicate=True)
+            warn = capsys.readouterr().err
+            assert at_start("vimu run", bus, _Starting(0x300, "estimator"), "socketcan")
+            alone = capsys.readouterr().err
+            skipped = _Starting()
+            assert at_start("vimu run", bus, skipped, "virtual") and capsys.readouterr().err == ""
+    finally:
+        first.stop()
+    assert not refused
+    assert err.count("\n") == 1 and err.startswith("vimu run: error: another node is on this bus at base 0x100, "
+                                                  "answering 0x0E5 (IMU_Status 0x103 seen ")
+    assert err.rstrip().endswith("in 0.4 s); give this one its own: --set can-id=0x200, or --allow-duplicate"), err
+    assert warn.startswith("vimu run: warning: another node is on this bus at base 0x100") and \
+        warn.rstrip().endswith("starting anyway (--allow-duplicate)") and allowed.t0_ns > 0
+    assert alone == "vimu run: no other node seen on this bus: nothing on 0x300-0x307 in 0.4 s\n"
+    assert skipped.t0_ns == 0  # the virtual bus: not probed (vimu run is alone on it in its process)
+
+
+def test_a_request_that_came_during_the_probe_is_answered_once_the_node_runs(channel: str, spy: can.BusABC,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """A client's request in the window is held for the node: every request still gets its answer."""
+    with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as client:
+        node = Node(RealClock(), port=bus, noise=Bmi160Noise.none())
+        timer = threading.Timer(0.1, lambda: client.send(identify_request(Frames())))
+        timer.start()
+        assert at_start("vimu run", bus, node, "socketcan")
+        timer.join()
+        assert capsys.readouterr().err.startswith("vimu run: no other node seen on this bus")
+        before = [m for m in _drain(client) if m.arbitration_id == CONFIG_ID]
+        node.run(cycles=2)
+        after = [m for m in _drain(client) if m.arbitration_id == CONFIG_ID]
+    assert [m.data[1] & 0x01 for m in before] == [0]  # the probe's own request (a node answers nothing yet)
+    assert len(after) == 1 and after[0].data[0] == IDENTIFY and after[0].data[1] & 0x01
+    assert node.server.requests == 1
+
+
+# --- python -m firmware_sim in processes of their own -----------------------------------------------------------
+class Group:
+    """A private udp_multicast group (hop_limit=0) and a bus on it, to watch what the nodes send."""
+
+    def __init__(self) -> None:
+        self.name = _group()
+        self.bus = open_bus(choose("udp_multicast", self.name))
+
+
+@pytest.fixture
+def group() -> Iterator[Group]:
+    g = Group()
+    yield g
+    g.bus.shutdown()
+
+
+def _second(group: Group, store: Path, *extra: str, duration: str = "1"
+            ) -> tuple[subprocess.CompletedProcess[str], list[can.Message]]:
+    """``python -m firmware_sim`` on the group (``--duration``), and the frames on the bus while it ran."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    bus = group.bus
+    argv = [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group.name,
+            "--config-store", str(store), "--quiet", "--duration", duration, *extra]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    _drain(bus)
+    frames = []
+    end = time.monotonic() + 60
+    while proc.poll() is None and time.monotonic() < end:
+        m = bus.recv(0.02)
+        if m is not None:
+            frames.append(m)
+    out, err = proc.communicate(timeout=10)
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err), frames + _drain(bus)
+
+
+def _first(group: Group, tmp_path: Path, name: str, *extra: str) -> NodeProcess:
+    (tmp_path / name).mkdir()
+    return NodeProcess(group.name, tmp_path / name / "ee.json", *extra, log_dir=tmp_path)
+
+
+@pytest.mark.crossprocess
+def test_a_second_node_on_the_same_base_exits_2_and_sends_nothing_but_the_probe(group: Group, tmp_path: Path) -> None:
+    """The first node is the sensor board (no angle frames): an IMU_Angles on 0x102 could only be the second's."""
+    first = _first(group, tmp_path, "a", "--role", "sensor")
+    try:
+        same, frames = _second(group, tmp_path / "b.json", duration="5")
+        # another base, but a board: it serves 0x0E5 as the first one does
+        other, _ = _second(group, tmp_path / "c.json", "--set", "can-id=0x200", duration="5")
+        assert first.proc.poll() is None
+    finally:
+        first.stop()
+    assert same.returncode == 2 and same.stdout == "", same.stderr
+    lines = same.stderr.strip().splitlines()
+    assert [ln for ln in lines if "error" in ln] == [lines[-1]] and lines[-1].startswith(
+        "vimu run: error: another node is on this bus at base 0x100, answering 0x0E5 (IMU_Status 0x103 seen "), lines
+    assert "Identify answered: firmware 0.1.0 on host; in 0.4 s); give this one its own: --set can-id=0x200, " \
+           "or --allow-duplicate" in lines[-1]
+    assert not [m for m in frames if m.arbitration_id == 0x102], "the second node sent angles"
+    assert len([m for m in frames if m.arbitration_id == 0x100]) > 20  # the first one's, meanwhile
+    requests = [m for m in frames if m.arbitration_id == CONFIG_ID and not m.data[1] & 0x01]
+    assert len(requests) == 1 and requests[0].data[0] == IDENTIFY
+    assert other.returncode == 2, other.stderr
+    assert other.stderr.strip().splitlines()[-1].startswith(
+        "vimu run: error: another node on this bus answers 0x0E5 (Identify answered: firmware 0.1.0 on host; in ")
+
+
+@pytest.mark.crossprocess
+def test_allow_duplicate_starts_anyway_and_the_estimator_at_its_own_base_starts(group: Group, tmp_path: Path) -> None:
+    first = _first(group, tmp_path, "a", "--role", "sensor")
+    try:
+        dup, frames = _second(group, tmp_path / "b.json", "--allow-duplicate")
+        estimator, est_frames = _second(group, tmp_path / "c.json", "--role", "estimator", "--set", "can-id=0x200")
+        # the sensor board started after the estimator: the estimator does not answer its Identify
+        late = _first(group, tmp_path, "d", "--role", "estimator", "--set", "can-id=0x200")
+        first.stop()
+        sensor, sensor_frames = _second(group, tmp_path / "e.json", "--role", "sensor")
+        assert late.stop() == 0
+    finally:
+        first.stop()
+    assert dup.returncode == 0, dup.stderr
+    assert "vimu run: warning: another node is on this bus at base 0x100" in dup.stderr
+    assert "starting anyway (--allow-duplicate)" in dup.stderr and "stopped after" in dup.stderr
+    assert len([m for m in frames if m.arbitration_id == 0x102]) > 50, "no angles from the duplicate board"
+    assert estimator.returncode == 0, estimator.stderr
+    assert "vimu run: no other node seen on this bus: nothing on 0x200-0x207 in 0.4 s\n" in estimator.stderr
+    assert len([m for m in est_frames if m.arbitration_id == 0x202]) > 50, "no angles from the estimator"
+    assert sensor.returncode == 0, sensor.stderr
+    assert "no other node seen on this bus: nothing on 0x100-0x107, no answer to Identify on 0x0E5" in sensor.stderr
+    # its own request, handed back by udp_multicast, was not held for it to answer: no answer on 0x0E5 at all
+    assert not [m for m in sensor_frames if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
+    assert len([m for m in sensor_frames if m.arbitration_id == CONFIG_ID]) == 1
