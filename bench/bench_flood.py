@@ -56,6 +56,7 @@ import can  # noqa: E402
 from firmware_sim.clock import RealClock  # noqa: E402
 from firmware_sim.frames import CONFIG_ID, Frames  # noqa: E402
 from firmware_sim.node import RX_FIFO_DEPTH, Node  # noqa: E402
+from firmware_sim.protocol import COMMANDS, filler_values  # noqa: E402
 from hil.flood import FloodCounts, collect_answers, percentile, run_flood, timed_request  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -217,8 +218,9 @@ def _cangen(seconds: float, foreign_rate: float, config_rate: float) -> tuple[li
     """The flood from can-utils' cangen processes, each bounded in count (-n) to ``seconds`` at its rate."""
     procs: list[subprocess.Popen] = []
     ids = [i for i in (0x321, 0x456, 0x5A5, 0x6E1) if i not in FRAMES.output_ids()]
-    get = FRAMES.encode("IMU_Config", {"Command": 0x12, "Response": 0, "Write": 0, "ErrorCode": 0},
-                        scaling=False, clamp=False).data.hex()
+    code = COMMANDS["AccelRange"]
+    get = FRAMES.encode("IMU_Config", {"Command": code, "Response": 0, "Write": 0, "ErrorCode": 0,
+                                       **filler_values(code)}, scaling=False).data.hex()
     unknown = "c8" + "00" * 7  # command 200: no such command (NACK UnknownCommand)
     jobs: list[tuple[str, str | None, float]] = [(f"{i:03X}", None, foreign_rate / len(ids)) for i in ids]
     jobs += [("0E5", get, config_rate / 2), ("0E5", unknown, config_rate / 2)]

@@ -375,8 +375,9 @@ class FaultPlan:
 
 
 def from_frame(values: dict[str, Any], now_s: float) -> Fault | None:
-    """The fault a ``SIM_Fault`` frame injects (raw signal values), starting at ``now_s``; None for a clear.
-    ConfigError when the frame names no kind or a target the kind does not take."""
+    """The fault a ``SIM_Fault`` frame injects (raw signal values), starting at ``now_s``; None for a clear. A value
+    of NaN (or 0, but for a stuck sensor) is the kind's default, so that ``vimu send SIM_Fault FaultKind=clock-stall``
+    works as written. ConfigError when the frame names no kind or a target the kind does not take."""
     if int(values["FaultAction"]) == 1:
         return None
     code = int(values["FaultKind"])
@@ -385,8 +386,10 @@ def from_frame(values: dict[str, Any], now_s: float) -> Fault | None:
     target = TARGET_BY_CODE.get(int(values["FaultTarget"]))
     if target is None:
         raise ConfigError(f"SIM_Fault: unknown target {int(values['FaultTarget'])}")
-    value = float(values["FaultValue"])
+    value: float | None = float(values["FaultValue"])
     kind = KIND_BY_CODE[code]
-    if target == "all" and "all" not in KINDS[kind][1]:
-        target = ""
-    return Fault(kind, now_s, int(values["FaultDuration"]) * 0.01, target, None if math.isnan(value) else value)
+    # NaN, or 0 for a kind whose value 0 would do nothing (or is no value: a stall, a noise factor, a sign), is the
+    # kind's default; a sensor stuck at 0 is one
+    if value is not None and (math.isnan(value) or value == 0.0 and KINDS[kind][3] is not None):
+        value = None
+    return Fault(kind, now_s, int(values["FaultDuration"]) * 0.01, target, value)

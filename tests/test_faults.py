@@ -325,3 +325,26 @@ def test_faults_leave_the_stored_configuration_alone(tmp_path: Path) -> None:
     node.run(duration_s=3.0)
     assert store.path.read_bytes() == before and store.load().config.raw["OutputRate"] == 50
     assert node.faults.counters.started == len(KINDS) and not node.faults.active
+
+
+def test_a_sim_fault_value_of_nan_or_0_is_the_kinds_default_but_a_sensor_stuck_at_0() -> None:
+    from firmware_sim.faults import from_frame
+
+    def frame(kind: str, value: float, target: int = 0) -> dict[str, Any]:
+        return {"FaultKind": KINDS[kind][0], "FaultTarget": target, "FaultAction": 0, "FaultDuration": 250,
+                "FaultValue": value}
+
+    stall = from_frame(frame("clock-stall", 0.0), 3.0)
+    assert stall is not None and stall.value == KINDS["clock-stall"][3] and stall.start_s == 3.0
+    assert stall.duration_s == pytest.approx(2.5)
+    degraded = from_frame(frame("gps-degraded", math.nan), 0.0)
+    assert degraded is not None and degraded.value == KINDS["gps-degraded"][3]
+    stuck = from_frame(frame("gyro-stuck", 0.0, 3), 0.0)
+    assert stuck is not None and stuck.value == 0.0 and stuck.target == "z"
+    held = from_frame(frame("gyro-stuck", math.nan), 0.0)
+    assert held is not None and held.value is None  # stuck at its reading when the fault began
+    assert from_frame({**frame("tx-fail", 0.0), "FaultAction": 1}, 0.0) is None
+    with pytest.raises(ConfigError, match="unknown fault kind"):
+        from_frame({**frame("tx-fail", 0.0), "FaultKind": 99}, 0.0)
+    with pytest.raises(ConfigError, match="target"):
+        from_frame(frame("read-error", 0.0, 1), 0.0)
