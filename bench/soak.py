@@ -410,7 +410,9 @@ class Prober:
     ``now()``'s (the frames' timebase)."""
 
     def __init__(self, client: ConfigClient, monitor: Monitor, now: Callable[[], float], end_t: float,
-                 get_every_s: float, lock_every_s: float, first_lock_s: float, expect: dict[str, float]) -> None:
+                 get_every_s: float, lock_every_s: float, first_lock_s: float, expect: dict[str, float],
+                 tolerance_s: float = LOCK_TOLERANCE_S) -> None:
+        self.tolerance_s = tolerance_s
         self.client, self.monitor, self.now, self.end_t = client, monitor, now, end_t
         self.get_every_s, self.lock_every_s, self.first_lock_s = get_every_s, lock_every_s, first_lock_s
         #: the schedule starts with the node's first frame (its first cycle may wait for compiled kernels to load)
@@ -488,7 +490,7 @@ class Prober:
             problems.append("ConfigUnlocked did not go to 1 once after the unlock")
         if not fell:
             problems.append("ConfigUnlocked did not go back to 0")
-        elif abs(measured - timeout) > LOCK_TOLERANCE_S:
+        elif abs(measured - timeout) > self.tolerance_s:
             problems.append(f"locked after {measured:.3f} s, expected {timeout:g} s")
         refused = ""
         try:  # a write without unlocking, of the value it has: refused while locked (harmless if not)
@@ -605,7 +607,8 @@ def _summary(mode: str, duration_s: float, watch: NodeWatch, monitor: Monitor, p
 
 def run_virtual(hours: float = 24.0, scenario: str = "ride", seed: int = 0, get_every_s: float = 60.0,
                 lock_every_s: float = 1800.0, first_lock_s: float = 60.0, rss_every_s: float = 300.0,
-                finite_every: int = 100, progress: bool = False) -> dict[str, Any]:
+                finite_every: int = 100, progress: bool = False,
+                lock_tolerance_s: float = LOCK_TOLERANCE_S) -> dict[str, Any]:
     """``hours`` of virtual time; the client's steps and the RSS samples between chunks of one virtual second."""
     duration_s = hours * 3600.0
     clock = VirtualClock()
@@ -627,16 +630,16 @@ def run_virtual(hours: float = 24.0, scenario: str = "ride", seed: int = 0, get_
     client = ConfigClient(vbus)  # type: ignore[arg-type]
     end_t = clock.now_ns() * 1e-9 + duration_s
     prober = Prober(client, monitor, lambda: clock.now_ns() * 1e-9, end_t, get_every_s, lock_every_s,
-                    first_lock_s, _expect(node))
+                    first_lock_s, _expect(node), lock_tolerance_s)
     rss = RssTrack(duration_s, rss_every_s)
     period = node.scheduler.period_ns
     chunk = max(1, round(1e9 / period))  # one virtual second
-    end_ns = clock.now_ns() + int(round(duration_s * 1e9))
+    total = int(round(duration_s * 1e9 / period))  # cycles: one at 0, the last a period before the end
     t_start = clock.now_ns()
     wall0 = time.perf_counter()
     next_progress = wall0
     for _ in range(int(duration_s) + 10):  # bounded: one chunk per virtual second (the client's cycles count too)
-        left = (end_ns - clock.now_ns()) // period
+        left = total - watch.cycles
         if left <= 0:
             break
         node.run(cycles=min(chunk, left))
@@ -651,7 +654,8 @@ def run_virtual(hours: float = 24.0, scenario: str = "ride", seed: int = 0, get_
     if progress:
         sys.stderr.write("\n")
     watch.check_finite()
-    rss.maybe(math.inf)
+    rss.next_s = 0.0  # one sample at the end
+    rss.maybe((clock.now_ns() - t_start) * 1e-9)
     wall = time.perf_counter() - wall0
     return _summary("virtual", duration_s, watch, monitor, prober, rss, node, wall,
                     {"scenario": scenario, "seed": seed, "cycles_per_s": watch.cycles / max(wall, 1e-9)})
@@ -659,7 +663,8 @@ def run_virtual(hours: float = 24.0, scenario: str = "ride", seed: int = 0, get_
 
 def run_real(hours: float = 1.0, scenario: str = "ride", seed: int = 0, get_every_s: float = 10.0,
              lock_every_s: float = 300.0, first_lock_s: float = 5.0, rss_every_s: float = 30.0,
-             finite_every: int = 100, progress: bool = False, channel: str = REAL_CHANNEL) -> dict[str, Any]:
+             finite_every: int = 100, progress: bool = False, channel: str = REAL_CHANNEL,
+             lock_tolerance_s: float = LOCK_TOLERANCE_S) -> dict[str, Any]:
     """``hours`` of wall-clock time: the node in one thread, the client in another, on the virtual bus."""
     duration_s = hours * 3600.0
     stop = threading.Event()
@@ -674,7 +679,7 @@ def run_real(hours: float = 1.0, scenario: str = "ride", seed: int = 0, get_ever
         client = ConfigClient(tee)  # type: ignore[arg-type]
         t_begin = time.time()
         prober = Prober(client, monitor, time.time, t_begin + duration_s, get_every_s, lock_every_s, first_lock_s,
-                        _expect(node))
+                        _expect(node), lock_tolerance_s)
         node_done = threading.Event()
 
         def node_main() -> None:
@@ -727,6 +732,7 @@ def run_real(hours: float = 1.0, scenario: str = "ride", seed: int = 0, get_ever
                           f"p50 {watch.periods.quantile_us(0.5):.1f} us  late p99 "
                           f"{watch.lateness.quantile_us(0.99):.0f} us  RSS {rss_kb() / 1024:.1f} MB  "
                           f"lock {prober.lock_ok}/{prober.lock_checks}")
+        rss.next_s = 0.0  # one sample at the end
         rss.maybe(time.perf_counter() - wall0)
         stop.set()
         node_thread.join(10.0)
