@@ -221,7 +221,8 @@ class NodeWatch:
 
 def _filters_of(f: Any) -> list[Any]:
     """``f`` and the filters it holds (a supervisor's EKF and backup), breadth first, bounded."""
-    out, todo = [], deque([f])
+    out: list[Any] = []
+    todo: deque[Any] = deque([f])
     while todo and len(out) < 16:
         o = todo.popleft()
         if o is None or any(o is x for x in out):
