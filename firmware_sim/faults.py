@@ -120,8 +120,8 @@ class Fault:
 
     def describe(self) -> str:
         unit = KINDS[self.kind][4]
-        text = f"{self.kind} at {self.start_s:g} s " + (f"for {self.duration_s:g} s" if self.duration_s else
-                                                          "for one cycle")
+        text = f"{self.kind} at {round(self.start_s, 2):g} s " + (f"for {self.duration_s:g} s" if self.duration_s
+                                                                    else "for one cycle")
         if self.target not in ("all", ""):
             text += f" on {self.target}"
         if self.value is not None:
@@ -391,5 +391,7 @@ def from_frame(values: dict[str, Any], now_s: float) -> Fault | None:
     # NaN, or 0 for a kind whose value 0 would do nothing (or is no value: a stall, a noise factor, a sign), is the
     # kind's default; a sensor stuck at 0 is one
     if value is not None and (math.isnan(value) or value == 0.0 and KINDS[kind][3] is not None):
+        value = None
+    if KINDS[kind][3] is None and not kind.endswith("-stuck"):  # a kind without a value (an outage, tx-fail)
         value = None
     return Fault(kind, now_s, int(values["FaultDuration"]) * 0.01, target, value)

@@ -348,3 +348,4 @@ def test_a_sim_fault_value_of_nan_or_0_is_the_kinds_default_but_a_sensor_stuck_a
         from_frame({**frame("tx-fail", 0.0), "FaultKind": 99}, 0.0)
     with pytest.raises(ConfigError, match="target"):
         from_frame(frame("read-error", 0.0, 1), 0.0)
+    assert from_frame(frame("tx-fail", 0.0), 0.0).value is None  # type: ignore[union-attr]
