@@ -121,9 +121,9 @@ class Client:
                 return
             if guard is not None:
                 with guard:
-                    dt, _ = timed_request(self.bus, FRAMES, self.timeout, self.other)
+                    dt, _ = timed_request(self.bus, self.timeout, self.other)
             else:
-                dt, _ = timed_request(self.bus, FRAMES, self.timeout, self.other)
+                dt, _ = timed_request(self.bus, self.timeout, self.other)
             if dt is None:
                 self.timeouts += 1
             else:

@@ -144,20 +144,29 @@ def open_bus(choice: BusChoice, **extra: Any) -> can.BusABC:
 
 
 IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux
+#: at most this many datagrams queued before the group was isolated are dropped at open
+MAX_QUEUED_AT_OPEN = 10_000
 
 
 def isolate_multicast_group(bus: can.BusABC) -> None:
     """Receive only the bus's own group. python-can binds its UDP socket to the port on every address, and Linux
     then delivers the datagrams of every group any socket on the host joined on that port (IP_MULTICAST_ALL is on
     by default): two virtual buses on two groups would hear each other. Best effort: other systems lack the option
-    (and filter by group already)."""
+    (and filter by group already). The datagrams queued between python-can's bind and the option may be other
+    groups': they are dropped (the bus has only just opened), so that a node's start-up check never takes another
+    group's frames for a node on its own."""
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None or sock.family != socket.AF_INET:
         return
     try:
         sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
     except OSError:
-        pass
+        return
+    for _ in range(MAX_QUEUED_AT_OPEN):
+        try:
+            sock.recv(65536, socket.MSG_DONTWAIT)
+        except OSError:  # EAGAIN: the queue is empty
+            return
 
 
 def open_from_args(args: argparse.Namespace, **extra: Any) -> tuple[can.BusABC, BusChoice]:

@@ -8,7 +8,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import can
 
@@ -23,9 +23,14 @@ DEFAULT_TIMEOUT_S = 1.0
 
 
 class ConfigClient:
-    def __init__(self, bus: can.BusABC, timeout: float = DEFAULT_TIMEOUT_S, key: int = UNLOCK_KEY) -> None:
+    def __init__(self, bus: can.BusABC, timeout: float = DEFAULT_TIMEOUT_S, key: int = UNLOCK_KEY,
+                 on_other: Callable[[can.Message], None] | None = None) -> None:
         self.bus = bus
         self.timeout = timeout
+        #: called with every frame an exchange reads that is not its answer (a monitor beside the client)
+        self.on_other = on_other
+        #: the last exchange's time from the request sent to its answer (s)
+        self.last_latency_s: float | None = None
         #: the unlock key the writes unlock with (the factory key unless the node's was changed: SetKey)
         self.key = key
         self.last_nack: dict[str, Any] | None = None
@@ -41,24 +46,30 @@ class ConfigClient:
         msg = self.frames.encode(MESSAGE, payload, scaling=False)
         self._drain()
         self.bus.send(msg)
-        deadline = time.monotonic() + self.timeout
+        sent = time.monotonic()
+        deadline = sent + self.timeout
+        other = self.on_other
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ResponseTimeoutError(
                     f"no response to {command} on 0x{CONFIG_ID:03X} within {self.timeout:g} s: is the node on this bus?")
             rx = self.bus.recv(left)
-            if rx is None or rx.arbitration_id != CONFIG_ID or rx.is_extended_id or len(rx.data) != 8:
+            if rx is None:
                 continue
-            try:
-                resp = decode_raw(self._msg, bytes(rx.data))
-            except Exception:
+            resp = None
+            if rx.arbitration_id == CONFIG_ID and not rx.is_extended_id and len(rx.data) == 8:
+                try:
+                    resp = decode_raw(self._msg, bytes(rx.data))
+                except Exception:
+                    resp = None
+            rejected = resp is not None and resp["Command"] == COMMANDS["Invalid"] and \
+                resp.get("RejectedCommand") == code
+            if resp is None or not resp["Response"] or (resp["Command"] != code and not rejected):
+                if other is not None:
+                    other(rx)
                 continue
-            if not resp["Response"]:
-                continue
-            rejected = resp["Command"] == COMMANDS["Invalid"] and resp.get("RejectedCommand") == code
-            if resp["Command"] != code and not rejected:
-                continue
+            self.last_latency_s = time.monotonic() - sent
             err = int(resp["ErrorCode"])
             if err:
                 self.last_nack = resp
@@ -67,8 +78,11 @@ class ConfigClient:
 
     def _drain(self) -> None:
         for _ in range(10000):
-            if self.bus.recv(0.0) is None:
+            rx = self.bus.recv(0.0)
+            if rx is None:
                 return
+            if self.on_other is not None:
+                self.on_other(rx)
 
     # --- commands --------------------------------------------------------------------------------------------
     def unlock(self, key: int | None = None) -> None:

@@ -34,7 +34,9 @@ import can
 
 from firmware_sim import params
 from firmware_sim.frames import CONFIG_ID, Frames
+from firmware_sim.errors import NackError, ResponseTimeoutError
 from firmware_sim.protocol import COMMANDS, filler_values
+from hil.client import ConfigClient
 
 #: the legitimate client's request: a Get of the output rate (no flood frame uses this command)
 LEGIT_PARAM = "rate"
@@ -248,37 +250,16 @@ def percentile(values: list[float], q: float) -> float:
     return s[min(len(s) - 1, max(0, int(round(q * (len(s) - 1)))))]
 
 
-def timed_request(bus: can.BusABC, frames: Frames, timeout: float,
+def timed_request(bus: can.BusABC, timeout: float,
                   on_other: Callable[[can.Message], None] | None = None) -> tuple[float | None, int]:
-    """The legitimate client: drain what is queued, send one Get of :data:`LEGIT_PARAM` on 0x0E5, wait for its
-    answer. Returns (latency s from the send to the answer's arrival or None on timeout, the raw value). Frames that
-    are not the answer go to ``on_other``."""
-    p = params.get(LEGIT_PARAM)
-    for _ in range(100_000):
-        m = bus.recv(0.0)
-        if m is None:
-            break
-        if on_other is not None:
-            on_other(m)
-    req = frames.encode("IMU_Config", {"Command": LEGIT_COMMAND, "Response": 0, "Write": 0, "ErrorCode": 0,
-                                       **filler_values(LEGIT_COMMAND)}, scaling=False)
-    t0 = time.monotonic()
-    bus.send(req)
-    deadline = t0 + timeout
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return None, -1
-        m = bus.recv(left)
-        if m is None:
-            continue
-        data = bytes(m.data)
-        if m.arbitration_id == CONFIG_ID and len(data) == 8 and data[1] & 1 and data[0] == LEGIT_COMMAND:
-            dt = time.monotonic() - t0
-            values = frames.message("IMU_Config").decode(data, decode_choices=False, scaling=False)
-            assert isinstance(values, dict)
-            value = values[p.signal]
-            assert isinstance(value, (int, float))  # decode_choices=False
-            return dt, int(value)
-        if on_other is not None:
-            on_other(m)
+    """The legitimate client: one Get of :data:`LEGIT_PARAM` on 0x0E5 through :class:`hil.client.ConfigClient`.
+    Returns (latency s from the send to the answer's arrival, or None on timeout; the raw value, -1 for a NACK).
+    The frames read meanwhile that are not the answer go to ``on_other``."""
+    client = ConfigClient(bus, timeout=timeout, on_other=on_other)
+    try:
+        value = client.get_raw(LEGIT_PARAM)
+    except ResponseTimeoutError:
+        return None, -1
+    except NackError:
+        return client.last_latency_s, -1
+    return client.last_latency_s, int(value)

@@ -61,3 +61,14 @@ def decode_config(msg: can.Message) -> dict[str, Any]:
     d = dict(d)
     d["error"] = ERROR_NAMES[int(d["ErrorCode"])]
     return d
+
+
+def drain(bus: can.BusABC, limit: int = 100_000) -> list[can.Message]:
+    """What ``bus`` holds now (at most ``limit`` frames), without waiting."""
+    out = []
+    for _ in range(limit):
+        m = bus.recv(0.0)
+        if m is None:
+            break
+        out.append(m)
+    return out

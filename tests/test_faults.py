@@ -19,6 +19,7 @@ from firmware_sim.frames import Frames
 from firmware_sim.node import Node
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.store import NvStore
+from nodeutil import drain
 from tools import cli
 
 F = Frames()
@@ -279,13 +280,7 @@ def test_rx_loss_drops_received_frames_and_sim_fault_over_the_bus() -> None:
                                            **filler_values(code)}, scaling=False)
 
         def answers() -> int:
-            n = 0
-            for _ in range(10_000):
-                m = tool.recv(0.0)
-                if m is None:
-                    return n
-                n += int(m.arbitration_id == 0x0E5 and bool(m.data[1] & 1))
-            return n
+            return sum(1 for m in drain(tool) if m.arbitration_id == 0x0E5 and m.data[1] & 1)
 
         node.run(cycles=5)
         tool.send(F.encode("SIM_Fault", {"FaultKind": KINDS["rx-loss"][0], "FaultTarget": 0, "FaultAction": 0,

@@ -19,7 +19,7 @@ from firmware_sim.link import BACKOFF_MAX_S, REOPEN_AFTER_S, Link
 from firmware_sim.node import RX_FIFO_DEPTH, Node
 from firmware_sim.protocol import COMMANDS, filler_values
 from firmware_sim.sensors.bmi160 import Bmi160Noise
-from nodeutil import FRAMES
+from nodeutil import FRAMES, drain
 
 
 class Interface:
@@ -90,15 +90,9 @@ def test_send_raising_is_counted_and_flagged_and_the_loop_keeps_its_period() -> 
         before = node.frames_sent
         node.run(duration_s=1.0)
         assert node.frames_sent - before > 300
-        while listener.recv(0.0) is not None:  # what arrived before the node went on
-            pass
+        drain(listener)  # what arrived before the node went on
         node.run(duration_s=0.5)
-        got = []
-        for _ in range(10_000):
-            m = listener.recv(0.0)
-            if m is None:
-                break
-            got.append(m)
+        got = drain(listener)
         status = [FRAMES.decode(m) for m in got if m.arbitration_id == 0x103]
         assert status and all(d is not None for d in status)
         # the first status frames after the outage still say a send failed (held 1 s), the cycle stayed 10 ms
@@ -176,13 +170,7 @@ def test_the_reopened_bus_gets_the_nodes_receive_filters_and_hears_0x0E5() -> No
             tool.send(FRAMES.encode("IMU_Config", {"Command": code, "Response": 0, "Write": 0, "ErrorCode": 0,
                                                    **filler_values(code)}, scaling=False))
             node.run(duration_s=0.05)
-            answers = []
-            for _ in range(1000):
-                m = tool.recv(0.0)
-                if m is None:
-                    break
-                if m.arbitration_id == 0x0E5 and m.data[1] & 1:
-                    answers.append(m)
+            answers = [m for m in drain(tool) if m.arbitration_id == 0x0E5 and m.data[1] & 1]
             assert len(answers) == 1
         finally:
             tool.shutdown()

@@ -24,6 +24,7 @@ from firmware_sim.node import Node
 from firmware_sim.presence import LISTEN_S, at_start, identify_request, probe
 from firmware_sim.protocol import COMMANDS
 from firmware_sim.sensors.bmi160 import Bmi160Noise
+from nodeutil import drain
 from test_crossprocess import REPO, NodeProcess, _group
 
 IDENTIFY = COMMANDS["Identify"]
@@ -62,21 +63,13 @@ def spy(channel: str) -> Iterator[can.BusABC]:
         yield b
 
 
-def _drain(bus: can.BusABC) -> list[can.Message]:
-    out = []
-    for _ in range(100_000):
-        m = bus.recv(0.0)
-        if m is None:
-            break
-        out.append(m)
-    return out
 
 
 def test_a_node_at_the_same_base_is_found_with_its_identify_answer(channel: str, spy: can.BusABC) -> None:
     first = Running(channel)
     try:
         with can.Bus(interface="virtual", channel=channel) as bus:
-            _drain(spy)
+            drain(spy)
             t0 = time.monotonic()
             result = probe(bus, Frames(0x100))
             took = time.monotonic() - t0
@@ -95,7 +88,7 @@ def test_a_node_at_the_same_base_is_found_with_its_identify_answer(channel: str,
         result.summary()
     assert result.headline() == "another node is on this bus at base 0x100, answering 0x0E5"
     # what the probe sent: one Identify request, nothing else (the rest on the bus is the first node's)
-    requests = [m for m in _drain(spy) if m.arbitration_id == CONFIG_ID and not m.data[1] & 0x01]
+    requests = [m for m in drain(spy) if m.arbitration_id == CONFIG_ID and not m.data[1] & 0x01]
     assert [bytes(m.data) for m in requests] == [bytes(identify_request(Frames()).data)]
     assert requests[0].data[0] == IDENTIFY
 
@@ -120,11 +113,11 @@ def test_the_estimator_does_not_answer_0x0e5(channel: str, spy: can.BusABC) -> N
         with can.Bus(interface="virtual", channel=channel) as bus:
             other = probe(bus, Frames(0x300))
             same = probe(bus, Frames(0x200))
-            _drain(spy)
+            drain(spy)
             # a request straight to it: no answer within 0.3 s (30 of its cycles)
             bus.send(identify_request(Frames()))
             time.sleep(0.3)
-            answers = [m for m in _drain(spy) if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
+            answers = [m for m in drain(spy) if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
     finally:
         estimator.stop()
     assert other.clashes == [] and other.identify_sent
@@ -197,9 +190,9 @@ def test_a_request_that_came_during_the_probe_is_answered_once_the_node_runs(cha
         assert at_start("vimu run", bus, node, "socketcan")
         timer.join()
         assert capsys.readouterr().err.startswith("vimu run: no other node seen on this bus")
-        before = [m for m in _drain(client) if m.arbitration_id == CONFIG_ID]
+        before = [m for m in drain(client) if m.arbitration_id == CONFIG_ID]
         node.run(cycles=2)
-        after = [m for m in _drain(client) if m.arbitration_id == CONFIG_ID]
+        after = [m for m in drain(client) if m.arbitration_id == CONFIG_ID]
     assert [m.data[1] & 0x01 for m in before] == [0]  # the probe's own request (a node answers nothing yet)
     assert len(after) == 1 and after[0].data[0] == IDENTIFY and after[0].data[1] & 0x01
     assert node.server.requests == 1
@@ -229,7 +222,7 @@ def _second(group: Group, store: Path, *extra: str, duration: str = "1"
     argv = [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group.name,
             "--config-store", str(store), "--quiet", "--duration", duration, *extra]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
-    _drain(bus)
+    drain(bus)
     frames = []
     end = time.monotonic() + 60
     while proc.poll() is None and time.monotonic() < end:
@@ -237,7 +230,7 @@ def _second(group: Group, store: Path, *extra: str, duration: str = "1"
         if m is not None:
             frames.append(m)
     out, err = proc.communicate(timeout=10)
-    return subprocess.CompletedProcess(argv, proc.returncode, out, err), frames + _drain(bus)
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err), frames + drain(bus)
 
 
 def _first(group: Group, tmp_path: Path, name: str, *extra: str) -> NodeProcess:
