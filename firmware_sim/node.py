@@ -242,7 +242,7 @@ class Node:
             if self.on_bitrate_change is not None:
                 self.on_bitrate_change(bitrate * 1000)
         self.active_bitrate = bitrate
-        self.scheduler.stats.reset_max()
+        self.scheduler.stats.reset_counters()
         self.boots += 1
 
     def apply_config(self) -> None:

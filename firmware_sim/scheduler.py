@@ -13,10 +13,13 @@ it and runs the three tasks in order, timing each one.
   after the tick it serves.
 * Overruns are the firmware's or the host's. The firmware's own execution time of a cycle is what the clock counts
   as work (``Clock.work_ns``: the thread's CPU time plus any emulated cost on the real clock, all of it on the
-  virtual clock); the host's time is the rest: the sleep's overshoot past the planned start, and the tasks' wall
-  time beyond their work (the host preempted the process). An overrunning cycle that would have ended within its
-  budget without the host's time is a host stall (``host_stalls``), not a firmware overrun (``overruns``, the
-  status frame's OverrunCount): the board itself would not have overrun.
+  virtual clock); the host's time is the rest (a sleep that woke late, a preempted process). The scheduler keeps
+  the board's own timeline beside the real one: when the board would have started and ended each cycle had the
+  host never stalled (``board_start = max(tick, the board's previous end)``, ``board_end = board_start + work``).
+  A cycle overruns by the firmware (``overruns``, the status frame's OverrunCount) when the board's own end is past
+  its budget; an overrunning cycle that the board would have ended in time is a host stall (``host_stalls``), and so
+  is every cycle after it that overruns only because it started late, inheriting the stall's lateness: host load
+  never moves OverrunCount.
 
 The loop is the same under the real and the virtual clock; a cost model gives each task the execution time it
 takes on an emulated MCU (:mod:`firmware_sim.mcu`: a slower CPU than the host), and the clock is held until the
@@ -59,6 +62,14 @@ class CycleStats:
         self.max_host_stall_ns = 0
         self.max_lateness_ns = 0
 
+    def reset_counters(self) -> None:
+        """A reboot: the status frames' counters and maxima (OverrunCount, CycleTimeMax, every SIM_HostStatus
+        signal) start again from 0, together. The cycle count and the recent periods go on."""
+        self.overruns = 0
+        self.host_stalls = 0
+        self.last_host_stall_ns = 0
+        self.reset_max()
+
 
 class Scheduler:
     def __init__(self, clock: Clock, period_ns: int, tasks: Sequence[tuple[str, Task]],
@@ -75,6 +86,8 @@ class Scheduler:
         self._start_at_ns = 0
         self.cycle_start_ns: int = 0
         self._prev_start_ns: int | None = None
+        #: when the board itself (without the host's stalls) ended its last cycle; None: the grid starts again
+        self._board_end_ns: int | None = None
         self._stop = False
         #: called after each cycle with the scheduler (live status, recording)
         self.on_cycle: Callable[["Scheduler"], None] | None = None
@@ -109,11 +122,15 @@ class Scheduler:
                 st.max_period_ns = period
         self._prev_start_ns = start
         p = self.period_ns
+        # the board's own timeline: it starts at the tick, or when its own previous cycle ended, never later
+        board_start = tick if self._board_end_ns is None else max(tick, self._board_end_ns)
+        board_end = min(end, board_start + work)
+        self._board_end_ns = board_end
         if end <= tick + p:
             self.next_tick_ns = self._start_at_ns = tick + p
         else:  # overrun: the flag of the last tick that passed is pending, start at once
-            host = max(0, start - planned) + max(0, end - start - work)
-            if end - host <= tick + p:  # the board would have made it: the host stalled
+            if board_end <= tick + p:  # the board would have made it: the host made it late
+                host = end - board_end
                 st.host_stalls += 1
                 st.last_host_stall_ns = host
                 if host > st.max_host_stall_ns:
@@ -129,6 +146,7 @@ class Scheduler:
         """The timer grid starts again at the next cycle (no period is measured across the pause)."""
         self.next_tick_ns = None
         self._prev_start_ns = None
+        self._board_end_ns = None
 
     def _run_tasks(self) -> None:
         """The three tasks in order, each timed (and charged by the cost model)."""
@@ -159,6 +177,7 @@ class Scheduler:
             st.last_period_ns = start - self._prev_start_ns
         self._prev_start_ns = start
         self.next_tick_ns = None
+        self._board_end_ns = None
         if self.on_cycle is not None:
             self.on_cycle(self)
 

@@ -7,6 +7,7 @@ from typing import Callable
 import can
 import pytest
 
+from firmware_sim import params
 from firmware_sim.clock import RealClock, VirtualClock
 from firmware_sim.node import Node
 from firmware_sim.scheduler import Scheduler
@@ -226,3 +227,108 @@ def test_the_status_frames_carry_both_counters() -> None:
     assert status[-1].signals["OverrunCount"] == 0
     assert host[-1].signals["HostStallCount"] == 1
     assert host[-1].signals["HostStallMax"] == pytest.approx(25.0, abs=0.5)
+
+
+# --- host load never moves the firmware's OverrunCount (issue 20, section 7) -----------------------------------
+def test_stalls_in_a_row_are_the_hosts_and_so_is_the_lateness_the_next_cycles_inherit() -> None:
+    """6 ms of work a cycle, and the host stalls 8 ms in each of five cycles in a row: every cycle after the first
+    starts late (at the end of the stalled one) and overruns; the board itself, 6 ms from its tick, never would."""
+    clock = StallingClock()
+
+    def costs(cycle: int, task: str) -> int:
+        if task == "filter" and 5 <= cycle < 10:
+            clock.stall(8 * MS)
+        return 2 * MS
+
+    sched, starts = _recording(clock, costs)
+    sched.run(cycles=40)
+    st = sched.stats
+    assert st.overruns == 0
+    assert st.host_stalls >= 5
+    assert starts[7] - starts[6] == 14 * MS  # the loop as before: each stalled cycle starts the next at once, late
+    assert st.max_host_stall_ns <= 16 * MS  # the host made a cycle end at most 2 stalls late (8 + 8 inherited)
+
+
+def test_a_clock_stall_fault_over_several_cycles_moves_the_host_counters_only() -> None:
+    """The node's clock-stall fault (the host not running the firmware for 7 ms in each cycle for 0.3 s) on a node
+    whose tasks take 5 ms (an MCU cost model): IMU_Status.OverrunCount stays 0, SIM_HostStatus counts it all."""
+    from firmware_sim.faults import Fault, FaultPlan
+
+    clock = VirtualClock()
+    node = Node(clock, noise=Bmi160Noise.none(), sink=(sent := []).append,
+                cost_model=lambda task: 4 * MS if task == "filter" else MS // 2,
+                faults=FaultPlan([Fault("clock-stall", 1.0, 0.3, value=7.0)]))
+    node.run(duration_s=3.0)
+    st = node.scheduler.stats
+    status = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x103]
+    host = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x107]
+    assert st.overruns == 0 and status[-1]["OverrunCount"] == 0
+    assert st.host_stalls >= 10 and host[-1]["HostStallCount"] == st.host_stalls
+
+
+def test_a_firmware_that_overruns_every_cycle_keeps_its_overruns_under_host_stalls() -> None:
+    """The dsPIC's EKF with GPS (about 35 ms a cycle) overruns every cycle on its own: host stalls on top of it
+    change nothing in OverrunCount's count, and none of those cycles is the host's."""
+    from firmware_sim.faults import Fault, FaultPlan
+
+    def run(faults: list[Fault]) -> Node:
+        node = Node(VirtualClock(), noise=Bmi160Noise.none(), mcu="dspic33ep", faults=FaultPlan(faults))
+        node.config.update_raw({"filter": params.get("filter").parse("ekf-gps")})
+        node.apply_config()
+        node.run(cycles=90)
+        return node
+
+    calm, stalled = run([]).scheduler.stats, run([Fault("clock-stall", 1.0, 0.5, value=7.0)]).scheduler.stats
+    assert calm.overruns >= 85 and stalled.overruns == calm.overruns and stalled.host_stalls == 0
+
+
+def test_a_firmware_overrun_after_a_host_stall_is_still_the_firmwares() -> None:
+    clock = StallingClock()
+
+    def costs(cycle: int, task: str) -> int:
+        if task == "filter" and cycle == 4:
+            clock.stall(9 * MS)  # a host stall; the next cycle starts late
+        if task == "filter" and cycle == 5:
+            return 12 * MS  # and overruns by itself, late or not
+        return 1 * MS
+
+    sched, _ = _recording(clock, costs)
+    sched.run(cycles=20)
+    assert sched.stats.overruns == 1 and sched.stats.host_stalls == 1
+
+
+def test_a_reset_clears_the_host_stall_count_with_its_maximum_and_the_overruns() -> None:
+    """``vimu config reset`` is a reboot: HostStallCount, HostStallMax and OverrunCount all start again from 0 (the
+    count used to stay at its value while the maximum went back to 0)."""
+    from firmware_sim.frames import CONFIG_ID
+    from firmware_sim.protocol import COMMANDS, filler_values
+
+    clock = StallingClock()
+    costs = {"n": 0}
+
+    def cost(task: str) -> int:
+        if task == "filter":
+            costs["n"] += 1
+            if costs["n"] in (3, 8):
+                clock.stall(25 * MS)  # two host stalls
+            if costs["n"] == 12:
+                return 14 * MS  # and one overrun of the firmware's own
+        return 0
+
+    node = Node(clock, noise=Bmi160Noise.none(), sink=(sent := []).append, cost_model=cost)
+    node.run(cycles=30)
+    host = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x107]
+    status = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x103]
+    assert host[-1]["HostStallCount"] == 2 and host[-1]["HostStallMax"] == pytest.approx(25.0, abs=0.5)
+    assert status[-1]["OverrunCount"] == 1
+    code = COMMANDS["Reset"]
+    data = FRAMES.message("IMU_Config").encode({"Command": code, "Response": 0, "Write": 0, "ErrorCode": 0,
+                                                **filler_values(code)}, scaling=False)
+    node.inject(can.Message(arbitration_id=CONFIG_ID, data=data, is_extended_id=False))
+    sent.clear()
+    node.run(cycles=25)
+    assert node.boots == 2
+    host = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x107]
+    status = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x103]
+    assert (host[-1]["HostStallCount"], host[-1]["HostStallMax"], host[-1]["HostStallLast"]) == (0, 0.0, 0.0)
+    assert status[-1]["OverrunCount"] == 0 and status[-1]["CycleTimeMax"] < 10.5
