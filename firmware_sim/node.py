@@ -111,6 +111,8 @@ class Node:
         #: filter) or estimator (the STM32G4 of section 3.6: the filter on the sensor board's frames; it does not
         #: serve 0x0E5, the IMU board's configuration protocol)
         self.role = role
+        #: the node answers 0x0E5 (not the estimator, another product; not a node that found another answering it)
+        self.serves_config = role != "estimator"
         self.remote = RemoteImu(sensor_base_id) if role == "estimator" else None
         self._input_late = False
         self.clock = clock
@@ -338,6 +340,12 @@ class Node:
     def inject(self, msg: can.Message) -> None:
         """Queue a received frame (offline runs and tests without a bus)."""
         self._inbox.append(msg)
+
+    def stop_serving_config(self) -> None:
+        """Leave 0x0E5 to another node on the bus (``vimu run --allow-duplicate`` when one answers it): its requests
+        no longer pass the acceptance filter."""
+        self.serves_config = False
+        self._install_rx_filters()
 
     # --- processor in the loop -----------------------------------------------------------------------------
     def _enter_mode(self, mode: int) -> None:
@@ -805,7 +813,7 @@ class Node:
         self._fault_id = self.frames.frame_id(FAULT_NAME)
         # the estimator (the STM32G4 demo board, another product) does not serve 0x0E5: --set/--config configure it
         self._rx_ids = ({PIN_ID, self._fault_id, self.frames.wheel_id}
-                        | ({CONFIG_ID} if self.role != "estimator" else set())
+                        | ({CONFIG_ID} if self.serves_config else set())
                         | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
                         | (set(self.remote.ids) if self.remote is not None else set())
                         | ({self._rig_id, self._gps_id} - {-1}))

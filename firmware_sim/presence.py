@@ -13,8 +13,16 @@ Frames the node itself would have to act on that arrive meanwhile (a request on 
 board's frames, wheel speeds, PIL inputs) are stale by then and dropped, as a board that is still booting misses
 them.
 
-What it cannot see: a node started within the same window (neither sends before its own probe ends), and a node in
-pil-lockstep that does not serve 0x0E5 (it sends only when stepped).
+Nodes started together (a fleet: their windows overlap) settle it by the order of their Identify requests on the
+bus: the first to probe serves 0x0E5. Another node's probe is no running node (its request is held, not counted);
+a node whose probe sees a request that was sent before its own (a node that started first, or a client) listens
+on until that one's window has ended and :data:`GRACE_S` more, so that the answer of the node that started first
+always lands in the window of every node that started after it. A node started with ``--allow-duplicate`` that
+finds another node answering 0x0E5 starts without serving 0x0E5 (:func:`at_start`): 0x0E5 stays one node's per
+bus, and a fleet started together with ``--allow-duplicate`` (each node on a base ID of its own) comes up with the
+first of them serving 0x0E5.
+
+What it cannot see: a node in pil-lockstep that does not serve 0x0E5 (it sends only when stepped).
 """
 from __future__ import annotations
 
@@ -34,6 +42,9 @@ from firmware_sim.protocol import COMMANDS, MESSAGE, filler_values
 
 #: how long the probe listens (s, real time)
 LISTEN_S = 0.4
+#: after an earlier node's window, how long a probe listens on for that node's answer (s): the time it takes a
+#: node from the end of its window to its first cycle's answers, with room for a loaded host
+GRACE_S = 0.15
 #: at most this many frames are read in one window (a flooded bus ends the window early, never the loop)
 MAX_FRAMES = 50_000
 SEND_TIMEOUT_S = 0.05
@@ -84,6 +95,8 @@ class Probe:
     clashes: list[Clash] = field(default_factory=list)
     held: list[can.Message] = field(default_factory=list)
     send_error: str | None = None
+    #: Identify requests of others seen in the window (nodes starting as this one does, or clients)
+    requests: int = 0
 
     @property
     def same_base(self) -> list[Clash]:
@@ -147,9 +160,24 @@ def _identify_answer(frames: Frames, data: bytes) -> dict[str, int] | None:
     return {k: int(v[k]) for k in IDENTIFY_FIELDS}
 
 
+def _is_request(data: bytes) -> bool:
+    """An Identify request (Response=0) as every prober and client sends it."""
+    return len(data) >= 2 and data[0] == COMMANDS["Identify"] and not data[1] & 0x01
+
+
+def _window_of(msg: can.Message, listen_s: float) -> float:
+    """How long from now (s) the window of the node whose request ``msg`` is lasts, with :data:`GRACE_S`: from
+    the frame's receive time (python-can's timestamp, the host's wall clock; now when it has none)."""
+    now = time.time()
+    sent = float(msg.timestamp) if msg.timestamp and abs(now - float(msg.timestamp)) < 10 * listen_s else now
+    return max(0.0, sent + listen_s + GRACE_S - now)
+
+
 def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify: bool = True) -> Probe:
     """Listen ``listen_s`` seconds on ``bus`` for frames on ``frames``' output IDs (its base ID's) and, with
-    ``identify``, send one Identify request and watch for answers on 0x0E5. Sends nothing else. The bus's receive
+    ``identify``, send one Identify request and watch for answers on 0x0E5. Sends nothing else. What the bus
+    queued before is read first: an Identify request among it came before this one's, from a node that started
+    first (or a client), and the window lasts until that node's has ended (:func:`_window_of`). The bus's receive
     filters are the same afterwards as before."""
     ids = frames.output_ids()
     own = set(ids)
@@ -171,21 +199,25 @@ def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify:
     hands_back = type(under).__name__ in HANDS_BACK or bool(getattr(under, "receive_own_messages", False))
     echo = bytes(request.data) if identify and hands_back else None
     send_error = None
+    requests = 0
     t0 = time.monotonic()
     end = t0 + listen_s
+    sent = not identify  # the request is sent once what the bus queued before it was read
     try:
-        if identify:
-            try:
-                bus.send(request, timeout=SEND_TIMEOUT_S)
-            except (can.CanError, OSError) as exc:
-                send_error, echo = str(exc), None
         for _ in range(MAX_FRAMES):
             left = end - time.monotonic()
             if left <= 0:
                 break
             try:
-                msg = bus.recv(left)
+                msg = bus.recv(left if sent else 0.0)
             except (can.CanError, OSError, ValueError):  # a malformed packet: not a node, and not a reason to stop
+                continue
+            if msg is None and not sent:
+                sent = True
+                try:
+                    bus.send(request, timeout=SEND_TIMEOUT_S)
+                except (can.CanError, OSError) as exc:
+                    send_error, echo = str(exc), None
                 continue
             if msg is None or msg.is_extended_id or msg.is_error_frame:
                 continue
@@ -198,10 +230,14 @@ def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify:
                 if len(data) >= 2 and data[1] & 0x01:  # Response=1: a node answered (ours or anyone's request)
                     answers += 1
                     answer = answer or _identify_answer(frames, data)
-                elif echo is not None and data == echo and not msg.is_remote_frame:
+                elif sent and echo is not None and data == echo and not msg.is_remote_frame:
                     echo = None  # our own request, handed back (udp_multicast); a second one is someone else's
                 else:
                     held.append(msg)
+                    if _is_request(data) and not msg.is_remote_frame:
+                        requests += 1
+                        if not sent:  # sent before ours: that node's answer comes after its window, wait for it
+                            end = max(end, time.monotonic() + _window_of(msg, listen_s))
             elif fid == pin_id:
                 held.append(msg)
     finally:
@@ -214,7 +250,7 @@ def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify:
     clashes = [Clash(fid, names[fid], n) for fid, n in sorted(counts.items())]
     if answers:
         clashes.append(Clash(CONFIG_ID, MESSAGE, answers, answer))
-    return Probe(frames.base_id, ids, listened, identify and send_error is None, clashes, held, send_error)
+    return Probe(frames.base_id, ids, listened, identify and send_error is None, clashes, held, send_error, requests)
 
 
 class Starting(Protocol):
@@ -227,10 +263,21 @@ class Starting(Protocol):
 
     def inject(self, msg: can.Message) -> None: ...
 
+    def stop_serving_config(self) -> None: ...
+
 
 def suggest_base(base_id: int) -> int:
     """A base ID 0x100 away for the hint (below when above would run into 0x7F0)."""
     return base_id + 0x100 if base_id + 0x100 + len(OUTPUT_NAMES) - 1 < RESERVED_TOP_ID else base_id - 0x100
+
+
+def _fleet_hint(result: Probe) -> str:
+    """For a node refused because of 0x0E5 while other nodes were starting with it (their Identify requests came in
+    its window): how to start such a fleet on one bus."""
+    if not result.requests or result.config_answers is None or result.same_base:
+        return ""
+    return (f" (nodes started together: the first to probe serves 0x{CONFIG_ID:03X}; for a fleet on one bus give "
+            f"each node a base ID of its own and --allow-duplicate: all start, the first serving 0x{CONFIG_ID:03X})")
 
 
 def at_start(prog: str, bus: can.BusABC, node: Starting, interface: str, allow_duplicate: bool = False,
@@ -251,9 +298,16 @@ def at_start(prog: str, bus: can.BusABC, node: Starting, interface: str, allow_d
             hint = (f"give this one its own: --set can-id=0x{suggest_base(result.base_id):03X}" if result.same_base
                     else f"0x{CONFIG_ID:03X} is one node's per bus: run this one on a bus of its own, as the "
                          f"estimator (--role estimator does not serve it)")
-            print(f"{prog}: error: {found}; {hint}, or --allow-duplicate", file=sys.stderr, flush=True)
+            print(f"{prog}: error: {found}; {hint}, or --allow-duplicate{_fleet_hint(result)}", file=sys.stderr,
+                  flush=True)
             return False
-        print(f"{prog}: warning: {found}; starting anyway (--allow-duplicate)", file=sys.stderr, flush=True)
+        serving = result.config_answers is None
+        if not serving:  # 0x0E5 is one node's per bus: the other node's
+            node.stop_serving_config()
+        print(f"{prog}: warning: {found}; starting anyway (--allow-duplicate)"
+              + ("" if serving else f", without serving 0x{CONFIG_ID:03X}"), file=sys.stderr, flush=True)
+        if not serving:
+            result.held = [m for m in result.held if m.arbitration_id != CONFIG_ID]
     for msg in result.held:
         node.inject(msg)
     node.t0_ns = node.clock.now_ns()  # the run starts now: a telemetry file from its first row

@@ -142,6 +142,43 @@ def test_our_own_request_handed_back_is_not_anyone_elses(channel: str) -> None:
     assert [bytes(m.data) for m in result.held] == [bytes(identify_request(Frames()).data)]
 
 
+def test_a_request_sent_before_ours_is_held_and_our_own_is_not(channel: str) -> None:
+    """Another node's Identify request already queued when the probe starts (it started first) came before ours:
+    it is held for the node to answer, and our own, handed back after it, is ours (it used to be the other way round:
+    the first request like ours was taken for ours, and the node answered its own request once it ran)."""
+    with can.Bus(interface="virtual", channel=channel, receive_own_messages=True) as bus, \
+            can.Bus(interface="virtual", channel=channel) as other:
+        sent_theirs = time.time()
+        other.send(identify_request(Frames()))
+        time.sleep(0.05)
+        result = probe(bus, Frames(0x100), listen_s=0.2)
+    assert result.identify_sent and result.clashes == []
+    assert len(result.held) == 1 and result.held[0].timestamp < sent_theirs + 0.03  # theirs, not ours
+    assert result.requests == 1
+
+
+def test_a_node_that_started_first_is_heard_after_our_window_would_have_ended(
+        channel: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two nodes started together: the first one's request came before ours, and it answers ours only after its own
+    window (plus the time to its first cycle). Our window lasts until then, so the first node is found: it serves
+    0x0E5. Without that, a node that probed a few ms after another missed its answer, and both served 0x0E5."""
+    monkeypatch.setattr("firmware_sim.presence.GRACE_S", 1.0, raising=False)  # room for a loaded host
+    with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as first:
+        first.send(identify_request(Frames()))  # its probe, 0.05 s before ours
+        time.sleep(0.05)
+        answer = Frames().encode("IMU_Config", {"Command": IDENTIFY, "Response": 1, "Write": 0, "ErrorCode": 0,
+                                                "ProtocolVersion": 1, "FwMajor": 0, "FwMinor": 1, "FwPatch": 0,
+                                                "HwRevision": 1}, scaling=False)
+        timer = threading.Timer(0.7, lambda: first.send(answer))  # its window (0.4 s) ended, then its first cycle
+        timer.start()
+        t0 = time.monotonic()
+        result = probe(bus, Frames(0x200), listen_s=0.4)
+        took = time.monotonic() - t0
+        timer.join()
+    assert result.config_answers is not None and 0.65 < took < 1.6
+    assert result.requests == 1
+
+
 class _Starting:
     def __init__(self, base: int = 0x100, role: str = "board") -> None:
         self.frames = Frames(base)
@@ -150,8 +187,13 @@ class _Starting:
         self.t0_ns = 0
         self.injected: list[can.Message] = []
 
+        self.serves_config = role != "estimator"
+
     def inject(self, msg: can.Message) -> None:
         self.injected.append(msg)
+
+    def stop_serving_config(self) -> None:
+        self.serves_config = False
 
 
 def test_at_start_refuses_with_one_line_and_allows_a_duplicate_when_told(channel: str,
@@ -175,9 +217,29 @@ def test_at_start_refuses_with_one_line_and_allows_a_duplicate_when_told(channel
                                                   "answering 0x0E5 (IMU_Status 0x103 seen ")
     assert err.rstrip().endswith("in 0.4 s); give this one its own: --set can-id=0x200, or --allow-duplicate"), err
     assert warn.startswith("vimu run: warning: another node is on this bus at base 0x100") and \
-        warn.rstrip().endswith("starting anyway (--allow-duplicate)") and allowed.t0_ns > 0
+        warn.rstrip().endswith("starting anyway (--allow-duplicate), without serving 0x0E5") and allowed.t0_ns > 0
+    assert not allowed.serves_config  # 0x0E5 stays the first node's
     assert alone == "vimu run: no other node seen on this bus: nothing on 0x300-0x309 in 0.4 s\n"
     assert skipped.t0_ns == 0  # the virtual bus: not probed (vimu run is alone on it in its process)
+
+
+def test_a_board_refused_by_a_node_started_with_it_is_told_how_to_start_a_fleet(
+        channel: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setattr("firmware_sim.presence.GRACE_S", 1.0, raising=False)
+    with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as first:
+        first.send(identify_request(Frames()))  # the node that started first: its probe
+        answer = Frames().encode("IMU_Config", {"Command": IDENTIFY, "Response": 1, "Write": 0, "ErrorCode": 0,
+                                                "ProtocolVersion": 1, "FwMajor": 0, "FwMinor": 1, "FwPatch": 0,
+                                                "HwRevision": 1}, scaling=False)
+        timer = threading.Timer(0.5, lambda: first.send(answer))
+        timer.start()
+        refused = not at_start("vimu run", bus, _Starting(0x200), "socketcan")
+        timer.join()
+    err = capsys.readouterr().err
+    assert refused and err.count("\n") == 1 and err.startswith("vimu run: error: another node on this bus answers 0x0E5")
+    assert err.rstrip().endswith("(nodes started together: the first to probe serves 0x0E5; for a fleet on one bus "
+                                 "give each node a base ID of its own and --allow-duplicate: all start, the first "
+                                 "serving 0x0E5)"), err
 
 
 def test_a_request_that_came_during_the_probe_is_answered_once_the_node_runs(channel: str, spy: can.BusABC,
@@ -289,3 +351,37 @@ def test_allow_duplicate_starts_anyway_and_the_estimator_at_its_own_base_starts(
     # its own request, handed back by udp_multicast, was not held for it to answer: no answer on 0x0E5 at all
     assert not [m for m in sensor_frames if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
     assert len([m for m in sensor_frames if m.arbitration_id == CONFIG_ID]) == 1
+
+
+@pytest.mark.crossprocess
+def test_a_fleet_started_together_with_allow_duplicate_comes_up_with_one_0x0e5_server(group: Group,
+                                                                                      tmp_path: Path) -> None:
+    """Four boards on one bus, each at a base ID of its own, started at the same moment with --allow-duplicate: all
+    come up, and 0x0E5 stays one node's (the first to probe): a client's Identify gets one answer, not four."""
+    n = 4
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    procs = [subprocess.Popen([sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group.name,
+                               "--config-store", str(tmp_path / f"{k}.json"), "--quiet", "--set",
+                               f"can-id=0x{k + 1}00", "--allow-duplicate"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True, env=env, cwd=REPO) for k in range(n)]
+    try:
+        angles = {0x102 + 0x100 * k for k in range(n)}
+        seen: set[int] = set()
+        end = time.monotonic() + 90
+        while seen != angles and time.monotonic() < end and all(p.poll() is None for p in procs):
+            m = group.bus.recv(0.05)
+            if m is not None and m.arbitration_id in angles:
+                seen.add(m.arbitration_id)
+        assert seen == angles, f"angles only from {sorted(hex(i) for i in seen)}"
+        time.sleep(0.5)  # every node past its start
+        drain(group.bus)
+        group.bus.send(identify_request(Frames()))
+        time.sleep(0.5)
+        answers = [m for m in drain(group.bus) if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
+    finally:
+        for p in procs:
+            p.terminate()
+        errs = [p.communicate(timeout=30)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0] * n, errs
+    assert len(answers) == 1 and answers[0].data[0] == IDENTIFY, answers
+    assert sum("starting anyway (--allow-duplicate), without serving 0x0E5" in e for e in errs) == n - 1, errs
