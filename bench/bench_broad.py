@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--filters", default=",".join(filters.CODES), help="comma-separated (default: all)")
     p.add_argument("--trials", default="", help="comma-separated trial numbers (default: all)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON only")
     args = p.parse_args(argv)
     names = [f.strip() for f in args.filters.split(",") if f.strip()]
     wanted = {t.strip() for t in args.trials.split(",") if t.strip()}
@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     paths = [q for q in paths if not wanted or q.name[:2] in wanted]
     if not paths:
         print(f"bench_broad: no trials in {DATA}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"table": {}, "cycles_per_s": {}}))
         return 0
     table: dict[str, dict[str, Any]] = {}
     speed: dict[str, list[float]] = {n: [] for n in names}
@@ -127,6 +129,10 @@ def main(argv: list[str] | None = None) -> int:
             except Exception as exc:  # a crash is a figure here
                 row[name] = {"error": f"{type(exc).__name__}: {exc}"}
         table[trial] = row
+    if args.json:  # JSON only
+        print(json.dumps({"table": table, "cycles_per_s": {n: float(np.median(v)) for n, v in speed.items() if v}},
+                         indent=1))
+        return 0
     vqf_ok = all(r["vqf"] is not None for r in table.values())
     print("Inclination RMSE over the motion phases, deg (ratio to VQF); BROAD trials as vimu telemetry")
     head = f"  {'trial':<36}" + ("  VQF 2.1.2" if vqf_ok else "") + "".join(f"  {n:>16}" for n in names)
@@ -157,9 +163,6 @@ def main(argv: list[str] | None = None) -> int:
         for n in names:
             if "error" in row[n]:
                 print(f"  crash: {trial} {n}: {row[n]['error']}")
-    if args.json:
-        print(json.dumps({"table": table, "cycles_per_s": {n: float(np.median(v)) for n, v in speed.items() if v}},
-                         indent=1))
     return 0
 
 

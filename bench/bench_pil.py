@@ -1,6 +1,7 @@
 """Processor-in-the-loop benchmark: lockstep steps/s per transport, real-time late inputs, deviation node vs model.
 
     python bench/bench_pil.py [--steps 30000] [--realtime-s 60] [--transports virtual,udp,vcan] [--json]
+    python bench/bench_pil.py -i udp_multicast -c 239.74.207.50       # one bus of your choice (-i/-c/-b)
     bash bench/in-vm.sh bench/bench_pil.py --transports vcan          # SocketCAN vcan0 in ../shared/vcan-vm
 
 Every leg is one ``hil.pil.PilSession`` (what ``vimu pil`` runs) against one node, the node started as the pytest
@@ -23,7 +24,9 @@ another process otherwise, each with its own temporary configuration store):
 4. The node's states of the lockstep legs compared with each other: the deviation must be the same on every
    transport, because the node runs deterministically on the frames' integers (max |difference|, deg).
 
-Figures only, nothing asserted; exit 0.
+``-i/-c/-b`` (as every program takes them, python-can's configuration below them): the legs run on that one bus
+instead of ``--transports`` (transport ``bus``; a udp_multicast bus gets ``hop_limit=0``). Figures only, nothing
+asserted; ``--json`` prints JSON only; exit 0 (2 for a bad bus option).
 """
 from __future__ import annotations
 
@@ -42,7 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from firmware_sim import filters, scenarios  # noqa: E402
-from firmware_sim.bus import BusChoice, open_bus, vcan0_exists  # noqa: E402
+from firmware_sim import argtypes  # noqa: E402
+from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus, vcan0_exists  # noqa: E402
+from firmware_sim.errors import BusSelectionError  # noqa: E402
 from firmware_sim.clock import VirtualClock  # noqa: E402
 from firmware_sim.config import Config  # noqa: E402
 from firmware_sim.frames import Frames  # noqa: E402
@@ -107,7 +112,9 @@ def offline_reference(filter_name: str, steps: int = 2000, repeats: int = 3) -> 
     return min(best)
 
 
-def _choice(transport: str) -> BusChoice:
+def _choice(transport: str, chosen: BusChoice | None = None) -> BusChoice:
+    if transport == "bus" and chosen is not None:
+        return chosen
     if transport == "virtual":
         return BusChoice("virtual", f"bench-pil-{os.getpid()}", {}, "bench")
     if transport == "udp":
@@ -116,9 +123,10 @@ def _choice(transport: str) -> BusChoice:
     return BusChoice("socketcan", "vcan0", {}, "bench")
 
 
-def run_leg(transport: str, source: str, filter_name: str, pacing: str, steps: int) -> PilResult:
+def run_leg(transport: str, source: str, filter_name: str, pacing: str, steps: int,
+            chosen: BusChoice | None = None) -> PilResult:
     with tempfile.TemporaryDirectory(prefix="vimu-bench-pil-") as tmp:
-        choice = _choice(transport)
+        choice = _choice(transport, chosen)
         node = NodeHandle(choice, Path(tmp), None, None, [])
         bus = open_bus(choice)
         try:
@@ -149,23 +157,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--transports", default="virtual,udp,vcan",
                    help="comma-separated: virtual, udp, vcan (vcan only where vcan0 exists)")
     p.add_argument("--filter", default="ekf-gps", choices=list(filters.CODES))
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON only")
+    add_bus_arguments(p)
     args = p.parse_args(argv)
-    wanted = [t.strip() for t in args.transports.split(",") if t.strip()]
+    say = (lambda *a, **k: None) if args.json else print  # --json: the JSON, nothing else
+    chosen = None
+    if args.interface is not None or args.channel is not None or args.bitrate is not None:
+        try:
+            chosen = choose(args.interface, args.channel, args.bitrate)
+        except BusSelectionError as exc:
+            argtypes.print_error("bench_pil", str(exc))
+            return 2
+        wanted = ["bus"]
+    else:
+        wanted = [t.strip() for t in args.transports.split(",") if t.strip()]
     if "vcan" in wanted and not vcan0_exists():
         print("bench_pil: no vcan0 here: the vcan leg is skipped (bash bench/in-vm.sh bench/bench_pil.py)",
               file=sys.stderr)
         wanted.remove("vcan")
     out: dict[str, Any] = {"steps": args.steps, "filter": args.filter, "window": WINDOW, "lockstep": {}}
+    if chosen is not None:
+        out["bus"] = chosen.describe()
 
-    ref_us = offline_reference(args.filter)
+    ref_us = offline_reference(args.filter, steps=min(2000, max(200, args.steps)), repeats=3 if args.steps >= 2000 else 1)
     out["offline_us_per_step"] = round(ref_us, 1)
-    print(f"PIL benchmark: ride, {args.filter}, {args.steps:,} lockstep steps per transport, window {WINDOW}")
-    print(f"  reference (offline, no bus, this process): {ref_us:7.1f} us/step = {1e6 / ref_us:7,.0f} steps/s")
+    say(f"PIL benchmark: ride, {args.filter}, {args.steps:,} lockstep steps per transport, window {WINDOW}"
+        + (f", bus {chosen.describe()}" if chosen is not None else ""))
+    say(f"  reference (offline, no bus, this process): {ref_us:7.1f} us/step = {1e6 / ref_us:7,.0f} steps/s")
 
     nodes: dict[str, np.ndarray] = {}
     for transport in wanted:
-        r = run_leg(transport, "ride", args.filter, "lockstep", args.steps)
+        r = run_leg(transport, "ride", args.filter, "lockstep", args.steps, chosen)
         d = r.deviation()
         nodes[transport] = r.node
         target = TARGET.get(transport)
@@ -173,10 +195,10 @@ def main(argv: list[str] | None = None) -> int:
                                       "lost": r.lost, "target": target, "deviation_deg": d,
                                       "ratio_to_offline": round(r.steps_per_s * ref_us / 1e6, 3)}
         tgt = f"x{r.steps_per_s / target:5.2f} of {target:,.0f}" if target else "(no target: report)"
-        print(f"  lockstep {transport:<8} {r.steps_per_s:7,.0f} steps/s  x{r.steps_per_s / REAL_TIME_STEPS_S:5.1f} "
+        say(f"  lockstep {transport:<8} {r.steps_per_s:7,.0f} steps/s  x{r.steps_per_s / REAL_TIME_STEPS_S:5.1f} "
               f"real time  {tgt}  x{r.steps_per_s * ref_us / 1e6:4.2f} of offline   "
               f"answered {r.answered:,}/{r.sent:,} lost {r.lost}")
-        print(f"           deviation node - model, deg: " + "  ".join(
+        say(f"           deviation node - model, deg: " + "  ".join(
             f"{k} max {v['max']:.2e} rms {v['rms']:.2e}" for k, v in d.items()))
 
     if len(nodes) > 1:
@@ -187,26 +209,27 @@ def main(argv: list[str] | None = None) -> int:
             both = np.isfinite(base[:, 0]) & np.isfinite(nodes[name][:, 0])
             diffs[f"{names[0]}-{name}"] = float(np.max(np.abs(base[both] - nodes[name][both]))) if both.any() else None
         out["transport_difference_deg"] = diffs
-        print("  the node's states, transport against transport, max |difference| deg: "
+        say("  the node's states, transport against transport, max |difference| deg: "
               + ", ".join(f"{k} {v:.1e}" if v is not None else f"{k} n/a" for k, v in diffs.items()))
 
-    rt_transport = next((t for t in ("udp", "vcan") if t in wanted), None)
+    real_time_bus = chosen is not None and chosen.interface != "virtual"
+    rt_transport = "bus" if real_time_bus else next((t for t in ("udp", "vcan") if t in wanted), None)
     if args.realtime_s > 0 and rt_transport is not None:
         n = int(round(args.realtime_s * REAL_TIME_STEPS_S))
-        r = run_leg(rt_transport, "sine", args.filter, "realtime", n)
+        r = run_leg(rt_transport, "sine", args.filter, "realtime", n, chosen)
         late_pct = 100.0 * r.late / max(1, r.sent)
         d = r.deviation()
         out["realtime"] = {"transport": rt_transport, "seconds": args.realtime_s, "sent": r.sent,
                            "answered": r.answered, "late": r.late, "late_pct": round(late_pct, 3),
                            "node_status": r.node_status, "deviation_deg": d}
-        print(f"  real time {rt_transport} 100 Hz {args.realtime_s:g} s: late inputs {r.late} of {r.sent:,} "
+        say(f"  real time {rt_transport} 100 Hz {args.realtime_s:g} s: late inputs {r.late} of {r.sent:,} "
               f"= {late_pct:.2f} % (target <= 0.1 % on an idle host)  answered {r.answered:,}")
-        print(f"           deviation node - model, deg: " + "  ".join(
+        say(f"           deviation node - model, deg: " + "  ".join(
             f"{k} max {v['max']:.2e} rms {v['rms']:.2e}" for k, v in d.items()))
     try:
         load = os.getloadavg()
         out["loadavg"] = [round(x, 2) for x in load]
-        print(f"  host load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores, shared)")
+        say(f"  host load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores, shared)")
     except OSError:
         pass
     if args.json:

@@ -1,7 +1,7 @@
 """float32 against float64: the SIL deviation of every filter, and an EKF covariance over a long ride in float32.
 
     python bench/bench_precision.py [--duration 60] [--hours 0.5] [--filters ekf-gps,ekf-mag,ekf-gps-mag]
-                                    [--skip-table] [--skip-long] [--json OUT.json]
+                                    [--skip-table] [--skip-long] [--json] [-o OUT.json]
 
 1. **SIL deviation.** ``simulation.simulate(scenarios.make(S, seed=0), F, duration, precision=P)`` for every filter
    F (cf, ekf-gps, ekf-mag, ekf-gps-mag, ahrs) and scenario S (sine, ride, stepper), once with ``precision
@@ -28,6 +28,8 @@ Figures are printed, never asserted (``tests/test_precision.py`` asserts the beh
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import math
 import sys
@@ -245,16 +247,22 @@ def main(argv: list[str] | None = None) -> int:
                     "their outputs compared (e.g. ahrs,ekf-gps)")
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-long", action="store_true")
-    ap.add_argument("--json", help="also write the figures to this file")
+    ap.add_argument("--json", action="store_true", help="print JSON only (the tables not)")
+    ap.add_argument("-o", "--out", type=Path, metavar="FILE.json", help="also write the figures to this file")
     args = ap.parse_args(argv)
     out: dict[str, Any] = {}
-    if not args.skip_table:
-        out["table"] = table(args.duration)
-    if not args.skip_long:
-        out["long"] = long_run(args.hours, [f for f in args.filters.split(",") if f], args.every,
-                               angle_names=[f for f in args.angle_filters.split(",") if f])
+    # the tables are printed as the runs go; with --json they go nowhere, and stdout carries the JSON only
+    with contextlib.redirect_stdout(io.StringIO() if args.json else sys.stdout):
+        if not args.skip_table:
+            out["table"] = table(args.duration)
+        if not args.skip_long:
+            out["long"] = long_run(args.hours, [f for f in args.filters.split(",") if f], args.every,
+                                   angle_names=[f for f in args.angle_filters.split(",") if f])
+    text = json.dumps(out, indent=1, default=str)
+    if args.out is not None:
+        args.out.write_text(text)
     if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1, default=str))
+        print(text)
     return 0
 
 
