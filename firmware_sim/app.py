@@ -156,7 +156,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"bus and --node-id, in that directory)")
     parser.add_argument("--spin-us", type=argtypes.spin_us, default=None, metavar="auto|US",
                         help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
-                             "only; auto (default): a margin that follows the host's sleep overshoot")
+                             "only; auto (default): the median of the host's sleep overshoot, at most 50 us")
     parser.add_argument("--pil", choices=("lockstep", "realtime"),
                         help="start in a processor-in-the-loop mode: the readings come from the PIL frames (`vimu pil` "
                              "sends them); 0x0E5 parameter mode switches too, a Reset returns to normal")

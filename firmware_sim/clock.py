@@ -1,11 +1,14 @@
 """Where time comes from: the only two clocks the firmware knows.
 
 Both count integer nanoseconds. ``RealClock`` follows ``time.perf_counter_ns`` and sleeps to absolute deadlines
-(sleeping to a margin before the deadline, then spinning, for low jitter). ``VirtualClock`` only moves
-when the scheduler sleeps or a task consumes emulated execution time: deterministic and as fast as the host allows.
+(with the thread's timer slack shrunk, so that the sleep itself wakes close to the deadline; a small margin before
+it is spun). ``VirtualClock`` only moves when the scheduler sleeps or a task consumes emulated execution time:
+deterministic and as fast as the host allows.
 """
 from __future__ import annotations
 
+import sys
+import threading
 import time
 from collections import deque
 from abc import ABC, abstractmethod
@@ -46,28 +49,49 @@ class Clock(ABC):
 
 #: the most a wait's overshoot is carried into the next emulated wait (a longer host stall stays the host's)
 CONSUME_CARRY_MAX_NS = 20_000_000
+#: Linux's prctl option and the timer slack (ns) a sleeping thread of the node gets (the default is 50 us)
+PR_SET_TIMERSLACK = 29
+TIMER_SLACK_NS = 1
+
+
+def shrink_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
+    """Set the calling thread's timer slack (Linux ``prctl(PR_SET_TIMERSLACK)``): the kernel may delay a sleep's
+    wake-up by up to the slack (50 us by default) to group timers; with 1 ns the sleep wakes at its deadline, as
+    closely as the scheduler can, and needs no spin to be precise. False where there is no such call."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        return int(ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0)) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 class RealClock(Clock):
     """``time.perf_counter_ns`` with absolute deadlines.
 
-    ``sleep_until_ns`` sleeps until ``spin_ns`` before the deadline, then spins. With ``spin_ns=None`` (auto) the
-    margin follows the host: the 99th percentile of the last 512 overshoots of ``time.sleep`` (each clipped at 1 ms:
-    a stall of the host is not an overshoot spinning could absorb) plus 50 us, between 50 us and 2 ms, updated
-    every 64 sleeps (a virtualised host can overshoot by 250 us or more).
-    ``spin_ns=0`` only sleeps.
+    ``sleep_until_ns`` sleeps until ``spin_ns`` before the deadline, then spins; the sleeping thread's timer slack
+    is shrunk to 1 ns first (:func:`shrink_timer_slack`), so that the sleep alone wakes within the scheduler's
+    latency of its deadline. With ``spin_ns=None`` (auto) the margin follows the host within a CPU budget: the
+    median of the last 512 overshoots of ``time.sleep`` (each clipped at 1 ms), at most 50 us (0.5 % of a 10 ms
+    cycle), updated every 64 sleeps: the sleep's typical overshoot is taken out of the lateness, and a host whose
+    sleeps overshoot more costs no more CPU (a spin of a ms in every cycle cost 10 % of a core, and nodes sharing a
+    core starved each other). ``spin_ns=0`` only sleeps.
     """
 
-    AUTO_MIN_NS = 50_000
-    AUTO_MAX_NS = 2_000_000
-    AUTO_GUARD_NS = 50_000
-    AUTO_QUANTILE = 0.99
+    AUTO_MIN_NS = 0
+    AUTO_MAX_NS = 50_000
+    AUTO_GUARD_NS = 0
+    AUTO_QUANTILE = 0.5
     AUTO_CLIP_NS = 1_000_000
     AUTO_EVERY = 64
 
     def __init__(self, spin_ns: int | None = None) -> None:
         self.auto = spin_ns is None
-        self.spin_ns = 300_000 if spin_ns is None else max(0, int(spin_ns))
+        self.spin_ns = self.AUTO_MAX_NS if spin_ns is None else max(0, int(spin_ns))
+        #: the thread whose timer slack was shrunk (the one that sleeps)
+        self._slack_thread: int | None = None
         self._overshoots: deque[int] = deque(maxlen=512)
         self._sleeps = 0
         self._consumed_ns = 0
@@ -83,6 +107,9 @@ class RealClock(Clock):
         return time.thread_time_ns() + self._consumed_ns
 
     def sleep_until_ns(self, deadline_ns: int) -> None:
+        if self._slack_thread != threading.get_ident():
+            self._slack_thread = threading.get_ident()
+            shrink_timer_slack()
         if self.auto and self._sleeps % self.AUTO_EVERY == self.AUTO_EVERY - 1 and self._overshoots:
             ranked = sorted(self._overshoots)
             q = ranked[min(len(ranked) - 1, int(self.AUTO_QUANTILE * len(ranked)))]

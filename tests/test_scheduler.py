@@ -332,3 +332,41 @@ def test_a_reset_clears_the_host_stall_count_with_its_maximum_and_the_overruns()
     status = [FRAMES.decode(m).signals for m in sent if m.arbitration_id == 0x103]
     assert (host[-1]["HostStallCount"], host[-1]["HostStallMax"], host[-1]["HostStallLast"]) == (0, 0.0, 0.0)
     assert status[-1]["OverrunCount"] == 0 and status[-1]["CycleTimeMax"] < 10.5
+
+
+# --- what waiting costs: the real clock's spin and the timer slack (issue 20, section 7) -----------------------
+def test_auto_spin_stays_within_its_cpu_budget_on_a_host_whose_sleeps_overshoot(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A host whose sleeps all wake 1 ms late: spinning a ms before every tick cost 10 % of a core (and nodes on
+    one core starved each other); auto learns the overshoot but spins at most 50 us (0.5 % of a 10 ms cycle)."""
+    import time as _time
+
+    import firmware_sim.clock as clock_module
+
+    real_sleep = _time.sleep
+    monkeypatch.setattr(clock_module.time, "sleep", lambda s: real_sleep(s + 0.001))
+    clock = RealClock()
+    t = clock.now_ns()
+    for _ in range(2 * RealClock.AUTO_EVERY):
+        t += 2 * MS
+        clock.sleep_until_ns(t)
+    assert 0 <= clock.spin_ns <= 50_000
+
+
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="PR_SET_TIMERSLACK is Linux's")
+def test_the_thread_that_sleeps_to_the_tick_has_its_timer_slack_shrunk() -> None:
+    """The kernel may delay a sleeping thread's wake-up by its timer slack (50 us by default): the node's thread sleeps
+    with 1 ns, so that a sleep alone wakes close to the tick (no spin needed to be precise)."""
+    import ctypes
+    import threading
+
+    got: list[int] = []
+
+    def sleeper() -> None:
+        clock = RealClock(spin_ns=0)
+        clock.sleep_until_ns(clock.now_ns() + MS)
+        got.append(ctypes.CDLL(None).prctl(30, 0, 0, 0, 0))  # PR_GET_TIMERSLACK
+
+    th = threading.Thread(target=sleeper)
+    th.start()
+    th.join()
+    assert got == [1]
