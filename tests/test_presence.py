@@ -236,7 +236,8 @@ def test_a_board_refused_by_a_node_started_with_it_is_told_how_to_start_a_fleet(
         refused = not at_start("vimu run", bus, _Starting(0x200), "socketcan")
         timer.join()
     err = capsys.readouterr().err
-    assert refused and err.count("\n") == 1 and err.startswith("vimu run: error: another node on this bus answers 0x0E5")
+    assert refused and err.count("\n") == 1
+    assert err.startswith("vimu run: error: another node on this bus answers 0x0E5")
     assert err.rstrip().endswith("(nodes started together: the first to probe serves 0x0E5; for a fleet on one bus "
                                  "give each node a base ID of its own and --allow-duplicate: all start, the first "
                                  "serving 0x0E5)"), err

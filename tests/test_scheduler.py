@@ -335,7 +335,8 @@ def test_a_reset_clears_the_host_stall_count_with_its_maximum_and_the_overruns()
 
 
 # --- what waiting costs: the real clock's spin and the timer slack (issue 20, section 7) -----------------------
-def test_auto_spin_stays_within_its_cpu_budget_on_a_host_whose_sleeps_overshoot(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_auto_spin_stays_within_its_cpu_budget_on_a_host_whose_sleeps_overshoot(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """A host whose sleeps all wake 1 ms late: spinning a ms before every tick cost 10 % of a core (and nodes on
     one core starved each other); auto learns the overshoot but spins at most 50 us (0.5 % of a 10 ms cycle)."""
     import time as _time
