@@ -710,3 +710,52 @@ def test_a_second_node_on_the_same_base_exits_2_on_vcan0(start: StartFn, tmp_pat
     assert len(requests) == 1 and requests[0].data[0] == COMMANDS["Identify"], requests
     answers = config_responses(frames)
     assert [v["Command"] for _, v in answers] == [COMMANDS["Identify"]] and answers[0][0].t > requests[0].t
+
+
+def kernel_filters(iface: str = IFACE) -> tuple[dict[str, dict[int, int]], set[str]]:
+    """The kernel's CAN receive lists: per socket (the list's userdata column) its filtered IDs and their match
+    counts (rx_fil and rx_sff), and the sockets that receive every frame (rx_all)."""
+    filtered: dict[str, dict[int, int]] = {}
+    unfiltered: set[str] = set()
+    for name in ("rcvlist_fil", "rcvlist_sff", "rcvlist_all"):
+        for line in Path("/proc/net/can", name).read_text().splitlines():
+            cols = line.split()
+            if len(cols) != 7 or cols[0] != iface or cols[-1] != "raw":
+                continue
+            can_id, mask, userdata, matches = int(cols[1], 16), int(cols[2], 16), cols[4], int(cols[5])
+            if name == "rcvlist_all" or mask & 0x7FF == 0:
+                unfiltered.add(userdata)
+            else:
+                filtered.setdefault(userdata, {})[can_id] = matches
+    return filtered, unfiltered
+
+
+@pytest.mark.vcan
+def test_the_nodes_acceptance_filter_is_in_the_kernel_and_a_foreign_flood_never_reaches_it(start: StartFn) -> None:
+    """On SocketCAN the node's acceptance filter is python-can's can_filters, which the kernel applies: its socket is
+    in the kernel's filtered receive lists for exactly the IDs the node accepts (0x0E5, the wheel speed, SIM_Pins,
+    SIM_Fault, the PIL inputs) and in no list that takes every frame. cangen then floods a foreign ID: not one of
+    those frames is delivered to the node (its filters' match counts do not move), so foreign frames cost it
+    nothing. Counts only, no timing: it holds however fast the emulated CPU runs the node."""
+    if shutil.which("cangen") is None:
+        (pytest.fail if os.environ.get("VIMU_VCAN_REQUIRED") == "1" else pytest.skip)("no cangen (can-utils)")
+    dump, node = start(["100:7FF"])
+    accepted = {CONFIG_ID, FRAMES.frame_id("ECU_WheelSpeed"), FRAMES.frame_id("SIM_Pins"),
+                FRAMES.frame_id("SIM_Fault")} | {FRAMES.frame_id(n) for n in
+                                                 ("PIL_Accel", "PIL_Gyro", "PIL_Mag", "PIL_Gps", "PIL_Step")}
+    filtered, unfiltered = kernel_filters()
+    mine = [ud for ud, ids in filtered.items() if CONFIG_ID in ids]
+    assert len(mine) == 1, (filtered, unfiltered)
+    sock = mine[0]
+    assert set(filtered[sock]) == accepted, sorted(hex(i) for i in filtered[sock])
+    assert sock not in unfiltered
+    before = sum(filtered[sock].values())
+    flood = subprocess.run(["cangen", IFACE, "-I", "300", "-L", "8", "-D", "i", "-g", "0", "-n", "20000"],
+                           capture_output=True, text=True, timeout=120)
+    assert flood.returncode == 0, flood.stderr
+    after, unfiltered_after = kernel_filters()
+    node.assert_running()
+    print(f"kernel filter of the node: {len(accepted)} IDs; 20,000 frames on 0x300 delivered to it: "
+          f"{sum(after[sock].values()) - before}")
+    assert sum(after[sock].values()) == before and sock not in unfiltered_after
+    stop_both(dump, node)
