@@ -5,6 +5,9 @@ value types that name what they expect.
   --duration: -1 is not a positive number of seconds``, exit code 2; no usage block), and a value that starts with
   a minus sign and is made of numbers (``-60,-40,-60``, ``-1e-3``) is a value, not an option, so that vector
   options take negative components as written: ``--hard-iron -60,-40,-60``.
+* Its help is plain text: the module docstrings that serve as descriptions lose their RST markup (a literal
+  in double backquotes, a ``:mod:`` or ``:func:`` role), and an option that takes a value shows its default unless
+  its help names one (:class:`HelpFormatter`; :class:`RawDescriptionHelpFormatter` keeps a description's layout).
 * The ``type=`` functions below raise ``argparse.ArgumentTypeError`` with a sentence, which argparse prints after
   the option's name.
 """
@@ -14,17 +17,75 @@ import argparse
 import math
 import re
 import sys
-from typing import Callable, NoReturn
+from pathlib import PurePath
+from typing import Any, Callable, NoReturn
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 #: a negative number or a comma-separated list of numbers whose first one is negative
 NEGATIVE_VALUE = re.compile(rf"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?:\s*[,;]\s*{_NUMBER})*$")
 
 
+_RST_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
+_RST_LITERAL = re.compile(r"``(.+?)``", re.DOTALL)
+
+
+def plain(text: str) -> str:
+    """``text`` without RST markup: a double-backquoted literal as its text, a role (``:mod:`x.y```, ``:func:`f```)
+    as its target."""
+    return _RST_LITERAL.sub(r"\1", _RST_ROLE.sub(lambda m: m.group(1), text))
+
+
+def format_default(value: Any) -> str:
+    """A default as the command line writes it: 0.4, not 0.4000; 1,2,3 for a vector; a path as given."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (tuple, list)):
+        return ",".join(format_default(v) for v in value)
+    if isinstance(value, PurePath):
+        return str(value)
+    return str(value)
+
+
+def shows_default(action: argparse.Action) -> bool:
+    """Whether an option's help gets its default appended: it takes a value, has a default worth saying
+    (not None, empty or SUPPRESS) and its help does not already say one."""
+    default = action.default
+    if not action.option_strings or action.nargs == 0 or default is None or default is argparse.SUPPRESS:
+        return False
+    if isinstance(default, (list, tuple, dict, set)) and not default:
+        return False
+    text = action.help or ""
+    return text is not argparse.SUPPRESS and "default" not in text.lower()
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, as plain text (:func:`plain`), with each option's default (:func:`shows_default`)."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return super()._fill_text(plain(text), width, indent)
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if shows_default(action):
+            text += f" (default {format_default(action.default)})".replace("%", "%%")
+        return text
+
+    def _expand_help(self, action: argparse.Action) -> str:
+        return plain(super()._expand_help(action))
+
+
+class RawDescriptionHelpFormatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """:class:`HelpFormatter`, with the description's own line breaks (a docstring's examples)."""
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line errors; numbers and number lists with a leading minus are values."""
+    """argparse with one-line errors; numbers and number lists with a leading minus are values; plain-text help
+    with the defaults (:class:`HelpFormatter`, unless another ``formatter_class`` is given)."""
 
     def __init__(self, *args: object, **kwargs: object) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
         # argparse decides "option or value?" for a leading '-' with this pattern (only plain negative numbers)
         self._negative_number_matcher = NEGATIVE_VALUE

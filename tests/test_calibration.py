@@ -350,7 +350,10 @@ def test_upload_without_a_node_is_exit_1(kind: str, command: str) -> None:
 def test_bad_input_is_exit_2_one_line(argv: tuple[str, ...], message: str) -> None:
     code, out, err = run_cli(*argv)
     assert code == 2 and out == ""
-    assert err.count("\n") == 1 and message in err and err.startswith("vimu calibrate: error:")
+    # an option's value refused by the parser of its kind (vimu calibrate mag: error: argument ...), the rest by the
+    # command
+    assert err.count("\n") == 1 and message in err and err.startswith(("vimu calibrate: error:",
+                                                                      f"vimu calibrate {argv[0]}: error:"))
 
 
 def test_telemetry_csv(tmp_path: Path) -> None:

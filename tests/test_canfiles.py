@@ -263,3 +263,36 @@ def test_record_survives_a_channel_name_with_a_large_number(tmp_path: Path, suff
         w.on_message_received(_file_channel(msg))
     got = list(can.LogReader(str(out)))
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x100, b"\x01")]
+
+
+# --- files that are no CAN log: one line in words, the same in every tool ----------------------------------------
+NOT_A_LOG = {
+    "empty.blf": (b"", "an empty file (0 bytes), no CAN log"),
+    "random.csv": (b"a,b,c,d\n1,2,3,4\nfoo,bar,baz,qux\n", "not a CAN log in python-can CSV format (its first "
+                                                            "line is 'a,b,c,d'; python-can's CSV begins timestamp,"),
+    "wide.csv": (b"t,ax,ay,az,gx,gy,gz,mx,my,mz\n0,0,0,-1,0,0,0,1,2,3\n", "not a CAN log in python-can CSV format"),
+    "short.blf": (b"LOGG\x00", "not a CAN log in Vector BLF format (5 bytes, shorter than a BLF file header)"),
+    "missing.trc": (None, "no such file"),
+}
+
+
+@pytest.mark.parametrize("tool", ["decode", "plot", "replay", "hil"])
+@pytest.mark.parametrize("name", sorted(NOT_A_LOG))
+def test_a_file_that_is_no_can_log_is_one_line_in_words_in_every_tool(tmp_path: Path, name: str, tool: str,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: a 0-byte .blf said "(unpack requires a buffer of 72 bytes)", a CSV that is no log "(ValueError: too
+    many values to unpack)", ``hil --analyze missing.trc`` "[Errno 2] ..." where the rest say "no such file"."""
+    content, expected = NOT_A_LOG[name]
+    path = tmp_path / name
+    if content is not None:
+        path.write_bytes(content)
+    argv = {"decode": ["decode", str(path)], "plot": ["plot", str(path), "--signals", "Roll", "-o",
+                                                      str(tmp_path / "p.png")],
+            "replay": ["replay", "-i", "virtual", "-c", _channel(), str(path)],
+            "hil": ["hil", "--analyze", str(path), "--no-plot"]}[tool]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"vimu {tool}: error: cannot read {str(path)!r}: {expected}"), err
+    for python in ("unpack", "Error", "Errno", "buffer", "struct", "Traceback"):
+        assert python not in err, err
+    assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.json"))

@@ -67,13 +67,17 @@ def test_bad_options_are_one_line_naming_the_option(argv: list[str], option: str
                "config": [] if "--timeout" in rest else ["--timeout", "0.2"],
                "monitor": [] if "--duration" in rest else ["--duration", "0.3"],
                "send": ["--count", "3"], "calibrate": ["--duration", "0.5"]}
-    if prog in ("run", "config", "monitor", "record", "replay", "send", "calibrate"):
+    if prog == "calibrate":  # after its kind: --duration is mag's
+        rest = rest[:1] + _virtual() + bounded[prog] + rest[1:]
+    elif prog in ("run", "config", "monitor", "record", "replay", "send"):
         rest = _virtual() + bounded.get(prog, []) + rest
     argv = [prog, *rest]
     assert cli.main(argv) == 2
     io = capsys.readouterr()
     lines = io.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"vimu {argv[0]}: error: argument ") and option in lines[0], lines
+    # the parser that refused it names itself: vimu run, vimu calibrate mag (its subcommand's options)
+    prog = f"vimu {argv[0]} {argv[1]}" if argv[0] == "calibrate" else f"vimu {argv[0]}"
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: argument ") and option in lines[0], lines
     assert "usage:" not in io.err and "  " not in lines[0] and io.out == ""
 
 

@@ -221,12 +221,11 @@ def test_the_imu_node_counts_a_bad_rig_frame_and_goes_on() -> None:
         assert node.attitude.roll == pytest.approx(5.0, abs=0.5)
 
 
-def test_analysis_finds_the_latency_and_the_lost_frames(tmp_path: Path) -> None:
-    """A synthetic recording: the IMU's roll is the rig's angle 30 ms late plus 0.2 deg, two angle frames lost:
-    the report says 30 ms, RMS and max of what is left, 2 lost; python-can's writer and reader for .trc and .asc."""
+def _synthetic_recording(path: Path, n: int = 3000) -> Path:
+    """A HIL recording whose IMU roll is the rig's angle 30 ms late plus 0.2 deg, angle frames 1000 and 1001 lost."""
     msgs = []
     base = 1000.0
-    for k in range(3000):
+    for k in range(n):
         t = base + k * 0.01
         ang = 20.0 * math.sin(0.5 * (k * 0.01))
         msgs.append(can.Message(timestamp=t, arbitration_id=RIG_STATE_ID, is_extended_id=False, data=FRAMES.encode_data(
@@ -239,15 +238,48 @@ def test_analysis_finds_the_latency_and_the_lost_frames(tmp_path: Path) -> None:
                                 data=FRAMES.encode_data("IMU_Angles", {
                                     "Roll": imu, "Pitch": 0.0, "Yaw": 0.0, "AngleFilter": 2, "AngleValid": 1, "AngleFallback": 0,
                                     "AngleInputLate": 0, "AngleSpeedAided": 0, "AngleCounter": k % 256})))
+    with can.Logger(str(path)) as w:
+        for m in msgs:
+            w.on_message_received(m)
+    return path
+
+
+def test_analysis_finds_the_latency_and_the_lost_frames(tmp_path: Path) -> None:
+    """A synthetic recording: the IMU's roll is the rig's angle 30 ms late plus 0.2 deg, two angle frames lost:
+    the report says 30 ms, RMS and max of what is left, 2 lost; python-can's writer and reader for .trc and .asc."""
     for suffix in (".trc", ".asc"):
-        path = tmp_path / f"rec{suffix}"
-        with can.Logger(str(path)) as w:
-            for m in msgs:
-                w.on_message_received(m)
+        path = _synthetic_recording(tmp_path / f"rec{suffix}")
         r = analysis.analyze_file(path, settle_s=1.0)
         assert r.latency_ms == pytest.approx(30.0, abs=2.0)
         assert r.lost == {"rig": 0, "imu": 2, "gps": 0}
         assert 0.25 < r.rms_deg < 0.6 and r.max_deg < 0.6 and r.filter == "ekf-mag"
+
+
+def test_analyze_writes_beside_the_recording_and_keeps_the_runs_own_report(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: ``vimu hil --analyze hil-out/hil-ekf-mag.trc`` overwrote the run's hil-out/hil.png and its report.
+    Without --out it writes beside the recording, named after it; with --out where told, as a run does."""
+    pytest.importorskip("matplotlib")
+    run = tmp_path / "hil-out"
+    run.mkdir()
+    rec = _synthetic_recording(run / "hil-ekf-mag.trc")
+    other = _synthetic_recording(tmp_path / "lab.asc")
+    (run / "hil.png").write_bytes(b"the run's plot")
+    (run / "hil-report.json").write_text("the run's report")
+    assert cli.main(["hil", "--analyze", str(rec), "--settle", "1"]) == 0
+    out = capsys.readouterr().out
+    assert (run / "hil.png").read_bytes() == b"the run's plot"
+    assert (run / "hil-report.json").read_text() == "the run's report"
+    report = json.loads((run / "hil-ekf-mag-report.json").read_text())
+    assert report["reports"][0]["lost"] == {"rig": 0, "imu": 2, "gps": 0}
+    assert (run / "hil-ekf-mag.png").stat().st_size > 10_000
+    assert f"plot: {run / 'hil-ekf-mag.png'}" in out and f"report: {run / 'hil-ekf-mag-report.json'}" in out
+    # two recordings: beside the first, named after both; --out DIR: DIR/hil.png as a run writes it
+    assert cli.main(["hil", "--analyze", str(rec), str(other), "--settle", "1", "--no-plot"]) == 0
+    assert len(json.loads((run / "hil-ekf-mag+lab-report.json").read_text())["reports"]) == 2
+    assert cli.main(["hil", "--analyze", str(rec), "--settle", "1", "-o", str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "hil.png").exists() and (tmp_path / "again" / "hil-report.json").exists()
+    assert (run / "hil.png").read_bytes() == b"the run's plot"
 
 
 def test_analyze_rejects_what_is_not_a_hil_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

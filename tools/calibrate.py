@@ -64,41 +64,71 @@ class InputError(ValueError):
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="fit the temperature compensation or the magnetometer offsets, and upload",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("kind", choices=("temp", "mag"), help="temp: eq. 3.15 coefficients; mag: hard-iron offsets")
-    p.add_argument("--emulated", action="store_true",
-                   help="mag: fit an in-process emulated board instead of the node on the bus (temp always does)")
-    p.add_argument("--duration", type=argtypes.positive_seconds, default=60.0, metavar="S",
-                   help="mag from the bus: seconds of frames to record (default 60, one magcal lap)")
-    p.add_argument("--verify", type=argtypes.nonnegative_seconds, default=10.0, metavar="S",
-                   help="mag from the bus, after --upload: seconds of compensated frames to check (default 10; 0: "
-                        "no check)")
-    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
-                   help="the node's output base ID (parameter can-id; default 0x100)")
-    p.add_argument("--seed", type=argtypes.seed, default=0, help="the emulated device and scenario (as vimu run --seed)")
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
+    # the bus options also before the kind, as `vimu config` takes them on either side of its operation
+    add_bus_arguments(p)
+    p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S, metavar="S",
+                   help="seconds to wait for each response")
+    kinds = p.add_subparsers(dest="kind", required=True, metavar="KIND")
+    temp = kinds.add_parser("temp", help="eq. 3.15 coefficients, fitted on the emulated thermal sweep or a recording",
+                            description="Fit the temperature compensation (eq. 3.15) of the accelerometer and the "
+                                        "gyroscope: on an emulated board in the thermal scenario (0 -> 80 degC at "
+                                        "rest), or on a recording (--telemetry); --upload writes the 24 TempComp "
+                                        "values to the node over 0x0E5 and saves them.")
+    temp.add_argument("--accel-range", type=int, default=8, choices=TC_RANGES["accel"],
+                      help="the accelerometer range whose coefficients are fitted, g (default 8)")
+    temp.add_argument("--gyro-range", type=int, default=250, choices=TC_RANGES["gyro"],
+                      help="the gyroscope range whose coefficients are fitted, deg/s (default 250)")
+    temp.add_argument("--degree", type=int, default=3, choices=(0, 1, 2, 3), help="polynomial degree (default 3)")
+    _add_common(temp, "thermal")
+    # what the shared code reads of a mag run
+    temp.set_defaults(emulated=True, hard_iron=None, soft_iron=None, fit="sphere")
+    mag = kinds.add_parser("mag", help="the magnetometer's hard-iron offsets, from the node's frames or emulated",
+                           description="Fit the magnetometer's hard iron (sphere, and an ellipsoid for soft iron): "
+                                       "from the node's IMU_MagRaw frames while it is turned in all directions "
+                                       "(vimu run --scenario magcal), on an emulated board (--emulated), or on a "
+                                       "recording (--telemetry); --upload writes mag-offset-x/y/z, saves them and "
+                                       "checks the compensated field.")
+    mag.add_argument("--emulated", action="store_true",
+                     help="fit an in-process emulated board instead of the node on the bus")
+    mag.add_argument("--duration", type=argtypes.positive_seconds, default=60.0, metavar="S",
+                     help="from the bus: seconds of frames to record (default 60, one magcal lap)")
+    mag.add_argument("--verify", type=argtypes.nonnegative_seconds, default=10.0, metavar="S",
+                     help="from the bus, after --upload: seconds of compensated frames to check (default 10; 0: "
+                          "no check)")
+    mag.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
+                     help="the node's output base ID (parameter can-id; default 0x100)")
+    mag.add_argument("--hard-iron", type=argtypes.vector(3, "numbers X,Y,Z"), metavar="X,Y,Z",
+                     help="emulated: hard iron of the magnetometer, uT (default -60,-40,-60, what the thesis "
+                          "measured)")
+    mag.add_argument("--soft-iron", type=argtypes.vector(9, "numbers, the matrix row by row"), metavar="M11,...,M33",
+                     help="emulated: soft-iron matrix of the magnetometer, 9 numbers row by row (default identity)")
+    mag.add_argument("--fit", choices=("sphere", "ellipsoid"), default="sphere",
+                     help="whose centre becomes the offsets (default sphere; ellipsoid when there is soft iron)")
+    _add_common(mag, "magcal")
+    mag.set_defaults(accel_range=8, gyro_range=250, degree=3)  # the emulated board's ranges
+    p.set_defaults(func=main)
+
+
+def _add_common(p: argparse.ArgumentParser, scenario: str) -> None:
+    """The options of both kinds: the emulated device, a recording, the output, the upload and its bus."""
+    emulated = "" if scenario == "thermal" else "emulated: "
+    p.add_argument("--seed", type=argtypes.seed, default=0,
+                   help=f"{emulated}the emulated device and scenario (as vimu run --seed; default 0)")
     p.add_argument("--scenario-duration", type=argtypes.positive_seconds, metavar="S",
-                   help="emulated: seconds of the thermal/magcal scenario")
+                   help=f"{emulated}seconds of the {scenario} scenario (default: its own length)")
     p.add_argument("--telemetry", metavar="FILE.csv", help="fit recorded readings instead of the emulated board")
-    p.add_argument("--accel-range", type=int, default=8, choices=TC_RANGES["accel"], help="g (default 8)")
-    p.add_argument("--gyro-range", type=int, default=250, choices=TC_RANGES["gyro"], help="deg/s (default 250)")
-    p.add_argument("--hard-iron", type=argtypes.vector(3, "numbers X,Y,Z"), metavar="X,Y,Z",
-                   help="emulated: hard iron of the magnetometer, uT (default -60,-40,-60, what the thesis measured)")
-    p.add_argument("--soft-iron", type=argtypes.vector(9, "numbers, the matrix row by row"), metavar="M11,...,M33",
-                   help="emulated: soft-iron matrix of the magnetometer, 9 numbers row by row (default identity)")
     p.add_argument("--every", type=argtypes.count(1), default=10, metavar="N",
-                   help="emulated: keep every N-th 10 ms sample (default 10)")
+                   help=f"{emulated}keep every N-th 10 ms sample (default 10)")
     p.add_argument("--read-path", choices=("board", "node"), default="board",
-                   help="board: the chips' readings directly (fast); node: run the whole firmware in virtual time")
-    p.add_argument("--degree", type=int, default=3, choices=(0, 1, 2, 3), help="temp: polynomial degree (default 3)")
-    p.add_argument("--fit", choices=("sphere", "ellipsoid"), default="sphere",
-                   help="mag: whose centre becomes the offsets (default sphere; ellipsoid when there is soft iron)")
+                   help=f"{emulated}board (default): the chips' readings directly (fast); node: run the whole "
+                        f"firmware in virtual time")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", metavar="OUT.png", help="plot data and fit (needs matplotlib)")
     p.add_argument("--upload", action="store_true", help="write the result to the node over 0x0E5 and save it")
-    add_bus_arguments(p)
-    p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
-                   help="seconds to wait for each response")
-    p.set_defaults(func=main)
+    add_bus_arguments(p, again=True)
+    p.add_argument("--timeout", type=argtypes.positive_seconds, default=argparse.SUPPRESS, metavar="S",
+                   help=f"seconds to wait for each response (default {DEFAULT_TIMEOUT_S:g})")
 
 
 # --- the calibration motion and the device ----------------------------------------------------------------------

@@ -159,6 +159,11 @@ class LogContents:
 
 
 TEXT_SUFFIXES = (".asc", ".trc", ".log", ".csv")
+#: the formats python-can reads, by suffix, as a user knows them (for "not a CAN log in ... format")
+FORMAT_NAMES = {".asc": "Vector ASC", ".blf": "Vector BLF", ".csv": "python-can CSV", ".log": "candump -L",
+                ".trc": "PEAK TRC", ".mf4": "ASAM MF4", ".db": "python-can SQLite", ".txt": "python-can text"}
+#: python-can's CSV header (its CSVWriter's first line, which its CSVReader expects)
+CSV_HEADER = "timestamp,arbitration_id,extended,remote,error,dlc,data"
 _ASC_BEGIN = re.compile(rb"^\s*begin\s+triggerblock\b", re.IGNORECASE | re.MULTILINE)
 _ASC_END = re.compile(rb"^\s*end\s+triggerblock\s*$", re.IGNORECASE)
 _PROBE = 64 * 1024  # bytes read from the start and the end of a text log for the checks below
@@ -274,12 +279,14 @@ def load_log(path: str | Path) -> LogContents:
     * any format: python-can's reader warned while it read (an entry it skipped or changed, e.g. a TRC line it
       cannot parse: see :class:`_ReaderWarnings`); the messages are those it read, the warnings one problem.
 
-    A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message; so is an
-    incomplete file with no frame at all.
+    A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message in words (no
+    Python exception text: ``--debug`` shows it); so is an incomplete file with no frame at all.
     """
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"cannot read {str(p)!r}: no such file")
+    if p.stat().st_size == 0:
+        raise BadInput(f"cannot read {str(p)!r}: an empty file (0 bytes), no CAN log")
     suffix, gzipped = _format_suffix(p)
     problem: str | None = None
     complete_bytes: int | None = None
@@ -299,9 +306,10 @@ def load_log(path: str | Path) -> LogContents:
             raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix} file ({exc})") from exc
         raise BadInput(f"cannot read {str(p)!r}: {exc} (known: {', '.join(reader_suffixes())})") from exc
     except (OSError, ImportError) as exc:
-        raise BadInput(f"cannot read {str(p)!r}: {exc}") from exc
+        raise BadInput(f"cannot read {str(p)!r}: {exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}"
+                       ) from exc
     except Exception as exc:  # noqa: BLE001 - a reader that checks the header at once (BLFParseError, ...)
-        raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file ({exc})") from exc
+        raise BadInput(f"cannot read {str(p)!r}: {_not_a_log(p, suffix, gzipped)}") from exc
     messages: list[can.Message] = []
     error: Exception | None = None
     skipped = _ReaderWarnings()
@@ -320,14 +328,36 @@ def load_log(path: str | Path) -> LogContents:
     if error is not None and blf_problem is None:
         # a BLF shorter than its header says may end inside an object (struct.error, BLFParseError): that is the
         # truncation; a parse error in the complete lines of a text log is a corrupt file
-        raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file "
-                       f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else 'no detail'})"
-                       ) from error
+        if not messages:
+            raise BadInput(f"cannot read {str(p)!r}: {_not_a_log(p, suffix, gzipped)}") from error
+        raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix} file: python-can's reader stopped after "
+                       f"{len(messages)} frames, at an entry it cannot parse") from error
     if not messages:
         if problem is not None:
             raise BadInput(f"cannot read {str(p)!r}: {problem}; no frames in it")
         raise BadInput(f"cannot read {str(p)!r}: no CAN frames in it (empty, or not a {p.suffix} log)")
     return LogContents(p, messages, problem)
+
+
+def _not_a_log(p: Path, suffix: str, gzipped: bool) -> str:
+    """Why python-can's reader for ``suffix`` found no frame in ``p``, in words: ``not a CAN log in python-can CSV
+    format (its first line is 'a,b,c'; python-can's CSV begins timestamp,arbitration_id,...)``."""
+    what = f"not a CAN log in {FORMAT_NAMES.get(suffix, suffix or 'any')} format"
+    if suffix == ".blf" and not gzipped:
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            magic = fh.read(4)
+        if size < BLF_FILE_HEADER_SIZE:
+            return f"{what} ({size} byte{'s' if size != 1 else ''}, shorter than a BLF file header)"
+        return f"{what} (no BLF signature: it begins {magic!r}, not b'LOGG')" if magic != b"LOGG" else what
+    if suffix in TEXT_SUFFIXES and not gzipped:
+        with open(p, "rb") as fh:
+            head = fh.read(_PROBE).decode("utf-8", "replace")
+        first = next((line.strip() for line in head.splitlines() if line.strip()), "")
+        first = first if len(first) <= 60 else first[:57] + "..."
+        hint = f"; python-can's CSV begins {CSV_HEADER}" if suffix == ".csv" else ""
+        return f"{what} (its first line is {first!r}{hint})"
+    return what
 
 
 def read_log(path: str | Path) -> list[can.Message]:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any, Sequence
 
 import can
 
@@ -25,3 +26,15 @@ def open_bus_or_report(args: argparse.Namespace, prog: str) -> tuple[can.BusABC,
 def int_auto(text: str) -> int:
     """An integer in any base Python reads: 0x200, 512, 0o1000."""
     return int(text, 0)
+
+
+def add_out_argument(p: argparse.ArgumentParser, metavar: str, help: str, required: bool = False,
+                     aliases: Sequence[str] = (), **kwargs: Any) -> None:
+    """``-o/--out``: the output file or folder, the same flag in every vimu program (``args.out``). ``aliases``:
+    the spellings a program had before (``--output``), still taken but not shown in ``--help``."""
+    target: Any = p.add_mutually_exclusive_group(required=True) if required else p
+    target.add_argument("-o", "--out", dest="out", metavar=metavar, help=help, **kwargs)
+    kwargs.pop("default", None)
+    for alias in aliases:
+        target.add_argument(alias, dest="out", metavar=metavar, help=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                            **kwargs)

@@ -47,7 +47,7 @@ WRITES = ("save", "defaults", "zero")
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="read and write the node's configuration on 0x0E5", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       formatter_class=argtypes.RawDescriptionHelpFormatter,
                        epilog="parameters: " + ", ".join(f"{q.name} ({q.describe_range()})" for q in params.PARAMS))
     add_bus_arguments(p)
     p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
@@ -69,26 +69,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("name", metavar="NAME", help="a parameter (vimu config list shows them)")
     s.add_argument("value", help="value in human units: 8g, 250, 500k, 0x200, 20.25, cf")
     m = ops.add_parser("mag-offset", help="write the magnetometer hard-iron offsets (uT)")
-    m.add_argument("x")
-    m.add_argument("y")
-    m.add_argument("z")
+    for axis in "xyz":
+        m.add_argument(axis, metavar=axis.upper(), help=f"mag-offset-{axis}, uT (e.g. -60.5)")
     tc = ops.add_parser("tempcomp", help="temperature compensation coefficients (eq. 3.15): load, list, get")
     tc_ops = tc.add_subparsers(dest="tc_op", required=True, metavar="ACTION")
     tc_load = tc_ops.add_parser("load", help="write coefficients from a file (vimu calibrate temp --json, or CSV)")
-    tc_load.add_argument("file", type=Path)
+    tc_load.add_argument("file", type=Path, metavar="FILE",
+                         help="the JSON of vimu calibrate temp --json, or a CSV quantity,range,axis,coef,value")
     tc_list = tc_ops.add_parser("list", help="read the coefficients of the active ranges")
     tc_list.add_argument("--all", action="store_true", help="every range, not only the active ones")
     tc_get = tc_ops.add_parser("get", help="read one coefficient")
-    tc_get.add_argument("quantity", choices=TC_QUANTITIES)
+    tc_get.add_argument("quantity", choices=TC_QUANTITIES, help="accel or gyro")
     tc_get.add_argument("range", help="the range: 2, 4, 8, 16 (g) or 125 ... 2000 (deg/s)")
-    tc_get.add_argument("axis", choices=TC_AXES)
-    tc_get.add_argument("coef", choices=TC_COEFS)
+    tc_get.add_argument("axis", choices=TC_AXES, help="x, y or z")
+    tc_get.add_argument("coef", choices=TC_COEFS, help="the coefficient of eq. 3.15: A, B, C or D")
     e = ops.add_parser("export", help="read every parameter and coefficient into a TOML file")
-    e.add_argument("file", type=Path)
+    e.add_argument("file", type=Path, metavar="FILE.toml", help="the TOML file to write (replaced atomically)")
     k = ops.add_parser("set-key", help="a new unlock key: unlock with --key, SetKey, Save (written only unlocked)")
     k.add_argument("new_key", type=_key, metavar="NEW", help="the new key, 32 bits (0x12345678), not 0 or 0xFFFFFFFF")
     i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
-    i.add_argument("file", type=Path)
+    i.add_argument("file", type=Path, metavar="FILE.toml", help="a file vimu config export wrote")
     i.add_argument("--save", action="store_true", help="save to non-volatile memory afterwards")
     # the options may come after the operation too, as people type them: vimu config get rate -c vcan1 --json
     leaves = [sp for name, sp in ops.choices.items() if name != "tempcomp"] + list(tc_ops.choices.values())

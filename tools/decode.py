@@ -27,13 +27,15 @@ import can
 from firmware_sim import argtypes
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, format_frame, load_log
+from tools.common import add_out_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("decode", help="decode a log file through the DBC (text, or signals over time as CSV)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
-    p.add_argument("--csv", metavar="OUT", help="write the signals over time to OUT (CSV)")
+    add_out_argument(p, "OUT.csv", "write the signals over time to OUT.csv (default: the frames decoded, as text on "
+                                   "stdout)", aliases=["--csv"])
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages in the file (default 0x100)")
     p.set_defaults(func=main)
@@ -104,15 +106,15 @@ def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
     log = load_log(args.file)
     messages = log.messages
-    if args.csv and not Path(args.csv).resolve().parent.is_dir():
-        raise BadInput(f"cannot write {args.csv!r}: no such directory")
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise BadInput(f"cannot write {args.out!r}: no such directory")
     frames = Frames(args.base_id)
     if log.problem is not None:  # first: `vimu decode x.blf | head` shows it too
         print(f"vimu decode: warning: {log.warning()}", file=sys.stderr, flush=True)
     rc = 0 if log.problem is None else 1
-    if args.csv:
-        n, columns = write_csv(Path(args.csv), messages, frames)
-        print(f"vimu decode: {n} decoded frames of {len(messages)}, {len(columns) - 1} signals -> {args.csv}",
+    if args.out:
+        n, columns = write_csv(Path(args.out), messages, frames)
+        print(f"vimu decode: {n} decoded frames of {len(messages)}, {len(columns) - 1} signals -> {args.out}",
               file=sys.stderr)
         return rc
     for t, m, name, signals, error in decoded_frames(messages, frames):

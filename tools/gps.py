@@ -42,7 +42,7 @@ def _window(parts: int) -> Callable[[str], tuple[float, ...]]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("gps", help="the HIL GPS node on the bus (GPS_Velocity at 10 Hz from the rig's motion)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     add_gps_arguments(p)
     p.add_argument("--scenario", choices=scenarios.NAMES, help="a scenario's motion instead of the rig's frames")
@@ -53,8 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_gps_arguments(p: argparse.ArgumentParser) -> None:
     """The GPS node's noise and faults (shared with ``vimu hil``, which prefixes nothing: --seed is the run's)."""
-    p.add_argument("--sigma", type=float, default=0.1, metavar="M/S", help="velocity noise per axis (0.1 m/s)")
-    p.add_argument("--dropout", type=float, default=0.0, metavar="P", help="probability a fix is lost (0)")
+    p.add_argument("--sigma", type=float, default=0.1, metavar="M/S", help="velocity noise per axis (default 0.1 m/s)")
+    p.add_argument("--dropout", type=float, default=0.0, metavar="P", help="probability a fix is lost (default 0)")
     p.add_argument("--outage", action="append", default=[], type=_window(2), metavar="T0:DUR",
                    help="no fix from T0 for DUR seconds (repeatable)")
     p.add_argument("--degraded", action="append", default=[], type=_window(3), metavar="T0:DUR:FACTOR",

@@ -4,7 +4,7 @@ bus recorded, and the IMU's angle frames reported against the rig's from the rec
 
     vimu hil [--rig stepper] [--profile FILE ...] [--seed N] --filter NAME[,NAME...] [--mcu M] [--duration S]
              [--settle S] [--set NAME=VALUE ...] [--out DIR] [--json] [--join] [-i IF -c CH -b BR]
-    vimu hil --analyze REC [REC ...] [--base-id ID] [--settle S] [--out DIR] [--json]
+    vimu hil --analyze REC [REC ...] [--base-id ID] [--settle S] [-o DIR] [--json]
 
 For each filter: the three processes start (the IMU node on a configuration store of its own in DIR), the bus is
 recorded to ``DIR/hil-NAME.trc`` (python-can's TRC writer), the IMU converges at rest for ``--settle`` seconds, then
@@ -15,8 +15,11 @@ layered in one plot, ``DIR/hil.png`` (thesis Figures 4.9, 4.13, 4.16).
 
 The report (``hil.analysis``): roll error RMS / max / p99 after convergence, the IMU's latency against the rig,
 frames lost (rig, IMU angles, GPS), the share of the run on the EKF's backup. ``--analyze`` gives it from any
-recording python-can reads (a real rig's too). ``--json`` prints the reports as JSON on stdout.
-Exit codes: 0 reported; 1 a run failed (a process ended early, no frames); 2 bad input or no bus.
+recording python-can reads (a real rig's too), written beside the (first) recording and named after it
+(``DIR/hil-NAME.png``, ``DIR/hil-NAME-report.json``) so that a run's own ``hil.png`` stays, or into ``--out DIR``
+as a run writes them. ``--json`` prints the reports as JSON on stdout.
+Exit codes: 0 reported; 1 a run failed (a process ended early, no frames) or a recording is incomplete (reported
+as far as it goes); 2 bad input or no bus.
 """
 from __future__ import annotations
 
@@ -39,38 +42,41 @@ from firmware_sim.frames import DBC_BASE_ID, Frames
 from firmware_sim.scenarios.stepper import StepListError
 from hil import analysis
 from hil.rigs import RIG_STATE_ID, command
-from tools.common import open_bus_or_report
+from tools.canutils import BadInput, load_log
+from tools.common import add_out_argument, open_bus_or_report
 from tools.gps import add_gps_arguments
 from tools.rig import add_profile_arguments, profiles_from_args
 
 PROG = "hil"
+#: where a run writes its recordings, logs, report and plot without --out
+DEFAULT_OUT = "hil-out"
 #: how long the IMU node may take to send its first angle frame (its start-up: imports, the kernels' cache)
 START_TIMEOUT_S = 60.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="hardware in the loop: rig, GPS and IMU nodes on the bus, recorded and reported",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
-    p.add_argument("--rig", choices=("stepper",), default="stepper", help="the rig (the thesis' stepper)")
+    p.add_argument("--rig", choices=("stepper",), default="stepper", help="the rig (default stepper: the thesis')")
     add_profile_arguments(p)
     gps = p.add_argument_group("the GPS node")
     add_gps_arguments(gps)  # type: ignore[arg-type]
     p.add_argument("--filter", type=_filters, default=[("ekf-mag", None)], metavar="NAME[@MCU][,...]",
                    help="the IMU's filter(s), one run each, optionally on a processor of their own (default ekf-mag; "
                         "the thesis' Figure 4.16: ekf-gps@dspic33ep,ekf-mag@stm32g4)")
-    p.add_argument("--mcu", choices=mcu.NAMES, default="host", help="the IMU node's processor (host)")
+    p.add_argument("--mcu", choices=mcu.NAMES, default="host", help="the IMU node's processor (default host)")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds of motion per run (default: until the rig's profile is done)")
     p.add_argument("--settle", type=argtypes.positive_seconds, default=analysis.SETTLE_S, metavar="S",
-                   help=f"seconds at rest before the rig starts, and skipped in the report ({analysis.SETTLE_S:g})")
-    p.add_argument("--out", type=Path, default=Path("hil-out"), metavar="DIR",
-                   help="recordings, logs, report and plot (default ./hil-out)")
+                   help=f"seconds at rest before the rig starts, and skipped in the report (default {analysis.SETTLE_S:g} s)")
+    add_out_argument(p, "DIR", f"recordings, logs, report and plot (default ./{DEFAULT_OUT}; with --analyze: beside "
+                               f"the first recording, named after it)", type=Path)
     p.add_argument("--json", action="store_true", help="the reports as JSON on stdout")
     p.add_argument("--join", action="store_true", help="start nothing: record and report what is on the bus")
     p.add_argument("--analyze", nargs="+", metavar="REC", help="report from recordings instead of running")
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
-                   help="the IMU node's base ID (0x100)")
+                   help="the IMU node's base ID (default 0x100)")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
     p.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
                    help="a parameter of the IMU node in RAM, as `vimu run --set` (repeatable)")
@@ -133,6 +139,7 @@ def _say(text: str) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.analyze:
         return _analyze_only(args)
+    args.out = args.out if args.out is not None else Path(DEFAULT_OUT)
     try:
         profiles = profiles_from_args(args)
     except (StepListError, ValueError) as exc:
@@ -158,7 +165,8 @@ def main(args: argparse.Namespace) -> int:
             ok = _one_run(args, bus, name, proc, label, rec, motion_s)
             failed |= not ok
             try:
-                report = analysis.analyze_file(rec, base_id=args.base_id, settle_s=args.settle)
+                report = analysis.analyze(load_log(rec).messages, base_id=args.base_id, settle_s=args.settle,
+                                          source=str(rec))
                 report.filter = label
                 reports.append(report)
             except VimuError as exc:
@@ -166,7 +174,7 @@ def main(args: argparse.Namespace) -> int:
                 failed = True
     finally:
         bus.shutdown()
-    return _report(args, reports, failed)
+    return _report(args, reports, failed, args.out / "hil.png", args.out / "hil-report.json")
 
 
 def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, label: str, rec: Path,
@@ -273,37 +281,56 @@ def _wait(seconds: float, procs: dict[str, subprocess.Popen[bytes]], label: str,
             time.sleep(0.1)
 
 
+def analysis_paths(recordings: list[str], out: Path | None) -> tuple[Path, Path]:
+    """Where ``--analyze`` writes its plot and report: into ``out`` as a run does (hil.png, hil-report.json), else
+    beside the first recording, named after the recordings (hil-ekf-mag.png, hil-ekf-mag-report.json), so that
+    the analysis of a run's recording never overwrites the run's own plot and report."""
+    if out is not None:
+        return out / "hil.png", out / "hil-report.json"
+    first = Path(recordings[0])
+    stems = [Path(r).name.split(".")[0] for r in recordings]
+    name = "+".join(stems) if len(stems) <= 3 else f"{stems[0]}+{len(stems) - 1}-more"
+    return first.parent / f"{name}.png", first.parent / f"{name}-report.json"
+
+
 def _analyze_only(args: argparse.Namespace) -> int:
     reports = []
+    incomplete = False
     for rec in args.analyze:
         try:
-            reports.append(analysis.analyze_file(rec, base_id=args.base_id, settle_s=args.settle))
-        except VimuError as exc:
+            log = load_log(rec)  # a missing, empty or corrupt file: one line (BadInput), exit 2
+            reports.append(analysis.analyze(log.messages, base_id=args.base_id, settle_s=args.settle, source=rec))
+        except (BadInput, VimuError) as exc:
             argtypes.print_error(f"vimu {PROG}", str(exc))
             return 2
-    return _report(args, reports, False)
+        if log.problem is not None:
+            _say(f"warning: {log.warning()}")
+            incomplete = True
+    return _report(args, reports, incomplete, *analysis_paths(args.analyze, args.out))
 
 
 def _fmt(v: float, spec: str = ".2f") -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed: bool) -> int:
+def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed: bool, png_path: Path,
+            report_path: Path) -> int:
     if not reports:
         return 1
     out: dict[str, Any] = {"reports": [r.as_dict() for r in reports]}
     if not args.no_plot:
         try:
-            args.out.mkdir(parents=True, exist_ok=True)
-            png = analysis.plot(reports, args.out / "hil.png")
+            png_path.parent.mkdir(parents=True, exist_ok=True)
+            png = analysis.plot(reports, png_path)
             out["plot"] = str(png)
         except ImportError:
             _say("no plot: matplotlib is not installed (pip install -e '.[plot]')")
         except OSError as exc:
             _say(f"no plot: {exc}")
     try:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "hil-report.json").write_text(json.dumps(out, indent=1))
+        report_path.parent.mkdir(parents=True, exist_ok=True)
+        report_path.write_text(json.dumps(out, indent=1))
+        out["report"] = str(report_path)
     except OSError as exc:
         _say(f"no report file: {exc}")
     if args.json:
@@ -319,4 +346,6 @@ def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed:
                   f"  {r.source}")
         if "plot" in out:
             print(f"plot: {out['plot']}")
+        if "report" in out:
+            print(f"report: {out['report']}")
     return 1 if failed else 0

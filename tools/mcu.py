@@ -27,7 +27,7 @@ STATES = {6: "none", 12: "gyro+accel"}
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mcu", help="the emulated processors and their predicted cycle times",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     p.add_argument("--table", action="store_true",
                    help="run every MCU x filter x state size and tabulate the cycle times it predicts")
     p.add_argument("--rate", type=argtypes.positive_number, default=100.0, metavar="HZ",

@@ -297,7 +297,7 @@ def render(rows: list[RowView], header: str, highlight: bool, width: int = 120) 
 # --- the command ---------------------------------------------------------------------------------------------
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("monitor", help="live receive list: one row per ID, cycle times, decoded signals, bus load",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="the node's base ID for decoding (default 0x100)")

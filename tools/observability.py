@@ -12,15 +12,18 @@ from tools.canutils import BadInput
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("observability", help="observability of a sensor setup along a scenario", description=__doc__)
-    p.add_argument("--setup", required=True, choices=list(observability.SETUPS))
-    p.add_argument("--scenario", default="ride", choices=scenarios.NAMES)
+    p.add_argument("--setup", required=True, choices=list(observability.SETUPS),
+                   help="the sensors: imu-gps (IMU and GPS velocity, the ekf-gps model), imu-mag (IMU and "
+                        "magnetometer, the ekf-mag model), imu (the IMU alone)")
+    p.add_argument("--scenario", default="ride", choices=scenarios.NAMES, help="the trajectory (default ride)")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length)")
     p.add_argument("--window", type=argtypes.positive_seconds, default=1.0, metavar="S",
                    help="observability window (default 1 s)")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--plot", type=Path, metavar="OUT.png")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", type=Path, metavar="OUT.png",
+                   help="plot the rank and the smallest eigenvalue of P over time (needs matplotlib)")
     p.set_defaults(func=main)
 
 

@@ -30,7 +30,7 @@ from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.bus import add_bus_arguments
 from hil.pil import ANSWER_TIMEOUT_S, WINDOW, PilError, PilResult, PilSession
 from tools.canutils import BadInput
-from tools.common import open_bus_or_report
+from tools.common import add_out_argument, open_bus_or_report
 
 #: default tolerances (deg): lockstep leaves the float32 of the state frames (~1e-5 deg at 180 deg); real time the
 #: jitter of the node's own tick against the host's
@@ -39,7 +39,7 @@ TOLERANCE = {"lockstep": 1e-3, "realtime": 0.5}
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pil", help="processor in the loop: stream a source to the node, compare with the model",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     add_source_arguments(p, required=True)
     p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
@@ -63,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mcu", choices=mcu.NAMES, default=None,
                    help="the processor the reference model emulates (its arithmetic; default: the node's, from its "
                         "Identify answer); a node on another one is reported")
-    p.add_argument("--out", type=Path, metavar="DIR", help="write pil.csv, pil.png and pil.json there")
+    add_out_argument(p, "DIR", "write pil.csv, pil.png and pil.json there", type=Path)
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=main)
 

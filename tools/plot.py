@@ -19,15 +19,16 @@ from pathlib import Path
 from firmware_sim import argtypes
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, load_log
+from tools.common import add_out_argument
 from tools.decode import decoded_frames
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plot", help="plot signals of a log file over time (matplotlib)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
     p.add_argument("--signals", required=True, metavar="LIST", help="comma-separated: Roll,Pitch or IMU_Angles.Roll")
-    p.add_argument("-o", "--output", required=True, metavar="IMAGE", help="the image to write, e.g. fig.png")
+    add_out_argument(p, "IMAGE", "the image to write, e.g. fig.png", required=True, aliases=["--output"])
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages in the file (default 0x100)")
     p.add_argument("--title", help="figure title (default: the file name)")
@@ -64,9 +65,9 @@ def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
     frames = Frames(args.base_id)
     wanted = resolve_signals(args.signals, frames)
-    out = Path(args.output)
+    out = Path(args.out)
     if not out.resolve().parent.is_dir():
-        raise BadInput(f"cannot write {args.output!r}: no such directory")
+        raise BadInput(f"cannot write {args.out!r}: no such directory")
     try:
         import matplotlib
 

@@ -34,22 +34,23 @@ from can.typechecking import StringPathLike
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from tools.canutils import BadInput, writer_suffixes
-from tools.common import open_bus_or_report
+from tools.common import add_out_argument, open_bus_or_report
 
 DEFAULT_SUFFIX = ".trc"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("record", help="record the bus to a .trc/.asc/.blf/.log/.csv file (python-can writers)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
-    p.add_argument("-o", "--output", required=True, metavar="FILE", help="the log file; its extension picks the format")
+    add_out_argument(p, "FILE", "the log file; its extension picks the format", required=True, aliases=["--output"])
     p.add_argument("-f", "--format", metavar="FMT", help="format when FILE has no extension: trc (default), asc, "
                                                           "blf, log, csv, ...")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
     p.add_argument("--max-bytes", type=argtypes.count(0), default=0, metavar="N",
                    help="rotate when FILE has about N bytes (.asc .blf .csv .log .txt): FILE keeps the newest part, "
-                        "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first)")
+                        "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first); default 0: one "
+                        "file")
     p.set_defaults(func=main)
 
 
@@ -166,7 +167,7 @@ def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes
 
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
-    path = resolve_path(args.output, args.format)
+    path = resolve_path(args.out, args.format)
     if args.duration is not None and not args.duration > 0:
         raise BadInput(f"--duration {args.duration:g}: must be > 0 s")
     if args.max_bytes < 0:

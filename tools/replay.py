@@ -40,7 +40,7 @@ MAX_LISTEN_FRAMES = 100_000  # bounds the listening loop on a flooded bus as wel
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="replay a log file on the bus with its original timing",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
     p.add_argument("--speed", type=argtypes.positive_number, default=1.0, metavar="X", help="replay X times as fast (default 1)")

@@ -29,7 +29,7 @@ PROG = "rig"
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rig", help="the HIL stepper rig on the bus (RIG_State at 100 Hz, RIG_Command)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     add_profile_arguments(p)
     p.add_argument("--autostart", action="store_true", help="run the profile at once (default: wait for start)")
@@ -43,13 +43,13 @@ def add_profile_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", action="append", default=[], metavar="FILE",
                    help="a step list: rows of angle_deg rate_dps dwell_s (repeatable: profiles 0, 1, ...)")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the sweeps' rates (>= 0)")
-    p.add_argument("--amplitude", type=float, default=45.0, metavar="DEG", help="the sweeps' amplitude (45 deg)")
-    p.add_argument("--sweeps", type=argtypes.count(1), default=3, metavar="N", help="sweeps (3)")
+    p.add_argument("--amplitude", type=float, default=45.0, metavar="DEG", help="the sweeps' amplitude (default 45 deg)")
+    p.add_argument("--sweeps", type=argtypes.count(1), default=3, metavar="N", help="how many sweeps (default 3)")
     p.add_argument("--rate", type=float, default=None, metavar="DPS",
                    help="the sweeps' rate (default: 20-30 deg/s drawn from the seed)")
-    p.add_argument("--dwell", type=float, default=4.0, metavar="S", help="the dwell at each end point (4 s)")
+    p.add_argument("--dwell", type=float, default=4.0, metavar="S", help="the dwell at each end point (default 4 s)")
     p.add_argument("--ripple", type=float, default=0.3, metavar="R",
-                   help="the microstep ripple of the rotor's rate, 0..1 (0.3)")
+                   help="the microstep ripple of the rotor's rate, 0..1 (default 0.3)")
 
 
 def profiles_from_args(args: argparse.Namespace) -> list:  # type: ignore[type-arg]

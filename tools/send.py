@@ -42,7 +42,7 @@ from tools.common import int_auto, open_bus_or_report
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("send", help="send a frame (cansend syntax) or a DBC message by name, once or cyclically",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("frame", metavar="FRAME|MESSAGE", help="ID#DATA (can-utils syntax) or a DBC message name")
     p.add_argument("signals", nargs="*", metavar="SIGNAL=VALUE", help="signal values of a DBC message")

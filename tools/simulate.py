@@ -20,6 +20,7 @@ from firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_sourc
 from firmware_sim.config import Config
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from tools.canutils import BadInput
+from tools.common import add_out_argument
 
 if TYPE_CHECKING:
     from firmware_sim.batch import MonteCarloResult
@@ -34,8 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_mcu_arguments(p)
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length, one lap; the scenario goes on past it)")
-    p.add_argument("--out", type=Path, metavar="OUT.csv",
-                   help="the angles per cycle (required); with --batch one row of figures per seed")
+    add_out_argument(p, "OUT.csv", "the angles per cycle (required); with --batch one row of figures per seed",
+                     type=Path)
     p.add_argument("--batch", type=argtypes.count(1), metavar="N",
                    help="Monte Carlo: N seeds of the board and the EKF in one numpy-vectorised pass (EKFs, scenarios)")
     p.add_argument("--plot", type=Path, metavar="OUT.png",

@@ -60,6 +60,7 @@ from firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, ope
 from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, full_scale
 from firmware_sim.units import G0, RAD
 from tools.canutils import BadInput
+from tools.common import add_out_argument
 
 PROG = "vimu telemetry"
 SENSOR_KEYS = ("ax", "ay", "az", "gx", "gy", "gz")
@@ -217,13 +218,13 @@ def delimiter(text: str) -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("telemetry", help="telemetry files: import any IMU log as vimu telemetry",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")
     imp = ops.add_parser("import", aliases=["convert"], help="convert a CSV log: columns, units, axes, rate",
-                         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                         description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     imp.add_argument("file", type=Path, metavar="IN", help="the log: .csv or .csv.gz")
-    imp.add_argument("-o", "--out", type=Path, metavar="OUT",
-                     help="the vimu telemetry to write (.csv, or .csv.gz compressed); without it only the report")
+    add_out_argument(imp, "OUT", "the vimu telemetry to write (.csv, or .csv.gz compressed); without it only the "
+                                 "report", type=Path)
     imp.add_argument("--columns", type=columns, default={}, metavar="KEY=COL,...",
                      help="input column of each vimu key (default: the key's own name)")
     imp.add_argument("--units", type=units, default={}, metavar="Q=UNIT,...",
