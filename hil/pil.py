@@ -59,6 +59,10 @@ class PilError(ProtocolError):
     """A PIL session that cannot go on: no node, no answers."""
 
 
+class NoNodeError(PilError):
+    """No node answered the session's first request on 0x0E5."""
+
+
 # --- the host's sensors: a step's readings as the PIL frames -----------------------------------------------------
 def _registers(values: np.ndarray, lsb_per_unit: float) -> list[int]:
     """Physical values to int16 registers; -32768 is reserved for 'no sample', so full scale goes as +-32767."""
@@ -253,17 +257,24 @@ class PilSession:
     """One PIL run against the node on ``bus``: sets its filter and mode over 0x0E5, streams the source, collects
     the states, runs the reference beside it; leaves the node in normal mode when done (also on errors)."""
 
-    def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str, pacing: str = "lockstep",
+    def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str | None, pacing: str = "lockstep",
                  seed: int = 0, noise: Bmi160Noise | None = None, board: SensorBoard | None = None,
                  timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW, max_rate: float | None = None,
                  mcu: str | None = None, faults: Sequence[Fault] = ()) -> None:
-        if filter_name not in filters.CODES:
+        if filter_name is not None and filter_name not in filters.CODES:
             raise ValueError(f"unknown filter {filter_name!r}; known: {', '.join(filters.CODES)}")
         if pacing not in PACINGS:
             raise ValueError(f"pacing is lockstep or realtime, not {pacing!r}")
         self.bus = bus
         self.source = source
+        #: the filter the node runs (None: the one it has, read in :meth:`start`)
         self.filter_name = filter_name
+        #: whether the node answered: it may have left its normal mode (stop() puts it back)
+        self.touched = False
+        #: after run(): whether the node confirmed its return to normal mode (None: it never answered)
+        self.restored: bool | None = None
+        #: the steps run() is to send (None before it knows)
+        self.planned: int | None = None
         self.pacing = pacing
         self.seed = seed
         self.noise = noise
@@ -293,19 +304,24 @@ class PilSession:
         c = self.client
         try:
             hw = c.identify()["HwRevision"]
+            self.touched = True
             names = self.frames.message("IMU_Config").get_signal_by_name("HwRevision").choices
             self.node_mcu = str(names[hw]) if names and hw in names else None
             if self.mcu is None:
                 self.mcu = self.node_mcu or "host"
             c.unlock()
-            c.set("filter", self.filter_name, unlock=False)
+            if self.filter_name is not None:
+                c.set("filter", self.filter_name, unlock=False)
             c.set("mode", "normal", unlock=False)  # leave any earlier session: the filter starts afresh
             cfg = c.read_config()
+            self.filter_name = filters.NAMES[int(cfg.raw["FilterType"])]
             if self.pacing == "realtime":  # the node's tick, from its frames in normal mode: lock before step 0
                 self._tick_phase = self._measure_tick_phase(cfg)
             c.set("mode", PACINGS[self.pacing], unlock=False)
         except ResponseTimeoutError as exc:
-            raise PilError(f"no node answers on 0x0E5 ({exc}); start one: vimu run") from None
+            if not self.touched:
+                raise NoNodeError(f"no node answers on 0x0E5 ({exc}); start one: vimu run") from None
+            raise PilError(f"the node stopped answering on 0x0E5 ({exc})") from None
         cfg.raw["Mode"] = MODES[PACINGS[self.pacing]]
         self.config = cfg
         return cfg
@@ -326,13 +342,14 @@ class PilSession:
         err = lock.error()
         return None if err is None else (err + period / 2) % period
 
-    def stop(self) -> None:
-        """Back to normal mode (best effort)."""
+    def stop(self) -> bool:
+        """Back to normal mode (best effort): whether the node confirmed it."""
         try:
             self.client.unlock()
             self.client.set("mode", "normal", unlock=False)
         except ProtocolError:
-            pass
+            return False
+        return True
 
     def reference(self) -> Node:
         """The model in the loop: the firmware's Node offline, in lockstep, with the node's configuration."""
@@ -346,19 +363,20 @@ class PilSession:
     # --- the run ------------------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, steps: int | None = None,
             progress: Callable[[int], None] | None = None) -> PilResult:
-        cfg = self.start()
-        try:
+        try:  # also when interrupted in start(): the node may have left its normal mode already
+            cfg = self.start()
             host = HostSensors(self.source, cfg, self.seed, self.noise, self.board)
             n = steps if steps is not None else int(round((duration_s or self.source.duration or 60.0)
                                                           * host.rate_hz))
             end = getattr(self.source, "end", None)
             if end is not None:
                 n = min(n, int(round(end * host.rate_hz)))
+            self.planned = n
             if self.pacing == "lockstep":
                 return self._lockstep(host, n, progress)
             return self._realtime(host, n, progress)
         finally:
-            self.stop()
+            self.restored = self.stop() if self.touched else None
 
     def _fault_frames(self, t: float) -> list[can.Message]:
         """The SIM_Fault frames of the faults that start by ``t`` (sent before the step's inputs, so that the node and

@@ -333,9 +333,9 @@ def test_upload_nack_is_exit_1_in_words() -> None:
 
 
 @pytest.mark.parametrize("kind,command", [("temp", "Unlock"), ("mag", "MagOffsetX")])
-def test_upload_without_a_node_is_exit_1(kind: str, command: str) -> None:
+def test_upload_without_a_node_is_exit_3(kind: str, command: str) -> None:
     code, out, err = run_cli(kind, "--upload", "--timeout", "0.2", "-i", "virtual", "-c", f"empty-{uuid.uuid4().hex}")
-    assert code == 1
+    assert code == 3  # no node, as in every tool (1: the node refused, a fit not uploaded)
     assert f"no response to {command}" in err
 
 

@@ -173,3 +173,20 @@ def test_simulate_batch_writes_its_csv_and_plot(tmp_path: Path, capsys: pytest.C
     assert cli.main(["simulate", "--batch", "6", "--duration", "8", "--scenario", "ride", "--filter", "ekf-gps",
                      "--out", str(tmp_path / "no" / "b.csv")]) == 2
     assert "no directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [
+    ["config", "get", "rate"],
+    ["config", "export", "{tmp}/n.toml"],
+    ["calibrate", "mag", "--upload"],  # temp: test_calibration (its fit comes first, 10 s)
+    ["pil", "--scenario", "sine", "--duration", "1"],
+], ids=lambda a: " ".join(a[:2]))
+def test_no_node_is_the_same_exit_code_in_every_tool(argv: list[str], tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: no node answering was exit 1 in config and calibrate and 2 in pil (where 1 is "deviation too large");
+    now 3 everywhere, after one line saying so."""
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv] + _virtual() + ["--timeout", "0.2"]
+    assert cli.main(argv) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "error" in err[-1] and ("no response" in err[-1] or "no node answers" in err[-1]), err
+    assert not list(tmp_path.iterdir())

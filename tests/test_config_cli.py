@@ -103,10 +103,10 @@ def test_zero_offsets_and_coefficients_read_back(node: NodeProcess, tmp_path: Pa
 def test_export_without_a_node_leaves_no_file(tmp_path: Path) -> None:
     out = tmp_path / "n.toml"
     r = _vimu(_group(), "--timeout", "0.3", "export", str(out))
-    assert r.returncode == 1 and "no response" in r.stderr
+    assert r.returncode == 3 and "no response" in r.stderr
     assert not out.exists() and not list(tmp_path.iterdir())  # no empty file, no temporary one
     out.write_text("# an earlier export\n")
-    assert _vimu(_group(), "--timeout", "0.3", "export", str(out)).returncode == 1
+    assert _vimu(_group(), "--timeout", "0.3", "export", str(out)).returncode == 3
     assert out.read_text() == "# an earlier export\n"  # and an existing one is left as it was
     r = _vimu(_group(), "export", str(tmp_path / "missing" / "n.toml"))
     assert r.returncode == 2 and "no directory" in r.stderr and not (tmp_path / "missing").exists()

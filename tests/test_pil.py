@@ -300,6 +300,39 @@ def test_vimu_pil_against_a_node_in_another_process(vimu_node: Any, vimu_bus_cho
 
 
 @pytest.mark.crossprocess
+@pytest.mark.vimu_node(filter="ekf-gps")
+@pytest.mark.parametrize("sig,name,code", [(2, "Ctrl-C", 130), (15, "SIGTERM", 143)], ids=["SIGINT", "SIGTERM"])
+def test_vimu_pil_interrupted_says_so_and_exits_130_or_143(vimu_node: Any, vimu_bus: can.BusABC, vimu_bus_choice: Any,
+                                                           vimu_client: Any, sig: int, name: str, code: int) -> None:
+    """Issue 20: an interrupted ``vimu pil`` printed nothing and exited 1, its "deviation too large". Now one line
+    saying what stopped it, how far it got and that the node is back in normal mode; 128 + the signal. Without
+    --filter the session takes the node's own (ekf-gps here)."""
+    import os
+    import re
+    import subprocess
+    import sys
+    import time
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "pil", "-i", vimu_bus_choice.interface, "-c",
+                             str(vimu_bus_choice.channel), "--scenario", "sine", "--max-rate", "200"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    step_id = Frames().frame_id("PIL_Step")
+    steps, end = 0, time.monotonic() + 60
+    while steps < 50 and time.monotonic() < end and proc.poll() is None:  # the session is stepping the node
+        m = vimu_bus.recv(0.1)
+        steps += m is not None and m.arbitration_id == step_id
+    assert steps == 50 and proc.poll() is None
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == code, err
+    assert out == "" and re.fullmatch(rf"vimu pil: interrupted \({name}\) after \d+ of 6000 steps answered: no "
+                                      rf"verdict; the node is back in normal mode", err.strip().splitlines()[-1]), err
+    assert vimu_client.get_raw("mode") == NORMAL and vimu_client.get("filter") == 1  # ekf-gps, as it had
+
+
+@pytest.mark.crossprocess
 def test_vimu_pil_without_a_node_or_with_bad_input(tmp_path: Path) -> None:
     import time
     from types import SimpleNamespace
@@ -307,7 +340,7 @@ def test_vimu_pil_without_a_node_or_with_bad_input(tmp_path: Path) -> None:
     nobody = SimpleNamespace(interface="udp_multicast", channel=f"239.74.{163 + 81}.{uuid.uuid4().int % 250 + 1}")
     t0 = time.monotonic()
     r = _vimu_pil(nobody, "--scenario", "sine", "--filter", "cf")
-    assert r.returncode == 2 and "no node answers" in r.stderr and time.monotonic() - t0 < 10.0
+    assert r.returncode == 3 and "no node answers" in r.stderr and time.monotonic() - t0 < 10.0
     assert r.stderr.strip().splitlines()[-1].startswith("vimu pil: error:")
     for argv in (["--scenario", "sine", "--filter", "cf", "--duration", "-1"],
                  ["--scenario", "sine", "--filter", "nope"],

@@ -21,7 +21,8 @@ columns t, ax, ay, az, gx, gy, gz, temp (g, deg/s, degC; a level board at rest) 
 prints the 24 TempComp values (quantity, range, axis, coef, float32) and the fit residuals; mag the sphere centre,
 its radius and residuals, and an ellipsoid fit (soft iron: reported, there is no parameter for it).
 
-Exit codes: 0 done; 1 the node answered NACK, did not answer, or read back another value; 2 bad input or no bus.
+Exit codes: 0 done; 1 the node answered NACK or read back another value, or a fit not uploaded; 2 bad input or no
+bus; 3 no node answered.
 """
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ import numpy as np
 from firmware_sim import argtypes, params, scenarios
 from firmware_sim import calibration as cal
 from firmware_sim.bus import add_bus_arguments
-from firmware_sim.errors import NackError, ProtocolError
+from firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from firmware_sim.params import TC_RANGES
 from firmware_sim.scenarios.base import Scenario
@@ -44,7 +45,7 @@ from firmware_sim.sensors.bmi160 import drift_at
 from firmware_sim.sensors.board import SensorBoard
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
 from hil.recorder import collect
-from tools.common import open_bus_or_report
+from tools.common import NO_NODE, open_bus_or_report
 
 PROG = "vimu calibrate"
 SCENARIO = {"temp": "thermal", "mag": "magcal"}
@@ -426,7 +427,7 @@ def _upload(args: argparse.Namespace, result: dict[str, Any]) -> int:
     except ProtocolError as exc:  # NackError is one: "node refused ...: NACK n (Reason)"
         report["error"] = str(exc)
         _err(str(exc))
-        return 1
+        return NO_NODE if isinstance(exc, ResponseTimeoutError) else 1
     finally:
         bus.shutdown()
 
@@ -527,7 +528,7 @@ def _mag_from_bus(args: argparse.Namespace) -> int:
         return code
     except ProtocolError as exc:  # no node, a NACK
         _err(str(exc))
-        return 1
+        return NO_NODE if isinstance(exc, ResponseTimeoutError) else 1
     finally:
         bus.shutdown()
 

@@ -1,14 +1,51 @@
-"""What the subcommands share: opening the bus the python-can way, with the one-line error and the bus line."""
+"""What the subcommands share: opening the bus the python-can way, with the one-line error and the bus line; the
+``-o/--out`` option; the exit codes of no node and of an interruption."""
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
-from typing import Any, Sequence
+from contextlib import contextmanager
+from typing import Any, Iterator, Sequence
 
 import can
 
 from firmware_sim.bus import BusChoice, open_from_args
 from firmware_sim.errors import VimuError
+
+
+#: the exit code of every tool when no node answers on 0x0E5 (1 is the tool's own failure: a NACK, a deviation
+#: beyond the tolerance; 2 bad input or no bus)
+NO_NODE = 3
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C raises KeyboardInterrupt (:func:`sigterm_interrupts`)."""
+
+
+@contextmanager
+def sigterm_interrupts() -> Iterator[None]:
+    """Within: SIGTERM raises :class:`Terminated` (a KeyboardInterrupt), so that the tool stops as on Ctrl-C and can
+    tell which one it was (:func:`interruption`). Nothing changes outside the main thread (no signals there)."""
+
+    def on_term(signum: int, frame: object) -> None:
+        raise Terminated
+
+    try:
+        old = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def interruption(exc: KeyboardInterrupt) -> tuple[str, int]:
+    """What interrupted the tool and its exit code, 128 + the signal as a shell reports it: (Ctrl-C, 130) or
+    (SIGTERM, 143)."""
+    return ("SIGTERM", 128 + signal.SIGTERM) if isinstance(exc, Terminated) else ("Ctrl-C", 128 + signal.SIGINT)
 
 
 def open_bus_or_report(args: argparse.Namespace, prog: str) -> tuple[can.BusABC, BusChoice] | None:

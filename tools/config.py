@@ -13,8 +13,8 @@
     vimu config export FILE.toml             all parameters, zero offsets and coefficients in one TOML file
     vimu config import FILE.toml [--save]    the vendor tool's configuration-file workflow
 
-Exit codes: 0 done; 1 the node answered NACK (printed in words) or did not answer; 2 bad input (checked before
-anything is sent) or no bus.
+Exit codes: 0 done; 1 the node answered NACK (printed in words); 2 bad input (checked before anything is sent) or
+no bus; 3 no node answered (within --timeout).
 """
 from __future__ import annotations
 
@@ -35,11 +35,11 @@ from firmware_sim.config import valid_key
 from firmware_sim.protocol import UNLOCK_KEY
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
-from firmware_sim.errors import ConfigError, NackError, ProtocolError
+from firmware_sim.errors import ConfigError, NackError, ProtocolError, ResponseTimeoutError
 from firmware_sim.store import write_atomically
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from tools.common import open_bus_or_report
+from tools.common import NO_NODE, open_bus_or_report
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
@@ -216,7 +216,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     except ProtocolError as exc:
         print(f"vimu config: error: {exc}", file=sys.stderr)
-        return 1
+        return NO_NODE if isinstance(exc, ResponseTimeoutError) else 1
     finally:
         bus.shutdown()
 

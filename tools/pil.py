@@ -4,14 +4,15 @@
     vimu pil --scenario sine --filter ekf-gps               # lockstep: one cycle per step, as fast as it goes
     vimu pil --scenario ride --filter ekf-gps-mag --realtime --duration 60 --out pil_ride
 
-Sets the node's filter and its PIL mode over 0x0E5, streams the source's sensor readings as PIL frames (the
+Sets the node's filter (``--filter``; without it the node keeps its own) and its PIL mode over 0x0E5, streams the source's sensor readings as PIL frames (the
 registers the board's drivers read), collects the node's float32 states, and runs the reference beside it (the same
 firmware code offline, float64, on exactly those frames). Reports per angle the max and RMS deviation node vs
 reference, the steps sent / answered / lost / late, the node's filter-task time per step, and the accuracy against
 the truth where the source has it; ``--out DIR`` writes pil.csv (per step), pil.png (node and reference overlaid,
 and their difference) and pil.json. The node is left in normal mode.
 
-Exit codes: 0 within ``--tolerance``; 1 the deviation exceeds it; 2 bad input, or no node answering (within 2 s).
+Exit codes: 0 within ``--tolerance``; 1 the deviation exceeds it; 2 bad input or no bus; 3 no node answering
+(within ``--timeout``); 130 Ctrl-C, 143 SIGTERM (stopped with one line and no verdict, the node back in normal mode).
 """
 from __future__ import annotations
 
@@ -28,9 +29,9 @@ import numpy as np
 from firmware_sim import argtypes, filters, mcu
 from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.bus import add_bus_arguments
-from hil.pil import ANSWER_TIMEOUT_S, WINDOW, PilError, PilResult, PilSession
+from hil.pil import ANSWER_TIMEOUT_S, WINDOW, NoNodeError, PilError, PilResult, PilSession
 from tools.canutils import BadInput
-from tools.common import add_out_argument, open_bus_or_report
+from tools.common import NO_NODE, add_out_argument, interruption, open_bus_or_report, sigterm_interrupts
 
 #: default tolerances (deg): lockstep leaves the float32 of the state frames (~1e-5 deg at 180 deg); real time the
 #: jitter of the node's own tick against the host's
@@ -42,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     add_source_arguments(p, required=True)
-    p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
+    p.add_argument("--filter", choices=list(filters.CODES),
+                   help="the filter the node runs (default: the one it runs now, as vimu config get filter says)")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--lockstep", dest="pacing", action="store_const", const="lockstep",
                       help="one node cycle per step frame, as fast as the host and the bus allow (default)")
@@ -139,23 +141,42 @@ def main(args: argparse.Namespace) -> int:
         return 2
     bus, choice = opened
     bar = None
-    try:
-        session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
-                             timeout=args.timeout, window=args.window,
-                             max_rate=args.max_rate, mcu=args.mcu,
-                             faults=[f for group in args.faults for f in group])
-        duration = args.duration if args.duration is not None else (source.duration or 60.0)
-        steps = int(round(duration * 100.0))
-        progress = None
-        if sys.stderr.isatty():
-            from tqdm import tqdm
+    answered = [0]
+    duration = args.duration if args.duration is not None else (source.duration or 60.0)
+    steps = int(round(duration * 100.0))
 
-            bar = tqdm(total=steps, unit="step", desc=f"pil {args.pacing}", file=sys.stderr)
-            progress = bar.update
-        result = session.run(duration, progress=progress)
+    def progress(n: int) -> None:
+        answered[0] += n
+        if bar is not None:
+            bar.update(n)
+
+    session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
+                         timeout=args.timeout, window=args.window,
+                         max_rate=args.max_rate, mcu=args.mcu,
+                         faults=[f for group in args.faults for f in group])
+    try:
+        with sigterm_interrupts():
+            if sys.stderr.isatty():
+                from tqdm import tqdm
+
+                bar = tqdm(total=steps, unit="step", desc=f"pil {args.pacing}", file=sys.stderr)
+            result = session.run(duration, progress=progress)
+    except NoNodeError as exc:
+        print(f"vimu pil: error: {exc}", file=sys.stderr)
+        return NO_NODE
     except PilError as exc:
         print(f"vimu pil: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: no verdict (1 would say "deviation too large")
+        if bar is not None:
+            bar.close()
+            bar = None
+        how, code = interruption(exc)
+        node = {True: "the node is back in normal mode", False: "the node did not confirm its return to normal "
+                "mode (vimu config set mode normal)", None: "no node had answered"}[session.restored]
+        print(f"vimu pil: interrupted ({how}) after {answered[0]} of {session.planned or steps} steps answered: no verdict; {node}",
+              file=sys.stderr, flush=True)
+        return code
     finally:
         if bar is not None:
             bar.close()
@@ -174,12 +195,12 @@ def main(args: argparse.Namespace) -> int:
     if args.out is not None:
         args.out.mkdir(exist_ok=True)
         write_csv(args.out / "pil.csv", result)
-        plot(args.out / "pil.png", result, f"PIL {args.pacing}: {args.filter} on {name}")
+        plot(args.out / "pil.png", result, f"PIL {args.pacing}: {session.filter_name} on {name}")
         (args.out / "pil.json").write_text(json.dumps(summary, indent=1) + "\n")
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"PIL {args.pacing}, {args.filter} on {name}: {result.sent} steps sent, {result.answered} answered, "
+        print(f"PIL {args.pacing}, {session.filter_name} on {name}: {result.sent} steps sent, {result.answered} answered, "
               f"{result.lost} lost, {result.late} inputs late; {result.steps_per_s:,.0f} steps/s")
         print("node vs model (deg): " + "; ".join(f"{k} max {_fig(v['max']):g} RMS {_fig(v['rms']):g}"
                                                   for k, v in dev.items()))
