@@ -156,3 +156,27 @@ def test_bad_tempcomp_and_values(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "tools.cli", "config", "set", "rate", "fast"], capture_output=True,
                        text=True, env=env, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "cannot read 'fast'" in r.stderr
+
+
+def test_export_to_another_format_is_refused_before_the_bus(tmp_path: Path) -> None:
+    """Issue 20: ``vimu config export x.json`` wrote TOML into x.json. An export is TOML: another name is one line,
+    exit 2, no file, nothing sent (no node on this group: 3 would mean it asked one)."""
+    for name in ("x.json", "node"):
+        r = _vimu(_group(), "--timeout", "0.3", "export", str(tmp_path / name))
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+            f"vimu config: error: cannot write {tmp_path / name}: an export is a TOML file (what vimu config import "
+            f"and vimu run --config read); name it {Path(name).with_suffix('.toml').name}"), r.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_counts_are_said_in_the_singular_for_one(node: NodeProcess, tmp_path: Path) -> None:
+    """Issue 20: "imported 1 parameters"."""
+    one = tmp_path / "one.toml"
+    one.write_text('format = 1\n[params]\nrate = "50Hz"\n[tempcomp.accel.8]\nx = [0, 0, 0, 0.001]\n')
+    r = _vimu(node.group, "import", str(one))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "imported 1 parameter, 0 zero offsets and 4 coefficients (not saved: add --save)"
+    tc = tmp_path / "tc.csv"
+    tc.write_text("quantity,range,axis,coef,value\naccel,8,y,D,0.0125\n")
+    r = _vimu(node.group, "tempcomp", "load", str(tc))
+    assert r.stdout.strip() == "tempcomp: 1 coefficient written (save to keep them)", r.stdout + r.stderr

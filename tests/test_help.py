@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import re
+from pathlib import Path
 from typing import Iterator
 
 import pytest
@@ -95,3 +96,24 @@ def test_calibrate_temp_and_mag_show_their_own_options_only() -> None:
         assert option in mag and option not in temp, option
     for shared in ("--telemetry", "--upload", "--json", "--plot", "--timeout", "--channel"):
         assert shared in temp and shared in mag, shared
+
+
+def test_filter_defaults_to_the_builds_in_simulate_and_hil(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: --filter was required by simulate and pil and ekf-mag by default in hil, while vimu run runs the
+    build's (the parameter table's, the MCU build's, --set filter=...). Now every tool defaults to what the node
+    would run (pil: the node's own, test_pil)."""
+    from firmware_sim import filters, params
+    from tools.hil import resolve_filters
+
+    default = filters.NAMES[int(params.get("filter").default)]
+    out = tmp_path / "a.csv"
+    assert cli.main(["simulate", "--scenario", "static", "--duration", "0.5", "-o", str(out)]) == 0
+    assert capsys.readouterr().out.startswith(f"{default} on scenario static")
+    assert cli.main(["simulate", "--scenario", "static", "--duration", "0.5", "-o", str(out), "--set",
+                     "filter=ahrs"]) == 0
+    assert capsys.readouterr().out.startswith("ahrs on scenario static")
+    hil = PARSERS["vimu hil"]
+    assert resolve_filters(hil.parse_args([])) == [(default, "host")]
+    assert resolve_filters(hil.parse_args(["--mcu", "stm32g4", "--set", "filter=cf"])) == [("cf", "stm32g4")]
+    assert resolve_filters(hil.parse_args(["--filter", "ekf-gps@dspic33ep,ahrs"])) == [("ekf-gps", "dspic33ep"),
+                                                                                    ("ahrs", "host")]

@@ -160,6 +160,11 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
 
 
 # --- the command ---------------------------------------------------------------------------------------------------
+def counted(n: int, noun: str) -> str:
+    """``1 parameter``, ``2 parameters``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def parameter(name: str) -> params.Param:
     """The parameter called ``name``; an unknown name is a ConfigError with the closest names."""
     p = params.BY_NAME.get(name)
@@ -186,6 +191,9 @@ def _prepare(args: argparse.Namespace) -> Any:
     if args.op == "import":
         return read_export(args.file)
     if args.op == "export":
+        if args.file.suffix.lower() != ".toml":
+            raise ConfigError(f"cannot write {args.file}: an export is a TOML file (what vimu config import and "
+                              f"vimu run --config read); name it {args.file.with_suffix('.toml').name}")
         directory = args.file.resolve().parent
         if args.file.is_dir():
             raise ConfigError(f"cannot write {args.file}: it is a directory")
@@ -263,7 +271,7 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         return {"op": op, "uT": vals}, "mag-offset = " + ", ".join(f"{v:g}" for v in vals) + " uT"
     if op == "tempcomp" and args.tc_op == "load":
         n = _write_tempcomp(client, prepared)
-        return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {n} coefficients written (save to keep them)"
+        return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {counted(n, 'coefficient')} written (save to keep them)"
     if op == "tempcomp" and args.tc_op == "get":
         q, r, a, c = prepared
         value = f32(client.tc_get(q, r, a, c))
@@ -285,7 +293,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         write_export(args.file, values, tc, client.identify(), zero)
         return ({"op": "export", "file": str(args.file), "params": len(values), "zero_offsets": len(zero),
                  "coefficients": len(tc)},
-                f"exported {len(values)} parameters, {len(zero)} zero offsets and {len(tc)} coefficients to "
+                f"exported {counted(len(values), 'parameter')}, {counted(len(zero), 'zero offset')} and "
+                f"{counted(len(tc), 'coefficient')} to "
                 f"{args.file}")
     if op == "import":
         raw, rows, zero = prepared
@@ -300,7 +309,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
             client.save()
         return ({"op": "import", "params": len(raw), "zero_offsets": len(zero), "coefficients": n,
                  "saved": bool(args.save)},
-                f"imported {len(raw)} parameters, {len(zero)} zero offsets and {n} coefficients"
+                f"imported {counted(len(raw), 'parameter')}, {counted(len(zero), 'zero offset')} and "
+                f"{counted(n, 'coefficient')}"
                 + (", saved" if args.save else " (not saved: add --save)"))
     if op == "zero-pin":
         client.press_zero_input(args.hold)

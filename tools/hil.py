@@ -37,7 +37,7 @@ import can
 
 from firmware_sim import argtypes, filters, mcu
 from firmware_sim.bus import add_bus_arguments
-from firmware_sim.errors import VimuError
+from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from firmware_sim.scenarios.stepper import StepListError
 from hil import analysis
@@ -62,9 +62,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_profile_arguments(p)
     gps = p.add_argument_group("the GPS node")
     add_gps_arguments(gps)  # type: ignore[arg-type]
-    p.add_argument("--filter", type=_filters, default=[("ekf-mag", None)], metavar="NAME[@MCU][,...]",
-                   help="the IMU's filter(s), one run each, optionally on a processor of their own (default ekf-mag; "
-                        "the thesis' Figure 4.16: ekf-gps@dspic33ep,ekf-mag@stm32g4)")
+    p.add_argument("--filter", type=_filters, metavar="NAME[@MCU][,...]",
+                   help="the IMU's filter(s), one run each, optionally on a processor of their own (default: the "
+                        "firmware build's, or --set filter=NAME; the thesis' Figure 4.16: "
+                        "ekf-gps@dspic33ep,ekf-mag@stm32g4)")
     p.add_argument("--mcu", choices=mcu.NAMES, default="host", help="the IMU node's processor (default host)")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds of motion per run (default: until the rig's profile is done)")
@@ -97,6 +98,16 @@ def _filters(text: str) -> list[tuple[str, str | None]]:
     if not out:
         raise argparse.ArgumentTypeError(f"{text!r}: no filter")
     return out
+
+
+def resolve_filters(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """The runs, (filter, processor) each: ``--filter``'s, else the one filter the IMU node's firmware build runs
+    (``--mcu``'s defaults, then ``--set filter=NAME``), as ``vimu run --mcu M`` would."""
+    if args.filter is not None:
+        return [(name, proc or args.mcu) for name, proc in args.filter]
+    config = mcu.get(args.mcu).config()
+    config.update_raw(dict(argtypes.setting(kv) for kv in args.settings))
+    return [(filters.NAMES[int(config.raw["FilterType"])], args.mcu)]
 
 
 def _bus_argv(args: argparse.Namespace) -> list[str]:
@@ -146,6 +157,11 @@ def main(args: argparse.Namespace) -> int:
         argtypes.print_error(f"vimu {PROG}", str(exc))
         return 2
     try:
+        runs = resolve_filters(args)
+    except (argparse.ArgumentTypeError, ConfigError) as exc:
+        argtypes.print_error(f"vimu {PROG}", f"--set: {exc}")
+        return 2
+    try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         argtypes.print_error(f"vimu {PROG}", f"--out {args.out}: {exc}")
@@ -158,8 +174,7 @@ def main(args: argparse.Namespace) -> int:
     reports: list[analysis.HilReport] = []
     failed = False
     try:
-        for name, proc in args.filter:
-            proc = proc or args.mcu
+        for name, proc in runs:
             label = name if proc == "host" else f"{name}@{proc}"
             rec = args.out / f"hil-{label}.trc"
             ok = _one_run(args, bus, name, proc, label, rec, motion_s)

@@ -31,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     add_source_arguments(p, required=True)
     add_config_arguments(p)
-    p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
+    p.add_argument("--filter", choices=list(filters.CODES),
+                   help="the filter the node runs (default: the firmware build's, --mcu's, or --set filter=NAME)")
     add_mcu_arguments(p)
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length, one lap; the scenario goes on past it)")
@@ -170,6 +171,10 @@ def main_batch(args: argparse.Namespace) -> int:
 
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
+    apply_settings(config, args.settings, args.config_file)
+    if args.filter is None:  # the build's filter, as its node would run it
+        args.filter = filters.NAMES[int(config.raw["FilterType"])]
     if args.batch is not None:
         return main_batch(args)
     if args.out is None:
@@ -186,8 +191,6 @@ def main(args: argparse.Namespace) -> int:
         print(f"vimu simulate: the telemetry file ends after {end:g} s: simulating {end:g} s, not {duration:g} "
               f"(--loop replays it again)", file=sys.stderr)
         duration = end
-    config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
-    apply_settings(config, args.settings, args.config_file)
     plan = fault_plan(args)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
                                 config=config, mcu=args.mcu, precision=args.precision, faults=plan)
