@@ -29,7 +29,7 @@ from cantools.database.errors import DecodeError
 import dbc
 
 from firmware_sim.clock import Clock
-from firmware_sim.frames import CONFIG_ID, OUTPUT_NAMES, RESERVED_TOP_ID, Frames, decode_raw
+from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, Frames, decode_raw
 from firmware_sim.protocol import COMMANDS, MESSAGE, filler_values
 
 #: how long the probe listens (s, real time)
@@ -233,6 +233,36 @@ def suggest_base(base_id: int) -> int:
     return base_id + 0x100 if base_id + 0x100 + len(OUTPUT_NAMES) - 1 < RESERVED_TOP_ID else base_id - 0x100
 
 
+#: a channel of another bus, per interface, for the hint (the first that is not the bus of the moment)
+OTHER_CHANNELS = {"udp_multicast": ("239.74.163.9", "239.74.163.10"), "socketcan": ("vcan1", "vcan2")}
+
+
+def other_bus(interface: str, channel: object) -> str:
+    """``-c CHANNEL`` of another bus on this interface, for the hint (udp_multicast: another group; SocketCAN:
+    another interface, which ``ip link add`` creates)."""
+    choices = OTHER_CHANNELS.get(interface, ("<another channel>",))
+    return "-c " + next((c for c in choices if c != str(channel)), choices[-1])
+
+
+def hint(result: Probe, interface: str, channel: object = None) -> str:
+    """What starts this node beside the one ``result`` found, as options of this ``vimu run``: another base ID
+    only when nobody else serves 0x0E5 (one node's per bus), else a bus of its own, the estimator of the two-board
+    setup (it does not serve 0x0E5; on the readings of the node at ``--sensor-base-id``), or ``--allow-duplicate``."""
+    base = result.base_id
+    if result.config_answers is None:  # the other one does not serve 0x0E5 (an estimator), or this one does not
+        return f"give this one its own: --set can-id=0x{suggest_base(base):03X}, or --allow-duplicate"
+    if result.same_base:
+        sensor = "" if base == DBC_BASE_ID else f" --sensor-base-id 0x{base:03X}"
+        estimator = (f"as the estimator on that node's readings (--role estimator{sensor} --set "
+                     f"can-id=0x{suggest_base(base):03X})")
+        why = f"0x{CONFIG_ID:03X} is one node's per bus, so another base ID is not enough"
+    else:
+        estimator = ("as the estimator (--role estimator --sensor-base-id <that node's base>, which does not serve "
+                     f"0x{CONFIG_ID:03X})")
+        why = f"0x{CONFIG_ID:03X} is one node's per bus"
+    return f"{why}: run this one on a bus of its own ({other_bus(interface, channel)}), {estimator}, or --allow-duplicate"
+
+
 def at_start(prog: str, bus: can.BusABC, node: Starting, interface: str, allow_duplicate: bool = False,
              listen_s: float = LISTEN_S) -> bool:
     """``vimu run``'s check, once the node is built and before its loop: probe (the estimator, which does not
@@ -248,10 +278,8 @@ def at_start(prog: str, bus: can.BusABC, node: Starting, interface: str, allow_d
     else:
         found = f"{result.headline()} ({result.summary()})"
         if not allow_duplicate:
-            hint = (f"give this one its own: --set can-id=0x{suggest_base(result.base_id):03X}" if result.same_base
-                    else f"0x{CONFIG_ID:03X} is one node's per bus: run this one on a bus of its own, as the "
-                         f"estimator (--role estimator does not serve it)")
-            print(f"{prog}: error: {found}; {hint}, or --allow-duplicate", file=sys.stderr, flush=True)
+            channel = getattr(getattr(bus, "choice", None), "channel", None)  # vimu run's Link knows its channel
+            print(f"{prog}: error: {found}; {hint(result, interface, channel)}", file=sys.stderr, flush=True)
             return False
         print(f"{prog}: warning: {found}; starting anyway (--allow-duplicate)", file=sys.stderr, flush=True)
     for msg in result.held:

@@ -173,7 +173,9 @@ def test_at_start_refuses_with_one_line_and_allows_a_duplicate_when_told(channel
     assert not refused
     assert err.count("\n") == 1 and err.startswith("vimu run: error: another node is on this bus at base 0x100, "
                                                   "answering 0x0E5 (IMU_Status 0x103 seen ")
-    assert err.rstrip().endswith("in 0.4 s); give this one its own: --set can-id=0x200, or --allow-duplicate"), err
+    assert err.rstrip().endswith("in 0.4 s); 0x0E5 is one node's per bus, so another base ID is not enough: run this "
+                                 "one on a bus of its own (-c vcan1), as the estimator on that node's readings "
+                                 "(--role estimator --set can-id=0x200), or --allow-duplicate"), err
     assert warn.startswith("vimu run: warning: another node is on this bus at base 0x100") and \
         warn.rstrip().endswith("starting anyway (--allow-duplicate)") and allowed.t0_ns > 0
     assert alone == "vimu run: no other node seen on this bus: nothing on 0x300-0x309 in 0.4 s\n"
@@ -253,8 +255,10 @@ def test_a_second_node_on_the_same_base_exits_2_and_sends_nothing_but_the_probe(
     lines = same.stderr.strip().splitlines()
     assert [ln for ln in lines if "error" in ln] == [lines[-1]] and lines[-1].startswith(
         "vimu run: error: another node is on this bus at base 0x100, answering 0x0E5 (IMU_Status 0x103 seen "), lines
-    assert "Identify answered: firmware 0.1.0 on host; in 0.4 s); give this one its own: --set can-id=0x200, " \
-           "or --allow-duplicate" in lines[-1]
+    assert lines[-1].endswith("Identify answered: firmware 0.1.0 on host; in 0.4 s); 0x0E5 is one node's per bus, so "
+                              "another base ID is not enough: run this one on a bus of its own (-c 239.74.163.9), as "
+                              "the estimator on that node's readings (--role estimator --set can-id=0x200), or "
+                              "--allow-duplicate"), lines[-1]
     assert not [m for m in frames if m.arbitration_id == 0x102], "the second node sent angles"
     assert len([m for m in frames if m.arbitration_id == 0x100]) > 20  # the first one's, meanwhile
     requests = [m for m in frames if m.arbitration_id == CONFIG_ID and not m.data[1] & 0x01]
@@ -289,3 +293,35 @@ def test_allow_duplicate_starts_anyway_and_the_estimator_at_its_own_base_starts(
     # its own request, handed back by udp_multicast, was not held for it to answer: no answer on 0x0E5 at all
     assert not [m for m in sensor_frames if m.arbitration_id == CONFIG_ID and m.data[1] & 0x01]
     assert len([m for m in sensor_frames if m.arbitration_id == CONFIG_ID]) == 1
+
+
+@pytest.mark.crossprocess
+def test_every_option_the_refusal_suggests_starts_the_node(group: Group, tmp_path: Path) -> None:
+    """Issue 20: the refusal suggested --set can-id=0x200, which the 0x0E5 check then refused too (the first node
+    serves 0x0E5, one node's per bus). Every suggestion of the error line now starts: each is run as written (the
+    other bus: a group of the test's own instead of the example), and the old one is refused."""
+    import re
+
+    first = _first(group, tmp_path, "a")  # a board at 0x100, serving 0x0E5
+    other = Group()
+    try:
+        refused, _ = _second(group, tmp_path / "b.json", duration="5")
+        line = refused.stderr.strip().splitlines()[-1]
+        assert refused.returncode == 2 and "another base ID is not enough" in line, refused.stderr
+        tail = line.split("another base ID is not enough: ", 1)[1]
+        suggested = re.findall(r"\((-c [^)]+|--role estimator[^)]*)\)", tail) + re.findall(r"--allow-duplicate", tail)
+        assert len(suggested) == 3 and suggested[0] == "-c 239.74.163.9", tail
+        runs = {}
+        for k, option in enumerate(suggested):  # -c: a group of its own, as the example says, but the test's
+            runs[option] = (_second(other, tmp_path / f"{k}.json") if option.startswith("-c ") else
+                            _second(group, tmp_path / f"{k}.json", *option.split()))
+        old, _ = _second(group, tmp_path / "old.json", "--set", "can-id=0x200", duration="5")
+        assert first.proc.poll() is None
+    finally:
+        first.stop()
+        other.bus.shutdown()
+    for option, (proc, frames) in runs.items():
+        assert proc.returncode == 0 and "stopped after" in proc.stderr, (option, proc.stderr)
+        angles = 0x202 if "estimator" in option else 0x102
+        assert len([m for m in frames if m.arbitration_id == angles]) > 20, option
+    assert old.returncode == 2 and "another node on this bus answers 0x0E5" in old.stderr
