@@ -180,6 +180,43 @@ def test_static_ekf_mag_says_once_that_it_cannot_observe_the_inclination(caplog:
     assert entries >= 2 and any(not f for _, f in edges)  # the thesis: back on the EKF while its variance is low
 
 
+def test_the_fallback_says_when_it_falls_back_and_when_it_is_back_on_the_ekf(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 20: the log said "falling back to ahrs" but never that the EKF was output again. A GPS outage longer
+    than ekf-timeout on the ride (no wheel speed): one line when it falls back, one when it is back, each at the
+    cycle the output switched, with the reason; in virtual time."""
+    import logging
+    import re
+
+    from firmware_sim.config import Config
+    from firmware_sim.faults import FaultPlan, from_arguments
+
+    cfg = Config()
+    cfg.set_raw("wheel-source", 0)  # off: nothing corrects the EKF during the outage
+    node = simulation.make_node(scenarios.make("ride"), "ekf-gps", config=cfg,
+                                faults=FaultPlan(from_arguments(["gps-outage@20+10"])))
+    sup = node.filter
+    edges = []
+    with caplog.at_level(logging.INFO, logger="firmware_sim.filters.supervisor"):
+        node.run(cycles=500)  # the start-up (the first fixes) is done by 5 s
+        caplog.clear()
+        prev = sup.fallback  # type: ignore[attr-defined]
+        for _ in range(3500):
+            node.run(cycles=1)
+            if sup.fallback != prev:  # type: ignore[attr-defined]
+                edges.append((node.clock.now_ns() * 1e-9, sup.fallback))  # type: ignore[attr-defined]
+                prev = sup.fallback  # type: ignore[attr-defined]
+    lines = [r.getMessage() for r in caplog.records]
+    assert [f for _, f in edges] == [True, False] and 24.0 < edges[0][0] < 26.0 and 29.9 < edges[1][0] < 31.0
+    assert len(lines) == 2, lines
+    fell = re.fullmatch(r"ekf-gps: falling back to ahrs at t=([\d.]+) s: no correction for 5 s", lines[0])
+    back = re.fullmatch(r"ekf-gps: back on the EKF at t=([\d.]+) s after ([\d.]+) s on ahrs \(fallen back: no "
+                        r"correction for 5 s\)", lines[1])
+    assert fell and back, lines
+    assert float(fell[1]) == pytest.approx(edges[0][0], abs=0.015)
+    assert float(back[1]) == pytest.approx(edges[1][0], abs=0.015)
+    assert float(back[2]) == pytest.approx(edges[1][0] - edges[0][0], abs=0.015)
+
+
 def test_the_fallback_does_not_flap_when_the_roll_variance_hovers_at_the_bound() -> None:
     """Hysteresis of the observability rule: a roll variance oscillating about ``ekf-roll-var-max`` enters the
     fallback once; the thesis' rule flaps at every crossing."""

@@ -21,7 +21,8 @@ an error along that direction, so the variance is the prior plus the gyro's rand
 linearisation even shrinks it spuriously (on the ride ekf-mag's roll variance stays under 0.2 deg^2 at a roll
 error of 2-4 deg RMS). Hysteresis: the EKF is output again only when the inclination is observable, a correction
 is recent, the roll variance is under a quarter of the bound (half its standard deviation), and the fallback has
-lasted ``MIN_DWELL_S``. The reason is kept in ``reason`` and logged once per entry (``fallbacks`` counts entries).
+lasted ``MIN_DWELL_S``. The reason is kept in ``reason``; each entry is logged with it (``fallbacks`` counts them),
+and each return to the EKF with how long the backup was output and why (not the first output of the EKF at start).
 """
 from __future__ import annotations
 
@@ -59,12 +60,15 @@ class Supervised(Filter):
         #: why the node outputs the backup ("" while it outputs the EKF)
         self.reason = ""
         self._since = 0.0
+        #: the reason the fallback of the moment was logged with ("": none logged)
+        self._why = ""
 
     def reset(self, attitude: Attitude | None = None) -> None:
         self.ekf.reset(attitude)
         self.backup.reset(attitude)
         self.fallback = False
         self.reason = ""
+        self._why = ""
 
     def unhealthy_reason(self, t: float, leaving: bool = False) -> str:
         """Why the EKF's angles should not be output at ``t`` ("" when they should). ``leaving``: the stricter
@@ -106,9 +110,15 @@ class Supervised(Filter):
             backup.set_yaw(ekf.attitude().yaw)  # carry the EKF's heading on (the CF has no reference of its own)
             if ekf.initialised:  # the start-up (waiting for the first fix) is no event
                 log.info("%s: falling back to %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
+                self._why = reason
         elif reason and reason != self.reason and self.rule == "observability" and ekf.initialised \
                 and self.reason == "EKF not initialised":
             log.info("%s: staying on %s at t=%.2f s: %s", self.name, self.backup.name, t, reason)
+            self._why = reason
+        elif not reason and self.fallback and self._why:  # a logged fallback ends (not the wait for a first fix)
+            log.info("%s: back on the EKF at t=%.2f s after %.2f s on %s (fallen back: %s)", self.name, t,
+                     t - self._since, self.backup.name, self._why)
+            self._why = ""
         self.fallback = bool(reason)
         self.reason = reason
         if self.fallback:
