@@ -289,3 +289,31 @@ def test_simulate_stops_at_the_end_of_the_file(rec_path: tuple[Path, dict[str, n
     assert len(out.read_text().splitlines()) == N + 1
     assert cli.main(["simulate", "--scenario", "ride", "--loop", "--filter", "cf", "--out", str(out)]) == 2
     assert "--loop replays a --telemetry file" in capsys.readouterr().err
+
+
+def test_simulate_warns_once_when_a_recording_goes_beyond_the_configured_ranges(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: ``vimu simulate --telemetry`` clipped a recording beyond the configured ranges without a word (BROAD
+    at the default ranges: roll RMS 0.82 deg against 0.37). One warning per sensor, with the --set that replays it,
+    as ``vimu telemetry import`` says it; none once the ranges hold it."""
+    from tools import cli
+
+    n = 300
+    t = np.arange(n) * 0.01
+    gyro = np.zeros((n, 3))
+    gyro[:, 0] = 600.0 * np.sin(2 * np.pi * t)  # beyond 250 and 500 deg/s
+    accel = np.tile([0.0, 0.0, -1.0], (n, 1))
+    accel[150, 1] = 12.0  # a kerb strike: beyond 8 g
+    path = tmp_path / "hard.csv"
+    write_telemetry(path, t, accel, gyro)
+    out = tmp_path / "est.csv"
+    assert cli.main(["simulate", "--telemetry", str(path), "--filter", "ahrs", "-o", str(out)]) == 0
+    warnings = [ln for ln in capsys.readouterr().err.splitlines() if "warning" in ln]
+    assert warnings == [
+        "vimu simulate: warning: the telemetry's accel peaks at 12 g, beyond the configured range 8 g: replay with "
+        "--set accel-range=16",
+        "vimu simulate: warning: the telemetry's gyro peaks at 600 deg/s, beyond the configured range 250 deg/s: "
+        "replay with --set gyro-range=1000"]
+    assert cli.main(["simulate", "--telemetry", str(path), "--filter", "ahrs", "-o", str(out), "--set",
+                     "accel-range=16", "--set", "gyro-range=1000"]) == 0
+    assert "warning" not in capsys.readouterr().err

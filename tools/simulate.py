@@ -18,7 +18,7 @@ from firmware_sim import argtypes, filters, mcu, simulation
 from firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
                               fault_plan, make_board, make_source)
 from firmware_sim.config import Config
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from firmware_sim.sensors.bmi160 import Bmi160Noise, range_advice
 from tools.canutils import BadInput
 from tools.common import add_out_argument
 
@@ -44,6 +44,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="true vs estimated roll and the error; with --batch histograms of the figures over the seeds")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(func=main)
+
+
+def clipped_ranges(source: object, config: Config) -> list[str]:
+    """For a recording (``--telemetry``): a warning per sensor whose readings go beyond the configured range, which
+    the BMI160 clips them to (and the filters then integrate a wrong rate), with the ``--set`` that replays them, as
+    ``vimu telemetry import`` says it."""
+    out = []
+    for kind, readings in (("accel", getattr(source, "accel_g", None)), ("gyro", getattr(source, "gyro_dps", None))):
+        if readings is not None and len(readings):
+            text, _ = range_advice(kind, float(np.max(np.abs(readings))), int(config.value(f"{kind}-range")))
+            if text is not None:
+                out.append(text)
+    return out
 
 
 def write_csv(path: Path, result: simulation.SimResult) -> None:
@@ -185,6 +198,8 @@ def main(args: argparse.Namespace) -> int:
         _pyplot()
     source = make_source(args)
     board = make_board(args)
+    for warning in clipped_ranges(source, config):
+        print(f"vimu simulate: warning: the telemetry's {warning}", file=sys.stderr)
     duration = args.duration if args.duration is not None else (source.duration or 60.0)
     end = source.end
     if end is not None and duration > end:

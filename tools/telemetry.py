@@ -57,7 +57,7 @@ import numpy as np
 
 from firmware_sim import argtypes, params
 from firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
-from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, full_scale
+from firmware_sim.sensors.bmi160 import range_advice
 from firmware_sim.units import G0, RAD
 from tools.canutils import BadInput
 from tools.common import add_out_argument
@@ -586,19 +586,7 @@ CHANNEL_UNITS = {"a": "g", "g": "deg/s", "m": "uT", "v": "m/s", "temp": "degC", 
 
 def _range_advice(kind: str, peak: float) -> tuple[str | None, int | None]:
     """A warning and the range to set when ``peak`` is beyond the default range of the BMI160's ``kind``."""
-    name = f"{kind}-range"
-    default = int(params.get(name).default)
-    ranges = sorted(ACCEL_LSB_PER_G if kind == "accel" else GYRO_LSB_PER_DPS)
-    fs = {r: full_scale(r, 250)[0] if kind == "accel" else full_scale(8, r)[1] for r in ranges}
-    unit = "g" if kind == "accel" else "deg/s"
-    if peak <= fs[default]:
-        return None, None
-    fits = next((r for r in ranges if peak <= fs[r]), None)
-    head = f"{kind} peaks at {peak:,.4g} {unit}, beyond the default range {default} {unit}"
-    if fits is None:
-        return (f"{head} and the BMI160's largest ({ranges[-1]} {unit}): clipped even with --set "
-                f"{name}={ranges[-1]}"), ranges[-1]
-    return f"{head}: replay with --set {name}={fits}", fits
+    return range_advice(kind, peak, int(params.get(f"{kind}-range").default), "default")
 
 
 def report(path: Path, raw: RawLog, c: Converted, args: argparse.Namespace, r: Resampled | None) -> dict[str, Any]:

@@ -76,6 +76,25 @@ def full_scale(accel_range: int, gyro_range: int) -> tuple[float, float]:
     return INT16_MAX / ACCEL_LSB_PER_G[accel_range], INT16_MAX / GYRO_LSB_PER_DPS[gyro_range]
 
 
+def range_advice(kind: str, peak: float, configured: int, which: str = "configured") -> tuple[str | None, int | None]:
+    """(warning, range) when readings peaking at ``peak`` (g for ``kind`` accel, deg/s for gyro) lie beyond the
+    ``configured`` range, where the BMI160 clips them: the warning names the setting that holds them (``replay
+    with --set gyro-range=2000``), the range is that setting; (None, None) when they fit. ``which`` names the
+    range in the warning (configured, default)."""
+    ranges = sorted(ACCEL_LSB_PER_G if kind == "accel" else GYRO_LSB_PER_DPS)
+    fs = {r: full_scale(r, 250)[0] if kind == "accel" else full_scale(8, r)[1] for r in ranges}
+    unit = "g" if kind == "accel" else "deg/s"
+    if peak <= fs[configured]:
+        return None, None
+    fits = next((r for r in ranges if peak <= fs[r]), None)
+    name = f"{kind}-range"
+    head = f"{kind} peaks at {peak:,.4g} {unit}, beyond the {which} range {configured} {unit}"
+    if fits is None:
+        return (f"{head} and the BMI160's largest ({ranges[-1]} {unit}): clipped even with --set "
+                f"{name}={ranges[-1]}"), ranges[-1]
+    return f"{head}: replay with --set {name}={fits}", fits
+
+
 @functools.lru_cache(maxsize=None)
 def _lsb_scale6(accel_range: int, gyro_range: int) -> np.ndarray:
     return np.array([1.0 / ACCEL_LSB_PER_G[accel_range]] * 3 + [1.0 / GYRO_LSB_PER_DPS[gyro_range]] * 3)
