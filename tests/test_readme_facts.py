@@ -1,0 +1,138 @@
+"""What the README states of the frames, the node and its files, checked against the DBC and the code (issue 20,
+section 6): the frame table's signals and bit positions, the candump line's IDs and cycles, the PIL sample's step
+count, and every telemetry file a README command replays exists (or an earlier command of its block writes it)."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+import dbc
+from firmware_sim import scenarios
+from firmware_sim.frames import OUTPUT_NAMES, Frames
+
+REPO = Path(__file__).resolve().parents[1]
+README = (REPO / "README.md").read_text()
+DB = dbc.load()
+
+
+def _frame_rows() -> dict[str, list[str]]:
+    """The rows of the frame table (``| ID | Message | Cycle | Bytes 0-1 | Bytes 2-3 | Bytes 4-5 | Bytes 6-7 |``),
+    by message name: the cells."""
+    table = README.split("| ID (default) | Message | Cycle |", 1)[1].split("\n\n", 1)[0]
+    rows = {}
+    for line in table.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        name = cells[1].strip("`")
+        rows[name] = cells
+    return rows
+
+
+ROWS = _frame_rows()
+
+
+def _parts(cell: str) -> list[tuple[str, str | None]]:
+    """(signal name, its parenthesised note or None) of a cell, split at the commas and semicolons outside
+    parentheses: ``AngleFilter (bits 48-50), AngleValid (51)`` -> [("AngleFilter", "bits 48-50"), ...]."""
+    out, depth, part = [], 0, ""
+    for ch in cell + ",":
+        depth += ch == "("
+        depth -= ch == ")"
+        if ch in ",;" and depth == 0:
+            m = re.match(r"\s*(\w+)(?:\s*\((.*)\))?", part)
+            if m and m.group(1)[0].isupper():
+                out.append((m.group(1), m.group(2)))
+            part = ""
+        else:
+            part += ch
+    return out
+
+
+def _span(note: str) -> tuple[int, int] | None:
+    """The bits a note gives: ``byte 7`` -> (56, 63), ``bits 48-50`` -> (48, 50), ``bit 60`` or ``51`` -> (51, 51)."""
+    if m := re.fullmatch(r"byte (\d+)", note):
+        return 8 * int(m[1]), 8 * int(m[1]) + 7
+    if m := re.fullmatch(r"bits (\d+)-(\d+)", note):
+        return int(m[1]), int(m[2])
+    if m := re.fullmatch(r"(?:bit )?(\d+)", note):
+        return int(m[1]), int(m[1])
+    return None
+
+
+@pytest.mark.parametrize("name", OUTPUT_NAMES)
+def test_the_frame_table_names_every_signal_where_the_dbc_puts_it(name: str) -> None:
+    """Each output frame's row: every signal of the DBC and no other, each in the column of its bytes, each note
+    of a position (``(byte 7)``, ``(bits 48-50)``, ``(51)``) that of the signals it closes. Issue 20: IMU_Status said
+    "FrameCounter (byte 7)" where the DBC has 6 bits and Mode; IMU_Angles lacked AngleInputLate."""
+    msg = DB.get_message_by_name(name)
+    signals = {s.name: (s.start, s.start + s.length - 1) for s in msg.signals}
+    cells = ROWS[name]
+    assert cells[2] == f"{msg.cycle_time} ms", cells[2]
+    named: list[str] = []
+    for column, cell in enumerate(cells[3:7]):
+        pending: list[str] = []
+        for signal, note in _parts(cell):
+            assert signal in signals, f"{name}: {signal} is no signal of the DBC's {name}"
+            lo, hi = signals[signal]
+            assert 16 * column <= lo and hi <= 16 * column + 15, f"{name}: {signal} is not in bytes {2 * column}-" \
+                                                                 f"{2 * column + 1}"
+            named.append(signal)
+            pending.append(signal)
+            span = None if note is None else _span(note)
+            if span is not None:
+                inside = [s for s in pending if not (span[0] <= signals[s][0] and signals[s][1] <= span[1])]
+                assert not inside, f"{name}: {inside} not within bits {span[0]}-{span[1]} ({note})"
+                if len(pending) == 1 and note and not note.startswith("byte"):
+                    assert signals[signal] == span, f"{name}: {signal} is bits {signals[signal]}, not {note}"
+            if note is not None:
+                pending = []
+    assert sorted(named) == sorted(signals), f"{name}: the row lacks {sorted(set(signals) - set(named))}"
+
+
+def test_the_candump_line_lists_every_output_id_at_its_cycle() -> None:
+    """Issue 20: the line lacked 0x108 and 0x109."""
+    line = next(ln for ln in README.splitlines() if ln.startswith("candump vcan0"))
+    said: dict[int, set[int]] = {}
+    for ids, ms in re.findall(r"([\dA-F, -]+?) every (\d+) ms", line.split("#", 1)[1]):
+        for part in ids.replace(" ", "").strip(",").split(","):
+            lo, _, hi = part.partition("-")
+            said.setdefault(int(ms), set()).update(range(int(lo, 16), int(hi or lo, 16) + 1))
+    frames = Frames()
+    actual: dict[int, set[int]] = {}
+    for name in OUTPUT_NAMES:
+        actual.setdefault(DB.get_message_by_name(name).cycle_time, set()).add(frames.frame_id(name))
+    assert said == actual
+
+
+def test_the_pil_sample_sends_the_steps_of_its_command() -> None:
+    """Issue 20: the sample said 2000 steps where the sine sends 6000 (its nominal 60 s at 100 Hz)."""
+    command = re.search(r"^vimu pil --scenario (\w+) --filter ([\w-]+) --out (\w+)", README, re.MULTILINE)
+    assert command is not None and "--duration" not in command.group(0)
+    sample = re.search(rf"PIL lockstep, {command[2]} on scenario {command[1]}: (\d+) steps sent, (\d+) answered",
+                       README)
+    assert sample is not None
+    steps = round((scenarios.make(command[1]).duration or 60.0) * 100)  # vimu pil: the nominal length, else 60 s
+    assert int(sample[1]) == int(sample[2]) == steps
+
+
+def _blocks() -> list[list[str]]:
+    return [block.splitlines() for block in re.findall(r"```sh\n(.*?)```", README, re.DOTALL)]
+
+
+def test_every_telemetry_file_a_command_replays_exists() -> None:
+    """Issue 20: ``--telemetry ride_log.csv`` pointed nowhere. A file a README command reads is in the repository,
+    beside it (../shared, the project's data), or written by an earlier command of the same block."""
+    checked = 0
+    for block in _blocks():
+        written: set[str] = set()
+        for line in block:
+            for path in re.findall(r"--telemetry (\S+)", line):
+                if path in written:
+                    continue
+                if path.startswith("../shared/") and not (REPO.parent / "shared").is_dir():
+                    pytest.skip("../shared is not beside this checkout (a worktree)")
+                assert (REPO / path).is_file(), f"{path}: no such file ({line.strip()})"
+                checked += 1
+            written.update(re.findall(r"(?:-o|--out) (\S+)", line))
+    assert checked >= 2
