@@ -64,7 +64,7 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> 
     p.add_argument("--profile", metavar="FILE",
                    help="with --scenario stepper: a step list (rows of angle_deg rate_dps dwell_s) instead of the "
                         "seeded sweeps, as `vimu rig --profile` runs it")
-    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise, >= 0")
     p.add_argument("--no-gps", action="store_true",
                    help="a board without its GPS (and a recording's fixes left out): what the filters do without a "
                         "fix; the ride still has the ECU's wheel speed (--set wheel-source=off for none)")

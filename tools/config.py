@@ -191,12 +191,12 @@ def _prepare(args: argparse.Namespace) -> Any:
     if args.op == "import":
         return read_export(args.file)
     if args.op == "export":
-        if args.file.suffix.lower() != ".toml":
-            raise ConfigError(f"cannot write {args.file}: an export is a TOML file (what vimu config import and "
-                              f"vimu run --config read); name it {args.file.with_suffix('.toml').name}")
         directory = args.file.resolve().parent
         if args.file.is_dir():
             raise ConfigError(f"cannot write {args.file}: it is a directory")
+        if args.file.suffix.lower() != ".toml":
+            raise ConfigError(f"cannot write {args.file}: an export is a TOML file (what vimu config import and "
+                              f"vimu run --config read); name it {args.file.with_suffix('.toml').name}")
         if not directory.is_dir():
             raise ConfigError(f"cannot write {args.file}: no directory {args.file.parent}")
         if not os.access(directory, os.W_OK):

@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the sensors: imu-gps (IMU and GPS velocity, the ekf-gps model), imu-mag (IMU and "
                         "magnetometer, the ekf-mag model), imu (the IMU alone)")
     p.add_argument("--scenario", default="ride", choices=scenarios.NAMES, help="the trajectory (default ride)")
-    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise, >= 0")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length)")
     p.add_argument("--window", type=argtypes.positive_seconds, default=1.0, metavar="S",
