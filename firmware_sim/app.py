@@ -7,7 +7,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import can
 import numpy as np
@@ -20,13 +20,18 @@ from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.frames import OUTPUT_NAMES
 from firmware_sim.link import Link
 from firmware_sim.node import Node
-from firmware_sim.scheduler import Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.sensors.pil import MODES
 from firmware_sim.store import NvStore, default_path
 
+#: on a terminal the status line is rewritten in place this often
 STATUS_EVERY_S = 0.5
+#: off a terminal (a log file, a pipe) a status line this often ...
+STATUS_OFF_TTY_S = 60.0
+#: ... and one when something a user watches changed (overruns, host stalls, send errors, a fallback, ...), at most
+#: this often
+STATUS_CHANGE_MIN_S = 5.0
 #: interfaces where python-can sets no bit rate (virtual buses; SocketCAN's is set with `ip link`)
 NO_BITRATE_INTERFACES = ("virtual", "udp_multicast", "socketcan")
 PROG = "vimu run"
@@ -173,7 +178,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_mcu_arguments(parser)
     parser.add_argument("--filter", choices=list(filters.CODES),
                         help="the filter to run (in RAM, over the stored one: as --set filter=NAME)")
-    parser.add_argument("--quiet", action="store_true", help="no live status line")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no status line (the start lines, errors and the final line stay); without it the line "
+                             f"is rewritten every {STATUS_EVERY_S:g} s on a terminal, and off a terminal printed once "
+                             f"a minute and when a counter it shows changes (at most every {STATUS_CHANGE_MIN_S:g} s)")
     parser.add_argument("--allow-duplicate", action="store_true",
                         help="start even when another node is on the bus at this base ID or answers 0x0E5 (the "
                              "check before the start listens 0.4 s; without this option: an error, exit 2)")
@@ -210,7 +218,61 @@ def status_line(node: Node) -> str:
         mode = {v: k for k, v in MODES.items()}[node.mode]
         line += (f" | {mode}: steps {c.steps}, lost {c.lost}, repeated {c.repeated}, late {c.late}, rejected "
                  f"{c.total_rejected()}")
+    if node.attitude.fallback:
+        line += " | fallback: the backup filter's angles"
     return line
+
+
+def status_events(node: Node) -> tuple[object, ...]:
+    """What of the status line a user watches for changes (its counters of trouble, the base, the mode, a
+    fallback); the cycle times and the frame count change all the time and are left out."""
+    st = node.scheduler.stats
+    key: tuple[object, ...] = (st.overruns, st.host_stalls, node.send_errors, node.frames.base_id, node.mode,
+                               node.attitude.fallback)
+    if node.hil:
+        rig, gps = node.scenario, node.board.gps
+        key += (rig.lost, getattr(gps, "no_fix", None), getattr(gps, "lost", None))  # type: ignore[attr-defined]
+    if node.remote is not None:
+        r = node.remote.counters
+        key += (r.missing, r.rejected)
+    if node.mode:
+        c = node.pil.counters
+        key += (c.lost, c.repeated, c.late, c.total_rejected())
+    return key
+
+
+class StatusLine:
+    """When ``vimu run`` shows its status line (``write`` gets the text). On a terminal every
+    :data:`STATUS_EVERY_S`, rewritten in place; off a terminal one line at the first check, then one a minute
+    (:data:`STATUS_OFF_TTY_S`) and one when :func:`status_events` changed, at most every :data:`STATUS_CHANGE_MIN_S`
+    (a change within that is shown when it has passed)."""
+
+    def __init__(self, tty: bool, write: Callable[[str], None], now: float) -> None:
+        self.tty = tty
+        self.write = write
+        self._next_check = now + STATUS_EVERY_S
+        self._printed_at: float | None = None
+        self._printed: tuple[object, ...] | None = None
+        self.lines = 0
+
+    def on_cycle(self, node: Node, now: float) -> None:
+        if now < self._next_check:
+            return
+        self._next_check = max(self._next_check + STATUS_EVERY_S, now + STATUS_EVERY_S / 2)  # a grid, no drift
+        if self.tty:
+            self._show(status_line(node), now)
+            return
+        events = status_events(node)
+        # half a check of slack: the checks come on a 0.5 s grid of cycles that may end a little early
+        since = None if self._printed_at is None else now - self._printed_at + STATUS_EVERY_S / 2
+        if since is None or since >= STATUS_OFF_TTY_S or (events != self._printed and since >= STATUS_CHANGE_MIN_S):
+            self._printed = events
+            self._show(status_line(node), now)
+
+    def _show(self, line: str, now: float) -> None:
+        self._printed_at = now
+        self.lines += 1
+        self.write(("\r" + line + "\x1b[K") if self.tty else line + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -312,17 +374,14 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         if not presence.at_start(PROG, bus, node, choice.interface, args.allow_duplicate):
             return 2
         tty = sys.stderr.isatty()
-        last = {"t": time.monotonic()}
 
-        def _on_cycle(_: Scheduler) -> None:
-            now = time.monotonic()
-            if not args.quiet and now - last["t"] >= STATUS_EVERY_S:
-                last["t"] = now
-                line = status_line(node)
-                sys.stderr.write(("\r" + line + "\x1b[K") if tty else line + "\n")
-                sys.stderr.flush()
+        def _write(text: str) -> None:
+            sys.stderr.write(text)
+            sys.stderr.flush()
 
-        node.scheduler.on_cycle = _on_cycle
+        status = StatusLine(tty, _write, time.monotonic())
+        if not args.quiet:
+            node.scheduler.on_cycle = lambda _: status.on_cycle(node, time.monotonic())
 
         def _on_bitrate(bitrate: int) -> None:
             if choice.interface in NO_BITRATE_INTERFACES:

@@ -8,6 +8,7 @@ import random
 import signal
 import subprocess
 import sys
+import time
 import types
 from pathlib import Path
 
@@ -232,3 +233,213 @@ def test_cli_in_process_not_a_tty_prints_the_list_once(monkeypatch: pytest.Monke
     text = out.getvalue()
     assert "\x1b" not in text
     assert "IMU_Accel" in text and "AccelZ=-1 g" in text and "bus load" in text
+
+
+# --- following the node's base ID (issue 20, 5) --------------------------------------------------------------
+def _answer(command: str, write: bool = False, error: int = 0, response: int = 1, **signals: object) -> can.Message:
+    """A node's answer on 0x0E5 (raw values; ``response=0``: a request, as ConfigClient builds it)."""
+    from firmware_sim.protocol import COMMANDS, filler_values
+
+    code = COMMANDS[command]
+    payload = {"Command": code, "Response": response, "Write": int(write), "ErrorCode": error, **filler_values(code),
+               **signals}
+    return FRAMES.encode("IMU_Config", payload, scaling=False)
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_follower_asks_once_and_follows_every_can_id_answer() -> None:
+    from tools.monitor import BaseFollower
+
+    clock, sent = _Clock(), []
+    rl = ReceiveList(Frames())
+    f = BaseFollower(rl, sent.append, clock)
+    f.poll()
+    assert len(sent) == 1 and sent[0].arbitration_id == 0x0E5 and not sent[0].is_extended_id
+    assert bytes(sent[0].data) == bytes(_answer("CanBaseId", response=0).data)  # the Get vimu config sends
+    rl.add(FRAMES_AT_200.encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.0, "AccelZ": -1.0}))
+    clock.t = 0.02
+    f.on_config(_answer("CanBaseId", CanBaseId=0x200))  # the node's answer to the Get
+    assert f.base_id == 0x200 and rl.snapshot()[0].name == "IMU_Accel" and "0x200" in f.events[-1]
+    # another terminal: vimu config set can-id 0x300 (a request, then its answer)
+    f.on_config(_answer("CanBaseId", write=True, response=0, CanBaseId=0x300))  # a request says nothing yet
+    assert f.base_id == 0x200
+    f.on_config(_answer("CanBaseId", write=True, CanBaseId=0x300))
+    assert f.base_id == 0x300 and "a can-id write answered" in f.source and "0x300" in f.events[-1]
+    rl.add(Frames(0x300).encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.0, "AccelZ": -1.0}))
+    rows = {r.arbitration_id: r for r in rl.snapshot()}
+    assert rows[0x300].name == "IMU_Accel" and rows[0x200].name == "IMU_Accel"  # silent since the move: as it was
+    rl.add(FRAMES_AT_200.encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.0, "AccelZ": -1.0}))
+    assert {r.arbitration_id: r for r in rl.snapshot()}[0x200].name is None  # a frame after the move: not the node's
+    for _ in range(400):  # placed rows and answers ask nothing more
+        clock.t += 0.25
+        f.poll()
+    assert len(sent) == 1 and f.probes == 1
+
+
+def test_follower_asks_again_for_rows_it_cannot_place_less_and_less_often() -> None:
+    from tools.monitor import PROBE_GAP_MAX_S, BaseFollower
+
+    clock, sent_at = _Clock(), []
+    rl = ReceiveList(Frames())
+    f = BaseFollower(rl, lambda m: sent_at.append(clock.t), clock)
+    f.poll()
+    clock.t = 1.1
+    f.poll()
+    assert "no answer" in f.source and "no node answered" in f.events[-1]
+    arb = 0x500
+    while clock.t < 300:  # foreign traffic: a new unknown ID every 0.5 s, never an answer
+        clock.t += 0.25
+        if int(clock.t * 4) % 2 == 0:
+            rl.add(_msg(arb, b"\x00", clock.t))
+            arb += 1
+        f.poll()
+    gaps = [b - a for a, b in zip(sent_at, sent_at[1:])]
+    assert gaps == pytest.approx([2, 4, 8, 16, 32, 60, 60, 60], abs=0.6)
+    assert max(gaps) <= PROBE_GAP_MAX_S + 0.5
+    # an answer that moves the base: the node is decoded, the gap starts again at 2 s
+    f.on_config(_answer("CanBaseId", CanBaseId=0x500))
+    assert f.base_id == 0x500 and rl.snapshot()[0].name == "IMU_Accel"
+
+
+def test_follower_asks_after_an_answered_reset_or_defaults_and_passive_sends_nothing() -> None:
+    from tools.monitor import PROBE_SETTLE_S, BaseFollower
+
+    clock, sent = _Clock(), []
+    f = BaseFollower(ReceiveList(Frames()), sent.append, clock)
+    f.poll()
+    f.on_config(_answer("CanBaseId", CanBaseId=0x100))
+    for command in ("Reset", "Defaults"):
+        f.on_config(_answer(command, error=1))  # a NACK changed nothing
+        clock.t += 1.0
+        f.poll()
+        n = len(sent)
+        f.on_config(_answer(command))
+        f.on_config(_answer("CanBaseId", CanBaseId=0x100))  # an answer from before the reboot does not cancel it
+        clock.t += PROBE_SETTLE_S
+        f.poll()
+        assert len(sent) == n + 1, command
+        f.on_config(_answer("CanBaseId", CanBaseId=0x100))
+    passive_rl = ReceiveList(Frames())
+    passive = BaseFollower(passive_rl, None, clock)
+    for _ in range(10):
+        passive_rl.add(_msg(0x600 + _, b"", clock.t))
+        passive.on_config(_answer("Reset"))
+        clock.t += 1.0
+        passive.poll()
+    assert passive.probes == 0 and "passive" in passive.source
+    passive.on_config(_answer("CanBaseId", write=True, CanBaseId=0x600))
+    assert passive.base_id == 0x600 and passive_rl.snapshot()[0].name == "IMU_Accel"
+
+
+@pytest.fixture
+def node_at_0x200(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """A node at base 0x200 on a virtual bus, in real time in a thread."""
+    import threading
+
+    from firmware_sim.clock import RealClock
+    from firmware_sim.node import Node
+    from firmware_sim.sensors.bmi160 import Bmi160Noise
+    from firmware_sim.store import NvStore
+
+    ch = f"test-monitor-{random.getrandbits(32):08x}"
+    stop = threading.Event()
+    with can.Bus(interface="virtual", channel=ch) as port:
+        node = Node(RealClock(spin_ns=0), port=port, store=NvStore(tmp_path / "ee.json"), noise=Bmi160Noise.none())
+        node.config.set_raw("can-id", 0x200)
+        node.apply_config()
+        t = threading.Thread(target=node.run, kwargs={"duration_s": 30.0, "should_stop": stop.is_set}, daemon=True)
+        t.start()
+        try:
+            yield ch, node
+        finally:
+            stop.set()
+            t.join(timeout=5)
+
+
+def test_monitor_finds_the_node_and_follows_it_when_it_moves(node_at_0x200, capsys: pytest.CaptureFixture[str]
+                                                            ) -> None:
+    import threading
+
+    from hil.client import ConfigClient
+    from tools import cli, monitor
+
+    ch, node = node_at_0x200
+
+    def move() -> None:  # vimu config set can-id 0x300 from another terminal, 1 s into the monitor's run
+        time.sleep(1.0)
+        with can.Bus(interface="virtual", channel=ch) as bus:
+            ConfigClient(bus).set("can-id", "0x300")
+
+    mover = threading.Thread(target=move, daemon=True)
+    args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", ch, "--duration", "2", "--json",
+                                          "--id-filter", "200-3FF"])
+    out = io.StringIO()
+    mover.start()
+    assert monitor.main(args, out=out) == 0
+    mover.join(5)
+    assert node.frames.base_id == 0x300
+    rows = {r["id"]: r for r in json.loads(out.getvalue())}
+    for base in (0x200, 0x300):
+        assert [rows[base + k]["name"] for k in range(3)] == ["IMU_Accel", "IMU_Gyro", "IMU_Angles"], hex(base)
+        assert rows[base + 2]["signals"]["Roll"] == pytest.approx(0.0, abs=1.0)
+    assert 0x0E5 not in rows  # read to follow the node, not listed: the filter leaves it out
+    err = capsys.readouterr().err
+    assert "the node is at base 0x200 (CanBaseId answered on 0x0E5)" in err
+    assert "the node is at base 0x300 (a can-id write answered on 0x0E5)" in err
+    assert err.strip().splitlines()[-1].endswith("base 0x300 (the node's: a can-id write answered on 0x0E5)")
+
+
+@pytest.mark.parametrize("flags,requests", [((), 1), (("--passive",), 0), (("--base-id", "0x200"), 0)])
+def test_monitor_sends_one_get_at_start_none_when_passive_or_given_the_base(flags: tuple[str, ...], requests: int,
+                                                                             capsys: pytest.CaptureFixture[str]
+                                                                             ) -> None:
+    from tools import cli, monitor
+
+    ch = f"test-monitor-{random.getrandbits(32):08x}"
+    args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", ch, "--duration", "1.5", *flags])
+    with can.Bus(interface="virtual", channel=ch) as listener:
+        assert monitor.main(args, out=io.StringIO()) == 0
+        heard = []
+        while (m := listener.recv(0)) is not None:
+            heard.append(m)
+    assert len([m for m in heard if m.arbitration_id == 0x0E5]) == requests == len(heard)
+    err = capsys.readouterr().err
+    if requests:
+        assert "no node answered Get can-id on 0x0E5 within 1 s: decoding at 0x100" in err
+    assert ("base 0x200 (--base-id)" in err) == ("--base-id" in flags)
+
+
+@pytest.mark.crossprocess
+def test_cli_monitor_follows_a_node_in_another_process_as_it_moves(tmp_path: Path) -> None:
+    """The issue's case: a node at 0x200 (another process), the monitor without --base-id, and ``vimu config set
+    can-id 0x300`` from a third process while the monitor runs."""
+    from test_crossprocess import NodeProcess, _group
+
+    group = _group()
+    (tmp_path / "n").mkdir()
+    node = NodeProcess(group, tmp_path / "n" / "ee.json", "--set", "can-id=0x200")
+    try:
+        mon = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "-i", "udp_multicast", "-c", group,
+                                "--duration", "8", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               text=True, env=_env(), cwd=REPO)
+        time.sleep(2.0)
+        cfg = subprocess.run([sys.executable, "-m", "tools.cli", "config", "-i", "udp_multicast", "-c", group, "set",
+                              "can-id", "0x300"], capture_output=True, text=True, env=_env(), cwd=REPO, timeout=60)
+        out, err = mon.communicate(timeout=60)
+    finally:
+        node.stop(signal.SIGKILL)
+    assert cfg.returncode == 0, cfg.stderr
+    assert mon.returncode == 0, err
+    rows = {row["id"]: row for row in json.loads(out)}
+    for base in (0x200, 0x300):
+        assert [rows.get(base + k, {}).get("name") for k in range(4)] == \
+            ["IMU_Accel", "IMU_Gyro", "IMU_Angles", "IMU_Status"], (hex(base), sorted(rows))
+    assert "the node is at base 0x200 (CanBaseId answered on 0x0E5)" in err
+    assert "the node is at base 0x300 (a can-id write answered on 0x0E5)" in err

@@ -12,12 +12,13 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable
 
 import can
 import can.io.blf
 import can.io.logger
 import can.io.player
+from can.typechecking import CanFilter
 
 from firmware_sim.errors import VimuError
 
@@ -108,31 +109,118 @@ def format_cansend(msg: can.Message) -> str:
 
 
 # --- ID filters ------------------------------------------------------------------------------------------------
-def parse_id_filter(text: str) -> list[tuple[int, int]]:
-    """``100,102-104,0x7F0``: IDs in hex (as candump prints them; a ``0x`` prefix is allowed), ranges inclusive."""
-    ranges: list[tuple[int, int]] = []
+ID_FILTER_SYNTAX = ("in hex as candump prints them (a 0x prefix is allowed), comma-separated: 100 (one ID), "
+                    "100-10F (a range, inclusive), 100:7F0 (candump's can_id:mask: ID & mask == 100 & mask), "
+                    "400~7F0 (candump's inverse: ID & mask != 400 & mask); a frame passes when one entry matches")
+
+
+@dataclass(frozen=True)
+class IdRule:
+    """One entry of an ID filter: the IDs ``lo`` to ``hi``, or with ``mask`` candump's ``lo:mask`` (``lo~mask``
+    with ``inverse``). IDs are compared on their 29 bits: an entry matches standard and extended frames alike, as
+    candump's ``123:7FF`` does."""
+
+    lo: int
+    hi: int
+    mask: int | None = None
+    inverse: bool = False
+
+    def matches(self, arbitration_id: int) -> bool:
+        if self.mask is None:
+            return self.lo <= arbitration_id <= self.hi
+        return ((arbitration_id ^ self.lo) & self.mask == 0) != self.inverse
+
+    def can_filters(self) -> list[CanFilter]:
+        """python-can's ``can_filters`` for this entry (a range as aligned blocks, one mask each); not for an
+        inverse entry (python-can's filters have no "not")."""
+        if self.inverse:
+            raise ValueError("an inverse entry has no python-can filter")
+        if self.mask is not None:
+            return [{"can_id": self.lo & self.mask, "can_mask": self.mask}]
+        out: list[CanFilter] = []
+        lo = self.lo
+        while lo <= self.hi:
+            size = lo & -lo if lo else 1 << 29  # the largest block aligned at lo ...
+            while lo + size - 1 > self.hi:  # ... that ends inside the range
+                size >>= 1
+            out.append({"can_id": lo, "can_mask": MAX_EXT_ID & ~(size - 1)})
+            lo += size
+        return out
+
+
+@dataclass(frozen=True)
+class IdFilter:
+    """The ``--id-filter`` of replay, record and monitor (:func:`parse_id_filter`): a frame passes when one rule
+    matches its ID."""
+
+    text: str
+    rules: tuple[IdRule, ...]
+
+    def matches(self, arbitration_id: int) -> bool:
+        return any(r.matches(arbitration_id) for r in self.rules)
+
+    def can_filters(self) -> list[CanFilter] | None:
+        """python-can's ``can_filters`` (on SocketCAN the kernel filters; elsewhere python-can does, in ``recv``);
+        None when a rule is inverse: then the caller passes every frame and filters with :meth:`matches`."""
+        if any(r.inverse for r in self.rules):
+            return None
+        return [f for r in self.rules for f in r.can_filters()]
+
+
+def _hex_id(text: str, whole: str, part: str) -> int:
+    try:
+        value = int(text.strip(), 16)
+    except ValueError:
+        raise BadInput(f"bad ID filter {whole!r}: {part!r} is not a hex ID, range, ID:mask or ID~mask "
+                       f"(e.g. 100,102-104,200:7F0)") from None
+    if value < 0 or value > MAX_EXT_ID:
+        raise BadInput(f"bad ID filter {whole!r}: {text.strip()!r} in {part!r} is not a CAN ID or mask "
+                       f"(0 to 1FFFFFFF)")
+    return value
+
+
+def parse_id_filter(text: str) -> IdFilter:
+    """``100,102-104,0x7F0,200:7F0,400~7F0``: see :data:`ID_FILTER_SYNTAX`; a :class:`BadInput` names the entry
+    that is wrong."""
+    rules: list[IdRule] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             raise BadInput(f"bad ID filter {text!r}: empty entry")
-        bounds = part.split("-")
-        if len(bounds) > 2:
-            raise BadInput(f"bad ID filter {text!r}: {part!r} is not an ID or a range lo-hi")
-        try:
-            vals = [int(b.strip(), 16) for b in bounds]
-        except ValueError:
-            raise BadInput(f"bad ID filter {text!r}: {part!r} is not a hex ID or range (e.g. 100,102-104)") from None
-        lo, hi = vals[0], vals[-1]
-        if lo > hi:
-            raise BadInput(f"bad ID filter {text!r}: range {part!r} is reversed")
-        if hi > MAX_EXT_ID:
-            raise BadInput(f"bad ID filter {text!r}: {part!r} is above 0x1FFFFFFF")
-        ranges.append((lo, hi))
-    return ranges
+        for sep, inverse in ((":", False), ("~", True)):
+            if sep in part:
+                ident, _, mask = part.partition(sep)
+                rules.append(IdRule(_hex_id(ident, text, part), _hex_id(ident, text, part),
+                                    _hex_id(mask, text, part), inverse))
+                break
+        else:
+            bounds = part.split("-")
+            if len(bounds) > 2:
+                raise BadInput(f"bad ID filter {text!r}: {part!r} is not an ID or a range lo-hi")
+            lo, hi = _hex_id(bounds[0], text, part), _hex_id(bounds[-1], text, part)
+            if lo > hi:
+                raise BadInput(f"bad ID filter {text!r}: range {part!r} is reversed")
+            rules.append(IdRule(lo, hi))
+    return IdFilter(text, tuple(rules))
 
 
-def id_matches(ranges: Sequence[tuple[int, int]] | None, arbitration_id: int) -> bool:
-    return ranges is None or any(lo <= arbitration_id <= hi for lo, hi in ranges)
+def id_matches(id_filter: IdFilter | None, arbitration_id: int) -> bool:
+    return id_filter is None or id_filter.matches(arbitration_id)
+
+
+def bus_filter(id_filter: IdFilter | None, also: Iterable[int] = ()
+               ) -> tuple[dict[str, list[CanFilter]], Callable[[int], bool] | None]:
+    """(``can.Bus`` keyword arguments, the filter left to Python) for an ``--id-filter``: python-can's
+    ``can_filters`` when they can express it (the standard IDs ``also`` added: the caller's own), else no bus
+    filter and :meth:`IdFilter.matches` per frame."""
+    if id_filter is None:
+        return {}, None
+    filters = id_filter.can_filters()
+    if filters is None:
+        return {}, id_filter.matches
+    extra: list[CanFilter] = [{"can_id": i, "can_mask": MAX_EXT_ID, "extended": False} for i in also
+                              if not id_filter.matches(i)]
+    return {"can_filters": filters + extra}, None
 
 
 # --- log files -------------------------------------------------------------------------------------------------

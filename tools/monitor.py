@@ -1,9 +1,8 @@
 """``vimu monitor``: a live receive list, like PCAN-View's.
 
-One row per arbitration ID: the message name from the DBC (``--base-id`` moves the node's output frames as the
-``can-id`` parameter does), the count, the cycle time from the frames' timestamps (last, mean, min, max, in ms), the
-DLC, the data bytes (on a terminal the bytes that changed since the previous refresh are shown in reverse video)
-and the decoded signals with their units. The header shows the bus load, the error frames the interface reported
+One row per arbitration ID: the message name from the DBC at the node's base ID (below), the count, the cycle
+time from the frames' timestamps (last, mean, min, max, in ms), the DLC, the data bytes (on a terminal the bytes
+that changed since the previous refresh are shown in reverse video) and the decoded signals with their units. The header shows the bus load, the error frames the interface reported
 (``is_error_frame``) and the bus state when the interface reports one (an interface that does not override
 python-can's ``BusABC.state`` has no state to show).
 
@@ -22,10 +21,26 @@ Ctrl-C (or SIGTERM) ends it cleanly. ``--json`` prints the final list as one JSO
 (decoded with ``decode_choices=False``: every value is a number), ``units``, ``load_percent`` (this ID's share of
 the bit rate)); the totals (frames, error frames, bus load, state) go to stderr at the end.
 
+The node's base ID (parameter can-id; the output frames sit at base+0 ... base+9). Without --base-id the monitor
+finds the node: at start it sends one request on 0x0E5, a Get of can-id (CanBaseId, what `vimu config get can-id`
+sends), and decodes at the base the answer gives (the DBC's 0x100 when no answer comes within 1 s). Then it
+follows the node on 0x0E5: every CanBaseId answer, whoever asked (`vimu config set can-id 0x200` from another
+terminal), moves the decoding at once; after an answered Defaults or Reset, and when rows appear at IDs the DBC
+cannot place (a node started later at another base), it asks again: 2 s after the last time at the earliest, the
+gap doubling up to a minute while the answers change nothing. --passive sends nothing and follows the answers it
+sees; --base-id ID decodes at ID, fixed, and sends nothing. A row whose last frame came before the node moved keeps
+the decoding it had. The base and where it comes from are in the header, and on stderr when not live.
+
+--id-filter IDS lists only those IDs, in the syntax of `vimu replay --id-filter` and candump's filters: 100,
+100-10F, 100:7F0 (can_id:mask), 400~7F0 (inverse), comma-separated, any entry passing. They become python-can's
+can_filters (SocketCAN: in the kernel; a range split into aligned ID:mask blocks), with 0x0E5 added while following
+the node (read to follow it, listed only when the filter passes it); an inverse entry has no python-can filter, and
+with one the filter runs in Python. The bus load counts the frames listed.
+
 The receive loop only counts: per frame a dict lookup, counters and the interval's min/max; the last frame of
 each ID is decoded only when it is shown.
 
-Exit codes: 0 done; 2 no bus.
+Exit codes: 0 done; 2 no bus or a bad --id-filter.
 """
 from __future__ import annotations
 
@@ -42,12 +57,24 @@ import can
 
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
-from firmware_sim.frames import DBC_BASE_ID, Frames
+from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, Frames, decode_raw
+from tools.canutils import ID_FILTER_SYNTAX, IdFilter, bus_filter, parse_id_filter
 from tools.common import open_bus_or_report
 
 DEFAULT_LOAD_BITRATE = 1_000_000
 REFRESH_S = 0.25
 MAX_DATA = 64  # CAN FD
+#: a Get of can-id waits this long for its answer
+PROBE_TIMEOUT_S = 1.0
+#: a probe goes out this long after what asked for it (a Reset's reboot, the first rows of a node that starts): an
+#: answer seen on 0x0E5 meanwhile makes it unnecessary
+PROBE_SETTLE_S = 0.3
+#: rows the DBC cannot place ask again this long after the last probe at first, the gap doubling up to the maximum
+#: while the answers change nothing (a bus with foreign traffic is asked about once a minute)
+PROBE_GAP_S = 2.0
+PROBE_GAP_MAX_S = 60.0
+#: the Get waits at most this long for room in the interface's transmit queue
+SEND_TIMEOUT_S = 0.1
 
 
 def frame_bits(n_data: int, extended: bool = False) -> int:
@@ -72,7 +99,7 @@ class _Row:
     """Bookkeeping of one ID: kept small, updated in O(1) per frame."""
 
     __slots__ = ("arbitration_id", "extended", "count", "first_ts", "last_ts", "dt_last", "dt_min", "dt_max",
-                 "msg", "bits", "changed_recent", "changed_ever", "_decoded_for", "_decoded")
+                 "msg", "bits", "changed_recent", "changed_ever", "moved", "_decoded_for", "_decoded_with", "_decoded")
 
     def __init__(self, msg: can.Message, bits: int) -> None:
         self.arbitration_id = msg.arbitration_id
@@ -86,7 +113,10 @@ class _Row:
         self.bits = bits
         self.changed_recent = 0  # XOR of the data as little-endian ints: bit 8*i..8*i+7 set = byte i changed
         self.changed_ever = 0
+        #: (the Frames before the node moved, the count then): the row decodes with them until a new frame comes
+        self.moved: tuple[Frames, int] | None = None
         self._decoded_for: can.Message | None = None
+        self._decoded_with: Frames | None = None
         self._decoded: tuple[dict[str, Any] | None, str | None] = (None, None)
 
 
@@ -141,8 +171,10 @@ def _byte_indexes(mask: int) -> list[int]:
 class ReceiveList:
     """The receive list's state: ``add(msg)`` per received frame (cheap), ``snapshot()`` when showing it."""
 
-    def __init__(self, frames: Frames | None = None) -> None:
+    def __init__(self, frames: Frames | None = None, on_new_row: Callable[[can.Message], None] | None = None) -> None:
         self.frames = frames
+        #: called with the first frame of every new row
+        self.on_new_row = on_new_row
         self._rows: dict[int, _Row] = {}
         self.frames_total = 0
         self.error_frames = 0
@@ -165,6 +197,8 @@ class ReceiveList:
         row = self._rows.get(key)
         if row is None:
             self._rows[key] = _Row(msg, bits)
+            if self.on_new_row is not None:
+                self.on_new_row(msg)
             return
         ts = msg.timestamp
         dt = ts - row.last_ts
@@ -192,18 +226,41 @@ class ReceiveList:
         self._mark_bits = self.bits
         return b
 
+    def set_base(self, base_id: int) -> None:
+        """Decode at ``base_id`` from now on; a row the old base placed keeps its decoding until its next frame."""
+        old = self.frames
+        if old is None or base_id == old.base_id:
+            return
+        self.frames = Frames(base_id, old.db, old.wheel_id)
+        for row in self._rows.values():
+            if row.moved is not None and row.moved[1] == row.count:
+                continue  # silent since an earlier move: decoded as then
+            placed = old.lookup(row.arbitration_id, row.extended) is not None
+            row.moved = (old, row.count) if placed else None
+
+    def frames_of(self, row: _Row) -> Frames | None:
+        """The Frames ``row`` decodes with: the current base, or the one before a move for a row silent since."""
+        moved = row.moved
+        return moved[0] if moved is not None and moved[1] == row.count else self.frames
+
+    def placed(self, msg: can.Message) -> bool:
+        """Whether the DBC at the current base knows this frame's ID."""
+        return self.frames is not None and self.frames.lookup(msg.arbitration_id, msg.is_extended_id) is not None
+
     def _decode(self, row: _Row, decode_choices: bool) -> tuple[dict[str, Any] | None, str | None]:
-        if row._decoded_for is row.msg:
+        frames = self.frames_of(row)
+        if row._decoded_for is row.msg and row._decoded_with is frames:
             return row._decoded
         result: tuple[dict[str, Any] | None, str | None] = (None, None)
-        if self.frames is not None and not row.msg.is_remote_frame:
+        if frames is not None and not row.msg.is_remote_frame:
             try:
-                dec = self.frames.decode(row.msg, decode_choices=decode_choices)
+                dec = frames.decode(row.msg, decode_choices=decode_choices)
                 if dec is not None:
                     result = (dict(dec.signals), None)
             except Exception as exc:  # cantools' DecodeError: a frame of the wrong length, say
                 result = (None, str(exc) or type(exc).__name__)
         row._decoded_for = row.msg
+        row._decoded_with = frames
         row._decoded = result
         return result
 
@@ -213,7 +270,8 @@ class ReceiveList:
         for key in sorted(self._rows):
             row = self._rows[key]
             msg = row.msg
-            db_msg = self.frames.lookup(row.arbitration_id, row.extended) if self.frames is not None else None
+            frames = self.frames_of(row)
+            db_msg = frames.lookup(row.arbitration_id, row.extended) if frames is not None else None
             signals, err = self._decode(row, decode_choices) if decode else (None, None)
             units = {}
             if db_msg is not None and signals is not None:
@@ -232,6 +290,111 @@ class ReceiveList:
             if clear_changed:
                 row.changed_recent = 0
         return out
+
+class BaseFollower:
+    """The node's base ID for ``rl``, followed on 0x0E5 (see the module's help): :meth:`on_config` with every
+    frame on 0x0E5, ``rl.on_new_row`` set to :meth:`on_new_row`, :meth:`poll` every refresh (it sends the Get of
+    can-id when one is due). ``send`` None: passive, nothing sent. ``source`` says where the base comes from; the
+    changes are queued in ``events`` as sentences."""
+
+    def __init__(self, rl: ReceiveList, send: Callable[[can.Message], None] | None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        assert rl.frames is not None
+        self.rl = rl
+        self.send = send
+        self.clock = clock
+        self.base_id = rl.frames.base_id
+        self.source = ("DBC default; passive: following the CanBaseId answers on 0x0E5" if send is None else
+                       "DBC default; asking the node: Get can-id on 0x0E5")
+        self.events: list[str] = []
+        self.probes = 0
+        self.answers = 0
+        self._config = rl.frames.message("IMU_Config")
+        command = self._config.get_signal_by_name("Command")
+        self._codes = {str(name): int(code) for code, name in (command.choices or {}).items()}
+        # a Get of can-id, as ConfigClient sends it (the protocol's modules stay unloaded: numpy, the parameters)
+        self._request = rl.frames.encode("IMU_Config", {"Command": self._codes["CanBaseId"], "Response": 0, "Write": 0,
+                                                        "ErrorCode": 0, "CanBaseId": 0}, scaling=False)
+        self._due: float | None = clock() if send is not None else None
+        self._forced = False  # the due probe follows a Defaults or Reset: an earlier answer does not cancel it
+        self._sent_at: float | None = None
+        self._next_allowed = clock()
+        self._gap = PROBE_GAP_S
+        rl.on_new_row = self.on_new_row
+
+    # --- what the bus says -------------------------------------------------------------------------------------
+    def on_config(self, msg: can.Message) -> None:
+        """A frame on 0x0E5: a CanBaseId answer (read or write, ACK or NACK: each carries the node's value) gives
+        the base; an ACKed Defaults or Reset asks again once the node applied it."""
+        data = bytes(msg.data)
+        if msg.is_remote_frame or len(data) != 8 or not data[1] & 0x01:
+            return  # a request (the answer tells) or no frame of the protocol
+        try:
+            r = decode_raw(self._config, data)
+        except Exception:  # cantools' DecodeError: a command this DBC does not know
+            return
+        command, codes = int(r["Command"]), self._codes
+        if command == codes["CanBaseId"]:
+            self._answered(int(r["CanBaseId"]), bool(r["Write"]) and not r["ErrorCode"])
+        elif command in (codes["Defaults"], codes["Reset"]) and not r["ErrorCode"]:
+            self._ask(self.clock() + PROBE_SETTLE_S, forced=True)
+
+    def on_new_row(self, msg: can.Message) -> None:
+        """A new row: an ID the DBC cannot place at the current base asks the node (within the gap)."""
+        if not self.rl.placed(msg):
+            self._ask(self.clock() + PROBE_SETTLE_S)
+
+    def _answered(self, base_id: int, written: bool) -> None:
+        self.answers += 1
+        self._sent_at = None
+        if not self._forced:
+            self._due = None
+        how = "a can-id write answered on 0x0E5" if written else "CanBaseId answered on 0x0E5"
+        if base_id != self.base_id:
+            old = self.base_id
+            self.base_id = base_id
+            self.rl.set_base(base_id)
+            self._gap = PROBE_GAP_S
+            self.events.append(f"the node is at base 0x{base_id:03X} ({how}): decoding 0x{base_id:03X}-0x"
+                               f"{base_id + 9:03X}, no longer 0x{old:03X}")
+        elif self.source.startswith("DBC default"):
+            self.events.append(f"the node is at base 0x{base_id:03X} ({how})")
+        self.source = f"the node's: {how}"
+
+    # --- asking ------------------------------------------------------------------------------------------------
+    def _ask(self, at: float, forced: bool = False) -> None:
+        if self.send is None or (self._sent_at is not None and not forced):
+            return
+        if forced:
+            self._forced = True
+        else:
+            at = max(at, self._next_allowed)
+        if self._due is None or at < self._due:
+            self._due = at
+
+    def poll(self) -> None:
+        """Send the due Get of can-id; note an unanswered one."""
+        now = self.clock()
+        if self._sent_at is not None and now - self._sent_at >= PROBE_TIMEOUT_S:
+            self._sent_at = None
+            if self.source.startswith("DBC default"):
+                self.source = f"DBC default: no answer to Get can-id on 0x0E5 in {PROBE_TIMEOUT_S:g} s"
+                self.events.append(f"no node answered Get can-id on 0x0E5 within {PROBE_TIMEOUT_S:g} s: decoding "
+                                   f"at 0x{self.base_id:03X} (--base-id ID decodes at another base)")
+        if self._due is None or now < self._due or self.send is None:
+            return
+        self._due = None
+        self._forced = False
+        self._sent_at = now
+        self._next_allowed = now + self._gap
+        self._gap = min(2 * self._gap, PROBE_GAP_MAX_S)
+        self.probes += 1
+        try:
+            self.send(self._request)
+        except can.CanError as exc:  # a listen-only interface, say
+            self.send = None
+            self._sent_at = None
+            self.events.append(f"cannot send Get can-id on 0x0E5 ({exc}): following the CanBaseId answers seen")
 
 
 # --- rendering -----------------------------------------------------------------------------------------------
@@ -299,8 +462,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("monitor", help="live receive list: one row per ID, cycle times, decoded signals, bus load",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
-    p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
-                   help="the node's base ID for decoding (default 0x100)")
+    p.add_argument("--base-id", type=argtypes.base_id, metavar="ID",
+                   help="decode at this base ID, fixed, and send nothing (default: the node's, asked with one Get of "
+                        "can-id on 0x0E5 at start and followed on 0x0E5)")
+    p.add_argument("--passive", action="store_true",
+                   help="send nothing: follow only the CanBaseId answers seen on 0x0E5 (the DBC's 0x100 until one)")
+    p.add_argument("--id-filter", metavar="IDS", help=f"list only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--bitrate-for-load", type=argtypes.count(1), metavar="BIT/S",
                    help="bit rate for the bus load (default: -b, else the configured bit rate, else 1000000)")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
@@ -310,10 +477,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def receive_loop(bus: can.BusABC, rl: ReceiveList, end: float | None,
                  on_tick: Callable[[], None] | None = None, tick_s: float = REFRESH_S,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-    """recv + ``rl.add`` until ``end`` (a ``clock`` time; ``None``: forever); ``on_tick`` every ``tick_s``."""
+                 clock: Callable[[], float] = time.monotonic,
+                 add: Callable[[can.Message], None] | None = None) -> None:
+    """recv + ``add`` (default ``rl.add``) until ``end`` (a ``clock`` time; ``None``: forever); ``on_tick`` every
+    ``tick_s``."""
     recv = bus.recv
-    add = rl.add
+    add = rl.add if add is None else add
     next_tick = clock() + tick_s if on_tick is not None else float("inf")
     stop = end if end is not None else float("inf")
     while True:
@@ -329,6 +498,27 @@ def receive_loop(bus: can.BusABC, rl: ReceiveList, end: float | None,
             add(msg)
 
 
+def receiver(rl: ReceiveList, keep: Callable[[int], bool] | None, follower: BaseFollower | None,
+             list_config: bool) -> Callable[[can.Message], None]:
+    """What the receive loop does with a frame: 0x0E5 to ``follower`` (listed only when ``list_config``: the ID
+    filter passes it), the ID filter python-can could not apply (``keep``), then ``rl.add``."""
+    add = rl.add
+    if follower is None and keep is None:
+        return add
+    on_config = follower.on_config if follower is not None else None
+
+    def receive(msg: can.Message) -> None:
+        if on_config is not None and msg.arbitration_id == CONFIG_ID and not msg.is_extended_id:
+            on_config(msg)
+            if not list_config:
+                return
+        if keep is not None and not msg.is_error_frame and not keep(msg.arbitration_id):
+            return
+        add(msg)
+
+    return receive
+
+
 def _summary(rl: ReceiveList, seconds: float, bitrate: int, state: str | None) -> str:
     s = (f"{rl.frames_total} frames, {len(rl)} IDs, {rl.error_frames} error frames, bus load "
          f"{load_percent(rl.bits, seconds, bitrate):.1f} % of {bitrate} bit/s over {seconds:.1f} s")
@@ -337,24 +527,45 @@ def _summary(rl: ReceiveList, seconds: float, bitrate: int, state: str | None) -
 
 def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     out = out if out is not None else sys.stdout
-    opened = open_bus_or_report(args, "monitor")
+    id_filter: IdFilter | None = parse_id_filter(args.id_filter) if args.id_filter else None  # BadInput: exit 2
+    follow = args.base_id is None
+    bus_kwargs, keep = bus_filter(id_filter, also=(CONFIG_ID,) if follow else ())
+    opened = open_bus_or_report(args, "monitor", **bus_kwargs)
     if opened is None:
         return 2
     bus, choice = opened
     bitrate = int(args.bitrate_for_load or args.bitrate or choice.options.get("bitrate") or DEFAULT_LOAD_BITRATE)
-    frames = Frames(args.base_id)
-    rl = ReceiveList(frames)
+    rl = ReceiveList(Frames(DBC_BASE_ID if follow else args.base_id))
+    send = None if args.passive else lambda msg: bus.send(msg, timeout=SEND_TIMEOUT_S)
+    follower = BaseFollower(rl, send) if follow else None
+    add = receiver(rl, keep, follower, id_filter is None or id_filter.matches(CONFIG_ID))
     live = not args.json and out.isatty()
     start = time.monotonic()
     last_tick = [start]
+
+    def base() -> str:
+        if follower is None:
+            return f"base 0x{args.base_id:03X} (--base-id)"
+        return f"base 0x{follower.base_id:03X} ({follower.source})"
 
     def header(load: float) -> str:
         state = bus_state_of(bus)
         return (f"vimu monitor | {choice.describe()} | {time.monotonic() - start:.1f} s | bus load {load:.1f} % "
                 f"of {bitrate} bit/s | frames {rl.frames_total} | error frames {rl.error_frames}"
-                + (f" | state {state}" if state else ""))
+                + (f" | state {state}" if state else "") + f" | {base()}"
+                + (f" | IDs {id_filter.text}" if id_filter is not None else ""))
+
+    def follow_node() -> None:
+        if follower is None:
+            return
+        follower.poll()
+        if not live:  # on a terminal the header says it
+            for event in follower.events:
+                print(f"vimu monitor: {event}", file=sys.stderr, flush=True)
+        follower.events.clear()
 
     def tick() -> None:
+        follow_node()
         now = time.monotonic()
         load = load_percent(rl.interval_bits(), now - last_tick[0], bitrate)
         last_tick[0] = now
@@ -377,7 +588,9 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
             out.flush()
         end = start + args.duration if args.duration is not None else None
         try:
-            receive_loop(bus, rl, end, tick if live else None)
+            follow_node()  # the first Get of can-id goes out now
+            receive_loop(bus, rl, end, tick if live else follow_node if follower is not None else None, add=add)
+            follow_node()
         except KeyboardInterrupt:
             pass
         elapsed = time.monotonic() - start
@@ -391,7 +604,7 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
             rows = rl.snapshot(decode_choices=True, clear_changed=False)
             load = load_percent(rl.bits, elapsed, bitrate)
             print("\n".join(render(rows, header(load), False)), file=out)
-        print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}", file=sys.stderr)
+        print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}; {base()}", file=sys.stderr)
         out.flush()
         return 0
     finally:

@@ -12,6 +12,11 @@ the current, newest part; each time FILE is full it is closed and renamed ``NAME
 FILE is started. In time order the parts are ``NAME_..._#000.EXT``, ``NAME_..._#001.EXT``, ..., FILE; the summary
 at the end lists them in that order. (NAME is FILE's name up to its first dot, EXT its last one or two suffixes:
 ``lap.log`` rolls over to ``lap_2025-01-31T142501_#000.log``.)
+--id-filter IDS records only those IDs, in the syntax of `vimu replay --id-filter` and candump's filters: 100,
+100-10F, 100:7F0 (can_id:mask), 400~7F0 (inverse), comma-separated, any entry passing. They become python-can's
+can_filters: on SocketCAN the kernel drops the other frames (a range is split into aligned ID:mask blocks); on other
+interfaces python-can filters in recv. An inverse entry has no python-can filter: with one, every frame is received
+and the filter runs in Python.
 Recording stops after ``--duration`` seconds or on Ctrl-C; the file is flushed and closed either way (a ``.blf``
 gets its final header only then: a killed recorder leaves a file ``vimu decode`` reports as not finalised).
 The bus and the file are printed on stderr at start, the frame count and the files at the end.
@@ -25,6 +30,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import can
 import can.util
@@ -33,7 +39,7 @@ from can.typechecking import StringPathLike
 
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
-from tools.canutils import BadInput, writer_suffixes
+from tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, parse_id_filter, writer_suffixes
 from tools.common import open_bus_or_report
 
 DEFAULT_SUFFIX = ".trc"
@@ -47,6 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-f", "--format", metavar="FMT", help="format when FILE has no extension: trc (default), asc, "
                                                           "blf, log, csv, ...")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
+    p.add_argument("--id-filter", metavar="IDS", help=f"record only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--max-bytes", type=argtypes.count(0), default=0, metavar="N",
                    help="rotate when FILE has about N bytes (.asc .blf .csv .log .txt): FILE keeps the newest part, "
                         "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first)")
@@ -135,8 +142,10 @@ class Recording:
     files: list[Path]
 
 
-def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes: int = 0) -> Recording:
-    """Record until ``duration`` seconds passed or Ctrl-C: the number of frames written and the files."""
+def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes: int = 0,
+           keep: Callable[[int], bool] | None = None) -> Recording:
+    """Record until ``duration`` seconds passed or Ctrl-C: the number of frames written and the files. ``keep``
+    (an ID filter the bus cannot apply: :func:`bus_filter`) decides per arbitration ID; error frames are kept."""
     writer = open_writer(path, max_bytes)
     rolled: list[Path] = []
     if isinstance(writer, can.SizedRotatingLogger):
@@ -154,7 +163,7 @@ def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes
             if timeout <= 0:
                 break
             msg = bus.recv(timeout=timeout)
-            if msg is not None:
+            if msg is not None and (keep is None or msg.is_error_frame or keep(msg.arbitration_id)):
                 writer.on_message_received(_file_channel(msg))
                 count += 1
     except KeyboardInterrupt:
@@ -176,15 +185,18 @@ def main(args: argparse.Namespace) -> int:
                        f"({str(path)!r})")
     if not path.parent.is_dir():
         raise BadInput(f"cannot write {str(path)!r}: no directory {str(path.parent)!r}")
-    opened = open_bus_or_report(args, "record")
+    id_filter = parse_id_filter(args.id_filter) if args.id_filter else None
+    bus_kwargs, keep = bus_filter(id_filter)
+    opened = open_bus_or_report(args, "record", **bus_kwargs)
     if opened is None:
         return 2
     bus, choice = opened
     rot = f", rotating at {args.max_bytes} bytes" if args.max_bytes else ""
-    print(f"vimu record: recording to {path}{rot} ({'Ctrl-C' if args.duration is None else f'{args.duration:g} s'})",
-          file=sys.stderr, flush=True)
+    only = "" if id_filter is None else f", only IDs {id_filter.text}"
+    print(f"vimu record: recording to {path}{rot}{only} "
+          f"({'Ctrl-C' if args.duration is None else f'{args.duration:g} s'})", file=sys.stderr, flush=True)
     try:
-        rec = record(bus, path, args.duration, args.max_bytes)
+        rec = record(bus, path, args.duration, args.max_bytes, keep)
     except OSError as exc:
         print(f"vimu record: error: cannot write {str(path)!r}: {exc}", file=sys.stderr)
         return 2

@@ -3,7 +3,8 @@
 The file is read with python-can's ``can.LogReader`` (``.trc .asc .blf .log .csv``, ...) and paced with
 ``can.MessageSync`` (the recorded timestamps; gaps longer than 60 s of replay time are shortened to 60 s, as
 python-can does). ``--speed X`` plays X times faster (0.5: half speed). ``--loop`` starts again after the last
-frame until Ctrl-C. ``--id-filter`` keeps only the given IDs, in hex as candump prints them: ``100,102-104``.
+frame until Ctrl-C. ``--id-filter`` keeps only the given IDs, in hex as candump prints them: ``100,102-104``, or
+candump's ``can_id:mask`` and ``can_id~mask`` (``200:7F0``), the syntax of ``vimu record`` and ``vimu monitor``.
 Error frames in the log are not sent.
 
 Configuration frames (standard ID 0x0E5: Unlock, parameter writes, Save, Reset, ...) are not sent unless
@@ -30,7 +31,7 @@ import can
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import CONFIG_ID
-from tools.canutils import BadInput, format_frame, id_matches, load_log, parse_id_filter
+from tools.canutils import ID_FILTER_SYNTAX, BadInput, IdFilter, format_frame, id_matches, load_log, parse_id_filter
 from tools.common import open_bus_or_report
 
 DEFAULT_LISTEN_S = 0.4
@@ -45,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
     p.add_argument("--speed", type=argtypes.positive_number, default=1.0, metavar="X", help="replay X times as fast (default 1)")
     p.add_argument("--loop", action="store_true", help="start again after the last frame, until Ctrl-C")
-    p.add_argument("--id-filter", metavar="IDS", help="only these IDs (hex), ranges allowed: 100,102-104")
+    p.add_argument("--id-filter", metavar="IDS", help=f"only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--include-config", action="store_true",
                    help="send the frames on the configuration ID 0x0E5 too (left out by default)")
     p.add_argument("--listen", type=float, default=DEFAULT_LISTEN_S, metavar="S",
@@ -61,10 +62,10 @@ def is_config(msg: can.Message) -> bool:
 
 
 def prepare(messages: Sequence[can.Message], speed: float = 1.0,
-            ranges: Sequence[tuple[int, int]] | None = None) -> list[can.Message]:
+            id_filter: IdFilter | None = None) -> list[can.Message]:
     """The frames to send: filtered, error frames left out, timestamps scaled by 1/speed (fresh messages).
     Configuration frames are kept: :func:`split_config` leaves them out."""
-    kept = [m for m in messages if not m.is_error_frame and id_matches(ranges, m.arbitration_id)]
+    kept = [m for m in messages if not m.is_error_frame and id_matches(id_filter, m.arbitration_id)]
     if not kept:
         return []
     t0 = kept[0].timestamp
@@ -128,11 +129,11 @@ def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
     if not 0 <= args.listen <= MAX_LISTEN_S:
         raise BadInput(f"--listen {args.listen:g}: must be 0 to {MAX_LISTEN_S:g} s")
-    ranges = parse_id_filter(args.id_filter) if args.id_filter else None
+    id_filter = parse_id_filter(args.id_filter) if args.id_filter else None
     log = load_log(args.file)
     if log.problem is not None:
         raise BadInput(f"cannot replay {args.file!r}: {log.problem}; {len(log.messages)} frames read, nothing sent")
-    frames = prepare(log.messages, args.speed, ranges)
+    frames = prepare(log.messages, args.speed, id_filter)
     if not frames:
         raise BadInput(f"no frames in {args.file!r} pass the ID filter {args.id_filter}")
     left_out = 0
