@@ -5,7 +5,8 @@
 The consumer is the CLI's own code path: ``tools.monitor.receive_loop`` (``bus.recv`` + ``ReceiveList.add``), with
 the live refresh (snapshot + decode + render, to a null stream) every 0.25 s as on a terminal.
 
-1. ``ReceiveList.add`` alone on pre-built messages (the node's five IDs in turn): ns per frame and frames/s.
+1. ``ReceiveList.add`` alone on pre-built messages (the node's five IDs in turn): ns per frame and frames/s; and
+   through the CLI's default receiver, which follows the node's base (each frame's ID compared with 0x0E5).
 2. Backlog: ``--frames`` pre-generated frames sent through python-can's ``virtual`` bus (another Bus instance on
    the same channel) before the loop starts; the loop drains them: the processing rate of recv + add (timed to the
    last frame received; the bus seen through a thin wrapper noting that time, ~0.1 us per frame).
@@ -23,6 +24,7 @@ import argparse
 import io
 import multiprocessing as mp
 import random
+import statistics
 import sys
 import threading
 import time
@@ -34,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import can  # noqa: E402
 
 from firmware_sim.frames import Frames  # noqa: E402
-from tools.monitor import REFRESH_S, ReceiveList, receive_loop, render  # noqa: E402
+from tools.monitor import REFRESH_S, BaseFollower, ReceiveList, receive_loop, receiver, render  # noqa: E402
 
 SATURATED = 8000.0
 
@@ -58,16 +60,26 @@ def _line(label: str, rate: float, extra: str = "") -> None:
     print(f"  {label:<44} {rate:>12,.0f} frames/s  x{rate / SATURATED:6.2f} of 8,000{extra}")
 
 
-def bench_add(n: int) -> None:
-    msgs = _messages(n)
-    rl = ReceiveList(Frames())
-    add = rl.add
+def _add_time(msgs: list[can.Message], add: Any) -> float:
     t0 = time.perf_counter()
     for m in msgs:
         add(m)
-    dt = time.perf_counter() - t0
-    print(f"1. ReceiveList.add alone, {n} frames: {dt / n * 1e9:.0f} ns/frame")
+    return time.perf_counter() - t0
+
+
+def bench_add(n: int, repeats: int = 5) -> None:
+    """``rl.add`` alone and through the CLI's default receiver (following the node's base: each frame's ID compared
+    with 0x0E5, nothing sent here), alternating, ``repeats`` times each on ``n`` frames: the medians."""
+    msgs = _messages(n)
+    alone, follow = [], []
+    for _ in range(repeats):
+        alone.append(_add_time(msgs, ReceiveList(Frames()).add))
+        rl = ReceiveList(Frames())
+        follow.append(_add_time(msgs, receiver(rl, None, BaseFollower(rl, None), True)))
+    dt, df = statistics.median(alone), statistics.median(follow)
+    print(f"1. ReceiveList.add alone, {n} frames, median of {repeats}: {dt / n * 1e9:.0f} ns/frame")
     _line("add", n / dt)
+    _line("add, following the node's base (default)", n / df, f"  ({df / dt:.2f}x the time of add alone)")
 
 
 class _LastFrameTime:
@@ -184,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     print(f"python-can {can.__version__}, Python {sys.version.split()[0]}; target 8,000 frames/s "
           "(1 Mbit/s saturated with 8-byte standard frames)")
-    bench_add(200_000)
+    bench_add(100_000)
     bench_backlog(args.frames)
     bench_live_virtual(args.seconds)
     bench_live_vcan(args.seconds, args.frames)
