@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from firmware_sim import filters, scenarios  # noqa: E402
-from firmware_sim.bus import BusChoice, open_bus, vcan0_exists  # noqa: E402
+from firmware_sim.bus import BusChoice, choose, open_bus, vcan0_exists  # noqa: E402
 from firmware_sim.clock import VirtualClock  # noqa: E402
 from firmware_sim.config import Config  # noqa: E402
 from firmware_sim.frames import Frames  # noqa: E402
@@ -112,7 +112,8 @@ def _choice(transport: str) -> BusChoice:
         return BusChoice("virtual", f"bench-pil-{os.getpid()}", {}, "bench")
     if transport == "udp":
         group = f"239.74.{random.randint(164, 243)}.{random.randint(1, 250)}"
-        return BusChoice("udp_multicast", group, {"hop_limit": 0}, "bench: a group of its own, host-local")
+        # as the node chooses it from ``-i udp_multicast -c GROUP``: hop_limit=0 (host-local), the group's own port
+        return choose("udp_multicast", group, given_by="bench: a group of its own")
     return BusChoice("socketcan", "vcan0", {}, "bench")
 
 

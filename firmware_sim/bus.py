@@ -6,12 +6,16 @@ the embedded default: SocketCAN ``vcan0`` when it exists, else ``udp_multicast``
 239.74.163.2 with ``hop_limit=0`` (host-local: no packet leaves the machine).
 
 A ``udp_multicast`` bus chosen any other way also gets ``hop_limit=0`` unless a hop limit is configured
-explicitly: python-can's own default (1) would put the traffic on the local network.
+explicitly: python-can's own default (1) would put the traffic on the local network. It also gets a UDP port of its
+group's own unless a port is configured (``udp_port``): Linux hands a socket bound to a port the datagrams of every
+group joined on that port, so two groups on one port are one bus for a python-can client that does not isolate
+itself (``can.logger``, ``can.viewer``, a user's script); two ports are two buses for every client.
 """
 from __future__ import annotations
 
 import argparse
 import gc
+import ipaddress
 import logging
 import socket
 from dataclasses import dataclass, field
@@ -24,7 +28,34 @@ import can.util
 from firmware_sim.errors import BusSelectionError
 
 UDP_GROUP_IPV4 = "239.74.163.2"
+#: python-can's udp_multicast defaults: its port (the embedded default group keeps it) and its IPv6 group
+UDP_PORT = 43113
+UDP_GROUP_IPV6 = "ff15:7079:7468:6f6e:6465:6d6f:6d63:6173"
+#: the ports ``udp_port`` hands out: 1024-65534 (python-can refuses 65535)
+_PORT_LOW, _PORT_SPAN = 1024, 65535 - 1024
 DEFAULT_VCAN = "vcan0"
+
+#: where a setting came from (BusChoice.origins); the embedded default's own labels are EMBEDDED_*
+COMMAND_LINE = "command line"
+CONFIGURED = "python-can configuration"
+EMBEDDED_VCAN = "embedded default, vcan0 exists"
+EMBEDDED_UDP = "embedded default, no vcan0 here"
+UDP_DEFAULTS = "vimu's udp_multicast defaults"
+
+
+def udp_port(group: Any) -> int | None:
+    """The UDP port of a udp_multicast group: python-can's 43113 for 239.74.163.2, plus the group's distance from
+    239.74.163.2 (239.74.163.9 -> 43120, 239.74.164.1 -> 43368), wrapped into 1024-65534. Every group from
+    239.74.0.0 to 239.74.250.151 has a port of its own (all groups vimu hands out among them); an IPv6 group
+    counts from python-can's IPv6 default the same way. None for a channel that is no multicast address."""
+    try:
+        addr = ipaddress.ip_address(str(group))
+    except ValueError:
+        return None
+    if not addr.is_multicast:
+        return None
+    base = ipaddress.ip_address(UDP_GROUP_IPV4 if addr.version == 4 else UDP_GROUP_IPV6)
+    return _PORT_LOW + (UDP_PORT - _PORT_LOW + int(addr) - int(base)) % _PORT_SPAN
 
 
 @dataclass
@@ -33,6 +64,8 @@ class BusChoice:
     channel: Any
     options: dict[str, Any] = field(default_factory=dict)
     source: str = "embedded default"
+    #: where each of interface, channel and the options came from (``choose`` fills it; ``source`` says it)
+    origins: dict[str, str] = field(default_factory=dict)
 
     def describe(self) -> str:
         extra = " ".join(f"{k}={v}" for k, v in sorted(self.options.items()))
@@ -67,7 +100,10 @@ def vcan0_exists() -> bool:
     return Path("/sys/class/net", DEFAULT_VCAN).exists()
 
 
-def choose(interface: str | None = None, channel: str | None = None, bitrate: int | None = None) -> BusChoice:
+def choose(interface: str | None = None, channel: str | None = None, bitrate: int | None = None, *,
+           given_by: str = COMMAND_LINE) -> BusChoice:
+    """The bus: the arguments (``given_by`` names them: the command line for the flags), python-can's
+    configuration, the embedded default; each setting's origin in ``origins``, all of them in ``source``."""
     flags = {k: v for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate)) if v is not None}
     configured: dict[str, Any] = {}
     for layer in (can.util.load_file_config(), can.util.load_environment_config(), dict(can.rc)):
@@ -76,20 +112,16 @@ def choose(interface: str | None = None, channel: str | None = None, bitrate: in
         configured["interface"] = configured.pop("bustype")
     configured.pop("bustype", None)
     merged = {**configured, **flags}
-    if "interface" in flags:
-        source = "command line"
-    elif "interface" in configured:
-        source = "python-can configuration"
-    else:
-        source = "embedded default"
+    origins = {**{k: CONFIGURED for k in configured}, **{k: given_by for k in flags}}
     if "interface" not in merged:
         if vcan0_exists():
             merged.update(interface="socketcan", channel=merged.get("channel", DEFAULT_VCAN))
-            source = "embedded default: vcan0 exists"
+            origins.setdefault("channel", EMBEDDED_VCAN)
+            origins["interface"] = EMBEDDED_VCAN
         else:
             merged = {**{k: v for k, v in merged.items() if k != "channel"}, "interface": "udp_multicast",
                       "channel": flags.get("channel", UDP_GROUP_IPV4)}
-            source = "embedded default: no vcan0 here"
+            origins.update(interface=EMBEDDED_UDP, channel=given_by if "channel" in flags else EMBEDDED_UDP)
     try:
         cfg = dict(can.util.load_config(config=merged))
     except (can.CanInterfaceNotImplementedError, ValueError) as exc:
@@ -104,10 +136,30 @@ def choose(interface: str | None = None, channel: str | None = None, bitrate: in
         if cfg["bitrate"] <= 0:
             raise BusSelectionError(f"bad bit rate {cfg['bitrate']}: a positive number of bit/s, e.g. 500000")
     if iface == "udp_multicast":
-        cfg.setdefault("hop_limit", 0)
+        # vimu's own additions: part of the embedded default when that chose the interface
+        ours = EMBEDDED_UDP if origins["interface"] == EMBEDDED_UDP else UDP_DEFAULTS
         if chan is None:
             chan = UDP_GROUP_IPV4
-    return BusChoice(iface, chan, cfg, source)
+            origins["channel"] = ours
+        if "hop_limit" not in cfg:
+            cfg["hop_limit"] = 0
+            origins["hop_limit"] = ours
+        if "port" not in cfg and (port := udp_port(chan)) is not None:
+            cfg["port"] = port
+            origins["port"] = ours
+    keys = ["interface", "channel", *sorted(cfg)]
+    origins = {k: origins.get(k, origins["interface"] if k == "channel" else CONFIGURED) for k in keys}
+    return BusChoice(iface, chan, cfg, _label(origins), origins)
+
+
+def _label(origins: dict[str, str]) -> str:
+    """``command line`` when one origin gave everything, else ``interface, port: A; channel: B`` (in key order)."""
+    by_origin: dict[str, list[str]] = {}
+    for key, origin in origins.items():
+        by_origin.setdefault(origin, []).append(key)
+    if len(by_origin) == 1:
+        return next(iter(by_origin))
+    return "; ".join(f"{', '.join(keys)}: {origin}" for origin, keys in by_origin.items())
 
 
 class _HalfOpenedBus(logging.Filter):

@@ -6,7 +6,8 @@ Fixtures:
 * ``vimu_bus_choice``: the bus, chosen as every vimu program chooses it: ``--vimu-interface``/``--vimu-channel``/
   ``--vimu-bitrate``, then python-can's configuration (``CAN_INTERFACE``, ``CAN_CHANNEL``, can.ini), then vcan0
   when it exists. One exception: where that would be the machine-wide embedded default group of udp_multicast,
-  the session takes a udp_multicast group of its own (hop_limit=0), so that tests never hear a node a user runs.
+  the session takes a udp_multicast group of its own (hop_limit=0, the group's own UDP port as every vimu program
+  derives it), so that tests never hear a node a user runs and a user's python-can tools never hear the tests.
 * ``vimu_bus``: a python-can bus on that choice for the test (shut down after it); ``vimu_open_bus()`` opens more
   (an ECU under test on its own connection, as on a real bus).
 * ``vimu_node``: a running node on the bus, in a separate process (``python -m firmware_sim``; in-process on a
@@ -36,7 +37,7 @@ from typing import Any, Callable, Iterator
 import can
 import pytest
 
-from firmware_sim.bus import UDP_GROUP_IPV4, BusChoice, choose, open_bus
+from firmware_sim.bus import COMMAND_LINE, CONFIGURED, UDP_GROUP_IPV4, BusChoice, choose, open_bus
 from hil.client import ConfigClient
 
 #: how long a node may take to come up (an interpreter start, imports)
@@ -63,11 +64,12 @@ def pytest_configure(config: pytest.Config) -> None:
 def vimu_bus_choice(request: pytest.FixtureRequest) -> BusChoice:
     opt = request.config.getoption
     choice = choose(opt("--vimu-interface"), opt("--vimu-channel"), opt("--vimu-bitrate"))
-    if choice.source.startswith("embedded default") and choice.interface == "udp_multicast" \
-            and choice.channel == UDP_GROUP_IPV4:
+    if choice.interface == "udp_multicast" and choice.channel == UDP_GROUP_IPV4 \
+            and choice.origins.get("channel") not in (COMMAND_LINE, CONFIGURED):
         group = f"239.74.{random.randint(164, 243)}.{random.randint(1, 250)}"  # a bus of this test run's own
-        choice = BusChoice("udp_multicast", group, {**choice.options, "hop_limit": 0}, "vimu pytest plugin: a "
-                           "udp_multicast group of its own")
+        # chosen as the node will choose it from ``-i udp_multicast -c GROUP``: hop_limit=0, the group's own port
+        choice = choose("udp_multicast", group, opt("--vimu-bitrate"),
+                        given_by="vimu pytest plugin: a udp_multicast group of its own")
     if choice.interface == "virtual" and choice.channel in (None, "", 0):
         choice = BusChoice("virtual", f"vimu-{uuid.uuid4().hex[:8]}", dict(choice.options), choice.source)
     return choice
@@ -122,7 +124,7 @@ class NodeHandle:
             bus += ["-b", str(self.choice.options["bitrate"])]
         env = dict(os.environ)
         for key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE"):
-            env.pop(key, None)  # the flags say it all; hop_limit=0 is added for udp_multicast
+            env.pop(key, None)  # the flags say it all; hop_limit=0 and the group's port are added for udp_multicast
         with open(self.log, "wb") as log:
             self.proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", *bus, *argv], stdout=log,
                                          stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent())

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from firmware_sim import bus as busmod
-from firmware_sim.bus import UDP_GROUP_IPV4, choose, open_bus
+from firmware_sim.bus import (COMMAND_LINE, CONFIGURED, EMBEDDED_UDP, UDP_DEFAULTS, UDP_GROUP_IPV4, UDP_GROUP_IPV6,
+                              choose, open_bus, udp_port)
 from firmware_sim.errors import BusSelectionError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -62,6 +63,51 @@ def test_udp_from_config_gets_hop_limit_zero_unless_set(clean_env: Path, monkeyp
     assert choose().options["hop_limit"] in (0, "0")
 
 
+def test_the_udp_port_rule() -> None:
+    """python-can's 43113 for the embedded default group (and python-can's IPv6 default), plus the distance from it;
+    a port of its own for every group from 239.74.0.0 to 239.74.250.151, within python-can's range."""
+    assert udp_port(UDP_GROUP_IPV4) == 43113 == udp_port(UDP_GROUP_IPV6)
+    assert (udp_port("239.74.163.9"), udp_port("239.74.164.1"), udp_port("239.74.163.1")) == (43120, 43368, 43112)
+    ports = [udp_port(f"239.74.{c}.{d}") for c in range(251) for d in range(256) if (c, d) <= (250, 151)]
+    assert len(set(ports)) == len(ports) == 250 * 256 + 152
+    assert min(ports) >= 1024 and max(ports) <= 65534  # type: ignore[operator]
+    assert udp_port("vcan0") is None and udp_port("10.0.0.1") is None and udp_port(None) is None
+
+
+def test_each_udp_multicast_group_gets_a_port_of_its_own(clean_env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert choose().options["port"] == 43113  # python-can's: `-i udp_multicast -c 239.74.163.2` meets the default
+    a, b = choose(channel="239.74.201.1"), choose("udp_multicast", "239.74.201.2")
+    assert (a.options["port"], b.options["port"]) == (udp_port("239.74.201.1"), udp_port("239.74.201.2"))
+    assert len({a.options["port"], b.options["port"], 43113}) == 3
+    monkeypatch.setenv("CAN_CONFIG", '{"port": 5000}')  # a configured port wins, as in python-can's tools
+    c = choose(channel="239.74.201.1")
+    assert c.options["port"] == 5000 and c.origins["port"] == CONFIGURED
+    monkeypatch.delenv("CAN_CONFIG")
+    (clean_env / ".canrc").write_text("[default]\ninterface = udp_multicast\nchannel = 239.74.201.3\nport = 5001\n")
+    assert (choose().channel, choose().options["port"]) == ("239.74.201.3", 5001)
+    (clean_env / ".canrc").unlink()
+    monkeypatch.setattr(busmod, "vcan0_exists", lambda: True)  # SocketCAN: no port, no hop limit
+    c = choose()
+    assert (c.interface, c.channel, c.options) == ("socketcan", "vcan0", {})
+
+
+def test_the_bus_line_says_where_each_setting_came_from(clean_env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert choose().describe() == (f"udp_multicast channel {UDP_GROUP_IPV4} hop_limit=0 port=43113 "
+                                   f"({EMBEDDED_UDP})")
+    c = choose(channel="239.74.201.4")  # `vimu run -c 239.74.201.4`: the channel is the user's, the rest vimu's
+    assert c.origins == {"interface": EMBEDDED_UDP, "channel": COMMAND_LINE, "hop_limit": EMBEDDED_UDP,
+                         "port": EMBEDDED_UDP}
+    assert c.describe() == (f"udp_multicast channel 239.74.201.4 hop_limit=0 port={udp_port('239.74.201.4')} "
+                            f"(interface, hop_limit, port: {EMBEDDED_UDP}; channel: {COMMAND_LINE})")
+    monkeypatch.setenv("CAN_CHANNEL", "from-env")
+    assert choose(interface="virtual", bitrate=500000).describe() == (
+        f"virtual channel from-env bitrate=500000 (interface, bitrate: {COMMAND_LINE}; channel: {CONFIGURED})")
+    monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
+    monkeypatch.setenv("CAN_CHANNEL", "239.74.201.5")
+    c = choose()
+    assert c.source == f"interface, channel: {CONFIGURED}; hop_limit, port: {UDP_DEFAULTS}"
+
+
 def test_bad_interface_and_missing_bus_are_clear_errors(clean_env: Path) -> None:
     with pytest.raises(BusSelectionError, match="bad bus configuration"):
         choose(interface="no-such-interface")
@@ -70,7 +116,8 @@ def test_bad_interface_and_missing_bus_are_clear_errors(clean_env: Path) -> None
 
 
 def test_programs_print_the_bus_and_fail_cleanly_without_one(tmp_path: Path) -> None:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(tmp_path)}
+    # VIMU_JIT=0: a fresh HOME has no compiled kernels, and compiling them (minutes on a loaded host) is not tested here
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(tmp_path), "VIMU_JIT": "0"}
     env.pop("CAN_INTERFACE", None)
     for argv in (["-m", "firmware_sim", "-i", "socketcan", "-c", "vcan9", "--duration", "1"],
                  ["-m", "tools.cli", "config", "-i", "socketcan", "-c", "vcan9", "get", "rate"]):
@@ -83,3 +130,9 @@ def test_programs_print_the_bus_and_fail_cleanly_without_one(tmp_path: Path) -> 
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stderr.startswith("vimu run: bus virtual channel x (command line)") and not r.stdout
+    r = subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "--duration", "0.2",
+                        "--config-store", str(tmp_path / "ee.json"), "--quiet"],
+                       capture_output=True, text=True, env={**env, "CAN_CHANNEL": "y"}, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr.startswith("vimu run: bus virtual channel y (interface: command line; channel: python-can "
+                               "configuration)"), r.stderr

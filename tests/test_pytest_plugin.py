@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from firmware_sim.bus import udp_port
+
 pytestmark = pytest.mark.crossprocess
 
 PIL_TEST = '''
@@ -11,7 +13,8 @@ import pytest
 
 @pytest.mark.vimu_node(filter="ekf-gps")
 def test_pil_session(vimu_pil, vimu_client, vimu_bus_choice):
-    print("BUS", vimu_bus_choice.interface, vimu_bus_choice.channel, vimu_bus_choice.options.get("hop_limit"))
+    print("BUS", vimu_bus_choice.interface, vimu_bus_choice.channel, vimu_bus_choice.options.get("port"),
+          vimu_bus_choice.options.get("hop_limit"))
     assert vimu_client.get("filter") == 1
     result = vimu_pil(scenario="sine").run(steps=300)
     assert result.answered == 300 and result.lost == 0
@@ -36,6 +39,9 @@ def test_the_fixtures_work_in_another_project(pytester: pytest.Pytester) -> None
     # nothing configured: a udp_multicast group of the run's own, host-local, never the machine-wide default
     assert bus and bus[0].startswith("BUS udp_multicast 239.74.") and bus[0].endswith(" 0")
     assert "239.74.163.2 " not in bus[0]
+    # and the group's own port, the one every vimu program (the node too) and a python-can tool is given for it
+    _, _, group, port, _ = bus[0].split()
+    assert int(port) == udp_port(group) != 43113
 
 
 def test_a_failing_test_shows_the_node_log(pytester: pytest.Pytester) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import can
 import pytest
 
+from firmware_sim.bus import udp_port
 from firmware_sim.frames import Frames
 from tools import cli
 
@@ -154,7 +155,7 @@ def test_python_can_logger_sees_vimu_send(tmp_path: Path) -> None:
     log = tmp_path / "logger.blf"  # candump .log would drop the DLC of remote frames
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-u", "-m", "can.logger", "-i", "udp_multicast", "-c", group,
-                             "--bus-kwargs", "hop_limit=0", "-f", str(log)],
+                             "--bus-kwargs", f"port={udp_port(group)}", "hop_limit=0", "-f", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
         assert proc.stdout is not None
