@@ -99,6 +99,8 @@ def test_the_bus_line_says_where_each_setting_came_from(clean_env: Path, monkeyp
                          "port": EMBEDDED_UDP}
     assert c.describe() == (f"udp_multicast channel 239.74.201.4 hop_limit=0 port={udp_port('239.74.201.4')} "
                             f"(interface, hop_limit, port: {EMBEDDED_UDP}; channel: {COMMAND_LINE})")
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert f"`vimu run -c 239.74.163.9` prints `({choose(channel='239.74.163.9').source})`" in readme
     monkeypatch.setenv("CAN_CHANNEL", "from-env")
     assert choose(interface="virtual", bitrate=500000).describe() == (
         f"virtual channel from-env bitrate=500000 (interface, bitrate: {COMMAND_LINE}; channel: {CONFIGURED})")
