@@ -153,7 +153,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="this node's name, for its own non-volatile store beside other nodes' on one bus")
     parser.add_argument("--config-store", metavar="PATH",
                         help=f"non-volatile memory file (default {default_path('IF', 'CH', None)} named after the "
-                             f"bus and --node-id, in that directory)")
+                             f"bus, --node-id and an MCU build (eeprom-IF-CH[-NAME][@MCU].json), in that directory)")
     parser.add_argument("--spin-us", type=argtypes.spin_us, default=None, metavar="auto|US",
                         help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
                              "only; auto (default): a margin that follows the host's sleep overshoot")
@@ -229,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"--config-store {explicit}: " + ("a directory, not a file" if explicit.is_dir()
                                                                    else f"no directory {explicit.parent}"))
         store = NvStore(args.config_store if args.config_store is not None
-                        else default_path(choice.interface, choice.channel, args.node_id))
+                        else default_path(choice.interface, choice.channel, args.node_id, build=args.mcu))
         # before the store is taken: a bus that cannot be opened leaves nothing behind. Once open, the link
         # reopens it when it goes away (an interface down or deleted) and the node goes on meanwhile
         bus = Link(choice)
@@ -265,6 +265,8 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
               flush=True)
     elif node.precision != "float64":
         print(f"{PROG}: the filters compute in {node.precision}", file=sys.stderr, flush=True)
+    if store is not None:
+        print(f"{PROG}: {store_line(node, store)}", file=sys.stderr, flush=True)
     settings = list(args.settings)
     if args.filter is not None:
         settings.append(("filter", filters.CODES[args.filter]))
@@ -294,10 +296,24 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     return node
 
 
+def store_line(node: Node, store: NvStore) -> str:
+    """What the node booted on, for the start line: the store, the node's build, and whose configuration runs."""
+    build = node.mcu.name
+    head = f"configuration store {store.path} ({build} build): "
+    if node.store_status == "ok":
+        return head + f"the saved configuration of the {build} build loaded"
+    defaults = f"the {build} build's defaults"
+    if node.store_status == "other-build":
+        return head + (f"it holds the {node.store_build} build's configuration, not this build's: {defaults} (the "
+                       f"file stays as it is; a Save keeps the {node.store_build} build's image beside it first)")
+    if node.store_status == "corrupt":
+        return head + f"corrupt: {defaults} (see the log line above)"
+    return head + f"nothing saved yet: {defaults}"
+
+
 def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
          store: NvStore, bus: Link) -> int:
     print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
-    print(f"{PROG}: configuration store {store.path}", file=sys.stderr, flush=True)
     stop = {"flag": False}
 
     def _on_signal(signum: int, frame: object) -> None:

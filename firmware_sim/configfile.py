@@ -2,8 +2,9 @@
 back over 0x0E5, and that ``vimu run --config`` and ``vimu simulate --config`` load into the node's RAM.
 
     format = 1
-    [node]      firmware, hardware, exported         (informative)
-    [params]    name = "value"                      every parameter, as `vimu config set` takes it
+    [node]      firmware, hardware, build, exported  (informative)
+    [params]    name = "value"                      every saved parameter, as `vimu config set` takes it (the
+                                                    RAM-only ones, ``mode``, are refused: a file is a saved state)
     [zero]      accel = [x, y, z]  gyro = [x, y, z]  the Zero command's offsets (g, deg/s)
     [tempcomp]  accel."8".x = [A, B, C, D] ...      eq. 3.15's coefficients per quantity, range and axis
 
@@ -64,6 +65,9 @@ def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str
     for name, value in _table(doc.get("params", {}), "params", path).items():
         if name not in params.BY_NAME:
             raise ConfigError(f"{path}: unknown parameter {name!r}")
+        if not params.get(name).persist:  # mode: a file applied later would switch the node's input away
+            raise ConfigError(f"{path}: {name} is RAM-only (never saved nor exported): remove it from the file"
+                              + (" (vimu run --pil and vimu pil set it)" if name == "mode" else ""))
         try:
             raw[name] = params.get(name).parse(str(value))
         except ConfigError as exc:

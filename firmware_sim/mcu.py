@@ -172,6 +172,11 @@ MCUS: dict[str, Mcu] = {
 NAMES = tuple(MCUS)
 
 
+def by_hw_revision(revision: int) -> Mcu | None:
+    """The build whose Identify answers ``revision`` (HwRevision), or None for one this emulator does not know."""
+    return next((m for m in MCUS.values() if m.hw_revision == revision), None)
+
+
 def get(name: str) -> Mcu:
     try:
         return MCUS[name]

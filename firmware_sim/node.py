@@ -210,7 +210,10 @@ class Node:
         self._wheel_bus_t: float | None = None
         self.wheel_frames = 0
         self._wheel_source = 1
+        #: what the last boot found in the store: ok, missing, corrupt, other-build (an image of another firmware
+        #: build, not loaded), none (no store); and the build that wrote the image found
         self.store_status = "none"
+        self.store_build: str | None = None
         self.store_write_failed = False
         self.active_bitrate = 0
         self.boots = 0
@@ -223,13 +226,18 @@ class Node:
     def boot(self) -> None:
         """Power-on or reset: load the non-volatile store, apply it, lock the configuration."""
         if self.store is not None:
-            result = self.store.load()
-            self.config = result.config if result.status not in ("missing", "corrupt") else self.defaults()
+            result = self.store.load(build=self.mcu.name)  # another build's image: this build's defaults
+            self.config = result.config if result.status == "ok" else self.defaults()
             self.store_status = result.status
-            (log.error if result.status == "corrupt" else log.info)("%s", result.message)
+            self.store_build = result.build
+            if result.status == "corrupt":
+                log.error("%s", result.message)
+            elif self.boots:  # at power-on `vimu run`'s start line says it (app.store_line)
+                log.info("%s", result.message)
         else:
             self.config = self.defaults()
             self.store_status = "none"
+            self.store_build = None
         self.server.lock()
         self.filter = None
         self._prev_sample_t = None
@@ -290,7 +298,7 @@ class Node:
             self.store_write_failed = True
             raise StoreError("this node runs without a non-volatile store")
         try:
-            self.store.save(self.config)
+            self.store.save(self.config, build=self.mcu.name)
         except StoreError:
             self.store_write_failed = True
             raise

@@ -133,6 +133,7 @@ def node_store(node: NodeProcess) -> Path:
     ("format = 2\n", "unknown export format"),
     ("this is not toml = = =\n", "not TOML"),
     ("format = 1\n[tempcomp.accel.3]\nx = [0, 0, 0, 0]\n", "no coefficient"),
+    ("format = 1\n[params]\nmode = \"pil-lockstep\"\n", "mode is RAM-only"),  # it silenced the node (issue 20)
 ])
 def test_bad_import_files_send_nothing(tmp_path: Path, content: str, expect: str) -> None:
     f = tmp_path / "bad.toml"
@@ -156,3 +157,39 @@ def test_bad_tempcomp_and_values(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "tools.cli", "config", "set", "rate", "fast"], capture_output=True,
                        text=True, env=env, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "cannot read 'fast'" in r.stderr
+
+
+def test_list_shows_the_builds_defaults_and_export_leaves_the_ram_only_mode_out(tmp_path: Path) -> None:
+    """Issue 20 (4): `vimu config list`'s default column is the node's build's (Identify's HwRevision names it), an
+    export holds only what a Save keeps (no `mode`, which imported back silenced the node), and an import of a file
+    with `mode` is refused: one line, exit 2, nothing written."""
+    node = NodeProcess(_group(), tmp_path / "ee.json", "--mcu", "dspic33ep", "--filter", "cf")  # cf: 10 ms cycles
+    try:
+        g = node.group
+        doc = json.loads(_vimu(g, "--json", "list").stdout)
+        by = {row["name"]: row for row in doc["params"]}
+        assert doc["build"] == "dspic33ep"
+        assert (by["ekf-bias"]["default"], by["ekf-backup"]["default"], by["ekf-fallback"]["default"]) == \
+            ("none", "cf", "thesis")
+        assert by["filter"]["text"] == "cf" and by["filter"]["default"] == "ekf-gps-mag"  # --filter: RAM only
+        text = _vimu(g, "list").stdout.splitlines()
+        assert text[0].split()[2:4] == ["default", "(dspic33ep)"]
+        assert not by["mode"]["saved"] and [line for line in text if line.startswith("mode ")][0].endswith("(RAM only)")
+        assert _vimu(g, "set", "mode", "pil-realtime").returncode == 0
+        exp = tmp_path / "node.toml"
+        r = _vimu(g, "export", str(exp))
+        assert r.returncode == 0, r.stderr
+        exported = tomllib.loads(exp.read_text())
+        assert "mode" not in exported["params"] and exported["node"]["build"] == "dspic33ep"
+        assert set(exported["params"]) == {p.name for p in params.PARAMS if p.persist}
+        assert _vimu(g, "set", "mode", "normal").returncode == 0
+        bad = tmp_path / "bad.toml"
+        bad.write_text(exp.read_text().replace('accel-range = "8g"', 'accel-range = "4g"') + '\n')
+        bad.write_text(bad.read_text().replace("[params]\n", '[params]\nmode = "pil-lockstep"\n'))
+        r = _vimu(g, "import", str(bad), "--save")
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "mode is RAM-only" in r.stderr, r
+        assert _vimu(g, "get", "accel-range").stdout.strip() == "accel-range = 8g"  # nothing written
+        assert _vimu(g, "get", "mode").stdout.strip() == "mode = normal"
+    finally:
+        node.stop()
+    assert not (tmp_path / "ee.json").exists()  # nothing saved

@@ -213,3 +213,55 @@ def test_an_mcu_computes_in_float32_unless_told_otherwise() -> None:
         f = s.node.filter
         assert f is not None and s.node.precision == np.dtype(expected).name
         assert f.ekf.x.dtype == expected and f.ekf.P.dtype == expected, (name, precision)  # type: ignore[attr-defined]
+
+
+def test_a_host_builds_saved_configuration_does_not_run_on_the_dspic(tmp_path) -> None:
+    """Issue 20 (4): `vimu config save` on the host build, then `vimu run --mcu dspic33ep --filter ekf-gps` on the
+    same store ran the host's 12-state ekf-gps with its ahrs backup at 265 ms cycles. The image records its build:
+    the dsPIC boots on its own build's defaults (6 states, CF backup, the thesis' rule) at ~35 ms, and the host's
+    image is never lost (a Save of the dsPIC's keeps it aside)."""
+    from firmware_sim.store import NvStore
+
+    path = tmp_path / "ee.json"
+    host = Harness(store=NvStore(path))
+    host.unlock()
+    assert host.request("Save")["ErrorCode"] == 0
+    host_image = path.read_bytes()
+    s = Sniffer("dspic33ep", "ekf-gps", store=NvStore(path))  # --filter ekf-gps: in RAM over the stored one
+    node = s.node
+    assert node.store_status == "other-build" and node.store_build == "host"
+    expected = mcu.get("dspic33ep").config()
+    expected.update_raw({"filter": params.get("filter").parse("ekf-gps")})
+    assert node.config.raw == expected.raw  # the build's defaults, not the host's saved configuration
+    s.run(12.0)
+    work = node.filter.work()
+    assert work.filter == "ekf-gps" and work.n == 6 and work.backup is not None and work.backup.filter == "cf"
+    assert abs(float(np.median(s.window_periods_ms(0x100))) - 35.0) < 3.0  # the README's ~36 ms, not 265
+    assert path.read_bytes() == host_image  # booting changed nothing
+    # the dsPIC's Save: its own image in the store, the host's kept beside it, byte for byte
+    node.save()
+    assert NvStore(path).load(build="dspic33ep").status == "ok"
+    aside = list(tmp_path.glob("ee.json.host-*"))
+    assert len(aside) == 1 and aside[0].read_bytes() == host_image
+    back = Harness(store=NvStore(path))  # the host build on the dsPIC's image: the host's defaults
+    assert back.node.store_status == "other-build" and back.node.store_build == "dspic33ep"
+    assert back.node.config.raw == mcu.get("host").config().raw
+
+
+def test_a_store_image_written_before_builds_were_recorded_is_the_host_builds(tmp_path) -> None:
+    """Format 1 (no build in the image): the host build loads it as before; an MCU build takes its defaults."""
+    import json
+    import zlib
+
+    from firmware_sim.config import Config
+    from firmware_sim.store import NvStore
+
+    cfg = Config()
+    cfg.set("gyro-range", 2000)
+    body = cfg.to_dict()
+    crc = zlib.crc32(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps({"format": 1, "crc32": crc, "config": body}))
+    assert Harness(store=NvStore(path)).node.config.raw["GyroRange"] == 2000
+    dspic = Harness(store=NvStore(path), mcu="dspic33ep").node
+    assert dspic.store_status == "other-build" and dspic.config.raw == mcu.get("dspic33ep").config().raw

@@ -147,6 +147,40 @@ def test_the_default_store_is_the_nodes_own(monkeypatch: pytest.MonkeyPatch, tmp
     assert default_path("socketcan", "vcan0").name == "eeprom-socketcan-vcan0.json"
     assert default_path("socketcan", "vcan0", "left").name == "eeprom-socketcan-vcan0-left.json"
     assert "/" not in default_path("serial", "/dev/ttyUSB0").name
+    # an MCU build's store is its own: a host configuration and a dsPIC one of the same bus never meet
+    assert default_path("socketcan", "vcan0", build="host") == default_path("socketcan", "vcan0")
+    builds = {default_path("socketcan", "vcan0", build=b) for b in ("host", "dspic33ep", "dspic33ep-opt", "stm32g4")}
+    assert len(builds) == 4
+    assert default_path("socketcan", "vcan0", build="dspic33ep").name == "eeprom-socketcan-vcan0@dspic33ep.json"
+    assert default_path("socketcan", "vcan0", "dspic33ep") != default_path("socketcan", "vcan0", build="dspic33ep")
+    assert default_path("socketcan", "vcan0", "left", "stm32g4").name == "eeprom-socketcan-vcan0-left@stm32g4.json"
+
+
+def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> None:
+    """The start line names the store, the node's build and whose configuration runs: an MCU build on a store of
+    its own by default; on a host image given with --config-store, its own defaults (and it says so)."""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
+    run = lambda *argv: subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "-c", "bench", "--quiet",
+                                        "--duration", "0.2", "--virtual-time", *argv], env=env, cwd=REPO,
+                                       capture_output=True, text=True, timeout=120)  # noqa: E731
+    host = tmp_path / "vimu" / "eeprom-virtual-bench.json"
+    saved = Config()
+    saved.set("gyro-range", 2000)
+    NvStore(host).save(saved)
+    r = run()
+    assert r.returncode == 0, r.stderr
+    assert f"vimu run: configuration store {host} (host build): the saved configuration of the host build " \
+           f"loaded" in r.stderr
+    r = run("--mcu", "dspic33ep")
+    own = tmp_path / "vimu" / "eeprom-virtual-bench@dspic33ep.json"
+    assert r.returncode == 0, r.stderr
+    assert f"vimu run: configuration store {own} (dspic33ep build): nothing saved yet: the dspic33ep build's " \
+           f"defaults" in r.stderr
+    r = run("--mcu", "dspic33ep", "--config-store", str(host))
+    assert r.returncode == 0, r.stderr
+    assert f"configuration store {host} (dspic33ep build): it holds the host build's configuration, not this " \
+           f"build's: the dspic33ep build's defaults" in r.stderr
+    assert NvStore(host).load().config.raw["GyroRange"] == 2000 and not own.exists()  # nothing written
 
 
 def _node(env: dict[str, str], *argv: str) -> subprocess.Popen:

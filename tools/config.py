@@ -1,6 +1,7 @@
 """``vimu config``: configure the node over 0x0E5, as the vendor tool does.
 
-    vimu config list                         every parameter: value read from the node, unit, range, default
+    vimu config list                         every parameter: value read from the node, unit, range, the default
+                                             of the node's build (Identify's HwRevision)
     vimu config get accel-range              vimu config set accel-range 8g   (writes unlock first by themselves)
     vimu config zero | save | defaults | reset | identify | unlock | lock
     vimu config set-key NEW [--key OLD]      a new unlock key (unlocks with the old one, then Save)
@@ -10,7 +11,8 @@
                                              (quantity,range,axis,coef,value)
     vimu config tempcomp list [--all]        the coefficients of the active ranges (--all: every range)
     vimu config tempcomp get accel 8 x A     one coefficient
-    vimu config export FILE.toml             all parameters, zero offsets and coefficients in one TOML file
+    vimu config export FILE.toml             the saved parameters (not mode), zero offsets and coefficients in
+                                             one TOML file
     vimu config import FILE.toml [--save]    the vendor tool's configuration-file workflow
 
 Exit codes: 0 done; 1 the node answered NACK (printed in words) or did not answer; 2 bad input (checked before
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from firmware_sim import argtypes, params
-from firmware_sim.config import valid_key
+from firmware_sim.config import Config, valid_key
 from firmware_sim.protocol import UNLOCK_KEY
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
@@ -148,7 +150,8 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
     doc: dict[str, Any] = {
         "format": EXPORT_FORMAT,
         "node": {"firmware": f"{ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}",
-                 "hardware": ident["HwRevision"], "exported": time.strftime("%Y-%m-%dT%H:%M:%S")},
+                 "hardware": ident["HwRevision"], **_build_name(ident["HwRevision"]),
+                 "exported": time.strftime("%Y-%m-%dT%H:%M:%S")},
         "params": {name: params.get(name).format_raw(raw).replace(" ", "") for name, raw in values.items()},
     }
     if zero is not None:
@@ -157,6 +160,14 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
                            for r in TC_RANGES[q]} for q in TC_QUANTITIES}
     text = "# vimu node configuration (vimu config export); vimu config import restores it\n" + tomli_w.dumps(doc)
     write_atomically(path, text.encode("utf-8"))
+
+
+def _build_name(revision: int) -> dict[str, str]:
+    """``{"build": name}`` of the firmware build answering ``revision`` (nothing for an unknown one)."""
+    from firmware_sim import mcu
+
+    build = mcu.by_hw_revision(revision)
+    return {} if build is None else {"build": build.name}
 
 
 # --- the command ---------------------------------------------------------------------------------------------------
@@ -235,15 +246,19 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
             line += " (takes effect after reset)"
         return {"op": op, "name": p.name, "raw": raw, "value": p.from_raw(raw), "text": p.format_raw(raw)}, line
     if op == "list":
+        build, defaults = build_defaults(client)
         param_rows: list[dict[str, Any]] = []
         for p in params.PARAMS:
             raw = client.get_raw(p.name)
             param_rows.append({"name": p.name, "value": p.from_raw(raw), "text": p.format_raw(raw), "unit": p.unit,
-                         "range": p.describe_range(), "default": p.format_raw(p.default_raw), "effect": p.effect})
+                               "range": p.describe_range(), "default": p.format_raw(defaults.raw[p.signal]),
+                               "effect": p.effect, "saved": p.persist})
         width = max(len(r["name"]) for r in param_rows)
-        lines = [f"{'parameter':<{width}}  {'value':<12} {'default':<12} range"]
+        head = "default" if build is None else f"default ({build})"
+        lines = [f"{'parameter':<{width}}  {'value':<12} {head:<12} range"]
         lines += [f"{r['name']:<{width}}  {r['text']:<12} {r['default']:<12} {r['range']}"
-                  + (" (after reset)" if r["effect"] == "reset" else "") for r in param_rows]
+                  + (" (after reset)" if r["effect"] == "reset" else "") + ("" if r["saved"] else " (RAM only)")
+                  for r in param_rows]
         zero = _read_zero(client)
         lines.append("zero offsets (Zero command; subtracted from the readings):")
         for q, unit in (("accel", "g"), ("gyro", "deg/s")):
@@ -253,7 +268,7 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         tc = _read_tc(client, ranges)
         lines.append("temperature compensation, active ranges (Comp(T) = A T^3 + B T^2 + C T + D, T in degC):")
         lines += _tc_lines(tc)
-        doc = {"params": param_rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
+        doc = {"build": build, "params": param_rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
                "tempcomp": _tc_json(tc)}
         return doc, "\n".join(lines)
     if op == "mag-offset":
@@ -279,7 +294,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         head = "Comp(T) = A T^3 + B T^2 + C T + D, T in degC; g/degC^n (accel), deg/s/degC^n (gyro)"
         return {"op": "tempcomp list", "tempcomp": _tc_json(tc)}, "\n".join([head] + _tc_lines(tc))
     if op == "export":
-        values = {p.name: client.get_raw(p.name) for p in params.PARAMS}
+        # the saved state only: a RAM-only parameter (mode) imported later would switch the node's input away
+        values = {p.name: client.get_raw(p.name) for p in params.PARAMS if p.persist}
         zero = _read_zero(client)
         tc = _read_tc(client, dict(TC_RANGES))
         write_export(args.file, values, tc, client.identify(), zero)
@@ -316,6 +332,15 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         client.unlock()
     getattr(client, op)()
     return {"op": op}, f"{op}: ACK"
+
+
+def build_defaults(client: ConfigClient) -> tuple[str | None, Config]:
+    """The node's firmware build (from Identify's HwRevision) and that build's defaults (a dsPIC build's differ
+    from the parameter table's); a build this emulator does not know: None and the table's."""
+    from firmware_sim import mcu
+
+    build = mcu.by_hw_revision(client.identify()["HwRevision"])
+    return (None, Config()) if build is None else (build.name, build.config())
 
 
 def _read_zero(client: ConfigClient) -> dict[tuple[str, str], float]:
