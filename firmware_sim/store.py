@@ -2,8 +2,9 @@
 
 The file is JSON: ``{"format": 2, "build": "dspic33ep", "crc32": ..., "config": {...}}`` where the CRC-32 covers
 the canonical bytes of ``build`` and ``config`` (format 1, before the build was recorded, has no ``build``: the host
-build's, and its CRC covers ``config`` alone). A save writes a temporary file in the same directory, fsyncs it, renames it over the old one and fsyncs
-the directory, so a kill at any moment leaves either the old or the new image, never a mix.
+build's, and its CRC covers ``config`` alone). A save writes a temporary file in the same directory, fsyncs it,
+renames it over the old one and fsyncs the directory, so a kill at any moment leaves either the old or the new
+image, never a mix.
 
 At load: a missing file gives the defaults; a corrupt one (unreadable JSON, wrong format, CRC mismatch, a value out
 of range) gives the defaults, a clear log line, and the corrupt file moved aside as ``<name>.corrupt-<time>``, so
@@ -11,12 +12,13 @@ the next save never silently overwrites the only copy.
 
 One node, one EEPROM: the default file is named after the node's identity, the bus it is on (interface and channel)
 and an optional node ID (``default_path``), so that nodes on different buses, or with different IDs on one bus,
-never share a store; an MCU build's file also carries the build (``...@dspic33ep.json``), so that a host configuration
-and a dsPIC configuration of one bus never meet. The image records the build that wrote it: a node of another build
-(a store given with ``--config-store``) boots on its own build's defaults, as a board reflashed with another firmware
-checks its EEPROM's signature, and its Save keeps the other build's image aside first (``<name>.<build>-<time>``).
-A running node holds an exclusive lock on its store (``acquire``: ``flock`` on
-``<name>.lock``, which records the holder's PID): a second process on the same store is refused.
+never share a store; an MCU build's file also carries the build (``...@dspic33ep.json``), so that a host
+configuration and a dsPIC configuration of one bus never meet. The image records the build that wrote it: a node of
+another build (a store given with ``--config-store``) boots on its own build's defaults, as a board reflashed with
+another firmware checks its EEPROM's signature, and its Save keeps the other build's image aside first
+(``<name>.<build>-<time>``).
+A running node holds an exclusive lock on its store (``acquire``: ``flock`` on ``<name>.lock``, which records the
+holder's PID): a second process on the same store is refused.
 """
 from __future__ import annotations
 

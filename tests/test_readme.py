@@ -28,6 +28,8 @@ from typing import Callable
 import numpy as np
 import pytest
 
+from firmware_sim.samples import Truth
+from firmware_sim.units import G0
 from test_crossprocess import REPO, _group
 
 pytestmark = pytest.mark.crossprocess
@@ -64,6 +66,8 @@ OUTPUT_OPTIONS = ("-o", "--out", "--csv", "--plot")
 NODE_TOOLS = ("config", "monitor", "record", "pil", "send", "replay")
 #: vimu subcommands that run until Ctrl-C unless given --duration (and `send --period` without --count)
 UNTIL_STOPPED = ("monitor", "record")
+#: python-can's programs that run until Ctrl-C (they print no bus banner: interrupted after a few seconds)
+CAN_UNTIL_STOPPED = ("can.logger",)
 #: vimu subcommands that stay up beside the others (devices on the bus)
 BACKGROUND = ("run", "rig", "gps")
 #: commands whose warning is the README's point (replay: the node sends 0x100-0x102 live)
@@ -114,7 +118,7 @@ def quick_tour() -> list[str]:
 
 
 # --- the files a user brings -------------------------------------------------------------------------------------
-def _ride_truth(seconds: float = 20.0) -> tuple[np.ndarray, list[object]]:
+def _ride_truth(seconds: float = 20.0) -> tuple[np.ndarray, list[Truth]]:
     from firmware_sim import scenarios
 
     ride = scenarios.make("ride", seed=0)
@@ -127,14 +131,12 @@ def _ride_log(path: Path) -> None:
     from firmware_sim.scenarios.telemetry import write_telemetry
 
     t, truth = _ride_truth()
-    g0 = 9.80665
-    accel = np.array([tr.specific_force / g0 for tr in truth])  # type: ignore[attr-defined]
-    gyro = np.degrees([tr.omega for tr in truth])  # type: ignore[attr-defined]
-    gps = [tr.velocity if k % 10 == 0 else None for k, tr in enumerate(truth)]  # type: ignore[attr-defined]
-    speed = np.array([float(np.linalg.norm(tr.velocity[:2])) if k % 2 == 0 else math.nan  # type: ignore[attr-defined]
+    accel = np.array([tr.specific_force / G0 for tr in truth])
+    gyro = np.degrees([tr.omega for tr in truth])
+    gps = [tr.velocity if k % 10 == 0 else None for k, tr in enumerate(truth)]
+    speed = np.array([float(np.linalg.norm(tr.velocity[:2])) if k % 2 == 0 else math.nan
                       for k, tr in enumerate(truth)])
-    write_telemetry(path, t, accel, gyro, gps=gps, truth_deg=np.degrees([tr.euler for tr in truth]),  # type: ignore[attr-defined]
-                    speed=speed)
+    write_telemetry(path, t, accel, gyro, gps=gps, truth_deg=np.degrees([tr.euler for tr in truth]), speed=speed)
 
 
 def _phone_log(path: Path) -> None:
@@ -143,8 +145,7 @@ def _phone_log(path: Path) -> None:
     flu = np.array([1.0, -1.0, -1.0])
     rows = ["time,acc_x,acc_y,acc_z,gyr_x,gyr_y,gyr_z"]
     for x, tr in zip(t, truth):
-        a, w = tr.specific_force * flu, tr.omega * flu  # type: ignore[attr-defined]
-        rows.append(",".join(f"{v:.6f}" for v in (x * 1e3, *a, *w)))
+        rows.append(",".join(f"{v:.6f}" for v in (x * 1e3, *(tr.specific_force * flu), *(tr.omega * flu))))
     path.write_text("\n".join(rows) + "\n")
 
 
@@ -259,6 +260,9 @@ class Terminals:
             self._wait_for(bg, ": bus ", timeout=COMMAND_TIMEOUT_S)
             time.sleep(INTERACTIVE_S)
             bg.proc.send_signal(signal.SIGINT)
+        elif words[0].startswith("python") and words[1:2] == ["-m"] and words[2:3] and words[2] in CAN_UNTIL_STOPPED:
+            time.sleep(INTERACTIVE_S + 3.0)
+            bg.proc.send_signal(signal.SIGINT)
         try:
             rc = bg.proc.wait(timeout=COMMAND_TIMEOUT_S)
         except subprocess.TimeoutExpired:
@@ -335,7 +339,8 @@ def test_readme_section_as_written(section: Section, tmp_path: Path) -> None:
                 shell.background(command)
                 continue
             out = shell.run(command)
-            if words[:2] == ["vimu", "monitor"]:
+            unfiltered = all(w in ("--duration", "--json") or not w.startswith("-") for w in words[2:])
+            if words[:2] == ["vimu", "monitor"] and unfiltered:
                 assert "IMU_Angles" in out, f"{command}: the node's frames not decoded\n{out}"
     finally:
         shell.close()

@@ -268,7 +268,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         tc = _read_tc(client, ranges)
         lines.append("temperature compensation, active ranges (Comp(T) = A T^3 + B T^2 + C T + D, T in degC):")
         lines += _tc_lines(tc)
-        doc = {"build": build, "params": param_rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
+        doc = {"build": build, "params": param_rows,
+               "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
                "tempcomp": _tc_json(tc)}
         return doc, "\n".join(lines)
     if op == "mag-offset":
