@@ -3,8 +3,9 @@ back over 0x0E5, and that ``vimu run --config`` and ``vimu simulate --config`` l
 
     format = 1
     [node]      firmware, hardware, build, exported  (informative)
-    [params]    name = "value"                      every saved parameter, as `vimu config set` takes it (the
-                                                    RAM-only ones, ``mode``, are refused: a file is a saved state)
+    [params]    name = "value"                      every saved parameter, as `vimu config set` takes it (a
+                                                    RAM-only one, ``mode``, is refused unless at its default,
+                                                    which is left out: a file is a saved state)
     [zero]      accel = [x, y, z]  gyro = [x, y, z]  the Zero command's offsets (g, deg/s)
     [tempcomp]  accel."8".x = [A, B, C, D] ...      eq. 3.15's coefficients per quantity, range and axis
 
@@ -48,6 +49,16 @@ def _table(value: Any, key: str, path: Path) -> dict[str, Any]:
     return value
 
 
+def _ram_only(path: Path, p: params.Param, raw: int) -> None:
+    """A RAM-only parameter in a file (``mode``; exports before they were left out wrote it at its default): at
+    its default it is left out, any other value is a ConfigError (imported, ``mode = "pil-lockstep"`` switched the
+    node to PIL frames nobody sends)."""
+    if raw != p.default_raw:
+        raise ConfigError(f"{path}: {p.name} = {p.format_raw(raw)} is RAM-only (not saved, not exported; every boot "
+                          f"starts {p.format_raw(p.default_raw)}): remove it from the file"
+                          + (" (vimu run --pil and vimu pil set the mode)" if p.name == "mode" else ""))
+
+
 def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str, str], float]]:
     """An export file -> raw parameter values, coefficient rows and zero offsets; raises ConfigError naming what is
     wrong."""
@@ -65,13 +76,15 @@ def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str
     for name, value in _table(doc.get("params", {}), "params", path).items():
         if name not in params.BY_NAME:
             raise ConfigError(f"{path}: unknown parameter {name!r}")
-        if not params.get(name).persist:  # mode: a file applied later would switch the node's input away
-            raise ConfigError(f"{path}: {name} is RAM-only (never saved nor exported): remove it from the file"
-                              + (" (vimu run --pil and vimu pil set it)" if name == "mode" else ""))
+        p = params.get(name)
         try:
-            raw[name] = params.get(name).parse(str(value))
+            value_raw = p.parse(str(value))
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
+        if not p.persist:
+            _ram_only(path, p, value_raw)
+            continue  # at its default: what every boot starts with, nothing to apply
+        raw[name] = value_raw
     zero: dict[tuple[str, str], float] = {}
     for q, vec in _table(doc.get("zero", {}), "zero", path).items():
         if q not in TC_QUANTITIES or not isinstance(vec, list) or len(vec) != len(TC_AXES):

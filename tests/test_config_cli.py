@@ -133,7 +133,7 @@ def node_store(node: NodeProcess) -> Path:
     ("format = 2\n", "unknown export format"),
     ("this is not toml = = =\n", "not TOML"),
     ("format = 1\n[tempcomp.accel.3]\nx = [0, 0, 0, 0]\n", "no coefficient"),
-    ("format = 1\n[params]\nmode = \"pil-lockstep\"\n", "mode is RAM-only"),  # it silenced the node (issue 20)
+    ("format = 1\n[params]\nmode = \"pil-lockstep\"\n", "mode = pil-lockstep is RAM-only"),  # it silenced the node
 ])
 def test_bad_import_files_send_nothing(tmp_path: Path, content: str, expect: str) -> None:
     f = tmp_path / "bad.toml"
@@ -187,7 +187,7 @@ def test_list_shows_the_builds_defaults_and_export_leaves_the_ram_only_mode_out(
         bad.write_text(exp.read_text().replace('accel-range = "8g"', 'accel-range = "4g"') + '\n')
         bad.write_text(bad.read_text().replace("[params]\n", '[params]\nmode = "pil-lockstep"\n'))
         r = _vimu(g, "import", str(bad), "--save")
-        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "mode is RAM-only" in r.stderr, r
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "is RAM-only" in r.stderr, r
         assert _vimu(g, "get", "accel-range").stdout.strip() == "accel-range = 8g"  # nothing written
         assert _vimu(g, "get", "mode").stdout.strip() == "mode = normal"
     finally:

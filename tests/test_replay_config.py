@@ -125,3 +125,18 @@ def test_run_takes_the_config_file_in_ram_and_says_so(tmp_path: Path) -> None:
     assert not store.exists()  # nothing saved
     help_text = _simulate("--help").stdout
     assert "--config FILE.toml" in help_text and "--set NAME=VALUE" in help_text
+
+
+def test_a_config_file_holds_no_ram_only_parameter_but_at_its_default(tmp_path: Path) -> None:
+    """`mode` is RAM-only: a file that sets it (imported, pil-lockstep silenced the node) is refused naming it; at its
+    default, as the exports before RAM-only parameters were left out wrote it, it is left out and the file loads."""
+    from firmware_sim.configfile import read_export
+    from firmware_sim.errors import ConfigError
+
+    f = tmp_path / "board.toml"
+    f.write_text('format = 1\n[params]\nmode = "pil-lockstep"\nrate = "50Hz"\n')
+    with pytest.raises(ConfigError, match=r"board.toml: mode = pil-lockstep is RAM-only .*remove it from the file"):
+        read_export(f)
+    f.write_text('format = 1\n[params]\nmode = "normal"\nrate = "50Hz"\n')
+    raw, _, _ = read_export(f)
+    assert raw == {"rate": 50}
