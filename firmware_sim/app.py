@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 import can
 import numpy as np
 
-from firmware_sim import argtypes, faults, filters, mcu, params, presence, scenarios
+from firmware_sim import argtypes, faults, filters, kernels, mcu, params, presence, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose
 from firmware_sim.clock import Clock, RealClock, VirtualClock
 from firmware_sim.config import Config
@@ -279,6 +279,9 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
     try:
         source = make_source(args)
+        # before the board and the filters are built: with the kernels' cache empty they start on their numpy code
+        # and switch when the compile in the background is done (virtual time waits for it: a deterministic run)
+        compiling = None if args.virtual_time else kernels.background()
         board = make_board(args)
         if args.config_file is not None:  # the file on its own, before the bus (its values are applied below)
             from firmware_sim.configfile import read_export
@@ -305,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         argtypes.print_error(PROG, str(exc))
         return 2
     try:
-        return _run(args, source, board, choice, store, bus)
+        return _run(args, source, board, choice, store, bus, compiling)
     finally:
         store.release()
 
@@ -357,9 +360,11 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
 
 
 def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
-         store: NvStore, bus: Link) -> int:
+         store: NvStore, bus: Link, compiling: str | None = None) -> int:
     print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
     print(f"{PROG}: configuration store {store.path}", file=sys.stderr, flush=True)
+    if compiling is not None:
+        print(f"{PROG}: {compiling}", file=sys.stderr, flush=True)
     stop = {"flag": False}
 
     def _on_signal(signum: int, frame: object) -> None:

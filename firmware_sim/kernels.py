@@ -27,18 +27,31 @@ ride, 1e-9 deg).
 Compiled once per machine and source: numba caches the machine code in :func:`cache_dir` (the user's cache
 directory, a subdirectory per hash of the sources); ``python -m firmware_sim.kernels`` compiles every kernel
 (``make`` does it after installing: about 10 s), and :func:`load` loads and warms them (0.4 s with numba's import)
-so that the first filter step runs compiled code.
+so that the first filter step runs compiled code. One process compiles into a cache at a time (a lock file): the
+others wait for it and load what it cached.
+
+The first start with an empty cache (``pip install`` without ``make``, a new user, a CI image): a batch program
+(``vimu simulate``) says so in one line and waits for the compile (its results do not depend on when a compile
+finished); a real-time one (``vimu run``, a PIL session) calls :func:`background` first: the compile runs in
+another process, which holds none of this one's GIL, :func:`load` answers None meanwhile, so what is built runs its
+own numpy code from the first cycle, and once the cache is filled the kernels are loaded here (a thread) and a node
+switches its filters and sensors to them at its next cycle (their ``use_kernels``, the state carried over).
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
+import importlib.util
 import logging
 import math
 import os
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from types import SimpleNamespace
-from typing import Any, Iterator
+from typing import IO, Any, Iterator
 
 import numpy as np
 
@@ -48,14 +61,23 @@ from firmware_sim.kernel_state import (  # noqa: F401 (re-exported: the callers 
     LP_PRIMED, LP_S, MAGNITUDE, Q_ACC, Q_GYR, REJECTED, REST_A, REST_G, REST_PRIMED, REST_T, SKIPPED, STARTED)
 from firmware_sim.units import G0
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vimu.kernels")
 
 ENV = "VIMU_JIT"
+_ROOT = os.path.dirname(os.path.abspath(__file__))
 _lock = threading.Lock()
 _kernels: SimpleNamespace | None = None
 _tried = False
 _off = False
-
+#: a compile in the background is under way (:func:`background`): :func:`load` answers None at once
+_deferred = False
+_child: subprocess.Popen[bytes] | None = None
+_ending = False
+#: the environment variable that makes ``python -m firmware_sim.kernels`` the background compile of a process
+_PARENT_ENV = "VIMU_KERNELS_FOR"
+#: when the background compile started, and how long it took to the kernels loaded here (s)
+_background_t0 = 0.0
+_background_s: float | None = None
 
 
 def workspace(n: int) -> np.ndarray:
@@ -92,26 +114,173 @@ def disabled() -> Iterator[None]:
 
 def load() -> SimpleNamespace | None:
     """The compiled kernels (compiled or loaded from the cache, and warmed, on the first call of a process), or None
-    when they are disabled or numba is missing (the filters then run their own code)."""
+    when they are disabled, numba is missing (the filters then run their own code) or they are being compiled in
+    the background (:func:`deferred`). A compile, not a load from the cache, is said on stderr in one line."""
     global _kernels, _tried
     if _off:
         return None
     if _tried:
         return _kernels
+    if _deferred:
+        return None
     with _lock:
-        if _tried:
+        if _tried or _deferred:
             return _kernels
-        if enabled():
-            try:
-                t0 = time.perf_counter()
-                _kernels = _compile()
-                _warm(_kernels)
-                log.debug("filter kernels ready in %.2f s", time.perf_counter() - t0)
-            except ImportError:
-                log.info("numba not installed: the filters run their numpy code")
-                _kernels = None
+        _kernels = _load_now(announce=True)
         _tried = True
     return _kernels
+
+
+def deferred() -> bool:
+    """Whether the kernels are being compiled in the background (:func:`background`): what is built now runs its
+    numpy code; a node built meanwhile switches to the kernels at its first cycle after it."""
+    return _deferred
+
+
+def background_seconds() -> float | None:
+    """How long the background compile took, to the kernels loaded in this process (None: there was none)."""
+    return _background_s
+
+
+def background() -> str | None:
+    """At the start of a real-time program (``vimu run``, a PIL session), before anything is built: the kernels
+    loaded now when the cache holds them (:func:`cached`: as :func:`load`); otherwise compiled in another process
+    (``python -m firmware_sim.kernels``, ended with this one), and
+    :func:`load` answers None until they are loaded here, by a thread, from the cache that process filled.
+    Returns the line to print when it compiles in the background, else None."""
+    global _deferred, _child, _background_t0
+    if _off or _tried or _deferred or not enabled() or importlib.util.find_spec("numba") is None:
+        return None  # nothing to do, or nothing to compile with (load() says so)
+    if cached():
+        load()
+        return None
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (os.path.dirname(_ROOT), env.get("PYTHONPATH")) if p)
+    env[_PARENT_ENV] = str(os.getpid())
+    err = tempfile.TemporaryFile()
+    with _lock:
+        if _tried:
+            return None
+        try:
+            _child = subprocess.Popen([sys.executable, "-m", "firmware_sim.kernels"], stdin=subprocess.DEVNULL,
+                                      stdout=subprocess.DEVNULL, stderr=err, env=env)
+        except OSError as exc:  # no process to spare: load() compiles here, at first use
+            log.warning("could not start the kernels' compile in the background (%s)", exc)
+            err.close()
+            return None
+        _deferred = True
+        _background_t0 = time.monotonic()
+    atexit.register(_end_child)
+    threading.Thread(target=_finish_background, args=(_child, err), name="vimu-kernels", daemon=True).start()
+    return (f"compiling the filter kernels in the background (the first start after an install or an update: "
+            f"about 10 s on a quiet host; then cached in {cache_dir()}); the filters and sensors run their numpy "
+            f"code until then")
+
+
+def _finish_background(child: subprocess.Popen[bytes], err: IO[bytes]) -> None:
+    """The background compile's thread: wait for the process, load what it cached, end the deferral."""
+    global _kernels, _tried, _deferred, _background_s
+    rc = child.wait()
+    k = None
+    if rc == 0:
+        try:
+            k = _load_now(announce=False)
+        except Exception as exc:  # noqa: BLE001 (a broken cache, numba's own errors: the numpy code goes on)
+            log.error("the compiled filter kernels did not load (%s): the filters stay on their numpy code", exc)
+    elif not _ending:  # (ended at this process' exit: nothing to say)
+        err.seek(0)
+        last = err.read().decode(errors="replace").strip().splitlines()[-1:]
+        log.error("compiling the filter kernels failed (exit %d%s): the filters stay on their numpy code", rc,
+                  f": {last[0]}" if last else "")
+    err.close()
+    with _lock:
+        _kernels, _tried, _deferred = k, True, False
+        _background_s = time.monotonic() - _background_t0
+
+
+def _end_child() -> None:
+    """At exit: a compile still under way ends with its program (numba keeps what it finished)."""
+    global _ending
+    _ending = True
+    if _child is not None and _child.poll() is None:
+        _child.terminate()
+
+
+def _load_now(announce: bool) -> SimpleNamespace | None:
+    """Compile (or load from the cache) and warm every kernel, one process per cache at a time; mark the cache
+    complete. None when disabled or without numba."""
+    if not enabled():
+        return None
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        log.info("numba not installed: the filters run their numpy code")
+        return None
+    t0 = time.perf_counter()
+    if announce and not cached():
+        print(f"vimu: compiling the filter kernels (the first use after an install or an update: about 10 s on a "
+              f"quiet host; then cached in {cache_dir()})", file=sys.stderr, flush=True)
+    with _cache_lock():
+        k = _compile()
+        _warm(k)
+        _mark_cached()
+    log.debug("filter kernels ready in %.2f s", time.perf_counter() - t0)
+    return k
+
+
+@contextlib.contextmanager
+def _cache_lock() -> Iterator[None]:
+    """Held while a process compiles into (or loads from) the cache: nodes started together compile once, the
+    others wait and load what it cached. No lock where there is no fcntl or the cache cannot be written."""
+    try:
+        import fcntl
+
+        os.makedirs(cache_dir(), exist_ok=True)
+        f = open(os.path.join(cache_dir(), "lock"), "a")
+    except (ImportError, OSError):
+        yield
+        return
+    with f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
+def _cache_key() -> str | None:
+    """What numba's cache of the kernels is valid for: the Python, numba's files (an upgrade rewrites them) and
+    _jit.py's modification time and size (numba's own check). None without numba."""
+    spec = importlib.util.find_spec("numba")
+    if spec is None or spec.origin is None:
+        return None
+    parts = [sys.version]
+    numba_dir = os.path.dirname(spec.origin)
+    for path in (spec.origin, os.path.join(numba_dir, "_version.py"), os.path.join(_ROOT, "_jit.py")):
+        try:
+            st = os.stat(path)
+        except OSError:
+            continue
+        parts += [path, str(st.st_mtime_ns), str(st.st_size)]
+    return "\n".join(parts)
+
+
+def cached() -> bool:
+    """Whether :func:`cache_dir` holds every kernel compiled for this Python and numba (the mark :func:`load` leaves
+    once it compiled and warmed them all): then loading takes a second, not a compile."""
+    try:
+        with open(os.path.join(cache_dir(), "complete"), encoding="utf-8") as f:
+            return f.read() == _cache_key()
+    except OSError:
+        return False
+
+
+def _mark_cached() -> None:
+    key = _cache_key()
+    path = os.path.join(cache_dir(), "complete")
+    try:
+        with open(path + ".tmp", "w", encoding="utf-8") as f:
+            f.write(key or "")
+        os.replace(path + ".tmp", path)
+    except OSError:  # a cache that cannot be written: numba said so
+        pass
 
 
 #: the sources the compiled code depends on (the filters' and sensors' constants reach it as arguments): numba's cache
@@ -127,10 +296,9 @@ def cache_dir() -> str:
 
     import platformdirs
 
-    root = os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
     for name in _SOURCES:
-        with open(os.path.join(root, name), "rb") as f:
+        with open(os.path.join(_ROOT, name), "rb") as f:
             h.update(f.read())
     base = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(platformdirs.user_cache_dir("vimu"), "numba")
     return os.path.join(base, h.hexdigest()[:16])
@@ -184,10 +352,32 @@ def _warm(k: SimpleNamespace) -> None:
                   np.empty(3))
 
 
+def _die_with(parent: int) -> None:
+    """The background compile (``VIMU_KERNELS_FOR=PID``) ends when its program does, even one killed (Linux's
+    parent-death signal). (Not niced: the node sleeps most of each cycle, and a woken sleeper gets the CPU first;
+    a nice compile would wait for minutes on a loaded host.)"""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            ctypes.CDLL(None).prctl(1, signal.SIGTERM, 0, 0, 0)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the program ended before the signal was armed
+        raise SystemExit(1)
+
+
 def main() -> int:
-    """``python -m firmware_sim.kernels``: compile every kernel into numba's cache, say how long it took."""
+    """``python -m firmware_sim.kernels``: compile every kernel into numba's cache, say how long it took. (With
+    ``VIMU_KERNELS_FOR=PID``, :func:`background`'s compile: it ends with process PID and says nothing.)"""
+    parent = os.environ.get(_PARENT_ENV)
+    if parent is not None:
+        _die_with(int(parent))
     t0 = time.perf_counter()
     k = load()
+    if parent is not None:
+        return 0 if k is not None else 1
     if k is None:
         print("kernels: not compiled (" + ("numba is not installed" if enabled() else f"{ENV}=0") + ")")
         return 0

@@ -26,7 +26,7 @@ from typing import Callable
 import can
 import numpy as np
 
-from firmware_sim import filters
+from firmware_sim import filters, kernels
 from firmware_sim.clock import Clock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
@@ -216,6 +216,9 @@ class Node:
         self.boots = 0
         #: called with the new bit rate (bit/s) when a reset makes a changed bit rate effective
         self.on_bitrate_change: Callable[[int], None] | None = None
+        #: built while the kernels are compiled in the background: the filters and sensors run their numpy code
+        #: until the first cycle after it (:meth:`_use_kernels`)
+        self._kernels_pending = kernels.deferred()
         self.attach(port)
         self.boot()
 
@@ -275,6 +278,20 @@ class Node:
                                     dtype=float)
         self._mag_field_norm = math.sqrt(sum(float(cfg.value(f"mag-field-{a}")) ** 2 for a in "ned"))
         self.config_crc = cfg.crc16()
+
+    def _use_kernels(self) -> None:
+        """The background compile is over: the sensors and the filter switch to the compiled kernels, their state
+        carried over (the same equations: the run goes on as it would have), at the start of a cycle."""
+        self._kernels_pending = False
+        k = kernels.load()
+        if k is None:  # the compile failed (said): the numpy code goes on
+            return
+        self.board.use_kernels(k)
+        if self.filter is not None:
+            self.filter.use_kernels(k)
+        took = kernels.background_seconds()
+        log.info("the filters and sensors run the compiled kernels from cycle %d on (compiled in the background in "
+                 "%.1f s)", self.scheduler.stats.cycles, took if took is not None else 0.0)
 
     @staticmethod
     def _filter_key(cfg: Config) -> tuple[int, ...]:
@@ -584,6 +601,8 @@ class Node:
 
     # --- the three tasks -------------------------------------------------------------------------------------
     def read_sensors(self) -> None:
+        if self._kernels_pending and not kernels.deferred():
+            self._use_kernels()
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
         plan = self.faults

@@ -145,7 +145,7 @@ class NodeHandle:
     def _start_in_process(self, argv: list[str]) -> None:
         import logging
 
-        from firmware_sim import app
+        from firmware_sim import app, kernels
         from firmware_sim.argtypes import ArgumentParser
         from firmware_sim.clock import RealClock
         from firmware_sim.store import NvStore
@@ -154,6 +154,7 @@ class NodeHandle:
         app.add_arguments(parser)
         args = parser.parse_args(argv)
         self._bus = open_bus(self.choice)
+        kernels.background()  # an empty cache: the node starts on its numpy code, switches when compiled
         handler = logging.FileHandler(self.log)
         logging.getLogger("vimu").addHandler(handler)
         self._handler = handler
@@ -244,9 +245,13 @@ def vimu_client(vimu_node: NodeHandle, vimu_bus: can.BusABC) -> ConfigClient:
 @pytest.fixture
 def vimu_pil(request: pytest.FixtureRequest, vimu_node: NodeHandle, vimu_bus: can.BusABC) -> Callable[..., Any]:
     """``vimu_pil(scenario="ride", filter="ekf-gps", pacing=None, seed=0, **session_options) -> PilSession``."""
-    from firmware_sim import scenarios
+    from firmware_sim import kernels, scenarios
     from hil.pil import PilSession
 
+    # the reference model starts on its numpy code when the kernels' cache is empty (compiled meanwhile)
+    compiling = kernels.background()
+    if compiling is not None:
+        print(f"vimu pytest plugin: {compiling}", file=sys.stderr, flush=True)
     marker = request.node.get_closest_marker("vimu_pil")
     defaults = dict(marker.kwargs) if marker is not None else {}
     defaults.setdefault("pacing", request.config.getoption("--vimu-pacing"))

@@ -249,3 +249,71 @@ def test_a_read_only_input_compiles_nothing_new() -> None:
     simulation.run(node, 2.0)
     after = {name: len(getattr(k, name).signatures) for name in before}
     assert after == before, (before, after)
+
+
+def test_filters_and_sensors_switched_mid_run_go_on_as_if_compiled_from_the_start(ride40: Any) -> None:
+    """What the kernels compiled in the background do to a running filter or sensor: ``use_kernels`` mid-run
+    carries its state over, and the rest of the run is the run compiled from its start (the sensors and ahrs bit
+    for bit, the supervised EKF to 1e-9 deg with the same update counts)."""
+    k = kernels.load()
+    samples, dts = ride40
+    half = len(samples) // 2
+    for name in ("ahrs", "ekf-gps-mag"):
+        compiled = filters.make(filters.CODES[name], Config())
+        with kernels.disabled():
+            switched = filters.make(filters.CODES[name], Config())
+        a0, _ = _run(switched, samples[:half], dts[:half])
+        switched.use_kernels(k)
+        a1, _ = _run(switched, samples[half:], dts[half:])
+        ref, _ = _run(compiled, samples, dts)
+        got = np.vstack((a0, a1))
+        if name == "ahrs":
+            assert type(switched) is CompiledAhrs and np.array_equal(got, ref)
+            assert switched.bias == compiled.bias and switched.q_acc == compiled.q_acc
+            continue
+        assert isinstance(switched, Supervised) and switched.ekf._k is k and type(switched.backup) is CompiledAhrs
+        d = got - ref
+        d[:, 2] = (d[:, 2] + 180.0) % 360.0 - 180.0
+        assert np.abs(d).max() < 1e-9
+        assert switched.ekf.accepted == compiled.ekf.accepted and switched.ekf.rejected == compiled.ekf.rejected
+    truths = _truths(2000)
+    c = Bmi160(np.random.default_rng(1), Bmi160Noise(), accel_range=2, gyro_range=125)
+    m = Bm1422(np.random.default_rng(2), hard_iron=np.array([-60.0, -40.0, -60.0]))
+    with kernels.disabled():
+        p = Bmi160(np.random.default_rng(1), Bmi160Noise(), accel_range=2, gyro_range=125)
+        pm = Bm1422(np.random.default_rng(2), hard_iron=np.array([-60.0, -40.0, -60.0]))
+    for i, tr in enumerate(truths):
+        if i == 777:  # mid-stream: the low-pass primed, the drift under way, a noise block half used
+            p.use_kernels(k)
+            pm.use_kernels(k)
+            assert p._k is k and pm._k is k
+        if i % 7 == 3:
+            c.track(tr)
+            p.track(tr)
+            continue
+        assert np.array_equal(c.read(tr).lsb6, p.read(tr).lsb6)
+        assert np.array_equal(m.read(tr), pm.read(tr))
+
+
+def test_a_node_built_while_the_kernels_compile_switches_at_its_next_cycle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """While :func:`kernels.background` compiles, load() answers None: a node built then runs its numpy code;
+    at the first cycle after the kernels are ready its filter and sensors switch, and its angles are those of a
+    node compiled from the start (1e-9 deg)."""
+    k = kernels.load()
+    ref = simulation.make_node(scenarios.make("ride", seed=2), "ekf-gps-mag", seed=2)
+    monkeypatch.setattr(kernels, "_deferred", True)
+    monkeypatch.setattr(kernels, "_tried", False)
+    assert kernels.load() is None and kernels.deferred()
+    node = simulation.make_node(scenarios.make("ride", seed=2), "ekf-gps-mag", seed=2)
+    f = node.filter
+    assert isinstance(f, Supervised) and f.ekf._k is None and type(f.backup) is Ahrs and node.imu._k is None
+    first = simulation.run(node, 5.0)
+    assert f.ekf._k is None and node.imu._k is None  # still compiling: still numpy
+    monkeypatch.setattr(kernels, "_tried", True)  # the background thread's end: the kernels loaded here
+    monkeypatch.setattr(kernels, "_deferred", False)
+    second = simulation.run(node, 5.0)
+    assert f.ekf._k is k and type(f.backup) is CompiledAhrs and node.imu._k is k and node.board.mag._k is k
+    whole = simulation.run(ref, 10.0)
+    d = np.vstack((first.est, second.est)) - whole.est
+    d[:, 2] = (d[:, 2] + 180.0) % 360.0 - 180.0
+    assert np.abs(d).max() < 1e-9

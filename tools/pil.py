@@ -132,6 +132,12 @@ def main(args: argparse.Namespace) -> int:
         except ImportError:
             raise BadInput("--out writes a plot: it needs matplotlib (pip install 'vimu[plot]')") from None
     source = make_source(args)
+    from firmware_sim import kernels
+
+    # the reference model starts on its numpy code when the kernels' cache is empty (compiled meanwhile)
+    compiling = kernels.background()
+    if compiling is not None:
+        print(f"vimu pil: {compiling}", file=sys.stderr, flush=True)
     board = make_board(args)
     tolerance = args.tolerance if args.tolerance is not None else TOLERANCE[args.pacing]
     opened = open_bus_or_report(args, "pil")

@@ -428,6 +428,33 @@ class Ahrs(Filter):
         _, _, yaw = euler(self.quaternion(), o=o)
         self.delta = o.remainder(self.delta + yaw_deg * DEG - yaw, TWO_PI)
 
+    def use_kernels(self, k: Any) -> None:
+        """Become a :class:`CompiledAhrs` (float64 only), the state moved into its array: the kernels compiled in
+        the background while this one ran (the same equations, bit for bit: the run goes on as if compiled from
+        its start)."""
+        if type(self) is not Ahrs or self.dtype is not np.float64:
+            return
+        d = self.__dict__
+        moved = {name: d.pop(name) for name in ("q_gyr", "q_acc", "delta", "heading_known", "bias", "_rest_t",
+                                                 "at_rest", "_started")}
+        lp, rest_g, rest_a = d.pop("_lp"), d.pop("_rest_lp_g"), d.pop("_rest_lp_a")
+        self.__class__ = CompiledAhrs
+        self._new_state(k)
+        for name, value in moved.items():
+            setattr(self, name, value)
+        st = self._st
+        st[kernels.LP_DT] = lp.dt
+        if lp.dt != -1.0:
+            st[kernels.LP_B:kernels.LP_B + 3] = lp.b
+            st[kernels.LP_A:kernels.LP_A + 2] = lp.a
+        if lp.s is not None:
+            st[kernels.LP_S:kernels.LP_S + 6] = [v for axis in lp.s for v in axis]
+            st[kernels.LP_PRIMED] = 1.0
+        if rest_g is not None and rest_a is not None:
+            st[kernels.REST_G:kernels.REST_G + 3] = rest_g
+            st[kernels.REST_A:kernels.REST_A + 3] = rest_a
+            st[kernels.REST_PRIMED] = 1.0
+
 
 class _Slot:
     """A scalar of CompiledAhrs' state array as an attribute (``kind``: float or bool)."""
@@ -471,13 +498,15 @@ class CompiledAhrs(Ahrs):
     _started = _Slot(kernels.STARTED, bool)
 
     def reset(self, attitude: Attitude | None = None) -> None:
+        self._new_state(self._k if "_k" in self.__dict__ else kernels.load())
+        super().reset(attitude)
+
+    def _new_state(self, k: Any) -> None:
+        assert k is not None
         self._st = np.zeros(kernels.AHRS_STATE)
         self._st[kernels.LP_DT] = -1.0
         self._prm = np.array([self.rest_s, self.tau_acc, REST_MAX_RATE, REST_NORM_TOL_G, REST_MAX_SPEED], dtype=float)
-        k = kernels.load()
-        assert k is not None
         self._k = k
-        super().reset(attitude)
 
     def advance(self, sample: ImuSample, dt: float) -> None:
         self._predicted = False

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -94,6 +94,11 @@ class Filter(ABC):
     def work(self) -> Work:
         """What the last step computed (:class:`Work`)."""
         return Work(self.name, 0, True)
+
+    def use_kernels(self, k: Any) -> None:
+        """Run the compiled kernels ``k`` (:mod:`firmware_sim.kernels`) from the next step on, the state carried
+        over, when this filter has a compiled step and does not run it yet (built while they were compiled in the
+        background); a filter without one ignores it."""
 
     def speed_aided(self) -> bool:
         """The output takes the vehicle's speed into account this cycle (the centripetal and braking acceleration

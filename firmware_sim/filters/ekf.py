@@ -288,6 +288,11 @@ class Ekf(Filter):
         self._ws = kernels.workspace(self.n)
         self.reset()
 
+    def use_kernels(self, k: Any) -> None:
+        """The compiled step from the next one on (float64; x, P and the counters are the same on both paths)."""
+        if self._k is None and self.dtype is np.float64:
+            self._k = k
+
     # --- life cycle ------------------------------------------------------------------------------------------
     def reset(self, attitude: Attitude | None = None) -> None:
         self.x = np.zeros(self.n, dtype=self.dtype)

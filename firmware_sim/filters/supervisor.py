@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import replace
+from typing import Any
 
 from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from firmware_sim.filters.ahrs import Ahrs
@@ -65,6 +66,10 @@ class Supervised(Filter):
         self.backup.reset(attitude)
         self.fallback = False
         self.reason = ""
+
+    def use_kernels(self, k: Any) -> None:
+        self.ekf.use_kernels(k)
+        self.backup.use_kernels(k)
 
     def unhealthy_reason(self, t: float, leaving: bool = False) -> str:
         """Why the EKF's angles should not be output at ``t`` ("" when they should). ``leaving``: the stricter

@@ -8,6 +8,7 @@ matrix (identity: the part resists soft iron), ``m_ned`` the Earth field.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -41,6 +42,12 @@ class Bm1422:
         #: the compiled read (:mod:`firmware_sim.kernels`, bit-identical), with an identity soft iron only
         self._k = kernels.load() if self._identity else None
         self._no_noise = np.zeros((1, 3))
+
+    def use_kernels(self, k: SimpleNamespace) -> None:
+        """From now on the compiled read (with an identity soft iron; its only state is the noise stream, shared):
+        when the kernels were compiled in the background (:func:`firmware_sim.kernels.background`)."""
+        if self._identity:
+            self._k = k
 
     def read_lsb(self, truth: Truth) -> np.ndarray:
         return np.rint(self._read_ut(truth) / UT_PER_LSB).astype(np.int16)

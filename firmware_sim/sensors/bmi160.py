@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
@@ -136,16 +137,35 @@ class Bmi160:
         self._white = NormalRows(self.rng, 6)
         self._lp_key: tuple[float, float, float] | None = None
         #: the compiled chain (:mod:`firmware_sim.kernels`) and its state array, or None: the code below
-        self._k = kernels.load()
-        if self._k is not None:
-            st = self._st = np.zeros(kernels.BMI_STATE)
-            st[kernels.B_OFF:kernels.B_OFF + 6] = self._offset6
-            st[kernels.B_DRIFTING] = float(self._drifting)
-            st[kernels.B_SIGMA:kernels.B_SIGMA + 2] = self._sigmal
-            st[kernels.B_NOISY] = float(self._noisy)
-            self._lsb_out = np.empty(6, dtype=np.int16)
-            self._no_noise = np.zeros((1, 6))
+        self._k: SimpleNamespace | None = None
         self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
+        k = kernels.load()
+        if k is not None:
+            self.use_kernels(k)
+
+    def use_kernels(self, k: SimpleNamespace) -> None:
+        """From now on the compiled chain (kernels.bmi160_read, bit-identical), its state array filled from the
+        Python chain's (offsets, drift, ranges, low-pass coefficients and state): at construction, or mid-run when
+        the kernels were compiled in the background (:func:`firmware_sim.kernels.background`)."""
+        if self._k is not None:
+            return
+        st = np.zeros(kernels.BMI_STATE)
+        st[kernels.B_OFF:kernels.B_OFF + 6] = self._offset6
+        st[kernels.B_DRIFT:kernels.B_DRIFT + 6] = self._drift_now
+        st[kernels.B_DRIFTING] = float(self._drifting)
+        st[kernels.B_FS:kernels.B_FS + 2] = self._fsl
+        st[kernels.B_SENS:kernels.B_SENS + 2] = self._sensl
+        st[kernels.B_LPA:kernels.B_LPA + 5] = self._lp_accel
+        st[kernels.B_LPG:kernels.B_LPG + 5] = self._lp_gyro
+        if self._lp_z is not None:
+            st[kernels.B_Z:kernels.B_Z + 12] = self._lp_z
+            st[kernels.B_PRIMED] = 1.0
+        st[kernels.B_SIGMA:kernels.B_SIGMA + 2] = self._sigmal
+        st[kernels.B_NOISY] = float(self._noisy)
+        self._st = st
+        self._lsb_out = np.empty(6, dtype=np.int16)
+        self._no_noise = np.zeros((1, 6))
+        self._k = k
 
     def configure(self, accel_range: int, gyro_range: int, accel_cutoff: float, gyro_cutoff: float,
                   rate_hz: float) -> None:

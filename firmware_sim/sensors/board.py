@@ -1,6 +1,8 @@
 """The chips the read-sensors task talks to: BMI160 (SPI), BM1422 magnetometer (I2C), and the GPS receiver."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from firmware_sim.samples import Readings, Truth
@@ -41,6 +43,12 @@ class SensorBoard:
         # the stream a GPS node on the bus draws with the same seed)
         board.gps = Gps(rng.spawn(1)[0], vel_sigma=gps_sigma, lean_degraded=gps_lean_degraded)
         return board
+
+    def use_kernels(self, k: SimpleNamespace) -> None:
+        """The chips' compiled models from now on (the kernels compiled in the background)."""
+        self.imu.use_kernels(k)
+        if self.mag is not None:
+            self.mag.use_kernels(k)
 
     def read(self, truth: Truth, wheels: bool = False) -> Readings:
         """One cycle's readings; ``wheels``: the scenario is a vehicle on wheels (its ECU's wheel speeds too)."""
