@@ -146,7 +146,7 @@ def main() -> int:
     for label, q in rows + [("warm node", res["warm_period"]),
                             ("numpy node beside a busy loop", res["numpy_beside_a_busy_loop_period"])]:
         if q["n"]:
-            print(f"{label:12s} period n {q['n']:5d}  p50 {q['p50_ms']:.3f}  p99 {q['p99_ms']:.3f}  max "
+            print(f"{label:30s} period n {q['n']:5d}  p50 {q['p50_ms']:.3f}  p99 {q['p99_ms']:.3f}  max "
                   f"{q['max_ms']:.1f} ms")
     for name, v in firsts.items():
         ratio = "" if name == "warm" else f"  ({res['first_frame_ratio_to_warm'][name]:.2f}x the warm start's)"
