@@ -51,6 +51,15 @@ NOT_RUN: dict[str, str] = {
     "sudo ip link set up vcan0": "root and SocketCAN, as above",
     "candump vcan0": "vcan0 and can-utils: the VM suite (tests/test_vcan.py) checks the node with candump",
     "python -m can.viewer -i socketcan -c vcan0": "vcan0, and a terminal for its curses screen",
+    "python -m can.logger -i udp_multicast -c 239.74.163.2 --bus-kwargs port=43113 hop_limit=0":
+        "the machine-wide embedded default bus; tests/test_bus_ports.py runs this line on groups of its own",
+    "python -m can.viewer -i udp_multicast -c 239.74.163.2 --bus-kwargs port=43113 hop_limit=0":
+        "a terminal for its curses screen, and the machine-wide embedded default bus",
+    "python -m can.logger -i udp_multicast -c 239.74.163.9 --bus-kwargs port=43120 hop_limit=0":
+        "a fixed group other programs on this machine may use; tests/test_bus_ports.py runs this line on groups of "
+        "its own",
+    "python -m can.viewer -i udp_multicast -c 239.74.163.9 --bus-kwargs port=43120 hop_limit=0":
+        "a terminal for its curses screen",
     "vimu pil --scenario ride --filter ekf-gps-mag --realtime --duration 60 --out pil_ride":
         "60 s of real time; tests/test_pil.py runs real-time PIL for seconds",
     "vimu calibrate mag --upload": "70 s of real time (60 s recorded, 10 s verified); tests/test_calibration.py runs "
