@@ -26,7 +26,7 @@ from typing import Callable
 import can
 import numpy as np
 
-from firmware_sim import filters
+from firmware_sim import filters, kernels
 from firmware_sim.clock import Clock
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, StoreError
@@ -210,12 +210,18 @@ class Node:
         self._wheel_bus_t: float | None = None
         self.wheel_frames = 0
         self._wheel_source = 1
+        #: what the last boot found in the store: ok, missing, corrupt, other-build (an image of another firmware
+        #: build, not loaded), none (no store); and the build that wrote the image found
         self.store_status = "none"
+        self.store_build: str | None = None
         self.store_write_failed = False
         self.active_bitrate = 0
         self.boots = 0
         #: called with the new bit rate (bit/s) when a reset makes a changed bit rate effective
         self.on_bitrate_change: Callable[[int], None] | None = None
+        #: built while the kernels are compiled in the background: the filters and sensors run their numpy code
+        #: until the first cycle after it (:meth:`_use_kernels`)
+        self._kernels_pending = kernels.deferred()
         self.attach(port)
         self.boot()
 
@@ -223,13 +229,18 @@ class Node:
     def boot(self) -> None:
         """Power-on or reset: load the non-volatile store, apply it, lock the configuration."""
         if self.store is not None:
-            result = self.store.load()
-            self.config = result.config if result.status not in ("missing", "corrupt") else self.defaults()
+            result = self.store.load(build=self.mcu.name)  # another build's image: this build's defaults
+            self.config = result.config if result.status == "ok" else self.defaults()
             self.store_status = result.status
-            (log.error if result.status == "corrupt" else log.info)("%s", result.message)
+            self.store_build = result.build
+            if result.status == "corrupt":
+                log.error("%s", result.message)
+            elif self.boots:  # at power-on `vimu run`'s start line says it (app.store_line)
+                log.info("%s", result.message)
         else:
             self.config = self.defaults()
             self.store_status = "none"
+            self.store_build = None
         self.server.lock()
         self.filter = None
         self._prev_sample_t = None
@@ -276,6 +287,20 @@ class Node:
         self._mag_field_norm = math.sqrt(sum(float(cfg.value(f"mag-field-{a}")) ** 2 for a in "ned"))
         self.config_crc = cfg.crc16()
 
+    def _use_kernels(self) -> None:
+        """The background compile is over: the sensors and the filter switch to the compiled kernels, their state
+        carried over (the same equations: the run goes on as it would have), at the start of a cycle."""
+        self._kernels_pending = False
+        k = kernels.load()
+        if k is None:  # the compile failed (said): the numpy code goes on
+            return
+        self.board.use_kernels(k)
+        if self.filter is not None:
+            self.filter.use_kernels(k)
+        took = kernels.background_seconds()
+        log.info("the filters and sensors run the compiled kernels from cycle %d on (compiled in the background in "
+                 "%.1f s)", self.scheduler.stats.cycles, took if took is not None else 0.0)
+
     @staticmethod
     def _filter_key(cfg: Config) -> tuple[int, ...]:
         """The parameters the filter is built from: a change of any restarts the filter."""
@@ -290,7 +315,7 @@ class Node:
             self.store_write_failed = True
             raise StoreError("this node runs without a non-volatile store")
         try:
-            self.store.save(self.config)
+            self.store.save(self.config, build=self.mcu.name)
         except StoreError:
             self.store_write_failed = True
             raise
@@ -584,6 +609,8 @@ class Node:
 
     # --- the three tasks -------------------------------------------------------------------------------------
     def read_sensors(self) -> None:
+        if self._kernels_pending and not kernels.deferred():
+            self._use_kernels()
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
         plan = self.faults
