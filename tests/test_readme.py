@@ -8,12 +8,12 @@ serves 0x0E5 on a bus; an estimator joins the sensor board), or, for a section w
 those that run until Ctrl-C (``vimu monitor``/``record`` without ``--duration``) get it after a while. The bus and
 the user's data directory come from the environment, as a user's shell gives them: ``CAN_INTERFACE=udp_multicast
 CAN_CHANNEL=<a group of the test's own>`` and an ``XDG_DATA_HOME`` of the section's own (each section starts from
-fresh configuration stores, as a new user would). The files a command reads that a user brings (``ride_log.csv``
-...) are made in the working directory first (``USER_FILES``). A command this test cannot run is in ``NOT_RUN`` with
-the reason; any other command, a new one too, is run."""
+fresh configuration stores, as a new user would). The files a command reads that a user brings (``phone.csv``
+...) are made in the working directory first (``USER_FILES``); the project's data beside the repository
+(``../shared/data/broad``) is linked there (a checkout without it, a worktree, leaves those commands out). A command
+this test cannot run is in ``NOT_RUN`` with the reason; any other command, a new one too, is run."""
 from __future__ import annotations
 
-import math
 import os
 import re
 import shlex
@@ -29,7 +29,6 @@ import numpy as np
 import pytest
 
 from firmware_sim.samples import Truth
-from firmware_sim.units import G0
 from test_crossprocess import REPO, _group
 
 pytestmark = pytest.mark.crossprocess
@@ -135,19 +134,6 @@ def _ride_truth(seconds: float = 20.0) -> tuple[np.ndarray, list[Truth]]:
     return t, [ride.sample(float(x)) for x in t]
 
 
-def _ride_log(path: Path) -> None:
-    """A telemetry CSV of 20 s of the ride (ideal readings, GPS at 10 Hz, the wheel speed, the reference)."""
-    from firmware_sim.scenarios.telemetry import write_telemetry
-
-    t, truth = _ride_truth()
-    accel = np.array([tr.specific_force / G0 for tr in truth])
-    gyro = np.degrees([tr.omega for tr in truth])
-    gps = [tr.velocity if k % 10 == 0 else None for k, tr in enumerate(truth)]
-    speed = np.array([float(np.linalg.norm(tr.velocity[:2])) if k % 2 == 0 else math.nan
-                      for k, tr in enumerate(truth)])
-    write_telemetry(path, t, accel, gyro, gps=gps, truth_deg=np.degrees([tr.euler for tr in truth]), speed=speed)
-
-
 def _phone_log(path: Path) -> None:
     """A phone's log of the same ride: ms, m/s^2, rad/s, its axes forward-left-up, the README's column names."""
     t, truth = _ride_truth()
@@ -159,7 +145,6 @@ def _phone_log(path: Path) -> None:
 
 
 USER_FILES: dict[str, Callable[[Path], None]] = {
-    "ride_log.csv": _ride_log,
     "phone.csv": _phone_log,
     "faults.toml": lambda p: p.write_text('[[fault]]\nkind = "gps-outage"\nstart = 5\nduration = 3\n\n[[fault]]\n'
                                           'kind = "gyro-spike"\nstart = 10\ntarget = "x"\n'),
@@ -337,7 +322,12 @@ def test_readme_section_as_written(section: Section, tmp_path: Path) -> None:
     runnable = [c for c in section.commands if c not in NOT_RUN]
     if not runnable:
         pytest.skip(f"every command of this section is in NOT_RUN: {section.commands}")
+    shared = REPO.parent / "shared"  # the project's data: the BROAD trials the README replays
+    if not shared.is_dir():
+        runnable = [c for c in runnable if "../shared/" not in c]
     shell = Terminals(tmp_path, _group())
+    if shared.is_dir():
+        (shell.work.parent / "shared").symlink_to(shared)  # ../shared from the working directory
     for name, make in USER_FILES.items():
         if any(name in c for c in runnable):
             make(shell.work / name)
