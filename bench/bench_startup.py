@@ -80,7 +80,8 @@ def start_node(group: str, store: Path, env: dict[str, str]) -> subprocess.Popen
     probe = commands(group)["vimu config get rate"]
     while time.monotonic() < deadline:
         if node.poll() is not None:
-            raise RuntimeError(f"the node exited {node.returncode}: {node.stderr.read().decode().strip()}")  # type: ignore[union-attr]
+            err = node.stderr.read().decode().strip() if node.stderr else ""
+            raise RuntimeError(f"the node exited {node.returncode}: {err}")
         if subprocess.run(probe, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
                           timeout=60).returncode == 0:
             return node

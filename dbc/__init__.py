@@ -1,21 +1,80 @@
 """The vimu CAN database: ``vimu.dbc`` is the one definition of every frame.
 
-The node, the tools and the tests all load it through :func:`load`, from a checkout or an installed wheel.
+The node, the tools and the tests all load it through :func:`load`, from a checkout or an installed wheel. The
+parse (strict) is kept in the user's cache directory (``vimu/dbc``), pickled under a name made of the DBC file's
+hash and the cantools and Python versions, so that the next process reads it in a fraction of the parse time (a
+command line starts faster); a changed DBC has another hash and is parsed afresh. A cache that cannot be read or
+written is parsed around, never an error.
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import pickle
+import sys
+import tempfile
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools.database
-from cantools.database.can import Database
+if TYPE_CHECKING:
+    from cantools.database.can import Database
 
 PATH: Path = Path(__file__).with_name("vimu.dbc")
 
 
 @lru_cache(maxsize=None)
 def load() -> Database:
-    """The parsed database (strict: overlapping or out-of-frame signals are an error), loaded once."""
-    db = cantools.database.load_file(str(PATH), database_format="dbc", strict=True)
+    """The parsed database (strict: overlapping or out-of-frame signals are an error), loaded once per process;
+    cantools is imported here, so that importing this package (and firmware_sim.frames) costs nothing until a
+    frame is needed."""
+    return load_file(PATH, cache_dir())
+
+
+def cache_dir() -> Path:
+    """Where the parses are kept: the user's cache directory, vimu/dbc."""
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("vimu", appauthor=False)) / "dbc"
+
+
+def load_file(path: Path, cache: Path | None = None) -> Database:
+    """The DBC at ``path`` parsed strictly, through the pickled parse in ``cache`` when there is one for this
+    very file content (and cantools and Python versions); else parsed and kept there. ``cache=None``: parsed."""
+    import cantools
+    import cantools.database
+    from cantools.database.can import Database
+
+    data = path.read_bytes()
+    entry = None
+    if cache is not None:
+        version = f"cantools{cantools.__version__}-py{sys.version_info[0]}.{sys.version_info[1]}"
+        entry = cache / f"{path.stem}-{hashlib.sha256(data).hexdigest()[:24]}-{version}.pickle"
+        try:
+            db = pickle.loads(entry.read_bytes())
+            if isinstance(db, Database):
+                return db
+        except Exception:  # none yet, or one cut short or of another make: parse, and write it anew
+            pass
+    db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
     assert isinstance(db, Database)
+    if entry is not None:
+        _write(entry, pickle.dumps(db, protocol=pickle.HIGHEST_PROTOCOL))
     return db
+
+
+def _write(entry: Path, blob: bytes) -> None:
+    """``blob`` to ``entry`` atomically (a temporary file beside it, renamed over it: a reader sees all or
+    nothing); a cache directory that cannot be written is left alone."""
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=entry.parent, prefix=entry.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(blob)
+            os.replace(tmp, entry)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+    except OSError:
+        pass

@@ -4,19 +4,21 @@ from __future__ import annotations
 import binascii
 import json
 import math
+import struct
 from dataclasses import dataclass, field
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from firmware_sim import params
 from firmware_sim.errors import ConfigError
 from firmware_sim.params import PARAMS, TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES, ParamError
 
+if TYPE_CHECKING:
+    import numpy as np
+
 
 def _f32(value: float) -> float:
-    """Round to the nearest float32, as the coefficient travels in the TcValue signal."""
-    return float(np.float32(value))
+    """Round to the nearest float32, as the coefficient travels in the TcValue signal (finite, in range)."""
+    return float(struct.unpack("<f", struct.pack("<f", value))[0])
 
 
 def _zero_tc() -> dict[str, list[list[list[float]]]]:
@@ -103,6 +105,8 @@ class Config:
 
     def tc_polynomials(self, quantity: str, range_value: int) -> np.ndarray:
         """(3, 4) array of [A, B, C, D] per axis for the active range."""
+        import numpy as np  # the node's, not the command line's: `vimu config` reads a Config without numpy
+
         r = TC_RANGES[quantity].index(range_value)
         return np.array(self.tempcomp[quantity][r], dtype=float)
 

@@ -9,12 +9,15 @@ frame moves by the same offset; ``IMU_Config`` (0x0E5, reserved by the datasheet
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping
+from functools import lru_cache
+from typing import TYPE_CHECKING, Any, Mapping
 
 import can
-from cantools.database.can import Database, Message
 
 import dbc
+
+if TYPE_CHECKING:
+    from cantools.database.can import Database, Message
 
 DBC_BASE_ID = 0x100
 CONFIG_ID = 0x0E5
@@ -28,9 +31,14 @@ FAULT_NAME = "SIM_Fault"
 FIXED_NAMES = ("IMU_Config", "SIM_Pins", FAULT_NAME) + PIL_INPUT_NAMES + PIL_OUTPUT_NAMES
 #: the ECU's wheel-speed frame the node listens to, at the DBC's ID by default (parameter wheel-id moves it)
 WHEEL_SPEED_NAME = "ECU_WheelSpeed"
-WHEEL_SPEED_ID: int = dbc.load().get_message_by_name(WHEEL_SPEED_NAME).frame_id
 #: the IDs from here up (SIM_Pins 0x7F0, the PIL frames 0x7F1-0x7FC) never move; the output block stays below
 RESERVED_TOP_ID = 0x7F0
+
+
+@lru_cache(maxsize=None)
+def wheel_speed_id() -> int:
+    """The DBC's ID of the wheel-speed frame (read on first use: importing this module parses no DBC)."""
+    return int(dbc.load().get_message_by_name(WHEEL_SPEED_NAME).frame_id)
 
 
 def resolution_digits(scale: float) -> int:
@@ -61,7 +69,7 @@ class Frames:
     """The DBC at a given base ID: encode by message name, decode any received frame."""
 
     def __init__(self, base_id: int = DBC_BASE_ID, database: Database | None = None,
-                 wheel_id: int = WHEEL_SPEED_ID) -> None:
+                 wheel_id: int | None = None) -> None:
         self.db = database if database is not None else dbc.load()
         self._msgs: dict[str, Message] = {m.name: m for m in self.db.messages}
         # the decimals of each scaled integer signal, for rounding decoded values (floats are left as they are)
@@ -80,7 +88,7 @@ class Frames:
             for m in self.db.messages
         }
         self.base_id = DBC_BASE_ID
-        self.wheel_id = int(wheel_id)
+        self.wheel_id = int(wheel_id) if wheel_id is not None else wheel_speed_id()
         self.set_base(base_id)
 
     # --- IDs -----------------------------------------------------------------------------------------------

@@ -16,8 +16,8 @@ from cantools.database.can import Signal
 
 import dbc
 from firmware_sim.errors import ConfigError
-from firmware_sim.frames import (CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, WHEEL_SPEED_ID,
-                                  resolution_digits)
+from firmware_sim.frames import (CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID,
+                                  resolution_digits, wheel_speed_id)
 
 CONFIG_MESSAGE = "IMU_Config"
 #: the parameters that are CAN IDs (written and read as 0x...)
@@ -226,7 +226,7 @@ PARAMS: tuple[Param, ...] = (
     Param("ekf-mag-noise", "EkfMagNoise", 0.3, doc="EKF R: magnetometer noise per axis"),
     Param("ekf-bias", "EkfBiasStates", 3, doc="EKF bias states beyond the thesis"),
     Param("lag-comp", "LagCompensation", 1, doc="advance the angles by the sensor low-pass group delay"),
-    Param("wheel-id", "WheelSpeedId", WHEEL_SPEED_ID, doc="CAN ID of the ECU's wheel-speed frame the node listens to",
+    Param("wheel-id", "WheelSpeedId", wheel_speed_id(), doc="CAN ID of the ECU's wheel-speed frame the node listens to",
           check=_check_wheel_id),
     Param("wheel-source", "WheelSpeedSource", 1,
           doc="which wheel speed of that frame the filters take: off, front, rear"),

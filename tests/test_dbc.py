@@ -4,6 +4,8 @@ from __future__ import annotations
 import subprocess
 import sys
 import warnings
+from pathlib import Path
+from typing import Any
 
 import cantools
 import pytest
@@ -97,3 +99,53 @@ def test_values_saturate_at_the_int16_range() -> None:
     f = Frames()
     d = f.message("IMU_Accel").decode(f.encode_data("IMU_Accel", {"AccelX": 99.0, "AccelY": -99.0, "AccelZ": 0}))
     assert d["AccelX"] == pytest.approx(32.767) and d["AccelY"] == pytest.approx(-32.768)
+
+
+# --- the parse kept in the user's cache (a command line starts faster) ------------------------------------------
+def _parse_forbidden(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("parsed although the cache holds this DBC")
+
+    monkeypatch.setattr(cantools.database, "load_file", refuse)
+
+
+def test_a_cached_parse_is_the_parse_and_no_parse_again(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    parsed = dbc.load_file(dbc.PATH, tmp_path)
+    assert len(list(tmp_path.iterdir())) == 1
+    _parse_forbidden(monkeypatch)
+    cached = dbc.load_file(dbc.PATH, tmp_path)
+    assert cached is not parsed and cached.as_dbc_string() == parsed.as_dbc_string()
+    for msg in parsed.messages:  # the codecs too: every frame decodes the same (or fails the same way)
+        for data in (bytes(msg.length), bytes(range(1, msg.length + 1))):
+            assert _decoded(cached.get_message_by_name(msg.name), data) == _decoded(msg, data), msg.name
+
+
+def _decoded(msg: Any, data: bytes) -> object:
+    try:
+        return msg.decode(data, decode_choices=False)
+    except Exception as exc:
+        return repr(exc)
+
+
+def test_a_changed_dbc_is_parsed_afresh(tmp_path: Path) -> None:
+    copy = tmp_path / "vimu.dbc"
+    copy.write_bytes(dbc.PATH.read_bytes())
+    cache = tmp_path / "cache"
+    assert dbc.load_file(copy, cache).get_message_by_name("IMU_Gyro").get_signal_by_name("Temperature").unit == "degC"
+    copy.write_text(copy.read_text(encoding="cp1252").replace('"degC"', '"K"'), encoding="cp1252")
+    assert dbc.load_file(copy, cache).get_message_by_name("IMU_Gyro").get_signal_by_name("Temperature").unit == "K"
+    assert len(list(cache.iterdir())) == 2
+
+
+def test_a_bad_or_unwritable_cache_is_parsed_around(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    expected = dbc.load_file(dbc.PATH).as_dbc_string()
+    dbc.load_file(dbc.PATH, tmp_path)
+    (entry,) = tmp_path.iterdir()
+    entry.write_bytes(entry.read_bytes()[:1000])  # cut short
+    assert dbc.load_file(dbc.PATH, tmp_path).as_dbc_string() == expected
+    _parse_forbidden(monkeypatch)  # and written anew
+    assert dbc.load_file(dbc.PATH, tmp_path).as_dbc_string() == expected
+    monkeypatch.undo()
+    blocked = tmp_path / "file"
+    blocked.write_text("")  # a cache directory that is a file: no cache, no error
+    assert dbc.load_file(dbc.PATH, blocked / "dbc").as_dbc_string() == expected

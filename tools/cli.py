@@ -1,32 +1,71 @@
-"""``vimu``: the entry point and the subcommand table."""
+"""``vimu``: the entry point and the subcommand table.
+
+Only the subcommand that runs is imported (``vimu send ...`` loads tools.send and what it needs, ``vimu --help``
+and ``vimu --version`` no subcommand): the others are listed by their help line from :data:`SUBCOMMANDS`.
+"""
 from __future__ import annotations
 
 import argparse
+import importlib
 import signal
 import sys
 import traceback
-from typing import Any, Sequence
+from typing import Any, Collection, Sequence
 
 from firmware_sim import __version__, argtypes
-from tools import (calibrate, config, decode, gps, hil, mcu, monitor, observability, pil, plot, record, replay, rig, run,
-                   send, simulate, telemetry)
 
-SUBCOMMANDS = (run, config, simulate, pil, hil, rig, gps, calibrate, observability, mcu, monitor, send, record, replay,
-               decode, plot, telemetry)
+#: name -> (module, the help line ``vimu --help`` lists), in the order it lists them. The module's register()
+#: adds the full parser; tests/test_cli_lazy.py checks that both give the same help line.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("tools.run", "run the virtual IMU node"),
+    "config": ("tools.config", "read and write the node's configuration on 0x0E5"),
+    "simulate": ("tools.simulate", "run the firmware's sensor and filter code in virtual time (SIL)"),
+    "pil": ("tools.pil", "processor in the loop: stream a source to the node, compare with the model"),
+    "hil": ("tools.hil", "hardware in the loop: rig, GPS and IMU nodes on the bus, recorded and reported"),
+    "rig": ("tools.rig", "the HIL stepper rig on the bus (RIG_State at 100 Hz, RIG_Command)"),
+    "gps": ("tools.gps", "the HIL GPS node on the bus (GPS_Velocity at 10 Hz from the rig's motion)"),
+    "calibrate": ("tools.calibrate", "fit the temperature compensation or the magnetometer offsets, and upload"),
+    "observability": ("tools.observability", "observability of a sensor setup along a scenario"),
+    "mcu": ("tools.mcu", "the emulated processors and their predicted cycle times"),
+    "monitor": ("tools.monitor", "live receive list: one row per ID, cycle times, decoded signals, bus load"),
+    "send": ("tools.send", "send a frame (cansend syntax) or a DBC message by name, once or cyclically"),
+    "record": ("tools.record", "record the bus to a .trc/.asc/.blf/.log/.csv file (python-can writers)"),
+    "replay": ("tools.replay", "replay a log file on the bus with its original timing"),
+    "decode": ("tools.decode", "decode a log file through the DBC (text, or signals over time as CSV)"),
+    "plot": ("tools.plot", "plot signals of a log file over time (matplotlib)"),
+    "telemetry": ("tools.telemetry", "telemetry files: import any IMU log as vimu telemetry"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(load: Collection[str] | None = None) -> argparse.ArgumentParser:
+    """The ``vimu`` parser with the full parsers of the subcommands in ``load`` (every one when None); the
+    others are listed by name and help line, nothing of them imported."""
     parser = argtypes.ArgumentParser(prog="vimu", description="Virtual IMU node and its CAN tools.")
     parser.add_argument("--version", action="version", version=f"vimu {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in SUBCOMMANDS:
-        module.register(sub)
+    for name, (module, help_line) in SUBCOMMANDS.items():
+        if load is None or name in load:
+            importlib.import_module(module).register(sub)
+        else:
+            sub.add_parser(name, help=help_line)
     return parser
 
 
+def command_in(argv: Sequence[str]) -> str | None:
+    """The subcommand ``argv`` names: its first word that is no option (vimu's own options take no value)."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = command_in(argv)
+    parser = build_parser([command] if command in SUBCOMMANDS else ())
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # bad options (one line, 2), --help, --version: the code, also when called in-process

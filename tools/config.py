@@ -28,8 +28,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from firmware_sim import argtypes, params
 from firmware_sim.config import valid_key
 from firmware_sim.protocol import UNLOCK_KEY
@@ -136,6 +134,8 @@ def read_tempcomp(path: Path) -> list[TcRow]:
 def f32(value: float) -> float:
     """A float32 from the bus in its shortest form (0.1, not 0.10000000149011612): the same float32 when written
     back, and what a person reads."""
+    import numpy as np  # only the export needs it: `vimu config get/set` start without numpy
+
     return float(str(np.float32(value)))
 
 

@@ -28,16 +28,18 @@ import argparse
 import difflib
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
-from cantools.database.can import Message as DbcMessage
 
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, format_frame, parse_frame
 from tools.common import int_auto, open_bus_or_report
+
+if TYPE_CHECKING:
+    from cantools.database.can import Message as DbcMessage
 
 
 def register(sub: argparse._SubParsersAction) -> None:
