@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import pickle
 import sys
 import tempfile
 from functools import lru_cache
@@ -26,8 +25,8 @@ PATH: Path = Path(__file__).with_name("vimu.dbc")
 @lru_cache(maxsize=None)
 def load() -> Database:
     """The parsed database (strict: overlapping or out-of-frame signals are an error), loaded once per process;
-    cantools is imported here, so that importing this package (and firmware_sim.frames) costs nothing until a
-    frame is needed."""
+    cantools is imported on the first call, so that importing this package (and firmware_sim.frames) costs
+    nothing until a frame is needed."""
     return load_file(PATH, cache_dir())
 
 
@@ -35,12 +34,14 @@ def cache_dir() -> Path:
     """Where the parses are kept: the user's cache directory, vimu/dbc."""
     import platformdirs
 
-    return Path(platformdirs.user_cache_dir("vimu", appauthor=False)) / "dbc"
+    return Path(platformdirs.user_cache_dir("vimu")) / "dbc"  # beside the kernels' (firmware_sim.kernels)
 
 
 def load_file(path: Path, cache: Path | None = None) -> Database:
     """The DBC at ``path`` parsed strictly, through the pickled parse in ``cache`` when there is one for this
     very file content (and cantools and Python versions); else parsed and kept there. ``cache=None``: parsed."""
+    import pickle
+
     import cantools
     import cantools.database
     from cantools.database.can import Database

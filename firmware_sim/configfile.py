@@ -11,7 +11,6 @@ A file is checked completely before anything is applied: a bad one is a ConfigEr
 """
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +49,8 @@ def _table(value: Any, key: str, path: Path) -> dict[str, Any]:
 def read_export(path: Path) -> tuple[dict[str, int], list[TcRow], dict[tuple[str, str], float]]:
     """An export file -> raw parameter values, coefficient rows and zero offsets; raises ConfigError naming what is
     wrong."""
+    import tomllib  # only an import reads TOML: the other `vimu config` operations start without it
+
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:

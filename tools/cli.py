@@ -37,9 +37,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser(load: Collection[str] | None = None) -> argparse.ArgumentParser:
+def build_parser(load: Collection[str] | None = None, list_others: bool = True) -> argparse.ArgumentParser:
     """The ``vimu`` parser with the full parsers of the subcommands in ``load`` (every one when None); the
-    others are listed by name and help line, nothing of them imported."""
+    others listed by name and help line, nothing of them imported, or left out without ``list_others`` (a
+    command line that names its subcommand never shows the list)."""
     parser = argtypes.ArgumentParser(prog="vimu", description="Virtual IMU node and its CAN tools.")
     parser.add_argument("--version", action="version", version=f"vimu {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -47,13 +48,14 @@ def build_parser(load: Collection[str] | None = None) -> argparse.ArgumentParser
     for name, (module, help_line) in SUBCOMMANDS.items():
         if load is None or name in load:
             importlib.import_module(module).register(sub)
-        else:
+        elif list_others:
             sub.add_parser(name, help=help_line)
     return parser
 
 
 def command_in(argv: Sequence[str]) -> str | None:
-    """The subcommand ``argv`` names: its first word that is no option (vimu's own options take no value)."""
+    """The subcommand ``argv`` names: its first word that is no option (vimu's own options take no value);
+    None before a ``--`` (argparse takes that for the subcommand: an error that lists them all)."""
     for word in argv:
         if word == "--":
             return None
@@ -65,7 +67,8 @@ def command_in(argv: Sequence[str]) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = command_in(argv)
-    parser = build_parser([command] if command in SUBCOMMANDS else ())
+    known = command in SUBCOMMANDS
+    parser = build_parser([command] if known else (), list_others=not known)  # else argparse lists them all
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # bad options (one line, 2), --help, --version: the code, also when called in-process
