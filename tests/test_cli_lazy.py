@@ -61,7 +61,7 @@ def test_send_by_name_loads_the_dbc_it_needs() -> None:
 
 def test_config_get_imports_config_without_numpy() -> None:
     rc, modules = _modules_after("config", *_virtual(), "--timeout", "0.05", "get", "rate")
-    assert rc == 1  # no node on this bus: no answer
+    assert rc == 3  # no node on this bus: no answer (exit 3, as in every tool)
     assert modules & SUBCOMMAND_MODULES == {"tools.config"}
     assert not modules & {"numpy", "numba", "firmware_sim.node", "firmware_sim.filters"}
 

@@ -174,7 +174,7 @@ def test_vimu_config_cli(node: NodeProcess) -> None:
 
 def test_no_node_is_a_clear_timeout(group: str) -> None:
     r = _vimu(group, "--timeout", "0.3", "get", "rate")
-    assert r.returncode == 1
+    assert r.returncode == 3  # no node answered, as in every tool
     assert "no response to OutputRate on 0x0E5 within 0.3 s" in r.stderr
 
 

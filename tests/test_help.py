@@ -48,7 +48,7 @@ def _help_of(parser: argparse.ArgumentParser, action: argparse.Action) -> str:
 
 def test_the_walk_finds_every_subcommand() -> None:
     commands = {path.split()[1] for path in PARSERS if path != "vimu"}
-    assert commands == {m.__name__.rsplit(".", 1)[1] for m in cli.SUBCOMMANDS}
+    assert commands == set(cli.SUBCOMMANDS)
     assert "vimu config tempcomp get" in PARSERS and "vimu calibrate temp" in PARSERS
 
 

@@ -780,9 +780,9 @@ def test_a_bad_configuration_file_is_one_line_and_exit_2(blob: bytes, tool: str)
         path.write_bytes(blob)
         channel = f"props-{os.getpid()}"
         if tool == "import":
-            # no node on this bus: a valid file is sent and not answered (exit 1)
+            # no node on this bus: a valid file is sent and not answered (exit 3)
             rc, lines = _cli(["config", "import", str(path), "-i", "virtual", "-c", channel, "--timeout", "0.01"])
-            _one_line_error(rc, lines, path, ok=(1,))
+            _one_line_error(rc, lines, path, ok=(3,))
         else:
             rc, lines = _cli(["run", "-i", "virtual", "-c", channel, "--config", str(path), "--virtual-time",
                               "--duration", "0.03", "--config-store", str(Path(tmp) / "ee.json"), "--quiet"])
@@ -795,7 +795,7 @@ def test_the_valid_configuration_file_is_accepted(tool: str, tmp_path: Path) -> 
     path.write_bytes(VALID_TOML)
     if tool == "import":
         rc, lines = _cli(["config", "import", str(path), "-i", "virtual", "-c", "props-valid", "--timeout", "0.01"])
-        assert rc == 1 and "no response" in lines[-1], lines  # checked, sent, and no node to answer
+        assert rc == 3 and "no response" in lines[-1], lines  # checked, sent, and no node to answer
     else:
         rc, lines = _cli(["run", "-i", "virtual", "-c", "props-valid", "--config", str(path), "--virtual-time",
                           "--duration", "0.03", "--config-store", str(tmp_path / "ee.json"), "--quiet"])
