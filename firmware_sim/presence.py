@@ -260,7 +260,8 @@ def hint(result: Probe, interface: str, channel: object = None) -> str:
         estimator = ("as the estimator (--role estimator --sensor-base-id <that node's base>, which does not serve "
                      f"0x{CONFIG_ID:03X})")
         why = f"0x{CONFIG_ID:03X} is one node's per bus"
-    return f"{why}: run this one on a bus of its own ({other_bus(interface, channel)}), {estimator}, or --allow-duplicate"
+    return (f"{why}: run this one on a bus of its own ({other_bus(interface, channel)}), {estimator}, or "
+            f"--allow-duplicate")
 
 
 def at_start(prog: str, bus: can.BusABC, node: Starting, interface: str, allow_duplicate: bool = False,

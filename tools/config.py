@@ -287,7 +287,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         return {"op": op, "uT": vals}, "mag-offset = " + ", ".join(f"{v:g}" for v in vals) + " uT"
     if op == "tempcomp" and args.tc_op == "load":
         n = _write_tempcomp(client, prepared)
-        return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {counted(n, 'coefficient')} written (save to keep them)"
+        return ({"op": "tempcomp load", "coefficients": n},
+                f"tempcomp: {counted(n, 'coefficient')} written (save to keep them)")
     if op == "tempcomp" and args.tc_op == "get":
         q, r, a, c = prepared
         value = f32(client.tc_get(q, r, a, c))

@@ -70,7 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds of motion per run (default: until the rig's profile is done)")
     p.add_argument("--settle", type=argtypes.positive_seconds, default=analysis.SETTLE_S, metavar="S",
-                   help=f"seconds at rest before the rig starts, and skipped in the report (default {analysis.SETTLE_S:g} s)")
+                   help=f"seconds at rest before the rig starts, and skipped in the report (default "
+                        f"{analysis.SETTLE_S:g} s)")
     add_out_argument(p, "DIR", f"recordings, logs, report and plot (default ./{DEFAULT_OUT}; with --analyze: beside "
                                f"the first recording, named after it)", type=Path)
     p.add_argument("--json", action="store_true", help="the reports as JSON on stdout")

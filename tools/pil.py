@@ -4,12 +4,12 @@
     vimu pil --scenario sine --filter ekf-gps               # lockstep: one cycle per step, as fast as it goes
     vimu pil --scenario ride --filter ekf-gps-mag --realtime --duration 60 --out pil_ride
 
-Sets the node's filter (``--filter``; without it the node keeps its own) and its PIL mode over 0x0E5, streams the source's sensor readings as PIL frames (the
-registers the board's drivers read), collects the node's float32 states, and runs the reference beside it (the same
-firmware code offline, float64, on exactly those frames). Reports per angle the max and RMS deviation node vs
-reference, the steps sent / answered / lost / late, the node's filter-task time per step, and the accuracy against
-the truth where the source has it; ``--out DIR`` writes pil.csv (per step), pil.png (node and reference overlaid,
-and their difference) and pil.json. The node is left in normal mode.
+Sets the node's filter (``--filter``; without it the node keeps its own) and its PIL mode over 0x0E5, streams the
+source's sensor readings as PIL frames (the registers the board's drivers read), collects the node's float32 states,
+and runs the reference beside it (the same firmware code offline, float64, on exactly those frames). Reports per
+angle the max and RMS deviation node vs reference, the steps sent / answered / lost / late, the node's filter-task
+time per step, and the accuracy against the truth where the source has it; ``--out DIR`` writes pil.csv (per step),
+pil.png (node and reference overlaid, and their difference) and pil.json. The node is left in normal mode.
 
 Exit codes: 0 within ``--tolerance``; 1 the deviation exceeds it; 2 bad input or no bus; 3 no node answering
 (within ``--timeout``); 130 Ctrl-C, 143 SIGTERM (stopped with one line and no verdict, the node back in normal mode).
@@ -180,8 +180,8 @@ def main(args: argparse.Namespace) -> int:
         how, code = interruption(exc)
         node = {True: "the node is back in normal mode", False: "the node did not confirm its return to normal "
                 "mode (vimu config set mode normal)", None: "no node had answered"}[session.restored]
-        print(f"vimu pil: interrupted ({how}) after {answered[0]} of {session.planned or steps} steps answered: no verdict; {node}",
-              file=sys.stderr, flush=True)
+        print(f"vimu pil: interrupted ({how}) after {answered[0]} of {session.planned or steps} steps answered: no "
+              f"verdict; {node}", file=sys.stderr, flush=True)
         return code
     finally:
         if bar is not None:
@@ -206,8 +206,8 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"PIL {args.pacing}, {session.filter_name} on {name}: {result.sent} steps sent, {result.answered} answered, "
-              f"{result.lost} lost, {result.late} inputs late; {result.steps_per_s:,.0f} steps/s")
+        print(f"PIL {args.pacing}, {session.filter_name} on {name}: {result.sent} steps sent, {result.answered} "
+              f"answered, {result.lost} lost, {result.late} inputs late; {result.steps_per_s:,.0f} steps/s")
         print("node vs model (deg): " + "; ".join(f"{k} max {_fig(v['max']):g} RMS {_fig(v['rms']):g}"
                                                   for k, v in dev.items()))
         acc = result.accuracy()

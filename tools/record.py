@@ -56,8 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id-filter", metavar="IDS", help=f"record only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--max-bytes", type=argtypes.count(0), default=0, metavar="N",
                    help="rotate when FILE has about N bytes (.asc .blf .csv .log .txt): FILE keeps the newest part, "
-                        "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first); default 0: one "
-                        "file")
+                        "the full ones are renamed NAME_<YYYY-MM-DDTHHMMSS>_#000.EXT, #001, ... (oldest first); "
+                        "default 0: one file")
     p.set_defaults(func=main)
 
 

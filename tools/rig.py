@@ -43,7 +43,8 @@ def add_profile_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", action="append", default=[], metavar="FILE",
                    help="a step list: rows of angle_deg rate_dps dwell_s (repeatable: profiles 0, 1, ...)")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the sweeps' rates, >= 0")
-    p.add_argument("--amplitude", type=float, default=45.0, metavar="DEG", help="the sweeps' amplitude (default 45 deg)")
+    p.add_argument("--amplitude", type=float, default=45.0, metavar="DEG",
+                   help="the sweeps' amplitude (default 45 deg)")
     p.add_argument("--sweeps", type=argtypes.count(1), default=3, metavar="N", help="how many sweeps (default 3)")
     p.add_argument("--rate", type=float, default=None, metavar="DPS",
                    help="the sweeps' rate (default: 20-30 deg/s drawn from the seed)")
