@@ -333,9 +333,9 @@ def test_upload_nack_is_exit_1_in_words() -> None:
 
 
 @pytest.mark.parametrize("kind,command", [("temp", "Unlock"), ("mag", "MagOffsetX")])
-def test_upload_without_a_node_is_exit_1(kind: str, command: str) -> None:
+def test_upload_without_a_node_is_exit_3(kind: str, command: str) -> None:
     code, out, err = run_cli(kind, "--upload", "--timeout", "0.2", "-i", "virtual", "-c", f"empty-{uuid.uuid4().hex}")
-    assert code == 1
+    assert code == 3  # no node, as in every tool (1: the node refused, a fit not uploaded)
     assert f"no response to {command}" in err
 
 
@@ -350,7 +350,10 @@ def test_upload_without_a_node_is_exit_1(kind: str, command: str) -> None:
 def test_bad_input_is_exit_2_one_line(argv: tuple[str, ...], message: str) -> None:
     code, out, err = run_cli(*argv)
     assert code == 2 and out == ""
-    assert err.count("\n") == 1 and message in err and err.startswith("vimu calibrate: error:")
+    # an option's value refused by the parser of its kind (vimu calibrate mag: error: argument ...), the rest by the
+    # command
+    assert err.count("\n") == 1 and message in err and err.startswith(("vimu calibrate: error:",
+                                                                      f"vimu calibrate {argv[0]}: error:"))
 
 
 def test_telemetry_csv(tmp_path: Path) -> None:

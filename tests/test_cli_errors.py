@@ -67,13 +67,17 @@ def test_bad_options_are_one_line_naming_the_option(argv: list[str], option: str
                "config": [] if "--timeout" in rest else ["--timeout", "0.2"],
                "monitor": [] if "--duration" in rest else ["--duration", "0.3"],
                "send": ["--count", "3"], "calibrate": ["--duration", "0.5"]}
-    if prog in ("run", "config", "monitor", "record", "replay", "send", "calibrate"):
+    if prog == "calibrate":  # after its kind: --duration is mag's
+        rest = rest[:1] + _virtual() + bounded[prog] + rest[1:]
+    elif prog in ("run", "config", "monitor", "record", "replay", "send"):
         rest = _virtual() + bounded.get(prog, []) + rest
     argv = [prog, *rest]
     assert cli.main(argv) == 2
     io = capsys.readouterr()
     lines = io.err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"vimu {argv[0]}: error: argument ") and option in lines[0], lines
+    # the parser that refused it names itself: vimu run, vimu calibrate mag (its subcommand's options)
+    prog = f"vimu {argv[0]} {argv[1]}" if argv[0] == "calibrate" else f"vimu {argv[0]}"
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: argument ") and option in lines[0], lines
     assert "usage:" not in io.err and "  " not in lines[0] and io.out == ""
 
 
@@ -169,3 +173,20 @@ def test_simulate_batch_writes_its_csv_and_plot(tmp_path: Path, capsys: pytest.C
     assert cli.main(["simulate", "--batch", "6", "--duration", "8", "--scenario", "ride", "--filter", "ekf-gps",
                      "--out", str(tmp_path / "no" / "b.csv")]) == 2
     assert "no directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [
+    ["config", "get", "rate"],
+    ["config", "export", "{tmp}/n.toml"],
+    ["calibrate", "mag", "--upload"],  # temp: test_calibration (its fit comes first, 10 s)
+    ["pil", "--scenario", "sine", "--duration", "1"],
+], ids=lambda a: " ".join(a[:2]))
+def test_no_node_is_the_same_exit_code_in_every_tool(argv: list[str], tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: no node answering was exit 1 in config and calibrate and 2 in pil (where 1 is "deviation too large");
+    now 3 everywhere, after one line saying so."""
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv] + _virtual() + ["--timeout", "0.2"]
+    assert cli.main(argv) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "error" in err[-1] and ("no response" in err[-1] or "no node answers" in err[-1]), err
+    assert not list(tmp_path.iterdir())

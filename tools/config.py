@@ -15,8 +15,8 @@
                                              one TOML file
     vimu config import FILE.toml [--save]    the vendor tool's configuration-file workflow
 
-Exit codes: 0 done; 1 the node answered NACK (printed in words) or did not answer; 2 bad input (checked before
-anything is sent) or no bus.
+Exit codes: 0 done; 1 the node answered NACK (printed in words); 2 bad input (checked before anything is sent) or
+no bus; 3 no node answered (within --timeout).
 """
 from __future__ import annotations
 
@@ -35,11 +35,11 @@ from firmware_sim.config import Config, valid_key
 from firmware_sim.protocol import UNLOCK_KEY
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
-from firmware_sim.errors import ConfigError, NackError, ProtocolError
+from firmware_sim.errors import ConfigError, NackError, ProtocolError, ResponseTimeoutError
 from firmware_sim.store import write_atomically
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from tools.common import open_bus_or_report
+from tools.common import NO_NODE, open_bus_or_report
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
@@ -47,7 +47,7 @@ WRITES = ("save", "defaults", "zero")
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="read and write the node's configuration on 0x0E5", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       formatter_class=argtypes.RawDescriptionHelpFormatter,
                        epilog="parameters: " + ", ".join(f"{q.name} ({q.describe_range()})" for q in params.PARAMS))
     add_bus_arguments(p)
     p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
@@ -69,26 +69,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("name", metavar="NAME", help="a parameter (vimu config list shows them)")
     s.add_argument("value", help="value in human units: 8g, 250, 500k, 0x200, 20.25, cf")
     m = ops.add_parser("mag-offset", help="write the magnetometer hard-iron offsets (uT)")
-    m.add_argument("x")
-    m.add_argument("y")
-    m.add_argument("z")
+    for axis in "xyz":
+        m.add_argument(axis, metavar=axis.upper(), help=f"mag-offset-{axis}, uT (e.g. -60.5)")
     tc = ops.add_parser("tempcomp", help="temperature compensation coefficients (eq. 3.15): load, list, get")
     tc_ops = tc.add_subparsers(dest="tc_op", required=True, metavar="ACTION")
     tc_load = tc_ops.add_parser("load", help="write coefficients from a file (vimu calibrate temp --json, or CSV)")
-    tc_load.add_argument("file", type=Path)
+    tc_load.add_argument("file", type=Path, metavar="FILE",
+                         help="the JSON of vimu calibrate temp --json, or a CSV quantity,range,axis,coef,value")
     tc_list = tc_ops.add_parser("list", help="read the coefficients of the active ranges")
     tc_list.add_argument("--all", action="store_true", help="every range, not only the active ones")
     tc_get = tc_ops.add_parser("get", help="read one coefficient")
-    tc_get.add_argument("quantity", choices=TC_QUANTITIES)
+    tc_get.add_argument("quantity", choices=TC_QUANTITIES, help="accel or gyro")
     tc_get.add_argument("range", help="the range: 2, 4, 8, 16 (g) or 125 ... 2000 (deg/s)")
-    tc_get.add_argument("axis", choices=TC_AXES)
-    tc_get.add_argument("coef", choices=TC_COEFS)
+    tc_get.add_argument("axis", choices=TC_AXES, help="x, y or z")
+    tc_get.add_argument("coef", choices=TC_COEFS, help="the coefficient of eq. 3.15: A, B, C or D")
     e = ops.add_parser("export", help="read every parameter and coefficient into a TOML file")
-    e.add_argument("file", type=Path)
+    e.add_argument("file", type=Path, metavar="FILE.toml", help="the TOML file to write (replaced atomically)")
     k = ops.add_parser("set-key", help="a new unlock key: unlock with --key, SetKey, Save (written only unlocked)")
     k.add_argument("new_key", type=_key, metavar="NEW", help="the new key, 32 bits (0x12345678), not 0 or 0xFFFFFFFF")
     i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
-    i.add_argument("file", type=Path)
+    i.add_argument("file", type=Path, metavar="FILE.toml", help="a file vimu config export wrote")
     i.add_argument("--save", action="store_true", help="save to non-volatile memory afterwards")
     # the options may come after the operation too, as people type them: vimu config get rate -c vcan1 --json
     leaves = [sp for name, sp in ops.choices.items() if name != "tempcomp"] + list(tc_ops.choices.values())
@@ -171,6 +171,11 @@ def _build_name(revision: int) -> dict[str, str]:
 
 
 # --- the command ---------------------------------------------------------------------------------------------------
+def counted(n: int, noun: str) -> str:
+    """``1 parameter``, ``2 parameters``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def parameter(name: str) -> params.Param:
     """The parameter called ``name``; an unknown name is a ConfigError with the closest names."""
     p = params.BY_NAME.get(name)
@@ -200,6 +205,9 @@ def _prepare(args: argparse.Namespace) -> Any:
         directory = args.file.resolve().parent
         if args.file.is_dir():
             raise ConfigError(f"cannot write {args.file}: it is a directory")
+        if args.file.suffix.lower() != ".toml":
+            raise ConfigError(f"cannot write {args.file}: an export is a TOML file (what vimu config import and "
+                              f"vimu run --config read); name it {args.file.with_suffix('.toml').name}")
         if not directory.is_dir():
             raise ConfigError(f"cannot write {args.file}: no directory {args.file.parent}")
         if not os.access(directory, os.W_OK):
@@ -227,7 +235,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     except ProtocolError as exc:
         print(f"vimu config: error: {exc}", file=sys.stderr)
-        return 1
+        return NO_NODE if isinstance(exc, ResponseTimeoutError) else 1
     finally:
         bus.shutdown()
 
@@ -279,7 +287,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         return {"op": op, "uT": vals}, "mag-offset = " + ", ".join(f"{v:g}" for v in vals) + " uT"
     if op == "tempcomp" and args.tc_op == "load":
         n = _write_tempcomp(client, prepared)
-        return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {n} coefficients written (save to keep them)"
+        return ({"op": "tempcomp load", "coefficients": n},
+                f"tempcomp: {counted(n, 'coefficient')} written (save to keep them)")
     if op == "tempcomp" and args.tc_op == "get":
         q, r, a, c = prepared
         value = f32(client.tc_get(q, r, a, c))
@@ -302,7 +311,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         write_export(args.file, values, tc, client.identify(), zero)
         return ({"op": "export", "file": str(args.file), "params": len(values), "zero_offsets": len(zero),
                  "coefficients": len(tc)},
-                f"exported {len(values)} parameters, {len(zero)} zero offsets and {len(tc)} coefficients to "
+                f"exported {counted(len(values), 'parameter')}, {counted(len(zero), 'zero offset')} and "
+                f"{counted(len(tc), 'coefficient')} to "
                 f"{args.file}")
     if op == "import":
         raw, rows, zero = prepared
@@ -317,7 +327,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
             client.save()
         return ({"op": "import", "params": len(raw), "zero_offsets": len(zero), "coefficients": n,
                  "saved": bool(args.save)},
-                f"imported {len(raw)} parameters, {len(zero)} zero offsets and {n} coefficients"
+                f"imported {counted(len(raw), 'parameter')}, {counted(len(zero), 'zero offset')} and "
+                f"{counted(n, 'coefficient')}"
                 + (", saved" if args.save else " (not saved: add --save)"))
     if op == "zero-pin":
         client.press_zero_input(args.hold)

@@ -18,8 +18,9 @@ from firmware_sim import argtypes, filters, mcu, simulation
 from firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
                               fault_plan, make_board, make_source)
 from firmware_sim.config import Config
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from firmware_sim.sensors.bmi160 import Bmi160Noise, range_advice
 from tools.canutils import BadInput
+from tools.common import add_out_argument
 
 if TYPE_CHECKING:
     from firmware_sim.batch import MonteCarloResult
@@ -30,18 +31,32 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__)
     add_source_arguments(p, required=True)
     add_config_arguments(p)
-    p.add_argument("--filter", required=True, choices=list(filters.CODES), help="the filter the node runs")
+    p.add_argument("--filter", choices=list(filters.CODES),
+                   help="the filter the node runs (default: the firmware build's, --mcu's, or --set filter=NAME)")
     add_mcu_arguments(p)
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds (default: the scenario's nominal length, one lap; the scenario goes on past it)")
-    p.add_argument("--out", type=Path, metavar="OUT.csv",
-                   help="the angles per cycle (required); with --batch one row of figures per seed")
+    add_out_argument(p, "OUT.csv", "the angles per cycle (required); with --batch one row of figures per seed",
+                     type=Path)
     p.add_argument("--batch", type=argtypes.count(1), metavar="N",
                    help="Monte Carlo: N seeds of the board and the EKF in one numpy-vectorised pass (EKFs, scenarios)")
     p.add_argument("--plot", type=Path, metavar="OUT.png",
                    help="true vs estimated roll and the error; with --batch histograms of the figures over the seeds")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.set_defaults(func=main)
+
+
+def clipped_ranges(source: object, config: Config) -> list[str]:
+    """For a recording (``--telemetry``): a warning per sensor whose readings go beyond the configured range, which
+    the BMI160 clips them to (and the filters then integrate a wrong rate), with the ``--set`` that replays them, as
+    ``vimu telemetry import`` says it."""
+    out = []
+    for kind, readings in (("accel", getattr(source, "accel_g", None)), ("gyro", getattr(source, "gyro_dps", None))):
+        if readings is not None and len(readings):
+            text, _ = range_advice(kind, float(np.max(np.abs(readings))), int(config.value(f"{kind}-range")))
+            if text is not None:
+                out.append(text)
+    return out
 
 
 def write_csv(path: Path, result: simulation.SimResult) -> None:
@@ -169,6 +184,10 @@ def main_batch(args: argparse.Namespace) -> int:
 
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
+    apply_settings(config, args.settings, args.config_file)
+    if args.filter is None:  # the build's filter, as its node would run it
+        args.filter = filters.NAMES[int(config.raw["FilterType"])]
     if args.batch is not None:
         return main_batch(args)
     if args.out is None:
@@ -179,14 +198,14 @@ def main(args: argparse.Namespace) -> int:
         _pyplot()
     source = make_source(args)
     board = make_board(args)
+    for warning in clipped_ranges(source, config):
+        print(f"vimu simulate: warning: the telemetry's {warning}", file=sys.stderr)
     duration = args.duration if args.duration is not None else (source.duration or 60.0)
     end = source.end
     if end is not None and duration > end:
         print(f"vimu simulate: the telemetry file ends after {end:g} s: simulating {end:g} s, not {duration:g} "
               f"(--loop replays it again)", file=sys.stderr)
         duration = end
-    config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
-    apply_settings(config, args.settings, args.config_file)
     plan = fault_plan(args)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
                                 config=config, mcu=args.mcu, precision=args.precision, faults=plan)
