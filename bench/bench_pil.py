@@ -25,8 +25,8 @@ another process otherwise, each with its own temporary configuration store):
    transport, because the node runs deterministically on the frames' integers (max |difference|, deg).
 
 ``-i/-c/-b`` (as every program takes them, python-can's configuration below them): the legs run on that one bus
-instead of ``--transports`` (transport ``bus``; a udp_multicast bus gets ``hop_limit=0``). Figures only, nothing
-asserted; ``--json`` prints JSON only; exit 0 (2 for a bad bus option).
+instead of ``--transports`` (transport ``bus``; udp_multicast gets ``hop_limit=0`` and its group's port). Figures
+only, nothing asserted; ``--json`` prints JSON only; exit 0 (2 for a bad bus option).
 """
 from __future__ import annotations
 
@@ -119,7 +119,8 @@ def _choice(transport: str, chosen: BusChoice | None = None) -> BusChoice:
         return BusChoice("virtual", f"bench-pil-{os.getpid()}", {}, "bench")
     if transport == "udp":
         group = f"239.74.{random.randint(164, 243)}.{random.randint(1, 250)}"
-        return BusChoice("udp_multicast", group, {"hop_limit": 0}, "bench: a group of its own, host-local")
+        # as the node chooses it from ``-i udp_multicast -c GROUP``: hop_limit=0 (host-local), the group's own port
+        return choose("udp_multicast", group, given_by="bench: a group of its own")
     return BusChoice("socketcan", "vcan0", {}, "bench")
 
 

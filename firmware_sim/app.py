@@ -7,12 +7,12 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import can
 import numpy as np
 
-from firmware_sim import argtypes, faults, filters, mcu, params, presence, scenarios
+from firmware_sim import argtypes, faults, filters, kernels, mcu, params, presence, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose
 from firmware_sim.clock import Clock, RealClock, VirtualClock
 from firmware_sim.config import Config
@@ -20,13 +20,18 @@ from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.frames import OUTPUT_NAMES
 from firmware_sim.link import Link
 from firmware_sim.node import Node
-from firmware_sim.scheduler import Scheduler
 from firmware_sim.sensors.bmi160 import Bmi160Noise
 from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.sensors.pil import MODES
 from firmware_sim.store import NvStore, default_path
 
+#: on a terminal the status line is rewritten in place this often
 STATUS_EVERY_S = 0.5
+#: off a terminal (a log file, a pipe) a status line this often ...
+STATUS_OFF_TTY_S = 60.0
+#: ... and one when something a user watches changed (overruns, host stalls, send errors, a fallback, ...), at most
+#: this often
+STATUS_CHANGE_MIN_S = 5.0
 #: interfaces where python-can sets no bit rate (virtual buses; SocketCAN's is set with `ip link`)
 NO_BITRATE_INTERFACES = ("virtual", "udp_multicast", "socketcan")
 PROG = "vimu run"
@@ -64,7 +69,7 @@ def add_source_arguments(p: argparse.ArgumentParser, required: bool = False) -> 
     p.add_argument("--profile", metavar="FILE",
                    help="with --scenario stepper: a step list (rows of angle_deg rate_dps dwell_s) instead of the "
                         "seeded sweeps, as `vimu rig --profile` runs it")
-    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise (>= 0)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the scenario and the sensor noise, >= 0")
     p.add_argument("--no-gps", action="store_true",
                    help="a board without its GPS (and a recording's fixes left out): what the filters do without a "
                         "fix; the ride still has the ECU's wheel speed (--set wheel-source=off for none)")
@@ -153,7 +158,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="this node's name, for its own non-volatile store beside other nodes' on one bus")
     parser.add_argument("--config-store", metavar="PATH",
                         help=f"non-volatile memory file (default {default_path('IF', 'CH', None)} named after the "
-                             f"bus and --node-id, in that directory)")
+                             f"bus, --node-id and an MCU build (eeprom-IF-CH[-NAME][@MCU].json), in that directory)")
     parser.add_argument("--spin-us", type=argtypes.spin_us, default=None, metavar="auto|US",
                         help="real time: sleep until this many microseconds before each tick, then spin; 0: sleep "
                              "only; auto (default): the median of the host's sleep overshoot, at most 50 us")
@@ -173,7 +178,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_mcu_arguments(parser)
     parser.add_argument("--filter", choices=list(filters.CODES),
                         help="the filter to run (in RAM, over the stored one: as --set filter=NAME)")
-    parser.add_argument("--quiet", action="store_true", help="no live status line")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no status line (the start lines, errors and the final line stay); without it the line "
+                             f"is rewritten every {STATUS_EVERY_S:g} s on a terminal, and off a terminal printed once "
+                             f"a minute and when a counter it shows changes (at most every {STATUS_CHANGE_MIN_S:g} s)")
     parser.add_argument("--allow-duplicate", action="store_true",
                         help="start even when another node is on the bus at this base ID or answers 0x0E5 (the "
                              "check before the start listens 0.4 s; without this option: an error, exit 2)")
@@ -210,13 +218,70 @@ def status_line(node: Node) -> str:
         mode = {v: k for k, v in MODES.items()}[node.mode]
         line += (f" | {mode}: steps {c.steps}, lost {c.lost}, repeated {c.repeated}, late {c.late}, rejected "
                  f"{c.total_rejected()}")
+    if node.attitude.fallback:
+        line += " | fallback: the backup filter's angles"
     return line
+
+
+def status_events(node: Node) -> tuple[object, ...]:
+    """What of the status line a user watches for changes (its counters of trouble, the base, the mode, a
+    fallback); the cycle times and the frame count change all the time and are left out."""
+    st = node.scheduler.stats
+    key: tuple[object, ...] = (st.overruns, st.host_stalls, node.send_errors, node.frames.base_id, node.mode,
+                               node.attitude.fallback)
+    if node.hil:
+        rig, gps = node.scenario, node.board.gps
+        key += (rig.lost, getattr(gps, "no_fix", None), getattr(gps, "lost", None))  # type: ignore[attr-defined]
+    if node.remote is not None:
+        r = node.remote.counters
+        key += (r.missing, r.rejected)
+    if node.mode:
+        c = node.pil.counters
+        key += (c.lost, c.repeated, c.late, c.total_rejected())
+    return key
+
+
+class StatusLine:
+    """When ``vimu run`` shows its status line (``write`` gets the text). On a terminal every
+    :data:`STATUS_EVERY_S`, rewritten in place; off a terminal one line at the first check, then one a minute
+    (:data:`STATUS_OFF_TTY_S`) and one when :func:`status_events` changed, at most every :data:`STATUS_CHANGE_MIN_S`
+    (a change within that is shown when it has passed)."""
+
+    def __init__(self, tty: bool, write: Callable[[str], None], now: float) -> None:
+        self.tty = tty
+        self.write = write
+        self._next_check = now + STATUS_EVERY_S
+        self._printed_at: float | None = None
+        self._printed: tuple[object, ...] | None = None
+        self.lines = 0
+
+    def on_cycle(self, node: Node, now: float) -> None:
+        if now < self._next_check:
+            return
+        self._next_check = max(self._next_check + STATUS_EVERY_S, now + STATUS_EVERY_S / 2)  # a grid, no drift
+        if self.tty:
+            self._show(status_line(node), now)
+            return
+        events = status_events(node)
+        # half a check of slack: the checks come on a 0.5 s grid of cycles that may end a little early
+        since = None if self._printed_at is None else now - self._printed_at + STATUS_EVERY_S / 2
+        if since is None or since >= STATUS_OFF_TTY_S or (events != self._printed and since >= STATUS_CHANGE_MIN_S):
+            self._printed = events
+            self._show(status_line(node), now)
+
+    def _show(self, line: str, now: float) -> None:
+        self._printed_at = now
+        self.lines += 1
+        self.write(("\r" + line + "\x1b[K") if self.tty else line + "\n")
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
     try:
         source = make_source(args)
+        # before the board and the filters are built: with the kernels' cache empty they start on their numpy code
+        # and switch when the compile in the background is done (virtual time waits for it: a deterministic run)
+        compiling = None if args.virtual_time else kernels.background()
         board = make_board(args)
         if args.config_file is not None:  # the file on its own, before the bus (its values are applied below)
             from firmware_sim.configfile import read_export
@@ -229,7 +294,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"--config-store {explicit}: " + ("a directory, not a file" if explicit.is_dir()
                                                                    else f"no directory {explicit.parent}"))
         store = NvStore(args.config_store if args.config_store is not None
-                        else default_path(choice.interface, choice.channel, args.node_id))
+                        else default_path(choice.interface, choice.channel, args.node_id, build=args.mcu))
         # before the store is taken: a bus that cannot be opened leaves nothing behind. Once open, the link
         # reopens it when it goes away (an interface down or deleted) and the node goes on meanwhile
         bus = Link(choice)
@@ -243,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         argtypes.print_error(PROG, str(exc))
         return 2
     try:
-        return _run(args, source, board, choice, store, bus)
+        return _run(args, source, board, choice, store, bus, compiling)
     finally:
         store.release()
 
@@ -265,6 +330,8 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
               flush=True)
     elif node.precision != "float64":
         print(f"{PROG}: the filters compute in {node.precision}", file=sys.stderr, flush=True)
+    if store is not None:
+        print(f"{PROG}: {store_line(node, store)}", file=sys.stderr, flush=True)
     settings = list(args.settings)
     if args.filter is not None:
         settings.append(("filter", filters.CODES[args.filter]))
@@ -294,10 +361,26 @@ def build_node(args: argparse.Namespace, clock: Clock, bus: can.BusABC | None, s
     return node
 
 
+def store_line(node: Node, store: NvStore) -> str:
+    """What the node booted on, for the start line: the store, the node's build, and whose configuration runs."""
+    build = node.mcu.name
+    head = f"configuration store {store.path} ({build} build): "
+    if node.store_status == "ok":
+        return head + f"the saved configuration of the {build} build loaded"
+    defaults = f"the {build} build's defaults"
+    if node.store_status == "other-build":
+        return head + (f"it holds the {node.store_build} build's configuration, not this build's: {defaults} (the "
+                       f"file stays as it is; a Save keeps the {node.store_build} build's image beside it first)")
+    if node.store_status == "corrupt":
+        return head + f"corrupt: {defaults} (see the log line above)"
+    return head + f"nothing saved yet: {defaults}"
+
+
 def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoard, choice: BusChoice,
-         store: NvStore, bus: Link) -> int:
+         store: NvStore, bus: Link, compiling: str | None = None) -> int:
     print(f"{PROG}: bus {choice.describe()}", file=sys.stderr, flush=True)
-    print(f"{PROG}: configuration store {store.path}", file=sys.stderr, flush=True)
+    if compiling is not None:
+        print(f"{PROG}: {compiling}", file=sys.stderr, flush=True)
     stop = {"flag": False}
 
     def _on_signal(signum: int, frame: object) -> None:
@@ -312,17 +395,14 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
         if not presence.at_start(PROG, bus, node, choice.interface, args.allow_duplicate):
             return 2
         tty = sys.stderr.isatty()
-        last = {"t": time.monotonic()}
 
-        def _on_cycle(_: Scheduler) -> None:
-            now = time.monotonic()
-            if not args.quiet and now - last["t"] >= STATUS_EVERY_S:
-                last["t"] = now
-                line = status_line(node)
-                sys.stderr.write(("\r" + line + "\x1b[K") if tty else line + "\n")
-                sys.stderr.flush()
+        def _write(text: str) -> None:
+            sys.stderr.write(text)
+            sys.stderr.flush()
 
-        node.scheduler.on_cycle = _on_cycle
+        status = StatusLine(tty, _write, time.monotonic())
+        if not args.quiet:
+            node.scheduler.on_cycle = lambda _: status.on_cycle(node, time.monotonic())
 
         def _on_bitrate(bitrate: int) -> None:
             if choice.interface in NO_BITRATE_INTERFACES:

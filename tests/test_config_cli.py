@@ -103,10 +103,10 @@ def test_zero_offsets_and_coefficients_read_back(node: NodeProcess, tmp_path: Pa
 def test_export_without_a_node_leaves_no_file(tmp_path: Path) -> None:
     out = tmp_path / "n.toml"
     r = _vimu(_group(), "--timeout", "0.3", "export", str(out))
-    assert r.returncode == 1 and "no response" in r.stderr
+    assert r.returncode == 3 and "no response" in r.stderr
     assert not out.exists() and not list(tmp_path.iterdir())  # no empty file, no temporary one
     out.write_text("# an earlier export\n")
-    assert _vimu(_group(), "--timeout", "0.3", "export", str(out)).returncode == 1
+    assert _vimu(_group(), "--timeout", "0.3", "export", str(out)).returncode == 3
     assert out.read_text() == "# an earlier export\n"  # and an existing one is left as it was
     r = _vimu(_group(), "export", str(tmp_path / "missing" / "n.toml"))
     assert r.returncode == 2 and "no directory" in r.stderr and not (tmp_path / "missing").exists()
@@ -133,6 +133,7 @@ def node_store(node: NodeProcess) -> Path:
     ("format = 2\n", "unknown export format"),
     ("this is not toml = = =\n", "not TOML"),
     ("format = 1\n[tempcomp.accel.3]\nx = [0, 0, 0, 0]\n", "no coefficient"),
+    ("format = 1\n[params]\nmode = \"pil-lockstep\"\n", "mode = pil-lockstep is RAM-only"),  # it silenced the node
 ])
 def test_bad_import_files_send_nothing(tmp_path: Path, content: str, expect: str) -> None:
     f = tmp_path / "bad.toml"
@@ -156,3 +157,63 @@ def test_bad_tempcomp_and_values(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "tools.cli", "config", "set", "rate", "fast"], capture_output=True,
                        text=True, env=env, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "cannot read 'fast'" in r.stderr
+
+
+def test_list_shows_the_builds_defaults_and_export_leaves_the_ram_only_mode_out(tmp_path: Path) -> None:
+    """Issue 20 (4): `vimu config list`'s default column is the node's build's (Identify's HwRevision names it), an
+    export holds only what a Save keeps (no `mode`, which imported back silenced the node), and an import of a file
+    with `mode` is refused: one line, exit 2, nothing written."""
+    node = NodeProcess(_group(), tmp_path / "ee.json", "--mcu", "dspic33ep", "--filter", "cf")  # cf: 10 ms cycles
+    try:
+        g = node.group
+        doc = json.loads(_vimu(g, "--json", "list").stdout)
+        by = {row["name"]: row for row in doc["params"]}
+        assert doc["build"] == "dspic33ep"
+        assert (by["ekf-bias"]["default"], by["ekf-backup"]["default"], by["ekf-fallback"]["default"]) == \
+            ("none", "cf", "thesis")
+        assert by["filter"]["text"] == "cf" and by["filter"]["default"] == "ekf-gps-mag"  # --filter: RAM only
+        text = _vimu(g, "list").stdout.splitlines()
+        assert text[0].split()[2:4] == ["default", "(dspic33ep)"]
+        assert not by["mode"]["saved"] and [line for line in text if line.startswith("mode ")][0].endswith("(RAM only)")
+        assert _vimu(g, "set", "mode", "pil-realtime").returncode == 0
+        exp = tmp_path / "node.toml"
+        r = _vimu(g, "export", str(exp))
+        assert r.returncode == 0, r.stderr
+        exported = tomllib.loads(exp.read_text())
+        assert "mode" not in exported["params"] and exported["node"]["build"] == "dspic33ep"
+        assert set(exported["params"]) == {p.name for p in params.PARAMS if p.persist}
+        assert _vimu(g, "set", "mode", "normal").returncode == 0
+        bad = tmp_path / "bad.toml"
+        bad.write_text(exp.read_text().replace('accel-range = "8g"', 'accel-range = "4g"') + '\n')
+        bad.write_text(bad.read_text().replace("[params]\n", '[params]\nmode = "pil-lockstep"\n'))
+        r = _vimu(g, "import", str(bad), "--save")
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "is RAM-only" in r.stderr, r
+        assert _vimu(g, "get", "accel-range").stdout.strip() == "accel-range = 8g"  # nothing written
+        assert _vimu(g, "get", "mode").stdout.strip() == "mode = normal"
+    finally:
+        node.stop()
+    assert not (tmp_path / "ee.json").exists()  # nothing saved
+
+
+def test_export_to_another_format_is_refused_before_the_bus(tmp_path: Path) -> None:
+    """Issue 20: ``vimu config export x.json`` wrote TOML into x.json. An export is TOML: another name is one line,
+    exit 2, no file, nothing sent (no node on this group: 3 would mean it asked one)."""
+    for name in ("x.json", "node"):
+        r = _vimu(_group(), "--timeout", "0.3", "export", str(tmp_path / name))
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+            f"vimu config: error: cannot write {tmp_path / name}: an export is a TOML file (what vimu config import "
+            f"and vimu run --config read); name it {Path(name).with_suffix('.toml').name}"), r.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_counts_are_said_in_the_singular_for_one(node: NodeProcess, tmp_path: Path) -> None:
+    """Issue 20: "imported 1 parameters"."""
+    one = tmp_path / "one.toml"
+    one.write_text('format = 1\n[params]\nrate = "50Hz"\n[tempcomp.accel.8]\nx = [0, 0, 0, 0.001]\n')
+    r = _vimu(node.group, "import", str(one))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "imported 1 parameter, 0 zero offsets and 4 coefficients (not saved: add --save)"
+    tc = tmp_path / "tc.csv"
+    tc.write_text("quantity,range,axis,coef,value\naccel,8,y,D,0.0125\n")
+    r = _vimu(node.group, "tempcomp", "load", str(tc))
+    assert r.stdout.strip() == "tempcomp: 1 coefficient written (save to keep them)", r.stdout + r.stderr

@@ -12,12 +12,13 @@ import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable
 
 import can
 import can.io.blf
 import can.io.logger
 import can.io.player
+from can.typechecking import CanFilter
 
 from firmware_sim.errors import VimuError
 
@@ -108,31 +109,118 @@ def format_cansend(msg: can.Message) -> str:
 
 
 # --- ID filters ------------------------------------------------------------------------------------------------
-def parse_id_filter(text: str) -> list[tuple[int, int]]:
-    """``100,102-104,0x7F0``: IDs in hex (as candump prints them; a ``0x`` prefix is allowed), ranges inclusive."""
-    ranges: list[tuple[int, int]] = []
+ID_FILTER_SYNTAX = ("in hex as candump prints them (a 0x prefix is allowed), comma-separated: 100 (one ID), "
+                    "100-10F (a range, inclusive), 100:7F0 (candump's can_id:mask: ID & mask == 100 & mask), "
+                    "400~7F0 (candump's inverse: ID & mask != 400 & mask); a frame passes when one entry matches")
+
+
+@dataclass(frozen=True)
+class IdRule:
+    """One entry of an ID filter: the IDs ``lo`` to ``hi``, or with ``mask`` candump's ``lo:mask`` (``lo~mask``
+    with ``inverse``). IDs are compared on their 29 bits: an entry matches standard and extended frames alike, as
+    candump's ``123:7FF`` does."""
+
+    lo: int
+    hi: int
+    mask: int | None = None
+    inverse: bool = False
+
+    def matches(self, arbitration_id: int) -> bool:
+        if self.mask is None:
+            return self.lo <= arbitration_id <= self.hi
+        return ((arbitration_id ^ self.lo) & self.mask == 0) != self.inverse
+
+    def can_filters(self) -> list[CanFilter]:
+        """python-can's ``can_filters`` for this entry (a range as aligned blocks, one mask each); not for an
+        inverse entry (python-can's filters have no "not")."""
+        if self.inverse:
+            raise ValueError("an inverse entry has no python-can filter")
+        if self.mask is not None:
+            return [{"can_id": self.lo & self.mask, "can_mask": self.mask}]
+        out: list[CanFilter] = []
+        lo = self.lo
+        while lo <= self.hi:
+            size = lo & -lo if lo else 1 << 29  # the largest block aligned at lo ...
+            while lo + size - 1 > self.hi:  # ... that ends inside the range
+                size >>= 1
+            out.append({"can_id": lo, "can_mask": MAX_EXT_ID & ~(size - 1)})
+            lo += size
+        return out
+
+
+@dataclass(frozen=True)
+class IdFilter:
+    """The ``--id-filter`` of replay, record and monitor (:func:`parse_id_filter`): a frame passes when one rule
+    matches its ID."""
+
+    text: str
+    rules: tuple[IdRule, ...]
+
+    def matches(self, arbitration_id: int) -> bool:
+        return any(r.matches(arbitration_id) for r in self.rules)
+
+    def can_filters(self) -> list[CanFilter] | None:
+        """python-can's ``can_filters`` (on SocketCAN the kernel filters; elsewhere python-can does, in ``recv``);
+        None when a rule is inverse: then the caller passes every frame and filters with :meth:`matches`."""
+        if any(r.inverse for r in self.rules):
+            return None
+        return [f for r in self.rules for f in r.can_filters()]
+
+
+def _hex_id(text: str, whole: str, part: str) -> int:
+    try:
+        value = int(text.strip(), 16)
+    except ValueError:
+        raise BadInput(f"bad ID filter {whole!r}: {part!r} is not a hex ID, range, ID:mask or ID~mask "
+                       f"(e.g. 100,102-104,200:7F0)") from None
+    if value < 0 or value > MAX_EXT_ID:
+        raise BadInput(f"bad ID filter {whole!r}: {text.strip()!r} in {part!r} is not a CAN ID or mask "
+                       f"(0 to 1FFFFFFF)")
+    return value
+
+
+def parse_id_filter(text: str) -> IdFilter:
+    """``100,102-104,0x7F0,200:7F0,400~7F0``: see :data:`ID_FILTER_SYNTAX`; a :class:`BadInput` names the entry
+    that is wrong."""
+    rules: list[IdRule] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             raise BadInput(f"bad ID filter {text!r}: empty entry")
-        bounds = part.split("-")
-        if len(bounds) > 2:
-            raise BadInput(f"bad ID filter {text!r}: {part!r} is not an ID or a range lo-hi")
-        try:
-            vals = [int(b.strip(), 16) for b in bounds]
-        except ValueError:
-            raise BadInput(f"bad ID filter {text!r}: {part!r} is not a hex ID or range (e.g. 100,102-104)") from None
-        lo, hi = vals[0], vals[-1]
-        if lo > hi:
-            raise BadInput(f"bad ID filter {text!r}: range {part!r} is reversed")
-        if hi > MAX_EXT_ID:
-            raise BadInput(f"bad ID filter {text!r}: {part!r} is above 0x1FFFFFFF")
-        ranges.append((lo, hi))
-    return ranges
+        for sep, inverse in ((":", False), ("~", True)):
+            if sep in part:
+                ident, _, mask = part.partition(sep)
+                rules.append(IdRule(_hex_id(ident, text, part), _hex_id(ident, text, part),
+                                    _hex_id(mask, text, part), inverse))
+                break
+        else:
+            bounds = part.split("-")
+            if len(bounds) > 2:
+                raise BadInput(f"bad ID filter {text!r}: {part!r} is not an ID or a range lo-hi")
+            lo, hi = _hex_id(bounds[0], text, part), _hex_id(bounds[-1], text, part)
+            if lo > hi:
+                raise BadInput(f"bad ID filter {text!r}: range {part!r} is reversed")
+            rules.append(IdRule(lo, hi))
+    return IdFilter(text, tuple(rules))
 
 
-def id_matches(ranges: Sequence[tuple[int, int]] | None, arbitration_id: int) -> bool:
-    return ranges is None or any(lo <= arbitration_id <= hi for lo, hi in ranges)
+def id_matches(id_filter: IdFilter | None, arbitration_id: int) -> bool:
+    return id_filter is None or id_filter.matches(arbitration_id)
+
+
+def bus_filter(id_filter: IdFilter | None, also: Iterable[int] = ()
+               ) -> tuple[dict[str, list[CanFilter]], Callable[[int], bool] | None]:
+    """(``can.Bus`` keyword arguments, the filter left to Python) for an ``--id-filter``: python-can's
+    ``can_filters`` when they can express it (the standard IDs ``also`` added: the caller's own), else no bus
+    filter and :meth:`IdFilter.matches` per frame."""
+    if id_filter is None:
+        return {}, None
+    filters = id_filter.can_filters()
+    if filters is None:
+        return {}, id_filter.matches
+    extra: list[CanFilter] = [{"can_id": i, "can_mask": MAX_EXT_ID, "extended": False} for i in also
+                              if not id_filter.matches(i)]
+    return {"can_filters": filters + extra}, None
 
 
 # --- log files -------------------------------------------------------------------------------------------------
@@ -159,6 +247,11 @@ class LogContents:
 
 
 TEXT_SUFFIXES = (".asc", ".trc", ".log", ".csv")
+#: the formats python-can reads, by suffix, as a user knows them (for "not a CAN log in ... format")
+FORMAT_NAMES = {".asc": "Vector ASC", ".blf": "Vector BLF", ".csv": "python-can CSV", ".log": "candump -L",
+                ".trc": "PEAK TRC", ".mf4": "ASAM MF4", ".db": "python-can SQLite", ".txt": "python-can text"}
+#: python-can's CSV header (its CSVWriter's first line, which its CSVReader expects)
+CSV_HEADER = "timestamp,arbitration_id,extended,remote,error,dlc,data"
 _ASC_BEGIN = re.compile(rb"^\s*begin\s+triggerblock\b", re.IGNORECASE | re.MULTILINE)
 _ASC_END = re.compile(rb"^\s*end\s+triggerblock\s*$", re.IGNORECASE)
 _PROBE = 64 * 1024  # bytes read from the start and the end of a text log for the checks below
@@ -274,12 +367,14 @@ def load_log(path: str | Path) -> LogContents:
     * any format: python-can's reader warned while it read (an entry it skipped or changed, e.g. a TRC line it
       cannot parse: see :class:`_ReaderWarnings`); the messages are those it read, the warnings one problem.
 
-    A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message; so is an
-    incomplete file with no frame at all.
+    A missing, unreadable, corrupt or empty file is a :class:`BadInput` with a one-line message in words (no
+    Python exception text: ``--debug`` shows it); so is an incomplete file with no frame at all.
     """
     p = Path(path)
     if not p.is_file():
         raise BadInput(f"cannot read {str(p)!r}: no such file")
+    if p.stat().st_size == 0:
+        raise BadInput(f"cannot read {str(p)!r}: an empty file (0 bytes), no CAN log")
     suffix, gzipped = _format_suffix(p)
     problem: str | None = None
     complete_bytes: int | None = None
@@ -299,9 +394,10 @@ def load_log(path: str | Path) -> LogContents:
             raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix} file ({exc})") from exc
         raise BadInput(f"cannot read {str(p)!r}: {exc} (known: {', '.join(reader_suffixes())})") from exc
     except (OSError, ImportError) as exc:
-        raise BadInput(f"cannot read {str(p)!r}: {exc}") from exc
+        raise BadInput(f"cannot read {str(p)!r}: {exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}"
+                       ) from exc
     except Exception as exc:  # noqa: BLE001 - a reader that checks the header at once (BLFParseError, ...)
-        raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file ({exc})") from exc
+        raise BadInput(f"cannot read {str(p)!r}: {_not_a_log(p, suffix, gzipped)}") from exc
     messages: list[can.Message] = []
     error: Exception | None = None
     skipped = _ReaderWarnings()
@@ -320,14 +416,36 @@ def load_log(path: str | Path) -> LogContents:
     if error is not None and blf_problem is None:
         # a BLF shorter than its header says may end inside an object (struct.error, BLFParseError): that is the
         # truncation; a parse error in the complete lines of a text log is a corrupt file
-        raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix or 'log'} file "
-                       f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else 'no detail'})"
-                       ) from error
+        if not messages:
+            raise BadInput(f"cannot read {str(p)!r}: {_not_a_log(p, suffix, gzipped)}") from error
+        raise BadInput(f"cannot read {str(p)!r}: corrupt {p.suffix} file: python-can's reader stopped after "
+                       f"{len(messages)} frames, at an entry it cannot parse") from error
     if not messages:
         if problem is not None:
             raise BadInput(f"cannot read {str(p)!r}: {problem}; no frames in it")
         raise BadInput(f"cannot read {str(p)!r}: no CAN frames in it (empty, or not a {p.suffix} log)")
     return LogContents(p, messages, problem)
+
+
+def _not_a_log(p: Path, suffix: str, gzipped: bool) -> str:
+    """Why python-can's reader for ``suffix`` found no frame in ``p``, in words: ``not a CAN log in python-can CSV
+    format (its first line is 'a,b,c'; python-can's CSV begins timestamp,arbitration_id,...)``."""
+    what = f"not a CAN log in {FORMAT_NAMES.get(suffix, suffix or 'any')} format"
+    if suffix == ".blf" and not gzipped:
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            magic = fh.read(4)
+        if size < BLF_FILE_HEADER_SIZE:
+            return f"{what} ({size} byte{'s' if size != 1 else ''}, shorter than a BLF file header)"
+        return f"{what} (no BLF signature: it begins {magic!r}, not b'LOGG')" if magic != b"LOGG" else what
+    if suffix in TEXT_SUFFIXES and not gzipped:
+        with open(p, "rb") as fh:
+            head = fh.read(_PROBE).decode("utf-8", "replace")
+        first = next((line.strip() for line in head.splitlines() if line.strip()), "")
+        first = first if len(first) <= 60 else first[:57] + "..."
+        hint = f"; python-can's CSV begins {CSV_HEADER}" if suffix == ".csv" else ""
+        return f"{what} (its first line is {first!r}{hint})"
+    return what
 
 
 def read_log(path: str | Path) -> list[can.Message]:

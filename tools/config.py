@@ -1,6 +1,7 @@
 """``vimu config``: configure the node over 0x0E5, as the vendor tool does.
 
-    vimu config list                         every parameter: value read from the node, unit, range, default
+    vimu config list                         every parameter: value read from the node, unit, range, the default
+                                             of the node's build (Identify's HwRevision)
     vimu config get accel-range              vimu config set accel-range 8g   (writes unlock first by themselves)
     vimu config zero | save | defaults | reset | identify | unlock | lock
     vimu config set-key NEW [--key OLD]      a new unlock key (unlocks with the old one, then Save)
@@ -10,11 +11,12 @@
                                              (quantity,range,axis,coef,value)
     vimu config tempcomp list [--all]        the coefficients of the active ranges (--all: every range)
     vimu config tempcomp get accel 8 x A     one coefficient
-    vimu config export FILE.toml             all parameters, zero offsets and coefficients in one TOML file
+    vimu config export FILE.toml             the saved parameters (not mode), zero offsets and coefficients in
+                                             one TOML file
     vimu config import FILE.toml [--save]    the vendor tool's configuration-file workflow
 
-Exit codes: 0 done; 1 the node answered NACK (printed in words) or did not answer; 2 bad input (checked before
-anything is sent) or no bus.
+Exit codes: 0 done; 1 the node answered NACK (printed in words); 2 bad input (checked before anything is sent) or
+no bus; 3 no node answered (within --timeout).
 """
 from __future__ import annotations
 
@@ -28,18 +30,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from firmware_sim import argtypes, params
-from firmware_sim.config import valid_key
+from firmware_sim.config import Config, valid_key
 from firmware_sim.protocol import UNLOCK_KEY
 from firmware_sim.bus import add_bus_arguments
 from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
-from firmware_sim.errors import ConfigError, NackError, ProtocolError
+from firmware_sim.errors import ConfigError, NackError, ProtocolError, ResponseTimeoutError
 from firmware_sim.store import write_atomically
 from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from tools.common import open_bus_or_report
+from tools.common import NO_NODE, open_bus_or_report
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
@@ -47,7 +47,7 @@ WRITES = ("save", "defaults", "zero")
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="read and write the node's configuration on 0x0E5", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       formatter_class=argtypes.RawDescriptionHelpFormatter,
                        epilog="parameters: " + ", ".join(f"{q.name} ({q.describe_range()})" for q in params.PARAMS))
     add_bus_arguments(p)
     p.add_argument("--timeout", type=argtypes.positive_seconds, default=DEFAULT_TIMEOUT_S,
@@ -69,26 +69,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("name", metavar="NAME", help="a parameter (vimu config list shows them)")
     s.add_argument("value", help="value in human units: 8g, 250, 500k, 0x200, 20.25, cf")
     m = ops.add_parser("mag-offset", help="write the magnetometer hard-iron offsets (uT)")
-    m.add_argument("x")
-    m.add_argument("y")
-    m.add_argument("z")
+    for axis in "xyz":
+        m.add_argument(axis, metavar=axis.upper(), help=f"mag-offset-{axis}, uT (e.g. -60.5)")
     tc = ops.add_parser("tempcomp", help="temperature compensation coefficients (eq. 3.15): load, list, get")
     tc_ops = tc.add_subparsers(dest="tc_op", required=True, metavar="ACTION")
     tc_load = tc_ops.add_parser("load", help="write coefficients from a file (vimu calibrate temp --json, or CSV)")
-    tc_load.add_argument("file", type=Path)
+    tc_load.add_argument("file", type=Path, metavar="FILE",
+                         help="the JSON of vimu calibrate temp --json, or a CSV quantity,range,axis,coef,value")
     tc_list = tc_ops.add_parser("list", help="read the coefficients of the active ranges")
     tc_list.add_argument("--all", action="store_true", help="every range, not only the active ones")
     tc_get = tc_ops.add_parser("get", help="read one coefficient")
-    tc_get.add_argument("quantity", choices=TC_QUANTITIES)
+    tc_get.add_argument("quantity", choices=TC_QUANTITIES, help="accel or gyro")
     tc_get.add_argument("range", help="the range: 2, 4, 8, 16 (g) or 125 ... 2000 (deg/s)")
-    tc_get.add_argument("axis", choices=TC_AXES)
-    tc_get.add_argument("coef", choices=TC_COEFS)
+    tc_get.add_argument("axis", choices=TC_AXES, help="x, y or z")
+    tc_get.add_argument("coef", choices=TC_COEFS, help="the coefficient of eq. 3.15: A, B, C or D")
     e = ops.add_parser("export", help="read every parameter and coefficient into a TOML file")
-    e.add_argument("file", type=Path)
+    e.add_argument("file", type=Path, metavar="FILE.toml", help="the TOML file to write (replaced atomically)")
     k = ops.add_parser("set-key", help="a new unlock key: unlock with --key, SetKey, Save (written only unlocked)")
     k.add_argument("new_key", type=_key, metavar="NEW", help="the new key, 32 bits (0x12345678), not 0 or 0xFFFFFFFF")
     i = ops.add_parser("import", help="write every parameter and coefficient of a TOML file")
-    i.add_argument("file", type=Path)
+    i.add_argument("file", type=Path, metavar="FILE.toml", help="a file vimu config export wrote")
     i.add_argument("--save", action="store_true", help="save to non-volatile memory afterwards")
     # the options may come after the operation too, as people type them: vimu config get rate -c vcan1 --json
     leaves = [sp for name, sp in ops.choices.items() if name != "tempcomp"] + list(tc_ops.choices.values())
@@ -136,6 +136,8 @@ def read_tempcomp(path: Path) -> list[TcRow]:
 def f32(value: float) -> float:
     """A float32 from the bus in its shortest form (0.1, not 0.10000000149011612): the same float32 when written
     back, and what a person reads."""
+    import numpy as np  # only the export needs it: `vimu config get/set` start without numpy
+
     return float(str(np.float32(value)))
 
 
@@ -148,7 +150,8 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
     doc: dict[str, Any] = {
         "format": EXPORT_FORMAT,
         "node": {"firmware": f"{ident['FwMajor']}.{ident['FwMinor']}.{ident['FwPatch']}",
-                 "hardware": ident["HwRevision"], "exported": time.strftime("%Y-%m-%dT%H:%M:%S")},
+                 "hardware": ident["HwRevision"], **_build_name(ident["HwRevision"]),
+                 "exported": time.strftime("%Y-%m-%dT%H:%M:%S")},
         "params": {name: params.get(name).format_raw(raw).replace(" ", "") for name, raw in values.items()},
     }
     if zero is not None:
@@ -159,7 +162,20 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
     write_atomically(path, text.encode("utf-8"))
 
 
+def _build_name(revision: int) -> dict[str, str]:
+    """``{"build": name}`` of the firmware build answering ``revision`` (nothing for an unknown one)."""
+    from firmware_sim import mcu
+
+    build = mcu.by_hw_revision(revision)
+    return {} if build is None else {"build": build.name}
+
+
 # --- the command ---------------------------------------------------------------------------------------------------
+def counted(n: int, noun: str) -> str:
+    """``1 parameter``, ``2 parameters``."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def parameter(name: str) -> params.Param:
     """The parameter called ``name``; an unknown name is a ConfigError with the closest names."""
     p = params.BY_NAME.get(name)
@@ -189,6 +205,9 @@ def _prepare(args: argparse.Namespace) -> Any:
         directory = args.file.resolve().parent
         if args.file.is_dir():
             raise ConfigError(f"cannot write {args.file}: it is a directory")
+        if args.file.suffix.lower() != ".toml":
+            raise ConfigError(f"cannot write {args.file}: an export is a TOML file (what vimu config import and "
+                              f"vimu run --config read); name it {args.file.with_suffix('.toml').name}")
         if not directory.is_dir():
             raise ConfigError(f"cannot write {args.file}: no directory {args.file.parent}")
         if not os.access(directory, os.W_OK):
@@ -216,7 +235,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     except ProtocolError as exc:
         print(f"vimu config: error: {exc}", file=sys.stderr)
-        return 1
+        return NO_NODE if isinstance(exc, ResponseTimeoutError) else 1
     finally:
         bus.shutdown()
 
@@ -235,15 +254,19 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
             line += " (takes effect after reset)"
         return {"op": op, "name": p.name, "raw": raw, "value": p.from_raw(raw), "text": p.format_raw(raw)}, line
     if op == "list":
+        build, defaults = build_defaults(client)
         param_rows: list[dict[str, Any]] = []
         for p in params.PARAMS:
             raw = client.get_raw(p.name)
             param_rows.append({"name": p.name, "value": p.from_raw(raw), "text": p.format_raw(raw), "unit": p.unit,
-                         "range": p.describe_range(), "default": p.format_raw(p.default_raw), "effect": p.effect})
+                               "range": p.describe_range(), "default": p.format_raw(defaults.raw[p.signal]),
+                               "effect": p.effect, "saved": p.persist})
         width = max(len(r["name"]) for r in param_rows)
-        lines = [f"{'parameter':<{width}}  {'value':<12} {'default':<12} range"]
+        head = "default" if build is None else f"default ({build})"
+        lines = [f"{'parameter':<{width}}  {'value':<12} {head:<12} range"]
         lines += [f"{r['name']:<{width}}  {r['text']:<12} {r['default']:<12} {r['range']}"
-                  + (" (after reset)" if r["effect"] == "reset" else "") for r in param_rows]
+                  + (" (after reset)" if r["effect"] == "reset" else "") + ("" if r["saved"] else " (RAM only)")
+                  for r in param_rows]
         zero = _read_zero(client)
         lines.append("zero offsets (Zero command; subtracted from the readings):")
         for q, unit in (("accel", "g"), ("gyro", "deg/s")):
@@ -253,7 +276,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         tc = _read_tc(client, ranges)
         lines.append("temperature compensation, active ranges (Comp(T) = A T^3 + B T^2 + C T + D, T in degC):")
         lines += _tc_lines(tc)
-        doc = {"params": param_rows, "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
+        doc = {"build": build, "params": param_rows,
+               "zero": {q: [f32(zero[(q, a)]) for a in TC_AXES] for q in TC_QUANTITIES},
                "tempcomp": _tc_json(tc)}
         return doc, "\n".join(lines)
     if op == "mag-offset":
@@ -263,7 +287,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         return {"op": op, "uT": vals}, "mag-offset = " + ", ".join(f"{v:g}" for v in vals) + " uT"
     if op == "tempcomp" and args.tc_op == "load":
         n = _write_tempcomp(client, prepared)
-        return {"op": "tempcomp load", "coefficients": n}, f"tempcomp: {n} coefficients written (save to keep them)"
+        return ({"op": "tempcomp load", "coefficients": n},
+                f"tempcomp: {counted(n, 'coefficient')} written (save to keep them)")
     if op == "tempcomp" and args.tc_op == "get":
         q, r, a, c = prepared
         value = f32(client.tc_get(q, r, a, c))
@@ -279,13 +304,15 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         head = "Comp(T) = A T^3 + B T^2 + C T + D, T in degC; g/degC^n (accel), deg/s/degC^n (gyro)"
         return {"op": "tempcomp list", "tempcomp": _tc_json(tc)}, "\n".join([head] + _tc_lines(tc))
     if op == "export":
-        values = {p.name: client.get_raw(p.name) for p in params.PARAMS}
+        # the saved state only: a RAM-only parameter (mode) imported later would switch the node's input away
+        values = {p.name: client.get_raw(p.name) for p in params.PARAMS if p.persist}
         zero = _read_zero(client)
         tc = _read_tc(client, dict(TC_RANGES))
         write_export(args.file, values, tc, client.identify(), zero)
         return ({"op": "export", "file": str(args.file), "params": len(values), "zero_offsets": len(zero),
                  "coefficients": len(tc)},
-                f"exported {len(values)} parameters, {len(zero)} zero offsets and {len(tc)} coefficients to "
+                f"exported {counted(len(values), 'parameter')}, {counted(len(zero), 'zero offset')} and "
+                f"{counted(len(tc), 'coefficient')} to "
                 f"{args.file}")
     if op == "import":
         raw, rows, zero = prepared
@@ -300,7 +327,8 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
             client.save()
         return ({"op": "import", "params": len(raw), "zero_offsets": len(zero), "coefficients": n,
                  "saved": bool(args.save)},
-                f"imported {len(raw)} parameters, {len(zero)} zero offsets and {n} coefficients"
+                f"imported {counted(len(raw), 'parameter')}, {counted(len(zero), 'zero offset')} and "
+                f"{counted(n, 'coefficient')}"
                 + (", saved" if args.save else " (not saved: add --save)"))
     if op == "zero-pin":
         client.press_zero_input(args.hold)
@@ -316,6 +344,15 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
         client.unlock()
     getattr(client, op)()
     return {"op": op}, f"{op}: ACK"
+
+
+def build_defaults(client: ConfigClient) -> tuple[str | None, Config]:
+    """The node's firmware build (from Identify's HwRevision) and that build's defaults (a dsPIC build's differ
+    from the parameter table's); a build this emulator does not know: None and the table's."""
+    from firmware_sim import mcu
+
+    build = mcu.by_hw_revision(client.identify()["HwRevision"])
+    return (None, Config()) if build is None else (build.name, build.config())
 
 
 def _read_zero(client: ConfigClient) -> dict[tuple[str, str], float]:

@@ -28,10 +28,9 @@ import argparse
 import difflib
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
-from cantools.database.can import Message as DbcMessage
 
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
@@ -39,10 +38,13 @@ from firmware_sim.frames import DBC_BASE_ID, Frames
 from tools.canutils import BadInput, format_frame, parse_frame
 from tools.common import int_auto, open_bus_or_report
 
+if TYPE_CHECKING:
+    from cantools.database.can import Message as DbcMessage
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("send", help="send a frame (cansend syntax) or a DBC message by name, once or cyclically",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("frame", metavar="FRAME|MESSAGE", help="ID#DATA (can-utils syntax) or a DBC message name")
     p.add_argument("signals", nargs="*", metavar="SIGNAL=VALUE", help="signal values of a DBC message")

@@ -57,9 +57,10 @@ import numpy as np
 
 from firmware_sim import argtypes, params
 from firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
-from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, full_scale
+from firmware_sim.sensors.bmi160 import range_advice
 from firmware_sim.units import G0, RAD
 from tools.canutils import BadInput
+from tools.common import add_out_argument
 
 PROG = "vimu telemetry"
 SENSOR_KEYS = ("ax", "ay", "az", "gx", "gy", "gz")
@@ -217,13 +218,13 @@ def delimiter(text: str) -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("telemetry", help="telemetry files: import any IMU log as vimu telemetry",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     ops = p.add_subparsers(dest="op", required=True, metavar="OP")
     imp = ops.add_parser("import", aliases=["convert"], help="convert a CSV log: columns, units, axes, rate",
-                         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                         description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     imp.add_argument("file", type=Path, metavar="IN", help="the log: .csv or .csv.gz")
-    imp.add_argument("-o", "--out", type=Path, metavar="OUT",
-                     help="the vimu telemetry to write (.csv, or .csv.gz compressed); without it only the report")
+    add_out_argument(imp, "OUT", "the vimu telemetry to write (.csv, or .csv.gz compressed); without it only the "
+                                 "report", type=Path)
     imp.add_argument("--columns", type=columns, default={}, metavar="KEY=COL,...",
                      help="input column of each vimu key (default: the key's own name)")
     imp.add_argument("--units", type=units, default={}, metavar="Q=UNIT,...",
@@ -585,19 +586,7 @@ CHANNEL_UNITS = {"a": "g", "g": "deg/s", "m": "uT", "v": "m/s", "temp": "degC", 
 
 def _range_advice(kind: str, peak: float) -> tuple[str | None, int | None]:
     """A warning and the range to set when ``peak`` is beyond the default range of the BMI160's ``kind``."""
-    name = f"{kind}-range"
-    default = int(params.get(name).default)
-    ranges = sorted(ACCEL_LSB_PER_G if kind == "accel" else GYRO_LSB_PER_DPS)
-    fs = {r: full_scale(r, 250)[0] if kind == "accel" else full_scale(8, r)[1] for r in ranges}
-    unit = "g" if kind == "accel" else "deg/s"
-    if peak <= fs[default]:
-        return None, None
-    fits = next((r for r in ranges if peak <= fs[r]), None)
-    head = f"{kind} peaks at {peak:,.4g} {unit}, beyond the default range {default} {unit}"
-    if fits is None:
-        return (f"{head} and the BMI160's largest ({ranges[-1]} {unit}): clipped even with --set "
-                f"{name}={ranges[-1]}"), ranges[-1]
-    return f"{head}: replay with --set {name}={fits}", fits
+    return range_advice(kind, peak, int(params.get(f"{kind}-range").default), "default")
 
 
 def report(path: Path, raw: RawLog, c: Converted, args: argparse.Namespace, r: Resampled | None) -> dict[str, Any]:
