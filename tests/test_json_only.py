@@ -31,12 +31,14 @@ BENCHES: dict[str, list[str]] = {
     "bench_rate.py": ["--duration", "8", "--seeds", "1"],
     "bench_ride_speed.py": ["--seeds", "1", "--duration", "8", "--filters", "cf", "--jobs", "1"],
     "bench_simulate.py": ["--duration", "2", "--repeats", "1", "--filters", "cf"],
+    "bench_startup.py": ["--runs", "1"],
     "bench_two_boards.py": ["--duration", "6", "--filters", "cf"],
     "soak.py": ["--virtual", "0.002"],
 }
 #: benches whose cheapest run takes minutes: their --json was checked by hand (issue 20's report), not here
 SLOW = {"bench_accuracy.py": "--quick runs the whole accuracy matrix once (minutes)",
-        "bench_ekf.py": "its throughput legs compile and run the CLI (half a minute at best)"}
+        "bench_ekf.py": "its throughput legs compile and run the CLI (half a minute at best)",
+        "bench_first_start.py": "it compiles the kernels into an empty cache (minutes on a loaded host)"}
 #: the benches whose exit code reports a check of theirs (a short soak fails its lock check): only stdout counts
 CHECKING = {"soak.py"}
 
@@ -86,7 +88,7 @@ OFFLINE_TOOLS = {
     "mcu": ["mcu", "--json"],
     "simulate": ["simulate", "--scenario", "static", "--filter", "cf", "--duration", "1", "--out", "{tmp}/s.csv"],
     "observability": ["observability", "--setup", "{setup}", "--duration", "2"],
-    "calibrate temp": ["calibrate", "temp", "--emulated", "--duration", "5", "--verify", "0"],
+    "calibrate temp": ["calibrate", "temp"],
     "calibrate mag": ["calibrate", "mag", "--emulated", "--duration", "3", "--verify", "0"],
     "telemetry import": ["telemetry", "import", "{tmp}/imu.csv", "-o", "{tmp}/tel.csv"],
 }
