@@ -47,6 +47,8 @@ LISTEN_S = 0.4
 GRACE_S = 0.15
 #: at most this many frames are read in one window (a flooded bus ends the window early, never the loop)
 MAX_FRAMES = 50_000
+#: what the bus queued before the probe is read for at most this long (s) before its request is sent
+DRAIN_MAX_S = 0.05
 SEND_TIMEOUT_S = 0.05
 PIN_NAME = "SIM_Pins"
 #: python-can's ``virtual`` bus lives in one process: in ``vimu run``'s own process nobody else is on it, and the
@@ -203,15 +205,19 @@ def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify:
     t0 = time.monotonic()
     end = t0 + listen_s
     sent = not identify  # the request is sent once what the bus queued before it was read
+    drained_by = t0 + min(DRAIN_MAX_S, listen_s / 4)  # on a flooded bus the queue is never empty: send by then
     try:
         for _ in range(MAX_FRAMES):
             left = end - time.monotonic()
             if left <= 0:
                 break
-            try:
-                msg = bus.recv(left if sent else 0.0)
-            except (can.CanError, OSError, ValueError):  # a malformed packet: not a node, and not a reason to stop
-                continue
+            if not sent and time.monotonic() >= drained_by:
+                msg = None
+            else:
+                try:
+                    msg = bus.recv(left if sent else 0.0)
+                except (can.CanError, OSError, ValueError):  # a malformed packet: not a node, not a reason to stop
+                    continue
             if msg is None and not sent:
                 sent = True
                 try:
@@ -250,7 +256,8 @@ def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify:
     clashes = [Clash(fid, names[fid], n) for fid, n in sorted(counts.items())]
     if answers:
         clashes.append(Clash(CONFIG_ID, MESSAGE, answers, answer))
-    return Probe(frames.base_id, ids, listened, identify and send_error is None, clashes, held, send_error, requests)
+    return Probe(frames.base_id, ids, listened, identify and sent and send_error is None, clashes, held, send_error,
+                 requests)
 
 
 class Starting(Protocol):

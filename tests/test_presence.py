@@ -157,6 +157,21 @@ def test_a_request_sent_before_ours_is_held_and_our_own_is_not(channel: str) -> 
     assert result.requests == 1
 
 
+def test_a_bus_full_of_frames_still_gets_the_probes_request(channel: str, spy: can.BusABC) -> None:
+    """What the bus queued before the probe is read first, but for at most DRAIN_MAX_S: on a bus that queued more
+    than a window reads (here 60,000 foreign frames) the request still goes out, and is said to."""
+    from firmware_sim.presence import MAX_FRAMES
+
+    with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as other:
+        foreign = can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False)
+        for _ in range(MAX_FRAMES + 10_000):
+            other.send(foreign)
+        drain(spy)
+        result = probe(bus, Frames(0x200), listen_s=0.4)
+    requests = [m for m in drain(spy) if m.arbitration_id == CONFIG_ID]
+    assert result.identify_sent and len(requests) == 1 and requests[0].data[0] == IDENTIFY
+
+
 def test_a_node_that_started_first_is_heard_after_our_window_would_have_ended(
         channel: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Two nodes started together: the first one's request came before ours, and it answers ours only after its own
