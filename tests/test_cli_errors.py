@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -190,3 +192,31 @@ def test_no_node_is_the_same_exit_code_in_every_tool(argv: list[str], tmp_path: 
     err = capsys.readouterr().err.strip().splitlines()
     assert "error" in err[-1] and ("no response" in err[-1] or "no node answers" in err[-1]), err
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupted_tool_exits_128_plus_the_signal(sig: int, code: int, tmp_path: Path) -> None:
+    """A tool stopped while it waits (here `vimu config get`, waiting for a node that is not there) exits as a shell
+    reports the signal: 130 for Ctrl-C, 143 for SIGTERM (a service manager, `timeout`), no traceback."""
+    env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
+    group = f"239.74.{uuid.uuid4().int % 80 + 164}.{uuid.uuid4().int % 250 + 1}"
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "config", "-i", "udp_multicast", "-c", group,
+                             "--timeout", "60", "get", "rate"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env, cwd=REPO,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 60
+        assert proc.stderr is not None
+        banner = proc.stderr.readline()  # the bus line: the tool is waiting for the answer now
+        assert "bus udp_multicast" in banner, banner
+        while time.monotonic() < deadline and proc.poll() is None:
+            proc.send_signal(sig)
+            try:
+                proc.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                pass
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, err
+    assert "Traceback" not in err

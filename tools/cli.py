@@ -76,8 +76,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     old_term = _terminate_like_ctrl_c()
     try:
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt:  # 128 + the signal, as a shell reports it
+        return 143 if _terminated else 130
     except BrokenPipeError:  # `vimu ... | head`: the reader left; no error message, no traceback
         import os
 
@@ -94,7 +94,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGTERM, old_term)
 
 
+_terminated = False
+
+
 def _on_term(signum: int, frame: object) -> None:
+    global _terminated
+    _terminated = True
     raise KeyboardInterrupt
 
 
