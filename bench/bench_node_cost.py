@@ -306,6 +306,51 @@ def reference_tasks_pct(cycles: int) -> float:
         return 100.0 * (time.thread_time() - c0) / cycles / PERIOD_S
 
 
+def paced_pct(work: Any, cycles: int) -> float:
+    """CPU of ``work()`` run once every 10 ms (a sleep to each tick of a grid in between), as % of a core: what the
+    same work costs at the node's rate on this host, where the caches are cold again after 10 ms of other
+    programs. The sleep's own cost is in it (``work`` doing nothing measures that)."""
+    c0, t0 = time.thread_time(), time.perf_counter()
+    tick = t0
+    for _ in range(cycles):
+        tick += PERIOD_S
+        left = tick - time.perf_counter()
+        if left > 0:
+            time.sleep(left)
+        work()
+    return 100.0 * (time.thread_time() - c0) / (time.perf_counter() - t0)
+
+
+def floors_pct(cycles: int) -> dict[str, float]:
+    """What the parts the node cannot do without cost at 100 Hz on this host, measured here and now: waking every
+    10 ms; encoding one cycle's data frames through cantools (``Frames.encode``, the node's own values) and handing
+    them to a python-can bus (virtual: no transport); the firmware's three tasks (the node on the virtual clock, one
+    cycle per tick) on that bus."""
+    with can.Bus(interface="virtual", channel="bench-node-cost-floor", receive_own_messages=False) as port:
+        node = Node(VirtualClock(), port=port)
+        node.run(cycles=200)
+        decoded = [node.frames.decode(m, decode_choices=False) for m in _one_cycles_frames(node)]
+        names = [d.name for d in decoded if d is not None]
+        signals = [d.signals for d in decoded if d is not None]
+
+        def transmit() -> None:
+            for name, values in zip(names, signals):
+                port.send(node.frames.encode(name, values))
+
+        return {"wake": round(paced_pct(lambda: None, cycles), 2),
+                "encode_and_send": round(paced_pct(transmit, cycles), 2),
+                "tasks": round(paced_pct(lambda: node.run(cycles=1), cycles), 2)}
+
+
+def _one_cycles_frames(node: Node) -> list[can.Message]:
+    """The data frames of one of ``node``'s cycles (IMU_Accel ... IMU_MagRaw), as it sent them."""
+    sent: list[can.Message] = []
+    node.sink = sent.append
+    node.run(cycles=1)
+    node.sink = None
+    return [m for m in sent if m.arbitration_id in DATA_IDS]
+
+
 def summary(run: dict[str, Any]) -> dict[str, Any]:
     nodes = run["nodes"]
     return {
@@ -353,6 +398,11 @@ def _main(argv: list[str] | None) -> int:
         os.sched_setaffinity(0, set(others))  # the listener off the nodes' core
     reference = reference_tasks_pct(300 if args.quick else 3000)
     out: dict[str, Any] = {"cpu": cpu, "reference_tasks_pct": round(reference, 2)}
+    if cpu is not None:  # the floors on the nodes' core, as they run there
+        os.sched_setaffinity(0, {cpu})
+    out["floors_at_100hz_pct"] = floors_pct(100 if args.quick else 1500)
+    if others:
+        os.sched_setaffinity(0, set(others))
     variants = [("auto", [])] + [(v, ["--spin-us", v]) for v in args.spin_variants.split(",") if v.strip()]
     alone = {}
     for k, (name, extra) in enumerate(variants):
@@ -385,6 +435,10 @@ def _main(argv: list[str] | None) -> int:
         return 0
     print(f"reference: the firmware's three tasks alone (virtual clock, virtual bus): {out['reference_tasks_pct']:.2f} "
           f"% of a core")
+    fl = out["floors_at_100hz_pct"]
+    print(f"the same at 100 Hz on this host (a sleep to each 10 ms tick between cycles: cold caches), core {cpu}: "
+          f"the tasks {fl['tasks']:.2f} %; of which encoding a cycle's data frames through cantools and handing them "
+          f"to python-can {fl['encode_and_send']:.2f} %; waking every 10 ms {fl['wake']:.2f} %")
     for name, a in alone.items():
         how = ("on a virtual bus, no transport" if name == "virtual bus"
                else f"vimu run on udp_multicast, --spin-us {name}")
