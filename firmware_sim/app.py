@@ -14,7 +14,7 @@ import numpy as np
 
 from firmware_sim import argtypes, faults, filters, kernels, mcu, params, presence, scenarios
 from firmware_sim.bus import BusChoice, add_bus_arguments, choose
-from firmware_sim.clock import Clock, RealClock, VirtualClock
+from firmware_sim.clock import Clock, RealClock, VirtualClock, freeze_heap
 from firmware_sim.config import Config
 from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.frames import OUTPUT_NAMES
@@ -415,6 +415,8 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
                 logging.getLogger("vimu.node").error("%s", exc)
 
         node.on_bitrate_change = _on_bitrate
+        if not args.virtual_time:
+            freeze_heap()  # no full garbage collection of the start-up's objects inside a cycle
         duration = args.duration
         end = source.end
         if end is not None and (duration is None or duration > end):

@@ -68,6 +68,20 @@ def shrink_timer_slack(slack_ns: int = TIMER_SLACK_NS) -> bool:
         return False
 
 
+def freeze_heap() -> int:
+    """Move everything built so far out of Python's cyclic garbage collector (``gc.freeze``): a program calls it
+    once, after its start-up and before its real-time loop. The start-up leaves ~120,000 tracked objects (numpy,
+    cantools' DBC, python-can); a full collection scanned them all, 45 ms on this host and over half a second on
+    the vcan VM's emulated CPU, a stall the 10 ms cycle cannot absorb. The loop's own garbage is still collected.
+    A library user's process (tests building many nodes) does not call it: frozen objects are never freed. The
+    number of objects frozen."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 class RealClock(Clock):
     """``time.perf_counter_ns`` with absolute deadlines.
 

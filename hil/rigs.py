@@ -59,6 +59,21 @@ def received(bus: can.BusABC, limit: int = 64) -> Iterator[can.Message]:
         yield msg
 
 
+def accept_only(bus: can.BusABC | None, frame_id: int) -> None:
+    """Receive only ``frame_id`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel: the other
+    nodes' frames, the IMU node's 550 a second among them, never wake the process). Elsewhere no filter: python-can
+    would filter in ``recv``, whose ``recv(0)`` answers None after a foreign frame with more queued behind it, and the
+    caller checks the ID itself (as the node does, :meth:`firmware_sim.node.Node._install_rx_filters`)."""
+    if bus is None:
+        return
+    try:
+        bus.set_filters([{"can_id": frame_id, "can_mask": 0x7FF, "extended": False}])
+        if not getattr(bus, "_is_filtered", False):
+            bus.set_filters(None)
+    except (can.CanError, NotImplementedError, OSError):
+        bus.set_filters(None)
+
+
 def send(bus: can.BusABC | None, msg: can.Message, sent: int, errors: int, who: str) -> tuple[int, int]:
     """``msg`` sent on ``bus`` (None: nowhere); the counts of frames sent and failed after it, the first failure
     logged (not every frame's)."""
@@ -99,6 +114,7 @@ class StepperRig:
         self.send_errors = 0
         self.commands = 0
         self._prev: float | None = None
+        accept_only(bus, RIG_COMMAND_ID)
         self.scheduler = Scheduler(clock, PERIOD_NS, [("rig", self.tick)])
 
     @property
@@ -201,6 +217,8 @@ class GpsNode:
         self.sent = 0
         self.send_errors = 0
         self.t0_ns = clock.now_ns()
+        if self.follows_rig:
+            accept_only(bus, RIG_STATE_ID)
         self.scheduler = Scheduler(clock, PERIOD_NS, [("gps", self.tick)])
 
     def velocity(self, t: float) -> np.ndarray:

@@ -12,6 +12,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from can.interfaces.virtual import VirtualBus
 
 from firmware_sim import filters, simulation
 from firmware_sim.clock import VirtualClock
@@ -23,7 +24,7 @@ from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.sensors.gps import BusGps
 from firmware_sim.units import DEG, RAD
 from hil import analysis
-from hil.rigs import GPS_VELOCITY_ID, RIG_STATE_ID, GpsNode, GpsWindows, StepperRig, command, run_together
+from hil.rigs import GPS_VELOCITY_ID, RIG_COMMAND_ID, RIG_STATE_ID, GpsNode, GpsWindows, StepperRig, command, received, run_together
 from tools import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,6 +163,46 @@ def test_gps_node_draws_the_boards_fixes_and_flags_its_windows() -> None:
     calm = np.std([s["GpsVelN"] for s in sig[:20]])
     rough = np.std([s["GpsVelN"] for s in sig[40:90]])
     assert rough > 4 * calm
+
+
+class KernelFilteredBus(VirtualBus):
+    """python-can's virtual bus as SocketCAN looks to its user: the filters applied below ``recv`` (the kernel's)."""
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        self._is_filtered = bool(filters)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        while True:
+            msg, _ = super()._recv_internal(timeout)
+            if msg is None or not self._is_filtered or self._matches_filters(msg):
+                return msg, self._is_filtered
+
+
+def test_the_rig_and_the_gps_node_receive_only_their_frames() -> None:
+    """Where the bus filters below python-can (SocketCAN's kernel) the rig takes only RIG_Command from it and the GPS
+    node only RIG_State: the IMU node's 550 frames a second on a real bus never reach them. On the other buses no
+    filter (python-can's recv(0) would stop at a foreign frame): each still finds its frame behind foreign ones. A
+    GPS node on a scenario of its own reads nothing and filters nothing."""
+    channel = f"hil-{uuid.uuid4().hex}"
+    imu = FRAMES.encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.0, "AccelZ": -1.0})
+    state = FRAMES.encode("RIG_State", {"RigAngle": 1.0, "RigRate": 0.0, "RigTime": 0.0, "RigCounter": 1,
+                                        "RigRunning": 1, "RigDone": 0, "RigProfile": 0})
+    for bus_class in (KernelFilteredBus, VirtualBus):
+        with bus_class(channel=channel) as br, bus_class(channel=channel) as bg, VirtualBus(channel=channel) as other:
+            StepperRig(br, VirtualClock(), [Stepper(seed=1)])
+            GpsNode(bg, VirtualClock(), seed=1)
+            for msg in (imu, imu, state, command("start")):
+                other.send(msg)
+            rig_ids = [m.arbitration_id for m in received(br)]
+            gps_ids = [m.arbitration_id for m in received(bg)]
+        if bus_class is KernelFilteredBus:
+            assert rig_ids == [RIG_COMMAND_ID] and gps_ids == [RIG_STATE_ID]
+        else:
+            assert br.filters is None and bg.filters is None
+            assert RIG_COMMAND_ID in rig_ids and RIG_STATE_ID in gps_ids
+    with KernelFilteredBus(channel=channel) as bs:
+        GpsNode(bs, VirtualClock(), source=Stepper(seed=1), seed=1)
+        assert bs.filters is None
 
 
 def test_rig_motion_carries_the_reports_forward_and_holds() -> None:
@@ -355,3 +396,4 @@ def test_vimu_hil_join_records_what_is_on_the_bus(tmp_path: Path) -> None:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+

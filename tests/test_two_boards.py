@@ -120,3 +120,30 @@ def test_the_estimator_needs_a_base_id_of_its_own(capsys: pytest.CaptureFixture[
                    "0.1", "--quiet", "--virtual-time", "--config-store", str(tmp_path / "ee.json")])
     err = capsys.readouterr().err
     assert rc == 2 and "overlaps the sensor board's 0x100" in err and "--set can-id=0x200" in err
+
+
+def test_the_estimator_decodes_only_the_newest_frame_of_each_id() -> None:
+    """Frames that a newer one of the same ID replaced before the cycle read them are never decoded (an estimator
+    behind by a few cycles does not fall further behind); the newest wins; a frame too short for the DBC is
+    rejected at once; a magnetometer frame that says MagValid 0 gives no reading."""
+    from firmware_sim.sensors.remote import RemoteImu
+
+    sensor = Frames()
+    remote = RemoteImu()
+    decoded: list[int] = []
+    real = remote.frames.decode
+    remote.frames.decode = lambda msg, **kw: (decoded.append(msg.arbitration_id), real(msg, **kw))[1]  # type: ignore[method-assign]
+    for k in range(5):
+        remote.accept(sensor.encode("IMU_Accel", {"AccelX": 0.1 * k, "AccelY": 0.0, "AccelZ": -1.0}))
+    remote.accept(sensor.encode("IMU_Gyro", {"GyroX": 1.0, "GyroY": 0.0, "GyroZ": 0.0, "Temperature": 30.0}))
+    remote.accept(can.Message(arbitration_id=sensor.frame_id("IMU_Gyro"), data=b"\x01\x02", is_extended_id=False))
+    remote.accept(sensor.encode("IMU_Mag", {"MagX": 20.0, "MagY": 0.0, "MagZ": 40.0, "MagValid": 0, "MagSaturated": 0,
+                                           "MagDisturbed": 0, "MagCounter": 1}))
+    readings, fresh = remote.readings()
+    assert fresh and readings is not None
+    assert readings.accel_g[0] == pytest.approx(0.4) and readings.gyro_dps[0] == pytest.approx(1.0)
+    assert readings.mag_ut is None
+    assert sorted(decoded) == sorted([0x100, 0x101, sensor.frame_id("IMU_Mag")])
+    assert remote.counters.rejected == 1 and remote.counters.frames == 7
+    _, fresh = remote.readings()  # nothing new: the last readings, not fresh
+    assert not fresh and remote.counters.missing == 1

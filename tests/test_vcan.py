@@ -11,6 +11,7 @@ frame candump records is decoded through it.
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -26,6 +27,8 @@ from typing import Any, Callable, Iterator
 import can
 import pytest
 from cantools.database.errors import DecodeError
+
+import vcan_speed
 
 from firmware_sim.frames import CONFIG_ID, Frames
 from firmware_sim.protocol import COMMANDS, ERROR_CODES, ERROR_NAMES, UNLOCK_KEY, filler_values
@@ -46,6 +49,10 @@ MIN_FRAME_FRACTION = 0.7  # frames seen / nominal frames in a timing window, per
 MIN_FRAME_FRACTION_AFTER = 0.5  # the same, for "the node keeps sending" after a request
 AFTER_S = 1.0  # observed after the last answer
 POLL_S = 0.1
+#: the filter the node runs in the tests that check the bus and not the filter (a test that gives one keeps it): the
+#: cheapest, as the VM's emulated CPU runs the node ~10x slower than the host and the node's default (ekf-gps-mag)
+#: there takes most of its 10 ms (the calibration test prints both)
+BUS_TEST_FILTER = "cf"
 NEW_BASE = 0x200
 
 FRAMES = Frames()
@@ -184,6 +191,8 @@ class NodeProcess:
     """``python -m firmware_sim`` on the default bus, with its own configuration store."""
 
     def __init__(self, tmp: Path, args: tuple[str, ...] = ()) -> None:
+        if "--filter" not in args and not any(a.startswith("filter=") for a in args):
+            args = ("--filter", BUS_TEST_FILTER, *args)
         self.stdout_path = tmp / "node.stdout"
         self.stderr_path = tmp / "node.stderr"
         env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}  # no python-can bus config
@@ -223,6 +232,74 @@ class NodeProcess:
             pytest.fail(f"the node did not exit within {STOP_TIMEOUT_S} s of SIGTERM\n{self.output()}")
 
 
+def slack(what: str, value: float, lo: float | None = None, hi: float | None = None, unit: str = "ms") -> float:
+    """Print a timing test's measured value, its bound and the slack left (the margin to the nearer bound, negative
+    when outside): the -rA summary carries them, one ``timing:`` line each."""
+    margins = [m for m in ((value - lo) if lo is not None else None, (hi - value) if hi is not None else None)
+               if m is not None]
+    bound = f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]"
+    print(f"timing: {what} = {value:.4g} {unit}, bound {bound} {unit}, slack {min(margins):.4g} {unit}")
+    return min(margins)
+
+
+@dataclass(frozen=True)
+class VmSpeed:
+    """The suite's calibration: the node's cycle in this VM now and on the host before it booted
+    (:func:`vcan_speed.measure`'s figures)."""
+
+    vm: dict[str, dict[str, dict[str, float]]]
+    host: dict[str, dict[str, dict[str, float]]] | None
+
+    def paced_ms(self, filter_name: str) -> float:
+        return self.vm["paced"][filter_name]["cycle"]
+
+
+@pytest.fixture(scope="session")
+def vm_speed() -> VmSpeed:
+    """Measured once, before the first node starts: :mod:`vcan_speed` in this process, and the host's figures
+    (``$VIMU_VCAN_HOST_SPEED``)."""
+    host_file = os.environ.get("VIMU_VCAN_HOST_SPEED")
+    host = json.loads(Path(host_file).read_text()) if host_file else None
+    return VmSpeed(vcan_speed.measure(), host)
+
+
+def processes_of_the_suite() -> dict[int, str]:
+    """The nodes, vimu tools and candumps running now (their pid and command line), from /proc."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        cmd = " ".join(a.decode(errors="replace") for a in argv if a)
+        if any(key in cmd for key in ("firmware_sim", "tools.cli", "candump", "cangen")):
+            found[int(entry.name)] = cmd
+    return found
+
+
+@pytest.fixture(autouse=True)
+def no_process_outlives_the_test() -> Iterator[None]:
+    """Every node, tool and candump a test starts has exited when it ends (one left running would take the VM's
+    emulated CPUs from the next tests' nodes): the ones still there a second after it are killed and named."""
+    before = set(processes_of_the_suite())
+    yield
+    deadline = time.monotonic() + 1.0
+    left = {}
+    while time.monotonic() < deadline:
+        left = {pid: cmd for pid, cmd in processes_of_the_suite().items() if pid not in before}
+        if not left:
+            return
+        time.sleep(0.1)
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+    pytest.fail(f"processes outlived the test: {left}")
+
+
 @pytest.fixture
 def vcan0() -> str:
     """Skip without vcan0 or can-utils, unless $VIMU_VCAN_REQUIRED=1 (the VM run): then fail."""
@@ -245,12 +322,14 @@ def start(vcan0: str, tmp_path: Path) -> Iterator[StartFn]:
                dump_options: tuple[str, ...] = ()) -> tuple[Candump, NodeProcess]:
         dump = Candump(tmp_path / "candump.log", filters, dump_options)
         started.append(dump)
+        t0 = time.monotonic()
         node = NodeProcess(tmp_path, args)
         started.append(node)
         try:
             dump.wait_for("IMU_Accel on 0x100", lambda f: f.can_id == 0x100, NODE_START_TIMEOUT_S)
         except pytest.fail.Exception as exc:
             pytest.fail(f"{exc}\n{node.output()}")
+        slack("the node's start to its first frame", time.monotonic() - t0, hi=NODE_START_TIMEOUT_S, unit="s")
         assert "socketcan channel vcan0" in node.bus_line(), node.bus_line()
         return dump, node
 
@@ -286,6 +365,19 @@ def periods_hold(stats: dict[int, tuple[int, float]], window_s: float) -> bool:
 
 
 @pytest.mark.vcan
+def test_the_calibration_the_nodes_cycle_fits_10ms_here(vcan0: str, vm_speed: VmSpeed) -> None:
+    """The suite's first test, its calibration: what one cycle of the node costs in this VM now (its three tasks in
+    this process, back to back and 10 ms apart as the node runs them), beside the host's figure. The bus tests run
+    the complementary filter (BUS_TEST_FILTER) and need its cycle at the node's rate to fit 10 ms: when it does
+    not, the VM is too slow now for any of them, and this says so first. (Measured: the VM's speed varies 2x from
+    one boot to the next on an idle host, cf 2-4 ms back to back, 4-6 ms paced.)"""
+    print(f"calibration: the node's cycle in this VM: {vcan_speed.describe(vm_speed.vm, vm_speed.host)}")
+    assert slack(f"the node's paced cycle ({BUS_TEST_FILTER})", vm_speed.paced_ms(BUS_TEST_FILTER),
+                 hi=PERIOD_S * 1e3) > 0, \
+        f"the VM is too slow now for the 10 ms tests: {vcan_speed.describe(vm_speed.vm, vm_speed.host)}"
+
+
+@pytest.mark.vcan
 def test_output_frames_every_10ms_and_decode(start: StartFn) -> None:
     ids = (0x100, 0x101, 0x102)
     dump, node = start([f"{i:03X}:7FF" for i in ids])
@@ -307,8 +399,10 @@ def test_output_frames_every_10ms_and_decode(start: StartFn) -> None:
 
     assert {f.can_id for f in frames} == set(ids), "candump's filters let other IDs through"
     for can_id, (n, med) in stats.items():
-        assert n >= MIN_FRAME_FRACTION * WINDOW_S / PERIOD_S, f"0x{can_id:03X}: {n} frames in {WINDOW_S} s"
-        assert abs(med - PERIOD_S) <= PERIOD_TOL_S, f"0x{can_id:03X}: median period {med * 1e3:.3f} ms"
+        assert slack(f"0x{can_id:03X} frames in {WINDOW_S} s", n, MIN_FRAME_FRACTION * WINDOW_S / PERIOD_S,
+                     unit="frames") >= 0, f"0x{can_id:03X}: {n} frames in {WINDOW_S} s"
+        assert slack(f"0x{can_id:03X} median period", med * 1e3, (PERIOD_S - PERIOD_TOL_S) * 1e3,
+                     (PERIOD_S + PERIOD_TOL_S) * 1e3) >= 0, f"0x{can_id:03X}: median period {med * 1e3:.3f} ms"
 
     accel = [FRAMES.decode(f.message()) for f in ids_at(frames, 0x100)]
     assert all(d is not None and d.name == "IMU_Accel" for d in accel)
@@ -463,28 +557,63 @@ def test_the_node_takes_the_ecus_wheel_speed_from_vcan0(start: StartFn) -> None:
     assert all(v == 0 for t, v in flags if t > t_end + 1.3), "still aided 1.3 s after the last wheel-speed frame"
 
 
+#: the dsPIC's ekf-gps filter task, the cost model's (firmware_sim.mcu; tests/test_mcu.py holds its cycles to a mean
+#: of 35 +- 3 ms in virtual time): the prediction alone, and with the GPS velocity update (10 Hz)
+DSPIC_FILTER_MS = (24.8, 51.8)
+#: its read and transmit tasks together (the SPI and I2C transfers, the conversions, the CAN buffers)
+DSPIC_IO_MS = 1.7
+#: how far a filter task time may be off the model's (the waits of an emulated task wake on the VM's timer)
+DSPIC_FILTER_TOL = 0.1
+#: the mean period's tolerance around what the model and the VM's own work make of a cycle
+DSPIC_TOL = 0.15
+
+
 @pytest.mark.vcan
 def test_the_dspic_with_ekf_gps_sends_at_about_28_hz_on_vcan0(start: StartFn) -> None:
     """Thesis 3.6 as candump sees it: `vimu run --mcu dspic33ep --filter ekf-gps`, the frames of the cycle stretched
-    (on the host 25.6 ms and 52.6 ms cycles alternating, a mean of 35 ms, tests/test_mcu.py; this VM's emulated CPU
-    is about 14x slower than the host, and where its own work for a task exceeds the dsPIC's the task takes the
-    VM's: its read task alone takes about 5 ms, so the mean here is longer), the overruns in the status frame, and
-    the cycle time the node reports is the one candump measures."""
-    dump, node = start(["100:7FF", "101:7FF", "103:7FF"], ("--mcu", "dspic33ep", "--filter", "ekf-gps"))
-    time.sleep(WINDOW_S)
+    to the dsPIC's (on the host 25.6 ms and 52.6 ms cycles, a mean of 35 ms, tests/test_mcu.py), the filter task the
+    dsPIC's time, the overruns in the status frame, and the cycle time the node reports is the one candump measures.
+
+    The bounds are derived from what the node reports (IMU_StatusTasks), not fixed: where the VM's own work for a
+    task exceeds the dsPIC's, the task takes the VM's, and the read and transmit tasks (1.7 ms on the dsPIC) take
+    5-20 ms of Python on the emulated CPU, as fast as the host lets it run (its float32 EKF stays well under the
+    dsPIC's 25-52 ms). So a cycle lasts the dsPIC's filter task plus the VM's read and transmit: candump's mean
+    period lies between the prediction-only cycle and the GPS-update cycle made of them, +-15%. A cost model not
+    applied (the VM's own ~10 ms), or one twice the dsPIC's, fails the filter task's check and the period's."""
+    dump, node = start(["100:7FF", "101:7FF", "103:7FF", "104:7FF"], ("--mcu", "dspic33ep", "--filter", "ekf-gps"))
+    time.sleep(SETTLE_S + WINDOW_S)
     frames = stop_both(dump, node)
+    frames = [f for f in frames if f.t >= frames[0].t + SETTLE_S]  # the EKF's first cycles are not its own yet
     means = []
     for fid in (0x100, 0x101):
         got = ids_at(frames, fid)
         means.append((got[-1].t - got[0].t) / (len(got) - 1))
-    assert 0.030 < means[0] < 0.070 and means[1] == pytest.approx(means[0], rel=0.02), means
+    tasks = [s for _, s in decoded(frames, 0x104)]
+    io_ms = statistics.median(float(s["TaskReadTime"]) + float(s["TaskTransmitTime"]) for s in tasks)
+    filter_ms = [float(s["TaskFilterTime"]) for s in tasks]
+    print(f"the node's read + transmit {io_ms:.2f} ms (median; the dsPIC's {DSPIC_IO_MS} ms), its filter task "
+          f"{statistics.median(filter_ms):.2f} ms (median of {len(filter_ms)}: {min(filter_ms):.2f}-"
+          f"{max(filter_ms):.2f})")
+    off = [min(abs(v / m - 1.0) for m in DSPIC_FILTER_MS) for v in filter_ms]  # the median: a wake-up late in the VM
+    assert slack("the filter task's median deviation from the dsPIC's 24.8 / 51.8 ms", statistics.median(off),
+                 hi=DSPIC_FILTER_TOL,
+                 unit="") >= 0, filter_ms
+    io_ms = max(io_ms, DSPIC_IO_MS)
+    lo, hi = DSPIC_FILTER_MS[0] + io_ms, DSPIC_FILTER_MS[1] + io_ms
+    assert slack("mean period of 0x100 (the dsPIC's filter task + the node's read and transmit, +-15%)",
+                 means[0] * 1e3, lo * (1 - DSPIC_TOL), hi * (1 + DSPIC_TOL)) >= 0, means
+    assert means[1] == pytest.approx(means[0], rel=0.02), means
     status = [FRAMES.decode(can.Message(arbitration_id=0x103, data=f.data, is_extended_id=False))
               for f in ids_at(frames, 0x103)]
-    decoded = [d for d in status if d is not None]
-    overruns = [int(d.signals["OverrunCount"]) for d in decoded]
-    assert overruns and overruns[-1] > overruns[0] >= 0 and overruns[-1] > 0.5 * WINDOW_S / 0.07
-    reported = statistics.mean(float(d.signals["CycleTimeLast"]) for d in decoded) * 1e-3
-    assert reported == pytest.approx(means[0], rel=0.25)  # the status frame's samples of a two-valued cycle
+    decoded_status = [d for d in status if d is not None]
+    overruns = [int(d.signals["OverrunCount"]) for d in decoded_status]
+    assert overruns and overruns[-1] > overruns[0] >= 0
+    span = decoded_status and (ids_at(frames, 0x103)[-1].t - ids_at(frames, 0x103)[0].t)
+    assert slack("overruns counted / cycles candump saw in the status frames' span", (overruns[-1] - overruns[0])
+                 / (span / means[0]), 0.5, unit="") > 0, overruns  # every cycle overruns: ~1
+    reported = statistics.mean(float(d.signals["CycleTimeLast"]) for d in decoded_status) * 1e-3
+    # the status frame's samples of a two-valued cycle
+    assert slack("reported CycleTimeLast / candump's mean", reported / means[0], 0.75, 1.25, unit="") >= 0
 
 
 @pytest.mark.vcan
@@ -494,25 +623,30 @@ def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     dump, sensor = start(["100:7FF", "102:7FF", "202:7FF"], ("--role", "sensor", "--scenario", "sine",
                                                              "--mcu", "dspic33ep"))
     (tmp_path / "est").mkdir()
-    estimator = NodeProcess(tmp_path / "est", ("--role", "estimator", "--set", "can-id=0x200", "--set", "filter=ahrs",
-                                               "--mcu", "stm32g4"))
+    estimator = NodeProcess(tmp_path / "est", ("--role", "estimator", "--set", "can-id=0x200", "--mcu", "stm32g4"))
     try:
-        dump.wait_for("the estimator's angles on 0x202", lambda f: f.can_id == 0x202, NODE_START_TIMEOUT_S)
-        time.sleep(WINDOW_S)
+        t_both = dump.wait_for("the estimator's angles on 0x202", lambda f: f.can_id == 0x202,
+                               NODE_START_TIMEOUT_S).t + SETTLE_S
+        time.sleep(SETTLE_S + WINDOW_S)
     finally:
         assert estimator.stop() == 0, estimator.output()
     frames = stop_both(dump, sensor)
+    print(f"the sensor board: {sensor.final_status()}\nthe estimator: {estimator.final_status()}")
     assert not ids_at(frames, 0x102), "the sensor board sent angles"
+    # the window where both run (before it the sensor board shared the VM with the estimator's start: its imports
+    # take one of the two emulated CPUs for half a minute, not what the two boards do)
+    window = [f for f in frames if t_both <= f.t <= t_both + WINDOW_S]
     for can_id in (0x100, 0x202):
-        got = ids_at(frames, can_id)
-        assert len(got) > 0.8 * WINDOW_S / PERIOD_S, f"0x{can_id:03X}: {len(got)} frames"
+        got = ids_at(window, can_id)
+        assert slack(f"0x{can_id:03X} frames in {WINDOW_S} s", len(got), 0.8 * WINDOW_S / PERIOD_S,
+                     unit="frames") > 0, f"0x{can_id:03X}: {len(got)} frames"
         # the rate over the window (the mean period): the estimator, two nodes and candump share the VM's emulated
         # CPUs, and a frame queued late and the next on time pull the median of single periods off by a tenth
         mean = (got[-1].t - got[0].t) / (len(got) - 1)
-        assert mean == pytest.approx(PERIOD_S, rel=0.05), f"0x{can_id:03X}: mean {mean * 1e3:.2f} ms, median " \
-            f"{median_period_s(got) * 1e3:.2f} ms"
+        assert slack(f"0x{can_id:03X} mean period", mean * 1e3, PERIOD_S * 0.95e3, PERIOD_S * 1.05e3) >= 0, \
+            f"0x{can_id:03X}: mean {mean * 1e3:.2f} ms, median {median_period_s(got) * 1e3:.2f} ms"
     valid = [FRAMES_200.decode(can.Message(arbitration_id=0x202, data=f.data, is_extended_id=False))
-             for f in ids_at(frames, 0x202)]
+             for f in ids_at(window, 0x202)]
     assert sum(int(d.signals["AngleValid"]) for d in valid if d is not None) >= 0.95 * len(valid)
 
 
@@ -703,7 +837,9 @@ def test_a_second_node_on_the_same_base_exits_2_on_vcan0(start: StartFn, tmp_pat
     assert "socketcan channel vcan0" in second.bus_line()
     assert [ln for ln in lines if "error" in ln] == [lines[-1]], second.output()
     assert lines[-1].startswith("vimu run: error: another node is on this bus at base 0x100"), lines[-1]
-    assert lines[-1].endswith("give this one its own: --set can-id=0x200, or --allow-duplicate"), lines[-1]
+    # the first serves 0x0E5 (one node's per bus): another base ID would not do, another vcan or the estimator role
+    assert lines[-1].endswith("run this one on a bus of its own (-c vcan1), as the estimator on that node's readings "
+                              "(--role estimator --set can-id=0x200), or --allow-duplicate"), lines[-1]
     assert not ids_at(frames, 0x102), "the second node sent angles"
     t_up = ids_at(frames, 0x100)[0].t  # the first node runs: before, candump logged its own probe's request
     requests = [f for f in ids_at(frames, CONFIG_ID) if config_response(f) is None and f.t > t_up]

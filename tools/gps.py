@@ -20,7 +20,7 @@ from typing import Callable
 
 from firmware_sim import argtypes, scenarios
 from firmware_sim.bus import add_bus_arguments
-from firmware_sim.clock import RealClock
+from firmware_sim.clock import RealClock, freeze_heap
 from hil.rigs import GpsNode, GpsWindows
 from tools.common import open_bus_or_report
 
@@ -90,6 +90,7 @@ def main(args: argparse.Namespace) -> int:
                                                       "the rig's RIG_State frames") +
               f", noise {args.sigma:g} m/s, seed {args.seed}", file=sys.stderr, flush=True)
         until = None if args.duration is None else node.clock.now_ns() + int(args.duration * 1e9)
+        freeze_heap()
         node.scheduler.run(until_ns=until, should_stop=lambda: stop["flag"])
         print(f"vimu {PROG}: stopped: {node.sent} frames sent ({node.gps.fixes} fixes, {node.gps.lost} without)",
               file=sys.stderr, flush=True)

@@ -19,7 +19,7 @@ import sys
 
 from firmware_sim import argtypes
 from firmware_sim.bus import add_bus_arguments
-from firmware_sim.clock import RealClock
+from firmware_sim.clock import RealClock, freeze_heap
 from firmware_sim.scenarios.stepper import StepListError
 from hil.rigs import StepperRig, stepper_profiles
 from tools.common import open_bus_or_report
@@ -88,6 +88,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"vimu {PROG}: " + ("running" if args.autostart else "waiting for RIG_Command start"),
               file=sys.stderr, flush=True)
         until = None if args.duration is None else rig.clock.now_ns() + int(args.duration * 1e9)
+        freeze_heap()
         rig.scheduler.run(until_ns=until, should_stop=lambda: stop["flag"])
         print(f"vimu {PROG}: stopped: {rig.sent} frames sent, {rig.commands} commands, profile {rig.index} at "
               f"{rig.t:.2f} s" + (" (done)" if rig.done else ""), file=sys.stderr, flush=True)

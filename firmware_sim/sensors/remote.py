@@ -40,6 +40,7 @@ class RemoteImu:
     def __init__(self, base_id: int = DBC_BASE_ID) -> None:
         self.frames = Frames(base_id)
         self.ids = {self.frames.frame_id(n): n for n in NAMES}
+        self._lengths = {n: self.frames.message(n).length for n in NAMES}
         self.counters = RemoteCounters()
         self.reset()
 
@@ -48,45 +49,57 @@ class RemoteImu:
         self._gyro: np.ndarray | None = None
         self._temp = 25.0
         self._mag: np.ndarray | None = None
-        self._fresh: set[str] = set()
+        #: the newest frame of each ID since the last cycle, decoded when the cycle reads it
+        self._latest: dict[str, can.Message] = {}
         self.missing_run = 0
 
     def accept(self, msg: can.Message) -> None:
-        """One received frame of the sensor board (others are ignored)."""
+        """One received frame of the sensor board (others are ignored). Only the newest of each ID is decoded, when
+        the cycle reads it: a frame that a newer one replaced before the filter ran costs no decode (the
+        estimator behind by a few cycles does not fall further behind decoding frames it would not use). A frame
+        shorter than the DBC's is rejected here, as it would fail to decode."""
         name = self.ids.get(msg.arbitration_id)
         if name is None or msg.is_remote_frame or msg.is_extended_id:
             return
-        try:
-            d = self.frames.decode(msg, decode_choices=False)
-        except Exception:  # cantools' DecodeError: a frame too short
+        if len(msg.data) < self._lengths[name]:
             self.counters.rejected += 1
             return
-        if d is None:
-            return
-        s = d.signals
         self.counters.frames += 1
-        if name == "IMU_Accel":
-            self._accel = np.array([s["AccelX"], s["AccelY"], s["AccelZ"]], dtype=float)
-        elif name == "IMU_Gyro":
-            self._gyro = np.array([s["GyroX"], s["GyroY"], s["GyroZ"]], dtype=float)
-            self._temp = float(s["Temperature"])
-        elif int(s["MagValid"]):
-            self._mag = np.array([s["MagX"], s["MagY"], s["MagZ"]], dtype=float)
-        self._fresh.add(name)
+        self._latest[name] = msg
+
+    def _decode_latest(self) -> set[str]:
+        """The newest frames into the readings; the names of the frames that came since the last cycle."""
+        fresh = set(self._latest)
+        for name, msg in self._latest.items():
+            d = self.frames.decode(msg, decode_choices=False)
+            if d is None:
+                continue
+            s = d.signals
+            if name == "IMU_Accel":
+                self._accel = np.array([s["AccelX"], s["AccelY"], s["AccelZ"]], dtype=float)
+            elif name == "IMU_Gyro":
+                self._gyro = np.array([s["GyroX"], s["GyroY"], s["GyroZ"]], dtype=float)
+                self._temp = float(s["Temperature"])
+            elif int(s["MagValid"]):
+                self._mag = np.array([s["MagX"], s["MagY"], s["MagZ"]], dtype=float)
+            else:
+                fresh.discard(name)
+        self._latest.clear()
+        return fresh
 
     def readings(self) -> tuple[Readings | None, bool]:
         """This cycle's readings (None before the first accelerometer and gyro frames) and whether they are fresh;
-        a magnetometer reading only when its frame came since the last cycle."""
+        a magnetometer reading only when a valid frame of it came since the last cycle."""
+        came = self._decode_latest()
         if self._accel is None or self._gyro is None:
             return None, False
-        fresh = {"IMU_Accel", "IMU_Gyro"} <= self._fresh
+        fresh = {"IMU_Accel", "IMU_Gyro"} <= came
         if fresh:
             self.missing_run = 0
         else:
             self.counters.missing += 1
             self.missing_run += 1
-        mag = self._mag if "IMU_Mag" in self._fresh else None
-        self._fresh.clear()
+        mag = self._mag if "IMU_Mag" in came else None
         return Readings(self._accel.copy(), self._gyro.copy(), self._temp, None if mag is None else mag.copy()), fresh
 
     @property
