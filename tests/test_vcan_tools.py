@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -114,12 +115,18 @@ def test_vimu_hil_three_processes_on_vcan0(vcan0: str, tmp_path) -> None:  # typ
     print(f"HIL on vcan0: {json.dumps({k: rep[k] for k in ('rms_deg', 'max_deg', 'p99_deg', 'latency_ms', 'lost')})}")
     assert slack("the rig's median period", median_period_s(rig) * 1e3, 9.0, 11.0) >= 0
     assert slack("the GPS's median period", median_period_s(gps) * 1e3, 90.0, 110.0) >= 0
-    # the VM's emulated CPU runs four Python processes here (rig, GPS, IMU, the recorder): the IMU node's cycles may
-    # stretch beyond 10 ms (its own overruns, in its status), what the report then measures
+    # the VM's emulated CPUs run four Python processes here (rig, GPS, IMU, the recorder): the IMU node's cycles
+    # stretch (40-75 % of the rig's rate measured); every one of its cycles is in the recording (its angle frames
+    # recorded, or counted lost by AngleCounter, against the cycles it counted itself), and it ran at 30 Hz or more
     assert rep["rig_frames"] > 6000 and rep["gps_frames"] > 600, rep
-    assert slack("IMU frames per rig frame", rep["imu_frames"] / rep["rig_frames"], 0.5, unit="") > 0, rep
+    m = re.search(r"stopped after (\d+) cycles \((\d+\.\d+) s\)", (out / "imu-cf.log").read_text(errors="replace"))
+    assert m is not None, (out / "imu-cf.log").read_text(errors="replace")[-2000:]
+    print(f"HIL on vcan0: the IMU node ran {m[1]} cycles in {m[2]} s; {rep['imu_frames']} angle frames recorded")
+    assert slack("IMU angle frames recorded or counted lost / the IMU node's cycles",
+                 (rep["imu_frames"] + rep["lost"]["imu"]) / int(m[1]), 0.98, 1.02, unit="") >= 0, rep
+    assert slack("IMU frames per rig frame", rep["imu_frames"] / rep["rig_frames"], 0.3, unit="") > 0, rep
     assert slack("frames lost per rig frame", sum(rep["lost"].values()) / rep["rig_frames"], hi=0.01, unit="") > 0
-    assert rep["compared"] > 2500, rep
+    assert rep["compared"] > 1500, rep
     assert slack("roll error RMS", rep["rms_deg"], hi=1.5, unit="deg") > 0, rep
     # the worst error, bounded by the host's 4 deg plus what the IMU node's worst lateness in the VM explains: the
     # rig's fastest rate times the longest gap between its angle frames while the rig ran (a stalled cycle's angles
