@@ -397,3 +397,25 @@ def test_vimu_hil_join_records_what_is_on_the_bus(tmp_path: Path) -> None:
             except subprocess.TimeoutExpired:
                 p.kill()
 
+
+
+@pytest.mark.crossprocess
+def test_vimu_hil_id_filter_records_those_ids_and_the_reports(tmp_path: Path) -> None:
+    """`vimu hil --id-filter 100` records IMU_Accel and the frames its report reads (RIG_State, GPS_Velocity,
+    IMU_Angles), nothing else of the IMU node's; a bad filter is one line and exit 2, before anything starts."""
+    steps = tmp_path / "steps.txt"
+    steps.write_text("15 30 1\n0 30 1\n")
+    rng = np.random.default_rng()
+    group = f"239.74.{rng.integers(100, 250)}.{rng.integers(1, 250)}"
+    out = tmp_path / "out"
+    base = [sys.executable, "-m", "tools.cli", "hil", "--profile", str(steps), "--filter", "cf", "--settle", "1",
+            "--out", str(out), "--no-plot", "--json", "-i", "udp_multicast", "-c", group]
+    bad = subprocess.run(base + ["--id-filter", "10G"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--id-filter" in bad.stderr
+    assert not out.exists() or not any(out.glob("*.log"))
+    proc = subprocess.run(base + ["--id-filter", "100"], capture_output=True, text=True, timeout=240, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rep = json.loads(proc.stdout)["reports"][0]
+    assert rep["imu_frames"] > 100 and rep["rig_frames"] > 100
+    ids = {m.arbitration_id for m in can.LogReader(str(out / "hil-cf.trc"))}
+    assert ids == {0x100, 0x102, RIG_STATE_ID, GPS_VELOCITY_ID}, sorted(hex(i) for i in ids)

@@ -98,14 +98,15 @@ def test_vimu_hil_three_processes_on_vcan0(vcan0: str, tmp_path) -> None:  # typ
     10 Hz in its own timestamps, and the report from the recording holds (the roll error, the latency, no frames
     lost to speak of). The IMU node runs the complementary filter: the cheapest, as four Python processes share the
     VM's two emulated CPUs here (the EKF's cycle alone takes 8 ms of them; each filter's HIL figures are
-    tests/test_hil.py's, on the host)."""
+    tests/test_hil.py's, on the host), and the recorder takes only the frames the report reads (--id-filter: the
+    kernel drops the IMU's other 450 a second before it wakes)."""
     from test_vcan import decoded, ids_at, median_period_s
 
     dump = Candump(tmp_path / "candump.log", ["6A0:7FF", "6B0:7FF", "102:7FF"])
     out = tmp_path / "out"
     try:
         proc = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--filter", "cf", "--duration", "60",
-                               "--settle", "5", "--json", "--out", str(out), "--no-plot"], capture_output=True,
+                               "--settle", "5", "--json", "--out", str(out), "--no-plot", "--id-filter", "102"], capture_output=True,
                               text=True, cwd=REPO, timeout=400,
                               env={**{k: v for k, v in os.environ.items() if not k.startswith("CAN_")},
                                    "PYTHONPATH": str(REPO), "PYTHONDONTWRITEBYTECODE": "1"})

@@ -41,8 +41,8 @@ from firmware_sim.errors import ConfigError, VimuError
 from firmware_sim.frames import DBC_BASE_ID, Frames
 from firmware_sim.scenarios.stepper import StepListError
 from hil import analysis
-from hil.rigs import RIG_STATE_ID, command
-from tools.canutils import BadInput, load_log
+from hil.rigs import GPS_VELOCITY_ID, RIG_STATE_ID, command
+from tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, load_log, parse_id_filter
 from tools.common import add_out_argument, open_bus_or_report
 from tools.gps import add_gps_arguments
 from tools.rig import add_profile_arguments, profiles_from_args
@@ -79,6 +79,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--analyze", nargs="+", metavar="REC", help="report from recordings instead of running")
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="the IMU node's base ID (default 0x100)")
+    p.add_argument("--id-filter", metavar="IDS",
+                   help=f"record only these IDs and the ones the report reads (RIG_State, GPS_Velocity, IMU_Angles at "
+                        f"--base-id), {ID_FILTER_SYNTAX}; on SocketCAN the kernel drops the rest before the "
+                        f"recorder wakes (default: every frame on the bus)")
     p.add_argument("--no-plot", action="store_true", help="no PNG")
     p.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
                    help="a parameter of the IMU node in RAM, as `vimu run --set` (repeatable)")
@@ -167,7 +171,17 @@ def main(args: argparse.Namespace) -> int:
     except OSError as exc:
         argtypes.print_error(f"vimu {PROG}", f"--out {args.out}: {exc}")
         return 2
-    opened = open_bus_or_report(args, PROG)
+    try:
+        id_filter = parse_id_filter(args.id_filter) if args.id_filter else None
+    except BadInput as exc:
+        argtypes.print_error(f"vimu {PROG}", f"--id-filter: {exc}")
+        return 2
+    report_ids = (RIG_STATE_ID, GPS_VELOCITY_ID, Frames(args.base_id).frame_id("IMU_Angles"))
+    bus_kwargs, args.keep = bus_filter(id_filter, also=report_ids)
+    if args.keep is not None:
+        keep = args.keep
+        args.keep = lambda fid: fid in report_ids or keep(fid)
+    opened = open_bus_or_report(args, PROG, **bus_kwargs)
     if opened is None:
         return 2
     bus, _ = opened
@@ -215,7 +229,7 @@ def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, la
                     seen["rig_done"] = True
 
     writer = can.Logger(str(rec))
-    notifier = can.Notifier(bus, [writer, Watch()])
+    notifier = can.Notifier(bus, [writer if args.keep is None else _Only(writer, args.keep), Watch()])
     try:
         if not args.join:
             env = dict(os.environ)
@@ -270,6 +284,17 @@ def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, la
         writer.stop()
         for log in logs:
             log.close()
+
+
+class _Only(can.Listener):
+    """``listener`` given only the frames whose ID ``keep`` accepts (an --id-filter the bus cannot apply)."""
+
+    def __init__(self, listener: can.Listener, keep: Any) -> None:
+        self.listener, self.keep = listener, keep
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.keep(msg.arbitration_id):
+            self.listener.on_message_received(msg)
 
 
 def _exited(procs: dict[str, subprocess.Popen[bytes]]) -> str:
