@@ -622,8 +622,8 @@ def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     angles only from the estimator, on its base ID, valid, one frame for every cycle it counts (AngleCounter); each
     board at the cycle it counts itself, in candump's own timestamps. Two Python nodes share the VM's two emulated
     CPUs with candump, and one or the other stretches its cycle (10.0-11.6 ms measured, whichever the guest
-    schedules late): the rates are held to the boards' own accounting here, 100 Hz to the single node's test above
-    and to the host's (tests/test_two_boards.py, virtual time)."""
+    schedules late): the estimator's rate is held to its own accounting here, 100 Hz to the single node's test
+    above and to the host's (tests/test_two_boards.py, virtual time)."""
     dump, sensor = start(["100:7FF", "102:7FF", "202:7FF"], ("--role", "sensor", "--scenario", "sine",
                                                              "--mcu", "dspic33ep"))
     (tmp_path / "est").mkdir()
@@ -640,13 +640,12 @@ def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     # the window where both run (before it the sensor board shared the VM with the estimator's start: its imports
     # take one of the two emulated CPUs for half a minute, not what the two boards do)
     window = [f for f in frames if t_both <= f.t <= t_both + WINDOW_S]
-    # the sensor board (no filter, the cheaper of the two) at its own cycle; 100 Hz is the single node's test above
+    # the sensor board (no filter, the cheaper of the two) sends through the window; 100 Hz is the single node's test
+    # above (its own count of cycles is no measure here: it ran longer, through the estimator's start)
     sensor_frames = ids_at(window, 0x100)
     assert slack(f"0x100 frames in {WINDOW_S} s", len(sensor_frames), 0.6 * WINDOW_S / PERIOD_S, unit="frames") > 0
-    sensor_mean = (sensor_frames[-1].t - sensor_frames[0].t) / (len(sensor_frames) - 1)
-    assert slack("the sensor board's mean period (candump) / its own", sensor_mean / own_mean_period_s(sensor),
-                 0.9, 1.1, unit="") >= 0, f"mean {sensor_mean * 1e3:.2f} ms, median " \
-        f"{median_period_s(sensor_frames) * 1e3:.2f} ms"
+    print(f"the sensor board's mean period in the window: "
+          f"{(sensor_frames[-1].t - sensor_frames[0].t) / (len(sensor_frames) - 1) * 1e3:.2f} ms")
     angles = [(f, FRAMES_200.decode(f.message())) for f in ids_at(window, 0x202)]
     counters = [int(d.signals["AngleCounter"]) for _, d in angles if d is not None]
     cycles = sum((b - a) & 0xFF for a, b in zip(counters, counters[1:]))
