@@ -619,8 +619,8 @@ def test_the_dspic_with_ekf_gps_sends_at_about_28_hz_on_vcan0(start: StartFn) ->
 @pytest.mark.vcan
 def test_two_boards_on_vcan0(start: StartFn, tmp_path: Path) -> None:
     """The thesis' two-board setup on a real SocketCAN bus: the sensor board and the estimator in two processes; the
-    angles only from the estimator, on its base ID, valid, one frame for every cycle it counts (AngleCounter); each
-    board at the cycle it counts itself, in candump's own timestamps. Two Python nodes share the VM's two emulated
+    angles only from the estimator, on its base ID, valid, one frame for every cycle it counts (AngleCounter), at
+    the cycle it counts itself, in candump's own timestamps. Two Python nodes share the VM's two emulated
     CPUs with candump, and one or the other stretches its cycle (10.0-11.6 ms measured, whichever the guest
     schedules late): the estimator's rate is held to its own accounting here, 100 Hz to the single node's test
     above and to the host's (tests/test_two_boards.py, virtual time)."""
