@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import can
 
@@ -163,3 +163,17 @@ class Frames:
         if digits:
             values = {k: round(v, digits[k]) if k in digits and isinstance(v, float) else v for k, v in values.items()}
         return Decoded(msg.name, values, message)
+
+
+def accept_only(bus: can.BusABC | None, ids: Iterable[int]) -> None:
+    """Receive only the standard ``ids`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel:
+    foreign frames never wake the process). Elsewhere no filter: python-can would filter in ``recv``, whose
+    ``recv(0)`` answers None after a foreign frame with more queued behind it, so the caller checks IDs itself."""
+    if bus is None:
+        return
+    try:
+        bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
+        if not getattr(bus, "_is_filtered", False):
+            bus.set_filters(None)
+    except (can.CanError, NotImplementedError, OSError):
+        bus.set_filters(None)

@@ -35,7 +35,8 @@ from firmware_sim.faults import from_frame as fault_from_frame
 from firmware_sim.filters.base import Attitude, ImuSample
 from firmware_sim.filters.ekf import Ekf
 from firmware_sim.filters.supervisor import Supervised
-from firmware_sim.frames import CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, decode_raw
+from firmware_sim.frames import (CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, accept_only,
+                                 decode_raw)
 from firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
 from firmware_sim.mcu import get as get_mcu
 from firmware_sim.protocol import ConfigServer
@@ -844,14 +845,7 @@ class Node:
                         | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES}
                         | (set(self.remote.ids) if self.remote is not None else set())
                         | ({self._rig_id, self._gps_id} - {-1}))
-        if self.port is None:
-            return
-        try:
-            self.port.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self._rx_ids])
-            if not getattr(self.port, "_is_filtered", False):
-                self.port.set_filters(None)
-        except (can.CanError, NotImplementedError, OSError):
-            self.port.set_filters(None)
+        accept_only(self.port, self._rx_ids)
 
     def _service_rx(self) -> None:
         """The CAN task empties the RX FIFO: the frames injected or kept for it, then what the bus holds (at most

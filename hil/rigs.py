@@ -27,7 +27,7 @@ import can
 import numpy as np
 
 from firmware_sim.clock import Clock
-from firmware_sim.frames import Frames
+from firmware_sim.frames import Frames, accept_only
 from firmware_sim.kinematics import rotation_ned_to_body
 from firmware_sim.scenarios import Scenario
 from firmware_sim.scenarios.rig import RigMotion
@@ -57,21 +57,6 @@ def received(bus: can.BusABC, limit: int = 64) -> Iterator[can.Message]:
         if msg is None:
             return
         yield msg
-
-
-def accept_only(bus: can.BusABC | None, frame_id: int) -> None:
-    """Receive only ``frame_id`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel: the other
-    nodes' frames, the IMU node's 550 a second among them, never wake the process). Elsewhere no filter: python-can
-    would filter in ``recv``, whose ``recv(0)`` answers None after a foreign frame with more queued behind it, and the
-    caller checks the ID itself (as the node does, :meth:`firmware_sim.node.Node._install_rx_filters`)."""
-    if bus is None:
-        return
-    try:
-        bus.set_filters([{"can_id": frame_id, "can_mask": 0x7FF, "extended": False}])
-        if not getattr(bus, "_is_filtered", False):
-            bus.set_filters(None)
-    except (can.CanError, NotImplementedError, OSError):
-        bus.set_filters(None)
 
 
 def send(bus: can.BusABC | None, msg: can.Message, sent: int, errors: int, who: str) -> tuple[int, int]:
@@ -114,7 +99,7 @@ class StepperRig:
         self.send_errors = 0
         self.commands = 0
         self._prev: float | None = None
-        accept_only(bus, RIG_COMMAND_ID)
+        accept_only(bus, [RIG_COMMAND_ID])
         self.scheduler = Scheduler(clock, PERIOD_NS, [("rig", self.tick)])
 
     @property
@@ -218,7 +203,7 @@ class GpsNode:
         self.send_errors = 0
         self.t0_ns = clock.now_ns()
         if self.follows_rig:
-            accept_only(bus, RIG_STATE_ID)
+            accept_only(bus, [RIG_STATE_ID])
         self.scheduler = Scheduler(clock, PERIOD_NS, [("gps", self.tick)])
 
     def velocity(self, t: float) -> np.ndarray:

@@ -31,7 +31,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import can
 
@@ -177,10 +177,8 @@ def main(args: argparse.Namespace) -> int:
         argtypes.print_error(f"vimu {PROG}", f"--id-filter: {exc}")
         return 2
     report_ids = (RIG_STATE_ID, GPS_VELOCITY_ID, Frames(args.base_id).frame_id("IMU_Angles"))
-    bus_kwargs, args.keep = bus_filter(id_filter, also=report_ids)
-    if args.keep is not None:
-        keep = args.keep
-        args.keep = lambda fid: fid in report_ids or keep(fid)
+    bus_kwargs, left = bus_filter(id_filter, also=report_ids)
+    keep = None if left is None else (lambda fid: fid in report_ids or left(fid))
     opened = open_bus_or_report(args, PROG, **bus_kwargs)
     if opened is None:
         return 2
@@ -192,7 +190,7 @@ def main(args: argparse.Namespace) -> int:
         for name, proc in runs:
             label = name if proc == "host" else f"{name}@{proc}"
             rec = args.out / f"hil-{label}.trc"
-            ok = _one_run(args, bus, name, proc, label, rec, motion_s)
+            ok = _one_run(args, bus, name, proc, label, rec, motion_s, keep)
             failed |= not ok
             try:
                 report = analysis.analyze(load_log(rec).messages, base_id=args.base_id, settle_s=args.settle,
@@ -208,9 +206,10 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, label: str, rec: Path,
-             motion_s: float) -> bool:
-    """One filter's run: the processes started (unless --join), the bus recorded to ``rec``, the rig started after
-    the settle time, stopped when done. False when something failed (reported on stderr)."""
+             motion_s: float, keep: Callable[[int], bool] | None = None) -> bool:
+    """One filter's run: the processes started (unless --join), the bus recorded to ``rec`` (only the IDs ``keep``
+    accepts, when given), the rig started after the settle time, stopped when done. False when something failed
+    (reported on stderr)."""
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs = []
     frames = Frames(args.base_id)
@@ -229,7 +228,7 @@ def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, la
                     seen["rig_done"] = True
 
     writer = can.Logger(str(rec))
-    notifier = can.Notifier(bus, [writer if args.keep is None else _Only(writer, args.keep), Watch()])
+    notifier = can.Notifier(bus, [writer if keep is None else _Only(writer, keep), Watch()])
     try:
         if not args.join:
             env = dict(os.environ)
@@ -289,7 +288,7 @@ def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, la
 class _Only(can.Listener):
     """``listener`` given only the frames whose ID ``keep`` accepts (an --id-filter the bus cannot apply)."""
 
-    def __init__(self, listener: can.Listener, keep: Any) -> None:
+    def __init__(self, listener: can.Listener, keep: Callable[[int], bool]) -> None:
         self.listener, self.keep = listener, keep
 
     def on_message_received(self, msg: can.Message) -> None:
