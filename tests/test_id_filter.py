@@ -29,8 +29,8 @@ def _channel() -> str:
 def _passed_by_python_can(text: str) -> set[tuple[int, bool]]:
     """The (ID, extended) of every probe frame a python-can bus opened with the filter's can_filters receives."""
     ch = _channel()
-    kwargs, keep = bus_filter(parse_id_filter(text))
-    assert keep is None, "expressible as python-can filters"
+    kwargs, _ = bus_filter(parse_id_filter(text))
+    assert kwargs, "expressible as python-can filters"
     got: set[tuple[int, bool]] = set()
     with can.Bus(interface="virtual", channel=ch, **kwargs) as rx, can.Bus(interface="virtual", channel=ch) as tx:
         probes = [(i, False) for i in range(0x800)] + [(i, True) for i in EXT_IDS]
@@ -100,8 +100,23 @@ def _send_when_listening(ch: str, listeners: int) -> threading.Thread:
     return t
 
 
+@pytest.fixture(params=["python", "leaky-kernel"])
+def bus_filters(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Where the bus's can_filters act: in python-can's recv (the virtual bus), or "in the kernel" with frames of
+    other IDs let through, as a SocketCAN socket python-can bound before it set its filters queues them (one 0x105
+    frame in a ``--id-filter 100-102`` monitor's output on vcan0): the tool drops them itself."""
+    if request.param == "leaky-kernel":
+        recv_internal = virtual.VirtualBus._recv_internal
+
+        def claims_filtered(self: virtual.VirtualBus, timeout: float | None) -> tuple[can.Message | None, bool]:
+            return recv_internal(self, timeout)[0], self._filters is not None  # as SocketcanBus: "the kernel did"
+
+        monkeypatch.setattr(virtual.VirtualBus, "_recv_internal", claims_filtered)
+    return str(request.param)
+
+
 @pytest.mark.parametrize("text", ["100-101,7F0:7FF", "400~7F0"])
-def test_record_writes_only_the_filtered_ids(tmp_path: Path, text: str) -> None:
+def test_record_writes_only_the_filtered_ids(tmp_path: Path, text: str, bus_filters: str) -> None:
     ch = _channel()
     path = tmp_path / "f.log"
     t = _send_when_listening(ch, 1)
@@ -115,7 +130,7 @@ def test_record_writes_only_the_filtered_ids(tmp_path: Path, text: str) -> None:
 
 
 @pytest.mark.parametrize("text", ["100-101,7F0:7FF", "400~7F0"])
-def test_monitor_lists_only_the_filtered_ids(text: str) -> None:
+def test_monitor_lists_only_the_filtered_ids(text: str, bus_filters: str) -> None:
     ch = _channel()
     args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", ch, "--duration", "1", "--json",
                                           "--passive", "--id-filter", text])

@@ -611,9 +611,18 @@ def test_the_dspic_with_ekf_gps_sends_at_about_28_hz_on_vcan0(start: StartFn) ->
     span = decoded_status and (ids_at(frames, 0x103)[-1].t - ids_at(frames, 0x103)[0].t)
     assert slack("overruns counted / cycles candump saw in the status frames' span", (overruns[-1] - overruns[0])
                  / (span / means[0]), 0.5, unit="") > 0, overruns  # every cycle overruns: ~1
-    reported = statistics.mean(float(d.signals["CycleTimeLast"]) for d in decoded_status) * 1e-3
-    # the status frame's samples of a two-valued cycle
-    assert slack("reported CycleTimeLast / candump's mean", reported / means[0], 0.75, 1.25, unit="") >= 0
+    # The status frame (10 Hz) samples a two-valued cycle in step with the GPS's 10 Hz updates, so its mean is no
+    # mean of the cycle: each value it reports is one of the two cycles candump sees (the 0x100 gaps below and
+    # above the midpoint of the two predicted cycles), the median of their deviations within the tolerance.
+    gaps = [(b.t - a.t) * 1e3 for a, b in zip(ids_at(frames, 0x100), ids_at(frames, 0x100)[1:])]
+    mid = (lo + hi) / 2
+    seen = [statistics.median(g) for g in ([g for g in gaps if g < mid], [g for g in gaps if g >= mid]) if g]
+    reported = [float(d.signals["CycleTimeLast"]) for d in decoded_status]
+    off = [min(abs(r / c - 1.0) for c in seen) for r in reported]
+    print(f"candump's cycles {', '.join(f'{c:.1f}' for c in seen)} ms; reported CycleTimeLast "
+          f"{min(reported):.1f}-{max(reported):.1f} ms (median {statistics.median(reported):.1f})")
+    assert slack("reported CycleTimeLast's median deviation from the nearer cycle candump saw",
+                 statistics.median(off), hi=DSPIC_TOL, unit="") >= 0, (reported, seen)
 
 
 @pytest.mark.vcan

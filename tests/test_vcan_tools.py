@@ -28,24 +28,49 @@ def vimu(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 def test_monitor_and_config_against_the_node_on_vcan0(start: StartFn) -> None:
-    dump, node = start(["100:7FF"])
+    """`vimu monitor` against the node on vcan0 reports what candump sees: for each of the three IDs its count and
+    its mean, shortest and longest cycle are those of as many consecutive frames in candump's log, ending in the
+    frame it shows (the same kernel timestamps, to the rounding of the JSON). How far the node keeps its 10 ms in
+    the VM is test_output_frames_every_10ms_and_decode's to check; here the monitor is held to the bus, exactly."""
+    ids = (0x100, 0x101, 0x102)
+    dump, node = start([f"{fid:03X}:7FF" for fid in ids])
     # the IDs asked for only (SocketCAN's kernel filters the rest: the monitor wakes for 300 frames a second, not 550,
     # on the VM's emulated CPUs that it shares with the node)
     r = vimu("monitor", "--duration", "3", "--json", "--id-filter", "100-102")
     assert r.returncode == 0, r.stderr
-    assert {row["id"] for row in json.loads(r.stdout)} == {0x100, 0x101, 0x102}, r.stdout
+    assert {row["id"] for row in json.loads(r.stdout)} == set(ids), r.stdout
     assert "socketcan channel vcan0" in r.stderr
     rows = {row["id"]: row for row in json.loads(r.stdout)}
-    for fid, name in ((0x100, "IMU_Accel"), (0x101, "IMU_Gyro"), (0x102, "IMU_Angles")):
-        assert rows[fid]["name"] == name
-        assert slack(f"vimu monitor's cycle of 0x{fid:03X}", rows[fid]["cycle_ms"], 9.0, 11.0) >= 0, rows[fid]
     assert rows[0x100]["signals"]["AccelZ"] == pytest.approx(-1.0, abs=0.05)
     r = vimu("config", "get", "accel-range")
     assert r.returncode == 0 and r.stdout.strip() == "accel-range = 8g", r.stderr
     r = vimu("config", "set", "accel-range", "4g")
     assert r.returncode == 0 and r.stdout.strip() == "accel-range = 4g", r.stderr
     assert vimu("config", "get", "accel-range").stdout.strip() == "accel-range = 4g"
-    stop_both(dump, node)
+    frames = stop_both(dump, node)
+    for fid, name in zip(ids, ("IMU_Accel", "IMU_Gyro", "IMU_Angles")):
+        row = rows[fid]
+        assert row["name"] == name and row["count"] > 100, row
+        off = candump_run_mismatch_ms(row, [f for f in frames if f.can_id == fid])
+        print(f"vimu monitor 0x{fid:03X}: {row['count']} frames, cycle {row['cycle_ms']} ms "
+              f"({row['cycle_ms_min']}-{row['cycle_ms_max']}); off candump's by {off:.4f} ms")
+        # the same kernel stamps: candump's log truncates them to 1 us (a gap < 1 us off), the JSON rounds to 1 us
+        # (0.5 us off): under 1.5 us apart
+        assert slack(f"vimu monitor's 0x{fid:03X} off candump's run", off, hi=0.002) >= 0, row
+
+
+def candump_run_mismatch_ms(row: dict, got: list) -> float:  # type: ignore[type-arg]
+    """The smallest difference (ms) between the monitor's row (mean, shortest and longest cycle) and a run of as
+    many consecutive frames of candump's that ends in a frame with the row's data; inf when there is none."""
+    n, best = row["count"], float("inf")
+    for j, f in enumerate(got):
+        if j < n - 1 or f.data.hex() != row["data"]:
+            continue
+        ts = [g.t * 1e3 for g in got[j - n + 1:j + 1]]
+        gaps = [b - a for a, b in zip(ts, ts[1:])]
+        best = min(best, max(abs((ts[-1] - ts[0]) / (n - 1) - row["cycle_ms"]), abs(min(gaps) - row["cycle_ms_min"]),
+                             abs(max(gaps) - row["cycle_ms_max"])))
+    return best
 
 
 def test_candump_sees_what_vimu_send_sends(vcan0: str, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -210,9 +210,11 @@ def id_matches(id_filter: IdFilter | None, arbitration_id: int) -> bool:
 
 def bus_filter(id_filter: IdFilter | None, also: Iterable[int] = ()
                ) -> tuple[dict[str, list[CanFilter]], Callable[[int], bool] | None]:
-    """(``can.Bus`` keyword arguments, the filter left to Python) for an ``--id-filter``: python-can's
-    ``can_filters`` when they can express it (the standard IDs ``also`` added: the caller's own), else no bus
-    filter and :meth:`IdFilter.matches` per frame."""
+    """(``can.Bus`` keyword arguments, the filter in Python) for an ``--id-filter``: python-can's ``can_filters``
+    when they can express it (the standard IDs ``also`` added: the caller's own), and :meth:`IdFilter.matches` per
+    frame always (without ``also``). The kernel's filter saves the wake-ups; the check in Python drops what came
+    before it: python-can binds a SocketCAN socket before it sets its filters, so a frame of another ID can be
+    queued in between (one 0x105 frame in a ``--id-filter 100-102`` monitor's output on vcan0)."""
     if id_filter is None:
         return {}, None
     filters = id_filter.can_filters()
@@ -220,7 +222,7 @@ def bus_filter(id_filter: IdFilter | None, also: Iterable[int] = ()
         return {}, id_filter.matches
     extra: list[CanFilter] = [{"can_id": i, "can_mask": MAX_EXT_ID, "extended": False} for i in also
                               if not id_filter.matches(i)]
-    return {"can_filters": filters + extra}, None
+    return {"can_filters": filters + extra}, id_filter.matches
 
 
 # --- log files -------------------------------------------------------------------------------------------------
