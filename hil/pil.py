@@ -20,10 +20,11 @@ own 10 ms tick and uses the newest readings it has; the host sends on a 10 ms gr
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterable, Sequence, Union
 
 import can
 import numpy as np
@@ -31,8 +32,8 @@ import numpy as np
 from firmware_sim import filters
 from firmware_sim.clock import VirtualClock
 from firmware_sim.config import Config
-from firmware_sim.errors import ProtocolError, ResponseTimeoutError
-from firmware_sim.faults import MAX_DURATION_S, TARGETS, Fault
+from firmware_sim.errors import ConfigError, ProtocolError, ResponseTimeoutError
+from firmware_sim.faults import MAX_DURATION_S, TARGETS, Fault, from_arguments
 from firmware_sim.frames import Frames
 from firmware_sim.node import Node
 from firmware_sim.scenarios import Scenario
@@ -53,6 +54,12 @@ WINDOW = 8
 ANSWER_TIMEOUT_S = 2.0
 CONVERGENCE_S = 5.0
 GPS_STEP_HZ = 10.0
+#: default tolerances (deg) of :meth:`PilSession.verdict` (``vimu pil --tolerance``): lockstep leaves the float32 of
+#: the state frames (~1e-5 deg at 180 deg); real time the jitter of the node's own tick against the host's
+TOLERANCE = {"lockstep": 1e-3, "realtime": 0.5}
+#: a fault as a session takes it: a Fault, or what ``--fault`` takes (a spec such as ``gps-outage@30+10``, or a
+#: TOML file of them)
+FaultLike = Union[Fault, str, os.PathLike[str]]
 
 
 class PilError(ProtocolError):
@@ -253,6 +260,38 @@ class PhaseLock:
 
 
 # --- the session --------------------------------------------------------------------------------------------------
+def fault_list(faults: FaultLike | Iterable[FaultLike]) -> list[Fault]:
+    """Faults as a session takes them: Fault objects, or the strings ``--fault`` takes (parsed by its own parser:
+    ``KIND@START[+DURATION][:TARGET][=VALUE]``, or a ``.toml`` file); one string or path is one fault (or file).
+    A ConfigError (a ValueError) says in one line what is wrong."""
+    try:
+        items = [faults] if isinstance(faults, (str, os.PathLike, Fault)) else list(faults)
+    except TypeError:
+        raise ConfigError(f"faults {faults!r}: a list of faults, e.g. ['gps-outage@30+10']") from None
+    out: list[Fault] = []
+    for f in items:
+        if isinstance(f, Fault):
+            out.append(f)
+        elif isinstance(f, (str, os.PathLike)):
+            out.extend(from_arguments([os.fspath(f)]))
+        else:
+            raise ConfigError(f"fault {f!r}: a Fault or a spec such as 'gps-outage@30+10' (as --fault takes it)")
+    return out
+
+
+def tolerance_of(tolerance: float | None, pacing: str) -> float:
+    """The deviation (deg) a session accepts: ``tolerance``, or the pacing's default (:data:`TOLERANCE`)."""
+    if tolerance is None:
+        return TOLERANCE[pacing]
+    try:
+        value = float(tolerance)
+    except (TypeError, ValueError):
+        value = math.nan
+    if isinstance(tolerance, bool) or not 0 < value < math.inf:
+        raise ValueError(f"tolerance {tolerance!r}: a positive number of degrees, e.g. 1e-3")
+    return value
+
+
 class PilSession:
     """One PIL run against the node on ``bus``: sets its filter and mode over 0x0E5, streams the source, collects
     the states, runs the reference beside it; leaves the node in normal mode when done (also on errors)."""
@@ -260,11 +299,14 @@ class PilSession:
     def __init__(self, bus: can.BusABC, source: Scenario, filter_name: str | None, pacing: str = "lockstep",
                  seed: int = 0, noise: Bmi160Noise | None = None, board: SensorBoard | None = None,
                  timeout: float = ANSWER_TIMEOUT_S, window: int = WINDOW, max_rate: float | None = None,
-                 mcu: str | None = None, faults: Sequence[Fault] = ()) -> None:
+                 mcu: str | None = None, faults: FaultLike | Sequence[FaultLike] = (),
+                 tolerance: float | None = None) -> None:
         if filter_name is not None and filter_name not in filters.CODES:
             raise ValueError(f"unknown filter {filter_name!r}; known: {', '.join(filters.CODES)}")
         if pacing not in PACINGS:
             raise ValueError(f"pacing is lockstep or realtime, not {pacing!r}")
+        #: the largest node-vs-model deviation (deg) :meth:`verdict` accepts (``vimu pil --tolerance``)
+        self.tolerance = tolerance_of(tolerance, pacing)
         self.bus = bus
         self.source = source
         #: the filter the node runs (None: the one it has, read in :meth:`start`)
@@ -287,7 +329,7 @@ class PilSession:
         #: the processor the reference model emulates (its precision); None: the node's, from its Identify answer
         self.mcu = mcu
         #: the faults injected into the node (and the reference) over SIM_Fault, each at the step of its start
-        self.faults = sorted(faults, key=lambda f: f.start_s)
+        self.faults = sorted(fault_list(faults), key=lambda f: f.start_s)
         #: the node's processor as its Identify answer names it
         self.node_mcu: str | None = None
         self.client = ConfigClient(bus, timeout=min(1.0, self.timeout))
@@ -350,6 +392,20 @@ class PilSession:
         except ProtocolError:
             return False
         return True
+
+    def verdict(self, result: PilResult) -> str | None:
+        """None when ``result`` is within :attr:`tolerance` (``vimu pil`` exits 0); else why not, in one line (it
+        exits 1): the angle, its largest deviation, the tolerance."""
+        if result.answered == 0:
+            return f"the node answered none of the {result.sent} steps"
+        dev = result.deviation()
+        angle = max(dev, key=lambda k: dev[k]["max"] if math.isfinite(dev[k]["max"]) else math.inf)
+        worst = dev[angle]["max"]
+        if math.isfinite(worst) and worst <= self.tolerance:
+            return None
+        return (f"{angle} of the node deviates {worst:.3g} deg from the model's, beyond the tolerance of "
+                f"{self.tolerance:g} deg ({self.filter_name}, {self.pacing}, {result.answered} of {result.sent} "
+                f"steps answered)")
 
     def reference(self) -> Node:
         """The model in the loop: the firmware's Node offline, in lockstep, with the node's configuration."""

@@ -29,13 +29,9 @@ import numpy as np
 from firmware_sim import argtypes, filters, mcu
 from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.bus import add_bus_arguments
-from hil.pil import ANSWER_TIMEOUT_S, WINDOW, NoNodeError, PilError, PilResult, PilSession
+from hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilResult, PilSession
 from tools.canutils import BadInput
 from tools.common import NO_NODE, add_out_argument, interruption, open_bus_or_report, sigterm_interrupts
-
-#: default tolerances (deg): lockstep leaves the float32 of the state frames (~1e-5 deg at 180 deg); real time the
-#: jitter of the node's own tick against the host's
-TOLERANCE = {"lockstep": 1e-3, "realtime": 0.5}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -141,7 +137,6 @@ def main(args: argparse.Namespace) -> int:
     if compiling is not None:
         print(f"vimu pil: {compiling}", file=sys.stderr, flush=True)
     board = make_board(args)
-    tolerance = args.tolerance if args.tolerance is not None else TOLERANCE[args.pacing]
     opened = open_bus_or_report(args, "pil")
     if opened is None:
         return 2
@@ -158,8 +153,9 @@ def main(args: argparse.Namespace) -> int:
 
     session = PilSession(bus, source, args.filter, args.pacing, seed=args.seed, board=board,
                          timeout=args.timeout, window=args.window,
-                         max_rate=args.max_rate, mcu=args.mcu,
+                         max_rate=args.max_rate, mcu=args.mcu, tolerance=args.tolerance,
                          faults=[f for group in args.faults for f in group])
+    tolerance = session.tolerance
     try:
         with sigterm_interrupts():
             if sys.stderr.isatty():
@@ -190,8 +186,7 @@ def main(args: argparse.Namespace) -> int:
     name = f"telemetry {args.telemetry}" if args.telemetry is not None else f"scenario {args.scenario}"
     summary = _rounded(result.summary())
     dev = result.deviation()
-    worst = max(v["max"] for v in dev.values())
-    ok = math.isfinite(worst) and worst <= tolerance and result.answered > 0
+    ok = session.verdict(result) is None
     summary.update({"source": name, "tolerance_deg": tolerance, "within_tolerance": ok, "mcu": session.mcu,
                     "node_mcu": session.node_mcu})
     rate = float(session.config.value("rate")) if session.config is not None else 100.0
