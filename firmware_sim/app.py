@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import time
@@ -95,31 +96,49 @@ def fault_plan(args: argparse.Namespace) -> faults.FaultPlan:
 
 
 def make_source(args: argparse.Namespace) -> scenarios.Scenario:
-    if args.telemetry is not None:
-        from firmware_sim.scenarios.telemetry import Telemetry
-
-        telemetry = Telemetry(args.telemetry, loop=args.loop)
-        if args.no_gps:
-            telemetry.drop_gps()
-        return telemetry
-    if args.loop:
-        raise ConfigError("--loop replays a --telemetry file; a generated scenario goes on by itself")
-    if getattr(args, "hil", False):
+    if getattr(args, "hil", False) and args.telemetry is None and not args.loop:
         if args.scenario is not None or getattr(args, "profile", None) is not None:
             raise ConfigError("--hil takes the motion from the rig's frames: no --scenario or --profile")
         from firmware_sim.scenarios.rig import RigMotion
 
         return RigMotion(seed=args.seed)
-    if getattr(args, "profile", None) is not None:
-        if args.scenario != "stepper":
+    return source_of(args.scenario, args.telemetry, seed=args.seed, loop=args.loop,
+                     profile=getattr(args, "profile", None), no_gps=args.no_gps)
+
+
+def source_of(scenario: str | None = None, telemetry: str | os.PathLike[str] | None = None, seed: int = 0,
+              loop: bool = False, profile: str | os.PathLike[str] | None = None,
+              no_gps: bool = False) -> scenarios.Scenario:
+    """The motion source of ``--scenario NAME`` (default static) or ``--telemetry FILE`` (with ``--loop``,
+    ``--profile``, ``--no-gps``): what ``vimu run``, ``vimu pil`` and the pytest plugin's sessions replay. A
+    ConfigError or TelemetryError says in one line what is wrong."""
+    if telemetry is not None:
+        if scenario is not None:
+            raise ConfigError(f"a scenario ({scenario}) or a telemetry file ({telemetry}), not both")
+        from firmware_sim.scenarios.telemetry import Telemetry
+
+        recording = Telemetry(telemetry, loop=loop)
+        if no_gps:
+            recording.drop_gps()
+        return recording
+    if loop:
+        raise ConfigError("--loop replays a --telemetry file; a generated scenario goes on by itself")
+    if profile is not None:
+        if scenario != "stepper":
             raise ConfigError("--profile is a step list for --scenario stepper")
         from firmware_sim.scenarios.stepper import Stepper
 
         try:
-            return Stepper.from_file(args.profile, seed=args.seed)
+            return Stepper.from_file(profile, seed=seed)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
-    return scenarios.make(args.scenario or "static", seed=args.seed)
+    if scenario is not None and scenario not in scenarios.NAMES and scenario.endswith((".csv", ".csv.gz")):
+        raise ConfigError(f"unknown scenario {scenario!r}: a recording is a telemetry file (--telemetry, "
+                          f"telemetry=); scenarios: {', '.join(scenarios.NAMES)}")
+    try:
+        return scenarios.make(scenario or "static", seed=seed)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 def make_board(args: argparse.Namespace) -> SensorBoard:
