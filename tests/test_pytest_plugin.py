@@ -2,11 +2,22 @@
 finds the plugin through its pytest11 entry point, as after `pip install vimu`)."""
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import pytest
 
 from firmware_sim.bus import udp_port
 
 pytestmark = pytest.mark.crossprocess
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def this_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pytest processes of these tests load this checkout's plugin (its entry point names ``hil.pytest_plugin``),
+    not another copy an editable install points to: its directory first on their PYTHONPATH."""
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
 
 PIL_TEST = '''
 import pytest
@@ -84,7 +95,8 @@ def test_in_process(vimu_node, vimu_client):
 
 def test_the_options_and_the_markers_are_registered(pytester: pytest.Pytester) -> None:
     r = pytester.runpytest_subprocess("--help")
-    assert "--vimu-interface" in r.stdout.str() and "--vimu-pacing" in r.stdout.str()
+    for option in ("--vimu-interface", "--vimu-pacing", "--vimu-filter", "--vimu-scenario", "--vimu-mcu"):
+        assert option in r.stdout.str()
     r = pytester.runpytest_subprocess("--markers")
     assert "vimu_node(" in r.stdout.str() and "vimu_pil(" in r.stdout.str()
 
@@ -142,3 +154,264 @@ def os_kill(pid: int) -> None:
         os.kill(pid, signal.SIGKILL)
     except OSError:
         pass
+
+
+# --- the API as the README gives it (issue 21, section 3): a user's file that knows nothing but the README -----------
+USER_API_TEST = '''
+import numpy as np
+import pytest
+
+
+def write_recording(path, seconds=3.0):
+    rows = ["t,ax,ay,az,gx,gy,gz,roll_true,pitch_true,yaw_true"]
+    for k in range(int(seconds * 100)):
+        rows.append(f"{k * 0.01:.2f},0,{-np.sin(np.radians(12.5)):.6f},{-np.cos(np.radians(12.5)):.6f},0,0,0,"
+                    "12.5,0,0")
+    path.write_text("\\n".join(rows) + "\\n")
+
+
+def test_a_fault_by_its_string(vimu_pil):
+    free = vimu_pil(scenario="ride", filter="ekf-gps").run(steps=400)
+    r = vimu_pil(scenario="ride", filter="ekf-gps", faults=["gyro-stuck@2+1:x=40"]).run(steps=400)
+    one = vimu_pil(scenario="ride", filter="ekf-gps", faults="gyro-stuck@2+1:x=40").run(steps=400)
+    assert r.answered == 400 and r.lost == 0
+    before, after = r.t < 2.0, r.t > 2.1
+    np.testing.assert_array_equal(r.node[before], free.node[before])
+    assert np.max(np.abs(r.node[after] - free.node[after])) > 0.1  # the fault reached the node
+    np.testing.assert_array_equal(one.node, r.node)
+    with pytest.raises(ValueError, match="not KIND@START"):
+        vimu_pil(faults=["gyro-stuck"])
+
+
+def test_a_recording_replayed(vimu_pil, tmp_path):
+    write_recording(tmp_path / "log.csv")
+    r = vimu_pil(telemetry=str(tmp_path / "log.csv"), filter="cf").run()
+    assert r.sent == r.answered == 300  # the recording's length, not a scenario's
+    assert np.all(r.truth[:, 0] == 12.5)  # its truth column
+    assert abs(r.node[-1, 0] - 12.5) < 1.0
+
+
+def test_the_node_s_own_filter(vimu_pil, vimu_client):
+    vimu_client.set("filter", "cf")
+    r = vimu_pil(scenario="sine").run(steps=50)
+    assert r.filter_name == "cf" and vimu_client.get("filter") == 0
+    r = vimu_pil(scenario="sine", filter="ahrs").run(steps=50)
+    assert r.filter_name == "ahrs" and vimu_client.get("filter") == 0  # put back as it was found
+    assert vimu_client.get("mode") == 0
+
+
+def test_tolerance_as_on_the_command_line(vimu_pil):
+    r = vimu_pil(scenario="sine", filter="ekf-gps", tolerance=1e-3).run(steps=200)
+    assert r.answered == 200 and r.ref.shape == r.node.shape
+    session = vimu_pil(scenario="sine", filter="ekf-gps", tolerance=1e-12)
+    with pytest.raises(AssertionError, match="beyond the tolerance of 1e-12 deg"):
+        session.run(steps=200)
+    assert session.result is not None and session.result.answered == 200
+
+
+@pytest.mark.parametrize("vimu_filter", ["cf", "ahrs"])
+def test_parametrised_filter(vimu_filter, vimu_pil, vimu_client):
+    assert vimu_client.get("filter") == {"cf": 0, "ahrs": 4}[vimu_filter]  # the node started on it
+    assert vimu_pil(scenario="static").run(steps=20).filter_name == vimu_filter
+'''
+
+
+def test_a_user_file_injects_faults_by_string_replays_a_recording_and_runs_the_node_s_filter(
+        pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_user=USER_API_TEST)
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-interface", "virtual")
+    r.assert_outcomes(passed=6)
+
+
+OPTIONS_TEST = '''
+import pytest
+
+
+def test_the_options_name_the_filter_the_scenario_and_the_processor(vimu_filter, vimu_scenario, vimu_mcu,
+                                                                     vimu_pil, vimu_client):
+    assert (vimu_filter, vimu_scenario, vimu_mcu) == ("cf", "static", "stm32g4")
+    assert vimu_client.get("filter") == 0  # the node started on it
+    session = vimu_pil()
+    r = session.run(steps=30)
+    assert r.filter_name == "cf" and session.node_mcu == "stm32g4" and session.source.name == "static"
+
+
+@pytest.mark.vimu_pil(filter="ahrs", scenario="sine")
+@pytest.mark.vimu_node(filter="ekf-gps")
+def test_markers_beat_the_options(vimu_pil, vimu_client):
+    assert vimu_client.get("filter") == 1
+    session = vimu_pil()
+    assert session.run(steps=30).filter_name == "ahrs" and session.source.name == "sine"
+    assert vimu_client.get("filter") == 1  # the node's put back
+
+
+@pytest.mark.vimu_pil(filter="ahrs")
+@pytest.mark.parametrize("vimu_scenario", ["ride"])
+@pytest.mark.parametrize("vimu_filter", ["ekf-gps"])
+def test_a_parametrisation_beats_the_markers(vimu_pil):
+    session = vimu_pil()
+    assert session.run(steps=30).filter_name == "ekf-gps" and session.source.name == "ride"
+    assert vimu_pil(filter="cf").run(steps=30).filter_name == "cf"  # and the call beats all
+'''
+
+
+def test_the_options_markers_and_parametrisation_choose_the_session_s_settings(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_user=OPTIONS_TEST)
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-interface", "virtual",
+                                      "--vimu-filter", "cf", "--vimu-scenario", "static", "--vimu-mcu", "stm32g4")
+    r.assert_outcomes(passed=3)
+
+
+def test_an_unknown_option_value_is_one_line(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_user="def test_x(): pass\n")
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-filter", "kalman")
+    assert r.ret == pytest.ExitCode.USAGE_ERROR
+    assert "--vimu-filter 'kalman': not a known filter; known: cf, ekf-gps" in r.stderr.str()
+    assert "Traceback" not in r.stderr.str() + r.stdout.str()
+
+
+FIXTURES = ("vimu_bus_choice", "vimu_bus", "vimu_open_bus", "vimu_node", "vimu_client", "vimu_pil", "vimu_filter",
+            "vimu_scenario", "vimu_mcu")
+
+
+def test_every_fixture_is_documented_in_pytest_fixtures(pytester: pytest.Pytester) -> None:
+    r = pytester.runpytest_subprocess("--fixtures", "-p", "no:cacheprovider")
+    lines = r.outlines
+    for name in FIXTURES:
+        at = next((i for i, line in enumerate(lines) if line.split(" ")[0] == name), None)
+        assert at is not None, f"{name} is not in pytest --fixtures"
+        assert lines[at + 1].strip() and "no docstring" not in lines[at + 1], f"{name} has no docstring"
+
+
+HEADER_TEST = '''
+def test_bus(vimu_bus_choice):
+    print("CHOICE", vimu_bus_choice.interface, vimu_bus_choice.channel)
+'''
+
+
+@pytest.mark.parametrize("argv", [(), ("--vimu-interface", "virtual")])
+def test_the_report_header_names_the_bus_the_fixtures_use(pytester: pytest.Pytester, argv: tuple[str, ...]) -> None:
+    pytester.makepyfile(test_user=HEADER_TEST)
+    r = pytester.runpytest_subprocess("-s", "-p", "no:cacheprovider", *argv)
+    r.assert_outcomes(passed=1)
+    header = [line for line in r.outlines if line.startswith("vimu: bus ")]
+    choice = next(line.partition("CHOICE ")[2].split() for line in r.outlines if "CHOICE " in line)
+    assert len(header) == 1 and header[0].startswith(f"vimu: bus {choice[0]} channel {choice[1]} ")
+    if not argv:  # where it came from: the run's own group, host-local
+        assert "hop_limit=0" in header[0] and "channel: vimu pytest plugin: a udp_multicast group of its own" in header[0]
+    else:
+        assert header[0].endswith("(command line)")
+
+
+SHARED_MODULE_TEST = '''
+import pytest
+
+from firmware_sim.frames import Frames
+
+pytestmark = pytest.mark.vimu_node(scope="module")
+SEEN = {}
+
+
+def faults_active(bus):
+    """SIM_FaultStatus.FaultActiveMask of the node's next status frame."""
+    frames = Frames()
+    for _ in range(2000):
+        msg = bus.recv(1.0)
+        if msg is not None and msg.arbitration_id == frames.frame_id("SIM_FaultStatus"):
+            return frames.decode(msg).signals["FaultActiveMask"]
+
+
+def settings(client):
+    return client.get("filter"), client.get("accel-range"), client.get("rate"), client.get("mode")
+
+
+def test_1_changes_what_it_can(vimu_node, vimu_client, vimu_pil, vimu_bus):
+    print("NODE a", vimu_node.proc.pid)
+    SEEN["start"] = settings(vimu_client)
+    vimu_client.set("accel-range", "4g")
+    vimu_client.set("rate", 50)
+    vimu_client.save()
+    vimu_client.set("filter", "ahrs")
+    vimu_pil(scenario="static", faults=["gps-outage@0+300"]).run(steps=20)
+    vimu_client.set("mode", "pil-realtime")
+    assert faults_active(vimu_bus) != 0
+
+
+def test_2_finds_the_node_as_it_started(vimu_node, vimu_client, vimu_bus):
+    print("NODE a", vimu_node.proc.pid)
+    assert settings(vimu_client) == SEEN["start"]
+    assert faults_active(vimu_bus) == 0
+
+
+@pytest.mark.vimu_node(scope="module", filter="cf")
+def test_3_its_own_filter_on_the_same_node(vimu_node, vimu_client):
+    print("NODE a", vimu_node.proc.pid)
+    assert vimu_client.get("filter") == 0
+
+
+def test_4_a_node_that_takes_no_reset(vimu_node, vimu_client):
+    print("NODE a", vimu_node.proc.pid)
+    assert settings(vimu_client) == SEEN["start"]
+    vimu_client.set_key(4242)  # the reset's Unlock is refused
+
+
+def test_5_gets_a_fresh_one(vimu_node, vimu_client):
+    print("NODE a-fresh", vimu_node.proc.pid)
+    assert settings(vimu_client) == SEEN["start"]
+
+
+@pytest.mark.vimu_node(scope="function")
+def test_6_a_node_of_its_own_stops_the_shared_one(vimu_node, vimu_pil):
+    print("NODE own", vimu_node.proc.pid)
+    assert vimu_pil().run(steps=20).answered == 20  # it alone answers
+'''
+
+OWN_NODE_TEST = '''
+def test_own_node(vimu_node, vimu_client):
+    print("NODE b", vimu_node.proc.pid)
+    assert vimu_client.get("mode") == 0
+'''
+
+SESSION_NODE_TEST = '''
+import pytest
+
+pytestmark = pytest.mark.vimu_node(scope="session")
+
+
+def test_session_node(vimu_node, vimu_client):
+    print("NODE session", vimu_node.proc.pid)
+    assert vimu_client.get("mode") == 0
+'''
+
+
+def test_a_node_shared_by_a_module_or_the_session_is_reset_between_the_tests(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_a=SHARED_MODULE_TEST, test_b=OWN_NODE_TEST, test_c=SESSION_NODE_TEST,
+                        test_d=SESSION_NODE_TEST)
+    r = pytester.runpytest_subprocess("-q", "-s", "-p", "no:cacheprovider")
+    r.assert_outcomes(passed=9)
+    nodes: dict[str, list[int]] = {}
+    for line in r.outlines:
+        if "NODE " in line:
+            who, pid = line.partition("NODE ")[2].split()
+            nodes.setdefault(who, []).append(int(pid))
+    assert len(set(nodes["a"])) == 1 and len(nodes["a"]) == 4  # one process for the module's tests
+    assert nodes["a-fresh"][0] != nodes["a"][0]  # the dead one replaced
+    assert len(set(nodes["session"])) == 1 and len(nodes["session"]) == 2  # one for both modules
+    assert len({nodes["a"][0], nodes["a-fresh"][0], nodes["own"][0], nodes["b"][0], nodes["session"][0]}) == 5
+
+
+def readme_example() -> str:
+    """The README's example of the plugin: the first python block of its section "PIL tests in pytest"."""
+    section = (REPO / "README.md").read_text().split("## PIL tests in pytest\n", 1)[1].split("\n## ", 1)[0]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_example_runs_as_written(pytester: pytest.Pytester) -> None:
+    """The example as a user copies it, with a recording at the path it names (5 s leaning 11.5 deg, at rest).
+    Nothing is imported here: pytester takes back the modules a test imports (numpy cannot load twice)."""
+    (pytester.path / "rides").mkdir()
+    rows = [f"{k * 0.01:.2f},0,-0.2,-0.98,0,0,0" for k in range(500)]
+    (pytester.path / "rides" / "mugello.csv").write_text("t,ax,ay,az,gx,gy,gz\n" + "\n".join(rows) + "\n")
+    pytester.makepyfile(test_user=readme_example())
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
+    r.assert_outcomes(passed=3)
