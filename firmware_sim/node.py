@@ -162,24 +162,15 @@ class Node:
         #: sending fails since (a frame sent clears it): the rest of the cycle's frames do not wait for the queue
         self._send_failing_since_ns: int | None = None
         self._unsent = 0
-        #: frames lost to a full RX FIFO, failed sensor reads, and when each last happened (node time, s)
+        #: frames lost to a full RX FIFO (and when it last happened, node time, s), failed sensor reads
         self.rx_overflows = 0
         self.sensor_read_errors = 0
         self._rx_overflow_t = -math.inf
-        self._read_error_t = -math.inf
         self._rx_accepted = 0
-        #: the readings the read task kept last (a failed read keeps them), and when each sensor's changed last
-        self._kept: Readings | None = None
-        self._accel_bytes = self._gyro_bytes = b""
-        self._accel_since = self._gyro_since = 0.0
-        self._saturated_accel = self._saturated_gyro = False
-        self._last_fix_t: float | None = None
-        self._imu_fail_since: float | None = None
-        #: the gyro's rates are wrong now (stuck, saturated, reads failing): the angles are not valid
-        self._rates_bad = False
+        self._reset_checks()
         self.restarts_after_fault = 0
-        self._gps_rejected_t = -math.inf
-        self._gps_rejected_seen = 0
+        #: this cycle's readings were at full scale (the chip's, the PIL input's, or a fault's)
+        self.saturated = False
         self._angle_counter = 0
         self._mag_counter = 0
         self._status_counter = 0
@@ -388,6 +379,7 @@ class Node:
         self._last_read_t = None
         self._aiding.clear()
         self._wheel_rx, self._wheel_bus_t = None, None
+        self._reset_checks()  # on the new source, in lockstep on the steps' time
         self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)  # the filter starts again: so does its output
         self.scheduler.restart()
 
@@ -460,7 +452,7 @@ class Node:
             if msg.is_remote_frame:
                 raise ValueError("a remote frame")
             fault = fault_from_frame(decode_raw(message, bytes(msg.data[:message.length])),
-                                     self._fault_time((now - self.t0_ns) * 1e-9))
+                                     self._task_time((now - self.t0_ns) * 1e-9))
         except Exception as exc:  # cantools' DecodeError (too short), a ConfigError (no such kind): one bad frame
             self.rx_errors += 1
             log.warning("SIM_Fault ignored: %s", exc)
@@ -471,9 +463,10 @@ class Node:
         else:
             self.faults.add(fault)
 
-    def _fault_time(self, t: float) -> float:
-        """The faults' time: the node's (``t``, s since it started), in pil-lockstep the steps' (the PIL session's
-        reference model, offline, then applies a SIM_Fault at the very step the node does)."""
+    def _task_time(self, t: float) -> float:
+        """The read task's time, the faults' and the checks': the node's (``t``, s since it started), in pil-lockstep
+        the steps' (the PIL session's reference model, offline, then applies a SIM_Fault at the very step the node
+        does, and its checks see the same times)."""
         return self._pil_time_ns * 1e-9 if self.mode == LOCKSTEP else t
 
     @property
@@ -623,7 +616,7 @@ class Node:
         t = (self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9
         sc = self.scenario
         plan = self.faults
-        plan.cycle(self._fault_time(t))
+        plan.cycle(self._task_time(t))
         if plan.active:
             stall = plan.stall_ns()
             if stall:  # the host stalls (clock-stall): time passes that the firmware does not run
@@ -631,6 +624,7 @@ class Node:
         self._idle = False
         inputs = self._inputs = CycleInputs()
         self._pil_cycle = self.mode != NORMAL  # this cycle runs on PIL readings: the CAN task answers with its state
+        unreadable: frozenset[str] = frozenset()
         if self.mode != NORMAL:  # processor in the loop: the host's readings, not the chips'
             t, pil = self._pil_readings()
             self.truth = None
@@ -638,7 +632,7 @@ class Node:
                 self._idle = inputs.idle = True
                 self._count_rx(inputs)
                 return
-            r = pil
+            r, unreadable = pil, self.pil.unreadable
         elif self.remote is not None:  # the estimator: the sensor board's frames
             remote, fresh = self.remote.readings()
             self.truth = None
@@ -678,7 +672,9 @@ class Node:
             inputs.mag = r.mag_ut is not None
             if r.gps_vel is not None:  # the external GPS's velocity frame
                 inputs.rx_frames += 1
-        r = self._checked(r, t, modelled=self.truth is not None)
+        # the rates checked on the chips' readings and the PIL host's (which stand for them), not on a recording's
+        # nor on the sensor board's (the estimator)
+        r = self._checked(r, t, self.truth is not None or self.mode != NORMAL, unreadable)
         inputs.temp_comp = self._tc_active
         self._count_rx(inputs)
         temp = r.temp_c
@@ -704,26 +700,22 @@ class Node:
         self.sample = ImuSample(t, out[:3], out[3:], temp, mag, gps, r.delay_s, speed)
         self.saturated = r.saturated
 
-    def _checked(self, r: Readings, t: float, modelled: bool) -> Readings:
+    def _checked(self, r: Readings, t: float, watched: bool, unreadable: frozenset[str] = frozenset()) -> Readings:
         """The readings as the read task gets them: with the injected sensor faults (a failed read keeps the last
-        value and counts), then watched as the firmware does: a sensor stuck (no change for STUCK_S), a reading at
-        full scale, the time of the last GPS fix."""
+        value and counts), then watched as the firmware does: a sensor stuck, a reading at full scale, the time of
+        the last GPS fix; ``watched``: the rates the filter integrates are checked too (:meth:`_watch_rates`).
+        ``unreadable``: the sensors the source could not read (a PIL input of no sample: it kept the last one)."""
         plan = self.faults
-        failed: set[str] = set()
+        failed = set(unreadable)
         if plan.active:
             sigma = float(getattr(self.board.gps, "vel_sigma", 0.1) or 0.1)
-            r, failed = plan.readings(r, self._kept, full_scale(self._accel_range, self._gyro_range), sigma,
-                                      modelled)
-            if failed:
-                self.sensor_read_errors += len(failed)
-                self._read_error_t = t
-        kept = self._kept
-        a, g = r.accel_g.tobytes(), r.gyro_dps.tobytes()
-        if "imu" in failed or kept is None or a != self._accel_bytes:
-            self._accel_since = t
-        if "imu" in failed or kept is None or g != self._gyro_bytes:
-            self._gyro_since = t
-        self._accel_bytes, self._gyro_bytes = a, g
+            r, injected = plan.readings(r, self._kept, full_scale(self._accel_range, self._gyro_range), sigma,
+                                        self.truth is not None)
+            failed |= injected
+        if failed:
+            self.sensor_read_errors += len(failed)
+            self._read_error_t = t
+        self._track_changes(r, t, "imu" in failed)
         gyro_saturated = False
         if r.saturated:
             fa, fg = full_scale(self._accel_range, self._gyro_range)
@@ -736,17 +728,40 @@ class Node:
             self._imu_fail_since = t
         if r.gps_vel is not None:
             self._last_fix_t = t
-        self._kept = r
-        if modelled:  # the board's own chips (a recording's held values, the PIL host's inputs are theirs)
+        if watched:
             self._watch_rates(t, gyro_saturated)
         return r
 
+    def _track_changes(self, r: Readings, t: float, read_failed: bool) -> None:
+        """When each sensor's readings changed last (a failed read is no reading: not an unchanged one), and which
+        reads stuck: unchanged for STUCK_S while the other's readings changed in most cycles of that time (a real
+        chip's noise changes them every cycle). An ideal board reads both unchanged at rest, and one settling into
+        or out of rest; and a gyro of exactly 0 deg/s on every axis going straight while it brakes, which a real
+        chip's noise never reads for long: none of these is stuck."""
+        first = self._kept is None
+        a, g = r.accel_g.tobytes(), r.gyro_dps.tobytes()
+        accel_changed = read_failed or first or a != self._accel_bytes
+        gyro_changed = read_failed or first or g != self._gyro_bytes
+        if accel_changed:
+            self._accel_since = t
+        if gyro_changed:
+            self._gyro_since = t
+        self._accel_bytes, self._gyro_bytes = a, g
+        self._kept = r
+        window = self._changes
+        window.append((t, accel_changed, gyro_changed))
+        while t - window[0][0] >= STUCK_S:
+            window.popleft()
+        accel_busy = 2 * sum(c[1] for c in window) > len(window)
+        gyro_busy = 2 * sum(c[2] for c in window) > len(window)
+        self._accel_stuck = t - self._accel_since >= STUCK_S and gyro_busy
+        self._gyro_stuck = t - self._gyro_since >= STUCK_S and accel_busy and bool(np.any(r.gyro_dps))
+
     def _watch_rates(self, t: float, gyro_saturated: bool) -> None:
-        """The rates the filter integrates are wrong while the gyro reads stuck (no change for STUCK_S while the
-        accelerometer's readings change: an ideal board at rest reads both unchanged, and rightly so), reads full
-        scale, or its reads fail for STUCK_S: the angles are flagged not valid, and once the rates are right again
-        the filter starts afresh (the angles it integrated meanwhile are off by the error's integral)."""
-        bad = (gyro_saturated or t - self._gyro_since >= STUCK_S > t - self._accel_since
+        """The rates the filter integrates are wrong while the gyro reads stuck, reads full scale, or its reads
+        fail for STUCK_S: the angles are flagged not valid, and once the rates are right again the filter starts
+        afresh (the angles it integrated meanwhile are off by the error's integral)."""
+        bad = (gyro_saturated or self._gyro_stuck
                or self._imu_fail_since is not None and t - self._imu_fail_since >= STUCK_S)
         if bad and not self._rates_bad:
             self._rates_bad = True
@@ -762,6 +777,25 @@ class Node:
             if ekf is not None:  # on the road: level in motion (the centripetal and the braking accelerations)
                 ekf.start_in_motion()
             log.info("the gyro's rates are right again: the filter starts afresh")
+
+    def _reset_checks(self) -> None:
+        """The read task's checks start afresh (at power-on, and in a new mode: its clock may start again)."""
+        #: the readings the read task kept last (a failed read keeps them), and when each sensor's changed last
+        self._kept: Readings | None = None
+        self._accel_bytes = self._gyro_bytes = b""
+        self._accel_since = self._gyro_since = 0.0
+        #: the cycles of the last STUCK_S: (time, the accelerometer's readings changed, the gyro's did)
+        self._changes: deque[tuple[float, bool, bool]] = deque()
+        self._accel_stuck = self._gyro_stuck = False
+        self._saturated_accel = self._saturated_gyro = False
+        #: when the last GPS fix came, a sensor read failed last, the EKF last rejected a fix (the task's time, s)
+        self._last_fix_t: float | None = None
+        self._read_error_t = -math.inf
+        self._gps_rejected_t = -math.inf
+        self._gps_rejected_seen = 0
+        self._imu_fail_since: float | None = None
+        #: the gyro's rates are wrong now (stuck, saturated, reads failing): the angles are not valid
+        self._rates_bad = False
 
     def _count_rx(self, inputs: CycleInputs) -> None:
         inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read
@@ -920,6 +954,7 @@ class Node:
         counter = (step or 0) & 0xFFFF
         gps_acc, gps_rej, mag_acc, mag_rej = self._pil_corrections
         flags = self.pil.last_flags
+        saturated = 0 if self._idle else int(self.saturated)  # the readings the cycle ran on (a fault's too)
         ekf = self._ekf()
         var = ekf.roll_variance_deg2() if ekf is not None and ekf.initialised else 0.0
         outs = [
@@ -928,7 +963,7 @@ class Node:
                 "PilYaw": a.yaw, "PilStepEcho": counter, "PilValid": int(a.valid), "PilFallback": int(a.fallback),
                 "PilGpsAccepted": gps_acc, "PilGpsRejected": gps_rej, "PilMagAccepted": mag_acc,
                 "PilMagRejected": mag_rej, "PilInputStale": flags.get("stale", 0),
-                "PilInputSaturated": flags.get("saturated", 0), "PilInputsFresh": flags.get("fresh", 0),
+                "PilInputSaturated": saturated, "PilInputsFresh": flags.get("fresh", 0),
                 "PilStepLost": int(self._pil_step_lost)}),
             f.encode("PIL_Filter", {"PilFilterTime": self.scheduler.stats.last_task_ns.get("filter", 0) * 1e-6,
                                     "PilRollVar": min(float(var), 3.4e38), "PilFilterStep": counter}),
@@ -994,28 +1029,29 @@ class Node:
             "FaultsEnded": min(plan.counters.ended, 65535), "FaultRxDropped": min(plan.counters.rx_dropped, 65535)}))
 
     def health(self, now: int) -> dict[str, int]:
-        """The IMU_Health signals at ``now`` (ns): the counters, and the flags of the sensors and the bus."""
+        """The IMU_Health signals at ``now`` (ns): the counters, and the flags of the sensors and the bus (the
+        sensors' on the read task's time: in pil-lockstep the steps')."""
         t = (now - self.t0_ns) * 1e-9
+        ts = self._task_time(t)
         ekf = self._ekf()
         if ekf is not None:
             rejected = ekf.rejected.get("gps", 0) + ekf.skipped.get("gps", 0)
             if rejected != self._gps_rejected_seen:
                 self._gps_rejected_seen = rejected
-                self._gps_rejected_t = t
+                self._gps_rejected_t = ts
         fix = self._last_fix_t
         gps_expected = fix is not None or (self.board.gps is not None and self.mode == NORMAL
                                            and self.remote is None and not self.scenario.recorded)
-        sensing = self.mode == NORMAL and self.remote is None and self._kept is not None
+        sensing = self.remote is None  # the estimator's sensors are the sensor board's (its own IMU_Health)
         return {
             "TxFailCount": min(self.send_errors, 65535), "RxOverflowCount": min(self.rx_overflows, 65535),
             "SensorReadErrors": min(self.sensor_read_errors, 65535), "RxErrorCount": min(self.rx_errors, 255),
-            "AccelStuck": int(sensing and t - self._accel_since >= STUCK_S),
-            "GyroStuck": int(sensing and t - self._gyro_since >= STUCK_S),
+            "AccelStuck": int(sensing and self._accel_stuck), "GyroStuck": int(sensing and self._gyro_stuck),
             "AccelSaturated": int(self._saturated_accel), "GyroSaturated": int(self._saturated_gyro),
-            "ErrSensorRead": int(t - self._read_error_t < HEALTH_HOLD_S),
+            "ErrSensorRead": int(ts - self._read_error_t < HEALTH_HOLD_S),
             "ErrRxOverflow": int(t - self._rx_overflow_t < HEALTH_HOLD_S),
-            "GpsLost": int(gps_expected and t - (fix if fix is not None else 0.0) > GPS_LOST_S),
-            "GpsRejected": int(t - self._gps_rejected_t < HEALTH_HOLD_S)}
+            "GpsLost": int(gps_expected and ts - (fix if fix is not None else 0.0) > GPS_LOST_S),
+            "GpsRejected": int(ts - self._gps_rejected_t < HEALTH_HOLD_S)}
 
     # --- running ---------------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, cycles: int | None = None,

@@ -14,7 +14,9 @@ reference decodes the very same integers, so the frame encoding adds nothing to 
 
 Frames (``dbc/vimu.dbc``, fixed IDs 0x7F1-0x7F5): ``PIL_Accel``, ``PIL_Gyro``, ``PIL_Mag``, ``PIL_Gps`` (each with
 the low byte of its step), then ``PIL_Step`` (the step counter, its dt, the die temperature). A register of -32768
-(0x8000) is no valid sample: the frame is rejected and counted; +-32767 is a saturated sample (used, flagged).
+(0x8000) is no valid sample: the frame is rejected and counted, and the step's sensor is unreadable (its last
+sample is used, and the node counts a failed read of it, as of the chip's); +-32767 is a saturated sample (used,
+flagged).
 """
 from __future__ import annotations
 
@@ -37,6 +39,8 @@ GYRO_RANGE_CODES = (125, 250, 500, 1000, 2000)
 INVALID_LSB = -32768
 SATURATED_LSB = 32767
 _PREFIX = {"PIL_Accel": "PilAccel", "PIL_Gyro": "PilGyro", "PIL_Mag": "PilMag"}
+#: the sensor whose read an input of no sample stands for (the names of the read-error fault's targets)
+SENSOR_OF = {"PIL_Accel": "imu", "PIL_Gyro": "imu", "PIL_Mag": "mag"}
 
 
 @dataclass
@@ -88,9 +92,15 @@ class PilInputs:
         self.last_flags: dict[str, int] = {}
         #: real time: the counter of the step the last cycle used (the state frame echoes it); None before the first
         self.used_counter: int | None = None
+        #: inputs of no sample (a register of -32768) not superseded yet: the low byte of their step
+        self._no_sample: dict[str, int] = {}
+        #: the sensors the last cycle's readings could not read (``imu``, ``mag``): their last samples were used
+        self.unreadable: frozenset[str] = frozenset()
 
     def reset(self) -> None:
         self._latest.clear()
+        self._no_sample.clear()
+        self.unreadable = frozenset()
         self._pending_step = None
         self.used_counter = None
 
@@ -116,6 +126,7 @@ class PilInputs:
         lsb = (int(s[prefix + "X"]), int(s[prefix + "Y"]), int(s[prefix + "Z"]))
         if INVALID_LSB in lsb:
             self.counters.rejected += 1
+            self._no_sample[d.name] = int(s[f"{prefix}Step"])
             return False
         if d.name == "PIL_Accel" and int(s["PilAccelRange"]) != accel_range:
             self.counters.rejected += 1
@@ -124,6 +135,7 @@ class PilInputs:
             self.counters.rejected += 1
             return False
         self._latest[d.name] = _Input(lsb, int(s[f"{prefix}Step"]))
+        self._no_sample.pop(d.name, None)
         return True
 
     def step(self, msg: can.Message) -> StepFrame | None:
@@ -174,6 +186,9 @@ class PilInputs:
 
     def _readings(self, accel_range: int, gyro_range: int, is_fresh: Any, late_counted: bool = False
                   ) -> Readings | None:
+        self.unreadable = frozenset(SENSOR_OF[name] for name, low in self._no_sample.items()
+                                    if is_fresh(_Input(None, low)))  # this cycle's input was no sample
+        self._no_sample.clear()
         if "PIL_Accel" not in self._latest or "PIL_Gyro" not in self._latest:
             self.counters.late += 1  # a step with no accelerometer or gyroscope reading ever: nothing to filter
             self.last_flags = {"fresh": 0, "stale": 1, "saturated": 0}
