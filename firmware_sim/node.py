@@ -748,14 +748,17 @@ class Node:
             self._gyro_since = t
         self._accel_bytes, self._gyro_bytes = a, g
         self._kept = r
-        window = self._changes
-        window.append((t, accel_changed, gyro_changed))
+        window, counts = self._changes, self._change_counts
+        window.append((t, int(accel_changed), int(gyro_changed)))
+        counts[0] += accel_changed
+        counts[1] += gyro_changed
         while t - window[0][0] >= STUCK_S:
-            window.popleft()
-        accel_busy = 2 * sum(c[1] for c in window) > len(window)
-        gyro_busy = 2 * sum(c[2] for c in window) > len(window)
-        self._accel_stuck = t - self._accel_since >= STUCK_S and gyro_busy
-        self._gyro_stuck = t - self._gyro_since >= STUCK_S and accel_busy and bool(np.any(r.gyro_dps))
+            _t, da, dg = window.popleft()
+            counts[0] -= da
+            counts[1] -= dg
+        n = len(window)
+        self._accel_stuck = t - self._accel_since >= STUCK_S and 2 * counts[1] > n
+        self._gyro_stuck = t - self._gyro_since >= STUCK_S and 2 * counts[0] > n and bool(np.any(r.gyro_dps))
 
     def _watch_rates(self, t: float, gyro_saturated: bool) -> None:
         """The rates the filter integrates are wrong while the gyro reads stuck, reads full scale, or its reads
@@ -784,8 +787,10 @@ class Node:
         self._kept: Readings | None = None
         self._accel_bytes = self._gyro_bytes = b""
         self._accel_since = self._gyro_since = 0.0
-        #: the cycles of the last STUCK_S: (time, the accelerometer's readings changed, the gyro's did)
-        self._changes: deque[tuple[float, bool, bool]] = deque()
+        #: the cycles of the last STUCK_S: (time, the accelerometer's readings changed, the gyro's did: 1 or 0), and
+        #: how many of them each changed in
+        self._changes: deque[tuple[float, int, int]] = deque()
+        self._change_counts = [0, 0]
         self._accel_stuck = self._gyro_stuck = False
         self._saturated_accel = self._saturated_gyro = False
         #: when the last GPS fix came, a sensor read failed last, the EKF last rejected a fix (the task's time, s)
