@@ -209,11 +209,24 @@ def test_an_accelerometer_stuck_or_saturated_is_flagged_only() -> None:
 
 
 def test_an_ideal_board_at_rest_is_not_taken_for_a_stuck_gyro() -> None:
-    """No noise and no motion: every reading repeats; that is right, not a fault: the angles stay valid."""
+    """No noise and no motion: every reading repeats; that is right, not a fault: the angles stay valid, and
+    neither sensor reads stuck."""
     clock = VirtualClock()
     node = Node(clock, noise=Bmi160Noise.none())
     node.run(duration_s=2.0)
     assert node.attitude.valid and not node._rates_bad
+    health = node.health(clock.now_ns())
+    assert health["AccelStuck"] == health["GyroStuck"] == 0
+
+
+def test_an_ideal_board_braking_on_a_straight_is_not_taken_for_a_stuck_gyro() -> None:
+    """No noise: going straight the gyro reads exactly 0 deg/s while the accelerometer's readings change as the
+    ride brakes (from 10.7 s) and then corners: no stuck gyro, no fresh start, the angles valid throughout."""
+    node = simulation.make_node(scenarios.make("ride"), "ekf-gps", noise=Bmi160Noise.none(), transmit=True)
+    r = Run([], node=node).run(16.0)
+    assert all(v == 1 for _, v in r.signal("IMU_Angles", "AngleValid"))
+    assert not any(v for _, v in r.signal("IMU_Health", "GyroStuck"))
+    assert node.restarts_after_fault == 0
 
 
 def test_spikes_and_bias_steps_reach_the_filter() -> None:
