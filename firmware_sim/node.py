@@ -49,7 +49,8 @@ from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
 from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
 from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
 from firmware_sim.sensors.gps import BusGps
-from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs, StepFrame
+from firmware_sim.sensors.pil import (FALLBACK, LOCKSTEP, MODES, NORMAL, SATURATED, STALE, STEP_LOST, VALID,
+                                      PilCounters, PilInputs, StepFrame)
 from firmware_sim.sensors.remote import RemoteImu
 from firmware_sim.store import NvStore
 from firmware_sim.units import DEG, RAD, wrap_deg
@@ -367,11 +368,15 @@ class Node:
     # --- processor in the loop -----------------------------------------------------------------------------
     def _enter_mode(self, mode: int) -> None:
         """Readings from the sensors (normal) or from the PIL frames; the filter starts again (apply_config builds
-        it anew: the mode is part of its key), and so do the PIL step count and time."""
+        it anew: the mode is part of its key), and so do the PIL step count and time. Entering a PIL mode starts a
+        session: its counters (PIL_Status: steps lost, repeated, inputs late, frames rejected) start at 0, as on a
+        fresh node, whatever an earlier session or PIL frames in normal mode left; normal mode keeps them."""
         name = {v: k for k, v in MODES.items()}.get(mode, str(mode))
         log.info("mode %s", name)
         self.mode = mode
         self.pil.reset()
+        if mode != NORMAL:
+            self.pil.counters = PilCounters()
         self._pil_step = None
         self._pil_last_counter = None
         self._pil_time_ns = 0
@@ -951,6 +956,14 @@ class Node:
             return 0, 0, 0, 0
         acc, rej = ekf.accepted, ekf.rejected
         return acc.get("gps", 0), rej.get("gps", 0), acc.get("mag", 0), rej.get("mag", 0)
+
+    def pil_flags(self) -> int:
+        """The flags of this cycle's PIL state (what PIL_State carries) as ``sensors.pil.FLAG_BITS``: how a PIL
+        host reads its offline reference's beside the node's."""
+        a, f = self.attitude, self.pil.last_flags
+        saturated = self.saturated and not self._idle  # as _send_pil: the readings the cycle ran on
+        return ((VALID if a.valid else 0) | (FALLBACK if a.fallback else 0) | (STALE if f.get("stale") else 0)
+                | (SATURATED if saturated else 0) | (STEP_LOST if self._pil_step_lost else 0))
 
     def _send_pil(self) -> None:
         """The PIL state of this cycle: angles in float32, the step echoed, the filter's flags, its task time."""

@@ -41,6 +41,15 @@ SATURATED_LSB = 32767
 _PREFIX = {"PIL_Accel": "PilAccel", "PIL_Gyro": "PilGyro", "PIL_Mag": "PilMag"}
 #: the sensor whose read an input of no sample stands for (the names of the read-error fault's targets)
 SENSOR_OF = {"PIL_Accel": "imu", "PIL_Gyro": "imu", "PIL_Mag": "mag"}
+#: the PIL_State flags a host keeps per step, one bit each (``hil.pilresult.PilResult.flags``)
+VALID, FALLBACK, STALE, SATURATED, STEP_LOST = 1, 2, 4, 8, 16
+FLAG_BITS = {"valid": VALID, "fallback": FALLBACK, "stale": STALE, "saturated": SATURATED, "step_lost": STEP_LOST}
+
+
+def state_bits(signals: dict[str, Any]) -> int:
+    """A decoded PIL_State's flags as :data:`FLAG_BITS`."""
+    return (int(signals["PilValid"]) | int(signals["PilFallback"]) << 1 | int(signals["PilInputStale"]) << 2
+            | int(signals["PilInputSaturated"]) << 3 | int(signals["PilStepLost"]) << 4)
 
 
 @dataclass
