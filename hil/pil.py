@@ -10,12 +10,15 @@ so node and reference differ by what the transport and the state frames' float32
 
 Pacing: ``lockstep`` (the node runs one cycle per step frame, with the frame's dt; the host sends the next steps as
 the answers come, a few in flight: deterministic, as fast as host and bus allow) or ``realtime`` (the node keeps its
-own 10 ms tick and uses the newest readings it has; the host sends on a 10 ms grid; late inputs are counted).
+own 10 ms tick and uses the newest readings it has; the host sends on a 10 ms grid from the node's first cycle on
+step 0; late inputs are counted). The result (``hil.pilresult.PilResult``) holds per step the angles and flags of
+both, and the assert helpers a PIL test calls.
 
     with can.Bus(...) as bus:
         session = PilSession(bus, scenarios.make("sine"), "ekf-gps")
         result = session.run(30.0)
         print(result.deviation())          # node vs reference, deg: {"roll": {"max": ..., "rms": ...}, ...}
+        result.assert_deviation()          # within what the session can promise (lockstep: float32)
 """
 from __future__ import annotations
 
@@ -40,9 +43,10 @@ from firmware_sim.scenarios import Scenario
 from firmware_sim.sensors.bm1422 import UT_PER_LSB
 from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, TEMP_LSB_PER_K, TEMP_ZERO_C, Bmi160Noise
 from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.sensors.pil import GYRO_RANGE_CODES, MODES, SATURATED_LSB
+from firmware_sim.sensors.pil import GYRO_RANGE_CODES, MODES, SATURATED_LSB, state_bits
 from firmware_sim.units import RAD, wrap_deg
 from hil.client import ConfigClient
+from hil.pilresult import PilResult
 
 PACINGS = {"lockstep": "pil-lockstep", "realtime": "pil-realtime"}
 #: lockstep: steps sent ahead of the node's answers, topped up in bursts when half are answered (fewer hand-overs
@@ -52,7 +56,6 @@ PACINGS = {"lockstep": "pil-lockstep", "realtime": "pil-realtime"}
 WINDOW = 8
 #: no answer for this long: the node is not there (or not in PIL mode)
 ANSWER_TIMEOUT_S = 2.0
-CONVERGENCE_S = 5.0
 GPS_STEP_HZ = 10.0
 #: default tolerances (deg) of :meth:`PilSession.verdict` (``vimu pil --tolerance``): lockstep leaves the float32 of
 #: the state frames (~1e-5 deg at 180 deg); real time the jitter of the node's own tick against the host's
@@ -151,79 +154,64 @@ class HostSensors:
         return out, truth_deg
 
 
-# --- the result ---------------------------------------------------------------------------------------------------
-@dataclass
-class PilResult:
-    """Per step: time, the node's angles (float32 from the state frames; NaN where no answer came), the
-    reference's (float64), the truth (NaN where unknown), the node's filter-task time (ms)."""
-
-    filter_name: str
-    pacing: str
-    t: np.ndarray
-    node: np.ndarray
-    ref: np.ndarray
-    truth: np.ndarray
-    filter_ms: np.ndarray
-    sent: int
-    answered: int
-    lost: int
-    late: int
-    node_status: dict[str, int] = field(default_factory=dict)
-    steps_per_s: float = 0.0
-
-    def _diff(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        d = a - b
-        d[:, 0] = (d[:, 0] + 180.0) % 360.0 - 180.0
-        d[:, 2] = (d[:, 2] + 180.0) % 360.0 - 180.0
-        return d
-
-    def deviation(self) -> dict[str, dict[str, float]]:
-        """Node vs reference per angle, deg: max and RMS over the answered steps."""
-        ok = np.all(np.isfinite(self.node), axis=1)
-        d = self._diff(self.node[ok], self.ref[ok])
-        return {name: {"max": float(np.max(np.abs(d[:, i]))) if len(d) else math.nan,
-                       "rms": float(np.sqrt(np.mean(d[:, i] ** 2))) if len(d) else math.nan}
-                for i, name in enumerate(("roll", "pitch", "yaw"))}
-
-    def accuracy(self, after_s: float = CONVERGENCE_S) -> dict[str, dict[str, float]] | None:
-        """The node against the truth, deg: RMS and max after the convergence window (None without a truth)."""
-        ok = np.all(np.isfinite(self.node), axis=1) & np.all(np.isfinite(self.truth[:, :2]), axis=1) & \
-            (self.t >= after_s)
-        if not ok.any():
-            return None
-        d = self._diff(self.node[ok], self.truth[ok])
-        return {name: {"rms": float(np.sqrt(np.nanmean(d[:, i] ** 2))), "max": float(np.nanmax(np.abs(d[:, i])))}
-                for i, name in enumerate(("roll", "pitch", "yaw"))}
-
-    def summary(self) -> dict[str, Any]:
-        fm = self.filter_ms[np.isfinite(self.filter_ms)]
-        return {"filter": self.filter_name, "pacing": self.pacing, "steps_sent": self.sent,
-                "steps_answered": self.answered, "steps_lost": self.lost, "inputs_late": self.late,
-                "node_status": self.node_status, "steps_per_s": round(self.steps_per_s, 1),
-                "deviation_deg": self.deviation(), "accuracy_deg": self.accuracy(),
-                "filter_task_ms": {"median": float(np.median(fm)) if len(fm) else math.nan,
-                                   "max": float(np.max(fm)) if len(fm) else math.nan}}
+# --- real time: the node's states to the steps -------------------------------------------------------------------
+#: a real-time node state as it came: (step echo, roll, pitch, yaw, filter ms, PIL_State flags as FLAG_BITS)
+RtState = tuple[int, float, float, float, float, int]
 
 
-def realtime_states(states: list[tuple[int, float, float, float, float]], n: int, node: np.ndarray,
-                    filter_ms: np.ndarray) -> tuple[int, int]:
-    """Real time: the node's states in the order they came, (step echo, roll, pitch, yaw, filter ms), into the
-    per-step arrays (the cycle that used a step first: a late cycle runs on the same readings, not this step's).
-    Returns (steps answered, late cycles): a cycle of the run (before the last step was used) that found no new
-    step. The 16-bit echo is unwrapped, so runs longer than 65,536 steps map right."""
+def realtime_states(states: list[RtState], n: int, node: np.ndarray, filter_ms: np.ndarray,
+                    flags: np.ndarray | None = None, cycles: list[int] | None = None) -> tuple[int, int]:
+    """Real time: the node's states in the order they came into the per-step arrays (the cycle that used a step
+    first: a late cycle runs on the same readings, not this step's). Returns (steps answered, late cycles): a
+    cycle of the run (before the last step was used) that found no new step; ``cycles`` gets the step each cycle
+    of the run ran on. The 16-bit echo is unwrapped, so runs longer than 65,536 steps map right."""
     answered: set[int] = set()
     late = 0
     prev: int | None = None
-    for echo, roll, pitch, yaw, ms in states:
+    for echo, roll, pitch, yaw, ms, bits in states:
         k = echo if prev is None else prev + ((echo - prev + 0x8000) & 0xFFFF) - 0x8000
-        if prev is not None and k == prev and prev < n - 1:
+        tail = prev is not None and k == prev and prev >= n - 1
+        if prev is not None and k == prev and not tail:
             late += 1
         prev = k
+        if cycles is not None and 0 <= k < n and not tail:
+            cycles.append(k)
         if 0 <= k < n and k not in answered:
             node[k] = (roll, pitch, yaw)
             filter_ms[k] = ms
+            if flags is not None:
+                flags[k] = bits
             answered.add(k)
     return len(answered), late
+
+
+class NodeStalls:
+    """The node's host stalls during a session (cycles late because its host held it: the stale readings held
+    longer), from its SIM_HostStatus frames (10 Hz): where the count went up, the last stall's length (the
+    earlier ones of the same 100 ms at the largest since the node started)."""
+
+    def __init__(self) -> None:
+        self.count: int | None = None
+        self.seconds: list[float] = []
+
+    def note(self, signals: dict[str, Any]) -> None:
+        count = int(signals["HostStallCount"])
+        if self.count is not None and count > self.count:
+            last, most = float(signals["HostStallLast"]) * 1e-3, float(signals["HostStallMax"]) * 1e-3
+            self.seconds += [last] + [max(last, most)] * (count - self.count - 1)
+        self.count = count
+
+
+@dataclass
+class _RtRun:
+    """A real-time run while it collects the node's answers: its grid's origin and phase lock, what came."""
+
+    start: float
+    phase: PhaseLock
+    attitude: tuple[float, float] | None = None
+    states: list[RtState] = field(default_factory=list)
+    status: dict[str, int] = field(default_factory=dict)
+    stalls: NodeStalls = field(default_factory=NodeStalls)
 
 
 class PhaseLock:
@@ -336,6 +324,7 @@ class PilSession:
         self.frames = Frames()
         self.config: Config | None = None
         self._tick_phase: float | None = None
+        self._host_status_id = self.frames.frame_id("SIM_HostStatus")
         self._ids = {name: self.frames.frame_id(name) for name in ("PIL_Attitude", "PIL_State", "PIL_Filter",
                                                                     "PIL_Status")}
 
@@ -366,6 +355,8 @@ class PilSession:
             raise PilError(f"the node stopped answering on 0x0E5 ({exc})") from None
         cfg.raw["Mode"] = MODES[PACINGS[self.pacing]]
         self.config = cfg
+        self.frames.set_base(int(cfg.raw["CanBaseId"]))  # the node's own frames (its SIM_HostStatus) where it sends
+        self._host_status_id = self.frames.frame_id("SIM_HostStatus")
         return cfg
 
     def _measure_tick_phase(self, cfg: Config, frames: int = 10, limit_s: float = 0.5) -> float | None:
@@ -446,9 +437,16 @@ class PilSession:
                 else f.value}, clamp=False))
         return out
 
+    def _backup(self) -> str:
+        """The filter the node's EKF falls back to (``ekf-backup``); "" for a filter without one."""
+        if self.config is None or not str(self.filter_name).startswith("ekf"):
+            return ""
+        return "ahrs" if int(self.config.value("ekf-backup")) == 1 else "cf"
+
     def _arrays(self, n: int) -> dict[str, np.ndarray]:
         return {"t": np.arange(n) * 0.0, "node": np.full((n, 3), np.nan), "ref": np.full((n, 3), np.nan),
-                "truth": np.full((n, 3), np.nan), "filter_ms": np.full(n, np.nan)}
+                "truth": np.full((n, 3), np.nan), "filter_ms": np.full(n, np.nan), "flags": np.zeros(n, np.uint8),
+                "ref_flags": np.zeros(n, np.uint8)}
 
     def _drain(self) -> None:
         for _ in range(100_000):
@@ -483,6 +481,7 @@ class PilSession:
                     ref._on_frame(m, 0)
                 a["t"][k_next] = ref._pil_time_ns * 1e-9
                 a["ref"][k_next] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
+                a["ref_flags"][k_next] = ref.pil_flags()
                 if truth is not None:
                     a["truth"][k_next] = truth
                 pending.append(k_next)
@@ -515,6 +514,7 @@ class PilSession:
                     pending.popleft()  # steps the node never answered (their frames were lost)
                 k = pending.popleft()
                 a["node"][k] = (attitude[0], attitude[1], float(d.signals["PilYaw"]))
+                a["flags"][k] = state_bits(d.signals)
                 answered += 1
                 last_answer = time.monotonic()
                 if progress is not None:
@@ -535,7 +535,8 @@ class PilSession:
         status = self._final_status(status, a["filter_ms"])
         lost = n - int(np.sum(np.all(np.isfinite(a["node"]), axis=1)))
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
-                         n, n - lost, lost, status.get("PilInputsLate", 0), status, n / elapsed if elapsed else 0.0)
+                         n, n - lost, lost, status.get("PilInputsLate", 0), status, n / elapsed if elapsed else 0.0,
+                         flags=a["flags"], ref_flags=a["ref_flags"], backup=self._backup())
 
     def _final_status(self, status: dict[str, int], filter_ms: np.ndarray | None = None) -> dict[str, int]:
         """The node's PIL counters: wait for its next PIL_Status (10 Hz) after the run (and take the last steps'
@@ -564,59 +565,88 @@ class PilSession:
         largest margin both ways; this also follows a board whose crystal runs off the host's clock."""
         a = self._arrays(n)
         ref = self.reference()
-        ref_at: dict[int, tuple[float, float, float]] = {}
-        attitude: tuple[float, float] | None = None
-        status: dict[str, int] = {}
-        node_states: list[tuple[int, float, float, float, float]] = []
         self._drain()
         period = host.dt_ns * 1e-9
-        start = time.perf_counter()
+        t0 = time.perf_counter()
         if self._tick_phase is not None:  # the first send half a period before a tick of the node
-            start += (self._tick_phase - period / 2 - start) % period
-        phase = PhaseLock(period)
-        attitude_id = self._ids["PIL_Attitude"]
+            t0 += (self._tick_phase - period / 2 - t0) % period
+        run = _RtRun(t0, PhaseLock(period))
+        first: list[can.Message] = []
         for k in range(n):
             frames, truth = host.step(k)
+            first = first or frames
             frames = self._fault_frames(k / host.rate_hz) + frames  # the node's own clock then starts them
-            if k % 10 == 0:
-                start += phase.correction()
-            deadline = start + k * period
-            while True:  # collect the node's answers while waiting for the next send time
-                left = deadline - time.perf_counter()
-                msg = self.bus.recv(max(0.0, min(left, 0.002))) if left > 0 else self.bus.recv(0.0)
-                if msg is not None:
-                    if msg.arbitration_id == attitude_id:
-                        phase.note(time.perf_counter() - start)
-                    attitude = self._rt_frame(msg, attitude, node_states, status)
-                if left <= 0 and msg is None:
-                    break
+            if k == 1:
+                self._first_cycle(run, first, period)
+            elif k % 10 == 0:
+                run.start += run.phase.correction()
+            self._collect(run, run.start + k * period)  # the node's answers while waiting for the send time
             for m in frames:
                 self.bus.send(m)
             for m in frames:
                 ref._on_frame(m, 0)
             a["t"][k] = ref._pil_time_ns * 1e-9
-            ref_at[k & 0xFFFF] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
-            a["ref"][k] = ref_at[k & 0xFFFF]
+            a["ref"][k] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
+            a["ref_flags"][k] = ref.pil_flags()
             if truth is not None:
                 a["truth"][k] = truth
             if progress is not None:
                 progress(1)
-        elapsed = time.perf_counter() - start + period  # n sends, one period each (the answers' tail aside)
-        end = time.perf_counter() + 0.1
-        while time.perf_counter() < end:
-            msg = self.bus.recv(0.01)
-            if msg is not None:
-                attitude = self._rt_frame(msg, attitude, node_states, status)
-        status.update(self._final_status(status, None))
-        answered, late = realtime_states(node_states, n, a["node"], a["filter_ms"])
+        elapsed = time.perf_counter() - run.start + period  # n sends, one period each (the answers' tail aside)
+        self._collect(run, time.perf_counter() + 0.1)
+        run.status.update(self._final_status(run.status, None))
+        cycles: list[int] = []
+        answered, late = realtime_states(run.states, n, a["node"], a["filter_ms"], a["flags"], cycles)
         # late inputs from the run's own cycles: the node's PilInputsLate also counts its cycles after the last step
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
-                         n, answered, n - answered, late, status, n / elapsed if elapsed else 0.0)
+                         n, answered, n - answered, late, run.status, n / elapsed if elapsed else 0.0,
+                         flags=a["flags"], ref_flags=a["ref_flags"], cycle_steps=np.array(cycles, dtype=np.int64),
+                         node_stalls_s=np.array(run.stalls.seconds), backup=self._backup())
 
-    def _rt_frame(self, msg: can.Message, attitude: tuple[float, float] | None,
-                  states: list[tuple[int, float, float, float, float]], status: dict[str, int]
-                  ) -> tuple[float, float] | None:
+    def _collect(self, run: _RtRun, until: float, then: Callable[[], bool] | None = None) -> None:
+        """Real time: the node's answers until ``until`` (``time.perf_counter()``), at least those already there;
+        sooner when ``then()`` says so."""
+        attitude_id = self._ids["PIL_Attitude"]
+        while True:
+            left = until - time.perf_counter()
+            msg = self.bus.recv(max(0.0, min(left, 0.002))) if left > 0 else self.bus.recv(0.0)
+            if msg is not None:
+                if msg.arbitration_id == attitude_id:
+                    run.phase.note(time.perf_counter() - run.start)
+                run.attitude = self._rt_frame(msg, run.attitude, run.states, run.status, run.stalls)
+                if then is not None and then():
+                    return
+            if left <= 0 and msg is None:
+                return
+
+    def _first_cycle(self, run: _RtRun, step0: list[can.Message], period: float) -> None:
+        """Real time: step 0 again each period until the node has run a cycle on it, so that node and model start
+        on the same readings (a filter started on another step's differs for good: an AHRS's yaw); the host's grid
+        then starts from that cycle, step 1 half a period after it. PilError when it never comes."""
+        end = time.monotonic() + self.timeout
+
+        def ran() -> bool:
+            return any(s[0] == 0 for s in run.states)
+
+        self._collect(run, run.start + period, ran)
+        while not ran():
+            if time.monotonic() > end:
+                raise PilError(f"the node did not run step 0 within {self.timeout:g} s (is it in PIL mode? a node on "
+                               f"this bus?)")
+            for m in step0:
+                self.bus.send(m)
+            self._collect(run, time.perf_counter() + period, ran)
+        run.start = time.perf_counter() - period / 2
+        run.phase = PhaseLock(period)
+
+    def _rt_frame(self, msg: can.Message, attitude: tuple[float, float] | None, states: list[RtState],
+                  status: dict[str, int], stalls: NodeStalls) -> tuple[float, float] | None:
         fid = msg.arbitration_id
+        if fid == self._host_status_id:
+            d = self.frames.decode(msg, decode_choices=False)
+            if d is not None:
+                stalls.note(d.signals)
+            return attitude
         if fid == self._ids["PIL_Attitude"]:
             d = self.frames.decode(msg, decode_choices=False)
             return None if d is None else (float(d.signals["PilRoll"]), float(d.signals["PilPitch"]))
@@ -624,11 +654,12 @@ class PilSession:
             d = self.frames.decode(msg, decode_choices=False)
             if d is not None:
                 states.append((int(d.signals["PilStepEcho"]), attitude[0], attitude[1], float(d.signals["PilYaw"]),
-                               math.nan))
+                               math.nan, state_bits(d.signals)))
         elif fid == self._ids["PIL_Filter"] and states:
             d = self.frames.decode(msg, decode_choices=False)
             if d is not None and int(d.signals["PilFilterStep"]) == states[-1][0]:
-                states[-1] = states[-1][:4] + (float(d.signals["PilFilterTime"]),)
+                s = states[-1]
+                states[-1] = (s[0], s[1], s[2], s[3], float(d.signals["PilFilterTime"]), s[5])
         elif fid == self._ids["PIL_Status"]:
             d = self.frames.decode(msg, decode_choices=False)
             if d is not None:

@@ -14,9 +14,10 @@ from firmware_sim import scenarios
 from firmware_sim.config import Config
 from firmware_sim.frames import Frames
 from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL
+from firmware_sim.sensors.pil import FALLBACK, LOCKSTEP, MODES, NORMAL, VALID
 from firmware_sim.store import NvStore
 from hil.pil import HostSensors, PhaseLock, PilError, PilSession, realtime_states
+from hil.pilresult import PilResult
 from nodeutil import Harness
 
 FRAMES = Frames()
@@ -200,9 +201,18 @@ def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scena
     np.testing.assert_array_equal(r.node, r.ref.astype(np.float32).astype(float))
     dev = r.deviation()
     assert 0 < max(v["max"] for v in dev.values()) < 1e-5
+    r.assert_deviation()  # within the float32 bound
     acc = r.accuracy()
     assert acc is not None and acc["roll"]["rms"] < (1.0 if filt != "cf" else 2.0)
+    r.assert_accuracy(rms_deg=1.0 if filt != "cf" else 2.0, angles=["roll"])
     assert np.all(np.isfinite(r.filter_ms)) and np.median(r.filter_ms) > 0
+    # per step the node's flags, the same as the reference's: valid, the EKF's backup (ekf-backup: ahrs) at first
+    np.testing.assert_array_equal(r.flags, r.ref_flags)
+    assert r.valid.all() and not r.stale.any() and not r.saturated.any() and not r.step_lost.any()
+    if filt == "cf":
+        assert not r.fallback.any() and set(r.active) == {"cf"}
+    else:
+        assert r.fallback[0] and not r.fallback[-1] and r.active[0] == r.backup == "ahrs" and r.active[-1] == filt
 
 
 @pytest.mark.crossprocess
@@ -238,9 +248,11 @@ def test_realtime_session_counts_late_inputs_and_stays_close(vimu_pil: Any) -> N
     assert r.pacing == "realtime" and r.sent == 300 and r.answered >= 270
     # the run's late cycles; the node's own counter also has its cycles after the last step, before normal mode
     assert r.late <= r.node_status.get("PilInputsLate", r.late) and r.late <= 15
-    # the node runs on its own tick: its dt jitters and a late cycle reuses a reading; close, not equal
-    dev = r.deviation()
-    assert max(v["rms"] for v in dev.values()) < 0.2 and max(v["max"] for v in dev.values()) < 5.0
+    assert r.late == len(r.late_steps) and r.lost == r.sent - r.answered
+    # the node runs on its own tick: its dt jitters and a late cycle reuses a reading; close, not equal: within
+    # the bound the session derives from its late and lost steps (issue 21: a fixed one failed on a busy host)
+    r.assert_deviation()
+    assert r.deviation_bound()["roll"] > 0 and r.valid[r.has_answer][-100:].all()
 
 
 def test_no_node_is_a_clear_error_within_two_seconds() -> None:
@@ -374,8 +386,8 @@ def test_entering_pil_sends_no_state_before_the_first_step() -> None:
 
 
 # --- real-time bookkeeping on the host ----------------------------------------------------------------------------
-def _states(echoes: list[int]) -> list[tuple[int, float, float, float, float]]:
-    return [(e & 0xFFFF, float(i), 0.0, 0.0, 0.1) for i, e in enumerate(echoes)]
+def _states(echoes: list[int]) -> list[tuple[int, float, float, float, float, int]]:
+    return [(e & 0xFFFF, float(i), 0.0, 0.0, 0.1, i % 4) for i, e in enumerate(echoes)]
 
 
 def test_realtime_states_count_the_runs_late_cycles_not_the_tail() -> None:
@@ -383,10 +395,13 @@ def test_realtime_states_count_the_runs_late_cycles_not_the_tail() -> None:
     node, ms = np.full((n, 3), np.nan), np.full(n, np.nan)
     # step 2 came late (cycle 3 ran on step 1 again), step 4 was superseded (cycle 5 took step 5); after the
     # last step the node ticks on: those cycles are not the run's
-    answered, late = realtime_states(_states([0, 1, 1, 2, 3, 5, 5, 5, 5]), n, node, ms)
+    flags, cycles = np.zeros(n, np.uint8), []
+    answered, late = realtime_states(_states([0, 1, 1, 2, 3, 5, 5, 5, 5]), n, node, ms, flags, cycles)
     assert (answered, late) == (5, 1)
     assert node[1, 0] == 1.0  # the first cycle that used step 1, not the late one
     assert node[2, 0] == 3.0 and np.isnan(node[4, 0]) and node[5, 0] == 5.0
+    assert flags.tolist() == [0, 1, 3, 0, 0, 1]  # each step's flags from the cycle its state came from
+    assert cycles == [0, 1, 1, 2, 3, 5]  # the run's cycles: not the tail after the last step
 
 
 def test_realtime_states_unwrap_the_16_bit_echo() -> None:
@@ -414,3 +429,191 @@ def test_phase_lock_moves_the_sends_half_a_period_from_the_nodes_tick() -> None:
             lock2.note(k * p + tick_after_send - offset)
         err = lock2.error()
         assert err is not None and abs(err) < 0.0005, (tick_after_send, err)
+
+
+# --- the node's session counters ------------------------------------------------------------------------------------
+def test_a_node_entering_pil_starts_its_session_counters_at_zero() -> None:
+    """Issue 21: after a real-time session every later lockstep session on the same node reported its late inputs
+    (the counters carried over). Entering a PIL mode starts them at 0, as on a fresh node."""
+    h = pil_node("pil-realtime")
+    host = host_for(h)
+    feed(h, host.step(0)[0])
+    h.cycles(5)  # no new step: late cycles
+    h.node.inject(FRAMES.encode("PIL_Accel", {"PilAccelX": -32768, "PilAccelY": 0, "PilAccelZ": 0,
+                                              "PilAccelRange": 8, "PilAccelStep": 1}))  # rejected
+    h.cycles(1)
+    c = h.node.pil.counters
+    assert c.late >= 5 and c.rejected == 1
+    h.node.config.raw["Mode"] = MODES["normal"]
+    h.node.apply_config()
+    assert h.node.pil.counters.late >= 5  # normal mode keeps them (vimu run's status line shows the last session)
+    h.node.config.raw["Mode"] = MODES["pil-lockstep"]
+    h.node.apply_config()
+    for k in range(3):
+        feed(h, host.step(k)[0])
+    c = h.node.pil.counters
+    assert (c.late, c.lost, c.repeated, c.rejected, c.ignored, c.steps) == (0, 0, 0, 0, 0, 3)
+    h.sent.clear()
+    h.clock.advance_ns(200_000_000)
+    feed(h, host.step(3)[0])
+    status = [FRAMES.decode(m) for m in h.sent if m.arbitration_id == FRAMES.frame_id("PIL_Status")]
+    assert status and status[-1].signals["PilInputsLate"] == 0 and status[-1].signals["PilFramesRejected"] == 0
+
+
+def test_the_offline_reference_reads_its_flags_as_the_node_sends_them() -> None:
+    """Node.pil_flags() (how the host reads its reference's flags) is what the node's PIL_State carries, step by
+    step: valid, fallback (the EKF's first second), stale (a step without its accelerometer), saturated."""
+    from firmware_sim.sensors.pil import FLAG_BITS, state_bits
+
+    h = pil_node()
+    host = host_for(h)
+    seen = set()
+    for k in range(120):
+        frames, _ = host.step(k)
+        if k == 50:
+            frames = frames[1:]  # no accelerometer: stale
+        if k == 60:
+            frames[1] = FRAMES.encode("PIL_Gyro", {"PilGyroX": 32767, "PilGyroY": 0, "PilGyroZ": 0,
+                                                   "PilGyroRange": 1, "PilGyroStep": k & 0xFF})
+        feed(h, frames)
+        bits = state_bits(states(h)[-1])
+        assert h.node.pil_flags() == bits, k
+        seen.add(bits)
+    union = 0
+    for b in seen:
+        union |= b
+    assert union == FLAG_BITS["valid"] | FLAG_BITS["fallback"] | FLAG_BITS["stale"] | FLAG_BITS["saturated"]
+
+
+# --- the result: what a PIL test asserts on (no bus: a result as a session returns it) ----------------------------
+def _result(pacing: str = "lockstep", n: int = 1000, **kw: Any) -> PilResult:
+    """A sine of 30 deg at 0.5 Hz in roll (94 deg/s at most), the node the reference in float32, the truth the
+    reference; valid, fallback the first second."""
+    t = (np.arange(n) + 1) * 0.01
+    ref = np.stack((30.0 * np.sin(np.pi * t), 5.0 * np.sin(t), 170.0 + 0.0 * t), axis=1)
+    flags = np.where(t <= 1.0, VALID | FALLBACK, VALID).astype(np.uint8)
+    args: dict[str, Any] = dict(flags=flags, ref_flags=flags.copy(), backup="cf")
+    args.update(kw)
+    return PilResult("ekf-gps", pacing, t, ref.astype(np.float32).astype(float), ref, ref.copy(), np.full(n, 0.05),
+                     n, n, 0, 0, **args)
+
+
+def test_the_result_carries_the_flags_and_the_active_filter_per_step() -> None:
+    r = _result()
+    r.node[10] = np.nan  # no answer
+    r.flags[10] = 0
+    assert r.valid.dtype == bool and r.valid.sum() == 999 and r.ref_valid.all()
+    assert r.fallback[:100].sum() == 99 and not r.fallback[100:].any() and not r.stale.any()
+    assert r.active[0] == "cf" and r.active[10] == "" and r.active[500] == "ekf-gps"
+
+
+def test_assert_deviation_in_lockstep_holds_the_node_to_float32(tmp_path: Path) -> None:
+    r = _result()
+    r.assert_deviation()  # the node is the reference rounded to float32
+    b = r.deviation_bound()
+    assert 0 < b["roll"] <= 30.0 * 2 ** -23 and b["yaw"] == pytest.approx(170.0 * 2 ** -23)
+    r.node[437, 0] += 4 * b["roll"]  # four float32 steps: more than the state frames leave
+    with pytest.raises(AssertionError, match=r"^roll deviates [0-9.e-]+ deg from the reference at t=4\.38 s "
+                                             r"\(bound [0-9.e-]+ deg, one float32 step; rms"):
+        r.assert_deviation()
+
+
+def test_a_failed_assertion_names_the_angle_the_worst_step_and_its_files(tmp_path: Path) -> None:
+    """Issue 21: a failure read ``assert 0.553454565924909 < 0.05``. Now one paragraph: each angle out of bounds
+    with the time and value of its worst step, the bound, the RMS, then the PNG and the CSV saved in the test's
+    tmp_path (the plugin's: the report hook attaches them)."""
+    r = _result()
+    r.node[533, 0] += 2.58
+    r.node[200, 1] += 0.7
+    with pytest.raises(AssertionError) as e:
+        r.assert_deviation(max_deg=0.5)
+    png, data = tmp_path / "pil-deviation.png", tmp_path / "pil-deviation.csv"
+    assert str(e.value) == (
+        "roll deviates 2.58 deg from the reference at t=5.34 s (bound 0.5 deg; rms 0.0816 deg over 1000 steps); "
+        "pitch deviates 0.7 deg from the reference at t=2.01 s (bound 0.5 deg; rms 0.0221 deg over 1000 steps); "
+        f"plots: {png}, data: {data}")
+    assert png.stat().st_size > 10_000
+    rows = data.read_text().splitlines()
+    assert len(rows) == 1001 and rows[0].endswith(",valid,fallback,stale,saturated,filter")
+    assert rows[1].endswith(",1,1,0,0,cf") and rows[500].endswith(",1,0,0,0,ekf-gps")
+    assert float(rows[534].split(",")[2]) - float(rows[534].split(",")[5]) == pytest.approx(2.58, abs=1e-5)
+    r.assert_deviation(max_deg=3.0)  # within a bound: no files
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pil-deviation.csv", "pil-deviation.png"]
+
+
+def test_assert_accuracy_against_the_truth_after_the_convergence(tmp_path: Path) -> None:
+    r = _result()
+    r.node[100:300, 0] += 3.0  # before t=5 s: the filter's convergence, not counted
+    r.node[600:, 0] += 0.4  # a bias in the last 4 s
+    r.assert_accuracy(max_deg=0.5)
+    r.assert_accuracy(max_deg=3.5, after_s=0.0)
+    with pytest.raises(AssertionError, match=r"^roll deviates 0\.357 deg rms from the truth over 501 steps from t=5 s "
+                                             r"\(bound 0\.2 deg; max 0\.4 deg at t=\d+\.\d\d s, bound 0\.5 deg\); "
+                                             r"plots: \S+pil-accuracy\.png, data: \S+pil-accuracy\.csv$"):
+        r.assert_accuracy(max_deg=0.5, rms_deg=0.2)
+    r.assert_accuracy(max_deg=0.5, rms_deg=0.2, angles=("pitch", "yaw"))
+    with pytest.raises(ValueError, match="needs a bound"):
+        r.assert_accuracy()
+    with pytest.raises(ValueError, match="not 'heading'"):
+        r.assert_accuracy(max_deg=1.0, angles=("roll", "heading"))
+
+
+def test_without_matplotlib_the_message_says_so_and_the_csv_is_written(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)  # import matplotlib.figure: ImportError
+    r = _result()
+    r.node[700, 2] += 1.0
+    with pytest.raises(AssertionError) as e:
+        r.assert_deviation()
+    data = tmp_path / "pil-deviation.csv"
+    assert str(e.value).endswith(f"; data: {data} (no plot: matplotlib is not installed; pip install 'vimu[plot]')")
+    assert str(e.value).startswith("yaw deviates 1 deg from the reference at t=7.01 s (bound 2.03e-05 deg, one float32")
+    assert data.exists() and not (tmp_path / "pil-deviation.png").exists()
+
+
+def _held(ref: np.ndarray, cycles: list[int]) -> np.ndarray:
+    """A node that integrates the reference's change of the step each cycle ran on, as a real-time node on late
+    and skipped steps does (its state per step: the first cycle on it; NaN for a step no cycle ran on)."""
+    change = np.diff(ref, axis=0, prepend=ref[:1])
+    node = np.full_like(ref, np.nan)
+    angle = ref[0] - change[0]
+    for k in cycles:
+        angle = angle + change[k]
+        if np.isnan(node[k, 0]):
+            node[k] = angle
+    return node
+
+
+def test_the_realtime_bound_is_derived_from_the_late_and_lost_steps() -> None:
+    """A late cycle on step 300 (the readings of 300 again) leaves the node rate x dt off until the skipped step
+    500 takes it back (the rate is the same there); a burst (step 604 held four cycles, 605-608 skipped) leaves
+    the curvature's error. The bound holds the node that does just that; a node two steps behind with no late or
+    lost step to explain it is beyond the bound of its session, unless its host stalled it that long."""
+    n = 1000
+    t = (np.arange(n) + 1) * 0.01
+    ref = np.stack((30.0 * np.sin(np.pi * t), 5.0 * np.sin(t), 20.0 * t), axis=1)
+    cycles = [*range(0, 301), *range(300, 500), *range(501, 605), 604, 604, 604, 604, *range(609, n)]
+    node = _held(ref, cycles)
+    lost = int(np.isnan(node[:, 0]).sum())
+    r = PilResult("cf", "realtime", t, node, ref, ref * np.nan, np.full(n, 0.05), n, n - lost, lost, 5,
+                  cycle_steps=np.array(cycles))
+    assert r.lost == 5 and r.late_steps.tolist() == [300, 604, 604, 604, 604]
+    dev, b = r.deviation(), r.deviation_bound()
+    assert dev["roll"]["max"] == pytest.approx(0.94, abs=0.01)  # rate x dt at the late step: 94 deg/s x 10 ms
+    r.assert_deviation()
+    assert all(dev[a]["max"] <= b[a] < dev[a]["max"] + 3 * 0.95 for a in ("roll", "pitch", "yaw"))
+    behind = ref.copy()
+    behind[300:500] = ref[298:498]  # two steps behind with no late step, no lost step: nothing explains it
+    calm = PilResult("cf", "realtime", t, behind, ref, ref * np.nan, np.full(n, 0.05), n, n, 0, 0,
+                     cycle_steps=np.arange(n))
+    assert calm.deviation_bound()["roll"] == pytest.approx(0.94, abs=0.01)  # a step at 94 deg/s: its tick's jitter
+    stalled = PilResult("cf", "realtime", t, behind, ref, ref * np.nan, np.full(n, 0.05), n, n, 0, 0,
+                        cycle_steps=np.arange(n), node_stalls_s=np.array([0.02]))
+    stalled.assert_deviation()  # the node's host held it two steps' time: that explains it
+    assert stalled.deviation_bound()["roll"] == pytest.approx(3 * 0.94, abs=0.03)
+    with pytest.raises(AssertionError, match=r"^roll deviates 1\.88 deg from the reference at t=\d\.\d\d s "
+                                             r"\(bound 0\.942 deg, derived from the session's 0 lost and 0 late "
+                                             r"steps; rms"):
+        calm.assert_deviation(angles=["roll"])

@@ -17,19 +17,17 @@ Exit codes: 0 within ``--tolerance``; 1 the deviation exceeds it; 2 bad input or
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from firmware_sim import argtypes, filters, mcu
 from firmware_sim.app import add_source_arguments, make_board, make_source
 from firmware_sim.bus import add_bus_arguments
-from hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilResult, PilSession
+from hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilSession
+from hil.pilresult import plot, write_csv
 from tools.canutils import BadInput
 from tools.common import NO_NODE, add_out_argument, interruption, open_bus_or_report, sigterm_interrupts
 
@@ -77,45 +75,6 @@ def _rounded(doc: Any) -> Any:
     if isinstance(doc, dict):
         return {k: _rounded(v) for k, v in doc.items()}
     return doc
-
-
-def write_csv(path: Path, r: PilResult) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["step", "t", "roll_node", "pitch_node", "yaw_node", "roll_ref", "pitch_ref", "yaw_ref",
-                    "roll_true", "pitch_true", "yaw_true", "filter_ms"])
-        for k in range(len(r.t)):
-            vals = [*r.node[k], *r.ref[k], *r.truth[k]]
-            w.writerow([k, f"{r.t[k]:.6f}"] + ["" if not math.isfinite(v) else repr(float(v)) for v in vals]
-                       + ["" if not math.isfinite(r.filter_ms[k]) else f"{r.filter_ms[k]:.3f}"])
-
-
-def plot(path: Path, r: PilResult, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
-    axes[0].plot(r.t, r.ref[:, 0], lw=1.6, label="model (reference, float64)")
-    axes[0].plot(r.t, r.node[:, 0], lw=0.9, ls="--", label="node (PIL, float32 state frames)")
-    if np.isfinite(r.truth[:, 0]).any():
-        axes[0].plot(r.t, r.truth[:, 0], lw=0.7, color="0.5", alpha=0.7, label="truth")
-    axes[0].set_ylabel("roll (deg)")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(title)
-    d = r.node - r.ref
-    for i, name in enumerate(("roll", "pitch", "yaw")):
-        di = d[:, i] if i == 1 else (d[:, i] + 180.0) % 360.0 - 180.0
-        axes[1].plot(r.t, di, lw=0.8, label=name)
-    axes[1].set_ylabel("node - model (deg)")
-    axes[1].set_xlabel("t (s)")
-    axes[1].legend(loc="upper right", fontsize=8)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def main(args: argparse.Namespace) -> int:
