@@ -38,6 +38,7 @@ import pytest
 
 from firmware_sim.bus import COMMAND_LINE, CONFIGURED, UDP_GROUP_IPV4, BusChoice, choose, open_bus
 from firmware_sim.errors import ProtocolError, VimuError
+from hil.artifacts import CURRENT, Artifacts
 from hil.client import ConfigClient
 
 #: how long a node may take to come up (an interpreter start, imports)
@@ -49,6 +50,7 @@ NODE_OPTIONS = ("scenario", "filter", "mcu", "args", "scope")
 SCOPES = ("function", "module", "session")
 _LOG_KEY = pytest.StashKey[list[Path]]()
 _CHOICE_KEY = pytest.StashKey[BusChoice]()
+_ARTIFACTS_KEY = pytest.StashKey[Artifacts]()
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -535,14 +537,41 @@ def _session(bus: can.BusABC, defaults: dict[str, Any], call: dict[str, Any]) ->
     filt = opts.pop("filter", None)
     return PluginSession(bus, source, filt, seed=seed, check=opts.get("tolerance") is not None, **opts)
 
+
+# --- the report: the node's log, the PIL result's files and figures ----------------------------------------
+def _tmp_path(item: pytest.Item) -> Path:
+    """The test's own ``tmp_path`` (made when first asked: a passing test makes none)."""
+    request = getattr(item, "_request", None)  # a test function's fixture request
+    if request is None:
+        return Artifacts().directory()
+    return Path(request.getfixturevalue("tmp_path"))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Iterator[None]:
+    """A PIL result's assert helpers save their CSV and PNG in the test's ``tmp_path`` and note their figures as its
+    JUnit properties (``user_properties``)."""
+    found = Artifacts(lambda: _tmp_path(item), properties=item.user_properties)
+    item.stash[_ARTIFACTS_KEY] = found
+    token = CURRENT.set(found)
+    try:
+        yield
+    finally:
+        CURRENT.reset(token)
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[Any]:
     outcome: Any = yield
     report = outcome.get_result()
-    if report.failed:
-        for log in item.stash.get(_LOG_KEY, []):
-            try:
-                text = log.read_text(errors="replace")
-            except OSError:
-                continue
-            report.sections.append((f"vimu node log ({log})", text[-20000:]))
+    if not report.failed:
+        return
+    for log in item.stash.get(_LOG_KEY, []):
+        try:
+            text = log.read_text(errors="replace")
+        except OSError:
+            continue
+        report.sections.append((f"vimu node log ({log})", text[-20000:]))
+    found = item.stash.get(_ARTIFACTS_KEY, None)
+    if call.when == "call" and found is not None and found.files:
+        report.sections.append(("vimu PIL files", "\n".join(str(f) for f in found.files)))

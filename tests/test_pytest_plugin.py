@@ -415,3 +415,42 @@ def test_the_readme_example_runs_as_written(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_user=readme_example())
     r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider")
     r.assert_outcomes(passed=3)
+
+
+PIL_ASSERT_TEST = '''
+def test_within_the_float32_bound(vimu_pil, tmp_path):
+    result = vimu_pil(scenario="sine", filter="ekf-gps").run(steps=300)
+    result.assert_deviation()  # lockstep: the float32 bound; its figures noted, no files
+    assert not list(tmp_path.iterdir())
+
+def test_too_strict(vimu_pil):
+    result = vimu_pil(scenario="sine", filter="ekf-gps").run(steps=300)
+    result.assert_accuracy(rms_deg=1e-9, after_s=1.0, angles=["roll"])
+'''
+
+
+def test_a_failed_pil_assertion_reports_its_angle_step_and_files(pytester: pytest.Pytester) -> None:
+    """Issue 21: the message names the angle, the worst step, the bound, the PNG and the CSV saved in the test's
+    tmp_path; the report attaches the files, JUnit XML carries the figures as the test's properties."""
+    import re
+    import xml.etree.ElementTree as ET
+
+    pytester.makepyfile(test_user=PIL_ASSERT_TEST)
+    r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-interface", "virtual",
+                                      "--junitxml=report.xml")
+    r.assert_outcomes(passed=1, failed=1)
+    text = r.stdout.str()
+    m = re.search(r"AssertionError: roll deviates [0-9.e-]+ deg rms from the truth over 201 steps from t=1 s "
+                  r"\(bound 1e-09 deg; max [0-9.e-]+ deg at t=\d\.\d\d s\); plots: (\S+), data: (\S+)", text)
+    assert m is not None, text
+    png, data = Path(m.group(1)), Path(m.group(2))
+    assert png.parent == data.parent and png.parent.name.startswith("test_too_strict")  # the test's tmp_path
+    assert png.stat().st_size > 10_000 and len(data.read_text().splitlines()) == 301
+    assert "vimu PIL files" in text and f"{data}" in text.split("vimu PIL files")[1]
+    props = {case.get("name"): {p.get("name"): p.get("value") for p in case.iter("property")}
+             for case in ET.parse(pytester.path / "report.xml").iter("testcase")}
+    ok, bad = props["test_within_the_float32_bound"], props["test_too_strict"]
+    assert 0 < float(ok["vimu.deviation.roll.max_deg"]) <= float(ok["vimu.deviation.roll.max_bound_deg"]) < 1e-4
+    assert ok["vimu.steps_lost"] == "0" and "vimu.plots" not in ok
+    assert float(bad["vimu.accuracy.roll.rms_deg"]) > 1e-9 and bad["vimu.plots"] == str(png)
+    assert bad["vimu.data"] == str(data)
