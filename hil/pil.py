@@ -557,7 +557,8 @@ class PilSession:
 
     def _realtime(self, host: HostSensors, n: int, progress: Callable[[int], None] | None) -> PilResult:
         """The host sends on its own 10 ms grid; the node runs on its tick and echoes the step it used. Each node
-        state is compared with the reference at the step it echoes.
+        state is compared with the reference at the step it echoes. Both start on step 0: it goes again until the
+        node has run on it, and the grid starts from that cycle.
 
         The two grids have the same period but any phase: a step sent just before the node's tick is late whenever
         either side jitters. The host locks its phase to the node's: it measures when the node's answers come after

@@ -90,9 +90,10 @@ class PilResult:
     ref_valid, ref_fallback, ref_stale, ref_saturated, ref_step_lost = (_Flag(n, ref=True) for n in _FLAGS)
 
     def __post_init__(self) -> None:
+        """A result made without flags: none set."""
         n = len(self.t)
-        self.flags = self.flags if len(self.flags) == n else np.zeros(n, np.uint8)
-        self.ref_flags = self.ref_flags if len(self.ref_flags) == n else np.zeros(n, np.uint8)
+        self.flags = self.flags if len(self.flags) else np.zeros(n, np.uint8)
+        self.ref_flags = self.ref_flags if len(self.ref_flags) else np.zeros(n, np.uint8)
 
     @property
     def has_answer(self) -> np.ndarray:
@@ -141,13 +142,12 @@ class PilResult:
         differs). Real time, from what the session measured (the node runs on its own tick and its own clock):
         the reference's largest change in one step (its rate x dt: a tick up to a period late holds a reading that
         much longer), and as much again per step's time of the node's longest host stall (its SIM_HostStatus: the
-        grid goes on, the next cycle catches up); plus the
-        error of the cycles that ran on another step's readings: the node's integral of the rates it used against
-        the reference's (a late cycle on the previous step's readings leaves it rate x dt off until a skipped
-        step takes it back), as if the filter never corrected it; plus the largest jump of the reference (a filter
-        switch, an initialisation: a change that is no rate) next to a lost or late step or to a step where the
-        node's fallback or valid flag is not the reference's: there the node makes it a step apart (each side
-        decides on its own clock)."""
+        grid goes on, the next cycle catches up); plus the error of the cycles that ran on another step's
+        readings: the node's integral of the rates it used against the reference's (a late cycle on the previous
+        step's readings leaves it rate x dt off until a skipped step takes it back), as if the filter never
+        corrected it; plus the largest jump of the reference (a filter switch, an initialisation: a change that is
+        no rate) next to a lost or late step or to a step where the node's fallback or valid flag is not the
+        reference's: there the node makes it a step apart (each side decides on its own clock)."""
         ref = np.nan_to_num(self.ref)
         if self.pacing != "realtime" or len(ref) < 3:
             return {a: float(np.max(np.abs(ref[:, i]), initial=0.0)) * FLOAT32_STEP for i, a in enumerate(ANGLES)}
