@@ -26,6 +26,7 @@ BENCHES: dict[str, list[str]] = {
     "bench_flood.py": ["--seconds", "2", "--warmup", "0.5"],
     "bench_node.py": ["--cycles", "200", "--cost-cycles", "200"],
     "bench_node_cost.py": ["--alone-s", "1", "--nodes", "0", "--spin-variants", "", "--group", "{group}"],
+    "bench_node_scope.py": ["--tests", "2", "--steps", "20", "--runs", "1"],
     "bench_pil.py": ["--steps", "200", "--realtime-s", "0", "--transports", "virtual"],
     "bench_precision.py": ["--duration", "2", "--hours", "0.0005", "--filters", "ekf-gps"],
     "bench_rate.py": ["--duration", "8", "--seeds", "1"],
