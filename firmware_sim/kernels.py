@@ -262,22 +262,41 @@ def _cache_key() -> str | None:
     return "\n".join(parts)
 
 
-def cached() -> bool:
-    """Whether :func:`cache_dir` holds every kernel compiled for this Python and numba (the mark :func:`load` leaves
-    once it compiled and warmed them all): then loading takes a second, not a compile."""
+#: the checkouts (their keys, :func:`_cache_key`) one cache's mark remembers, the newest last
+MAX_MARKS = 64
+
+
+def _marks() -> list[str]:
+    """The keys the cache is complete for, one hash a line: every checkout of the same sources shares the cache
+    directory, but numba keeps each one's machine code apart (by the source's path) and each has its own key."""
     try:
         with open(os.path.join(cache_dir(), "complete"), encoding="utf-8") as f:
-            return f.read() == _cache_key()
+            return f.read().split()
     except OSError:
-        return False
+        return []
+
+
+def _key_hash() -> str:
+    import hashlib
+
+    return hashlib.sha256((_cache_key() or "").encode()).hexdigest()[:16]
+
+
+def cached() -> bool:
+    """Whether :func:`cache_dir` holds every kernel compiled for this Python, numba and checkout (the mark
+    :func:`load` leaves once it compiled and warmed them all): then loading takes a second, not a compile."""
+    return _key_hash() in _marks()
 
 
 def _mark_cached() -> None:
-    key = _cache_key()
+    """This checkout's key added to the mark (under the cache's lock), the others' kept: two checkouts of the
+    same sources (worktrees, a CI clone beside a developer's) no longer take turns to find the cache incomplete."""
+    key = _key_hash()
+    marks = [m for m in _marks() if m != key][-(MAX_MARKS - 1):] + [key]
     path = os.path.join(cache_dir(), "complete")
     try:
         with open(path + ".tmp", "w", encoding="utf-8") as f:
-            f.write(key or "")
+            f.write("\n".join(marks) + "\n")
         os.replace(path + ".tmp", path)
     except OSError:  # a cache that cannot be written: numba said so
         pass

@@ -133,3 +133,21 @@ def test_a_batch_run_says_once_that_it_compiles(tmp_path: Path) -> None:
         said.append([line for line in r.stderr.splitlines() if "compiling the filter kernels" in line])
     assert len(said[0]) == 1 and said[0][0].startswith("vimu: compiling the filter kernels (") and said[1] == []
     assert complete.exists()
+
+
+def test_two_checkouts_of_the_same_sources_keep_each_its_mark(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Checkouts of the same sources (worktrees, a CI clone beside a developer's) share one cache directory, numba
+    keeping each one's machine code apart: each keeps its own mark of a complete cache. (With one mark, the last to
+    load took it from the others, which then found the cache incomplete in turn: a compile in the background at
+    every start, the node and a PIL session's reference on their numpy code meanwhile.)"""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    os.makedirs(kernels.cache_dir())
+    for key in ("checkout A", "checkout B"):
+        monkeypatch.setattr(kernels, "_cache_key", lambda key=key: key)
+        assert not kernels.cached()
+        kernels._mark_cached()
+        assert kernels.cached()
+    monkeypatch.setattr(kernels, "_cache_key", lambda: "checkout A")
+    assert kernels.cached()  # B's mark left A's as it was
+    monkeypatch.setattr(kernels, "_cache_key", lambda: "checkout C")
+    assert not kernels.cached()
