@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Mapping
 import can
 
 import dbc
+from firmware_sim.udp_filter import receive_only
 
 if TYPE_CHECKING:
     from cantools.database.can import Database, Message
@@ -78,13 +79,10 @@ class Frames:
                      if not s.is_float and float(s.scale) != 1.0}
             for m in self.db.messages
         }
-        # signal ranges for clamping (saturating) before a strict encode
-        self._limits: dict[str, dict[str, tuple[float, float]]] = {
-            m.name: {
-                s.name: (float(s.minimum), float(s.maximum))
-                for s in m.signals
-                if s.minimum is not None and s.maximum is not None
-            }
+        # signal ranges for clamping (saturating) before the encode
+        self._limits: dict[str, tuple[tuple[str, float, float], ...]] = {
+            m.name: tuple((s.name, float(s.minimum), float(s.maximum)) for s in m.signals
+                          if s.minimum is not None and s.maximum is not None)
             for m in self.db.messages
         }
         self.base_id = DBC_BASE_ID
@@ -123,15 +121,14 @@ class Frames:
         msg = self._msgs[name]
         if not scaling or not clamp:
             return bytes(msg.encode(dict(signals), scaling=scaling, padding=False, strict=True))
-        data = dict(signals)
-        for key, (lo, hi) in self._limits[name].items():  # only the signals that have a range
+        data = signals
+        for key, lo, hi in self._limits[name]:  # only the signals that have a range
             value = data.get(key)
-            if value is None or isinstance(value, str):
+            if value is None or isinstance(value, str) or not (value < lo or value > hi):  # (NaN: as it is)
                 continue
-            if value < lo:
-                data[key] = lo
-            elif value > hi:
-                data[key] = hi
+            if data is signals:  # the caller's mapping stays as it was: a copy, only when a value saturates
+                data = dict(signals)
+            data[key] = lo if value < lo else hi
         # every numeric value is inside its DBC range now; cantools still checks that every signal is given
         return bytes(msg.encode(data, scaling=True, padding=False, strict=False))
 
@@ -159,21 +156,26 @@ class Frames:
                             allow_truncated=False)
         if not isinstance(values, dict):
             raise TypeError(f"{msg.name} is a container message")
-        digits = self._digits[msg.name] if scaling else None
-        if digits:
-            values = {k: round(v, digits[k]) if k in digits and isinstance(v, float) else v for k, v in values.items()}
+        if scaling:
+            for key, n in self._digits[msg.name].items():  # cantools' dict is this call's own: rounded in place
+                value = values.get(key)
+                if isinstance(value, float):
+                    values[key] = round(value, n)
         return Decoded(msg.name, values, message)
 
 
 def accept_only(bus: can.BusABC | None, ids: Iterable[int]) -> None:
-    """Receive only the standard ``ids`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel:
-    foreign frames never wake the process). Elsewhere no filter: python-can would filter in ``recv``, whose
-    ``recv(0)`` answers None after a foreign frame with more queued behind it, so the caller checks IDs itself."""
+    """Receive only the standard ``ids`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel,
+    udp_multicast's socket filter: foreign frames never wake the process). Elsewhere no filter: python-can would
+    filter in ``recv``, whose ``recv(0)`` answers None after a foreign frame with more queued behind it, so the
+    caller checks IDs itself (also where the kernel filters: udp_multicast's keeps a superset)."""
     if bus is None:
         return
+    ids = list(ids)
     try:
         bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
         if not getattr(bus, "_is_filtered", False):
             bus.set_filters(None)
+            receive_only(bus, ids)
     except (can.CanError, NotImplementedError, OSError):
         bus.set_filters(None)
