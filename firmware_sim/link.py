@@ -25,6 +25,7 @@ import can
 
 from firmware_sim.bus import BusChoice, open_bus
 from firmware_sim.errors import VimuError
+from firmware_sim.udp_filter import receive_only, standard_ids
 
 log = logging.getLogger("vimu.link")
 
@@ -112,8 +113,11 @@ class Link(can.BusABC):
         if bus is None:
             self._is_filtered = False
             return
-        bus.set_filters(filters)
-        self._is_filtered = bool(getattr(bus, "_is_filtered", False))
+        # udp_multicast: the other IDs dropped in the kernel, before python-can unpacks them (a superset of the
+        # filters: the node checks IDs itself)
+        in_kernel = receive_only(bus, standard_ids(filters))
+        bus.set_filters(None if in_kernel else filters)
+        self._is_filtered = in_kernel or bool(getattr(bus, "_is_filtered", False))
 
     def shutdown(self) -> None:
         if self._bus is not None:

@@ -44,6 +44,7 @@ from firmware_sim.sensors.bm1422 import UT_PER_LSB
 from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, TEMP_LSB_PER_K, TEMP_ZERO_C, Bmi160Noise
 from firmware_sim.sensors.board import SensorBoard
 from firmware_sim.sensors.pil import GYRO_RANGE_CODES, MODES, SATURATED_LSB, state_bits
+from firmware_sim.udp_filter import receive_only
 from firmware_sim.units import RAD, wrap_deg
 from hil.client import ConfigClient
 from hil.pilresult import PilResult
@@ -420,7 +421,14 @@ class PilSession:
                 n = min(n, int(round(end * host.rate_hz)))
             self.planned = n
             if self.pacing == "lockstep":
-                return self._lockstep(host, n, progress)
+                # udp_multicast: what the loop does not read (the node's other frames, the host's own inputs
+                # looped back) dropped in the kernel, not unpacked here
+                filtered = receive_only(self.bus, self._ids.values())
+                try:
+                    return self._lockstep(host, n, progress)
+                finally:
+                    if filtered:
+                        receive_only(self.bus, None)
             return self._realtime(host, n, progress)
         finally:
             self.restored = self.stop() if self.touched else None
