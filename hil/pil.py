@@ -155,6 +155,12 @@ class HostSensors:
         return out, truth_deg
 
 
+def _no_cost(task: str) -> int:
+    """The reference's cost model: its tasks take no emulated time (the virtual clock, unlike the node's, is read
+    by nothing that a lockstep step computes)."""
+    return 0
+
+
 # --- real time: the node's states to the steps -------------------------------------------------------------------
 #: a real-time node state as it came: (step echo, roll, pitch, yaw, filter ms, PIL_State flags as FLAG_BITS)
 RtState = tuple[int, float, float, float, float, int]
@@ -400,9 +406,11 @@ class PilSession:
                 f"steps answered)")
 
     def reference(self) -> Node:
-        """The model in the loop: the firmware's Node offline, in lockstep, with the node's configuration."""
+        """The model in the loop: the firmware's Node offline, in lockstep, with the node's configuration and its
+        processor's arithmetic (not its execution times: those are the node's figure, in PIL_Filter)."""
         assert self.config is not None
-        ref = Node(VirtualClock(), transmit=False, noise=Bmi160Noise.none(), mcu=self.mcu or "host")
+        ref = Node(VirtualClock(), transmit=False, noise=Bmi160Noise.none(), mcu=self.mcu or "host",
+                   cost_model=_no_cost)
         ref.config = self.config.copy()
         ref.config.raw["Mode"] = MODES["pil-lockstep"]
         ref.apply_config()

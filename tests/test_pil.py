@@ -216,6 +216,19 @@ def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scena
 
 
 @pytest.mark.crossprocess
+@pytest.mark.vimu_node(args=["--mcu", "stm32g4"])
+def test_lockstep_on_an_emulated_mcu_is_the_reference_to_the_last_float32_bit(vimu_pil: Any) -> None:
+    """The STM32G4's float32 arithmetic on the node and in the reference (which leaves the emulated task times out:
+    they are the node's figure, in PIL_Filter)."""
+    session = vimu_pil(scenario="ride", filter="ekf-gps", seed=1)
+    r = session.run(steps=600)
+    assert session.node_mcu == session.mcu == "stm32g4"
+    assert r.sent == r.answered == 600 and r.lost == 0
+    np.testing.assert_array_equal(r.node, r.ref.astype(np.float32).astype(float))
+    assert 0 < max(v["max"] for v in r.deviation().values()) < 1e-5
+
+
+@pytest.mark.crossprocess
 def test_faults_in_a_lockstep_session_reach_the_node_and_the_reference_alike(vimu_pil: Any) -> None:
     """``vimu pil --fault``: each fault goes to the node as a SIM_Fault frame before the step of its start, and to the
     reference model the same way: both apply it from the same step (the node's answer stays the model's to the last
