@@ -124,7 +124,10 @@ class Frames:
         data = signals
         for key, lo, hi in self._limits[name]:  # only the signals that have a range
             value = data.get(key)
-            if value is None or isinstance(value, str) or not (value < lo or value > hi):  # (NaN: as it is)
+            try:
+                if not (value < lo or value > hi):  # inside (NaN: as it is)
+                    continue
+            except TypeError:  # not given (cantools says so), a choice's name
                 continue
             if data is signals:  # the caller's mapping stays as it was: a copy, only when a value saturates
                 data = dict(signals)

@@ -28,6 +28,7 @@ BENCHES: dict[str, list[str]] = {
     "bench_node_cost.py": ["--alone-s", "1", "--nodes", "0", "--spin-variants", "", "--group", "{group}"],
     "bench_node_scope.py": ["--tests", "2", "--steps", "20", "--runs", "1"],
     "bench_pil.py": ["--steps", "200", "--realtime-s", "0", "--transports", "virtual"],
+    "bench_pil_plugin.py": ["--steps", "100", "--runs", "1", "--mcus", "host", "-i", "udp_multicast", "-c", "{group}"],
     "bench_precision.py": ["--duration", "2", "--hours", "0.0005", "--filters", "ekf-gps"],
     "bench_rate.py": ["--duration", "8", "--seeds", "1"],
     "bench_ride_speed.py": ["--seeds", "1", "--duration", "8", "--filters", "cf", "--jobs", "1"],
