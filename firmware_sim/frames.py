@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING, Any, Iterable, Mapping
 import can
 
 import dbc
-from firmware_sim.udp_filter import receive_only
 
 if TYPE_CHECKING:
     from cantools.database.can import Database, Message
@@ -168,17 +167,15 @@ class Frames:
 
 
 def accept_only(bus: can.BusABC | None, ids: Iterable[int]) -> None:
-    """Receive only the standard ``ids`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel,
-    udp_multicast's socket filter: foreign frames never wake the process). Elsewhere no filter: python-can would
-    filter in ``recv``, whose ``recv(0)`` answers None after a foreign frame with more queued behind it, so the
-    caller checks IDs itself (also where the kernel filters: udp_multicast's keeps a superset)."""
+    """Receive only the standard ``ids`` on ``bus`` where the bus filters below python-can (SocketCAN's kernel; the
+    node's link on udp_multicast, a socket filter in the kernel: foreign frames never wake the process). Elsewhere no
+    filter: python-can would filter in ``recv``, whose ``recv(0)`` answers None after a foreign frame with more queued
+    behind it, so the caller checks IDs itself (also where the kernel filters: udp_multicast's keeps a superset)."""
     if bus is None:
         return
-    ids = list(ids)
     try:
         bus.set_filters([{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids])
         if not getattr(bus, "_is_filtered", False):
             bus.set_filters(None)
-            receive_only(bus, ids)
     except (can.CanError, NotImplementedError, OSError):
         bus.set_filters(None)
