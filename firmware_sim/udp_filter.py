@@ -68,21 +68,21 @@ def receive_only(bus: Any, ids: Iterable[int] | None) -> bool:
     sock = _socket_of(bus)
     if sock is None:
         return False
+    wanted = sorted({int(i) for i in ids}) if ids is not None else []
+    if wanted and len(wanted) <= MAX_IDS and 0 <= wanted[0] and wanted[-1] <= 0x7FF:
+        code = b"".join(struct.pack("HBBI", *ins) for ins in _program(wanted))
+        buf = ctypes.create_string_buffer(code, len(code))
+        try:  # struct sock_fprog: the instruction count, a pointer to them (the kernel copies them; replaces one)
+            sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER,
+                            struct.pack("HL", len(code) // 8, ctypes.addressof(buf)))
+            return True
+        except OSError:
+            pass
     try:
         sock.setsockopt(socket.SOL_SOCKET, SO_DETACH_FILTER, 0)
     except OSError:
         pass  # none attached (ENOENT), or no socket filters here
-    wanted = None if ids is None else sorted({int(i) for i in ids})
-    if wanted is None or not wanted or len(wanted) > MAX_IDS or max(wanted) > 0xFFFF:
-        return False
-    code = b"".join(struct.pack("HBBI", *ins) for ins in _program(wanted))
-    buf = ctypes.create_string_buffer(code, len(code))
-    try:  # struct sock_fprog: the instruction count, a pointer to them (the kernel copies them)
-        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER,
-                        struct.pack("HL", len(code) // 8, ctypes.addressof(buf)))
-    except (OSError, AttributeError):
-        return False
-    return True
+    return False
 
 
 def standard_ids(filters: Any) -> list[int] | None:

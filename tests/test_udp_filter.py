@@ -62,6 +62,9 @@ def test_only_the_ids_given_in_every_encoding_of_an_id_and_none_removes_it(pair:
     assert receive_only(b, None) is False
     _send(a, 0x13, 0x100)
     assert _heard(b) == [0x13, 0x100]
+    assert receive_only(b, [0x100, 0x800]) is False  # beyond the standard IDs: no filter, python-can's as before
+    _send(a, 0x13)
+    assert _heard(b) == [0x13]
 
 
 def test_what_is_not_python_cans_packing_of_a_standard_id_is_kept(pair: tuple[can.BusABC, can.BusABC]) -> None:
