@@ -60,6 +60,8 @@ def udp_port(group: Any) -> int | None:
 
 @dataclass
 class BusChoice:
+    """The bus a program opens: python-can's interface, channel and options, and where each came from (the command
+    line, python-can's configuration, the embedded default), as every program prints it."""
     interface: str
     channel: Any
     options: dict[str, Any] = field(default_factory=dict)

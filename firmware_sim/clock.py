@@ -163,6 +163,8 @@ class RealClock(Clock):
 
 
 class VirtualClock(Clock):
+    """Virtual time: ``sleep`` and consumed work advance it at once, so cycles, overruns and stalls run as fast as
+    the host computes, deterministically."""
     def __init__(self, start_ns: int = 0) -> None:
         self._t = int(start_ns)
         self._stalled_ns = 0

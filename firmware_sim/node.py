@@ -101,6 +101,9 @@ RX_DRAIN_MAX = 1024
 
 
 class Node:
+    """The IMU board's firmware: the three tasks of each cycle (read the sensors, run the filter, transmit) on
+    its :class:`~firmware_sim.scheduler.Scheduler`, the 0x0E5 configuration server, its store, its modes (normal,
+    PIL) and health. One code path on a bus, in virtual time and offline (``port=None``)."""
     def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,

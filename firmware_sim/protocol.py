@@ -96,6 +96,8 @@ class Device(Protocol):
 
 
 class ConfigServer:
+    """The node's side of the 0x0E5 protocol: decodes each request, checks the unlock window and the value, acts on
+    the ``device`` and answers with one frame (an ACK with the value, or a NACK with its reason)."""
     def __init__(self, frames: Frames, device: Device) -> None:
         self.frames = frames
         self.device = device

@@ -41,6 +41,8 @@ CostModel = Callable[[str], int]
 
 @dataclass
 class CycleStats:
+    """What the scheduler measured: cycles, overruns (the firmware's own time) and host stalls (the host's), periods
+    and task times, lateness; the status frames report them."""
     cycles: int = 0
     #: cycles that overran because of the firmware's own execution time
     overruns: int = 0
@@ -72,6 +74,8 @@ class CycleStats:
 
 
 class Scheduler:
+    """The firmware's timer: every ``period_ns`` it runs the tasks in order, timed; a cycle that overruns stretches the
+    next start (the pending flag), and the cost model, when given, charges each task its emulated execution time."""
     def __init__(self, clock: Clock, period_ns: int, tasks: Sequence[tuple[str, Task]],
                  cost_model: CostModel | None = None) -> None:
         if period_ns <= 0:

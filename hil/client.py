@@ -23,6 +23,8 @@ DEFAULT_TIMEOUT_S = 1.0
 
 
 class ConfigClient:
+    """The tool's side of the 0x0E5 protocol on ``bus``: identify, get, set, unlock, save, reset, as ``vimu config``
+    and the PIL sessions use it; a NACK or no answer within ``timeout`` raises a :class:`ProtocolError`."""
     def __init__(self, bus: can.BusABC, timeout: float = DEFAULT_TIMEOUT_S, key: int = UNLOCK_KEY,
                  on_other: Callable[[can.Message], None] | None = None) -> None:
         self.bus = bus

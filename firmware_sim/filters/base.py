@@ -80,6 +80,8 @@ class Settings(Protocol):
 
 
 class Filter(ABC):
+    """An attitude filter: ``step`` advances it by one cycle's sample and returns the estimate; ``reset`` starts it
+    afresh. ``name`` and ``code`` are its names on the command line and in the DBC's FilterType."""
     name: str = "?"
     code: int = -1
 

@@ -25,6 +25,8 @@ BOLOGNA_FIELD_NED = (23.8, 1.5, 40.5)
 
 @dataclass
 class Bm1422:
+    """The BM1422 magnetometer model: the earth's field in body axes with hard and soft iron, white noise and windows
+    of extra field (a magnet, a motor)."""
     rng: np.random.Generator
     field_ned: np.ndarray = field(default_factory=lambda: np.array(BOLOGNA_FIELD_NED))
     hard_iron: np.ndarray = field(default_factory=lambda: np.zeros(3))

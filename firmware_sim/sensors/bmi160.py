@@ -126,6 +126,8 @@ class Bmi160Reading:
 
 @dataclass
 class Bmi160:
+    """The Bosch BMI160 model: accelerometer and gyro with their ranges, noise, bias and low-pass at the output data
+    rate, read as the chip's int16 registers (0.001 g / 0.1 deg/s on the bus after conversion)."""
     rng: np.random.Generator
     noise: Bmi160Noise = field(default_factory=Bmi160Noise)
     accel_range: int = 8

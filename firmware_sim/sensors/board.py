@@ -13,6 +13,8 @@ from firmware_sim.sensors.wheel import WheelSpeed
 
 
 class SensorBoard:
+    """The board's sensors for one cycle: the BMI160, and when fitted the magnetometer, the GPS and the wheel speeds;
+    ``read`` turns the motion's truth into their readings."""
     def __init__(self, rng: np.random.Generator, noise: Bmi160Noise | None = None, mag: Bm1422 | None = None,
                  gps: Gps | BusGps | None = None, wheels: WheelSpeed | None = None) -> None:
         self.imu = Bmi160(rng, noise if noise is not None else Bmi160Noise())

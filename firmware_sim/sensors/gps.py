@@ -18,6 +18,8 @@ from firmware_sim.units import DEG
 
 @dataclass
 class Gps:
+    """A GPS receiver's velocity fix at ``rate_hz`` (NED, m/s) with its noise, dropouts and the loss of accuracy at
+    large lean."""
     rng: np.random.Generator
     rate_hz: float = 10.0
     vel_sigma: float = 0.1
