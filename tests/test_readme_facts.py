@@ -136,3 +136,16 @@ def test_every_telemetry_file_a_command_replays_exists() -> None:
                 checked += 1
             written.update(re.findall(r"(?:-o|--out) (\S+)", line))
     assert checked >= 2
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, punctuation but ``-`` and ``_`` dropped, spaces to ``-``."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_the_contents_name_every_section_in_order_and_each_link_reaches_it() -> None:
+    contents = README.split("**Contents:** ", 1)[1].split("\n", 1)[0]
+    links = re.findall(r"\[([^\]]+)\]\(#([^)]+)\)", contents)
+    headings = re.findall(r"^## (.+)$", README, re.M)
+    assert [name for name, _ in links] == headings
+    assert [target for _, target in links] == [_anchor(h) for h in headings]
