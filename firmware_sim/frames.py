@@ -120,19 +120,19 @@ class Frames:
         msg = self._msgs[name]
         if not scaling or not clamp:
             return bytes(msg.encode(dict(signals), scaling=scaling, padding=False, strict=True))
-        data = signals
+        clamped: dict[str, Any] | None = None  # the caller's mapping stays as it was: a copy, only when one saturates
         for key, lo, hi in self._limits[name]:  # only the signals that have a range
-            value = data.get(key)
+            value: Any = signals.get(key)
             try:
                 if not (value < lo or value > hi):  # inside (NaN: as it is)
                     continue
             except TypeError:  # not given (cantools says so), a choice's name
                 continue
-            if data is signals:  # the caller's mapping stays as it was: a copy, only when a value saturates
-                data = dict(signals)
-            data[key] = lo if value < lo else hi
+            if clamped is None:
+                clamped = dict(signals)
+            clamped[key] = lo if value < lo else hi
         # every numeric value is inside its DBC range now; cantools still checks that every signal is given
-        return bytes(msg.encode(data, scaling=True, padding=False, strict=False))
+        return bytes(msg.encode(signals if clamped is None else clamped, scaling=True, padding=False, strict=False))
 
     def encode(self, name: str, signals: Mapping[str, Any], clamp: bool = True, scaling: bool = True) -> can.Message:
         """A python-can message ready to send."""

@@ -104,6 +104,26 @@ class Node:
     """The IMU board's firmware: the three tasks of each cycle (read the sensors, run the filter, transmit) on
     its :class:`~firmware_sim.scheduler.Scheduler`, the 0x0E5 configuration server, its store, its modes (normal,
     PIL) and health. One code path on a bus, in virtual time and offline (``port=None``)."""
+
+    # the read task's checks (:meth:`_reset_checks` sets them)
+    _kept: Readings | None
+    _accel_bytes: bytes
+    _gyro_bytes: bytes
+    _accel_since: float
+    _gyro_since: float
+    _changes: deque[tuple[float, int, int]]
+    _change_counts: list[int]
+    _accel_stuck: bool
+    _gyro_stuck: bool
+    _saturated_accel: bool
+    _saturated_gyro: bool
+    _last_fix_t: float | None
+    _read_error_t: float
+    _gps_rejected_t: float
+    _gps_rejected_seen: int
+    _imu_fail_since: float | None
+    _rates_bad: bool
+
     def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
                  cost_model: CostModel | None = None,
@@ -792,21 +812,21 @@ class Node:
     def _reset_checks(self) -> None:
         """The read task's checks start afresh (at power-on, and in a new mode: its clock may start again)."""
         #: the readings the read task kept last (a failed read keeps them), and when each sensor's changed last
-        self._kept: Readings | None = None
+        self._kept = None
         self._accel_bytes = self._gyro_bytes = b""
         self._accel_since = self._gyro_since = 0.0
         #: the cycles of the last STUCK_S: (time, the accelerometer's readings changed, the gyro's did: 1 or 0), and
         #: how many of them each changed in
-        self._changes: deque[tuple[float, int, int]] = deque()
+        self._changes = deque()
         self._change_counts = [0, 0]
         self._accel_stuck = self._gyro_stuck = False
         self._saturated_accel = self._saturated_gyro = False
         #: when the last GPS fix came, a sensor read failed last, the EKF last rejected a fix (the task's time, s)
-        self._last_fix_t: float | None = None
+        self._last_fix_t = None
         self._read_error_t = -math.inf
         self._gps_rejected_t = -math.inf
         self._gps_rejected_seen = 0
-        self._imu_fail_since: float | None = None
+        self._imu_fail_since = None
         #: the gyro's rates are wrong now (stuck, saturated, reads failing): the angles are not valid
         self._rates_bad = False
 

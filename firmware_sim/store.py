@@ -216,9 +216,10 @@ class NvStore:
         if doc.get("format") == FORMAT_V1:
             build, covered = HOST_BUILD, doc["config"]
         elif doc.get("format") == FORMAT_VERSION:
-            build = doc.get("build")
-            if not isinstance(build, str) or not build:
+            named = doc.get("build")
+            if not isinstance(named, str) or not named:
                 raise ValueError("not a store image: no build")
+            build = named
             covered = {"build": build, "config": doc["config"]}
         else:
             raise ValueError(f"unknown format version {doc.get('format')!r}")

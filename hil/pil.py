@@ -550,6 +550,7 @@ class PilSession:
         elapsed = time.perf_counter() - t0
         status = self._final_status(status, a["filter_ms"])
         lost = n - int(np.sum(np.all(np.isfinite(a["node"]), axis=1)))
+        assert self.filter_name is not None  # start() read the node's
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
                          n, n - lost, lost, status.get("PilInputsLate", 0), status, n / elapsed if elapsed else 0.0,
                          flags=a["flags"], ref_flags=a["ref_flags"], backup=self._backup())
@@ -615,6 +616,7 @@ class PilSession:
         cycles: list[int] = []
         answered, late = realtime_states(run.states, n, a["node"], a["filter_ms"], a["flags"], cycles)
         # late inputs from the run's own cycles: the node's PilInputsLate also counts its cycles after the last step
+        assert self.filter_name is not None  # start() read the node's
         return PilResult(self.filter_name, self.pacing, a["t"], a["node"], a["ref"], a["truth"], a["filter_ms"],
                          n, answered, n - answered, late, run.status, n / elapsed if elapsed else 0.0,
                          flags=a["flags"], ref_flags=a["ref_flags"], cycle_steps=np.array(cycles, dtype=np.int64),

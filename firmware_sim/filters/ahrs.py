@@ -56,7 +56,7 @@ Outputs: ZYX Euler angles of ``q`` (roll positive right side down, pitch nose up
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -439,10 +439,11 @@ class Ahrs(Filter):
                                                  "at_rest", "_started")}
         lp, rest_g, rest_a = d.pop("_lp"), d.pop("_rest_lp_g"), d.pop("_rest_lp_a")
         self.__class__ = CompiledAhrs
-        self._new_state(k)
+        compiled = cast(CompiledAhrs, self)
+        compiled._new_state(k)
         for name, value in moved.items():
             setattr(self, name, value)
-        st = self._st
+        st = compiled._st
         st[kernels.LP_DT] = lp.dt
         if lp.dt != -1.0:
             st[kernels.LP_B:kernels.LP_B + 3] = lp.b

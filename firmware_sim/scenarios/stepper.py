@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import os
 
 import numpy as np
 
@@ -49,7 +50,7 @@ class StepListError(ValueError):
     """A step list that cannot be run: its file and line say where."""
 
 
-def read_steps(path: str) -> list[tuple[float, float, float]]:
+def read_steps(path: str | os.PathLike[str]) -> list[tuple[float, float, float]]:
     """The rows ``(angle_deg, rate_dps, dwell_s)`` of a step-list file (see the module docstring)."""
     try:
         with open(path, encoding="utf-8") as f:
@@ -165,7 +166,7 @@ class Stepper(Scenario):
         self.bandwidth_hz = 2.0 * max(self.rates_dps) / MICROSTEP_DEG if self.ripple > 0 else None
 
     @classmethod
-    def from_file(cls, path: str, seed: int = 0, **kw: float) -> "Stepper":
+    def from_file(cls, path: str | os.PathLike[str], seed: int = 0, **kw: float) -> "Stepper":
         """A step list from ``path`` (:func:`read_steps`)."""
         return cls(seed=seed, steps=read_steps(path), **kw)  # type: ignore[arg-type]
 

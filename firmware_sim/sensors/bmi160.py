@@ -208,8 +208,8 @@ class Bmi160:
         if key != self._lp_key:
             # the 3 dB low-pass of each group (b0, b1, b2, a1, a2: lowpass.design, as Butterworth2 runs it), its state
             # [z1 x6, z2 x6] primed at the next input (steady state, no start-up transient)
-            self._lp_accel = design(accel_cutoff, rate_hz)
-            self._lp_gyro = design(gyro_cutoff, rate_hz)
+            self._lp_accel: tuple[float, float, float, float, float] = design(accel_cutoff, rate_hz)
+            self._lp_gyro: tuple[float, float, float, float, float] = design(gyro_cutoff, rate_hz)
             self._lp_z: list[float] | None = None
             self._lp_key = key
             if compiled:
