@@ -425,22 +425,25 @@ def _shared(request: pytest.FixtureRequest) -> list[SharedNode]:
     return request.config.stash.setdefault(_SHARED_KEY, [])
 
 
-@pytest.fixture(scope="module")
-def _vimu_module_node(request: pytest.FixtureRequest, vimu_bus_choice: BusChoice,
-                      tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedNode]:
-    shared = SharedNode(vimu_bus_choice, tmp_path_factory, _shared(request))
+def _shared_node(request: pytest.FixtureRequest, choice: BusChoice,
+                 tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedNode]:
+    """A node shared by the fixture's scope (a module's or the run's tests), closed after its last test."""
+    shared = SharedNode(choice, tmp_path_factory, _shared(request))
     yield shared
     shared.close()
     shared.others.remove(shared)
+
+
+@pytest.fixture(scope="module")
+def _vimu_module_node(request: pytest.FixtureRequest, vimu_bus_choice: BusChoice,
+                      tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedNode]:
+    yield from _shared_node(request, vimu_bus_choice, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def _vimu_session_node(request: pytest.FixtureRequest, vimu_bus_choice: BusChoice,
                        tmp_path_factory: pytest.TempPathFactory) -> Iterator[SharedNode]:
-    shared = SharedNode(vimu_bus_choice, tmp_path_factory, _shared(request))
-    yield shared
-    shared.close()
-    shared.others.remove(shared)
+    yield from _shared_node(request, vimu_bus_choice, tmp_path_factory)
 
 
 def _node_options(request: pytest.FixtureRequest, vimu_filter: str | None, vimu_mcu: str | None) -> dict[str, Any]:
