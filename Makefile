@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,plot]'
-	$(BIN)/python -m firmware_sim.kernels
+	$(BIN)/python -m vimu.firmware_sim.kernels
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -3,7 +3,7 @@ every vimu filter beside VQF 2.1.2 (the state of the art on this dataset, the ``
 
     python bench/bench_broad.py [--filters cf,ekf-mag,...] [--trials 02,15] [--json]
 
-Each trial runs through the node's own offline path (``firmware_sim.simulation``: read-sensors and filter tasks on
+Each trial runs through the node's own offline path (``vimu.analysis.simulation``: read-sensors and filter tasks on
 the virtual clock, as ``vimu simulate --telemetry``), configured for a hand-held recording: gyro range 2000 deg/s,
 accelerometer 16 g, the trial's Earth field (its README). Score: the inclination error, the angle between the true
 and the estimated vertical in body axes (heading ignored; for ZYX angles the body-axes down vector is
@@ -25,14 +25,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from firmware_sim import filters  # noqa: E402
-from firmware_sim.config import Config  # noqa: E402
-from firmware_sim.scenarios.telemetry import Telemetry  # noqa: E402
-from firmware_sim.simulation import make_node, run  # noqa: E402
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.scenarios.telemetry import Telemetry
+from vimu.analysis.simulation import make_node, run
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 #: the trials' Earth field (N, E, D uT, the reference frame's own north) and VQF's RMSE, from the data's README

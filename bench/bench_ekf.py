@@ -10,7 +10,7 @@
      aiding switched off (``course_aiding = False`` on the instance) so that it runs exactly the thesis' equations:
      forward-Euler prediction plus the velocity update (H = [I 0], R = sigma_v^2 I = 0.01 I) on the GPS cycles;
    * filterpy's ``ExtendedKalmanFilter`` on the same model, the documented filterpy pattern: a subclass overriding
-     ``predict_x`` with our own :func:`firmware_sim.filters.ekf.transition` (x and F = A_k of eq. 3.13, psi wrapped
+     ``predict_x`` with our own :func:`vimu.firmware_sim.filters.ekf.transition` (x and F = A_k of eq. 3.13, psi wrapped
      to (-pi, pi] as ours does) and the same Q (``(dt sigma_a)^2 I`` on the velocities, ``dt^2 sigma_g^2 M M^T`` on
      the angles); ``predict(u)`` every cycle, ``update(z, HJacobian, Hx)`` on the GPS cycles. Both start from the
      state and covariance our EKF initialises itself to from the first sample; the conversion of the sample to SI
@@ -21,7 +21,7 @@
    filterpy has no innovation gate; ours rejects a GPS fix beyond the chi-square bound. The 6-state model has no
    bias states, so on the board's offsets it rejects most fixes of the ride (its rejection count with the gate as
    shipped is printed, from an untimed pass), and the two would then part. For the comparison the gate is opened:
-   ``firmware_sim.filters.ekf.CHI2_3_999`` is set to infinity in this process while the step-cost loops run (the
+   ``vimu.firmware_sim.filters.ekf.CHI2_3_999`` is set to infinity in this process while the step-cost loops run (the
    test itself still runs; no file is changed), so both filters compute the same updates.
    The filters are stepped interleaved, sample by sample (the order rotating between repeats), on fresh instances
    for each repeat. Reported: per-step median and p90 (microseconds) over all steps of all repeats, the same split
@@ -31,8 +31,8 @@
    and of ``vimu simulate --scenario ride --filter name --out ... --json`` (its ``cycles_per_s``), for ``ekf-mag``
    (the target) and for information ``cf``, ``ekf-gps``, ``ekf-gps-mag``; also as a multiple of real time (100 Hz).
    Median of ``--sim-repeats`` runs each (the best run printed beside it).
-3. The batch EKF: ``firmware_sim.batch.monte_carlo(ride, name, n_seeds=1000, duration_s=10)`` (the compiled
-   scalar step on each filter, ``firmware_sim.kernels``; beside it the numpy-vectorised batch, kernels off) for
+3. The batch EKF: ``vimu.analysis.batch.monte_carlo(ride, name, n_seeds=1000, duration_s=10)`` (the compiled
+   scalar step on each filter, ``vimu.firmware_sim.kernels``; beside it the numpy-vectorised batch, kernels off) for
    the thesis' 6-state model (``NAME/6``) and the default with bias states,
    its ``steps_per_s`` (``ekf-gps`` carries the target; ``ekf-mag``, ``ekf-gps-mag`` for information), when the
    module exists; otherwise "not available" (:func:`batch_not_available`).
@@ -63,14 +63,15 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from firmware_sim import scenarios, simulation  # noqa: E402
-from firmware_sim.filters import ekf as ekf_module  # noqa: E402
-from firmware_sim.filters.base import ImuSample  # noqa: E402
-from firmware_sim.filters.ekf import Ekf, EkfNoise, transition  # noqa: E402
-from firmware_sim.filters.ekf_gps import EkfGps  # noqa: E402
-from firmware_sim.units import DEG, G0, RAD  # noqa: E402
+from vimu.firmware_sim import scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.filters import ekf as ekf_module
+from vimu.firmware_sim.filters.base import ImuSample
+from vimu.firmware_sim.filters.ekf import Ekf, EkfNoise, transition
+from vimu.firmware_sim.filters.ekf_gps import EkfGps
+from vimu.firmware_sim.units import DEG, G0, RAD
 
 LOOP_HZ = 100.0
 TARGET_SPEEDUP = 2.0
@@ -306,7 +307,7 @@ def profile_ours(stream: Stream, top: int = 14) -> str:
 def sil_throughput(filters_: tuple[str, ...], repeats: int, duration_s: float) -> dict:
     out: dict = {}
     vimu = Path(sys.executable).with_name("vimu")
-    cli = [str(vimu)] if vimu.exists() else [sys.executable, "-m", "tools.cli"]
+    cli = [str(vimu)] if vimu.exists() else [sys.executable, "-m", "vimu"]
     with tempfile.TemporaryDirectory() as tmp:
         for name in filters_:
             lib, cmd = [], []
@@ -333,13 +334,13 @@ def sil_throughput(filters_: tuple[str, ...], repeats: int, duration_s: float) -
 
 # --- 3. the batch EKF ----------------------------------------------------------------------------------------------
 def batch_not_available(reason: str) -> dict:
-    """Placeholder while ``firmware_sim.batch`` does not exist (or fails): reports "not available"."""
+    """Placeholder while ``vimu.analysis.batch`` does not exist (or fails): reports "not available"."""
     return {"available": False, "reason": reason}
 
 
 def batch_throughput(n_seeds: int, duration_s: float, filter_names: list[str]) -> dict:
-    if importlib.util.find_spec("firmware_sim.batch") is None:
-        return batch_not_available("firmware_sim/batch.py does not exist")
+    if importlib.util.find_spec("vimu.analysis.batch") is None:
+        return batch_not_available("analysis/batch.py does not exist")
     runs = {name: _batch_one(n_seeds, duration_s, name) for name in filter_names}
     first = runs[filter_names[0]]
     if not first["available"]:
@@ -350,20 +351,20 @@ def batch_throughput(n_seeds: int, duration_s: float, filter_names: list[str]) -
 def _batch_one(n_seeds: int, duration_s: float, filter_name: str) -> dict:
     """``filter_name`` may end in ``/6`` for the thesis' 6-state model (no bias states)."""
     try:
-        batch = importlib.import_module("firmware_sim.batch")
+        batch = importlib.import_module("vimu.analysis.batch")
         fn = batch.monte_carlo
         scenario = scenarios.make("ride", seed=0)
         name, _, states = filter_name.partition("/")
         bias = states != "6"
         res = fn(scenario, name, n_seeds=n_seeds, duration_s=duration_s, gyro_bias=bias, accel_bias=bias)
         steps = float(res.steps_per_s)
-        from firmware_sim import kernels
+        from vimu.firmware_sim import kernels
 
         with kernels.disabled():  # the numpy-vectorised batch, as without numba
             plain = fn(scenarios.make("ride", seed=0), name, n_seeds=n_seeds, duration_s=duration_s,
                        gyro_bias=bias, accel_bias=bias)
     except Exception as exc:  # a module being written: report, do not fail
-        return batch_not_available(f"firmware_sim.batch.monte_carlo failed: {type(exc).__name__}: {exc}")
+        return batch_not_available(f"vimu.analysis.batch.monte_carlo failed: {type(exc).__name__}: {exc}")
     return {"available": True, "n_seeds": n_seeds, "duration_s": duration_s, "filter": filter_name,
             "steps_per_s": steps, "numpy_steps_per_s": float(plain.steps_per_s),
             "target_met": steps >= TARGET_BATCH_STEPS}
@@ -419,7 +420,7 @@ def _print_batch(res: dict) -> None:
     if not res["available"]:
         print(f"3. batch EKF: not available ({res['reason']})")
         return
-    print(f"3. batch EKF, firmware_sim.batch.monte_carlo(ride seed 0, NAME, n_seeds={res['n_seeds']}, "
+    print(f"3. batch EKF, vimu.analysis.batch.monte_carlo(ride seed 0, NAME, n_seeds={res['n_seeds']}, "
           f"duration_s={res['duration_s']:g}), its steps_per_s (filter steps only):")
     for name, r in res["runs"].items():
         if not r["available"]:

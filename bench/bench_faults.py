@@ -21,13 +21,14 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
+import can
 
-from firmware_sim import scenarios, simulation  # noqa: E402
-from firmware_sim.faults import KINDS, Fault, FaultPlan  # noqa: E402
-from firmware_sim.frames import Frames  # noqa: E402
+from vimu.firmware_sim import scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.faults import KINDS, Fault, FaultPlan
+from vimu.firmware_sim.frames import Frames
 
 FLAGS = {"IMU_Health": ("AccelStuck", "GyroStuck", "AccelSaturated", "GyroSaturated", "ErrSensorRead",
                         "ErrRxOverflow", "GpsLost", "GpsRejected"),

@@ -28,13 +28,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if "firmware_sim" not in sys.modules and not any(Path(p, "firmware_sim").is_dir() for p in sys.path if p):
-    sys.path.insert(0, str(ROOT))
 
-from firmware_sim import filters  # noqa: E402
-from firmware_sim.config import Config  # noqa: E402
-from firmware_sim.filters.base import ImuSample  # noqa: E402
-from bench_ekf import record  # noqa: E402  (the node's input stream, shared with the EKF benchmark)
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.base import ImuSample
+from bench_ekf import record  # (the node's input stream, shared with the EKF benchmark)
 
 NAMES = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag", "ahrs")
 

@@ -3,7 +3,7 @@ to its cycle.
 
     python bench/bench_first_start.py [--rounds 3] [--group 239.74.X.Y] [--timeout 900] [--after 10] [--json]
 
-A node (``python -m firmware_sim``) in another process on a udp_multicast group of its own (hop_limit=0), a receiver
+A node (``python -m vimu.firmware_sim``) in another process on a udp_multicast group of its own (hop_limit=0), a receiver
 here, NUMBA_CACHE_DIR a temporary directory of this run:
 
 1. the first start (the cache empty, as after ``pip install``) until ``--after`` seconds after the switch: the
@@ -36,9 +36,8 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from firmware_sim.bus import choose, open_bus  # noqa: E402
+from vimu.firmware_sim.bus import choose, open_bus
 
 SWITCHED = "run the compiled kernels from cycle"
 
@@ -59,7 +58,7 @@ def start(group: str, env: dict[str, str], work: Path, name: str, after_s: float
     log_path = work / f"{name}.log"
     with open_bus(choose("udp_multicast", group)) as bus, open(log_path, "w") as log:
         t0 = time.time()
-        proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group,
+        proc = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group,
                                  "--config-store", str(work / f"{name}.json"), "--quiet"], cwd=ROOT, env=env,
                                 stdout=subprocess.DEVNULL, stderr=log)
         stamps: list[float] = []
@@ -108,7 +107,7 @@ def main() -> int:
         work = Path(tmp)
         env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_CACHE_DIR": str(work / "numba")}
         env.pop("VIMU_JIT", None)
-        complete = Path(subprocess.run([sys.executable, "-c", "from firmware_sim import kernels; "
+        complete = Path(subprocess.run([sys.executable, "-c", "from vimu.firmware_sim import kernels; "
                                         "print(kernels.cache_dir())"], env=env, capture_output=True, text=True,
                                        check=True).stdout.strip()) / "complete"
         res: dict[str, Any] = {"group": args.group, "load_1min_at_start": os.getloadavg()[0]}

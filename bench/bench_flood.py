@@ -3,7 +3,7 @@
     python bench/bench_flood.py [--seconds 60] [--json]          # python-can's in-process virtual bus
     bash bench/in-vm.sh bench/bench_flood.py --vcan [--seconds 60] [--json]   # SocketCAN vcan0 in the VM
 
-The flood (hil.flood): 8,000 frames/s of foreign IDs (random standard IDs the node neither hears nor sends) and 1,000
+The flood (vimu.hil.flood): 8,000 frames/s of foreign IDs (random standard IDs the node neither hears nor sends) and 1,000
 frames/s on 0x0E5, a mix of parameter Gets, unknown commands, wrong DLCs, BadRequests and other nodes' answers --
 requests that need no unlock. Never a wrong Unlock key: three in a row trip the brute-force lockout (Busy for 10 s and
 more), which would measure the lockout, not the flood. Every ``--burst-every`` s a burst of ``--burst`` wheel-speed
@@ -20,7 +20,7 @@ the node's own final status line). RSS at the flood's start and end (memory flat
    process cannot reach an in-process virtual bus, so this is the faithful arrangement, and the harder one for the
    node (the flooder's Python competes with it for the one interpreter lock). RSS is the whole process's.
 2. ``--vcan`` (in the VM of ../shared/vcan-vm, whose CPU is emulated, about 14x slower than the host): the node as
-   ``vimu run`` runs it (``python -m firmware_sim``, on vcan0 by itself, through the reopening Link), the flooder a
+   ``vimu run`` runs it (``python -m vimu.firmware_sim``, on vcan0 by itself, through the reopening Link), the flooder a
    process of its own (python-can socketcan, pre-built frames written to its socket), the client this process
    (python-can socketcan, kernel filters 0x0E5, 0x100, IMU_Health). RSS is the node process's. The kernel's receive
    filter drops the foreign IDs before the node sees them (as the board's CAN controller does).
@@ -49,15 +49,14 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
+import can
 
-from firmware_sim.clock import RealClock  # noqa: E402
-from firmware_sim.frames import CONFIG_ID, Frames  # noqa: E402
-from firmware_sim.node import RX_FIFO_DEPTH, Node  # noqa: E402
-from firmware_sim.protocol import COMMANDS, filler_values  # noqa: E402
-from hil.flood import FloodCounts, collect_answers, percentile, run_flood, timed_request  # noqa: E402
+from vimu.firmware_sim.clock import RealClock
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.node import RX_FIFO_DEPTH, Node
+from vimu.firmware_sim.protocol import COMMANDS, filler_values
+from vimu.hil.flood import FloodCounts, collect_answers, percentile, run_flood, timed_request
 
 REPO = Path(__file__).resolve().parents[1]
 FOREIGN_RATE = 8000.0
@@ -251,7 +250,7 @@ def bench_vcan(args: argparse.Namespace) -> dict[str, Any] | None:
     # every boot, would stall the node for minutes; the bus behaviour is the same
     env.setdefault("VIMU_JIT", "0")
     err = (tmp / "node.stderr").open("wb")
-    node = subprocess.Popen([sys.executable, "-m", "firmware_sim", "--quiet", "--config-store", str(tmp / "ee.json")],
+    node = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "--quiet", "--config-store", str(tmp / "ee.json")],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (CONFIG_ID, ACCEL_ID, HEALTH_ID)]
     bus = can.Bus(interface="socketcan", channel=VCAN, can_filters=filters)

@@ -2,7 +2,7 @@
 
     python bench/bench_monitor.py [--seconds 3] [--frames 200000]
 
-The consumer is the CLI's own code path: ``tools.monitor.receive_loop`` (``bus.recv`` + ``ReceiveList.add``), with
+The consumer is the CLI's own code path: ``vimu.tools.monitor.receive_loop`` (``bus.recv`` + ``ReceiveList.add``), with
 the live refresh (snapshot + decode + render, to a null stream) every 0.25 s as on a terminal.
 
 1. ``ReceiveList.add`` alone on pre-built messages (the node's five IDs in turn): ns per frame and frames/s; and
@@ -31,12 +31,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
+import can
 
-from firmware_sim.frames import Frames  # noqa: E402
-from tools.monitor import REFRESH_S, BaseFollower, ReceiveList, receive_loop, receiver, render  # noqa: E402
+from vimu.firmware_sim.frames import Frames
+from vimu.tools.monitor import REFRESH_S, BaseFollower, ReceiveList, receive_loop, receiver, render
 
 SATURATED = 8000.0
 

@@ -25,14 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
+import can
 
-from firmware_sim.clock import RealClock, VirtualClock  # noqa: E402
-from firmware_sim.node import Node  # noqa: E402
-from firmware_sim.scenarios.sine import Sine  # noqa: E402
-from firmware_sim.scheduler import Scheduler  # noqa: E402
+from vimu.firmware_sim.clock import RealClock, VirtualClock
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios.sine import Sine
+from vimu.firmware_sim.scheduler import Scheduler
 
 PERIOD_NS = 10_000_000
 

@@ -6,9 +6,9 @@
 
 CPU time is always the OS's (``/proc/PID/stat``: utime + stime) over a window that starts once every node runs.
 
-1. Alone: one ``vimu run`` as a user starts it (``python -m firmware_sim -i udp_multicast -c GROUP --quiet``, a
+1. Alone: one ``vimu run`` as a user starts it (``python -m vimu.firmware_sim -i udp_multicast -c GROUP --quiet``, a
    configuration store of its own) on a bus of its own (a udp_multicast group of its own, ``hop_limit=0``: host-
-   local, opened through ``firmware_sim.bus``, so it gets that module's port rule too), pinned to ``--cpu``, for
+   local, opened through ``vimu.firmware_sim.bus``, so it gets that module's port rule too), pinned to ``--cpu``, for
    ``--alone-s`` s: CPU in % of one core, the start-to-start period of its IMU_Angles frames as this process
    receives them (p50/p99), the node's own SIM_HostStatus. Once with the default ``--spin-us auto`` and once with
    each of ``--spin-variants`` (e.g. ``0``). Then the same node with no transport (python-can's virtual bus in a
@@ -45,16 +45,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
-import numpy as np  # noqa: E402
+import can
+import numpy as np
 
-from firmware_sim.bus import choose, open_bus  # noqa: E402
-from firmware_sim.clock import VirtualClock  # noqa: E402
-from firmware_sim.errors import BusSelectionError  # noqa: E402
-from firmware_sim.frames import Frames, decode_raw  # noqa: E402
-from firmware_sim.node import Node  # noqa: E402
+from vimu.firmware_sim.bus import choose, open_bus
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.errors import BusSelectionError
+from vimu.firmware_sim.frames import Frames, decode_raw
+from vimu.firmware_sim.node import Node
 
 REPO = Path(__file__).resolve().parents[1]
 #: this bench's udp_multicast groups: the k-th node's is the first one's last byte + k
@@ -141,7 +140,7 @@ class Listener:
 
 
 def start_node(group: str, store: Path, cpu: int | None, extra: list[str]) -> subprocess.Popen[str]:
-    argv = [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
+    argv = [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
             "--quiet", *extra]
     env = {k: v for k, v in os.environ.items() if k not in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE")}
     return subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -235,7 +234,7 @@ def _fleet_node(k: int, cpu: int | None, window_s: float, start: Any, done: Any,
     """One node of the virtual fleet, in a process of its own (pinned to ``cpu``): built, warmed up, started with the
     others (``start``), run for ``window_s``; its figures to ``conn``, then it waits for ``done``."""
     pin(cpu)
-    from firmware_sim.clock import RealClock
+    from vimu.firmware_sim.clock import RealClock
 
     counts: dict[int, int] = {}
 

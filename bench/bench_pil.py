@@ -4,8 +4,8 @@
     python bench/bench_pil.py -i udp_multicast -c 239.74.207.50       # one bus of your choice (-i/-c/-b)
     bash bench/in-vm.sh bench/bench_pil.py --transports vcan          # SocketCAN vcan0 in ../shared/vcan-vm
 
-Every leg is one ``hil.pil.PilSession`` (what ``vimu pil`` runs) against one node, the node started as the pytest
-plugin starts it (``hil.pytest_plugin.NodeHandle``: in this process for ``virtual``, ``python -m firmware_sim`` in
+Every leg is one ``vimu.hil.pil.PilSession`` (what ``vimu pil`` runs) against one node, the node started as the pytest
+plugin starts it (``vimu.hil.pytest_plugin.NodeHandle``: in this process for ``virtual``, ``python -m vimu.firmware_sim`` in
 another process otherwise, each with its own temporary configuration store):
 
 1. Reference, same process: the cost of one lockstep step offline (host sensor models + encode, the node's cycle
@@ -17,7 +17,7 @@ another process otherwise, each with its own temporary configuration store):
    - ``virtual``: python-can's in-process virtual bus, the node in a thread (target 5,000 steps/s).
    - ``udp``: udp_multicast between two processes on a group of this run's own, ``hop_limit=0`` (host-local:
      nothing leaves the machine; target 2,000 steps/s, 0 lost). Lockstep traffic is flow-controlled (at most
-     ``hil.pil.WINDOW`` steps in flight, bounded in steps and in time), not a flood.
+     ``vimu.hil.pil.WINDOW`` steps in flight, bounded in steps and in time), not a flood.
    - ``vcan``: SocketCAN vcan0 between two processes, where it exists (in the VM).
 3. Real time, ``--realtime-s`` of the sine scenario at 100 Hz on the first of udp / vcan there is: inputs late (%
    of the node's cycles that found no new step), answered, deviation (target <= 0.1 % late on an idle host).
@@ -40,22 +40,21 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from firmware_sim import filters, scenarios  # noqa: E402
-from firmware_sim import argtypes  # noqa: E402
-from firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus, vcan0_exists  # noqa: E402
-from firmware_sim.errors import BusSelectionError  # noqa: E402
-from firmware_sim.clock import VirtualClock  # noqa: E402
-from firmware_sim.config import Config  # noqa: E402
-from firmware_sim.frames import Frames  # noqa: E402
-from firmware_sim.node import Node  # noqa: E402
-from firmware_sim.sensors.bmi160 import Bmi160Noise  # noqa: E402
-from firmware_sim.sensors.pil import MODES  # noqa: E402
-from hil.pil import WINDOW, HostSensors, PilResult, PilSession  # noqa: E402
-from hil.pytest_plugin import NodeHandle  # noqa: E402
+from vimu.firmware_sim import filters, scenarios
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus, vcan0_exists
+from vimu.firmware_sim.errors import BusSelectionError
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.sensors.pil import MODES
+from vimu.hil.pil import WINDOW, HostSensors, PilResult, PilSession
+from vimu.hil.pytest_plugin import NodeHandle
 
 TARGET = {"virtual": 5000.0, "udp": 2000.0, "vcan": None}
 REAL_TIME_STEPS_S = 100.0

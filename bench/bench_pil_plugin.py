@@ -6,7 +6,7 @@
     python bench/bench_pil_plugin.py --profile prof/                       # cProfile of every host side and node
 
 The same lockstep session (``--scenario``, ``--filter``, ``--steps``) two ways, each against a fresh node in another
-process (``python -m firmware_sim ... --quiet [--mcu M]`` with a configuration store of its own, as the plugin's
+process (``python -m vimu.firmware_sim ... --quiet [--mcu M]`` with a configuration store of its own, as the plugin's
 ``vimu_node`` starts it), in the same run, the legs' order rotated from round to round (``--runs`` rounds per MCU),
 so that the load of the shared host falls on every leg alike:
 
@@ -45,11 +45,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from firmware_sim import argtypes, filters, mcu  # noqa: E402
-from firmware_sim.bus import BusChoice, add_bus_arguments, choose  # noqa: E402
-from firmware_sim.errors import BusSelectionError  # noqa: E402
+from vimu.firmware_sim import argtypes, filters, mcu
+from vimu.firmware_sim.bus import BusChoice, add_bus_arguments, choose
+from vimu.firmware_sim.errors import BusSelectionError
 
 REPO = Path(__file__).resolve().parents[1]
 GOAL_STEPS_S = 2000.0
@@ -67,7 +66,7 @@ import pytest
 
 @pytest.mark.vimu_node(args={args!r})
 def test_lockstep(vimu_pil):
-    import hil
+    from vimu import hil
 
     r = vimu_pil(scenario={scenario!r}, filter={filt!r}).run(steps={steps})
     doc = {{"steps_per_s": r.steps_per_s, "answered": r.answered, "lost": r.lost, "hil": hil.__file__}}
@@ -136,7 +135,7 @@ def run_cli(repo: Path, choice: BusChoice, args: argparse.Namespace, mcu_name: s
     t0 = time.perf_counter()
     node = start_node(repo, choice, tmp, mcu_name, node_profile)
     try:
-        cmd = _python(profile) + ["-m", "tools.cli", "pil", *_bus_flags(choice, False), "--scenario", args.scenario,
+        cmd = _python(profile) + ["-m", "vimu", "pil", *_bus_flags(choice, False), "--scenario", args.scenario,
                                   "--filter", args.filter, "--duration", f"{args.steps / 100.0:g}", "--json"]
         p = subprocess.run(cmd, cwd=repo, env=_env(repo), capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     finally:
@@ -153,7 +152,7 @@ def start_node(repo: Path, choice: BusChoice, tmp: Path, mcu_name: str,
                profile: Path | None) -> subprocess.Popen[bytes]:
     """The node as the plugin's ``vimu_node`` starts it (under cProfile with ``profile``), once it is up."""
     log = tmp / "node.log"
-    cmd = _python(profile) + ["-m", "firmware_sim", *_bus_flags(choice, False), "--config-store",
+    cmd = _python(profile) + ["-m", "vimu.firmware_sim", *_bus_flags(choice, False), "--config-store",
                               str(tmp / "eeprom.json"), "--quiet", *_node_args(mcu_name)]
     with open(log, "wb") as fh:
         proc = subprocess.Popen(cmd, cwd=repo, env=_env(repo), stdout=fh, stderr=subprocess.STDOUT)

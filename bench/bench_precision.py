@@ -40,13 +40,13 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if "firmware_sim" not in sys.modules and not any(Path(p, "firmware_sim").is_dir() for p in sys.path if p):
-    sys.path.insert(0, str(ROOT))
 
-from firmware_sim import filters, scenarios, simulation  # noqa: E402
-from firmware_sim.config import Config  # noqa: E402
-from firmware_sim.filters.ekf import Ekf  # noqa: E402
-from firmware_sim.filters.supervisor import Supervised  # noqa: E402
+from vimu.firmware_sim import filters, scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.supervisor import Supervised
 
 NAMES = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag", "ahrs")
 SCENARIOS = ("sine", "ride", "stepper")

@@ -3,7 +3,7 @@
     python bench/bench_rate.py [--duration 120] [--seeds 3] [--json] [--markdown]
 
 The ride scenario (GPS at 10 Hz, the magnetometer every cycle), the thesis' firmware build for every run (6-state
-EKFs, the complementary filter as backup: the dsPIC build's defaults, :data:`firmware_sim.mcu.MCUS`), so that only
+EKFs, the complementary filter as backup: the dsPIC build's defaults, :data:`vimu.firmware_sim.mcu.MCUS`), so that only
 the rate differs between the columns:
 
 * ``host@100``, ``host@50``, ``host@28``, ``host@10``: the host's speed with ``rate`` configured to 100, 50, 28 and
@@ -23,7 +23,9 @@ import json
 import sys
 import time
 
-from firmware_sim import mcu, scenarios, simulation
+from vimu.firmware_sim import mcu, scenarios
+
+from vimu.analysis import simulation
 
 FILTERS = ("cf", "ahrs", "ekf-gps", "ekf-mag", "ekf-gps-mag")
 RUNS = (("host@100", "host", 100), ("host@50", "host", 50), ("host@28", "host", 28), ("host@10", "host", 10),

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim import filters, scenarios
-from firmware_sim.config import Config
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.simulation import make_node, run
+from vimu.firmware_sim import filters, scenarios
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.analysis.simulation import make_node, run
 
 CASES = {"gps": "GPS fix", "wheel": "GPS lost: wheel speed", "none": "no speed at all"}
 

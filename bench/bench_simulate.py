@@ -13,7 +13,7 @@ median of ``--repeats`` runs (each on a fresh node and scenario). Beside it:
 * the split of one cycle, from one more run with a timer around each of the node's tasks: the read-sensors task
   (scenario truth, sensor models, the firmware's compensation), the filter task, and the rest (scheduler,
   recording the angles, the timers themselves), in microseconds;
-* the same runs with the compiled kernels off (``firmware_sim.kernels.disabled()``: the filters' numpy code and
+* the same runs with the compiled kernels off (``vimu.firmware_sim.kernels.disabled()``: the filters' numpy code and
   the sensors' Python chains, as without numba or with ``VIMU_JIT=0``), and the speed-up of the kernels.
 
 Target: >= 20,000 cycles/s for every filter. Figures are printed, never asserted; the exit status is 0.
@@ -29,9 +29,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from firmware_sim import filters, kernels, scenarios, simulation  # noqa: E402
+from vimu.firmware_sim import filters, kernels, scenarios
+
+from vimu.analysis import simulation
 
 TARGET_CPS = 20_000.0
 REF_N = 200_000

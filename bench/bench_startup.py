@@ -3,7 +3,7 @@
     python bench/bench_startup.py [--runs 15] [--json] [--baseline OTHER_CHECKOUT]
 
 Each command is a fresh process started with this interpreter (the ``vimu`` console script beside it, else
-``python -m tools.cli``), timed from start to exit; every round runs the reference and each command once, in
+``python -m vimu.tools.cli``), timed from start to exit; every round runs the reference and each command once, in
 turn, so that the load of the moment weighs on all of them alike (one warm-up round first, not counted: the file
 cache, the bytecode, the DBC cache; ``PYTHONDONTWRITEBYTECODE`` is dropped, as a user's machine keeps the
 compiled modules). The figure is the median over ``--runs`` rounds; the ratio is that median over the
@@ -42,7 +42,7 @@ REFERENCE = 'python -c "import can"'
 
 def _vimu() -> list[str]:
     script = Path(sys.executable).with_name("vimu")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "tools.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "vimu"]
 
 
 def _env(pycache: Path, checkout: Path = REPO) -> dict[str, str]:

@@ -24,16 +24,15 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import can  # noqa: E402
+import can
 
-from firmware_sim import filters, scenarios  # noqa: E402
-from firmware_sim.clock import VirtualClock  # noqa: E402
-from firmware_sim.frames import Frames  # noqa: E402
-from firmware_sim.sensors.wheel import WheelSpeed  # noqa: E402
-from firmware_sim.node import Node  # noqa: E402
-from firmware_sim.units import RAD  # noqa: E402
+from vimu.firmware_sim import filters, scenarios
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.sensors.wheel import WheelSpeed
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.units import RAD
 
 
 def _node(role: str, scenario: str, seed: int, code: int, bus: can.BusABC | None = None, speed: bool = False,

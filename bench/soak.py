@@ -8,7 +8,7 @@
    the DBC (``Frames``), tracks each ID's period against the DBC's cycle time, checks the rolling counters
    (IMU_Angles AngleCounter, IMU_Mag MagCounter, IMU_MagRaw MagRawCounter: 8 bits; IMU_Status FrameCounter: 6
    bits) for a gap, a repeat and their wraps, and checks every status frame (the active filter, the mode, the error
-   flags, the ConfigCrc). Through ``hil.client.ConfigClient`` it reads parameters and identifies the node every
+   flags, the ConfigCrc). Through ``vimu.hil.client.ConfigClient`` it reads parameters and identifies the node every
    ``--get-every`` s, and every ``--lock-every`` s unlocks, waits past the lock timeout
    (``protocol.LOCK_TIMEOUT_S``, 30 s) and checks that the node locked itself again: the status frames'
    ConfigUnlocked goes 1 -> 0 ``LOCK_TIMEOUT_S`` after the unlock (within one status period), and a write is
@@ -46,19 +46,17 @@ from typing import Any, Callable
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if "firmware_sim" not in sys.modules and not any(Path(p, "firmware_sim").is_dir() for p in sys.path if p):
-    sys.path.insert(0, str(ROOT))
 
-import can  # noqa: E402
+import can
 
-from firmware_sim import protocol, scenarios  # noqa: E402
-from firmware_sim.clock import RealClock, VirtualClock  # noqa: E402
-from firmware_sim.errors import NackError, ProtocolError  # noqa: E402
-from firmware_sim.filters.base import Filter  # noqa: E402
-from firmware_sim.frames import CONFIG_ID, Frames  # noqa: E402
-from firmware_sim.node import Node  # noqa: E402
-from firmware_sim.scheduler import Scheduler  # noqa: E402
-from hil.client import ConfigClient  # noqa: E402
+from vimu.firmware_sim import protocol, scenarios
+from vimu.firmware_sim.clock import RealClock, VirtualClock
+from vimu.firmware_sim.errors import NackError, ProtocolError
+from vimu.firmware_sim.filters.base import Filter
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scheduler import Scheduler
+from vimu.hil.client import ConfigClient
 
 #: frame -> its rolling counter signal (the DBC gives the width: 8 bits, FrameCounter 6)
 COUNTERS = {"IMU_Angles": "AngleCounter", "IMU_Mag": "MagCounter", "IMU_MagRaw": "MagRawCounter",

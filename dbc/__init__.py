@@ -25,7 +25,7 @@ PATH: Path = Path(__file__).with_name("vimu.dbc")
 @lru_cache(maxsize=None)
 def load() -> Database:
     """The parsed database (strict: overlapping or out-of-frame signals are an error), loaded once per process;
-    cantools is imported on the first call, so that importing this package (and firmware_sim.frames) costs
+    cantools is imported on the first call, so that importing this package (and vimu.firmware_sim.frames) costs
     nothing until a frame is needed."""
     return load_file(PATH, cache_dir())
 
@@ -34,7 +34,7 @@ def cache_dir() -> Path:
     """Where the parses are kept: the user's cache directory, vimu/dbc."""
     import platformdirs
 
-    return Path(platformdirs.user_cache_dir("vimu")) / "dbc"  # beside the kernels' (firmware_sim.kernels)
+    return Path(platformdirs.user_cache_dir("vimu")) / "dbc"  # beside the kernels' (vimu.firmware_sim.kernels)
 
 
 def load_file(path: Path, cache: Path | None = None) -> Database:

@@ -1,4 +1,4 @@
-"""The compiled kernels of :mod:`firmware_sim.kernels` (imported by :func:`~firmware_sim.kernels.load`
+"""The compiled kernels of :mod:`vimu.firmware_sim.kernels` (imported by :func:`~vimu.firmware_sim.kernels.load`
 only: importing this module imports numba). Module-level functions, so that numba's cache holds them across
 processes."""
 from __future__ import annotations
@@ -9,13 +9,13 @@ from typing import Any
 import numba
 import numpy as np
 
-from firmware_sim.kernel_state import (ACCEPTED, AT_REST, B_DRIFT, B_DRIFTING, B_FS, B_LPA, B_LPG, B_NOISY, B_OFF,
+from vimu.firmware_sim.kernel_state import (ACCEPTED, AT_REST, B_DRIFT, B_DRIFTING, B_FS, B_LPA, B_LPG, B_NOISY, B_OFF,
                                        B_PRIMED, B_SENS, B_SIGMA, B_Z, BIAS, DELTA, DEWEIGHT_SKIPPED, DEWEIGHTED,
                                        HEADING_KNOWN, LP_A, LP_B, LP_DT, LP_PRIMED, LP_S, MAGNITUDE, Q_ACC, Q_GYR,
                                        REJECTED, REST_A, REST_G, REST_PRIMED, REST_T, SKIPPED, STARTED)
-from firmware_sim.units import DEG as _DEG
-from firmware_sim.units import G0 as _G0
-from firmware_sim.units import RAD as _RAD
+from vimu.firmware_sim.units import DEG as _DEG
+from vimu.firmware_sim.units import G0 as _G0
+from vimu.firmware_sim.units import RAD as _RAD
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi

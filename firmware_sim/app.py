@@ -1,4 +1,4 @@
-"""Start the node: ``vimu run`` and ``python -m firmware_sim`` (same options)."""
+"""Start the node: ``vimu run`` and ``python -m vimu.firmware_sim`` (same options)."""
 from __future__ import annotations
 
 import argparse
@@ -13,18 +13,18 @@ from typing import Callable, Sequence
 import can
 import numpy as np
 
-from firmware_sim import argtypes, faults, filters, kernels, mcu, params, presence, scenarios
-from firmware_sim.bus import BusChoice, add_bus_arguments, choose
-from firmware_sim.clock import Clock, RealClock, VirtualClock, freeze_heap
-from firmware_sim.config import Config
-from firmware_sim.errors import ConfigError, VimuError
-from firmware_sim.frames import OUTPUT_NAMES
-from firmware_sim.link import Link
-from firmware_sim.node import Node
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.sensors.pil import MODES
-from firmware_sim.store import NvStore, default_path
+from vimu.firmware_sim import argtypes, faults, filters, kernels, mcu, params, presence, scenarios
+from vimu.firmware_sim.bus import BusChoice, add_bus_arguments, choose
+from vimu.firmware_sim.clock import Clock, RealClock, VirtualClock, freeze_heap
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.errors import ConfigError, VimuError
+from vimu.firmware_sim.frames import OUTPUT_NAMES
+from vimu.firmware_sim.link import Link
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim.sensors.pil import MODES
+from vimu.firmware_sim.store import NvStore, default_path
 
 #: on a terminal the status line is rewritten in place this often
 STATUS_EVERY_S = 0.5
@@ -52,7 +52,7 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 def apply_settings(config: Config, settings: list[tuple[str, int]], config_file: Path | None = None) -> None:
     """``--config`` then ``--set`` into ``config`` (all or nothing; a ConfigError names what is wrong)."""
     if config_file is not None:
-        from firmware_sim.configfile import apply_export
+        from vimu.firmware_sim.configfile import apply_export
 
         apply_export(config, config_file)
     if settings:
@@ -99,7 +99,7 @@ def make_source(args: argparse.Namespace) -> scenarios.Scenario:
     if getattr(args, "hil", False) and args.telemetry is None and not args.loop:
         if args.scenario is not None or getattr(args, "profile", None) is not None:
             raise ConfigError("--hil takes the motion from the rig's frames: no --scenario or --profile")
-        from firmware_sim.scenarios.rig import RigMotion
+        from vimu.firmware_sim.scenarios.rig import RigMotion
 
         return RigMotion(seed=args.seed)
     return source_of(args.scenario, args.telemetry, seed=args.seed, loop=args.loop,
@@ -115,7 +115,7 @@ def source_of(scenario: str | None = None, telemetry: str | os.PathLike[str] | N
     if telemetry is not None:
         if scenario is not None:
             raise ConfigError(f"a scenario ({scenario}) or a telemetry file ({telemetry}), not both")
-        from firmware_sim.scenarios.telemetry import Telemetry
+        from vimu.firmware_sim.scenarios.telemetry import Telemetry
 
         recording = Telemetry(telemetry, loop=loop)
         if no_gps:
@@ -126,7 +126,7 @@ def source_of(scenario: str | None = None, telemetry: str | os.PathLike[str] | N
     if profile is not None:
         if scenario != "stepper":
             raise ConfigError("--profile is a step list for --scenario stepper")
-        from firmware_sim.scenarios.stepper import Stepper
+        from vimu.firmware_sim.scenarios.stepper import Stepper
 
         try:
             return Stepper.from_file(profile, seed=seed)
@@ -159,7 +159,7 @@ def make_board(args: argparse.Namespace) -> SensorBoard:
     if args.no_gps:
         board.gps = None
     elif getattr(args, "hil", False):  # the GPS node's fixes from the bus (vimu gps), not the board's own model
-        from firmware_sim.sensors.gps import BusGps
+        from vimu.firmware_sim.sensors.gps import BusGps
 
         board.gps = BusGps()
     return board
@@ -303,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
         compiling = None if args.virtual_time else kernels.background()
         board = make_board(args)
         if args.config_file is not None:  # the file on its own, before the bus (its values are applied below)
-            from firmware_sim.configfile import read_export
+            from vimu.firmware_sim.configfile import read_export
 
             read_export(args.config_file)
         choice = choose(args.interface, args.channel, args.bitrate)
@@ -457,6 +457,6 @@ def _run(args: argparse.Namespace, source: scenarios.Scenario, board: SensorBoar
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argtypes.ArgumentParser(prog="python -m firmware_sim", description="Run the virtual IMU node.")
+    parser = argtypes.ArgumentParser(prog="python -m vimu.firmware_sim", description="Run the virtual IMU node.")
     add_arguments(parser)
     return run(parser.parse_args(argv))

@@ -1,4 +1,4 @@
-"""Command-line parsing shared by ``vimu`` and ``python -m firmware_sim``: argparse, with one-line errors and
+"""Command-line parsing shared by ``vimu`` and ``python -m vimu.firmware_sim``: argparse, with one-line errors and
 value types that name what they expect.
 
 * :class:`ArgumentParser` is argparse's, with two changes: an error is one line (``vimu run: error: argument
@@ -200,7 +200,7 @@ def print_error(prog: str, message: str) -> None:
 def base_id(text: str) -> int:
     """A node's output base ID, as the parameter can-id takes it (0x100, 256): 11 bits, clear of 0x0E5 and
     0x7F0."""
-    from firmware_sim import params  # the parameter table: its range and its checks
+    from vimu.firmware_sim import params  # the parameter table: its range and its checks
 
     try:
         return params.get("can-id").parse(text)
@@ -208,10 +208,10 @@ def base_id(text: str) -> int:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("can-id: ")) from None
 
 
-def fault(text: str) -> list:  # list[firmware_sim.faults.Fault]
+def fault(text: str) -> list:  # list[vimu.firmware_sim.faults.Fault]
     """``--fault``: a fault spec (``KIND@START[+DURATION][:TARGET][=VALUE]``) or a ``.toml`` file of them."""
-    from firmware_sim.errors import ConfigError
-    from firmware_sim.faults import from_arguments
+    from vimu.firmware_sim.errors import ConfigError
+    from vimu.firmware_sim.faults import from_arguments
 
     try:
         return from_arguments([text])
@@ -224,7 +224,7 @@ def setting(text: str) -> tuple[str, int]:
     (name, raw value)."""
     import difflib
 
-    from firmware_sim import params
+    from vimu.firmware_sim import params
 
     name, sep, value = text.partition("=")
     name, value = name.strip(), value.strip()

@@ -25,7 +25,7 @@ from typing import Any
 import can
 import can.util
 
-from firmware_sim.errors import BusSelectionError
+from vimu.firmware_sim.errors import BusSelectionError
 
 UDP_GROUP_IPV4 = "239.74.163.2"
 #: python-can's udp_multicast defaults: its port (the embedded default group keeps it) and its IPv6 group

@@ -8,9 +8,9 @@ import struct
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from firmware_sim import params
-from firmware_sim.errors import ConfigError
-from firmware_sim.params import PARAMS, TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES, ParamError
+from vimu.firmware_sim import params
+from vimu.firmware_sim.errors import ConfigError
+from vimu.firmware_sim.params import PARAMS, TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES, ParamError
 
 if TYPE_CHECKING:
     import numpy as np

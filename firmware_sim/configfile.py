@@ -16,10 +16,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from firmware_sim import params
-from firmware_sim.config import Config
-from firmware_sim.errors import ConfigError
-from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
+from vimu.firmware_sim import params
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.errors import ConfigError
+from vimu.firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 
 EXPORT_FORMAT = 1
 

@@ -34,8 +34,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from firmware_sim.errors import ConfigError
-from firmware_sim.samples import Readings, Truth
+from vimu.firmware_sim.errors import ConfigError
+from vimu.firmware_sim.samples import Readings, Truth
 
 log = logging.getLogger("vimu.faults")
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import can
 
-import dbc
+from vimu import dbc
 
 if TYPE_CHECKING:
     from cantools.database.can import Database, Message

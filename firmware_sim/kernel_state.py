@@ -1,4 +1,4 @@
-"""What the compiled kernels (:mod:`firmware_sim.kernels`) and their callers share: the outcome codes of an EKF
+"""What the compiled kernels (:mod:`vimu.firmware_sim.kernels`) and their callers share: the outcome codes of an EKF
 update and the layouts of the state arrays the kernels work on. Constants only (imported by both sides, importing
 nothing)."""
 

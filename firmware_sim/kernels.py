@@ -5,8 +5,8 @@ Why: on the host a filter step is a few hundred scalar operations and a few 12 x
 numpy their cost is the interpreter's and numpy's per-call overhead, not the arithmetic (a 12-state EKF prediction
 is 25 us there, 2 us compiled). ``vimu simulate``, the Monte Carlo runs and the PIL reference model wait on it.
 
-What is compiled (each function's docstring names the equations; see :mod:`firmware_sim.filters.ekf` and
-:mod:`firmware_sim.filters.ahrs` for their derivation):
+What is compiled (each function's docstring names the equations; see :mod:`vimu.firmware_sim.filters.ekf` and
+:mod:`vimu.firmware_sim.filters.ahrs` for their derivation):
 
 * the EKF prediction, eqs. 3.4 and 3.7 (forward Euler, ``P = A P A^T + Q``, A's nonzero entries written into a
   preallocated identity, Q from the noise figures);
@@ -14,18 +14,18 @@ What is compiled (each function's docstring names the equations; see :mod:`firmw
   velocity's ``H = [I 0]`` and the magnetometer's ``h = R(Theta) m`` (eq. 2.3), and the GPS course update;
 * the ahrs step (strapdown, the inclination low-passed in the gyro's frame, rest and gyro bias) and its heading
   correction;
-* the BMI160's chain (:mod:`firmware_sim.sensors.bmi160`: offset and drift, saturation, low-pass, white noise,
+* the BMI160's chain (:mod:`vimu.firmware_sim.sensors.bmi160`: offset and drift, saturation, low-pass, white noise,
   quantisation, the driver's conversion), bit-identical to the model's own code.
 
 When: for float64 only, and only when numba can be imported and the environment variable ``VIMU_JIT`` is not
 ``0``. Otherwise, and always for float32, the filters run their own numpy and scalar code: compiled code would not
 keep strict single precision (numba evaluates float literals in double), and the float32 path is the MCU's
-emulation, whose cost is modelled (:mod:`firmware_sim.mcu`), not the host's. Both paths compute the same equations
+emulation, whose cost is modelled (:mod:`vimu.firmware_sim.mcu`), not the host's. Both paths compute the same equations
 in the same precision; they differ by the order of a few roundings (a test checks them against each other on the
 ride, 1e-9 deg).
 
 Compiled once per machine and source: numba caches the machine code in :func:`cache_dir` (the user's cache
-directory, a subdirectory per hash of the sources); ``python -m firmware_sim.kernels`` compiles every kernel
+directory, a subdirectory per hash of the sources); ``python -m vimu.firmware_sim.kernels`` compiles every kernel
 (``make`` does it after installing: about 10 s), and :func:`load` loads and warms them (0.4 s with numba's import)
 so that the first filter step runs compiled code. One process compiles into a cache at a time (a lock file): the
 others wait for it and load what it cached.
@@ -55,11 +55,11 @@ from typing import IO, Any, Iterator
 
 import numpy as np
 
-from firmware_sim.kernel_state import (  # noqa: F401 (re-exported: the callers use kernels.NAME)
+from vimu.firmware_sim.kernel_state import (  # noqa: F401 (re-exported: the callers use kernels.NAME)
     ACCEPTED, AHRS_STATE, AT_REST, BIAS, BMI_STATE, B_DRIFT, B_DRIFTING, B_FS, B_LPA, B_LPG, B_NOISY, B_OFF,
     B_PRIMED, B_SENS, B_SIGMA, B_Z, DELTA, DEWEIGHTED, DEWEIGHT_SKIPPED, HEADING_KNOWN, LP_A, LP_B, LP_DT,
     LP_PRIMED, LP_S, MAGNITUDE, Q_ACC, Q_GYR, REJECTED, REST_A, REST_G, REST_PRIMED, REST_T, SKIPPED, STARTED)
-from firmware_sim.units import G0
+from vimu.firmware_sim.units import G0
 
 log = logging.getLogger("vimu.kernels")
 
@@ -73,7 +73,7 @@ _off = False
 _deferred = False
 _child: subprocess.Popen[bytes] | None = None
 _ending = False
-#: the environment variable that makes ``python -m firmware_sim.kernels`` the background compile of a process
+#: the environment variable that makes ``python -m vimu.firmware_sim.kernels`` the background compile of a process
 _PARENT_ENV = "VIMU_KERNELS_FOR"
 #: when the background compile started, and how long it took to the kernels loaded here (s)
 _background_t0 = 0.0
@@ -145,7 +145,7 @@ def background_seconds() -> float | None:
 def background() -> str | None:
     """At the start of a real-time program (``vimu run``, a PIL session), before anything is built: the kernels
     loaded now when the cache holds them (:func:`cached`: as :func:`load`); otherwise compiled in another process
-    (``python -m firmware_sim.kernels``, ended with this one), and
+    (``python -m vimu.firmware_sim.kernels``, ended with this one), and
     :func:`load` answers None until they are loaded here, by a thread, from the cache that process filled.
     Returns the line to print when it compiles in the background, else None."""
     global _deferred, _child, _background_t0
@@ -162,7 +162,7 @@ def background() -> str | None:
         if _tried:
             return None
         try:
-            _child = subprocess.Popen([sys.executable, "-m", "firmware_sim.kernels"], stdin=subprocess.DEVNULL,
+            _child = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim.kernels"], stdin=subprocess.DEVNULL,
                                       stdout=subprocess.DEVNULL, stderr=err, env=env)
         except OSError as exc:  # no process to spare: load() compiles here, at first use
             log.warning("could not start the kernels' compile in the background (%s)", exc)
@@ -327,7 +327,7 @@ def _compile() -> SimpleNamespace:
     import numba
 
     numba.config.CACHE_DIR = cache_dir()  # type: ignore[attr-defined]  # before the first decoration: the cache locator reads it there
-    from firmware_sim import _jit
+    from vimu.firmware_sim import _jit
 
     return SimpleNamespace(**{name: getattr(_jit, name) for name in (
         "remainder", "canonical", "ekf_predict", "ekf_update_velocity", "ekf_update_mag", "ekf_update_course",
@@ -388,7 +388,7 @@ def _die_with(parent: int) -> None:
 
 
 def main() -> int:
-    """``python -m firmware_sim.kernels``: compile every kernel into numba's cache, say how long it took. (With
+    """``python -m vimu.firmware_sim.kernels``: compile every kernel into numba's cache, say how long it took. (With
     ``VIMU_KERNELS_FOR=PID``, :func:`background`'s compile: it ends with process PID and says nothing.)"""
     parent = os.environ.get(_PARENT_ENV)
     if parent is not None:

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from firmware_sim.units import G0
+from vimu.firmware_sim.units import G0
 
 GRAVITY_NED = np.array([0.0, 0.0, G0])
 

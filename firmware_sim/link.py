@@ -9,7 +9,7 @@ bound to an interface that no longer exists, so that even a re-added ``vcan0`` n
 
 * a failing ``send`` raises as python-can's does (the node counts it and sets ``ErrSendFailed``);
 * once sending or receiving has failed for :data:`REOPEN_AFTER_S` without a success in between, the bus is shut
-  down and opened again from the same :class:`~firmware_sim.bus.BusChoice`, and again with a back-off doubling from
+  down and opened again from the same :class:`~vimu.firmware_sim.bus.BusChoice`, and again with a back-off doubling from
   :data:`BACKOFF_MIN_S` to :data:`BACKOFF_MAX_S` while it fails (the interface deleted: opening it fails);
 * while there is no bus, ``send`` raises at once (no wait) and ``recv`` returns nothing;
 * the receive filters the node set are set again on the reopened bus;
@@ -23,9 +23,9 @@ from typing import Any, Callable
 
 import can
 
-from firmware_sim.bus import BusChoice, open_bus
-from firmware_sim.errors import VimuError
-from firmware_sim.udp_filter import receive_only, standard_ids
+from vimu.firmware_sim.bus import BusChoice, open_bus
+from vimu.firmware_sim.errors import VimuError
+from vimu.firmware_sim.udp_filter import receive_only, standard_ids
 
 log = logging.getLogger("vimu.link")
 
@@ -53,7 +53,7 @@ class BusDownError(can.CanOperationError):
 
 class Link(can.BusABC):
     """``choice``'s bus, reopened when it goes away (see the module). ``opener`` opens a bus from a choice
-    (:func:`firmware_sim.bus.open_bus`; tests give their own); ``clock`` reads monotonic seconds."""
+    (:func:`vimu.firmware_sim.bus.open_bus`; tests give their own); ``clock`` reads monotonic seconds."""
 
     def __init__(self, choice: BusChoice, opener: Callable[[BusChoice], can.BusABC] = open_bus,
                  clock: Callable[[], float] = time.monotonic, bus: can.BusABC | None = None) -> None:
@@ -128,7 +128,7 @@ class Link(can.BusABC):
     # --- the state machine ---------------------------------------------------------------------------------
     def reopen(self, **options: Any) -> None:
         """Shut the bus down and open it again now (``options`` change the choice first, e.g. a new bit rate);
-        raises :class:`~firmware_sim.errors.BusSelectionError` when it cannot be opened (the link retries)."""
+        raises :class:`~vimu.firmware_sim.errors.BusSelectionError` when it cannot be opened (the link retries)."""
         self.choice.options.update(options)
         self._close()
         try:

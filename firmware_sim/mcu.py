@@ -3,7 +3,7 @@ r"""The processor's execution time: what each of the three tasks costs on the bo
 On the host the tasks take microseconds; on the thesis' dsPIC33EP (16-bit, 70 MIPS, no FPU) the EKF+GPS cycle took
 35 ms (frames at about 28 Hz instead of 100) and the EKF+magnetometer cycle up to 100 ms (10 Hz); the filter moved to
 an STM32G4 (32-bit, 170 MHz, single-precision FPU) fed with the IMU board's readings over CAN. This module gives the
-scheduler's cost hook (:data:`firmware_sim.scheduler.CostModel`) a model of that: the emulated execution time of a
+scheduler's cost hook (:data:`vimu.firmware_sim.scheduler.CostModel`) a model of that: the emulated execution time of a
 task is *derived* from what the task did this cycle, not tabled per configuration:
 
 * **read**: the sensor transfers at their bus clock (BMI160 on SPI: a 12-byte burst of accel and gyro and the
@@ -11,7 +11,7 @@ task is *derived* from what the task did this cycle, not tabled per configuratio
   or the sensor board's frames from the CAN controller's RX buffers), the raw-to-physical conversions, the
   temperature compensation (eq. 3.15, when set) and the zero offsets;
 * **filter**: the floating-point operations of the step that ran (:func:`filter_ops`, from what the filter reports
-  it computed, :meth:`firmware_sim.filters.base.Filter.work`): the EKF's prediction every cycle (state dimension
+  it computed, :meth:`vimu.firmware_sim.filters.base.Filter.work`): the EKF's prediction every cycle (state dimension
   ``n``), each measurement update that ran (dimension ``m``: the GPS velocity on its 10 Hz cycles, the GPS course
   above 5 m/s, the magnetometer on every cycle with a reading; one rejected at the chi-square gate costs its
   innovation, S and the gate only), the backup filter beside it (its angles only when output);
@@ -73,9 +73,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from firmware_sim import HARDWARE_REVISION, params
-from firmware_sim.config import Config
-from firmware_sim.filters.base import Work
+from vimu.firmware_sim import HARDWARE_REVISION, params
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.base import Work
 
 @dataclass(frozen=True)
 class Ops:
@@ -259,7 +259,7 @@ def filter_ops(filt: Any, sample: Any = None) -> Ops:
 
 
 def work_ops(w: Work, output: bool = True) -> Ops:
-    """Operation counts of one :class:`~firmware_sim.filters.base.Work` record; ``output``: the step's angles
+    """Operation counts of one :class:`~vimu.firmware_sim.filters.base.Work` record; ``output``: the step's angles
     were computed (a backup's only in a fallback)."""
     if w.filter == "cf":
         ops = CF_OPS
@@ -329,7 +329,7 @@ class CycleInputs:
 
 
 class TaskCosts:
-    """The scheduler's :data:`~firmware_sim.scheduler.CostModel` for ``mcu``: the emulated ns of the task just run
+    """The scheduler's :data:`~vimu.firmware_sim.scheduler.CostModel` for ``mcu``: the emulated ns of the task just run
     on ``board``. Keeps the last cycle's figures per task (``last_ns``) for reports."""
 
     #: BMI160 burst read of accel and gyro (address + 12 bytes) and of the temperature (address + 2 bytes)

@@ -26,34 +26,34 @@ from typing import Callable
 import can
 import numpy as np
 
-from firmware_sim import filters, kernels
-from firmware_sim.clock import Clock
-from firmware_sim.config import Config
-from firmware_sim.errors import ConfigError, StoreError
-from firmware_sim.faults import FaultPlan
-from firmware_sim.faults import from_frame as fault_from_frame
-from firmware_sim.filters.base import Attitude, ImuSample
-from firmware_sim.filters.ekf import Ekf
-from firmware_sim.filters.supervisor import Supervised
-from firmware_sim.frames import (CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, accept_only,
+from vimu.firmware_sim import filters, kernels
+from vimu.firmware_sim.clock import Clock
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.errors import ConfigError, StoreError
+from vimu.firmware_sim.faults import FaultPlan
+from vimu.firmware_sim.faults import from_frame as fault_from_frame
+from vimu.firmware_sim.filters.base import Attitude, ImuSample
+from vimu.firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.supervisor import Supervised
+from vimu.firmware_sim.frames import (CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, WHEEL_SPEED_NAME, Frames, accept_only,
                                  decode_raw)
-from firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
-from firmware_sim.mcu import get as get_mcu
-from firmware_sim.protocol import ConfigServer
-from firmware_sim.scenarios import Scenario
-from firmware_sim.samples import Readings, Truth
-from firmware_sim.scenarios.rig import RigMotion
-from firmware_sim.scenarios.static import Static
-from firmware_sim.scheduler import CostModel, Scheduler
-from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
-from firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
-from firmware_sim.sensors.board import SensorBoard, clip_to_ranges
-from firmware_sim.sensors.gps import BusGps
-from firmware_sim.sensors.pil import (FALLBACK, LOCKSTEP, MODES, NORMAL, SATURATED, STALE, STEP_LOST, VALID,
+from vimu.firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
+from vimu.firmware_sim.mcu import get as get_mcu
+from vimu.firmware_sim.protocol import ConfigServer
+from vimu.firmware_sim.scenarios import Scenario
+from vimu.firmware_sim.samples import Readings, Truth
+from vimu.firmware_sim.scenarios.rig import RigMotion
+from vimu.firmware_sim.scenarios.static import Static
+from vimu.firmware_sim.scheduler import CostModel, Scheduler
+from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
+from vimu.firmware_sim.sensors.bm1422 import FULL_SCALE_UT as MAG_FULL_SCALE_UT
+from vimu.firmware_sim.sensors.board import SensorBoard, clip_to_ranges
+from vimu.firmware_sim.sensors.gps import BusGps
+from vimu.firmware_sim.sensors.pil import (FALLBACK, LOCKSTEP, MODES, NORMAL, SATURATED, STALE, STEP_LOST, VALID,
                                       PilCounters, PilInputs, StepFrame)
-from firmware_sim.sensors.remote import RemoteImu
-from firmware_sim.store import NvStore
-from firmware_sim.units import DEG, RAD, wrap_deg
+from vimu.firmware_sim.sensors.remote import RemoteImu
+from vimu.firmware_sim.store import NvStore
+from vimu.firmware_sim.units import DEG, RAD, wrap_deg
 
 log = logging.getLogger("vimu.node")
 #: after an overrun, at most this many unread BMI160 samples run through its low-pass model (1 s at 50 Hz)
@@ -102,7 +102,7 @@ RX_DRAIN_MAX = 1024
 
 class Node:
     """The IMU board's firmware: the three tasks of each cycle (read the sensors, run the filter, transmit) on
-    its :class:`~firmware_sim.scheduler.Scheduler`, the 0x0E5 configuration server, its store, its modes (normal,
+    its :class:`~vimu.firmware_sim.scheduler.Scheduler`, the 0x0E5 configuration server, its store, its modes (normal,
     PIL) and health. One code path on a bus, in virtual time and offline (``port=None``)."""
 
     # the read task's checks (:meth:`_reset_checks` sets them)
@@ -500,7 +500,7 @@ class Node:
     @property
     def hil(self) -> bool:
         """Hardware in the loop (``vimu run --hil``): the motion comes from the rig's frames (the scenario is a
-        :class:`~firmware_sim.scenarios.rig.RigMotion`)."""
+        :class:`~vimu.firmware_sim.scenarios.rig.RigMotion`)."""
         return isinstance(self.scenario, RigMotion)
 
     def _on_hil_frame(self, msg: can.Message, now: int) -> None:

@@ -14,9 +14,9 @@ from typing import Callable
 
 from cantools.database.can import Signal
 
-import dbc
-from firmware_sim.errors import ConfigError
-from firmware_sim.frames import (CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID,
+from vimu import dbc
+from vimu.firmware_sim.errors import ConfigError
+from vimu.firmware_sim.frames import (CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID,
                                   resolution_digits, wheel_speed_id)
 
 CONFIG_MESSAGE = "IMU_Config"
@@ -196,7 +196,7 @@ class Param:
 
 
 def _filter_check(raw: int) -> None:
-    from firmware_sim.filters import available  # the filters that exist in this firmware
+    from vimu.firmware_sim.filters import available  # the filters that exist in this firmware
 
     if raw not in available():
         raise ParamError(f"filter code {raw} is not implemented in this firmware", reason="NotSupported")

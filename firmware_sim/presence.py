@@ -34,11 +34,11 @@ from typing import Any, Protocol
 import can
 from cantools.database.errors import DecodeError
 
-import dbc
+from vimu import dbc
 
-from firmware_sim.clock import Clock
-from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, Frames, decode_raw
-from firmware_sim.protocol import COMMANDS, MESSAGE, filler_values
+from vimu.firmware_sim.clock import Clock
+from vimu.firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, OUTPUT_NAMES, RESERVED_TOP_ID, Frames, decode_raw
+from vimu.firmware_sim.protocol import COMMANDS, MESSAGE, filler_values
 
 #: how long the probe listens (s, real time)
 LISTEN_S = 0.4
@@ -261,7 +261,7 @@ def probe(bus: can.BusABC, frames: Frames, listen_s: float = LISTEN_S, identify:
 
 
 class Starting(Protocol):
-    """What the start-up check needs of the node (firmware_sim.node.Node)."""
+    """What the start-up check needs of the node (vimu.firmware_sim.node.Node)."""
 
     frames: Frames
     role: str

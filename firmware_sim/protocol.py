@@ -33,11 +33,11 @@ from typing import Any, Mapping, Protocol
 import can
 from cantools.database.errors import DecodeError
 
-from firmware_sim import FIRMWARE_VERSION, PROTOCOL_VERSION, params
-from firmware_sim.config import FACTORY_KEY, Config, valid_key
-from firmware_sim.errors import ConfigError, StoreError
-from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
-from firmware_sim.params import TC_AXES, TC_QUANTITIES, ParamError
+from vimu.firmware_sim import FIRMWARE_VERSION, PROTOCOL_VERSION, params
+from vimu.firmware_sim.config import FACTORY_KEY, Config, valid_key
+from vimu.firmware_sim.errors import ConfigError, StoreError
+from vimu.firmware_sim.frames import CONFIG_ID, Frames, decode_raw
+from vimu.firmware_sim.params import TC_AXES, TC_QUANTITIES, ParamError
 
 UNLOCK_KEY = FACTORY_KEY  # bytes 56 49 4D 55, "VIMU": the factory key
 LOCK_TIMEOUT_S = 30.0

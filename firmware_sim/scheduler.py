@@ -22,7 +22,7 @@ it and runs the three tasks in order, timing each one.
   never moves OverrunCount.
 
 The loop is the same under the real and the virtual clock; a cost model gives each task the execution time it
-takes on an emulated MCU (:mod:`firmware_sim.mcu`: a slower CPU than the host), and the clock is held until the
+takes on an emulated MCU (:mod:`vimu.firmware_sim.mcu`: a slower CPU than the host), and the clock is held until the
 task has taken that long.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from firmware_sim.clock import Clock
+from vimu.firmware_sim.clock import Clock
 
 Task = Callable[[], None]
 #: a task's execution time on the emulated MCU, in ns, asked for after the task ran; the clock is held until the task

@@ -34,8 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from firmware_sim.config import Config
-from firmware_sim.errors import ConfigError, StoreError, StoreLockedError
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.errors import ConfigError, StoreError, StoreLockedError
 
 FORMAT_VERSION = 2
 #: the format before the image recorded its build (read as the host build's)

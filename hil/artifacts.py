@@ -1,4 +1,4 @@
-"""Where a PIL test's assert helpers put what they write and measure (``hil.pilresult``): the pytest plugin gives
+"""Where a PIL test's assert helpers put what they write and measure (``vimu.hil.pilresult``): the pytest plugin gives
 each test its own :class:`Artifacts` (files in its ``tmp_path``, figures as its JUnit properties) through
 :data:`CURRENT`; outside the plugin a failure writes to a new temporary directory. Standard library only: the
 plugin imports this for every test of any project."""

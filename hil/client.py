@@ -12,12 +12,12 @@ from typing import Any, Callable, Mapping
 
 import can
 
-from firmware_sim import params
-from firmware_sim.config import Config
-from firmware_sim.errors import NackError, ResponseTimeoutError
-from firmware_sim.frames import CONFIG_ID, Frames, decode_raw
-from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
-from firmware_sim.protocol import COMMANDS, ERROR_NAMES, MAX_ATTEMPTS, MESSAGE, UNLOCK_KEY, filler_values
+from vimu.firmware_sim import params
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.errors import NackError, ResponseTimeoutError
+from vimu.firmware_sim.frames import CONFIG_ID, Frames, decode_raw
+from vimu.firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
+from vimu.firmware_sim.protocol import COMMANDS, ERROR_NAMES, MAX_ATTEMPTS, MESSAGE, UNLOCK_KEY, filler_values
 
 DEFAULT_TIMEOUT_S = 1.0
 

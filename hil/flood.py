@@ -32,11 +32,11 @@ from typing import Callable
 
 import can
 
-from firmware_sim import params
-from firmware_sim.frames import CONFIG_ID, Frames
-from firmware_sim.errors import NackError, ResponseTimeoutError
-from firmware_sim.protocol import COMMANDS, filler_values
-from hil.client import ConfigClient
+from vimu.firmware_sim import params
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.errors import NackError, ResponseTimeoutError
+from vimu.firmware_sim.protocol import COMMANDS, filler_values
+from vimu.hil.client import ConfigClient
 
 #: the legitimate client's request: a Get of the output rate (no flood frame uses this command)
 LEGIT_PARAM = "rate"
@@ -252,7 +252,7 @@ def percentile(values: list[float], q: float) -> float:
 
 def timed_request(bus: can.BusABC, timeout: float,
                   on_other: Callable[[can.Message], None] | None = None) -> tuple[float | None, int]:
-    """The legitimate client: one Get of :data:`LEGIT_PARAM` on 0x0E5 through :class:`hil.client.ConfigClient`.
+    """The legitimate client: one Get of :data:`LEGIT_PARAM` on 0x0E5 through :class:`vimu.hil.client.ConfigClient`.
     Returns (latency s from the send to the answer's arrival, or None on timeout; the raw value, -1 for a NACK).
     The frames read meanwhile that are not the answer go to ``on_other``."""
     client = ConfigClient(bus, timeout=timeout, on_other=on_other)

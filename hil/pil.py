@@ -2,7 +2,7 @@
 
 The host runs the simulation: the motion (any scenario, or a telemetry CSV) through the sensor models (the board
 ``vimu simulate`` emulates: BMI160, BM1422, GPS), and sends every step's readings to the node as PIL frames
-(``firmware_sim.sensors.pil``: the sensors' own registers), the step frame last. The node, in a PIL mode, ignores its
+(``vimu.firmware_sim.sensors.pil``: the sensors' own registers), the step frame last. The node, in a PIL mode, ignores its
 own sensors, runs its filter on the received readings and answers every cycle with its state in float32
 (``PIL_Attitude``, ``PIL_State``, ``PIL_Filter``, ``PIL_Bias``). Beside it the host runs the reference in-process
 (model in the loop): the firmware's own Node, offline, in float64, fed with exactly the frames the node received,
@@ -11,7 +11,7 @@ so node and reference differ by what the transport and the state frames' float32
 Pacing: ``lockstep`` (the node runs one cycle per step frame, with the frame's dt; the host sends the next steps as
 the answers come, a few in flight: deterministic, as fast as host and bus allow) or ``realtime`` (the node keeps its
 own 10 ms tick and uses the newest readings it has; the host sends on a 10 ms grid from the node's first cycle on
-step 0; late inputs are counted). The result (``hil.pilresult.PilResult``) holds per step the angles and flags of
+step 0; late inputs are counted). The result (``vimu.hil.pilresult.PilResult``) holds per step the angles and flags of
 both, and the assert helpers a PIL test calls.
 
     with can.Bus(...) as bus:
@@ -32,22 +32,22 @@ from typing import Any, Callable, Iterable, Sequence, Union
 import can
 import numpy as np
 
-from firmware_sim import filters
-from firmware_sim.clock import VirtualClock
-from firmware_sim.config import Config
-from firmware_sim.errors import ConfigError, ProtocolError, ResponseTimeoutError
-from firmware_sim.faults import MAX_DURATION_S, TARGETS, Fault, from_arguments
-from firmware_sim.frames import Frames
-from firmware_sim.node import Node
-from firmware_sim.scenarios import Scenario
-from firmware_sim.sensors.bm1422 import UT_PER_LSB
-from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, TEMP_LSB_PER_K, TEMP_ZERO_C, Bmi160Noise
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.sensors.pil import GYRO_RANGE_CODES, MODES, SATURATED_LSB, state_bits
-from firmware_sim.udp_filter import receive_only
-from firmware_sim.units import RAD, wrap_deg
-from hil.client import ConfigClient
-from hil.pilresult import PilResult
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.errors import ConfigError, ProtocolError, ResponseTimeoutError
+from vimu.firmware_sim.faults import MAX_DURATION_S, TARGETS, Fault, from_arguments
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios import Scenario
+from vimu.firmware_sim.sensors.bm1422 import UT_PER_LSB
+from vimu.firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, TEMP_LSB_PER_K, TEMP_ZERO_C, Bmi160Noise
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim.sensors.pil import GYRO_RANGE_CODES, MODES, SATURATED_LSB, state_bits
+from vimu.firmware_sim.udp_filter import receive_only
+from vimu.firmware_sim.units import RAD, wrap_deg
+from vimu.hil.client import ConfigClient
+from vimu.hil.pilresult import PilResult
 
 PACINGS = {"lockstep": "pil-lockstep", "realtime": "pil-realtime"}
 #: lockstep: steps sent ahead of the node's answers, topped up in bursts when half are answered (fewer hand-overs

@@ -1,11 +1,11 @@
-"""The result of a PIL session (``hil.pil``): what a PIL test asserts on.
+"""The result of a PIL session (``vimu.hil.pil``): what a PIL test asserts on.
 
 Per step the node's angles and flags (its PIL_State), the reference's (the firmware offline, float64, on the same
 frames) and the truth; the figures (:meth:`PilResult.deviation` node vs reference, :meth:`PilResult.accuracy` node
 vs truth, :meth:`PilResult.deviation_bound` what the session can promise) and the assert helpers
 (:meth:`PilResult.assert_deviation`, :meth:`PilResult.assert_accuracy`): an AssertionError of one paragraph that
 names the angle, the worst step and the CSV and PNG saved (:func:`write_csv`, :func:`plot`: ``vimu pil --out``
-writes the same), in the test's ``tmp_path`` under the pytest plugin (``hil.artifacts``).
+writes the same), in the test's ``tmp_path`` under the pytest plugin (``vimu.hil.artifacts``).
 """
 from __future__ import annotations
 
@@ -17,9 +17,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from firmware_sim.sensors.pil import FALLBACK, FLAG_BITS, VALID
-from firmware_sim.simulation import CONVERGENCE_S
-from hil import artifacts
+from vimu.firmware_sim.sensors.pil import FALLBACK, FLAG_BITS, VALID
+from vimu.analysis.simulation import CONVERGENCE_S
+from vimu.hil import artifacts
 
 ANGLES = ("roll", "pitch", "yaw")
 #: lockstep: the node's angle is the reference's rounded to float32, at most half a float32 step (2**-24 of the

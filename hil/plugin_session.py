@@ -1,12 +1,12 @@
-"""The PIL session the pytest plugin's ``vimu_pil`` hands out: a :class:`~hil.pil.PilSession` that leaves the node
+"""The PIL session the pytest plugin's ``vimu_pil`` hands out: a :class:`~vimu.hil.pil.PilSession` that leaves the node
 on the filter it found and, given a tolerance, fails the test beyond it (as ``vimu pil --tolerance`` exits 1)."""
 from __future__ import annotations
 
 from typing import Any
 
-from firmware_sim import filters
-from firmware_sim.errors import ProtocolError
-from hil.pil import PilResult, PilSession
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.errors import ProtocolError
+from vimu.hil.pil import PilResult, PilSession
 
 
 class PluginSession(PilSession):

@@ -6,12 +6,12 @@ example; each has its docstring in ``pytest --fixtures``.
   (``--vimu-interface``/``--vimu-channel``/``--vimu-bitrate``, python-can's configuration, vcan0), but never the
   machine-wide embedded udp_multicast group: the run takes a group of its own (hop_limit=0, the group's own port).
   The report header names it.
-* ``vimu_node``: a running node on the bus (``python -m firmware_sim``; in-process on a ``virtual`` bus) with a
+* ``vimu_node``: a running node on the bus (``python -m vimu.firmware_sim``; in-process on a ``virtual`` bus) with a
   temporary store, its log attached to a failing test's report, stopped at teardown (also on Ctrl-C, and with a
   killed pytest on Linux). ``@pytest.mark.vimu_node(scenario=, filter=, mcu=, args=[...], scope=)``; ``scope``
   ``"module"`` or ``"session"`` shares one node, reset between the tests (:meth:`NodeHandle.reset`).
-* ``vimu_client``: its :class:`~hil.client.ConfigClient`; ``vimu_pil``: a factory of PIL sessions
-  (:class:`~hil.plugin_session.PluginSession`).
+* ``vimu_client``: its :class:`~vimu.hil.client.ConfigClient`; ``vimu_pil``: a factory of PIL sessions
+  (:class:`~vimu.hil.plugin_session.PluginSession`).
 * ``vimu_filter``, ``vimu_scenario``, ``vimu_mcu``: the ``--vimu-filter``/``--vimu-scenario``/``--vimu-mcu``
   options, and what a test parametrises (``@pytest.mark.parametrize("vimu_filter", ["cf", "ekf-gps"])``).
 
@@ -36,10 +36,10 @@ from typing import Any, Callable, Iterator
 import can
 import pytest
 
-from firmware_sim.bus import COMMAND_LINE, CONFIGURED, UDP_GROUP_IPV4, BusChoice, choose, open_bus
-from firmware_sim.errors import ProtocolError, VimuError
-from hil.artifacts import CURRENT, Artifacts
-from hil.client import ConfigClient
+from vimu.firmware_sim.bus import COMMAND_LINE, CONFIGURED, UDP_GROUP_IPV4, BusChoice, choose, open_bus
+from vimu.firmware_sim.errors import ProtocolError, VimuError
+from vimu.hil.artifacts import CURRENT, Artifacts
+from vimu.hil.client import ConfigClient
 
 #: how long a node may take to come up (an interpreter start, imports)
 NODE_START_TIMEOUT_S = 30.0
@@ -84,7 +84,7 @@ def _check_names(config: pytest.Config) -> None:
     given = {k: config.getoption(f"--vimu-{k}") for k in ("filter", "scenario", "mcu")}
     if not any(given.values()):
         return
-    from firmware_sim import filters, mcu, scenarios
+    from vimu.firmware_sim import filters, mcu, scenarios
 
     known = {"filter": tuple(filters.CODES), "scenario": scenarios.NAMES, "mcu": mcu.NAMES}
     for key, value in given.items():
@@ -121,7 +121,7 @@ def _bus_choice(config: pytest.Config) -> BusChoice:
 
 @pytest.fixture(scope="session")
 def vimu_bus_choice(request: pytest.FixtureRequest) -> BusChoice:
-    """The run's bus (a :class:`firmware_sim.bus.BusChoice`: ``interface``, ``channel``, ``options``, ``source``):
+    """The run's bus (a :class:`vimu.firmware_sim.bus.BusChoice`: ``interface``, ``channel``, ``options``, ``source``):
     ``--vimu-interface``/``--vimu-channel``/``--vimu-bitrate``, python-can's configuration, vcan0; instead of the
     machine-wide udp_multicast group, a group of the run's own (``options``: its ``port``, ``hop_limit=0``)."""
     return _bus_choice(request.config)
@@ -228,7 +228,7 @@ class NodeHandle:
         for key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE"):
             env.pop(key, None)  # the flags say it all; hop_limit=0 and the group's port are added for udp_multicast
         with open(self.log, "wb") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", *bus, *argv], stdout=log,
+            self.proc = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", *bus, *argv], stdout=log,
                                          stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent())
         _RUNNING.add(self.proc)
         end = time.monotonic() + NODE_START_TIMEOUT_S
@@ -247,10 +247,10 @@ class NodeHandle:
     def _start_in_process(self, argv: list[str]) -> None:
         import logging
 
-        from firmware_sim import app, kernels
-        from firmware_sim.argtypes import ArgumentParser
-        from firmware_sim.clock import RealClock
-        from firmware_sim.store import NvStore
+        from vimu.firmware_sim import app, kernels
+        from vimu.firmware_sim.argtypes import ArgumentParser
+        from vimu.firmware_sim.clock import RealClock
+        from vimu.firmware_sim.store import NvStore
 
         parser = ArgumentParser(prog="vimu node")
         app.add_arguments(parser)
@@ -285,8 +285,8 @@ class NodeHandle:
         """Between two tests: every fault cleared, the start configuration back in the store and a Reset (the node
         reboots on it: normal mode, locked, its filter and the status frames' counters started afresh), then the
         test's filter. Raises VimuError or OSError when the node does not take it (the caller starts a fresh one)."""
-        from firmware_sim.frames import Frames
-        from firmware_sim.store import write_atomically
+        from vimu.firmware_sim.frames import Frames
+        from vimu.firmware_sim.store import write_atomically
 
         assert self._start_image is not None, "keep_start() first"
         with open_bus(self.choice) as bus:
@@ -487,7 +487,7 @@ def vimu_node(request: pytest.FixtureRequest, vimu_bus_choice: BusChoice, vimu_f
 
 @pytest.fixture
 def vimu_client(vimu_node: NodeHandle, vimu_bus: can.BusABC) -> ConfigClient:
-    """The node's :class:`~hil.client.ConfigClient` (0x0E5: ``get``, ``set``, ``save``, ``identify``, ...)."""
+    """The node's :class:`~vimu.hil.client.ConfigClient` (0x0E5: ``get``, ``set``, ``save``, ``identify``, ...)."""
     return ConfigClient(vimu_bus)
 
 
@@ -500,11 +500,11 @@ def vimu_pil(request: pytest.FixtureRequest, vimu_node: NodeHandle, vimu_bus: ca
              vimu_filter: str | None, vimu_scenario: str | None) -> Callable[..., Any]:
     """A factory of PIL sessions on the node: ``vimu_pil(scenario="ride", filter="ekf-gps", seed=0,
     faults=["gps-outage@5+2"], tolerance=1e-3).run(60.0)``, or ``telemetry="log.csv"`` for a recording; any other
-    :class:`~hil.pil.PilSession` option (``pacing``, ``max_rate``, ``mcu``, ``timeout``, ``window``). Defaults
+    :class:`~vimu.hil.pil.PilSession` option (``pacing``, ``max_rate``, ``mcu``, ``timeout``, ``window``). Defaults
     from ``@pytest.mark.vimu_pil(...)``, ``--vimu-pacing``, ``--vimu-filter``, ``--vimu-scenario``; without a
-    filter the session runs the node's. ``run()`` returns a :class:`~hil.pil.PilResult` (``t``, ``node``, ``ref``,
+    filter the session runs the node's. ``run()`` returns a :class:`~vimu.hil.pil.PilResult` (``t``, ``node``, ``ref``,
     ``truth``, ``deviation()``, ``accuracy()``); given a tolerance it fails the test beyond it."""
-    from firmware_sim import kernels
+    from vimu.firmware_sim import kernels
 
     # the reference model starts on its numpy code when the kernels' cache is empty (compiled meanwhile)
     compiling = kernels.background()
@@ -528,8 +528,8 @@ def vimu_pil(request: pytest.FixtureRequest, vimu_node: NodeHandle, vimu_bus: ca
 def _session(bus: can.BusABC, defaults: dict[str, Any], call: dict[str, Any]) -> Any:
     """The session of a vimu_pil call: the call's options over the defaults (a call naming its source, a scenario
     or a recording, sets both)."""
-    from firmware_sim.app import source_of
-    from hil.plugin_session import PluginSession
+    from vimu.firmware_sim.app import source_of
+    from vimu.hil.plugin_session import PluginSession
 
     if any(call.get(k) is not None for k in SESSION_SOURCE):
         defaults = {k: v for k, v in defaults.items() if k not in SESSION_SOURCE}

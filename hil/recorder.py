@@ -11,8 +11,8 @@ from typing import Any, Callable, Sequence
 
 import can
 
-from firmware_sim.errors import ResponseTimeoutError
-from firmware_sim.frames import Frames
+from vimu.firmware_sim.errors import ResponseTimeoutError
+from vimu.firmware_sim.frames import Frames
 
 Samples = list[tuple[float, dict[str, Any]]]
 

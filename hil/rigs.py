@@ -4,16 +4,16 @@ on the bus, run by the firmware's own three-task scheduler (one task here) on a 
 be replaced by a real one that sends the same frames (``dbc/vimu.dbc``: RIG_State, RIG_Command, GPS_Velocity).
 
 **The rig** (:class:`StepperRig`, ``vimu rig``) runs a motion profile: the stepper scenario's seeded sweeps or a
-step list (:func:`firmware_sim.scenarios.stepper.read_steps`), several of them selectable. Every 10 ms it sends
+step list (:func:`vimu.firmware_sim.scenarios.stepper.read_steps`), several of them selectable. Every 10 ms it sends
 ``RIG_State``: the shaft angle it knows from the steps, the mean rate over the last period (the steps in it), the
 time into the profile, whether it runs and has ended. It starts stopped at the profile's start (``autostart``: at
 once) and obeys ``RIG_Command``: stop (hold), start (run or resume), rewind, select a profile. A profile runs once and
 ends (RigDone), at rest where it ended; ``loop`` repeats it.
 
 **The GPS node** (:class:`GpsNode`, ``vimu gps``) gives a fix every 100 ms: the velocity of its motion source (the
-rig's motion as RIG_State tells it, :class:`~firmware_sim.scenarios.rig.RigMotion`, or any scenario run on its own
-clock) plus the GPS model's noise (:class:`~firmware_sim.sensors.gps.Gps`, on the stream a board of the same seed
-draws its own fixes from, :func:`~firmware_sim.sensors.gps.gps_stream`), with dropouts and outages (GpsFix 0) and
+rig's motion as RIG_State tells it, :class:`~vimu.firmware_sim.scenarios.rig.RigMotion`, or any scenario run on its own
+clock) plus the GPS model's noise (:class:`~vimu.firmware_sim.sensors.gps.Gps`, on the stream a board of the same seed
+draws its own fixes from, :func:`~vimu.firmware_sim.sensors.gps.gps_stream`), with dropouts and outages (GpsFix 0) and
 degraded windows (the noise times a factor, GpsFix 2). On the rig the IMU turns about an axis through itself: its
 velocity is zero, a lever arm ``r`` (body axes, m) gives ``omega x r`` in NED.
 """
@@ -26,15 +26,15 @@ from typing import Callable, Iterator
 import can
 import numpy as np
 
-from firmware_sim.clock import Clock
-from firmware_sim.frames import Frames, accept_only
-from firmware_sim.kinematics import rotation_ned_to_body
-from firmware_sim.scenarios import Scenario
-from firmware_sim.scenarios.rig import RigMotion
-from firmware_sim.scenarios.stepper import Stepper
-from firmware_sim.scheduler import Scheduler
-from firmware_sim.sensors.gps import Gps, gps_stream
-from firmware_sim.units import DEG, RAD
+from vimu.firmware_sim.clock import Clock
+from vimu.firmware_sim.frames import Frames, accept_only
+from vimu.firmware_sim.kinematics import rotation_ned_to_body
+from vimu.firmware_sim.scenarios import Scenario
+from vimu.firmware_sim.scenarios.rig import RigMotion
+from vimu.firmware_sim.scenarios.stepper import Stepper
+from vimu.firmware_sim.scheduler import Scheduler
+from vimu.firmware_sim.sensors.gps import Gps, gps_stream
+from vimu.firmware_sim.units import DEG, RAD
 
 log = logging.getLogger(__name__)
 

@@ -5,12 +5,12 @@ from typing import Any
 
 import can
 
-from firmware_sim.clock import VirtualClock
-from firmware_sim.frames import CONFIG_ID, Frames
-from firmware_sim.node import Node
-from firmware_sim.protocol import COMMANDS, ERROR_NAMES, UNLOCK_KEY, filler_values
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.store import NvStore
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.protocol import COMMANDS, ERROR_NAMES, UNLOCK_KEY, filler_values
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.store import NvStore
 
 FRAMES = Frames()
 

@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim import filters, scenarios
-from firmware_sim.config import Config
-from firmware_sim.filters.ahrs import Ahrs, euler, qrot
-from firmware_sim.filters.base import ImuSample
-from firmware_sim.kinematics import rotation_ned_to_body, specific_force
-from firmware_sim.simulation import simulate
-from firmware_sim.units import DEG, G0, RAD
+from vimu.firmware_sim import filters, scenarios
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.ahrs import Ahrs, euler, qrot
+from vimu.firmware_sim.filters.base import ImuSample
+from vimu.firmware_sim.kinematics import rotation_ned_to_body, specific_force
+from vimu.analysis.simulation import simulate
+from vimu.firmware_sim.units import DEG, G0, RAD
 
 FIELD = (23.8, 1.5, 40.5)
 DT = 0.01
@@ -41,7 +41,7 @@ def test_a_linear_acceleration_does_not_pull_the_inclination() -> None:
     """Level, shaken back and forth at 5 m/s^2 (0.5 g) at 0.5 Hz: the accelerometer's angle swings by 27 deg and
     the thesis' CF follows a good part of it; the ahrs inclination stays within 2 deg (the shaking averages out in
     the inertial frame: a 3 s Butterworth leaves 1/40 of it at 0.5 Hz)."""
-    from firmware_sim.filters.complementary import ComplementaryFilter
+    from vimu.firmware_sim.filters.complementary import ComplementaryFilter
 
     f, cf = Ahrs(FIELD), ComplementaryFilter()
     worst = worst_cf = 0.0
@@ -78,7 +78,7 @@ def test_a_rotation_through_the_vertical_has_no_gimbal_lock() -> None:
 
 def test_quaternion_helpers_match_the_rotation_matrix() -> None:
     phi, theta, psi = 0.3, -0.7, 2.1
-    from firmware_sim.filters.ahrs import _from_euler
+    from vimu.firmware_sim.filters.ahrs import _from_euler
 
     q = _from_euler(phi, theta, psi)
     r = rotation_ned_to_body(phi, theta, psi).T  # body -> NED
@@ -110,9 +110,9 @@ def test_the_ride_leans_with_the_speed() -> None:
 
 
 def test_the_ekfs_fall_back_to_ahrs_unless_told_to_reproduce_the_thesis() -> None:
-    from firmware_sim.config import Config
-    from firmware_sim.filters.complementary import ComplementaryFilter
-    from firmware_sim.filters.supervisor import Supervised
+    from vimu.firmware_sim.config import Config
+    from vimu.firmware_sim.filters.complementary import ComplementaryFilter
+    from vimu.firmware_sim.filters.supervisor import Supervised
 
     cfg = Config()
     f = filters.make(filters.CODES["ekf-gps"], cfg)
@@ -133,7 +133,7 @@ def test_a_balanced_turn_leans_with_the_recordings_speed_column(tmp_path) -> Non
     """A steady balanced turn at 40 deg of lean, 30 m/s: the accelerometer reads 1.31 g straight down the body z
     axis (no lean in it). With the recording's ``speed`` column ahrs finds the lean; without, it is far off (only
     the slow turn of the measured vertical about the true one, averaged in the inertial frame, gives a part back)."""
-    from firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
+    from vimu.firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
 
     phi, v, n = 40 * DEG, 30.0, 3000
     psi_dot = G0 * math.tan(phi) / v

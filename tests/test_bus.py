@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim import bus as busmod
-from firmware_sim.bus import (COMMAND_LINE, CONFIGURED, EMBEDDED_UDP, UDP_DEFAULTS, UDP_GROUP_IPV4, UDP_GROUP_IPV6,
+from vimu.firmware_sim import bus as busmod
+from vimu.firmware_sim.bus import (COMMAND_LINE, CONFIGURED, EMBEDDED_UDP, UDP_DEFAULTS, UDP_GROUP_IPV4, UDP_GROUP_IPV6,
                               choose, open_bus, udp_port)
-from firmware_sim.errors import BusSelectionError
+from vimu.firmware_sim.errors import BusSelectionError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -121,18 +121,18 @@ def test_programs_print_the_bus_and_fail_cleanly_without_one(tmp_path: Path) -> 
     # VIMU_JIT=0: a fresh HOME has no compiled kernels, and compiling them (minutes on a loaded host) is not tested here
     env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(tmp_path), "VIMU_JIT": "0"}
     env.pop("CAN_INTERFACE", None)
-    for argv in (["-m", "firmware_sim", "-i", "socketcan", "-c", "vcan9", "--duration", "1"],
-                 ["-m", "tools.cli", "config", "-i", "socketcan", "-c", "vcan9", "get", "rate"]):
+    for argv in (["-m", "vimu.firmware_sim", "-i", "socketcan", "-c", "vcan9", "--duration", "1"],
+                 ["-m", "vimu", "config", "-i", "socketcan", "-c", "vcan9", "get", "rate"]):
         r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=env, timeout=60)
         assert r.returncode == 2, r
         assert "cannot open the CAN bus socketcan channel vcan9" in r.stderr
         assert "Traceback" not in r.stderr
-    r = subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "-c", "x", "--duration", "0.2",
+    r = subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", "x", "--duration", "0.2",
                         "--config-store", str(tmp_path / "ee.json"), "--quiet"],
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stderr.startswith("vimu run: bus virtual channel x (command line)") and not r.stdout
-    r = subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "--duration", "0.2",
+    r = subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "--duration", "0.2",
                         "--config-store", str(tmp_path / "ee.json"), "--quiet"],
                        capture_output=True, text=True, env={**env, "CAN_CHANNEL": "y"}, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -22,21 +22,21 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import calibration as cal
-from firmware_sim import scenarios
-from firmware_sim.scenarios.base import Scenario
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.clock import RealClock, VirtualClock
-from firmware_sim.kinematics import rotation_ned_to_body
-from firmware_sim.node import Node
-from firmware_sim.params import TC_AXES, TC_COEFS, TC_RANGES
-from firmware_sim.scenarios.static import Static
-from firmware_sim.scenarios.telemetry import write_telemetry
-from firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED, UT_PER_LSB
-from firmware_sim.sensors.bmi160 import drift_at, random_drift
-from firmware_sim.store import NvStore
-from tools import cli
-from tools.calibrate import calibration_scenario, emulated_board
+from vimu.analysis import calibration as cal
+from vimu.firmware_sim import scenarios
+from vimu.firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim.clock import RealClock, VirtualClock
+from vimu.firmware_sim.kinematics import rotation_ned_to_body
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.params import TC_AXES, TC_COEFS, TC_RANGES
+from vimu.firmware_sim.scenarios.static import Static
+from vimu.firmware_sim.scenarios.telemetry import write_telemetry
+from vimu.firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED, UT_PER_LSB
+from vimu.firmware_sim.sensors.bmi160 import drift_at, random_drift
+from vimu.firmware_sim.store import NvStore
+from vimu.tools import cli
+from vimu.tools.calibrate import calibration_scenario, emulated_board
 
 FIELD = np.array(BOLOGNA_FIELD_NED)
 HARD_IRON = np.array([-60.0, -40.0, -60.0])

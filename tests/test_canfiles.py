@@ -12,9 +12,9 @@ import can
 import can.interfaces.virtual as virtual
 import pytest
 
-from firmware_sim.frames import Frames
-from tools import cli
-from tools.record import rotated_files
+from vimu.firmware_sim.frames import Frames
+from vimu.tools import cli
+from vimu.tools.record import rotated_files
 
 FORMATS = (".trc", ".asc", ".blf", ".log", ".csv")
 # timestamp resolution of each format (seconds) when read back
@@ -253,7 +253,7 @@ def test_plot_unknown_signal_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
 @pytest.mark.parametrize("suffix", [".blf", ".asc"])
 def test_record_survives_a_channel_name_with_a_large_number(tmp_path: Path, suffix: str) -> None:
     """A virtual channel called e.g. "bench-2241308" has no channel number a log format can hold."""
-    from tools.record import _file_channel
+    from vimu.tools.record import _file_channel
 
     msg = can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False, channel="bench-2241308")
     assert _file_channel(msg).channel is None

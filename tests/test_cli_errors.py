@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim import params
-from firmware_sim.frames import Frames
-from tools import cli
+from vimu.firmware_sim import params
+from vimu.firmware_sim.frames import Frames
+from vimu.tools import cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -26,7 +26,7 @@ def _vimu(*argv: str, timeout: float = 60.0, data: Path | None = None) -> subpro
     env["PYTHONPATH"] = str(REPO)
     if data is not None:  # the user's data directory (the default stores): the test's own
         env["XDG_DATA_HOME"] = str(data)
-    return subprocess.run([sys.executable, "-m", "tools.cli", *argv], capture_output=True, text=True, env=env,
+    return subprocess.run([sys.executable, "-m", "vimu", *argv], capture_output=True, text=True, env=env,
                           cwd=REPO, timeout=timeout)
 
 
@@ -121,7 +121,7 @@ def test_the_bus_banner_goes_to_stderr_and_no_shutdown_warning(tmp_path: Path) -
 def test_bad_bit_rate_from_the_configuration_is_one_line() -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO), "CAN_INTERFACE": "virtual", "CAN_CHANNEL": "x",
            "CAN_BITRATE": "abc"}
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "monitor", "--duration", "0.5"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "vimu", "monitor", "--duration", "0.5"], capture_output=True,
                        text=True, env=env, cwd=REPO, timeout=60)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         "vimu monitor: error: bad bit rate 'abc': a number of bit/s, e.g. 500000"]
@@ -200,7 +200,7 @@ def test_an_interrupted_tool_exits_128_plus_the_signal(sig: int, code: int, tmp_
     reports the signal: 130 for Ctrl-C, 143 for SIGTERM (a service manager, `timeout`), no traceback."""
     env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
     group = f"239.74.{uuid.uuid4().int % 80 + 164}.{uuid.uuid4().int % 250 + 1}"
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "config", "-i", "udp_multicast", "-c", group,
+    proc = subprocess.Popen([sys.executable, "-m", "vimu", "config", "-i", "udp_multicast", "-c", group,
                              "--timeout", "60", "get", "rate"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=env, cwd=REPO,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))

@@ -14,17 +14,17 @@ from pathlib import Path
 
 import pytest
 
-from tools import cli
+from vimu.tools import cli
 
 REPO = Path(__file__).resolve().parents[1]
 #: the subcommands' modules: every one in tools/ but the entry point and what the subcommands share
-SUBCOMMAND_MODULES = {f"tools.{f.stem}" for f in (REPO / "tools").glob("*.py")} - {
-    "tools.__init__", "tools.cli", "tools.common", "tools.canutils"}
+SUBCOMMAND_MODULES = {f"vimu.tools.{f.stem}" for f in (REPO / "tools").glob("*.py")} - {
+    "vimu.tools.__init__", "vimu.tools.cli", "vimu.tools.common", "vimu.tools.canutils"}
 
 
 def _modules_after(*argv: str) -> tuple[int, set[str]]:
     """The exit code of ``cli.main(argv)`` in a fresh interpreter, and the modules it holds afterwards."""
-    code = ("import json, sys\nfrom tools import cli\nrc = cli.main(sys.argv[1:])\n"
+    code = ("import json, sys\nfrom vimu.tools import cli\nrc = cli.main(sys.argv[1:])\n"
             "print('\\nMODULES', json.dumps([rc, sorted(sys.modules)]))")
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["PYTHONPATH"] = str(REPO)
@@ -43,27 +43,27 @@ def test_version_and_help_import_no_subcommand(argv: list[str]) -> None:
     rc, modules = _modules_after(*argv)
     assert rc == 0
     assert not modules & SUBCOMMAND_MODULES
-    assert not modules & {"can", "cantools", "numpy", "numba", "dbc", "firmware_sim.frames", "hil"}
+    assert not modules & {"can", "cantools", "numpy", "numba", "dbc", "vimu.firmware_sim.frames", "hil"}
 
 
 def test_send_imports_send_and_no_dbc_for_a_raw_frame() -> None:
     rc, modules = _modules_after("send", *_virtual(), "123#01")
     assert rc == 0
-    assert modules & SUBCOMMAND_MODULES == {"tools.send"}
-    assert not modules & {"cantools", "numpy", "numba", "firmware_sim.params", "hil"}
+    assert modules & SUBCOMMAND_MODULES == {"vimu.tools.send"}
+    assert not modules & {"cantools", "numpy", "numba", "vimu.firmware_sim.params", "hil"}
 
 
 def test_send_by_name_loads_the_dbc_it_needs() -> None:
     rc, modules = _modules_after("send", *_virtual(), "IMU_Angles", "Roll=1")
     assert rc == 0
-    assert {"tools.send", "cantools"} <= modules and not modules & {"numpy", "numba", "tools.monitor"}
+    assert {"vimu.tools.send", "cantools"} <= modules and not modules & {"numpy", "numba", "vimu.tools.monitor"}
 
 
 def test_config_get_imports_config_without_numpy() -> None:
     rc, modules = _modules_after("config", *_virtual(), "--timeout", "0.05", "get", "rate")
     assert rc == 3  # no node on this bus: no answer (exit 3, as in every tool)
-    assert modules & SUBCOMMAND_MODULES == {"tools.config"}
-    assert not modules & {"numpy", "numba", "firmware_sim.node", "firmware_sim.filters"}
+    assert modules & SUBCOMMAND_MODULES == {"vimu.tools.config"}
+    assert not modules & {"numpy", "numba", "vimu.firmware_sim.node", "vimu.firmware_sim.filters"}
 
 
 def test_the_table_gives_each_subcommand_the_help_line_its_register_gives() -> None:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim import params
-from firmware_sim.store import NvStore
+from vimu.firmware_sim import params
+from vimu.firmware_sim.store import NvStore
 from test_crossprocess import REPO, NodeProcess, _group, _vimu
 
 
@@ -154,7 +154,7 @@ def test_bad_tempcomp_and_values(tmp_path: Path) -> None:
     r = _vimu(g, "mag-offset", "1", "2", "5000")
     assert r.returncode == 2 and "outside" in r.stderr
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "config", "set", "rate", "fast"], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "vimu", "config", "set", "rate", "fast"], capture_output=True,
                        text=True, env=env, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "cannot read 'fast'" in r.stderr
 

@@ -15,10 +15,10 @@ from typing import Iterator
 import can
 import pytest
 
-from firmware_sim.bus import choose, open_bus
-from firmware_sim.store import NvStore
-from hil.client import ConfigClient
-from firmware_sim.errors import NackError
+from vimu.firmware_sim.bus import choose, open_bus
+from vimu.firmware_sim.store import NvStore
+from vimu.hil.client import ConfigClient
+from vimu.firmware_sim.errors import NackError
 from nodeutil import FRAMES
 
 pytestmark = pytest.mark.crossprocess
@@ -50,7 +50,7 @@ READY = "vimu run: no other node seen on this bus"
 
 
 class NodeProcess:
-    """``python -m firmware_sim`` on a group of its own; its stderr (the banner, the log) in a file beside the
+    """``python -m vimu.firmware_sim`` on a group of its own; its stderr (the banner, the log) in a file beside the
     store. Ready when the banner says which bus and store it uses and the check for another node passed (``ready``:
     the line to wait for)."""
 
@@ -61,7 +61,7 @@ class NodeProcess:
         self.log_path = (log_dir or store.parent.parent) / f"{store.parent.name}-{store.stem}.log"
         self.log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
+            [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
              "--quiet", *extra], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
         assert self.proc.stdout is not None
         self.banner = wait_for_line(self.log_path, "vimu run: bus ", self.proc)
@@ -143,7 +143,7 @@ def test_config_client_round_trip_and_base_move(node: NodeProcess, client_bus: c
 
 def _vimu(group: str, *args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "tools.cli", "config", "-i", "udp_multicast", "-c", group, *args],
+    return subprocess.run([sys.executable, "-m", "vimu", "config", "-i", "udp_multicast", "-c", group, *args],
                           capture_output=True, text=True, env=env, timeout=timeout, cwd=REPO)
 
 
@@ -251,7 +251,7 @@ def test_two_boards_sensor_and_estimator_in_two_processes(group: str, tmp_path: 
     assert len(angles) > 200, sorted(frames)
     periods = [b.timestamp - a.timestamp for a, b in zip(angles, angles[1:])]
     assert statistics.median(periods) == pytest.approx(0.010, abs=0.002)
-    from firmware_sim.frames import Frames
+    from vimu.firmware_sim.frames import Frames
 
     at_200 = Frames(0x200)
     valid = [at_200.decode(m).signals["AngleValid"] for m in angles]  # type: ignore[union-attr]

@@ -10,10 +10,10 @@ from typing import Any
 import cantools
 import pytest
 
-import dbc
-from firmware_sim import params
-from firmware_sim.frames import CONFIG_ID, OUTPUT_NAMES, Frames
-from firmware_sim.protocol import COMMANDS, ERROR_CODES
+from vimu import dbc
+from vimu.firmware_sim import params
+from vimu.firmware_sim.frames import CONFIG_ID, OUTPUT_NAMES, Frames
+from vimu.firmware_sim.protocol import COMMANDS, ERROR_CODES
 
 
 def test_loads_strict_without_warnings() -> None:

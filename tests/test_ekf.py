@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.filters.ekf import (body_to_ned, dC_times, euler_rates, mag_model, transition)
-from firmware_sim.kinematics import euler_rate_matrix, rotation_ned_to_body
+from vimu.firmware_sim.filters.ekf import (body_to_ned, dC_times, euler_rates, mag_model, transition)
+from vimu.firmware_sim.kinematics import euler_rate_matrix, rotation_ned_to_body
 
 RNG = np.random.default_rng(7)
 ANGLES = [tuple(RNG.uniform([-1.2, -1.2, -3.0], [1.2, 1.2, 3.0])) for _ in range(8)]
@@ -68,10 +68,10 @@ def test_transition_jacobian_is_the_discrete_a_k(n_bg: int, n_ba: int) -> None:
 
 @pytest.mark.parametrize("bias", [(False, False), (True, False), (True, True), (False, True)])
 def test_fast_prediction_is_eq_3_7_with_the_reference_jacobian(bias: tuple[bool, bool]) -> None:
-    from firmware_sim.filters.base import ImuSample
-    from firmware_sim.filters.ekf import EkfNoise
-    from firmware_sim.filters.ekf_gps import EkfGps
-    from firmware_sim.units import DEG, G0
+    from vimu.firmware_sim.filters.base import ImuSample
+    from vimu.firmware_sim.filters.ekf import EkfNoise
+    from vimu.firmware_sim.filters.ekf_gps import EkfGps
+    from vimu.firmware_sim.units import DEG, G0
 
     ekf = EkfGps(EkfNoise(), gyro_bias=bias[0], accel_bias=bias[1])
     n = ekf.n
@@ -99,8 +99,9 @@ def test_fast_prediction_is_eq_3_7_with_the_reference_jacobian(bias: tuple[bool,
 @pytest.mark.parametrize("kind", ["ekf-gps", "ekf-gps-mag", "ekf-mag"])
 def test_batch_ekf_is_the_same_filter(kind: str) -> None:
     """N copies of the vectorised EKF fed the node's samples follow the scalar EKF exactly."""
-    from firmware_sim import scenarios, simulation
-    from firmware_sim.filters.ekf_batch import BatchEkf
+    from vimu.firmware_sim import scenarios
+    from vimu.analysis import simulation
+    from vimu.firmware_sim.filters.ekf_batch import BatchEkf
 
     node = simulation.make_node(scenarios.make("ride", seed=2), kind, seed=2)
     ekf = node.filter.ekf  # type: ignore[union-attr]
@@ -123,8 +124,8 @@ def _attitude_matrix(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.nd
 
 
 def test_ekf_angles_stay_canonical_through_the_wrap_and_past_90_deg_of_pitch() -> None:
-    from firmware_sim.filters.base import ImuSample
-    from firmware_sim.filters.ekf_mag import EkfMag
+    from vimu.firmware_sim.filters.base import ImuSample
+    from vimu.firmware_sim.filters.ekf_mag import EkfMag
 
     ekf = EkfMag(gyro_bias=False, accel_bias=False)
     # the board at 89.5 deg of pitch, rolled to 179.5 deg (upside down), its body pitch rate q = -100 deg/s
@@ -155,8 +156,8 @@ def test_ekf_angles_stay_canonical_through_the_wrap_and_past_90_deg_of_pitch() -
 
 def test_cf_blends_across_the_roll_wrap() -> None:
     """Upside down, rolling through +-180 deg: the CF's accelerometer correction takes the short way round."""
-    from firmware_sim.filters.base import ImuSample
-    from firmware_sim.filters.complementary import ComplementaryFilter
+    from vimu.firmware_sim.filters.base import ImuSample
+    from vimu.firmware_sim.filters.complementary import ComplementaryFilter
 
     cf = ComplementaryFilter(0.98)
     rate = 20.0  # deg/s

@@ -11,9 +11,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios, simulation
-from firmware_sim.kinematics import GRAVITY_NED, euler_rate_matrix, rotation_ned_to_body
-from firmware_sim.units import DEG, G0, RAD
+from vimu.firmware_sim import scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.kinematics import GRAVITY_NED, euler_rate_matrix, rotation_ned_to_body
+from vimu.firmware_sim.units import DEG, G0, RAD
 
 HOUR = 3600.0
 

@@ -11,10 +11,12 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios, simulation
-from firmware_sim.clock import VirtualClock
-from firmware_sim.node import Node
-from firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim import scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.sensors.board import SensorBoard
 from nodeutil import FRAMES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -116,7 +118,7 @@ def test_a_disturbed_magnetometer_is_skipped(ride: scenarios.Scenario) -> None:
 
 def test_simulate_cli(tmp_path: Path) -> None:
     out = tmp_path / "sim.csv"
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "simulate", "--scenario", "stepper", "--filter", "cf",
+    r = subprocess.run([sys.executable, "-m", "vimu", "simulate", "--scenario", "stepper", "--filter", "cf",
                         "--duration", "12", "--out", str(out), "--json"], capture_output=True, text=True,
                        cwd=REPO, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -126,13 +128,13 @@ def test_simulate_cli(tmp_path: Path) -> None:
     assert lines[0] == "t,roll_est,pitch_est,yaw_est,roll_true,pitch_true,yaw_true" and len(lines) == 1201
     bad = tmp_path / "bad.csv"
     bad.write_text("t,ax,ay\n0,1,2\n")
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "simulate", "--telemetry", str(bad), "--filter", "cf",
+    r = subprocess.run([sys.executable, "-m", "vimu", "simulate", "--telemetry", str(bad), "--filter", "cf",
                         "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_monte_carlo_batch_matches_the_single_runs_statistically() -> None:
-    from firmware_sim import batch
+    from vimu.analysis import batch
 
     sc = scenarios.make("ride", seed=0)
     r = batch.monte_carlo(sc, "ekf-gps-mag", 40, 30.0, seed=1)
@@ -146,7 +148,7 @@ def test_monte_carlo_batch_matches_the_single_runs_statistically() -> None:
 
 def _fallback_entries(name: str, scenario: scenarios.Scenario, seconds: float, rule: int | None = None
                       ) -> tuple[int, float, list[tuple[float, bool]], object]:
-    from firmware_sim.config import Config
+    from vimu.firmware_sim.config import Config
 
     cfg = Config()
     if rule is not None:
@@ -171,7 +173,7 @@ def test_static_ekf_mag_says_once_that_it_cannot_observe_the_inclination(caplog:
     crossed the bound). Logged once. The thesis' rule (``ekf-fallback thesis``) still does what the thesis did."""
     import logging
 
-    with caplog.at_level(logging.INFO, logger="firmware_sim.filters.supervisor"):
+    with caplog.at_level(logging.INFO, logger="vimu.firmware_sim.filters.supervisor"):
         entries, _, edges, sup = _fallback_entries("ekf-mag", scenarios.make("static"), 60.0)
     assert entries == 1 and edges == [(0.0, True)]  # in fallback from the first cycle to the last
     assert "inclination unobservable" in sup.reason  # type: ignore[attr-defined]
@@ -187,8 +189,8 @@ def test_the_fallback_says_when_it_falls_back_and_when_it_is_back_on_the_ekf(cap
     import logging
     import re
 
-    from firmware_sim.config import Config
-    from firmware_sim.faults import FaultPlan, from_arguments
+    from vimu.firmware_sim.config import Config
+    from vimu.firmware_sim.faults import FaultPlan, from_arguments
 
     cfg = Config()
     cfg.set_raw("wheel-source", 0)  # off: nothing corrects the EKF during the outage
@@ -196,7 +198,7 @@ def test_the_fallback_says_when_it_falls_back_and_when_it_is_back_on_the_ekf(cap
                                 faults=FaultPlan(from_arguments(["gps-outage@20+10"])))
     sup = node.filter
     edges = []
-    with caplog.at_level(logging.INFO, logger="firmware_sim.filters.supervisor"):
+    with caplog.at_level(logging.INFO, logger="vimu.firmware_sim.filters.supervisor"):
         node.run(cycles=500)  # the start-up (the first fixes) is done by 5 s
         caplog.clear()
         prev = sup.fallback  # type: ignore[attr-defined]
@@ -220,10 +222,10 @@ def test_the_fallback_says_when_it_falls_back_and_when_it_is_back_on_the_ekf(cap
 def test_the_fallback_does_not_flap_when_the_roll_variance_hovers_at_the_bound() -> None:
     """Hysteresis of the observability rule: a roll variance oscillating about ``ekf-roll-var-max`` enters the
     fallback once; the thesis' rule flaps at every crossing."""
-    from firmware_sim.filters import make
-    from firmware_sim.config import Config
-    from firmware_sim.filters.base import ImuSample
-    from firmware_sim.units import DEG
+    from vimu.firmware_sim.filters import make
+    from vimu.firmware_sim.config import Config
+    from vimu.firmware_sim.filters.base import ImuSample
+    from vimu.firmware_sim.units import DEG
 
     counts = {}
     for rule in (0, 1):

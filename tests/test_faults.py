@@ -11,16 +11,18 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios, simulation
-from firmware_sim.clock import VirtualClock
-from firmware_sim.errors import ConfigError
-from firmware_sim.faults import KINDS, Fault, FaultPlan, load_toml, parse_spec
-from firmware_sim.frames import Frames
-from firmware_sim.node import Node
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.store import NvStore
+from vimu.firmware_sim import scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.errors import ConfigError
+from vimu.firmware_sim.faults import KINDS, Fault, FaultPlan, load_toml, parse_spec
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.store import NvStore
 from nodeutil import drain
-from tools import cli
+from vimu.tools import cli
 
 F = Frames()
 
@@ -286,7 +288,7 @@ def test_rx_loss_drops_received_frames_and_sim_fault_over_the_bus() -> None:
     clock = VirtualClock()
     node = Node(clock, port=node_bus, noise=Bmi160Noise.none())
     try:
-        from firmware_sim.protocol import COMMANDS, filler_values
+        from vimu.firmware_sim.protocol import COMMANDS, filler_values
 
         code = COMMANDS["Identify"]
         identify = F.encode("IMU_Config", {"Command": code, "Response": 0, "Write": 0, "ErrorCode": 0,
@@ -336,7 +338,7 @@ def test_faults_leave_the_stored_configuration_alone(tmp_path: Path) -> None:
 
 
 def test_a_sim_fault_value_of_nan_or_0_is_the_kinds_default_but_a_sensor_stuck_at_0() -> None:
-    from firmware_sim.faults import from_frame
+    from vimu.firmware_sim.faults import from_frame
 
     def frame(kind: str, value: float, target: int = 0) -> dict[str, Any]:
         return {"FaultKind": KINDS[kind][0], "FaultTarget": target, "FaultAction": 0, "FaultDuration": 250,

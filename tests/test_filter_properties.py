@@ -12,9 +12,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim import filters
-from firmware_sim.config import Config
-from firmware_sim.filters.base import ImuSample
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.base import ImuSample
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
 

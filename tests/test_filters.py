@@ -6,15 +6,15 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.clock import VirtualClock
-from firmware_sim.filters.base import ImuSample
-from firmware_sim.filters.complementary import ComplementaryFilter, accel_angles
-from firmware_sim.kinematics import body_rates, euler_rate_matrix, rotation_ned_to_body, specific_force
-from firmware_sim.node import Node
-from firmware_sim.scenarios.sine import Sine
-from firmware_sim.scenarios.static import Static
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.units import DEG, G0, RAD
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.filters.base import ImuSample
+from vimu.firmware_sim.filters.complementary import ComplementaryFilter, accel_angles
+from vimu.firmware_sim.kinematics import body_rates, euler_rate_matrix, rotation_ned_to_body, specific_force
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios.sine import Sine
+from vimu.firmware_sim.scenarios.static import Static
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.units import DEG, G0, RAD
 
 
 @pytest.mark.parametrize("roll,pitch", [(30, 0), (-45, 0), (0, 20), (0, -35), (25, 15), (-60, -10)])
@@ -97,7 +97,7 @@ def test_node_cf_tracks_rotations_and_is_fooled_by_lateral_acceleration() -> Non
 
 
 def test_ned_to_body_is_r_of_eq_2_4() -> None:
-    from firmware_sim.kinematics import ned_to_body
+    from vimu.firmware_sim.kinematics import ned_to_body
 
     v = np.array([23.8, 1.5, 40.5])
     for ang in [(0.3, -0.2, 1.1), (-1.0, 0.7, -2.9), (0.0, 0.0, 0.0)]:

@@ -15,8 +15,8 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_sim import kernels
-from firmware_sim.bus import choose, open_bus
+from vimu.firmware_sim import kernels
+from vimu.firmware_sim.bus import choose, open_bus
 from test_crossprocess import _collect, _group, wait_for_line
 
 pytestmark = [pytest.mark.crossprocess,
@@ -34,7 +34,7 @@ def _env(cache: Path) -> dict[str, str]:
 
 def _complete(env: dict[str, str]) -> Path:
     """The mark of a complete cache under ``env``'s NUMBA_CACHE_DIR."""
-    out = subprocess.run([sys.executable, "-c", "from firmware_sim import kernels; print(kernels.cache_dir())"],
+    out = subprocess.run([sys.executable, "-c", "from vimu.firmware_sim import kernels; print(kernels.cache_dir())"],
                          env=env, capture_output=True, text=True, timeout=60, check=True).stdout.strip()
     return Path(out) / "complete"
 
@@ -42,7 +42,7 @@ def _complete(env: dict[str, str]) -> Path:
 def _node(group: str, tmp_path: Path, env: dict[str, str]) -> tuple[subprocess.Popen[str], Path]:
     log = tmp_path / "node.log"
     with open(log, "w") as f:
-        proc = subprocess.Popen([sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group,
+        proc = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group,
                                  "--config-store", str(tmp_path / "ee.json"), "--quiet"], cwd=REPO, env=env,
                                 stdout=subprocess.DEVNULL, stderr=f, text=True)
     return proc, log
@@ -59,7 +59,7 @@ def _first(bus: can.BusABC, frame_id: int, proc: subprocess.Popen[str], timeout:
 
 
 def _compiles_for(pid: int) -> list[int]:
-    """The background compiles of process ``pid`` (``python -m firmware_sim.kernels``, VIMU_KERNELS_FOR=pid)."""
+    """The background compiles of process ``pid`` (``python -m vimu.firmware_sim.kernels``, VIMU_KERNELS_FOR=pid)."""
     out = []
     for d in Path("/proc").iterdir():
         try:
@@ -67,7 +67,7 @@ def _compiles_for(pid: int) -> list[int]:
             env = (d / "environ").read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"firmware_sim.kernels" in argv and f"VIMU_KERNELS_FOR={pid}".encode() in env:
+        if b"vimu.firmware_sim.kernels" in argv and f"VIMU_KERNELS_FOR={pid}".encode() in env:
             out.append(int(d.name))
     return out
 
@@ -124,7 +124,7 @@ def test_a_batch_run_says_once_that_it_compiles(tmp_path: Path) -> None:
     env = _env(tmp_path / "numba")
     complete = _complete(env)
     shutil.copytree(kernels.cache_dir(), complete.parent, ignore=shutil.ignore_patterns("complete", "lock"))
-    argv = [sys.executable, "-m", "tools.cli", "simulate", "--scenario", "ride", "--filter", "ekf-gps", "--duration",
+    argv = [sys.executable, "-m", "vimu", "simulate", "--scenario", "ride", "--filter", "ekf-gps", "--duration",
             "2", "--out", str(tmp_path / "r.csv")]
     said = []
     for _ in range(2):

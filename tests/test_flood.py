@@ -1,6 +1,6 @@
 """A flooded bus, in-process (issue 12, section 2): the node on python-can's ``virtual`` bus, on the real clock in a
 thread of its own, while a flooder thread sends 8,000 frames/s of foreign IDs and 1,000 frames/s on 0x0E5 (the mix
-of hil.flood: Gets, unknown commands, wrong DLC, BadRequest, others' answers; never a wrong Unlock key), with a burst
+of vimu.hil.flood: Gets, unknown commands, wrong DLC, BadRequest, others' answers; never a wrong Unlock key), with a burst
 beyond the RX FIFO every second, and a legitimate client Gets a parameter every 100 ms. Behaviour only, never speed:
 the node's own cycle median, every legitimate Get answered, one answer per flood request, the overflow counted.
 The figures (p99, the config latency against its 50 ms goal, RSS over 60 s) are bench/bench_flood.py's.
@@ -16,12 +16,12 @@ import uuid
 
 import can
 
-from firmware_sim.clock import RealClock
-from firmware_sim.node import RX_FIFO_DEPTH, Node
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.errors import ResponseTimeoutError
-from hil.client import ConfigClient
-from hil.flood import LEGIT_PARAM, FloodCounts, collect_answers, run_flood
+from vimu.firmware_sim.clock import RealClock
+from vimu.firmware_sim.node import RX_FIFO_DEPTH, Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.errors import ResponseTimeoutError
+from vimu.hil.client import ConfigClient
+from vimu.hil.flood import LEGIT_PARAM, FloodCounts, collect_answers, run_flood
 from nodeutil import FRAMES
 
 FLOOD_S = 4.0

@@ -11,7 +11,7 @@ from typing import Iterator
 
 import pytest
 
-from tools import cli
+from vimu.tools import cli
 
 RST = re.compile(r"``|:[a-z]+:`")
 
@@ -102,8 +102,8 @@ def test_filter_defaults_to_the_builds_in_simulate_and_hil(tmp_path: Path, capsy
     """Issue 20: --filter was required by simulate and pil and ekf-mag by default in hil, while vimu run runs the
     build's (the parameter table's, the MCU build's, --set filter=...). Now every tool defaults to what the node
     would run (pil: the node's own, test_pil)."""
-    from firmware_sim import filters, params
-    from tools.hil import resolve_filters
+    from vimu.firmware_sim import filters, params
+    from vimu.tools.hil import resolve_filters
 
     default = filters.NAMES[int(params.get("filter").default)]
     out = tmp_path / "a.csv"

@@ -14,18 +14,20 @@ import numpy as np
 import pytest
 from can.interfaces.virtual import VirtualBus
 
-from firmware_sim import filters, simulation
-from firmware_sim.clock import VirtualClock
-from firmware_sim.frames import Frames
-from firmware_sim.node import Node
-from firmware_sim.scenarios.rig import HOLD_S, RigMotion
-from firmware_sim.scenarios.stepper import StepListError, Stepper, read_steps
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.sensors.gps import BusGps
-from firmware_sim.units import DEG, RAD
-from hil import analysis
-from hil.rigs import GPS_VELOCITY_ID, RIG_COMMAND_ID, RIG_STATE_ID, GpsNode, GpsWindows, StepperRig, command, received, run_together
-from tools import cli
+from vimu.firmware_sim import filters
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios.rig import HOLD_S, RigMotion
+from vimu.firmware_sim.scenarios.stepper import StepListError, Stepper, read_steps
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim.sensors.gps import BusGps
+from vimu.firmware_sim.units import DEG, RAD
+from vimu.analysis import hil_report
+from vimu.hil.rigs import GPS_VELOCITY_ID, RIG_COMMAND_ID, RIG_STATE_ID, GpsNode, GpsWindows, StepperRig, command, received, run_together
+from vimu.tools import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAMES = Frames()
@@ -155,7 +157,7 @@ def test_gps_node_draws_the_boards_fixes_and_flags_its_windows() -> None:
     assert (fix[20:30] == 0).all() and (fix[40:90] == 2).all() and (fix[:20] == 1).all()
     board = SensorBoard.default(np.random.default_rng(7)).gps
     assert board is not None
-    from firmware_sim.samples import Truth
+    from vimu.firmware_sim.samples import Truth
 
     ref = [board.read(Truth(k * 0.1, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))) for k in range(20)]
     got = [np.array([s["GpsVelN"], s["GpsVelE"], s["GpsVelD"]]) for s in sig[:20]]
@@ -290,7 +292,7 @@ def test_analysis_finds_the_latency_and_the_lost_frames(tmp_path: Path) -> None:
     the report says 30 ms, RMS and max of what is left, 2 lost; python-can's writer and reader for .trc and .asc."""
     for suffix in (".trc", ".asc"):
         path = _synthetic_recording(tmp_path / f"rec{suffix}")
-        r = analysis.analyze_file(path, settle_s=1.0)
+        r = hil_report.analyze_file(path, settle_s=1.0)
         assert r.latency_ms == pytest.approx(30.0, abs=2.0)
         assert r.lost == {"rig": 0, "imu": 2, "gps": 0}
         assert 0.25 < r.rms_deg < 0.6 and r.max_deg < 0.6 and r.filter == "ekf-mag"
@@ -344,7 +346,7 @@ def test_vimu_hil_runs_three_processes_and_reports_from_the_recording(tmp_path: 
     steps.write_text("20 25 2\n-20 25 2\n0 25 1\n")
     group = f"239.74.{np.random.default_rng().integers(100, 250)}.{np.random.default_rng().integers(1, 250)}"
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "tools.cli", "hil", "--profile", str(steps), "--filter", "ekf-mag", "--settle", "3",
+    cmd = [sys.executable, "-m", "vimu", "hil", "--profile", str(steps), "--filter", "ekf-mag", "--settle", "3",
            "--out", str(out), "--json", "-i", "udp_multicast", "-c", group]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -354,7 +356,7 @@ def test_vimu_hil_runs_three_processes_and_reports_from_the_recording(tmp_path: 
     assert rep["rms_deg"] < 1.0 and rep["max_deg"] < 2.0 and -20.0 <= rep["latency_ms"] <= 40.0
     assert rep["rig_range_deg"][0] == pytest.approx(-20.025, abs=0.02)
     assert (out / "hil.png").stat().st_size > 10_000 and (out / "hil-report.json").exists()
-    again = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--analyze", str(out / "hil-ekf-mag.trc"),
+    again = subprocess.run([sys.executable, "-m", "vimu", "hil", "--analyze", str(out / "hil-ekf-mag.trc"),
                             "--settle", "3", "--json", "--out", str(tmp_path / "again")],
                            capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert again.returncode == 0, again.stderr
@@ -372,7 +374,7 @@ def test_vimu_hil_join_records_what_is_on_the_bus(tmp_path: Path) -> None:
     rng = np.random.default_rng()
     group = f"239.74.{rng.integers(100, 250)}.{rng.integers(1, 250)}"
     bus = ["-i", "udp_multicast", "-c", group]
-    base = [sys.executable, "-m", "tools.cli"]
+    base = [sys.executable, "-m", "vimu"]
     procs = [subprocess.Popen(base + ["rig", "--profile", str(steps), *bus], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, cwd=ROOT),
              subprocess.Popen(base + ["gps", *bus], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT),
@@ -408,7 +410,7 @@ def test_vimu_hil_id_filter_records_those_ids_and_the_reports(tmp_path: Path) ->
     rng = np.random.default_rng()
     group = f"239.74.{rng.integers(100, 250)}.{rng.integers(1, 250)}"
     out = tmp_path / "out"
-    base = [sys.executable, "-m", "tools.cli", "hil", "--profile", str(steps), "--filter", "cf", "--settle", "1",
+    base = [sys.executable, "-m", "vimu", "hil", "--profile", str(steps), "--filter", "cf", "--settle", "1",
             "--out", str(out), "--no-plot", "--json", "-i", "udp_multicast", "-c", group]
     bad = subprocess.run(base + ["--id-filter", "10G"], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--id-filter" in bad.stderr

@@ -13,8 +13,8 @@ import can
 import can.interfaces.virtual as virtual
 import pytest
 
-from tools import cli, monitor
-from tools.canutils import BadInput, bus_filter, parse_id_filter
+from vimu.tools import cli, monitor
+from vimu.tools.canutils import BadInput, bus_filter, parse_id_filter
 
 #: standard IDs 0-0x7FF and extended IDs around the edges of the masks and ranges below
 EXT_IDS = (0x100, 0x10F, 0x110, 0x1FF, 0x200, 0x12345100, 0x1234510F, 0x1FFFFFFF)

@@ -83,7 +83,7 @@ def node(tmp_path_factory: pytest.TempPathFactory) -> Iterator[NodeProcess]:
 
 
 def _vimu(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "tools.cli", *argv]
+    return [sys.executable, "-m", "vimu", *argv]
 
 
 OFFLINE_TOOLS = {
@@ -98,7 +98,7 @@ OFFLINE_TOOLS = {
 
 @pytest.mark.parametrize("name", sorted(OFFLINE_TOOLS))
 def test_a_tool_without_a_node_prints_json_only(name: str, tmp_path: Path) -> None:
-    from firmware_sim import observability
+    from vimu.analysis import observability
 
     (tmp_path / "imu.csv").write_text("t,ax,ay,az,gx,gy,gz\n" + "".join(
         f"{k * 0.01:.2f},0,0,-1,{0.1 * k:.1f},0,0\n" for k in range(300)))

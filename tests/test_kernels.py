@@ -1,4 +1,4 @@
-"""The compiled kernels (firmware_sim.kernels) against the code they stand for: the filters' numpy and scalar
+"""The compiled kernels (vimu.firmware_sim.kernels) against the code they stand for: the filters' numpy and scalar
 steps, the sensor models' Python chains, on the same inputs side by side. Without numba these tests skip (the
 numpy path is then the only one, and every other test runs it)."""
 from __future__ import annotations
@@ -13,16 +13,18 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_sim import filters, kernels, scenarios, simulation
-from firmware_sim.config import Config
-from firmware_sim.filters.ahrs import Ahrs, CompiledAhrs
-from firmware_sim.filters.base import ImuSample
-from firmware_sim.filters.ekf import Ekf
-from firmware_sim.filters.ekf_batch import BatchEkf
-from firmware_sim.filters.supervisor import Supervised
-from firmware_sim.samples import Truth
-from firmware_sim.sensors.bm1422 import Bm1422
-from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
+from vimu.firmware_sim import filters, kernels, scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.ahrs import Ahrs, CompiledAhrs
+from vimu.firmware_sim.filters.base import ImuSample
+from vimu.firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.ekf_batch import BatchEkf
+from vimu.firmware_sim.filters.supervisor import Supervised
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.sensors.bm1422 import Bm1422
+from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(kernels.load() is None, reason="numba not installed or VIMU_JIT=0")
@@ -119,7 +121,7 @@ def test_the_compiled_ahrs_is_the_scalar_ahrs(ride40: Any) -> None:
     assert compiled.bias == plain.bias and compiled.q_gyr == plain.q_gyr and compiled.delta == plain.delta
     assert compiled.work() == plain.work()
     # a start attitude, a yaw set from outside, a sample at rest
-    from firmware_sim.filters.base import Attitude
+    from vimu.firmware_sim.filters.base import Attitude
 
     for f in (compiled, plain):
         f.reset(Attitude(10.0, -5.0, 40.0))
@@ -212,7 +214,7 @@ def test_simulate_compiled_and_numpy_give_the_same_ride() -> None:
     """The node end to end (sensors, filter, lag compensation) with VIMU_JIT=0 in another process and compiled
     here: the same angles on the ride to 1e-9 deg."""
     here = simulation.simulate(scenarios.make("ride", seed=1), "ekf-gps-mag", 20.0, seed=1)
-    code = ("import json, sys; from firmware_sim import kernels, scenarios, simulation; "
+    code = ("import json, sys; from vimu.firmware_sim import kernels, scenarios; from vimu.analysis import simulation; "
             "assert kernels.load() is None; "
             "r = simulation.simulate(scenarios.make('ride', seed=1), 'ekf-gps-mag', 20.0, seed=1); "
             "json.dump(r.est.tolist(), sys.stdout)")
@@ -232,7 +234,7 @@ def test_the_cache_is_keyed_by_the_sources() -> None:
     d = kernels.cache_dir()
     assert len(os.path.basename(d)) == 16 and int(os.path.basename(d), 16) >= 0
     env = dict(os.environ, NUMBA_CACHE_DIR="/tmp/vimu-numba-test", PYTHONPATH=str(ROOT))
-    out = subprocess.run([sys.executable, "-c", "from firmware_sim import kernels; print(kernels.cache_dir())"],
+    out = subprocess.run([sys.executable, "-c", "from vimu.firmware_sim import kernels; print(kernels.cache_dir())"],
                          env=env, capture_output=True, text=True, timeout=60, check=True).stdout.strip()
     assert out == os.path.join("/tmp/vimu-numba-test", os.path.basename(d))
 

@@ -1,6 +1,6 @@
 """The import graph runs one way: no package module imports, directly or around a circle, a module that imports it
 back. Every import counts, also one inside a function or under ``TYPE_CHECKING`` (a lazy import hides a circle, it
-does not remove it): shared types live on the floor below both users (``firmware_sim.samples``: the world's Truth
+does not remove it): shared types live on the floor below both users (``vimu.firmware_sim.samples``: the world's Truth
 and the chips' Readings; ``filters.base.Settings``: what a filter is built from)."""
 from __future__ import annotations
 
@@ -8,16 +8,23 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("firmware_sim", "tools", "hil", "dbc")
+#: The rooms, each a folder of the checkout and a subpackage of ``vimu``, from the floor up: a room imports only
+#: from the rooms below it (the board knows nothing of analysis, the harness or the command line).
+ROOMS = ("dbc", "firmware_sim", "analysis", "hil", "tools")
 
 
 def modules() -> dict[str, Path]:
-    out = {}
-    for pkg in PACKAGES:
-        for f in (REPO / pkg).rglob("*.py"):
-            name = ".".join(f.relative_to(REPO).with_suffix("").parts).removesuffix(".__init__")
+    out = {"vimu": REPO / "vimu" / "__init__.py", "vimu.__main__": REPO / "vimu" / "__main__.py"}
+    for room in ROOMS:
+        for f in (REPO / room).rglob("*.py"):
+            name = ".".join(("vimu", *f.relative_to(REPO).with_suffix("").parts)).removesuffix(".__init__")
             out[name] = f
     return out
+
+
+def room_of(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 and parts[1] in ROOMS else None
 
 
 def import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
@@ -82,6 +89,21 @@ def test_the_import_graph_has_no_circles() -> None:
     mods = modules()
     assert len(mods) > 50
     assert cycles(import_graph(mods)) == []
+
+
+def test_no_room_imports_a_room_above_it() -> None:
+    """dbc, firmware_sim, analysis, hil, tools: every arrow between rooms points down (``vimu`` itself, the house,
+    stands on all of them)."""
+    graph = import_graph(modules())
+    up = sorted(f"{m} -> {t}" for m, ts in graph.items() for t in ts
+                if room_of(m) and room_of(t) and ROOMS.index(room_of(t)) > ROOMS.index(room_of(m)))
+    assert up == []
+
+
+def test_the_room_check_sees_an_arrow_up() -> None:
+    graph = {"vimu.firmware_sim.node": {"vimu.tools.cli"}, "vimu.tools.cli": {"vimu.firmware_sim.node"}}
+    up = [(m, t) for m, ts in graph.items() for t in ts if ROOMS.index(room_of(t)) > ROOMS.index(room_of(m))]
+    assert up == [("vimu.firmware_sim.node", "vimu.tools.cli")]
 
 
 def test_the_cycle_finder_finds_a_circle_through_a_lazy_import(tmp_path: Path) -> None:

@@ -12,13 +12,13 @@ from typing import Any
 import can
 import pytest
 
-from firmware_sim.bus import BusChoice
-from firmware_sim.clock import VirtualClock
-from firmware_sim.errors import BusSelectionError
-from firmware_sim.link import BACKOFF_MAX_S, REOPEN_AFTER_S, Link
-from firmware_sim.node import RX_FIFO_DEPTH, Node
-from firmware_sim.protocol import COMMANDS, filler_values
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.bus import BusChoice
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.errors import BusSelectionError
+from vimu.firmware_sim.link import BACKOFF_MAX_S, REOPEN_AFTER_S, Link
+from vimu.firmware_sim.node import RX_FIFO_DEPTH, Node
+from vimu.firmware_sim.protocol import COMMANDS, filler_values
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from nodeutil import FRAMES, drain
 
 
@@ -108,7 +108,7 @@ def test_status_says_send_failed_while_sending_fails() -> None:
     sent: list[can.Message] = []
     clock = VirtualClock()
     node = Node(clock, noise=Bmi160Noise.none(), sink=sent.append)
-    from firmware_sim.faults import Fault
+    from vimu.firmware_sim.faults import Fault
 
     node.faults.add(Fault("tx-fail", 1.0, 0.5))
     node.run(duration_s=3.0)

@@ -1,4 +1,4 @@
-"""The MCU execution-time model (firmware_sim.mcu): its calibration on the thesis' figures (section 3.6), under
+"""The MCU execution-time model (vimu.firmware_sim.mcu): its calibration on the thesis' figures (section 3.6), under
 virtual time, as a CAN sniffer sees it: the frames' cycle times as medians of 1 s windows, with tolerances."""
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import mcu, params
-from firmware_sim.clock import VirtualClock
-from firmware_sim.frames import Frames
-from firmware_sim.node import Node
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim import mcu, params
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from tests.nodeutil import Harness
 
 FRAMES = Frames()
@@ -167,8 +167,8 @@ def test_unknown_mcu_is_a_clear_error() -> None:
 def test_after_an_overrun_the_firmware_reads_the_latest_sample_filtered_at_the_odr() -> None:
     """The BMI160 samples on at its output data rate while a long cycle runs: its low-pass runs on the unread
     samples, and the reading after the cycle is what a board read every 10 ms would have read at that instant."""
-    from firmware_sim import scenarios
-    from firmware_sim.sensors.bmi160 import Bmi160
+    from vimu.firmware_sim import scenarios
+    from vimu.firmware_sim.sensors.bmi160 import Bmi160
 
     sc = scenarios.make("sine", seed=0)
     every = Bmi160(np.random.default_rng(0), Bmi160Noise.none())
@@ -220,7 +220,7 @@ def test_a_host_builds_saved_configuration_does_not_run_on_the_dspic(tmp_path) -
     same store ran the host's 12-state ekf-gps with its ahrs backup at 265 ms cycles. The image records its build:
     the dsPIC boots on its own build's defaults (6 states, CF backup, the thesis' rule) at ~35 ms, and the host's
     image is never lost (a Save of the dsPIC's keeps it aside)."""
-    from firmware_sim.store import NvStore
+    from vimu.firmware_sim.store import NvStore
 
     path = tmp_path / "ee.json"
     host = Harness(store=NvStore(path))
@@ -253,8 +253,8 @@ def test_a_store_image_written_before_builds_were_recorded_is_the_host_builds(tm
     import json
     import zlib
 
-    from firmware_sim.config import Config
-    from firmware_sim.store import NvStore
+    from vimu.firmware_sim.config import Config
+    from vimu.firmware_sim.store import NvStore
 
     cfg = Config()
     cfg.set("gyro-range", 2000)

@@ -15,8 +15,8 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_sim.frames import Frames
-from tools.monitor import ReceiveList, frame_bits, load_percent, receive_loop, render
+from vimu.firmware_sim.frames import Frames
+from vimu.tools.monitor import ReceiveList, frame_bits, load_percent, receive_loop, render
 
 REPO = Path(__file__).resolve().parents[1]
 FRAMES = Frames()
@@ -166,7 +166,7 @@ def _env() -> dict[str, str]:
 
 
 def _monitor(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "tools.cli", "monitor", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vimu", "monitor", *args], capture_output=True, text=True,
                           env=_env(), timeout=timeout, cwd=REPO)
 
 
@@ -175,7 +175,7 @@ def test_cli_monitor_json_against_a_node(tmp_path: Path) -> None:
     group = f"239.74.163.{random.randint(10, 250)}"
     log = open(tmp_path / "node.log", "w")
     node = subprocess.Popen(
-        [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store",
+        [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store",
          str(tmp_path / "ee.json"), "--quiet"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=log, text=True)
     try:
         from test_crossprocess import READY, wait_for_line
@@ -215,7 +215,7 @@ def test_cli_missing_bus_is_one_line_exit_2() -> None:
 
 
 def test_cli_in_process_not_a_tty_prints_the_list_once(monkeypatch: pytest.MonkeyPatch) -> None:
-    from tools import cli, monitor
+    from vimu.tools import cli, monitor
 
     channel = f"test-monitor-{random.getrandbits(32):08x}"
     args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", channel, "--duration", "0.3"])
@@ -238,7 +238,7 @@ def test_cli_in_process_not_a_tty_prints_the_list_once(monkeypatch: pytest.Monke
 # --- following the node's base ID (issue 20, 5) --------------------------------------------------------------
 def _answer(command: str, write: bool = False, error: int = 0, response: int = 1, **signals: object) -> can.Message:
     """A node's answer on 0x0E5 (raw values; ``response=0``: a request, as ConfigClient builds it)."""
-    from firmware_sim.protocol import COMMANDS, filler_values
+    from vimu.firmware_sim.protocol import COMMANDS, filler_values
 
     code = COMMANDS[command]
     payload = {"Command": code, "Response": response, "Write": int(write), "ErrorCode": error, **filler_values(code),
@@ -255,7 +255,7 @@ class _Clock:
 
 
 def test_follower_asks_once_and_follows_every_can_id_answer() -> None:
-    from tools.monitor import BaseFollower
+    from vimu.tools.monitor import BaseFollower
 
     clock, sent = _Clock(), []
     rl = ReceiveList(Frames())
@@ -284,7 +284,7 @@ def test_follower_asks_once_and_follows_every_can_id_answer() -> None:
 
 
 def test_follower_asks_again_for_rows_it_cannot_place_less_and_less_often() -> None:
-    from tools.monitor import PROBE_GAP_MAX_S, BaseFollower
+    from vimu.tools.monitor import PROBE_GAP_MAX_S, BaseFollower
 
     clock, sent_at = _Clock(), []
     rl = ReceiveList(Frames())
@@ -309,7 +309,7 @@ def test_follower_asks_again_for_rows_it_cannot_place_less_and_less_often() -> N
 
 
 def test_follower_asks_after_an_answered_reset_or_defaults_and_passive_sends_nothing() -> None:
-    from tools.monitor import PROBE_SETTLE_S, BaseFollower
+    from vimu.tools.monitor import PROBE_SETTLE_S, BaseFollower
 
     clock, sent = _Clock(), []
     f = BaseFollower(ReceiveList(Frames()), sent.append, clock)
@@ -343,10 +343,10 @@ def node_at_0x200(tmp_path: Path):  # type: ignore[no-untyped-def]
     """A node at base 0x200 on a virtual bus, in real time in a thread."""
     import threading
 
-    from firmware_sim.clock import RealClock
-    from firmware_sim.node import Node
-    from firmware_sim.sensors.bmi160 import Bmi160Noise
-    from firmware_sim.store import NvStore
+    from vimu.firmware_sim.clock import RealClock
+    from vimu.firmware_sim.node import Node
+    from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+    from vimu.firmware_sim.store import NvStore
 
     ch = f"test-monitor-{random.getrandbits(32):08x}"
     stop = threading.Event()
@@ -367,8 +367,8 @@ def test_monitor_finds_the_node_and_follows_it_when_it_moves(node_at_0x200, caps
                                                             ) -> None:
     import threading
 
-    from hil.client import ConfigClient
-    from tools import cli, monitor
+    from vimu.hil.client import ConfigClient
+    from vimu.tools import cli, monitor
 
     ch, node = node_at_0x200
 
@@ -400,7 +400,7 @@ def test_monitor_finds_the_node_and_follows_it_when_it_moves(node_at_0x200, caps
 def test_monitor_sends_one_get_at_start_none_when_passive_or_given_the_base(flags: tuple[str, ...], requests: int,
                                                                              capsys: pytest.CaptureFixture[str]
                                                                              ) -> None:
-    from tools import cli, monitor
+    from vimu.tools import cli, monitor
 
     ch = f"test-monitor-{random.getrandbits(32):08x}"
     args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", ch, "--duration", "1.5", *flags])
@@ -426,11 +426,11 @@ def test_cli_monitor_follows_a_node_in_another_process_as_it_moves(tmp_path: Pat
     (tmp_path / "n").mkdir()
     node = NodeProcess(group, tmp_path / "n" / "ee.json", "--set", "can-id=0x200")
     try:
-        mon = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "-i", "udp_multicast", "-c", group,
+        mon = subprocess.Popen([sys.executable, "-m", "vimu", "monitor", "-i", "udp_multicast", "-c", group,
                                 "--duration", "8", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                text=True, env=_env(), cwd=REPO)
         time.sleep(2.0)
-        cfg = subprocess.run([sys.executable, "-m", "tools.cli", "config", "-i", "udp_multicast", "-c", group, "set",
+        cfg = subprocess.run([sys.executable, "-m", "vimu", "config", "-i", "udp_multicast", "-c", group, "set",
                               "can-id", "0x300"], capture_output=True, text=True, env=_env(), cwd=REPO, timeout=60)
         out, err = mon.communicate(timeout=60)
     finally:

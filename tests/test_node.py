@@ -6,10 +6,10 @@ from typing import Any
 
 import can
 
-from firmware_sim import app
-from firmware_sim.clock import VirtualClock
-from firmware_sim.node import Node
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim import app
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from nodeutil import FRAMES
 
 
@@ -63,7 +63,7 @@ def test_config_frames_over_a_virtual_bus() -> None:
 
 
 def test_bitrate_takes_effect_on_reset_through_the_hook(tmp_path: Path) -> None:
-    from firmware_sim.store import NvStore
+    from vimu.firmware_sim.store import NvStore
 
     node = Node(VirtualClock(), store=NvStore(tmp_path / "ee.json"), noise=Bmi160Noise.none())
     calls: list[int] = []

@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim import observability, scenarios
+from vimu.firmware_sim import scenarios
+
+from vimu.analysis import observability
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,7 +46,7 @@ def test_magnetometer_leaves_the_rotation_about_the_field_and_so_the_inclination
     not reach 3 for the attitude even on the ride, where forward Euler on the Euler angles used to fake it), and it
     tilts the vertical by |m_h| / |m| = 0.51 of its angle: the analysis says so, and so does the filter, which
     therefore outputs its backup from the start, once, and stays there."""
-    from firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
+    from vimu.firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
 
     s = observability.observability(scenarios.make(scenario, seed=0), "imu-mag", 20.0).summary()
     assert s["rank_max"] == 2 and s["unobservable_share"]["inclination"] == 1.0  # type: ignore[index]
@@ -70,7 +72,7 @@ def test_imu_alone_observes_nothing(ride: scenarios.Scenario) -> None:
 
 
 def test_cli_json() -> None:
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "observability", "--setup", "imu-gps", "--scenario",
+    r = subprocess.run([sys.executable, "-m", "vimu", "observability", "--setup", "imu-gps", "--scenario",
                         "static", "--duration", "5", "--json"], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["unobservable_share"] == {"yaw": 1.0}

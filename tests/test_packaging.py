@@ -17,22 +17,31 @@ def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path)
     (wheel,) = (tmp_path / "dist").glob("vimu-*.whl")
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
-        assert "dbc/vimu.dbc" in names
-        assert {"firmware_sim/node.py", "tools/cli.py", "hil/client.py"} <= names
-        assert any(n.endswith("entry_points.txt") and b"vimu = tools.cli:main" in z.read(n) for n in names)
+        assert "vimu/dbc/vimu.dbc" in names and "vimu/py.typed" in names
+        assert {"vimu/firmware_sim/node.py", "vimu/tools/cli.py", "vimu/hil/client.py", "vimu/analysis/simulation.py"} <= names
+        assert not [n for n in names if n.split("/")[0] in ("dbc", "firmware_sim", "analysis", "hil", "tools")]
+        assert any(n.endswith("entry_points.txt") and b"vimu = vimu.hil.pytest_plugin" in z.read(n) for n in names)
+        assert any(n.endswith("entry_points.txt") and b"vimu = vimu.tools.cli:main" in z.read(n) for n in names)
         site = tmp_path / "site"
         z.extractall(site)
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["PYTHONPATH"] = str(site)
-    code = ("import dbc, firmware_sim.frames as f; print(dbc.PATH); "
+    code = ("from vimu import dbc; import vimu.firmware_sim.frames as f; print(dbc.PATH); "
             "print(f.Frames().message('IMU_Config').frame_id)")
-    r = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
-                       capture_output=True, text=True, cwd=outside, env=env, timeout=60)
+    run = lambda code: subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
+                                      capture_output=True, text=True, cwd=outside, env=env, timeout=60)
+    r = run(code)
     assert r.returncode == 0, r.stderr
     path, fid = r.stdout.split()
     assert Path(path).is_relative_to(site) and int(fid) == 0x0E5
+    # one name in site-packages: a user's own top-level tools (or dbc, hil, ...) is not shadowed by vimu's
+    for generic in ("tools", "hil", "dbc", "firmware_sim", "analysis"):
+        r = run(f"import {generic}")
+        assert r.returncode != 0 and f"No module named '{generic}'" in r.stderr, generic
+    r = run("import runpy, sys; sys.argv = ['vimu', '--version']; runpy.run_module('vimu', run_name='__main__')")
+    assert r.returncode == 0 and r.stdout.startswith("vimu "), r.stderr
 
 
 def test_the_vm_image_has_every_runtime_dependency() -> None:

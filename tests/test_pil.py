@@ -10,14 +10,14 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios
-from firmware_sim.config import Config
-from firmware_sim.frames import Frames
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.sensors.pil import FALLBACK, LOCKSTEP, MODES, NORMAL, VALID
-from firmware_sim.store import NvStore
-from hil.pil import HostSensors, PhaseLock, PilError, PilSession, realtime_states
-from hil.pilresult import PilResult
+from vimu.firmware_sim import scenarios
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.sensors.pil import FALLBACK, LOCKSTEP, MODES, NORMAL, VALID
+from vimu.firmware_sim.store import NvStore
+from vimu.hil.pil import HostSensors, PhaseLock, PilError, PilSession, realtime_states
+from vimu.hil.pilresult import PilResult
 from nodeutil import Harness
 
 FRAMES = Frames()
@@ -233,7 +233,7 @@ def test_faults_in_a_lockstep_session_reach_the_node_and_the_reference_alike(vim
     """``vimu pil --fault``: each fault goes to the node as a SIM_Fault frame before the step of its start, and to the
     reference model the same way: both apply it from the same step (the node's answer stays the model's to the last
     float32 bit), and it changes the run."""
-    from firmware_sim.faults import Fault
+    from vimu.firmware_sim.faults import Fault
 
     faults = [Fault("gyro-stuck", 2.0, 1.0, "x", 40.0), Fault("gps-outage", 3.0, 2.0)]
     free = vimu_pil(scenario="ride", filter="ekf-gps").run(steps=600)
@@ -299,7 +299,7 @@ def _vimu_pil(choice: Any, *argv: str) -> "subprocess.CompletedProcess[str]":
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
-    return subprocess.run([sys.executable, "-m", "tools.cli", "pil", "-i", choice.interface, "-c", str(choice.channel),
+    return subprocess.run([sys.executable, "-m", "vimu", "pil", "-i", choice.interface, "-c", str(choice.channel),
                            *argv], capture_output=True, text=True, env=env, timeout=120)
 
 
@@ -340,7 +340,7 @@ def test_vimu_pil_interrupted_says_so_and_exits_130_or_143(vimu_node: Any, vimu_
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "pil", "-i", vimu_bus_choice.interface, "-c",
+    proc = subprocess.Popen([sys.executable, "-m", "vimu", "pil", "-i", vimu_bus_choice.interface, "-c",
                              str(vimu_bus_choice.channel), "--scenario", "sine", "--max-rate", "200"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     step_id = Frames().frame_id("PIL_Step")
@@ -476,7 +476,7 @@ def test_a_node_entering_pil_starts_its_session_counters_at_zero() -> None:
 def test_the_offline_reference_reads_its_flags_as_the_node_sends_them() -> None:
     """Node.pil_flags() (how the host reads its reference's flags) is what the node's PIL_State carries, step by
     step: valid, fallback (the EKF's first second), stale (a step without its accelerometer), saturated."""
-    from firmware_sim.sensors.pil import FLAG_BITS, state_bits
+    from vimu.firmware_sim.sensors.pil import FLAG_BITS, state_bits
 
     h = pil_node()
     host = host_for(h)

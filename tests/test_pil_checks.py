@@ -14,15 +14,15 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios
-from firmware_sim.bus import BusChoice, open_bus
-from firmware_sim.faults import KINDS, TARGETS, Fault
-from firmware_sim.frames import Frames
-from firmware_sim.node import STUCK_S, Node
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.sensors.pil import MODES
-from hil.pil import HostSensors, PilResult, PilSession
-from hil.pytest_plugin import NodeHandle
+from vimu.firmware_sim import scenarios
+from vimu.firmware_sim.bus import BusChoice, open_bus
+from vimu.firmware_sim.faults import KINDS, TARGETS, Fault
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import STUCK_S, Node
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.sensors.pil import MODES
+from vimu.hil.pil import HostSensors, PilResult, PilSession
+from vimu.hil.pytest_plugin import NodeHandle
 from nodeutil import Harness, drain
 
 F = Frames()

@@ -8,15 +8,17 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_sim import filters, scenarios, simulation
-from firmware_sim.config import Config
-from firmware_sim.filters.ahrs import Ahrs, CompiledAhrs
-from firmware_sim.filters.arith import F32, F64, arith
-from firmware_sim.filters.base import Attitude, ImuSample, Work
-from firmware_sim.filters.complementary import ComplementaryFilter
-from firmware_sim.filters.ekf import Ekf
-from firmware_sim.filters.ekf_mag import EkfMag
-from firmware_sim.filters.supervisor import Supervised
+from vimu.firmware_sim import filters, scenarios
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.ahrs import Ahrs, CompiledAhrs
+from vimu.firmware_sim.filters.arith import F32, F64, arith
+from vimu.firmware_sim.filters.base import Attitude, ImuSample, Work
+from vimu.firmware_sim.filters.complementary import ComplementaryFilter
+from vimu.firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.ekf_mag import EkfMag
+from vimu.firmware_sim.filters.supervisor import Supervised
 
 DTYPES = (np.float32, np.float64)
 
@@ -194,10 +196,10 @@ def test_float32_step_passes_no_double_into_its_functions(ride20: Any, name: str
     """Every trigonometric function, root and remainder of a float32 step gets float32 operands, and no float32
     value goes through ``math`` (a check on the scalar code paths, which the arrays' dtypes cannot see: a double
     rounded back when stored)."""
-    import firmware_sim.filters.ahrs as ahrs_module
-    import firmware_sim.filters.complementary as cf_module
-    import firmware_sim.filters.ekf as ekf_module
-    import firmware_sim.filters.supervisor as sup_module
+    import vimu.firmware_sim.filters.ahrs as ahrs_module
+    import vimu.firmware_sim.filters.complementary as cf_module
+    import vimu.firmware_sim.filters.ekf as ekf_module
+    import vimu.firmware_sim.filters.supervisor as sup_module
 
     for module in (ahrs_module, cf_module, ekf_module, sup_module):
         monkeypatch.setattr(module, "math", _MathInDouble(), raising=False)
@@ -328,7 +330,7 @@ def test_work_of_cf_ahrs_and_a_rejected_update(ride20: Any) -> None:
 def test_accel_angles_without_force_across_x_say_0_or_90_not_180(dtype: type) -> None:
     """Free fall (no specific force) and a force along x alone: the pitch is 0 and +-90 deg; rounding left the
     denominator of eq. 2.15 at -0.0 in float32 (sin(-pi) > 0 there), and atan2 said 180 deg."""
-    from firmware_sim.filters.complementary import accel_angles
+    from vimu.firmware_sim.filters.complementary import accel_angles
 
     o = arith(dtype)
     zero = o.f(0.0)
@@ -345,7 +347,7 @@ def test_forgetting_the_unobserved_velocity_leaves_ekf_mag_attitude_alone(ride20
     positive definite after about 12 h of the ride, bench/bench_precision.py --hours 24), and past (100 m/s)^2 the
     velocity is forgotten. With the bound at once (1e-6, every second) and never (inf) the attitude and gyro bias
     are the same to the last bit: nothing of them reads the velocity block; P stays symmetric positive definite."""
-    import firmware_sim.filters.ekf as ekf_module
+    import vimu.firmware_sim.filters.ekf as ekf_module
 
     samples, dts = ride20
     states = {}

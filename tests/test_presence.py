@@ -1,7 +1,7 @@
 """Two nodes with the same base ID, or both answering 0x0E5, on one bus (issue 12, section 2): the second one's
-check at start (``firmware_sim.presence``) sees the first, and ``vimu run`` exits 2 before it sends anything but its
+check at start (``vimu.firmware_sim.presence``) sees the first, and ``vimu run`` exits 2 before it sends anything but its
 Identify request, unless ``--allow-duplicate``. In-process on python-can's virtual bus (a node in a thread), then
-``python -m firmware_sim`` in processes of their own on a private udp_multicast group (hop_limit=0)."""
+``python -m vimu.firmware_sim`` in processes of their own on a private udp_multicast group (hop_limit=0)."""
 from __future__ import annotations
 
 import os
@@ -16,14 +16,14 @@ from typing import Iterator
 import can
 import pytest
 
-from firmware_sim import FIRMWARE_VERSION
-from firmware_sim.bus import choose, open_bus
-from firmware_sim.clock import Clock, RealClock
-from firmware_sim.frames import CONFIG_ID, Frames
-from firmware_sim.node import Node
-from firmware_sim.presence import LISTEN_S, at_start, identify_request, probe
-from firmware_sim.protocol import COMMANDS
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim import FIRMWARE_VERSION
+from vimu.firmware_sim.bus import choose, open_bus
+from vimu.firmware_sim.clock import Clock, RealClock
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.presence import LISTEN_S, at_start, identify_request, probe
+from vimu.firmware_sim.protocol import COMMANDS
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from nodeutil import drain
 from test_crossprocess import REPO, NodeProcess, _group
 
@@ -160,7 +160,7 @@ def test_a_request_sent_before_ours_is_held_and_our_own_is_not(channel: str) -> 
 def test_a_bus_full_of_frames_still_gets_the_probes_request(channel: str, spy: can.BusABC) -> None:
     """What the bus queued before the probe is read first, but for at most DRAIN_MAX_S: on a bus that queued more
     than a window reads (here 60,000 foreign frames) the request still goes out, and is said to."""
-    from firmware_sim.presence import MAX_FRAMES
+    from vimu.firmware_sim.presence import MAX_FRAMES
 
     with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as other:
         foreign = can.Message(arbitration_id=0x300, data=bytes(8), is_extended_id=False)
@@ -177,7 +177,7 @@ def test_a_node_that_started_first_is_heard_after_our_window_would_have_ended(
     """Two nodes started together: the first one's request came before ours, and it answers ours only after its own
     window (plus the time to its first cycle). Our window lasts until then, so the first node is found: it serves
     0x0E5. Without that, a node that probed a few ms after another missed its answer, and both served 0x0E5."""
-    monkeypatch.setattr("firmware_sim.presence.GRACE_S", 1.0, raising=False)  # room for a loaded host
+    monkeypatch.setattr("vimu.firmware_sim.presence.GRACE_S", 1.0, raising=False)  # room for a loaded host
     with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as first:
         first.send(identify_request(Frames()))  # its probe, 0.05 s before ours
         time.sleep(0.05)
@@ -242,7 +242,7 @@ def test_at_start_refuses_with_one_line_and_allows_a_duplicate_when_told(channel
 
 def test_a_board_refused_by_a_node_started_with_it_is_told_how_to_start_a_fleet(
         channel: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr("firmware_sim.presence.GRACE_S", 1.0, raising=False)
+    monkeypatch.setattr("vimu.firmware_sim.presence.GRACE_S", 1.0, raising=False)
     with can.Bus(interface="virtual", channel=channel) as bus, can.Bus(interface="virtual", channel=channel) as first:
         first.send(identify_request(Frames()))  # the node that started first: its probe
         answer = Frames().encode("IMU_Config", {"Command": IDENTIFY, "Response": 1, "Write": 0, "ErrorCode": 0,
@@ -278,7 +278,7 @@ def test_a_request_that_came_during_the_probe_is_answered_once_the_node_runs(cha
     assert node.server.requests == 1
 
 
-# --- python -m firmware_sim in processes of their own -----------------------------------------------------------
+# --- python -m vimu.firmware_sim in processes of their own -----------------------------------------------------------
 class Group:
     """A private udp_multicast group (hop_limit=0) and a bus on it, to watch what the nodes send."""
 
@@ -296,10 +296,10 @@ def group() -> Iterator[Group]:
 
 def _second(group: Group, store: Path, *extra: str, duration: str = "1"
             ) -> tuple[subprocess.CompletedProcess[str], list[can.Message]]:
-    """``python -m firmware_sim`` on the group (``--duration``), and the frames on the bus while it ran."""
+    """``python -m vimu.firmware_sim`` on the group (``--duration``), and the frames on the bus while it ran."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     bus = group.bus
-    argv = [sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group.name,
+    argv = [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group.name,
             "--config-store", str(store), "--quiet", "--duration", duration, *extra]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
     drain(bus)
@@ -412,7 +412,7 @@ def test_a_fleet_started_together_with_allow_duplicate_comes_up_with_one_0x0e5_s
     come up, and 0x0E5 stays one node's (the first to probe): a client's Identify gets one answer, not four."""
     n = 4
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    procs = [subprocess.Popen([sys.executable, "-m", "firmware_sim", "-i", "udp_multicast", "-c", group.name,
+    procs = [subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group.name,
                                "--config-store", str(tmp_path / f"{k}.json"), "--quiet", "--set",
                                f"can-id=0x{k + 1}00", "--allow-duplicate"], stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True, env=env, cwd=REPO) for k in range(n)]

@@ -30,11 +30,11 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-import dbc
-from firmware_sim import params
-from firmware_sim.frames import CONFIG_ID
-from firmware_sim.params import TC_RANGES
-from firmware_sim.store import NvStore
+from vimu import dbc
+from vimu.firmware_sim import params
+from vimu.firmware_sim.frames import CONFIG_ID
+from vimu.firmware_sim.params import TC_RANGES
+from vimu.firmware_sim.store import NvStore
 from nodeutil import Harness
 
 RANDOM = os.environ.get("VIMU_HYPOTHESIS_RANDOM") == "1"
@@ -139,7 +139,7 @@ class Expected:
 
 
 class Model:
-    """The 0x0E5 protocol as the README and the DBC describe it, written apart from firmware_sim.protocol."""
+    """The 0x0E5 protocol as the README and the DBC describe it, written apart from vimu.firmware_sim.protocol."""
 
     def __init__(self) -> None:
         self.ram = Image()
@@ -541,7 +541,7 @@ def _cli(argv: list[str]) -> tuple[int, list[str]]:
     """``vimu ARGV`` in this process: (exit code, the lines a user sees on stderr). Warnings and log records of
     WARNING and above count as lines too: outside pytest they reach stderr (warnings' filters, logging's
     last-resort handler), here pytest would catch them."""
-    from tools import cli
+    from vimu.tools import cli
 
     err, out = io.StringIO(), io.StringIO()
     records: list[logging.LogRecord] = []
@@ -607,7 +607,7 @@ def _mutations(valid: bytes) -> st.SearchStrategy[bytes]:
 def _valid_telemetry() -> bytes:
     import numpy as np
 
-    from firmware_sim.scenarios.telemetry import write_telemetry
+    from vimu.firmware_sim.scenarios.telemetry import write_telemetry
 
     n = 6
     t = np.arange(n) * 0.01
@@ -676,7 +676,7 @@ def trace_files(draw: Callable[[st.SearchStrategy[Any]], Any]) -> tuple[str, byt
 @pytest.fixture
 def no_send(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """vimu replay without its sending (what is tested is what it reads; a mutated timestamp would make it wait)."""
-    from tools import replay
+    from vimu.tools import replay
 
     sent: list[int] = []
 
@@ -727,8 +727,8 @@ def test_the_valid_traces_are_read(no_send: list[int], suffix: str, tmp_path: Pa
 
 # --- the TOML configuration ----------------------------------------------------------------------------------------
 def _valid_toml() -> bytes:
-    from firmware_sim.config import Config
-    from tools.config import write_export
+    from vimu.firmware_sim.config import Config
+    from vimu.tools.config import write_export
 
     cfg = Config()
     values = {p.name: cfg.raw[p.signal] for p in params.PARAMS}

@@ -6,10 +6,10 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_sim import params
-from firmware_sim.frames import CONFIG_ID, Frames
-from firmware_sim.protocol import COMMANDS, LOCK_TIMEOUT_S, UNLOCK_KEY
-from firmware_sim.store import NvStore
+from vimu.firmware_sim import params
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.protocol import COMMANDS, LOCK_TIMEOUT_S, UNLOCK_KEY
+from vimu.firmware_sim.store import NvStore
 from nodeutil import FRAMES, Harness, decode_config
 
 
@@ -171,7 +171,7 @@ def test_save_failure_is_nacked_and_flagged(tmp_path: Path) -> None:
 
 
 def test_zero_captures_offsets(tmp_path: Path) -> None:
-    from firmware_sim.sensors.bmi160 import Bmi160Noise
+    from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 
     h = Harness(store=NvStore(tmp_path / "ee.json"),
                 noise=Bmi160Noise(accel_white_g=0.0, gyro_white_dps=0.0, accel_offset_g=0.02, gyro_offset_dps=0.5),
@@ -190,7 +190,7 @@ def test_zero_captures_offsets(tmp_path: Path) -> None:
 
 def test_zero_offsets_read_back_and_restore(tmp_path: Path) -> None:
     """What Zero captured can be read back (ZeroOffset), written (an import restores it), and is saved."""
-    from firmware_sim.sensors.bmi160 import Bmi160Noise
+    from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 
     h = Harness(store=NvStore(tmp_path / "ee.json"),
                 noise=Bmi160Noise(accel_white_g=0.0, gyro_white_dps=0.0, accel_offset_g=0.02, gyro_offset_dps=0.5),
@@ -228,7 +228,7 @@ def test_magnetometer_frames_raw_and_compensated(h: Harness) -> None:
     """IMU_Mag (base+5) is the reading less the hard-iron offsets, IMU_MagRaw (base+6) the registers."""
     import numpy as np
 
-    from firmware_sim.sensors.board import SensorBoard
+    from vimu.firmware_sim.sensors.board import SensorBoard
 
     hh = Harness(board=SensorBoard.default(np.random.default_rng(0), hard_iron=np.array([-60.0, -40.0, -60.0]),
                                            mag_sigma=0.0))
@@ -254,7 +254,7 @@ def test_magnetometer_frames_raw_and_compensated(h: Harness) -> None:
 
 
 def test_zero_input_pin(tmp_path: Path) -> None:
-    from firmware_sim.sensors.bmi160 import Bmi160Noise
+    from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 
     h = Harness(noise=Bmi160Noise(0.0, 0.0, 0.0, 0.5), seed=1)
     h.cycles(40)

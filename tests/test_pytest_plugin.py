@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim.bus import udp_port
+from vimu.firmware_sim.bus import udp_port
 
 pytestmark = pytest.mark.crossprocess
 REPO = Path(__file__).resolve().parents[1]
@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(autouse=True)
 def this_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The pytest processes of these tests load this checkout's plugin (its entry point names ``hil.pytest_plugin``),
+    """The pytest processes of these tests load this checkout's plugin (its entry point names ``vimu.hil.pytest_plugin``),
     not another copy an editable install points to: its directory first on their PYTHONPATH."""
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
 
@@ -306,7 +306,7 @@ def test_the_report_header_names_the_bus_the_fixtures_use(pytester: pytest.Pytes
 SHARED_MODULE_TEST = '''
 import pytest
 
-from firmware_sim.frames import Frames
+from vimu.firmware_sim.frames import Frames
 
 pytestmark = pytest.mark.vimu_node(scope="module")
 SEEN = {}

@@ -28,7 +28,7 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from firmware_sim.samples import Truth
+from vimu.firmware_sim.samples import Truth
 from test_crossprocess import REPO, _group
 
 pytestmark = pytest.mark.crossprocess
@@ -127,7 +127,7 @@ def quick_tour() -> list[str]:
 
 # --- the files a user brings -------------------------------------------------------------------------------------
 def _ride_truth(seconds: float = 20.0) -> tuple[np.ndarray, list[Truth]]:
-    from firmware_sim import scenarios
+    from vimu.firmware_sim import scenarios
 
     ride = scenarios.make("ride", seed=0)
     t = np.arange(int(seconds * 100)) * 0.01
@@ -160,7 +160,7 @@ def argv_of(command: str) -> list[str]:
     here = Path(sys.executable)
     if words[0] == "vimu":
         vimu = here.with_name("vimu")
-        return ([str(vimu)] if vimu.exists() else [sys.executable, "-m", "tools.cli"]) + words[1:]
+        return ([str(vimu)] if vimu.exists() else [sys.executable, "-m", "vimu"]) + words[1:]
     if words[0] in ("python", "python3"):
         return [sys.executable] + words[1:]
     if words[0] == "pytest":

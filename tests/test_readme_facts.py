@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-import dbc
-from firmware_sim import scenarios
-from firmware_sim.frames import OUTPUT_NAMES, Frames
+from vimu import dbc
+from vimu.firmware_sim import scenarios
+from vimu.firmware_sim.frames import OUTPUT_NAMES, Frames
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim import filters
-from firmware_sim.config import Config
-from firmware_sim.scenarios.telemetry import Telemetry
-from firmware_sim.simulation import make_node, run
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.scenarios.telemetry import Telemetry
+from vimu.analysis.simulation import make_node, run
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 TRIALS = sorted(DATA.glob("*.csv.gz"))

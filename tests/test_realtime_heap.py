@@ -1,5 +1,5 @@
 """`vimu run` moves its start-up's objects out of the cyclic garbage collector before its real-time loop
-(:func:`firmware_sim.clock.freeze_heap`): a full collection of them took 45 ms on this host, over half a second in
+(:func:`vimu.firmware_sim.clock.freeze_heap`): a full collection of them took 45 ms on this host, over half a second in
 the vcan VM, inside a 10 ms cycle. A run in virtual time (a library's, a batch's) freezes nothing."""
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ pytestmark = pytest.mark.crossprocess
 REPO = Path(__file__).resolve().parents[1]
 #: `vimu run` in a process that says, when it ends, how many objects were frozen
 PROBE = ("import atexit, gc, sys; atexit.register(lambda: print('frozen', gc.get_freeze_count(), file=sys.stderr)); "
-         "from tools import cli; sys.exit(cli.main())")
+         "from vimu.tools import cli; sys.exit(cli.main())")
 
 
 def _frozen(tmp_path: Path, *args: str) -> int:

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.config import Config
-from firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
-from firmware_sim.simulation import make_node
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
+from vimu.analysis.simulation import make_node
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -44,7 +44,7 @@ def test_replayed_readings_are_clipped_at_the_configured_ranges(tmp_path: Path, 
 
 
 def _simulate(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "tools.cli", "simulate", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "vimu", "simulate", *args], capture_output=True, text=True,
                           cwd=REPO, timeout=120)
 
 
@@ -86,7 +86,7 @@ def test_config_file_gives_the_board_its_configuration_then_set_over_it(tmp_path
     assert r.returncode == 0, r.stderr
     assert abs(len(out.read_text().splitlines()) - 1 - 200) <= 1  # --set wins over the file
     # the zero offset of the file is subtracted: a board at rest turns at -5 deg/s about z
-    from firmware_sim.configfile import apply_export
+    from vimu.firmware_sim.configfile import apply_export
 
     config = Config()
     apply_export(config, cfg)
@@ -115,7 +115,7 @@ def test_a_bad_config_file_is_one_line_and_exit_2(tmp_path: Path, text: str, err
 def test_run_takes_the_config_file_in_ram_and_says_so(tmp_path: Path) -> None:
     cfg = _export(tmp_path / "board.toml", {"rate": "50Hz", "filter": "ahrs"})
     store = tmp_path / "ee.json"
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "run", "-i", "virtual", "-c", f"cfg-{tmp_path.name}",
+    r = subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "-c", f"cfg-{tmp_path.name}",
                         "--duration", "0.5", "--quiet", "--config-store", str(store), "--config", str(cfg)],
                        capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 0, r.stderr
@@ -130,8 +130,8 @@ def test_run_takes_the_config_file_in_ram_and_says_so(tmp_path: Path) -> None:
 def test_a_config_file_holds_no_ram_only_parameter_but_at_its_default(tmp_path: Path) -> None:
     """`mode` is RAM-only: a file that sets it (imported, pil-lockstep silenced the node) is refused naming it; at its
     default, as the exports before RAM-only parameters were left out wrote it, it is left out and the file loads."""
-    from firmware_sim.configfile import read_export
-    from firmware_sim.errors import ConfigError
+    from vimu.firmware_sim.configfile import read_export
+    from vimu.firmware_sim.errors import ConfigError
 
     f = tmp_path / "board.toml"
     f.write_text('format = 1\n[params]\nmode = "pil-lockstep"\nrate = "50Hz"\n')

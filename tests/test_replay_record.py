@@ -15,14 +15,14 @@ import can
 import can.interfaces.virtual as virtual
 import pytest
 
-from firmware_sim.clock import RealClock
-from firmware_sim.frames import CONFIG_ID, Frames
-from firmware_sim.node import Node
-from firmware_sim.protocol import COMMANDS, UNLOCK_KEY, filler_values
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.store import NvStore
-from tools import cli
-from tools.record import rotated_files
+from vimu.firmware_sim.clock import RealClock
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.protocol import COMMANDS, UNLOCK_KEY, filler_values
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.store import NvStore
+from vimu.tools import cli
+from vimu.tools.record import rotated_files
 
 FRAMES = Frames()
 T0 = 1_700_000_000.0

@@ -7,18 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios
-from firmware_sim.clock import VirtualClock
-from firmware_sim.kinematics import (GRAVITY_NED, body_rates, euler_rate_matrix, rotation_ned_to_body,
+from vimu.firmware_sim import scenarios
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.kinematics import (GRAVITY_NED, body_rates, euler_rate_matrix, rotation_ned_to_body,
                                      specific_force)
-from firmware_sim.node import Node
-from firmware_sim.scenarios.magcal import Magcal
-from firmware_sim.scenarios.ride import Knots, Ride
-from firmware_sim.scenarios.stepper import MICROSTEP_DEG, Stepper
-from firmware_sim.scenarios.thermal import Thermal
-from firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.units import DEG, G0, RAD
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios.magcal import Magcal
+from vimu.firmware_sim.scenarios.ride import Knots, Ride
+from vimu.firmware_sim.scenarios.stepper import MICROSTEP_DEG, Stepper
+from vimu.firmware_sim.scenarios.thermal import Thermal
+from vimu.firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.units import DEG, G0, RAD
 
 
 def wrap(a: np.ndarray | float) -> np.ndarray:

@@ -7,11 +7,11 @@ from typing import Callable
 import can
 import pytest
 
-from firmware_sim import params
-from firmware_sim.clock import RealClock, VirtualClock
-from firmware_sim.node import Node
-from firmware_sim.scheduler import Scheduler
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim import params
+from vimu.firmware_sim.clock import RealClock, VirtualClock
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scheduler import Scheduler
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from nodeutil import FRAMES
 
 MS = 1_000_000
@@ -252,7 +252,7 @@ def test_stalls_in_a_row_are_the_hosts_and_so_is_the_lateness_the_next_cycles_in
 def test_a_clock_stall_fault_over_several_cycles_moves_the_host_counters_only() -> None:
     """The node's clock-stall fault (the host not running the firmware for 7 ms in each cycle for 0.3 s) on a node
     whose tasks take 5 ms (an MCU cost model): IMU_Status.OverrunCount stays 0, SIM_HostStatus counts it all."""
-    from firmware_sim.faults import Fault, FaultPlan
+    from vimu.firmware_sim.faults import Fault, FaultPlan
 
     clock = VirtualClock()
     node = Node(clock, noise=Bmi160Noise.none(), sink=(sent := []).append,
@@ -269,7 +269,7 @@ def test_a_clock_stall_fault_over_several_cycles_moves_the_host_counters_only() 
 def test_a_firmware_that_overruns_every_cycle_keeps_its_overruns_under_host_stalls() -> None:
     """The dsPIC's EKF with GPS (about 35 ms a cycle) overruns every cycle on its own: host stalls on top of it
     change nothing in OverrunCount's count, and none of those cycles is the host's."""
-    from firmware_sim.faults import Fault, FaultPlan
+    from vimu.firmware_sim.faults import Fault, FaultPlan
 
     def run(faults: list[Fault]) -> Node:
         node = Node(VirtualClock(), noise=Bmi160Noise.none(), mcu="dspic33ep", faults=FaultPlan(faults))
@@ -300,8 +300,8 @@ def test_a_firmware_overrun_after_a_host_stall_is_still_the_firmwares() -> None:
 def test_a_reset_clears_the_host_stall_count_with_its_maximum_and_the_overruns() -> None:
     """``vimu config reset`` is a reboot: HostStallCount, HostStallMax and OverrunCount all start again from 0 (the
     count used to stay at its value while the maximum went back to 0)."""
-    from firmware_sim.frames import CONFIG_ID
-    from firmware_sim.protocol import COMMANDS, filler_values
+    from vimu.firmware_sim.frames import CONFIG_ID
+    from vimu.firmware_sim.protocol import COMMANDS, filler_values
 
     clock = StallingClock()
     costs = {"n": 0}
@@ -341,7 +341,7 @@ def test_auto_spin_stays_within_its_cpu_budget_on_a_host_whose_sleeps_overshoot(
     one core starved each other); auto learns the overshoot but spins at most 50 us (0.5 % of a 10 ms cycle)."""
     import time as _time
 
-    import firmware_sim.clock as clock_module
+    import vimu.firmware_sim.clock as clock_module
 
     real_sleep = _time.sleep
     monkeypatch.setattr(clock_module.time, "sleep", lambda s: real_sleep(s + 0.001))

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim.config import FACTORY_KEY, Config
-from firmware_sim.protocol import LOCKOUT_MAX_S, LOCKOUT_S, MAX_ATTEMPTS, UNLOCK_KEY
-from firmware_sim.store import NvStore
+from vimu.firmware_sim.config import FACTORY_KEY, Config
+from vimu.firmware_sim.protocol import LOCKOUT_MAX_S, LOCKOUT_S, MAX_ATTEMPTS, UNLOCK_KEY
+from vimu.firmware_sim.store import NvStore
 from nodeutil import Harness
-from tools import cli
+from vimu.tools import cli
 
 WRONG = 0x12345678
 

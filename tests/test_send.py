@@ -14,9 +14,9 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_sim.bus import udp_port
-from firmware_sim.frames import Frames
-from tools import cli
+from vimu.firmware_sim.bus import udp_port
+from vimu.firmware_sim.frames import Frames
+from vimu.tools import cli
 
 REPO = Path(__file__).resolve().parents[1]
 

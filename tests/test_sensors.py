@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.static import Static
-from firmware_sim.sensors.bmi160 import (ACCEL_CUTOFFS_HZ, ACCEL_LSB_PER_G, GYRO_CUTOFFS_HZ, GYRO_LSB_PER_DPS,
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.static import Static
+from vimu.firmware_sim.sensors.bmi160 import (ACCEL_CUTOFFS_HZ, ACCEL_LSB_PER_G, GYRO_CUTOFFS_HZ, GYRO_LSB_PER_DPS,
                                          Bmi160, Bmi160Noise)
-from firmware_sim.sensors.lowpass import Butterworth2
-from firmware_sim.units import DEG, G0
+from vimu.firmware_sim.sensors.lowpass import Butterworth2
+from vimu.firmware_sim.units import DEG, G0
 
 Z = np.zeros(3)
 

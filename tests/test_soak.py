@@ -11,8 +11,8 @@ from typing import Any
 import can
 import pytest
 
-from firmware_sim import protocol
-from firmware_sim.protocol import ConfigServer
+from vimu.firmware_sim import protocol
+from vimu.firmware_sim.protocol import ConfigServer
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -88,7 +88,7 @@ def test_ten_virtual_minutes_status_frames_right(ten_minutes: dict[str, Any]) ->
 
 def test_the_monitor_sees_a_gap_a_repeat_and_a_wrap() -> None:
     """The checker itself: a lost frame and a repeated one are found, 255 -> 0 and 63 -> 0 are wraps."""
-    from firmware_sim.frames import Frames
+    from vimu.firmware_sim.frames import Frames
 
     f = Frames()
     m = soak.Monitor(expect_filter=3)

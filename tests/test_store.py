@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from firmware_sim.config import Config
-from firmware_sim.store import NvStore
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.store import NvStore
 from nodeutil import FRAMES, Harness
 
 REPO = Path(__file__).resolve().parents[1]
@@ -81,8 +81,8 @@ def test_corrupt_gives_defaults_and_keeps_the_file(tmp_path: Path, kind: str, ca
 
 WRITER = textwrap.dedent("""
     import sys
-    from firmware_sim.config import Config
-    from firmware_sim.store import NvStore
+    from vimu.firmware_sim.config import Config
+    from vimu.firmware_sim.store import NvStore
     store = NvStore(sys.argv[1])
     a, b = Config(), Config()
     a.set("accel-range", 4)
@@ -135,7 +135,7 @@ def test_taking_the_store_removes_the_temporaries_of_saves_cut_short(tmp_path: P
 
 # --- one node, one EEPROM -----------------------------------------------------------------------------------------
 def test_the_default_store_is_the_nodes_own(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from firmware_sim.store import default_path
+    from vimu.firmware_sim.store import default_path
 
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
     a = default_path("udp_multicast", "239.74.163.2")
@@ -160,7 +160,7 @@ def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> Non
     """The start line names the store, the node's build and whose configuration runs: an MCU build on a store of
     its own by default; on a host image given with --config-store, its own defaults (and it says so)."""
     env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
-    run = lambda *argv: subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "-c", "bench", "--quiet",
+    run = lambda *argv: subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", "bench", "--quiet",
                                         "--duration", "0.2", "--virtual-time", *argv], env=env, cwd=REPO,
                                        capture_output=True, text=True, timeout=120)  # noqa: E731
     host = tmp_path / "vimu" / "eeprom-virtual-bench.json"
@@ -184,7 +184,7 @@ def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> Non
 
 
 def _node(env: dict[str, str], *argv: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "firmware_sim", "-i", "virtual", "--quiet", *argv], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "--quiet", *argv], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

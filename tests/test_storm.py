@@ -23,14 +23,14 @@ from typing import Any
 import can
 import pytest
 
-from firmware_sim.bus import choose, open_bus
-from firmware_sim.clock import RealClock
-from firmware_sim.errors import ProtocolError, StoreLockedError
-from firmware_sim.node import Node
-from firmware_sim.params import get as param
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.store import NvStore
-from hil.client import ConfigClient
+from vimu.firmware_sim.bus import choose, open_bus
+from vimu.firmware_sim.clock import RealClock
+from vimu.firmware_sim.errors import ProtocolError, StoreLockedError
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.params import get as param
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.store import NvStore
+from vimu.hil.client import ConfigClient
 
 KILLS = int(os.environ.get("VIMU_STORM_KILLS", "200"))
 #: the longest a node lives before its kill (s), and the bound of the whole storm (s)

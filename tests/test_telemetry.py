@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.clock import VirtualClock
-from firmware_sim.errors import TelemetryError, VimuError
-from firmware_sim.node import Node
-from firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
-from firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.errors import TelemetryError, VimuError
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 
 N = 60
 FIX_ROWS = [0, 10, 20, 25, 26, 40, 59]
@@ -240,7 +240,7 @@ def _run_node(tmp_path: Path, *argv: str, timeout: float = 60.0) -> "subprocess.
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "firmware_sim", "-i", "virtual", "-c", f"tel-{tmp_path.name}",
+    return subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", f"tel-{tmp_path.name}",
                            "--config-store", str(tmp_path / "ee.json"), "--quiet", *argv], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
@@ -279,7 +279,7 @@ def test_a_looped_recording_starts_again_and_delivers_its_fixes_again(
 
 def test_simulate_stops_at_the_end_of_the_file(rec_path: tuple[Path, dict[str, np.ndarray]], tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
-    from tools import cli
+    from vimu.tools import cli
 
     path, _ = rec_path
     out = tmp_path / "est.csv"
@@ -296,7 +296,7 @@ def test_simulate_warns_once_when_a_recording_goes_beyond_the_configured_ranges(
     """Issue 20: ``vimu simulate --telemetry`` clipped a recording beyond the configured ranges without a word (BROAD
     at the default ranges: roll RMS 0.82 deg against 0.37). One warning per sensor, with the --set that replays it,
     as ``vimu telemetry import`` says it; none once the ranges hold it."""
-    from tools import cli
+    from vimu.tools import cli
 
     n = 300
     t = np.arange(n) * 0.01

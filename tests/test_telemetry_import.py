@@ -14,13 +14,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from firmware_sim.errors import TelemetryError
-from firmware_sim.filters.complementary import accel_angles
-from firmware_sim.kinematics import rotation_ned_to_body
-from firmware_sim.scenarios.telemetry import Telemetry
-from firmware_sim.units import DEG, G0
-from tools import cli
-from tools import telemetry as imp
+from vimu.firmware_sim.errors import TelemetryError
+from vimu.firmware_sim.filters.complementary import accel_angles
+from vimu.firmware_sim.kinematics import rotation_ned_to_body
+from vimu.firmware_sim.scenarios.telemetry import Telemetry
+from vimu.firmware_sim.units import DEG, G0
+from vimu.tools import cli
+from vimu.tools import telemetry as imp
 
 ROLL, PITCH, YAW = 10.0, -5.0, 30.0  # deg, ZYX: right side down 10 deg, nose down 5 deg
 RATES_FRD = np.array([5.0, -3.0, 20.0])  # deg/s: every axis distinct and signed

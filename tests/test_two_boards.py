@@ -10,12 +10,12 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim.clock import VirtualClock
-from firmware_sim.frames import Frames
-from firmware_sim.node import Node
-from firmware_sim.scenarios.sine import Sine
-from firmware_sim.units import RAD
-from tools import cli
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios.sine import Sine
+from vimu.firmware_sim.units import RAD
+from vimu.tools import cli
 
 FRAMES = Frames(0x200)
 
@@ -126,7 +126,7 @@ def test_the_estimator_decodes_only_the_newest_frame_of_each_id() -> None:
     """Frames that a newer one of the same ID replaced before the cycle read them are never decoded (an estimator
     behind by a few cycles does not fall further behind); the newest wins; a frame too short for the DBC is
     rejected at once; a magnetometer frame that says MagValid 0 gives no reading."""
-    from firmware_sim.sensors.remote import RemoteImu
+    from vimu.firmware_sim.sensors.remote import RemoteImu
 
     sensor = Frames()
     remote = RemoteImu()

@@ -1,4 +1,4 @@
-"""udp_multicast's receive filter in the kernel (``firmware_sim.udp_filter``): the datagrams of other IDs dropped
+"""udp_multicast's receive filter in the kernel (``vimu.firmware_sim.udp_filter``): the datagrams of other IDs dropped
 before python-can unpacks them (a node's own frames among them), everything else kept; the node's link and
 ``accept_only`` put it on the bus, the same way SocketCAN filters in its kernel."""
 from __future__ import annotations
@@ -8,10 +8,10 @@ from typing import Iterator
 import can
 import pytest
 
-from firmware_sim.bus import BusChoice, choose, open_bus
-from firmware_sim.frames import accept_only
-from firmware_sim.link import Link
-from firmware_sim.udp_filter import receive_only, standard_ids
+from vimu.firmware_sim.bus import BusChoice, choose, open_bus
+from vimu.firmware_sim.frames import accept_only
+from vimu.firmware_sim.link import Link
+from vimu.firmware_sim.udp_filter import receive_only, standard_ids
 from test_crossprocess import _group
 
 pytestmark = pytest.mark.crossprocess

@@ -2,11 +2,11 @@
 
 Run inside ``../shared/vcan-vm`` (``.ci/vcan-tests``): the default pytest run deselects the ``vcan`` marker, and
 every test here skips when ``vcan0`` or can-utils are missing (fails instead with ``VIMU_VCAN_REQUIRED=1``, as in
-the VM). The node runs as a subprocess, exactly as a user starts it (``python -m firmware_sim`` with no bus flags:
+the VM). The node runs as a subprocess, exactly as a user starts it (``python -m vimu.firmware_sim`` with no bus flags:
 it must pick SocketCAN ``vcan0`` by itself). All timing comes from candump's own kernel timestamps
 (``candump -L``), never from this process.
 
-Every payload sent with cansend is encoded through the DBC (``Frames`` and ``firmware_sim.protocol``), and every
+Every payload sent with cansend is encoded through the DBC (``Frames`` and ``vimu.firmware_sim.protocol``), and every
 frame candump records is decoded through it.
 """
 from __future__ import annotations
@@ -30,8 +30,8 @@ from cantools.database.errors import DecodeError
 
 import vcan_speed
 
-from firmware_sim.frames import CONFIG_ID, Frames
-from firmware_sim.protocol import COMMANDS, ERROR_CODES, ERROR_NAMES, UNLOCK_KEY, filler_values
+from vimu.firmware_sim.frames import CONFIG_ID, Frames
+from vimu.firmware_sim.protocol import COMMANDS, ERROR_CODES, ERROR_NAMES, UNLOCK_KEY, filler_values
 
 REPO = Path(__file__).resolve().parents[1]
 IFACE = "vcan0"
@@ -188,7 +188,7 @@ def median_period_s(frames: list[Frame]) -> float:
 
 # --- the node ---------------------------------------------------------------------------------------------------
 class NodeProcess:
-    """``python -m firmware_sim`` on the default bus, with its own configuration store."""
+    """``python -m vimu.firmware_sim`` on the default bus, with its own configuration store."""
 
     def __init__(self, tmp: Path, args: tuple[str, ...] = ()) -> None:
         if "--filter" not in args and not any(a.startswith("filter=") for a in args):
@@ -200,7 +200,7 @@ class NodeProcess:
         env["PYTHONDONTWRITEBYTECODE"] = "1"
         with self.stdout_path.open("wb") as out, self.stderr_path.open("wb") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "firmware_sim", "--config-store", str(tmp / "ee.json"), "--quiet", *args],
+                [sys.executable, "-m", "vimu.firmware_sim", "--config-store", str(tmp / "ee.json"), "--quiet", *args],
                 cwd=REPO, env=env, stdout=out, stderr=err)
 
     def output(self) -> str:
@@ -274,7 +274,7 @@ def processes_of_the_suite() -> dict[int, str]:
         except OSError:
             continue
         cmd = " ".join(a.decode(errors="replace") for a in argv if a)
-        if any(key in cmd for key in ("firmware_sim", "tools.cli", "candump", "cangen")):
+        if any(key in cmd for key in ("firmware_sim", "vimu.tools.cli", "candump", "cangen")):
             found[int(entry.name)] = cmd
     return found
 
@@ -496,13 +496,13 @@ def test_malformed_requests_get_nacks_and_the_node_keeps_sending(start: StartFn)
 
 @pytest.mark.vcan
 def test_a_lockstep_pil_session_on_vcan0_between_two_processes(start: StartFn) -> None:
-    """``hil.pil.PilSession`` in this process against the node in another, on SocketCAN vcan0: every step answered,
+    """``vimu.hil.pil.PilSession`` in this process against the node in another, on SocketCAN vcan0: every step answered,
     the node's states the model's rounded to float32 (as on the virtual bus and udp_multicast), and candump sees the
     PIL frames on the wire, each decoding through the DBC."""
     import numpy as np
 
-    from firmware_sim import scenarios
-    from hil.pil import PilSession
+    from vimu.firmware_sim import scenarios
+    from vimu.hil.pil import PilSession
 
     steps = 400
     dump, node = start(["100:7FF", "7F0:7F0"])  # candump: 0x100 (the start) and 0x7F0-0x7FF, the PIL block
@@ -557,7 +557,7 @@ def test_the_node_takes_the_ecus_wheel_speed_from_vcan0(start: StartFn) -> None:
     assert all(v == 0 for t, v in flags if t > t_end + 1.3), "still aided 1.3 s after the last wheel-speed frame"
 
 
-#: the dsPIC's ekf-gps filter task, the cost model's (firmware_sim.mcu; tests/test_mcu.py holds its cycles to a mean
+#: the dsPIC's ekf-gps filter task, the cost model's (vimu.firmware_sim.mcu; tests/test_mcu.py holds its cycles to a mean
 #: of 35 +- 3 ms in virtual time): the prediction alone, and with the GPS velocity update (10 Hz)
 DSPIC_FILTER_MS = (24.8, 51.8)
 #: its read and transmit tasks together (the SPI and I2C transfers, the conversions, the CAN buffers)

@@ -23,7 +23,7 @@ def vimu(*args: str) -> subprocess.CompletedProcess[str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}  # the embedded default: vcan0
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
     env["PYTHONDONTWRITEBYTECODE"] = "1"
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=env,
+    return subprocess.run([sys.executable, "-m", "vimu", *args], capture_output=True, text=True, env=env,
                           cwd=REPO, timeout=CLI_TIMEOUT_S)
 
 
@@ -130,7 +130,7 @@ def test_vimu_hil_three_processes_on_vcan0(vcan0: str, tmp_path) -> None:  # typ
     dump = Candump(tmp_path / "candump.log", ["6A0:7FF", "6B0:7FF", "102:7FF"])
     out = tmp_path / "out"
     try:
-        proc = subprocess.run([sys.executable, "-m", "tools.cli", "hil", "--filter", "cf", "--duration", "60",
+        proc = subprocess.run([sys.executable, "-m", "vimu", "hil", "--filter", "cf", "--duration", "60",
                                "--settle", "5", "--json", "--out", str(out), "--no-plot", "--id-filter", "102"], capture_output=True,
                               text=True, cwd=REPO, timeout=400,
                               env={**{k: v for k, v in os.environ.items() if not k.startswith("CAN_")},

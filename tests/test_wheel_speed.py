@@ -9,17 +9,17 @@ import can
 import numpy as np
 import pytest
 
-from firmware_sim import scenarios
-from firmware_sim.config import Config
-from firmware_sim.filters.ahrs import Ahrs
-from firmware_sim.filters.base import ImuSample
-from firmware_sim.frames import Frames
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.sensors.wheel import WheelSpeed
-from firmware_sim.simulation import make_node, run
-from firmware_sim.units import DEG, G0, RAD
+from vimu.firmware_sim import scenarios
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.filters.ahrs import Ahrs
+from vimu.firmware_sim.filters.base import ImuSample
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.telemetry import Telemetry, write_telemetry
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim.sensors.wheel import WheelSpeed
+from vimu.analysis.simulation import make_node, run
+from vimu.firmware_sim.units import DEG, G0, RAD
 from nodeutil import Harness
 
 DT = 0.01
@@ -149,7 +149,7 @@ def test_bad_wheel_frames_are_counted_and_no_reading_is_none(tmp_path: Path) -> 
     ("WheelSpeedId", 0x300, "Ack"), ("WheelSpeedSource", 3, "OutOfRange"), ("WheelCrownRatio", 600, "OutOfRange"),
 ])
 def test_wheel_parameters_are_checked_over_0x0e5(name: str, value: int, error: str) -> None:
-    from firmware_sim.protocol import ERROR_NAMES
+    from vimu.firmware_sim.protocol import ERROR_NAMES
 
     h = Harness()
     h.unlock()
@@ -189,7 +189,7 @@ def test_a_steady_corner_is_not_a_rest() -> None:
 
 
 def test_pil_host_sends_the_ecus_wheel_speed_frame_for_the_ride() -> None:
-    from hil.pil import HostSensors
+    from vimu.hil.pil import HostSensors
 
     cfg = Config()
     cfg.set_raw("wheel-id", 0x321)
@@ -205,7 +205,7 @@ def test_pil_host_sends_the_ecus_wheel_speed_frame_for_the_ride() -> None:
 def test_a_stored_configuration_with_both_ids_moved_loads(tmp_path: Path) -> None:
     """can-id 0x0EC covers 0x0F0, the default wheel-speed ID: with wheel-id moved first it is a valid pair, and the
     store must load it whatever order its keys come in (not call it corrupt and boot on defaults)."""
-    from firmware_sim.store import NvStore
+    from vimu.firmware_sim.store import NvStore
 
     h = Harness(store=NvStore(tmp_path / "ee.json"))
     h.unlock()
@@ -222,7 +222,7 @@ def test_a_stored_configuration_with_both_ids_moved_loads(tmp_path: Path) -> Non
 def test_the_angle_frame_says_when_the_speed_is_taken_into_account(tmp_path: Path) -> None:
     """AngleSpeedAided (IMU_Angles bit 53): 1 while ahrs has a wheel speed, 0 when the frames stop (after the
     hold) and with the CF; an EKF with GPS fixes says 1."""
-    from firmware_sim.simulation import make_node as mk
+    from vimu.analysis.simulation import make_node as mk
 
     h = Harness(scenario=steady_turn(tmp_path)[0])
     h.unlock()

@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 #: the configurations measured: the one the bus tests run (the complementary filter), the HIL bench's (ekf-mag)
 #: and the node's default (the EKF with GPS and magnetometer)
@@ -31,9 +30,9 @@ def cycle_ms(filter_name: str, paced: bool, cycles: int = CYCLES) -> dict[str, f
     the cycles 10 ms apart."""
     import can
 
-    from firmware_sim import filters
-    from firmware_sim.clock import VirtualClock
-    from firmware_sim.node import Node
+    from vimu.firmware_sim import filters
+    from vimu.firmware_sim.clock import VirtualClock
+    from vimu.firmware_sim.node import Node
 
     with can.Bus(interface="virtual", channel="vimu-speed") as port:
         node = Node(VirtualClock(), port=port)

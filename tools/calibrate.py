@@ -34,18 +34,18 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from firmware_sim import argtypes, params, scenarios
-from firmware_sim import calibration as cal
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError
-from firmware_sim.frames import DBC_BASE_ID, Frames
-from firmware_sim.params import TC_RANGES
-from firmware_sim.scenarios.base import Scenario
-from firmware_sim.sensors.bmi160 import drift_at
-from firmware_sim.sensors.board import SensorBoard
-from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from hil.recorder import collect
-from tools.common import NO_NODE, open_bus_or_report
+from vimu.firmware_sim import argtypes, params, scenarios
+from vimu.analysis import calibration as cal
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.firmware_sim.params import TC_RANGES
+from vimu.firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.sensors.bmi160 import drift_at
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.hil.client import DEFAULT_TIMEOUT_S, ConfigClient
+from vimu.hil.recorder import collect
+from vimu.tools.common import NO_NODE, open_bus_or_report
 
 PROG = "vimu calibrate"
 SCENARIO = {"temp": "thermal", "mag": "magcal"}

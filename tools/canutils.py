@@ -20,7 +20,7 @@ import can.io.logger
 import can.io.player
 from can.typechecking import CanFilter
 
-from firmware_sim.errors import VimuError
+from vimu.firmware_sim.errors import VimuError
 
 MAX_STD_ID = 0x7FF
 MAX_EXT_ID = 0x1FFFFFFF

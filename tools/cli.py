@@ -1,6 +1,6 @@
 """``vimu``: the entry point and the subcommand table.
 
-Only the subcommand that runs is imported (``vimu send ...`` loads tools.send and what it needs, ``vimu --help``
+Only the subcommand that runs is imported (``vimu send ...`` loads vimu.tools.send and what it needs, ``vimu --help``
 and ``vimu --version`` no subcommand): the others are listed by their help line from :data:`SUBCOMMANDS`.
 """
 from __future__ import annotations
@@ -12,28 +12,28 @@ import sys
 import traceback
 from typing import Any, Collection, Sequence
 
-from firmware_sim import __version__, argtypes
+from vimu.firmware_sim import __version__, argtypes
 
 #: name -> (module, the help line ``vimu --help`` lists), in the order it lists them. The module's register()
 #: adds the full parser; tests/test_cli_lazy.py checks that both give the same help line.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("tools.run", "run the virtual IMU node"),
-    "config": ("tools.config", "read and write the node's configuration on 0x0E5"),
-    "simulate": ("tools.simulate", "run the firmware's sensor and filter code in virtual time (SIL)"),
-    "pil": ("tools.pil", "processor in the loop: stream a source to the node, compare with the model"),
-    "hil": ("tools.hil", "hardware in the loop: rig, GPS and IMU nodes on the bus, recorded and reported"),
-    "rig": ("tools.rig", "the HIL stepper rig on the bus (RIG_State at 100 Hz, RIG_Command)"),
-    "gps": ("tools.gps", "the HIL GPS node on the bus (GPS_Velocity at 10 Hz from the rig's motion)"),
-    "calibrate": ("tools.calibrate", "fit the temperature compensation or the magnetometer offsets, and upload"),
-    "observability": ("tools.observability", "observability of a sensor setup along a scenario"),
-    "mcu": ("tools.mcu", "the emulated processors and their predicted cycle times"),
-    "monitor": ("tools.monitor", "live receive list: one row per ID, cycle times, decoded signals, bus load"),
-    "send": ("tools.send", "send a frame (cansend syntax) or a DBC message by name, once or cyclically"),
-    "record": ("tools.record", "record the bus to a .trc/.asc/.blf/.log/.csv file (python-can writers)"),
-    "replay": ("tools.replay", "replay a log file on the bus with its original timing"),
-    "decode": ("tools.decode", "decode a log file through the DBC (text, or signals over time as CSV)"),
-    "plot": ("tools.plot", "plot signals of a log file over time (matplotlib)"),
-    "telemetry": ("tools.telemetry", "telemetry files: import any IMU log as vimu telemetry"),
+    "run": ("vimu.tools.run", "run the virtual IMU node"),
+    "config": ("vimu.tools.config", "read and write the node's configuration on 0x0E5"),
+    "simulate": ("vimu.tools.simulate", "run the firmware's sensor and filter code in virtual time (SIL)"),
+    "pil": ("vimu.tools.pil", "processor in the loop: stream a source to the node, compare with the model"),
+    "hil": ("vimu.tools.hil", "hardware in the loop: rig, GPS and IMU nodes on the bus, recorded and reported"),
+    "rig": ("vimu.tools.rig", "the HIL stepper rig on the bus (RIG_State at 100 Hz, RIG_Command)"),
+    "gps": ("vimu.tools.gps", "the HIL GPS node on the bus (GPS_Velocity at 10 Hz from the rig's motion)"),
+    "calibrate": ("vimu.tools.calibrate", "fit the temperature compensation or the magnetometer offsets, and upload"),
+    "observability": ("vimu.tools.observability", "observability of a sensor setup along a scenario"),
+    "mcu": ("vimu.tools.mcu", "the emulated processors and their predicted cycle times"),
+    "monitor": ("vimu.tools.monitor", "live receive list: one row per ID, cycle times, decoded signals, bus load"),
+    "send": ("vimu.tools.send", "send a frame (cansend syntax) or a DBC message by name, once or cyclically"),
+    "record": ("vimu.tools.record", "record the bus to a .trc/.asc/.blf/.log/.csv file (python-can writers)"),
+    "replay": ("vimu.tools.replay", "replay a log file on the bus with its original timing"),
+    "decode": ("vimu.tools.decode", "decode a log file through the DBC (text, or signals over time as CSV)"),
+    "plot": ("vimu.tools.plot", "plot signals of a log file over time (matplotlib)"),
+    "telemetry": ("vimu.tools.telemetry", "telemetry files: import any IMU log as vimu telemetry"),
 }
 
 

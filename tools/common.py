@@ -10,8 +10,8 @@ from typing import Any, Iterator, Sequence
 
 import can
 
-from firmware_sim.bus import BusChoice, open_from_args
-from firmware_sim.errors import VimuError
+from vimu.firmware_sim.bus import BusChoice, open_from_args
+from vimu.firmware_sim.errors import VimuError
 
 
 #: the exit code of every tool when no node answers on 0x0E5 (1 is the tool's own failure: a NACK, a deviation

@@ -30,16 +30,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from firmware_sim import argtypes, params
-from firmware_sim.config import Config, valid_key
-from firmware_sim.protocol import UNLOCK_KEY
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
-from firmware_sim.errors import ConfigError, NackError, ProtocolError, ResponseTimeoutError
-from firmware_sim.store import write_atomically
-from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
-from hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from tools.common import NO_NODE, open_bus_or_report
+from vimu.firmware_sim import argtypes, params
+from vimu.firmware_sim.config import Config, valid_key
+from vimu.firmware_sim.protocol import UNLOCK_KEY
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
+from vimu.firmware_sim.errors import ConfigError, NackError, ProtocolError, ResponseTimeoutError
+from vimu.firmware_sim.store import write_atomically
+from vimu.firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
+from vimu.hil.client import DEFAULT_TIMEOUT_S, ConfigClient
+from vimu.tools.common import NO_NODE, open_bus_or_report
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
@@ -164,7 +164,7 @@ def write_export(path: Path, values: dict[str, int], tc: dict[tuple[str, int, st
 
 def _build_name(revision: int) -> dict[str, str]:
     """``{"build": name}`` of the firmware build answering ``revision`` (nothing for an unknown one)."""
-    from firmware_sim import mcu
+    from vimu.firmware_sim import mcu
 
     build = mcu.by_hw_revision(revision)
     return {} if build is None else {"build": build.name}
@@ -349,7 +349,7 @@ def _run(client: ConfigClient, args: argparse.Namespace, prepared: Any) -> tuple
 def build_defaults(client: ConfigClient) -> tuple[str | None, Config]:
     """The node's firmware build (from Identify's HwRevision) and that build's defaults (a dsPIC build's differ
     from the parameter table's); a build this emulator does not know: None and the table's."""
-    from firmware_sim import mcu
+    from vimu.firmware_sim import mcu
 
     build = mcu.by_hw_revision(client.identify()["HwRevision"])
     return (None, Config()) if build is None else (build.name, build.config())

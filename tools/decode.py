@@ -24,10 +24,10 @@ from typing import Any, Iterator
 
 import can
 
-from firmware_sim import argtypes
-from firmware_sim.frames import DBC_BASE_ID, Frames
-from tools.canutils import BadInput, format_frame, load_log
-from tools.common import add_out_argument
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.tools.canutils import BadInput, format_frame, load_log
+from vimu.tools.common import add_out_argument
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -103,7 +103,7 @@ def write_csv(out: Path, messages: list[can.Message], frames: Frames) -> tuple[i
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     log = load_log(args.file)
     messages = log.messages
     if args.out and not Path(args.out).resolve().parent.is_dir():

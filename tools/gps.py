@@ -18,11 +18,11 @@ import signal
 import sys
 from typing import Callable
 
-from firmware_sim import argtypes, scenarios
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.clock import RealClock, freeze_heap
-from hil.rigs import GpsNode, GpsWindows
-from tools.common import open_bus_or_report
+from vimu.firmware_sim import argtypes, scenarios
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.clock import RealClock, freeze_heap
+from vimu.hil.rigs import GpsNode, GpsWindows
+from vimu.tools.common import open_bus_or_report
 
 PROG = "gps"
 

@@ -13,7 +13,7 @@ seconds of motion) and the processes stop. ``--join`` starts nothing: the rig, G
 on the bus already; it records, starts the rig and reports. Several filters are run one after the other and
 layered in one plot, ``DIR/hil.png`` (thesis Figures 4.9, 4.13, 4.16).
 
-The report (``hil.analysis``): roll error RMS / max / p99 after convergence, the IMU's latency against the rig,
+The report (``vimu.analysis.hil_report``): roll error RMS / max / p99 after convergence, the IMU's latency against the rig,
 frames lost (rig, IMU angles, GPS), the share of the run on the EKF's backup. ``--analyze`` gives it from any
 recording python-can reads (a real rig's too), written beside the (first) recording and named after it
 (``DIR/hil-NAME.png``, ``DIR/hil-NAME-report.json``) so that a run's own ``hil.png`` stays, or into ``--out DIR``
@@ -35,17 +35,17 @@ from typing import Any, Callable
 
 import can
 
-from firmware_sim import argtypes, filters, mcu
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.errors import ConfigError, VimuError
-from firmware_sim.frames import DBC_BASE_ID, Frames
-from firmware_sim.scenarios.stepper import StepListError
-from hil import analysis
-from hil.rigs import GPS_VELOCITY_ID, RIG_STATE_ID, command
-from tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, load_log, parse_id_filter
-from tools.common import add_out_argument, open_bus_or_report
-from tools.gps import add_gps_arguments
-from tools.rig import add_profile_arguments, profiles_from_args
+from vimu.firmware_sim import argtypes, filters, mcu
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.errors import ConfigError, VimuError
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.firmware_sim.scenarios.stepper import StepListError
+from vimu.analysis import hil_report
+from vimu.hil.rigs import GPS_VELOCITY_ID, RIG_STATE_ID, command
+from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, load_log, parse_id_filter
+from vimu.tools.common import add_out_argument, open_bus_or_report
+from vimu.tools.gps import add_gps_arguments
+from vimu.tools.rig import add_profile_arguments, profiles_from_args
 
 PROG = "hil"
 #: where a run writes its recordings, logs, report and plot without --out
@@ -69,9 +69,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mcu", choices=mcu.NAMES, default="host", help="the IMU node's processor (default host)")
     p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
                    help="seconds of motion per run (default: until the rig's profile is done)")
-    p.add_argument("--settle", type=argtypes.positive_seconds, default=analysis.SETTLE_S, metavar="S",
+    p.add_argument("--settle", type=argtypes.positive_seconds, default=hil_report.SETTLE_S, metavar="S",
                    help=f"seconds at rest before the rig starts, and skipped in the report (default "
-                        f"{analysis.SETTLE_S:g} s)")
+                        f"{hil_report.SETTLE_S:g} s)")
     add_out_argument(p, "DIR", f"recordings, logs, report and plot (default ./{DEFAULT_OUT}; with --analyze: beside "
                                f"the first recording, named after it)", type=Path)
     p.add_argument("--json", action="store_true", help="the reports as JSON on stdout")
@@ -145,7 +145,7 @@ def _gps_argv(args: argparse.Namespace) -> list[str]:
 
 
 def _vimu(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "tools.cli", *argv]
+    return [sys.executable, "-m", "vimu", *argv]
 
 
 def _say(text: str) -> None:
@@ -184,7 +184,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     bus, _ = opened
     motion_s = args.duration if args.duration is not None else profiles[0].duration + 1.0
-    reports: list[analysis.HilReport] = []
+    reports: list[hil_report.HilReport] = []
     failed = False
     try:
         for name, proc in runs:
@@ -193,7 +193,7 @@ def main(args: argparse.Namespace) -> int:
             ok = _one_run(args, bus, name, proc, label, rec, motion_s, keep)
             failed |= not ok
             try:
-                report = analysis.analyze(load_log(rec).messages, base_id=args.base_id, settle_s=args.settle,
+                report = hil_report.analyze(load_log(rec).messages, base_id=args.base_id, settle_s=args.settle,
                                           source=str(rec))
                 report.filter = label
                 reports.append(report)
@@ -339,7 +339,7 @@ def _analyze_only(args: argparse.Namespace) -> int:
     for rec in args.analyze:
         try:
             log = load_log(rec)  # a missing, empty or corrupt file: one line (BadInput), exit 2
-            reports.append(analysis.analyze(log.messages, base_id=args.base_id, settle_s=args.settle, source=rec))
+            reports.append(hil_report.analyze(log.messages, base_id=args.base_id, settle_s=args.settle, source=rec))
         except (BadInput, VimuError) as exc:
             argtypes.print_error(f"vimu {PROG}", str(exc))
             return 2
@@ -353,7 +353,7 @@ def _fmt(v: float, spec: str = ".2f") -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed: bool, png_path: Path,
+def _report(args: argparse.Namespace, reports: list[hil_report.HilReport], failed: bool, png_path: Path,
             report_path: Path) -> int:
     if not reports:
         return 1
@@ -361,7 +361,7 @@ def _report(args: argparse.Namespace, reports: list[analysis.HilReport], failed:
     if not args.no_plot:
         try:
             png_path.parent.mkdir(parents=True, exist_ok=True)
-            png = analysis.plot(reports, png_path)
+            png = hil_report.plot(reports, png_path)
             out["plot"] = str(png)
         except ImportError:
             _say("no plot: matplotlib is not installed (pip install -e '.[plot]')")

@@ -7,7 +7,7 @@
 The table runs the firmware (the node, in virtual time, on the static scenario with its 10 Hz GPS) for each
 configuration and measures what a CAN sniffer would: the cycle time of the frames (mean and median start-to-start,
 the prediction-only and the GPS-update cycles), the frame rate, the overruns per second. The model and its
-calibration on the thesis' figures are in :mod:`firmware_sim.mcu`.
+calibration on the thesis' figures are in :mod:`vimu.firmware_sim.mcu`.
 """
 from __future__ import annotations
 
@@ -18,7 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim import argtypes, mcu, params, scenarios, simulation
+from vimu.firmware_sim import argtypes, mcu, params, scenarios
+
+from vimu.analysis import simulation
 
 FILTERS = ("cf", "ahrs", "ekf-gps", "ekf-mag", "ekf-gps-mag")
 #: the EKF's state: the thesis' 6 states, or with the gyro and accelerometer bias states (the host's default)

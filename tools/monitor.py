@@ -55,11 +55,11 @@ from typing import Any, Callable, TextIO
 
 import can
 
-from firmware_sim import argtypes
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, Frames, decode_raw
-from tools.canutils import ID_FILTER_SYNTAX, IdFilter, bus_filter, parse_id_filter
-from tools.common import open_bus_or_report
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, Frames, decode_raw
+from vimu.tools.canutils import ID_FILTER_SYNTAX, IdFilter, bus_filter, parse_id_filter
+from vimu.tools.common import open_bus_or_report
 
 DEFAULT_LOAD_BITRATE = 1_000_000
 REFRESH_S = 0.25

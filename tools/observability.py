@@ -6,8 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
-from firmware_sim import argtypes, observability, scenarios
-from tools.canutils import BadInput
+from vimu.firmware_sim import argtypes, scenarios
+
+from vimu.analysis import observability
+from vimu.tools.canutils import BadInput
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +41,7 @@ def _rounded(value: object) -> object:
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2
     sc = scenarios.make(args.scenario, seed=args.seed)
     duration = args.duration if args.duration is not None else (sc.duration or 60.0)
     if args.window >= duration:

@@ -23,13 +23,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from firmware_sim import argtypes, filters, mcu
-from firmware_sim.app import add_source_arguments, make_board, make_source
-from firmware_sim.bus import add_bus_arguments
-from hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilSession
-from hil.pilresult import plot, write_csv
-from tools.canutils import BadInput
-from tools.common import NO_NODE, add_out_argument, interruption, open_bus_or_report, sigterm_interrupts
+from vimu.firmware_sim import argtypes, filters, mcu
+from vimu.firmware_sim.app import add_source_arguments, make_board, make_source
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilSession
+from vimu.hil.pilresult import plot, write_csv
+from vimu.tools.canutils import BadInput
+from vimu.tools.common import NO_NODE, add_out_argument, interruption, open_bus_or_report, sigterm_interrupts
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -78,7 +78,7 @@ def _rounded(doc: Any) -> Any:
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise BadInput(f"--out {args.out}: not a directory")
     if args.out is not None and not args.out.resolve().parent.is_dir():
@@ -89,7 +89,7 @@ def main(args: argparse.Namespace) -> int:
         except ImportError:
             raise BadInput("--out writes a plot: it needs matplotlib (pip install 'vimu[plot]')") from None
     source = make_source(args)
-    from firmware_sim import kernels
+    from vimu.firmware_sim import kernels
 
     # the reference model starts on its numpy code when the kernels' cache is empty (compiled meanwhile)
     compiling = kernels.background()

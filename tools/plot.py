@@ -16,11 +16,11 @@ import difflib
 import sys
 from pathlib import Path
 
-from firmware_sim import argtypes
-from firmware_sim.frames import DBC_BASE_ID, Frames
-from tools.canutils import BadInput, load_log
-from tools.common import add_out_argument
-from tools.decode import decoded_frames
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.tools.canutils import BadInput, load_log
+from vimu.tools.common import add_out_argument
+from vimu.tools.decode import decoded_frames
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -62,7 +62,7 @@ def resolve_signals(spec: str, frames: Frames) -> list[tuple[str, str]]:
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     frames = Frames(args.base_id)
     wanted = resolve_signals(args.signals, frames)
     out = Path(args.out)

@@ -37,10 +37,10 @@ import can.util
 from can.io.trc import TRCFileVersion, TRCWriter
 from can.typechecking import StringPathLike
 
-from firmware_sim import argtypes
-from firmware_sim.bus import add_bus_arguments
-from tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, parse_id_filter, writer_suffixes
-from tools.common import add_out_argument, open_bus_or_report
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, parse_id_filter, writer_suffixes
+from vimu.tools.common import add_out_argument, open_bus_or_report
 
 DEFAULT_SUFFIX = ".trc"
 
@@ -175,7 +175,7 @@ def record(bus: can.BusABC, path: Path, duration: float | None = None, max_bytes
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     path = resolve_path(args.out, args.format)
     if args.duration is not None and not args.duration > 0:
         raise BadInput(f"--duration {args.duration:g}: must be > 0 s")

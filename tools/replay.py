@@ -28,11 +28,11 @@ from typing import Iterable, Sequence
 
 import can
 
-from firmware_sim import argtypes
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.frames import CONFIG_ID
-from tools.canutils import ID_FILTER_SYNTAX, BadInput, IdFilter, format_frame, id_matches, load_log, parse_id_filter
-from tools.common import open_bus_or_report
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.frames import CONFIG_ID
+from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, IdFilter, format_frame, id_matches, load_log, parse_id_filter
+from vimu.tools.common import open_bus_or_report
 
 DEFAULT_LISTEN_S = 0.4
 MAX_LISTEN_S = 10.0
@@ -126,7 +126,7 @@ def replay(bus: can.BusABC, frames: Sequence[can.Message], loop: bool = False, v
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     if not 0 <= args.listen <= MAX_LISTEN_S:
         raise BadInput(f"--listen {args.listen:g}: must be 0 to {MAX_LISTEN_S:g} s")
     id_filter = parse_id_filter(args.id_filter) if args.id_filter else None

@@ -17,12 +17,12 @@ import logging
 import signal
 import sys
 
-from firmware_sim import argtypes
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.clock import RealClock, freeze_heap
-from firmware_sim.scenarios.stepper import StepListError
-from hil.rigs import StepperRig, stepper_profiles
-from tools.common import open_bus_or_report
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.clock import RealClock, freeze_heap
+from vimu.firmware_sim.scenarios.stepper import StepListError
+from vimu.hil.rigs import StepperRig, stepper_profiles
+from vimu.tools.common import open_bus_or_report
 
 PROG = "rig"
 

@@ -1,9 +1,9 @@
-"""``vimu run``: the virtual IMU node on a bus (same as ``python -m firmware_sim``)."""
+"""``vimu run``: the virtual IMU node on a bus (same as ``python -m vimu.firmware_sim``)."""
 from __future__ import annotations
 
 import argparse
 
-from firmware_sim import app
+from vimu.firmware_sim import app
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -32,11 +32,11 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
-from firmware_sim import argtypes
-from firmware_sim.bus import add_bus_arguments
-from firmware_sim.frames import DBC_BASE_ID, Frames
-from tools.canutils import BadInput, format_frame, parse_frame
-from tools.common import int_auto, open_bus_or_report
+from vimu.firmware_sim import argtypes
+from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.tools.canutils import BadInput, format_frame, parse_frame
+from vimu.tools.common import int_auto, open_bus_or_report
 
 if TYPE_CHECKING:
     from cantools.database.can import Message as DbcMessage
@@ -208,7 +208,7 @@ def _send(bus: can.BusABC, msg: can.Message) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     msg = build_frame(args.frame, args.signals, args.base_id)
     opened = open_bus_or_report(args, "send")
     if opened is None:

@@ -14,16 +14,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from firmware_sim import argtypes, filters, mcu, simulation
-from firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
+from vimu.firmware_sim import argtypes, filters, mcu
+
+from vimu.analysis import simulation
+from vimu.firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
                               fault_plan, make_board, make_source)
-from firmware_sim.config import Config
-from firmware_sim.sensors.bmi160 import Bmi160Noise, range_advice
-from tools.canutils import BadInput
-from tools.common import add_out_argument
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise, range_advice
+from vimu.tools.canutils import BadInput
+from vimu.tools.common import add_out_argument
 
 if TYPE_CHECKING:
-    from firmware_sim.batch import MonteCarloResult
+    from vimu.analysis.batch import MonteCarloResult
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -141,7 +143,8 @@ def plot_batch(path: Path, r: "MonteCarloResult", title: str) -> None:
 
 
 def main_batch(args: argparse.Namespace) -> int:
-    from firmware_sim import batch, scenarios
+    from vimu.firmware_sim import scenarios
+    from vimu.analysis import batch
 
     if args.telemetry is not None or args.filter not in batch.FILTERS or args.batch < 1:
         raise BadInput("--batch runs an EKF (ekf-gps, ekf-mag, ekf-gps-mag) on a --scenario, N >= 1")
@@ -183,7 +186,7 @@ def main_batch(args: argparse.Namespace) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     config = mcu.get(args.mcu).config()  # the firmware build's defaults, then --config and --set
     apply_settings(config, args.settings, args.config_file)
     if args.filter is None:  # the build's filter, as its node would run it

@@ -55,12 +55,12 @@ from typing import IO, Any, Iterator
 
 import numpy as np
 
-from firmware_sim import argtypes, params
-from firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
-from firmware_sim.sensors.bmi160 import range_advice
-from firmware_sim.units import G0, RAD
-from tools.canutils import BadInput
-from tools.common import add_out_argument
+from vimu.firmware_sim import argtypes, params
+from vimu.firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
+from vimu.firmware_sim.sensors.bmi160 import range_advice
+from vimu.firmware_sim.units import G0, RAD
+from vimu.tools.canutils import BadInput
+from vimu.tools.common import add_out_argument
 
 PROG = "vimu telemetry"
 SENSOR_KEYS = ("ax", "ay", "az", "gx", "gy", "gz")
@@ -702,7 +702,7 @@ def format_report(rep: dict[str, Any]) -> str:
 
 # --- the command ---------------------------------------------------------------------------------------------
 def main(args: argparse.Namespace) -> int:
-    # bad input raises BadInput: tools.cli prints it in one line and exits 2 (--debug: the traceback)
+    # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     path: Path = args.file
     out: Path | None = args.out
     if out is not None:

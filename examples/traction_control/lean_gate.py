@@ -13,7 +13,7 @@ from __future__ import annotations
 import can
 import cantools
 
-import dbc  # vimu's DBC (dbc/vimu.dbc); a project would keep its own copy of the supplier's file
+from vimu import dbc  # vimu's DBC (dbc/vimu.dbc); a project would keep its own copy of the supplier's file
 
 
 class LeanGate:

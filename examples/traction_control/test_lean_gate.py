@@ -12,7 +12,7 @@ import pytest
 
 from lean_gate import LeanGate
 
-import dbc
+from vimu import dbc
 import cantools
 
 LIMIT = 50.0  # deg; the ride leans to 50-55 deg in its deep corners and the hairpin

@@ -1,12 +1,12 @@
-"""Attitude filters, one module each, behind one interface (:class:`firmware_sim.filters.base.Filter`).
+"""Attitude filters, one module each, behind one interface (:class:`vimu.firmware_sim.filters.base.Filter`).
 
 Codes are the DBC's FilterType / AngleFilter values. An EKF runs supervised, with a backup filter (``ekf-backup``: ahrs,
 or the thesis' CF) that the node outputs when the EKF is unhealthy (``ekf-fallback``: the thesis' rule of 4.1, or
-by default also while it cannot observe the inclination; :mod:`firmware_sim.filters.supervisor`).
+by default also while it cannot observe the inclination; :mod:`vimu.firmware_sim.filters.supervisor`).
 
 Every filter computes in one precision, ``make(..., dtype=)``: float64 (the host) or float32 (the MCU's single
-precision, :mod:`firmware_sim.filters.arith`); ``Filter.work()`` says what the last step computed (the MCU cost
-model's input, :class:`firmware_sim.filters.base.Work`).
+precision, :mod:`vimu.firmware_sim.filters.arith`); ``Filter.work()`` says what the last step computed (the MCU cost
+model's input, :class:`vimu.firmware_sim.filters.base.Work`).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample, Settings, Work
+from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Settings, Work
 
 __all__ = ["Attitude", "Filter", "ImuSample", "Work", "CODES", "available", "make"]
 
@@ -34,23 +34,23 @@ def make(code: int, config: Settings, dtype: Any = np.float64) -> Filter:
     precision: state, covariance, noise and every operation; an EKF's backup too)."""
     import math
 
-    from firmware_sim.filters.complementary import ComplementaryFilter
-    from firmware_sim.units import DEG, G0
+    from vimu.firmware_sim.filters.complementary import ComplementaryFilter
+    from vimu.firmware_sim.units import DEG, G0
 
     cfg = config
     cf = ComplementaryFilter(alpha=float(cfg.value("cf-alpha")), dtype=dtype)
     if code == 0:
         return cf
     if code == 4:
-        from firmware_sim.filters.ahrs import Ahrs
+        from vimu.firmware_sim.filters.ahrs import Ahrs
 
         ref = (float(cfg.value("mag-field-n")), float(cfg.value("mag-field-e")), float(cfg.value("mag-field-d")))
         return Ahrs(ref if any(ref) else None, dtype=dtype)
-    from firmware_sim.filters.ekf import EkfNoise
-    from firmware_sim.filters.ekf_gps import EkfGps
-    from firmware_sim.filters.ekf_gps_mag import EkfGpsMag
-    from firmware_sim.filters.ekf_mag import EkfMag
-    from firmware_sim.filters.supervisor import RULES, Supervised
+    from vimu.firmware_sim.filters.ekf import EkfNoise
+    from vimu.firmware_sim.filters.ekf_gps import EkfGps
+    from vimu.firmware_sim.filters.ekf_gps_mag import EkfGpsMag
+    from vimu.firmware_sim.filters.ekf_mag import EkfMag
+    from vimu.firmware_sim.filters.supervisor import RULES, Supervised
 
     classes = {1: EkfGps, 2: EkfMag, 3: EkfGpsMag}
     if code not in classes:
@@ -70,7 +70,7 @@ def make(code: int, config: Settings, dtype: Any = np.float64) -> Filter:
         noise.gyro_rads = math.hypot(noise.gyro_rads, noise.init_gyro_bias * stretch)
     field = np.array([cfg.value("mag-field-n"), cfg.value("mag-field-e"), cfg.value("mag-field-d")], dtype=float)
     ekf = classes[code](noise, field, gyro_bias=bool(bias & 1), accel_bias=bool(bias & 2), dtype=dtype)
-    from firmware_sim.filters.ahrs import Ahrs
+    from vimu.firmware_sim.filters.ahrs import Ahrs
 
     backup: ComplementaryFilter | Ahrs = cf
     if int(cfg.value("ekf-backup")) == 1:  # the best no-aiding estimate; cf reproduces the thesis' section 4.1

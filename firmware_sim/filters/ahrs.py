@@ -11,7 +11,7 @@ firmware's code: it must be the arithmetic the board's MCU runs (plain float ope
 portable to C, countable by an MCU cost model, computable in float32), take the bike's speed inside the filter (the
 centripetal term before the low-pass, the rest detector told by the speed), and show its state (rest, bias, skipped
 magnetometer samples); ``vqf`` is only in the ``bench`` extra. In float64 with numba the step runs compiled
-(:mod:`firmware_sim.kernels`: the same equations, bit-identical angles).
+(:mod:`vimu.firmware_sim.kernels`: the same equations, bit-identical angles).
 
 Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``v_E = q v_b q*``. Quantities:
 ``u = -f`` is the specific force negated (g units), the gravity direction "down" at rest (|u| = 1 g).
@@ -60,10 +60,10 @@ from typing import Any, cast
 
 import numpy as np
 
-from firmware_sim import kernels
-from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
-from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
-from firmware_sim.units import DEG, G0, RAD
+from vimu.firmware_sim import kernels
+from vimu.firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
+from vimu.firmware_sim.units import DEG, G0, RAD
 
 Quat = tuple[Any, Any, Any, Any]  #: scalars of the filter's precision
 #: a rest: rates below the gyro's zero-rate offset (BMI160 datasheet: +-3 deg/s), |f| within 0.02 g of 1 g (a
@@ -484,9 +484,9 @@ class _Slots:
 
 
 class CompiledAhrs(Ahrs):
-    """:class:`Ahrs` in float64 with its step compiled (:mod:`firmware_sim.kernels`, ``ahrs_advance``,
+    """:class:`Ahrs` in float64 with its step compiled (:mod:`vimu.firmware_sim.kernels`, ``ahrs_advance``,
     ``ahrs_mag``, ``ahrs_euler``: the same equations, sections 1-5 above). ``Ahrs(...)`` is one when the kernels are
-    there. The state lives in one array (its layout in :mod:`~firmware_sim.kernels`); the attributes of
+    there. The state lives in one array (its layout in :mod:`~vimu.firmware_sim.kernels`); the attributes of
     :class:`Ahrs` read and write it."""
 
     q_gyr = _Slots(kernels.Q_GYR, 4)

@@ -73,7 +73,7 @@ class Work:
 
 
 class Settings(Protocol):
-    """What a filter is built from: the node's configuration (``firmware_sim.config.Config``), by parameter name.
+    """What a filter is built from: the node's configuration (``vimu.firmware_sim.config.Config``), by parameter name.
     A protocol, so that the filters sit below the configuration and never import it."""
 
     def value(self, name: str) -> float: ...
@@ -98,7 +98,7 @@ class Filter(ABC):
         return Work(self.name, 0, True)
 
     def use_kernels(self, k: Any) -> None:
-        """Run the compiled kernels ``k`` (:mod:`firmware_sim.kernels`) from the next step on, the state carried
+        """Run the compiled kernels ``k`` (:mod:`vimu.firmware_sim.kernels`) from the next step on, the state carried
         over, when this filter has a compiled step and does not run it yet (built while they were compiled in the
         background); a filter without one ignores it."""
 

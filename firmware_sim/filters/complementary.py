@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
-from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
-from firmware_sim.units import DEG, RAD, wrap_deg
+from vimu.firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
+from vimu.firmware_sim.units import DEG, RAD, wrap_deg
 
 
 def accel_angles(ax: Any, ay: Any, az: Any, *, o: Arith = F64) -> tuple[Any, Any]:

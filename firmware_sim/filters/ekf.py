@@ -45,11 +45,11 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim import kernels
-from firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
-from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
-from firmware_sim.filters.complementary import accel_angles
-from firmware_sim.units import DEG, G0, RAD, wrap_deg
+from vimu.firmware_sim import kernels
+from vimu.firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
+from vimu.firmware_sim.filters.complementary import accel_angles
+from vimu.firmware_sim.units import DEG, G0, RAD, wrap_deg
 
 CHI2_3_999 = 16.27
 MAG_MAGNITUDE_TOLERANCE = 0.20
@@ -215,7 +215,7 @@ def _inv3(a: Any, b: Any, c: Any, d: Any, e: Any, f: Any, g: Any, h: Any, i: Any
 
 def _f64(v: Any) -> np.ndarray:
     """``v`` as a contiguous, writeable float64 array (no copy when it is one): what the compiled kernels take
-    (:func:`firmware_sim.kernels.as_f64`)."""
+    (:func:`vimu.firmware_sim.kernels.as_f64`)."""
     return kernels.as_f64(v)
 
 
@@ -250,7 +250,7 @@ class EkfNoise:
 class Ekf(Filter):
     """The EKF core; a subclass says which updates it uses (``use_gps``, ``use_mag``). ``dtype``: the precision
     of the state, the covariance and every operation of the step (``np.float64``, or ``np.float32`` as on the
-    MCU; :mod:`firmware_sim.filters.arith`)."""
+    MCU; :mod:`vimu.firmware_sim.filters.arith`)."""
 
     use_gps = False
     use_mag = False
@@ -275,7 +275,7 @@ class Ekf(Filter):
         self._w_up: tuple[tuple[str, int], ...] = ()
         self._w_gated: tuple[tuple[str, int], ...] = ()
         self._layout()
-        #: the compiled step (:mod:`firmware_sim.kernels`; float64 only), or None: the numpy code below
+        #: the compiled step (:mod:`vimu.firmware_sim.kernels`; float64 only), or None: the numpy code below
         self._k = kernels.load() if self.dtype is np.float64 else None
         nz = self.noise
         #: kernels.ekf_step's parameters and its in/out flags
@@ -508,7 +508,7 @@ class Ekf(Filter):
         """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q. The same equations as :func:`transition`, written
         out on scalars for speed (a test checks the two agree); A's nonzero entries of F written into a
         preallocated identity, x, A's entries and Q's converted to one array at once (or the compiled kernel, in
-        place: :func:`firmware_sim.kernels`)."""
+        place: :func:`vimu.firmware_sim.kernels`)."""
         k = self._k
         if k is not None:
             self.x, self.P = _f64(self.x), _f64(self.P)
@@ -678,7 +678,7 @@ class Ekf(Filter):
         return True
 
     def _outcome(self, kind: str, outcome: int) -> bool:
-        """A compiled update's outcome (:mod:`firmware_sim.kernels`) counted as :meth:`_update` counts."""
+        """A compiled update's outcome (:mod:`vimu.firmware_sim.kernels`) counted as :meth:`_update` counts."""
         if outcome == kernels.ACCEPTED or outcome == kernels.DEWEIGHTED:
             if outcome == kernels.DEWEIGHTED:
                 self.rejected[kind] += 1
@@ -798,7 +798,7 @@ class Ekf(Filter):
         """The attitude direction the corrections accepted in the last ``window_s`` cannot reveal, as a unit
         rotation axis (NED); None when every direction is seen; ``nan`` x3 when no correction came at all.
 
-        The structure of the measurements (thesis 2.4; ``firmware_sim.observability`` computes the same
+        The structure of the measurements (thesis 2.4; ``vimu.analysis.observability`` computes the same
         numerically from the model, eqs. 2.6 and 2.3): a velocity measurement reaches the attitude through the
         accelerometer (the ``dC/dTheta f`` block of eq. 2.20), which reveals every rotation but the one about the
         specific force, i.e. the vertical (the yaw) while the vehicle does not accelerate horizontally; the

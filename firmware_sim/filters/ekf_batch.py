@@ -1,9 +1,9 @@
-"""The EKF of :mod:`firmware_sim.filters.ekf`, vectorised over N independent filters (Monte Carlo studies).
+"""The EKF of :mod:`vimu.firmware_sim.filters.ekf`, vectorised over N independent filters (Monte Carlo studies).
 
 The same equations, in the same order (prediction eq. 3.7 with A_k of eq. 3.13; GPS velocity, GPS course and
 magnetometer updates eqs. 3.8-3.12 with their gates and the de-weighting after a rejection streak), on arrays with a
 leading axis of N: ``x`` (N, n), ``P`` (N, n, n). A test runs it beside the scalar filter on the same inputs and
-finds the same states. With the compiled kernels (:mod:`firmware_sim.kernels`) a step is the scalar filter's
+finds the same states. With the compiled kernels (:mod:`vimu.firmware_sim.kernels`) a step is the scalar filter's
 compiled step (``ekf_step``) run on each of the N filters in one call (``ekf_batch_step``), the counting here.
 """
 from __future__ import annotations
@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 
-from firmware_sim import kernels
-from firmware_sim.filters import ekf as _ekf
-from firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA, MAG_MAGNITUDE_TOLERANCE,
+from vimu.firmware_sim import kernels
+from vimu.firmware_sim.filters import ekf as _ekf
+from vimu.firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA, MAG_MAGNITUDE_TOLERANCE,
                                       REJECT_STREAK_S, EkfNoise)
-from firmware_sim.units import DEG, G0
+from vimu.firmware_sim.units import DEG, G0
 
 TWO_PI = 2 * np.pi
 
@@ -72,7 +72,7 @@ class BatchEkf:
         self.streak = {"gps": np.zeros(self.N, dtype=int), "mag": np.zeros(self.N, dtype=int)}
         self.period_s = {"gps": 0.1, "mag": 0.01}
         self.rejected = {"gps": 0, "mag": 0, "course": 0}
-        #: the compiled step (:mod:`firmware_sim.kernels`), or None: the numpy code below
+        #: the compiled step (:mod:`vimu.firmware_sim.kernels`), or None: the numpy code below
         self._k = kernels.load()
         nz = self.noise
         self._prm = np.array([nz.accel_ms2, nz.gyro_rads, self.n_bg, self.n_ba, nz.gps_ms ** 2,

@@ -3,7 +3,7 @@ the IMU rate, the velocity update (eqs. 3.8-3.12 with H = [I 0]) only on the cyc
 Yaw starts from the GPS course once the bike moves faster than 3 m/s."""
 from __future__ import annotations
 
-from firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.ekf import Ekf
 
 
 class EkfGps(Ekf):

@@ -1,7 +1,7 @@
 """``ekf-gps-mag``: beyond the thesis, both updates: GPS velocity at 10 Hz and the magnetometer at 100 Hz."""
 from __future__ import annotations
 
-from firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.ekf import Ekf
 
 
 class EkfGpsMag(Ekf):

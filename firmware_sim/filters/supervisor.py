@@ -13,7 +13,7 @@ and return as soon as neither holds (so a variance hovering at the bound flaps a
 
 ``observability`` (the default): fall back when either of the above holds, or when the EKF **cannot observe the
 inclination**: the corrections of the last ``timeout_s`` leave an attitude direction unobservable that tilts the
-vertical (:meth:`firmware_sim.filters.ekf.Ekf.unobservable_attitude_axis`, the structure that
+vertical (:meth:`vimu.firmware_sim.filters.ekf.Ekf.unobservable_attitude_axis`, the structure that
 ``vimu observability`` finds numerically, thesis 2.4). That is the thesis' ``ekf-mag`` always (no velocity
 measurement: the accelerometer never corrects the attitude, and the magnetometer leaves the rotation about the
 field unobservable), and an ``ekf-gps`` without a fix. Its covariance says nothing there: no innovation can reveal
@@ -30,10 +30,10 @@ import logging
 from dataclasses import replace
 from typing import Any
 
-from firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
-from firmware_sim.filters.ahrs import Ahrs
-from firmware_sim.filters.complementary import ComplementaryFilter
-from firmware_sim.filters.ekf import Ekf
+from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
+from vimu.firmware_sim.filters.ahrs import Ahrs
+from vimu.firmware_sim.filters.complementary import ComplementaryFilter
+from vimu.firmware_sim.filters.ekf import Ekf
 
 log = logging.getLogger(__name__)
 

@@ -1,14 +1,14 @@
 """Motion sources: ``Scenario.sample(t) -> Truth`` feeds the sensor models.
 
 ``make(name, seed, **options)`` builds one by name (NAMES); the recorded replay is
-``firmware_sim.scenarios.telemetry.Telemetry(path)``.
+``vimu.firmware_sim.scenarios.telemetry.Telemetry(path)``.
 """
 from __future__ import annotations
 
 import importlib
 
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import Scenario
 
 __all__ = ["Scenario", "Truth", "NAMES", "make"]
 
@@ -30,5 +30,5 @@ def make(name: str, seed: int = 0, **options: object) -> Scenario:
         module, cls = _CLASSES[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(NAMES)}") from None
-    scenario: Scenario = getattr(importlib.import_module(f"firmware_sim.scenarios.{module}"), cls)(seed=seed, **options)
+    scenario: Scenario = getattr(importlib.import_module(f"vimu.firmware_sim.scenarios.{module}"), cls)(seed=seed, **options)
     return scenario

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from firmware_sim.samples import Readings, Truth
+from vimu.firmware_sim.samples import Readings, Truth
 
 _TWO_PI = 2.0 * math.pi
 

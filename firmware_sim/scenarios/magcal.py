@@ -23,10 +23,10 @@ from functools import cached_property
 
 import numpy as np
 
-from firmware_sim.kinematics import body_rates_v, specific_force_v
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
-from firmware_sim.units import DEG
+from vimu.firmware_sim.kinematics import body_rates_v, specific_force_v
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
+from vimu.firmware_sim.units import DEG
 
 #: tabulated this many samples at a time (5 s at 1 kHz)
 PIECE_SAMPLES = 5000

@@ -42,9 +42,9 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
-from firmware_sim.units import DEG, G0
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import ChunkedTruth, Scenario, TruthTable
+from vimu.firmware_sim.units import DEG, G0
 
 __all__ = ["Ride", "Knots"]
 

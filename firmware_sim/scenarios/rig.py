@@ -23,9 +23,9 @@ import math
 
 import numpy as np
 
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import Scenario
-from firmware_sim.units import G0
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.units import G0
 
 #: a report is carried forward this long at most (s), then the shaft is taken to be at rest
 HOLD_S = 0.05

@@ -10,10 +10,10 @@ import math
 
 import numpy as np
 
-from firmware_sim.kinematics import body_rates, specific_force
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import Scenario
-from firmware_sim.units import DEG
+from vimu.firmware_sim.kinematics import body_rates, specific_force
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.units import DEG
 
 
 class Sine(Scenario):

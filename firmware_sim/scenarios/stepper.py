@@ -30,9 +30,9 @@ import os
 
 import numpy as np
 
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import Scenario
-from firmware_sim.units import DEG, G0
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.units import DEG, G0
 
 FULL_STEP_DEG = 1.8
 MICROSTEPS = 16

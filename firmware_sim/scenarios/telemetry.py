@@ -44,10 +44,10 @@ from typing import IO, Any, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from firmware_sim.errors import TelemetryError
-from firmware_sim.samples import Readings, Truth
-from firmware_sim.scenarios.base import Scenario
-from firmware_sim.units import DEG
+from vimu.firmware_sim.errors import TelemetryError
+from vimu.firmware_sim.samples import Readings, Truth
+from vimu.firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.units import DEG
 
 __all__ = ["Telemetry", "write_telemetry", "open_text", "open_for_writing", "number", "REQUIRED", "GROUPS"]
 

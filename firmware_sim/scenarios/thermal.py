@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_sim.kinematics import specific_force
-from firmware_sim.samples import Truth
-from firmware_sim.scenarios.base import Scenario
+from vimu.firmware_sim.kinematics import specific_force
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.scenarios.base import Scenario
 
 _ZERO = np.zeros(3)
 _ZERO.setflags(write=False)  # shared by every Truth: read-only

@@ -12,10 +12,10 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from firmware_sim import kernels
-from firmware_sim.kinematics import ned_to_body3
-from firmware_sim.samples import Truth
-from firmware_sim.sensors.noise import NormalRows
+from vimu.firmware_sim import kernels
+from vimu.firmware_sim.kinematics import ned_to_body3
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.sensors.noise import NormalRows
 
 UT_PER_LSB = 0.042
 FULL_SCALE_UT = 1200.0
@@ -41,13 +41,13 @@ class Bm1422:
         self.soft_iron = np.asarray(self.soft_iron, dtype=float)
         self._identity = bool(np.array_equal(self.soft_iron, np.eye(3)))
         self._white = NormalRows(self.rng, 3)
-        #: the compiled read (:mod:`firmware_sim.kernels`, bit-identical), with an identity soft iron only
+        #: the compiled read (:mod:`vimu.firmware_sim.kernels`, bit-identical), with an identity soft iron only
         self._k = kernels.load() if self._identity else None
         self._no_noise = np.zeros((1, 3))
 
     def use_kernels(self, k: SimpleNamespace) -> None:
         """From now on the compiled read (with an identity soft iron; its only state is the noise stream, shared):
-        when the kernels were compiled in the background (:func:`firmware_sim.kernels.background`)."""
+        when the kernels were compiled in the background (:func:`vimu.firmware_sim.kernels.background`)."""
         if self._identity:
             self._k = k
 

@@ -21,11 +21,11 @@ from typing import Sequence
 
 import numpy as np
 
-from firmware_sim import kernels
-from firmware_sim.samples import Truth
-from firmware_sim.sensors.lowpass import design, group_delay_s
-from firmware_sim.sensors.noise import NormalRows
-from firmware_sim.units import G0, RAD
+from vimu.firmware_sim import kernels
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.sensors.lowpass import design, group_delay_s
+from vimu.firmware_sim.sensors.noise import NormalRows
+from vimu.firmware_sim.units import G0, RAD
 
 ACCEL_LSB_PER_G = {2: 16384.0, 4: 8192.0, 8: 4096.0, 16: 2048.0}
 GYRO_LSB_PER_DPS = {125: 262.4, 250: 131.2, 500: 65.6, 1000: 32.8, 2000: 16.4}
@@ -157,7 +157,7 @@ class Bmi160:
         self._noisy = bool(np.any(self._sigma6))
         self._white = NormalRows(self.rng, 6)
         self._lp_key: tuple[float, float, float] | None = None
-        #: the compiled chain (:mod:`firmware_sim.kernels`) and its state array, or None: the code below
+        #: the compiled chain (:mod:`vimu.firmware_sim.kernels`) and its state array, or None: the code below
         self._k: SimpleNamespace | None = None
         self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
         k = kernels.load()
@@ -167,7 +167,7 @@ class Bmi160:
     def use_kernels(self, k: SimpleNamespace) -> None:
         """From now on the compiled chain (kernels.bmi160_read, bit-identical), its state array filled from the
         Python chain's (offsets, drift, ranges, low-pass coefficients and state): at construction, or mid-run when
-        the kernels were compiled in the background (:func:`firmware_sim.kernels.background`)."""
+        the kernels were compiled in the background (:func:`vimu.firmware_sim.kernels.background`)."""
         if self._k is not None:
             return
         st = np.zeros(kernels.BMI_STATE)

@@ -5,11 +5,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from firmware_sim.samples import Readings, Truth
-from firmware_sim.sensors.bm1422 import Bm1422
-from firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
-from firmware_sim.sensors.gps import BusGps, Gps
-from firmware_sim.sensors.wheel import WheelSpeed
+from vimu.firmware_sim.samples import Readings, Truth
+from vimu.firmware_sim.sensors.bm1422 import Bm1422
+from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
+from vimu.firmware_sim.sensors.gps import BusGps, Gps
+from vimu.firmware_sim.sensors.wheel import WheelSpeed
 
 
 class SensorBoard:

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.samples import Truth
-from firmware_sim.units import DEG
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.units import DEG
 
 
 @dataclass

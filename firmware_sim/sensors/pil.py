@@ -7,7 +7,7 @@ downstream (compensation, the filter, the CAN task) is the same code as with the
 The encoding is the sensors' own registers, what the MCU's drivers read: the BMI160's int16 accelerometer and
 gyroscope registers at the configured ranges (16384 ... 2048 LSB/g, 262.4 ... 16.4 LSB/(deg/s)) and its temperature
 register (1/512 K per LSB, 0 = 23 degC), the BM1422's int16 registers (0.042 uT/LSB). The node converts them with its
-driver's constants (:func:`firmware_sim.sensors.bmi160.registers_to_physical`), so the PIL path exercises the
+driver's constants (:func:`vimu.firmware_sim.sensors.bmi160.registers_to_physical`), so the PIL path exercises the
 firmware's own conversion, each sensor fits one 8-byte frame, and nothing is lost that the real sensor would have
 delivered. The GPS velocity travels in 0.01 m/s (the receiver's mm/s rounded; an order below its noise). The host's
 reference decodes the very same integers, so the frame encoding adds nothing to the node-vs-reference comparison.
@@ -26,10 +26,10 @@ from typing import Any
 import can
 import numpy as np
 
-from firmware_sim.frames import Frames
-from firmware_sim.sensors.bm1422 import UT_PER_LSB
-from firmware_sim.sensors.bmi160 import TEMP_LSB_PER_K, TEMP_ZERO_C, registers_to_physical
-from firmware_sim.samples import Readings
+from vimu.firmware_sim.frames import Frames
+from vimu.firmware_sim.sensors.bm1422 import UT_PER_LSB
+from vimu.firmware_sim.sensors.bmi160 import TEMP_LSB_PER_K, TEMP_ZERO_C, registers_to_physical
+from vimu.firmware_sim.samples import Readings
 
 MODES = {"normal": 0, "pil-lockstep": 1, "pil-realtime": 2}
 NORMAL, LOCKSTEP, REALTIME = 0, 1, 2
@@ -41,7 +41,7 @@ SATURATED_LSB = 32767
 _PREFIX = {"PIL_Accel": "PilAccel", "PIL_Gyro": "PilGyro", "PIL_Mag": "PilMag"}
 #: the sensor whose read an input of no sample stands for (the names of the read-error fault's targets)
 SENSOR_OF = {"PIL_Accel": "imu", "PIL_Gyro": "imu", "PIL_Mag": "mag"}
-#: the PIL_State flags a host keeps per step, one bit each (``hil.pilresult.PilResult.flags``)
+#: the PIL_State flags a host keeps per step, one bit each (``vimu.hil.pilresult.PilResult.flags``)
 VALID, FALLBACK, STALE, SATURATED, STEP_LOST = 1, 2, 4, 8, 16
 FLAG_BITS = {"valid": VALID, "fallback": FALLBACK, "stale": STALE, "saturated": SATURATED, "step_lost": STEP_LOST}
 

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from firmware_sim.frames import DBC_BASE_ID, Frames
-from firmware_sim.samples import Readings
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.firmware_sim.samples import Readings
 
 #: missing cycles in a row after which the estimator's angles are no longer valid
 STALE_CYCLES = 3

@@ -24,9 +24,9 @@ import math
 
 import numpy as np
 
-from firmware_sim.samples import Truth
-from firmware_sim.sensors.noise import NormalRows
-from firmware_sim.units import G0
+from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.sensors.noise import NormalRows
+from vimu.firmware_sim.units import G0
 
 KMH = 1.0 / 3.6
 RESOLUTION_MS = 0.01 * KMH

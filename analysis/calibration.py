@@ -28,8 +28,8 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from firmware_sim.errors import TelemetryError
-from firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
+from vimu.firmware_sim.errors import TelemetryError
+from vimu.firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 
 #: what a level board at rest reads when nothing drifts: specific force FRD [0, 0, -1] g, no rotation
 EXPECTED_AT_REST = {"accel": np.array([0.0, 0.0, -1.0]), "gyro": np.zeros(3)}
@@ -339,10 +339,10 @@ class Recording:
 
 
 def load_recording_csv(path: str | Path, need: tuple[str, ...] = ("temp",)) -> Recording:
-    """A telemetry CSV, read by ``firmware_sim.scenarios.telemetry.Telemetry`` (its format: t, ax, ay, az, gx,
+    """A telemetry CSV, read by ``vimu.firmware_sim.scenarios.telemetry.Telemetry`` (its format: t, ax, ay, az, gx,
     gy, gz, and the optional groups temp, mx/my/mz, ...). ``need`` names the optional columns the calibration
     requires ("temp" for eq. 3.15, "mag" for the hard iron). Raises TelemetryError (a ValueError), one line."""
-    from firmware_sim.scenarios.telemetry import Telemetry
+    from vimu.firmware_sim.scenarios.telemetry import Telemetry
 
     tel = Telemetry(path)
     if "temp" in need and not tel.has_temp:
@@ -409,9 +409,9 @@ def record_node(scenario: Any, board: Any, duration_s: float | None = None, ever
     of every ``every``-th cycle: the read-sensors task's output. The node has a fresh configuration (no store),
     so no temperature compensation, zero offset or hard-iron offset is subtracted; checked. Every cycle runs
     (about 15k cycles/s), so this is slower than :func:`record_board` by about ``2 * every``."""
-    from firmware_sim import params
-    from firmware_sim.clock import VirtualClock
-    from firmware_sim.node import Node
+    from vimu.firmware_sim import params
+    from vimu.firmware_sim.clock import VirtualClock
+    from vimu.firmware_sim.node import Node
 
     duration = scenario_duration(scenario, duration_s)
     node = Node(VirtualClock(), scenario=scenario, board=board)

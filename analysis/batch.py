@@ -4,7 +4,7 @@ The truth comes from one scenario; each of the N boards has its own BMI160 offse
 GPS noise, drawn from one seeded generator. The sensor chain is the BMI160 model's (offset, saturation, the
 configured 3 dB low-pass at the loop rate, white noise, quantisation to the range's LSB) vectorised over N; the
 offsets' temperature drift is left out (it is zero at 25 degC by construction). The filter is
-:class:`firmware_sim.filters.ekf_batch.BatchEkf`, the scalar EKF's equations on (N, ...) arrays.
+:class:`vimu.firmware_sim.filters.ekf_batch.BatchEkf`, the scalar EKF's equations on (N, ...) arrays.
 """
 from __future__ import annotations
 
@@ -15,13 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.filters.ekf import EkfNoise
-from firmware_sim.filters.ekf_batch import BatchEkf
-from firmware_sim.scenarios import Scenario
-from firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED, UT_PER_LSB
-from firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, Bmi160Noise
-from firmware_sim.sensors.lowpass import Butterworth2, group_delay_s
-from firmware_sim.units import G0, RAD
+from vimu.firmware_sim.filters.ekf import EkfNoise
+from vimu.firmware_sim.filters.ekf_batch import BatchEkf
+from vimu.firmware_sim.scenarios import Scenario
+from vimu.firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED, UT_PER_LSB
+from vimu.firmware_sim.sensors.bmi160 import ACCEL_LSB_PER_G, GYRO_LSB_PER_DPS, Bmi160Noise
+from vimu.firmware_sim.sensors.lowpass import Butterworth2, group_delay_s
+from vimu.firmware_sim.units import G0, RAD
 
 FILTERS = {"ekf-gps": (True, False), "ekf-mag": (False, True), "ekf-gps-mag": (True, True)}
 
@@ -94,7 +94,7 @@ def monte_carlo(scenario: Scenario, filter_name: str, n_seeds: int, duration_s: 
         ekf.step(x[:, :3], x[:, 3:], dt, gps, mag)
         filter_ns += time.perf_counter_ns() - t0
         if k >= keep:
-            # the node's output: the estimate advanced by the low-pass group delay (firmware_sim.node)
+            # the node's output: the estimate advanced by the low-pass group delay (vimu.firmware_sim.node)
             phi_e, theta_e = ekf.x[:, 3], ekf.x[:, 4]
             w = x[:, 3:] / RAD
             s_phi, c_phi = np.sin(phi_e), np.cos(phi_e)

@@ -21,8 +21,8 @@ from typing import Any, Iterable
 import can
 import numpy as np
 
-from firmware_sim.errors import VimuError
-from firmware_sim.frames import DBC_BASE_ID, Frames
+from vimu.firmware_sim.errors import VimuError
+from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 
 SETTLE_S = 5.0
 LAG_RANGE_MS = (-50, 250)

@@ -1,6 +1,6 @@
 """Software in the loop (thesis 4.2.2): the node's own read-sensors and filter tasks on the virtual clock, no bus.
 
-``simulate`` builds the same :class:`~firmware_sim.node.Node` that ``vimu run`` runs, with a virtual clock and no
+``simulate`` builds the same :class:`~vimu.firmware_sim.node.Node` that ``vimu run`` runs, with a virtual clock and no
 port, leaves out the CAN task (it does not touch the angles) and records the angles each cycle, beside the truth
 when the scenario knows it. The node in virtual time with its CAN task gives bit-identical angles (a test).
 """
@@ -12,17 +12,17 @@ from typing import Callable
 
 import numpy as np
 
-from firmware_sim import filters
-from firmware_sim.clock import VirtualClock
-from firmware_sim.faults import FaultPlan
-from firmware_sim.config import Config
-from firmware_sim.mcu import Mcu
-from firmware_sim.node import Node
-from firmware_sim.scenarios import Scenario
-from firmware_sim.scheduler import Scheduler
-from firmware_sim.sensors.bmi160 import Bmi160Noise
-from firmware_sim.sensors.board import SensorBoard
-from firmware_sim.units import RAD, wrap_deg
+from vimu.firmware_sim import filters
+from vimu.firmware_sim.clock import VirtualClock
+from vimu.firmware_sim.faults import FaultPlan
+from vimu.firmware_sim.config import Config
+from vimu.firmware_sim.mcu import Mcu
+from vimu.firmware_sim.node import Node
+from vimu.firmware_sim.scenarios import Scenario
+from vimu.firmware_sim.scheduler import Scheduler
+from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
+from vimu.firmware_sim.sensors.board import SensorBoard
+from vimu.firmware_sim.units import RAD, wrap_deg
 
 CONVERGENCE_S = 5.0
 

@@ -11,10 +11,10 @@ the right singular vectors of the vanishing singular values are the unobservable
 (their Gramians summed) say what the whole run reveals (``run_*``): a direction unobservable in some windows only
 (the yaw on a straight, the rotation about a sustained acceleration) is revealed by the others, one unobservable in
 every window by none. The latter is what the filter's supervisor checks
-(:meth:`firmware_sim.filters.ekf.Ekf.unobservable_attitude_axis`): both report the same axis.
+(:meth:`vimu.firmware_sim.filters.ekf.Ekf.unobservable_attitude_axis`): both report the same axis.
 
 Coordinates: the attitude error is the small world-frame (NED) rotation ``delta = E(Theta) dTheta``
-(:func:`firmware_sim.filters.ekf.world_rotation`), the same system as the Euler angles of eq. 2.6 (E is invertible
+(:func:`vimu.firmware_sim.filters.ekf.world_rotation`), the same system as the Euler angles of eq. 2.6 (E is invertible
 away from pitch +-90 deg) with an exact discrete transition: a world-frame attitude error is carried unchanged by
 the body rates (``delta_{k+1} = delta_k``), and ``dv_{k+1} = dv_k - dt [C f]x delta_k``; the magnetometer's
 ``C^T m`` changes by ``C^T [m]x delta``. (Forward Euler on the Euler angles, ``A_k`` of eq. 3.13, leaks singular
@@ -24,7 +24,7 @@ half the windows of the ride.)
 
 Each unobservable direction is named by what it moves: ``vN``/``vE``/``vD`` (weight over 0.5), ``yaw`` (a rotation
 about the vertical, weight over 0.5), and ``inclination`` whenever the attitude null space holds a rotation whose
-horizontal part exceeds :data:`firmware_sim.filters.ekf.INCLINATION_SHARE_MIN`: the vertical in body axes can then
+horizontal part exceeds :data:`vimu.firmware_sim.filters.ekf.INCLINATION_SHARE_MIN`: the vertical in body axes can then
 be wrong without any measurement telling. The thesis' conclusions, which the tool reproduces: with GPS the yaw is
 unobservable whenever the vehicle does not accelerate horizontally (straights at constant speed; turns and braking
 reveal it); with the magnetometer the velocities are never observable and neither is the rotation about the field,
@@ -33,8 +33,8 @@ is unobservable; the IMU alone observes nothing.
 
 The filter's covariance tells the same story over time: the EKF of the setup, at its default configuration (the
 node's, with its bias states), run on the same trajectory: the eigenvalues of ``P``, its roll and inclination
-variance (:func:`firmware_sim.filters.ekf.inclination_variance`) and its variance along the run's unobservable axis, and
-what the node's supervisor made of it (:mod:`firmware_sim.filters.supervisor`: fallback share, entries, reason).
+variance (:func:`vimu.firmware_sim.filters.ekf.inclination_variance`) and its variance along the run's unobservable axis, and
+what the node's supervisor made of it (:mod:`vimu.firmware_sim.filters.supervisor`: fallback share, entries, reason).
 """
 from __future__ import annotations
 
@@ -42,11 +42,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim import simulation
-from firmware_sim.filters.ekf import INCLINATION_SHARE_MIN, body_to_ned, inclination_variance, world_rotation
-from firmware_sim.scenarios import Scenario
-from firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
-from firmware_sim.units import G0
+from vimu.analysis import simulation
+from vimu.firmware_sim.filters.ekf import INCLINATION_SHARE_MIN, body_to_ned, inclination_variance, world_rotation
+from vimu.firmware_sim.scenarios import Scenario
+from vimu.firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
+from vimu.firmware_sim.units import G0
 
 SETUPS = {"imu-gps": "ekf-gps", "imu-mag": "ekf-mag", "imu": None}
 STATE_NAMES = ("vN", "vE", "vD", "rotN", "rotE", "rotD")
