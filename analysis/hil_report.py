@@ -16,7 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 import can
 import numpy as np
@@ -152,7 +153,8 @@ def analyze(messages: Iterable[can.Message], base_id: int = DBC_BASE_ID, settle_
               "error": Series(it[keep] - t0, err)}
     return HilReport(
         source=source, filter=max(set(filt), key=filt.count) if filt else "?",
-        duration_s=float(max(rt[-1], it[-1]) - min(rt[0], it[0])), rig_frames=len(rt), imu_frames=len(it), gps_frames=len(gps_c),
+        duration_s=float(max(rt[-1], it[-1]) - min(rt[0], it[0])), rig_frames=len(rt), imu_frames=len(it),
+        gps_frames=len(gps_c),
         gps_fixes=gps_fix, lost={"rig": _lost(rig_c), "imu": _lost(imu_c), "gps": _lost(gps_c)}, settle_s=settle_s,
         compared=int(err.size), rms_deg=rms, max_deg=mx, p99_deg=p99, latency_ms=latency,
         fallback_share=float(np.mean(fb[keep])) if keep.any() else math.nan,

@@ -33,8 +33,9 @@ is unobservable; the IMU alone observes nothing.
 
 The filter's covariance tells the same story over time: the EKF of the setup, at its default configuration (the
 node's, with its bias states), run on the same trajectory: the eigenvalues of ``P``, its roll and inclination
-variance (:func:`vimu.firmware_sim.filters.ekf.inclination_variance`) and its variance along the run's unobservable axis, and
-what the node's supervisor made of it (:mod:`vimu.firmware_sim.filters.supervisor`: fallback share, entries, reason).
+variance (:func:`vimu.firmware_sim.filters.ekf.inclination_variance`) and its variance along the run's unobservable
+axis, and what the node's supervisor made of it (:mod:`vimu.firmware_sim.filters.supervisor`: fallback share,
+entries, reason).
 """
 from __future__ import annotations
 
@@ -192,8 +193,8 @@ def observability(scenario: Scenario, setup: str, duration_s: float | None = Non
 
 
 def _covariance(scenario: Scenario, setup: str, duration: float, seed: int, scale: np.ndarray,
-                axis: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                  dict[str, object]]:
+                axis: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, object]]:
     """The setup's EKF at the node's default configuration along the run: eigenvalues of P, its roll and inclination
     variance, its variance along ``axis`` (the analysis' unobservable attitude axis, NED), the supervisor's verdict."""
     name = SETUPS[setup] or "ekf-gps"

@@ -21,7 +21,6 @@ import io
 import math
 import pstats
 import statistics
-import sys
 import time
 from pathlib import Path
 

@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         say(f"  lockstep {transport:<8} {r.steps_per_s:7,.0f} steps/s  x{r.steps_per_s / REAL_TIME_STEPS_S:5.1f} "
               f"real time  {tgt}  x{r.steps_per_s * ref_us / 1e6:4.2f} of offline   "
               f"answered {r.answered:,}/{r.sent:,} lost {r.lost}")
-        say(f"           deviation node - model, deg: " + "  ".join(
+        say("           deviation node - model, deg: " + "  ".join(
             f"{k} max {v['max']:.2e} rms {v['rms']:.2e}" for k, v in d.items()))
 
     if len(nodes) > 1:
@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
                            "node_status": r.node_status, "deviation_deg": d}
         say(f"  real time {rt_transport} 100 Hz {args.realtime_s:g} s: late inputs {r.late} of {r.sent:,} "
               f"= {late_pct:.2f} % (target <= 0.1 % on an idle host)  answered {r.answered:,}")
-        say(f"           deviation node - model, deg: " + "  ".join(
+        say("           deviation node - model, deg: " + "  ".join(
             f"{k} max {v['max']:.2e} rms {v['rms']:.2e}" for k, v in d.items()))
     try:
         load = os.getloadavg()

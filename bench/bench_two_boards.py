@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import uuid
-from pathlib import Path
 from typing import Any
 
 import numpy as np

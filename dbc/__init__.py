@@ -12,7 +12,7 @@ import hashlib
 import os
 import sys
 import tempfile
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 PATH: Path = Path(__file__).with_name("vimu.dbc")
 
 
-@lru_cache(maxsize=None)
+@cache
 def load() -> Database:
     """The parsed database (strict: overlapping or out-of-frame signals are an error), loaded once per process;
     cantools is imported on the first call, so that importing this package (and vimu.firmware_sim.frames) costs

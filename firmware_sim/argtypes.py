@@ -18,7 +18,8 @@ import math
 import re
 import sys
 from pathlib import PurePath
-from typing import Any, Callable, NoReturn
+from collections.abc import Callable
+from typing import Any, NoReturn
 
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 #: a negative number or a comma-separated list of numbers whose first one is negative

@@ -121,7 +121,7 @@ class Config:
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "Config":
+    def from_dict(cls, data: dict[str, Any]) -> Config:
         """Validate every value; raises ConfigError on anything unexpected (never a partial config)."""
         cfg = cls()
         try:
@@ -154,7 +154,7 @@ class Config:
             raise ConfigError(f"malformed configuration: {exc!r}") from exc
         return cfg
 
-    def persisted(self) -> "Config":
+    def persisted(self) -> Config:
         """What a Save keeps: this configuration with the parameters that are not saved (``mode``) at their
         defaults."""
         out = self.copy()
@@ -173,5 +173,5 @@ class Config:
         body.pop("unlock_key")
         return binascii.crc_hqx(json.dumps(body, sort_keys=True, separators=(",", ":")).encode(), 0xFFFF)
 
-    def copy(self) -> "Config":
+    def copy(self) -> Config:
         return Config.from_dict(json.loads(self.canonical_bytes()))

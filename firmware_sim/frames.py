@@ -9,8 +9,9 @@ frame moves by the same offset; ``IMU_Config`` (0x0E5, reserved by the datasheet
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
-from typing import TYPE_CHECKING, Any, Iterable, Mapping
+from functools import cache
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -35,7 +36,7 @@ WHEEL_SPEED_NAME = "ECU_WheelSpeed"
 RESERVED_TOP_ID = 0x7F0
 
 
-@lru_cache(maxsize=None)
+@cache
 def wheel_speed_id() -> int:
     """The DBC's ID of the wheel-speed frame (read on first use: importing this module parses no DBC)."""
     return int(dbc.load().get_message_by_name(WHEEL_SPEED_NAME).frame_id)

@@ -57,7 +57,8 @@ def specific_force(phi: float, theta: float, psi: float, accel_ned: np.ndarray) 
 
 def ned_to_body3(phi: float, theta: float, psi: float, vn: float, ve: float, vd: float) -> tuple[float, float, float]:
     """R(Theta) v for one vector, on floats in and out (the per-cycle path of the sensor models)."""
-    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    cf, sf, ct, st = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
     hn = cp * vn + sp * ve
     he = -sp * vn + cp * ve
     return ct * hn - st * vd, sf * st * hn + cf * he + sf * ct * vd, cf * st * hn - sf * he + cf * ct * vd

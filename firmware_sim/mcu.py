@@ -52,8 +52,8 @@ The MCUs (:data:`MCUS`; cost per operation in CPU cycles, and the clock):
   (the constants are the best fit of a grid search over the node in virtual time). These are effective costs of the
   generated code as first compiled, not of a soft-float library routine alone: they include the generated loops'
   indexing, the 16-bit core's moves of 32-bit values, the calls (a hypothesis: the thesis gives no breakdown). A
-  trig call at about 27 flops is a polynomial with its range reduction. Division and square root: 4 flops each. The CF's filter
-  task takes 2.7 ms (fits 10 ms), ahrs' 9.9 ms (its cycle 10.6 ms: just does not).
+  trig call at about 27 flops is a polynomial with its range reduction. Division and square root: 4 flops each. The
+  CF's filter task takes 2.7 ms (fits 10 ms), ahrs' 9.9 ms (its cycle 10.6 ms: just does not).
 * ``dspic33ep-opt``: the same board after the thesis' optimisation (the Performance Advisor with execution time as
   target, and the task management redesigned): the same operations at 372 cycles per flop and 9,920 per trig call
   (x 0.31, the factor that brings the GPS configuration's update cycle under the 20 ms the thesis reached: 16.5 ms).
@@ -86,11 +86,11 @@ class Ops:
     sqrts: int = 0
     trigs: int = 0
 
-    def __add__(self, other: "Ops") -> "Ops":
+    def __add__(self, other: Ops) -> Ops:
         return Ops(self.flops + other.flops, self.divs + other.divs, self.sqrts + other.sqrts,
                    self.trigs + other.trigs)
 
-    def __mul__(self, k: int) -> "Ops":
+    def __mul__(self, k: int) -> Ops:
         return Ops(self.flops * k, self.divs * k, self.sqrts * k, self.trigs * k)
 
 
@@ -201,7 +201,8 @@ def ekf_update_ops(n: int, m: int) -> Ops:
 #: ``h = R(Theta) m`` and its three partial derivatives, expanded: per entry of R (body <- NED, ZYX) and of
 #: dR/dphi, dR/dtheta, dR/dpsi, the number of trig factors of each monomial (each multiplies one component of m)
 MAG_MODEL_TERMS: dict[str, tuple[tuple[int, ...], ...]] = {
-    # R = [[ct cp, ct sp, -st], [sf st cp - cf sp, sf st sp + cf cp, sf ct], [cf st cp + sf sp, cf st sp - sf cp, cf ct]]
+    # R = [[ct cp, ct sp, -st], [sf st cp - cf sp, sf st sp + cf cp, sf ct],
+    #      [cf st cp + sf sp, cf st sp - sf cp, cf ct]]
     "R": ((2,), (2,), (1,), (3, 2), (3, 2), (2,), (3, 2), (3, 2), (2,)),
     "dR/dphi": ((), (), (), (3, 2), (3, 2), (2,), (3, 2), (3, 2), (2,)),
     "dR/dtheta": ((2,), (2,), (1,), (3,), (3,), (2,), (3,), (3,), (2,)),
@@ -307,7 +308,7 @@ class Board(Protocol):
     sample: Any
     frames_sent: int
 
-    def cycle_inputs(self) -> "CycleInputs": ...
+    def cycle_inputs(self) -> CycleInputs: ...
 
 
 @dataclass

@@ -18,17 +18,19 @@ wrong keys in a row every ``Unlock`` is answered ``Busy`` for :data:`LOCKOUT_S`,
 doubles with each further lockout up to :data:`LOCKOUT_MAX_S`; a Busy answer carries the seconds left in
 ``UnlockKey``. Only the right key outside a delay ends it. The delay lives in the node's RAM beside the protocol
 and survives a ``Reset`` (the command an attacker on the bus has); a power cycle clears it. The ConfigCrc on the bus
-leaves the key out; the key itself crosses the bus in the clear in every Unlock (CAN has no confidentiality). What this does and does not protect against: README.
+leaves the key out; the key itself crosses the bus in the clear in every Unlock (CAN has no confidentiality). What
+this does and does not protect against: README.
 
-Writes (parameter, TempComp and ZeroOffset writes, Save, Defaults, Zero, SetKey) need an Unlock first; the lock returns on Reset, on
-Lock, and :data:`LOCK_TIMEOUT_S` after the last accepted write or unlock. Unknown command, wrong DLC, out-of-range
-value, write while locked: NACK, and nothing changes. A request the node cannot parse at all is answered with
-``Command=Invalid`` and the rejected command byte.
+Writes (parameter, TempComp and ZeroOffset writes, Save, Defaults, Zero, SetKey) need an Unlock first; the lock
+returns on Reset, on Lock, and :data:`LOCK_TIMEOUT_S` after the last accepted write or unlock. Unknown command,
+wrong DLC, out-of-range value, write while locked: NACK, and nothing changes. A request the node cannot parse at all
+is answered with ``Command=Invalid`` and the rejected command byte.
 """
 from __future__ import annotations
 
 import logging
-from typing import Any, Mapping, Protocol
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 import can
 from cantools.database.errors import DecodeError

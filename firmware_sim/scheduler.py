@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from vimu.firmware_sim.clock import Clock
 
@@ -94,7 +94,7 @@ class Scheduler:
         self._board_end_ns: int | None = None
         self._stop = False
         #: called after each cycle with the scheduler (live status, recording)
-        self.on_cycle: Callable[["Scheduler"], None] | None = None
+        self.on_cycle: Callable[[Scheduler], None] | None = None
 
     def stop(self) -> None:
         self._stop = True

@@ -13,7 +13,8 @@ from __future__ import annotations
 import ctypes
 import socket
 import struct
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 SO_ATTACH_FILTER = 26
 SO_DETACH_FILTER = 27
@@ -47,6 +48,7 @@ def _program(ids: list[int]) -> list[tuple[int, int, int, int]]:
              (_LD_H, 0, 0, p0 + _ID_AT + 1)]
     assert len(prog) == compare
     prog += [(_JEQ, accept, compare + k + 1, fid) for k, fid in enumerate(ids)]
+    assert len(prog) == drop  # the last comparison falls through to the drop
     prog += [(_RET, 0, 0, _DROP), (_RET, 0, 0, _ACCEPT)]
     out = []
     for i, (code, jt, jf, k) in enumerate(prog):  # targets to offsets after the instruction

@@ -16,7 +16,7 @@ import threading
 import uuid
 from contextlib import contextmanager, redirect_stderr, redirect_stdout
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Iterator
 
 import can
 import numpy as np

@@ -93,7 +93,7 @@ def test_long_gps_outage_falls_back_to_the_cf_and_returns(ride: scenarios.Scenar
     node = _outage_node(ride, (20.0, 32.0))
     node.sink = sent.append
     flags = []
-    for k in range(4000):
+    for _ in range(4000):
         node.run(cycles=1)
         flags.append((node.sample.t, node.attitude.fallback))  # type: ignore[union-attr]
     fb = [t for t, f in flags if f and t > 10]

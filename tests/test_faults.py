@@ -43,7 +43,7 @@ class Run:
         if d is not None:
             self.frames.append(((self.node.clock.now_ns() - self.node.t0_ns) * 1e-9, d.name, d.signals))
 
-    def run(self, seconds: float) -> "Run":
+    def run(self, seconds: float) -> Run:
         simulation.run(self.node, seconds)
         return self
 

@@ -19,7 +19,6 @@ from vimu.analysis import simulation
 from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.filters.ahrs import Ahrs, CompiledAhrs
 from vimu.firmware_sim.filters.base import ImuSample
-from vimu.firmware_sim.filters.ekf import Ekf
 from vimu.firmware_sim.filters.ekf_batch import BatchEkf
 from vimu.firmware_sim.filters.supervisor import Supervised
 from vimu.firmware_sim.samples import Truth

@@ -2,6 +2,7 @@
 session against the in-process reference."""
 from __future__ import annotations
 
+import subprocess
 import uuid
 from pathlib import Path
 from typing import Any
@@ -292,9 +293,8 @@ def test_a_node_that_stops_answering_is_an_error_not_a_hang(vimu_node: Any, vimu
     assert time.monotonic() - t0 < 2.0
 
 
-def _vimu_pil(choice: Any, *argv: str) -> "subprocess.CompletedProcess[str]":
+def _vimu_pil(choice: Any, *argv: str) -> subprocess.CompletedProcess[str]:
     import os
-    import subprocess
     import sys
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
@@ -334,7 +334,6 @@ def test_vimu_pil_interrupted_says_so_and_exits_130_or_143(vimu_node: Any, vimu_
     --filter the session takes the node's own (ekf-gps here)."""
     import os
     import re
-    import subprocess
     import sys
     import time
 

@@ -23,7 +23,8 @@ import struct
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import can
 import pytest
@@ -125,7 +126,7 @@ class Image:
     zero: dict[tuple[int, int], float] | None = field(default_factory=dict)  # only the nonzero ones
     key: int = FACTORY_KEY
 
-    def copy(self) -> "Image":
+    def copy(self) -> Image:
         return Image(dict(self.raw), dict(self.tc), None if self.zero is None else dict(self.zero), self.key)
 
 

@@ -9,7 +9,8 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import can
 import can.interfaces.virtual as virtual

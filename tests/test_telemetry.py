@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -234,9 +235,8 @@ def test_node_replays_the_file(rec_path: tuple[Path, dict[str, np.ndarray]]) -> 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _run_node(tmp_path: Path, *argv: str, timeout: float = 60.0) -> "subprocess.CompletedProcess[str]":
+def _run_node(tmp_path: Path, *argv: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
     import os
-    import subprocess
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}

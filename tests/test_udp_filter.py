@@ -3,7 +3,7 @@ before python-can unpacks them (a node's own frames among them), everything else
 ``accept_only`` put it on the bus, the same way SocketCAN filters in its kernel."""
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import can
 import pytest

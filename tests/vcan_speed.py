@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 
 #: the configurations measured: the one the bus tests run (the complementary filter), the HIL bench's (ekf-mag)
@@ -49,7 +47,7 @@ def cycle_ms(filter_name: str, paced: bool, cycles: int = CYCLES) -> dict[str, f
             return run
 
         node.scheduler.tasks = [(name, timed(name, task)) for name, task in node.scheduler.tasks]
-        for k in range(WARM_CYCLES + cycles):
+        for _ in range(WARM_CYCLES + cycles):
             t0 = time.perf_counter_ns()
             node.scheduler.run_cycle()
             totals.append(time.perf_counter_ns() - t0)

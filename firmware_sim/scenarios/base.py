@@ -11,7 +11,7 @@ import bisect
 import math
 from abc import ABC, abstractmethod
 from collections import OrderedDict
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -59,7 +59,7 @@ class Scenario(ABC):
             force += tr.specific_force
         return Truth(last.t, last.euler, omega / k, force / k, last.velocity, last.ambient_c)
 
-    def readings(self, t: float) -> "Readings":
+    def readings(self, t: float) -> Readings:
         raise NotImplementedError(f"scenario {self.name} has no recorded readings")
 
     @property

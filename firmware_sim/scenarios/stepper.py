@@ -166,7 +166,7 @@ class Stepper(Scenario):
         self.bandwidth_hz = 2.0 * max(self.rates_dps) / MICROSTEP_DEG if self.ripple > 0 else None
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str], seed: int = 0, **kw: float) -> "Stepper":
+    def from_file(cls, path: str | os.PathLike[str], seed: int = 0, **kw: float) -> Stepper:
         """A step list from ``path`` (:func:`read_steps`)."""
         return cls(seed=seed, steps=read_steps(path), **kw)  # type: ignore[arg-type]
 

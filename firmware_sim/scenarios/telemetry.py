@@ -40,7 +40,8 @@ import io
 import math
 import os
 import zlib
-from typing import IO, Any, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from typing import IO, Any
 
 import numpy as np
 
