@@ -35,15 +35,14 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from vimu.firmware_sim import scenarios
-
 from vimu.analysis import observability, simulation
+from vimu.firmware_sim import scenarios
 from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.sensors.bm1422 import BOLOGNA_FIELD_NED
 from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from vimu.firmware_sim.sensors.gps import Gps
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SCENARIOS = ("sine", "ride", "stepper")
 FILTERS = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag", "ahrs")
@@ -817,7 +816,8 @@ def report(out: Path, data: dict[str, Any], agg: dict, tg: list[dict[str, Any]],
           + (f": the seed whose gyro drifts most (seed {int(np.argmax(gm))}) is the one where ekf-mag drifts most, "
              f"about the field axis, which no measurement it has can see at rest." if same and len(em) > 2 else ".")
           + f" The thesis' HIL result (\"the error remains bounded in just few degrees\", section 4.3.4; taken as "
-          f"5 deg) is met on {sum(v <= 5.0 for v in em)} of {len(em)} seeds. ekf-mag also starts on the CF fallback: its "
+          f"5 deg) is met on {sum(v <= 5.0 for v in em)} of {len(em)} seeds. ekf-mag also starts on the CF fallback: "
+          f"its "
           f"initial roll variance ((5 deg)^2) is above `ekf-roll-var-max` (4 deg^2), and at rest it comes down only "
           f"as fast as the sweeps reveal the roll (fallback {_mw(agg[ks], 'fallback_share', pct=True)} % of the "
           f"time), so part of its stepper accuracy is the CF's.\n")

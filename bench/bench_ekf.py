@@ -62,16 +62,15 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from vimu.firmware_sim import scenarios
-
 from vimu.analysis import simulation
+from vimu.firmware_sim import scenarios
 from vimu.firmware_sim.filters import ekf as ekf_module
 from vimu.firmware_sim.filters.base import ImuSample
 from vimu.firmware_sim.filters.ekf import Ekf, EkfNoise, transition
 from vimu.firmware_sim.filters.ekf_gps import EkfGps
 from vimu.firmware_sim.units import DEG, G0, RAD
+
+ROOT = Path(__file__).resolve().parents[1]
 
 LOOP_HZ = 100.0
 TARGET_SPEEDUP = 2.0
@@ -324,7 +323,8 @@ def sil_throughput(filters_: tuple[str, ...], repeats: int, duration_s: float) -
                     cmd.append(float("nan"))
             lib_m, cmd_m = float(np.median(lib)), float(np.nanmedian(cmd)) if np.isfinite(cmd).any() else float("nan")
             out[name] = {"simulate_cycles_per_s": lib_m, "simulate_best": max(lib),
-                         "cli_best": max(cmd) if np.isfinite(cmd).any() else float("nan"), "simulate_x_real_time": lib_m / LOOP_HZ,
+                         "cli_best": max(cmd) if np.isfinite(cmd).any() else float("nan"),
+                         "simulate_x_real_time": lib_m / LOOP_HZ,
                          "cli_cycles_per_s": cmd_m, "cli_x_real_time": cmd_m / LOOP_HZ,
                          "simulate_runs": lib, "cli_runs": cmd}
     out["duration_s"], out["repeats"] = duration_s, repeats
@@ -392,7 +392,8 @@ def _print_cost(res: dict) -> None:
               f"{_ok(sp >= TARGET_SPEEDUP)}]")
         a = res["agreement"]
         print(f"   same trajectory: max |roll ours - filterpy| {a['max_roll_diff_deg']:.2e} deg (roll spans "
-              f"{a['roll_range_deg'][0]:.1f}..{a['roll_range_deg'][1]:.1f} deg), pitch {a['max_pitch_diff_deg']:.2e} deg, "
+              f"{a['roll_range_deg'][0]:.1f}..{a['roll_range_deg'][1]:.1f} deg), "
+              f"pitch {a['max_pitch_diff_deg']:.2e} deg, "
               f"yaw {a['max_yaw_diff_deg']:.2e} deg, velocity {a['max_vel_diff_ms']:.2e} m/s (gate opened: "
               f"{res['gate_rejections_open'].get('ours6', 0)} rejections)")
     g = res["gate_as_shipped"]
@@ -401,7 +402,8 @@ def _print_cost(res: dict) -> None:
 
 
 def _print_sil(res: dict) -> None:
-    print(f"2. SIL throughput, ride seed 0, {res['duration_s']:g} s ({res['duration_s'] * LOOP_HZ:,.0f} cycles), median of "
+    print(f"2. SIL throughput, ride seed 0, {res['duration_s']:g} s ({res['duration_s'] * LOOP_HZ:,.0f} cycles), "
+          f"median of "
           f"{res['repeats']} runs; simulation.simulate and `{res['cli']}`:")
     for name in SIL_FILTERS:
         if name not in res:
@@ -411,8 +413,9 @@ def _print_sil(res: dict) -> None:
         if name == "ekf-mag":
             met = min(r["simulate_cycles_per_s"], r["cli_cycles_per_s"]) >= TARGET_SIL_CPS
             tgt = f"   [target >= {TARGET_SIL_CPS:,.0f} cycles/s: {_ok(met)}]"
-        print(f"   {name:<12} simulate {r['simulate_cycles_per_s']:7,.0f} cycles/s ({r['simulate_x_real_time']:5.1f}x real "
-              f"time, best {r['simulate_best']:,.0f})   vimu simulate {r['cli_cycles_per_s']:7,.0f} cycles/s "
+        print(f"   {name:<12} simulate {r['simulate_cycles_per_s']:7,.0f} cycles/s "
+              f"({r['simulate_x_real_time']:5.1f}x real time, best {r['simulate_best']:,.0f})   "
+              f"vimu simulate {r['cli_cycles_per_s']:7,.0f} cycles/s "
               f"({r['cli_x_real_time']:5.1f}x, best {r['cli_best']:,.0f}){tgt}")
 
 
@@ -467,7 +470,8 @@ def main() -> int:
         print(json.dumps(res, indent=1))
         return 0
     h = res["host"]
-    print(f"host: {h['cpus']} CPUs, load average {h['loadavg_before'][0]:.2f} before, {h['loadavg_after'][0]:.2f} after "
+    print(f"host: {h['cpus']} CPUs, load average {h['loadavg_before'][0]:.2f} before, "
+          f"{h['loadavg_after'][0]:.2f} after "
           f"(other work on the host skews every figure); Python {h['python']}, numpy {h['numpy']}")
     _print_cost(sc)
     _print_sil(res["sil"])

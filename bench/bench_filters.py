@@ -22,15 +22,13 @@ import math
 import pstats
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
 
 from vimu.firmware_sim import filters
 from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.filters.base import ImuSample
+
 from bench_ekf import record  # (the node's input stream, shared with the EKF benchmark)
 
 NAMES = ("cf", "ekf-gps", "ekf-mag", "ekf-gps-mag", "ahrs")

@@ -3,8 +3,8 @@ to its cycle.
 
     python bench/bench_first_start.py [--rounds 3] [--group 239.74.X.Y] [--timeout 900] [--after 10] [--json]
 
-A node (``python -m vimu.firmware_sim``) in another process on a udp_multicast group of its own (hop_limit=0), a receiver
-here, NUMBA_CACHE_DIR a temporary directory of this run:
+A node (``python -m vimu.firmware_sim``) in another process on a udp_multicast group of its own (hop_limit=0), a
+receiver here, NUMBA_CACHE_DIR a temporary directory of this run:
 
 1. the first start (the cache empty, as after ``pip install``) until ``--after`` seconds after the switch: the
    time from the process' start to its first IMU_Accel frame (0x100), to the cache marked complete (the compile in
@@ -35,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
 from vimu.firmware_sim.bus import choose, open_bus
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SWITCHED = "run the compiled kernels from cycle"
 

@@ -3,8 +3,8 @@
     python bench/bench_flood.py [--seconds 60] [--json]          # python-can's in-process virtual bus
     bash bench/in-vm.sh bench/bench_flood.py --vcan [--seconds 60] [--json]   # SocketCAN vcan0 in the VM
 
-The flood (vimu.hil.flood): 8,000 frames/s of foreign IDs (random standard IDs the node neither hears nor sends) and 1,000
-frames/s on 0x0E5, a mix of parameter Gets, unknown commands, wrong DLCs, BadRequests and other nodes' answers --
+The flood (vimu.hil.flood): 8,000 frames/s of foreign IDs (random standard IDs the node neither hears nor sends) and
+1,000 frames/s on 0x0E5, a mix of parameter Gets, unknown commands, wrong DLCs, BadRequests and other nodes' answers --
 requests that need no unlock. Never a wrong Unlock key: three in a row trip the brute-force lockout (Busy for 10 s and
 more), which would measure the lockout, not the flood. Every ``--burst-every`` s a burst of ``--burst`` wheel-speed
 frames (an ID the node accepts) overflows the RX FIFO (64 frames between two services): RxOverflowCount in IMU_Health.
@@ -249,7 +249,8 @@ def bench_vcan(args: argparse.Namespace) -> dict[str, Any] | None:
     # every boot, would stall the node for minutes; the bus behaviour is the same
     env.setdefault("VIMU_JIT", "0")
     err = (tmp / "node.stderr").open("wb")
-    node = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "--quiet", "--config-store", str(tmp / "ee.json")],
+    node = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "--quiet",
+                             "--config-store", str(tmp / "ee.json")],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (CONFIG_ID, ACCEL_ID, HEALTH_ID)]
     bus = can.Bus(interface="socketcan", channel=VCAN, can_filters=filters)

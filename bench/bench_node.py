@@ -130,7 +130,8 @@ def main() -> int:
     ap.add_argument("--spin-us", type=int, default=None, help="fixed spin margin (default: auto)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    res = {"cycles": args.cycles, "spin_us": args.spin_us, **cycle_cost(args.cost_cycles), **real_time(args.cycles, args.spin_us)}
+    res = {"cycles": args.cycles, "spin_us": args.spin_us, **cycle_cost(args.cost_cycles),
+           **real_time(args.cycles, args.spin_us)}
     if args.json:
         print(json.dumps(res, indent=1))
         return 0
@@ -141,7 +142,8 @@ def main() -> int:
           f"{res['task_filter_p99_us']:.0f} us, transmit {res['task_transmit_p99_us']:.0f} us; "
           f"all three {res['busy_p99_us']:.0f} us")
     spin = "auto" if args.spin_us is None else f"{args.spin_us} us"
-    print(f"real time, {args.cycles} cycles, spin {spin} (ended at {res['final_spin_us']:.0f} us): lateness p50 {res['late_p50_us']:.1f} us  "
+    print(f"real time, {args.cycles} cycles, spin {spin} (ended at {res['final_spin_us']:.0f} us): "
+          f"lateness p50 {res['late_p50_us']:.1f} us  "
           f"p99 {res['late_p99_us']:.1f} us  max {res['late_max_us']:.1f} us; overruns {res['overruns']}")
     print(f"  mean period {res['mean_period_us']:.4f} us (error {res['mean_period_error_us']:+.4f} us)"
           f"   [target |error| <= 1 us: {'ok' if abs(res['mean_period_error_us']) <= 1 else 'MISSED'}]")

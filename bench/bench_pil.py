@@ -5,8 +5,8 @@
     bash bench/in-vm.sh bench/bench_pil.py --transports vcan          # SocketCAN vcan0 in ../shared/vcan-vm
 
 Every leg is one ``vimu.hil.pil.PilSession`` (what ``vimu pil`` runs) against one node, the node started as the pytest
-plugin starts it (``vimu.hil.pytest_plugin.NodeHandle``: in this process for ``virtual``, ``python -m vimu.firmware_sim`` in
-another process otherwise, each with its own temporary configuration store):
+plugin starts it (``vimu.hil.pytest_plugin.NodeHandle``: in this process for ``virtual``, ``python -m
+vimu.firmware_sim`` in another process otherwise, each with its own temporary configuration store):
 
 1. Reference, same process: the cost of one lockstep step offline (host sensor models + encode, the node's cycle
    with its 9 frames encoded, the in-process model's cycle, the host's decode; no bus), us/step, and the steps/s
@@ -179,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     if chosen is not None:
         out["bus"] = chosen.describe()
 
-    ref_us = offline_reference(args.filter, steps=min(2000, max(200, args.steps)), repeats=3 if args.steps >= 2000 else 1)
+    ref_us = offline_reference(args.filter, steps=min(2000, max(200, args.steps)),
+                               repeats=3 if args.steps >= 2000 else 1)
     out["offline_us_per_step"] = round(ref_us, 1)
     say(f"PIL benchmark: ride, {args.filter}, {args.steps:,} lockstep steps per transport, window {WINDOW}"
         + (f", bus {chosen.describe()}" if chosen is not None else ""))

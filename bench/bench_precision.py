@@ -39,11 +39,8 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from vimu.firmware_sim import filters, scenarios
-
 from vimu.analysis import simulation
+from vimu.firmware_sim import filters, scenarios
 from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.filters.ekf import Ekf
 from vimu.firmware_sim.filters.supervisor import Supervised
@@ -212,7 +209,8 @@ def long_run(hours: float, names: list[str], every_h: float | None = None, seed:
                 acc = "/".join(str(v) for v in e.accepted.values())
                 rej = "/".join(str(v) for v in e.rejected.values())
                 print(f"{th:6.3f} {name:<12} {tr.min_eig:10.3e} {tr.max_cond:9.2e} {tr.max_asym:9.2e} "
-                      f"{tr.max_asym_rel:9.2e} {tr.min_diag:10.3e} {e.resets:6d} {e.velocity_resets:5d} {acc:>16} {rej:>16}",
+                      f"{tr.max_asym_rel:9.2e} {tr.min_diag:10.3e} {e.resets:6d} {e.velocity_resets:5d} "
+                      f"{acc:>16} {rej:>16}",
                       flush=True)
                 interval[name] = Track()
             for name, dv in dev.items():

@@ -78,7 +78,8 @@ def main() -> int:
             print(f"| {f} | " + " | ".join(f"{r['roll_rms']:.2f} / {r['roll_max']:.2f} [{r['rate_hz']:.0f}]"
                                           for r in row.values()) + " |")
         return 0
-    print(f"ride, seeds 0-{args.seeds - 1}, {args.duration:g} s, the thesis' build (6-state EKFs, CF backup): roll RMS (mean of the seeds) / max (worst) "
+    print(f"ride, seeds 0-{args.seeds - 1}, {args.duration:g} s, the thesis' build (6-state EKFs, CF backup): "
+          f"roll RMS (mean of the seeds) / max (worst) "
           f"(deg) after 5 s [effective rate, Hz]")
     print(f"{'filter':<12}" + "".join(f"{label:>22}" for label, _, _ in RUNS))
     for f, row in results.items():

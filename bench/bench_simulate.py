@@ -24,15 +24,11 @@ import argparse
 import json
 import statistics
 import time
-from pathlib import Path
 from collections.abc import Callable
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-
-from vimu.firmware_sim import filters, kernels, scenarios
-
 from vimu.analysis import simulation
+from vimu.firmware_sim import filters, kernels, scenarios
 
 TARGET_CPS = 20_000.0
 REF_N = 200_000
@@ -107,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {'filter':<13}{'cycles/s':>10}{'reference/s':>13}{'ref/cycle':>11}   per cycle: read + filter + rest (us)"
           f"   >= {TARGET_CPS:,.0f} cycles/s   numpy path  speed-up")
     for r in results:
-        print(f"  {r['filter']:<13}{r['cycles_per_s']:>10,.0f}{r['reference_per_s']:>13,.0f}{r['ref_per_cycle']:>11,.0f}"
+        print(f"  {r['filter']:<13}{r['cycles_per_s']:>10,.0f}{r['reference_per_s']:>13,.0f}"
+              f"{r['ref_per_cycle']:>11,.0f}"
               f"   {r['read_us']:5.1f} + {r['filter_us']:5.1f} + {r['rest_us']:5.1f}"
               f"{'':>16}{'yes' if r['target_met'] else 'NO ':<3}{r['numpy_cycles_per_s']:>14,.0f}"
               f"{r['speedup']:>9.2f}x")

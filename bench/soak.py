@@ -40,15 +40,11 @@ import sys
 import threading
 import time
 from collections import deque
-from pathlib import Path
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-
 import can
+import numpy as np
 
 from vimu.firmware_sim import protocol, scenarios
 from vimu.firmware_sim.clock import RealClock, VirtualClock
@@ -776,7 +772,8 @@ def report(res: dict[str, Any]) -> None:
         cnt = f.get("counter")
         tail = (f"{cnt + '/' + str(f['modulus']):>14} {f['first_counter']:>5} {f['last_counter']:>5} "
                 f"{f['counter_wraps']:>7} {f['counter_gaps']:>5} {f['counter_repeats']:>7}") if cnt else ""
-        print(f"  {name:<16} {f['count']:>10,} {f['mean_period_ms']:>10.5f} {f.get('mean_period_error_us', 0.0):>+9.3f} "
+        print(f"  {name:<16} {f['count']:>10,} {f['mean_period_ms']:>10.5f} "
+              f"{f.get('mean_period_error_us', 0.0):>+9.3f} "
               f"{f['max_gap_ms']:>10.2f} {tail}")
     print(f"  counters: no gap, no repeat, wrapping, one angle frame per cycle: {_ok(c['counters'])}")
     print(f"  float state: {res['finite_checks']:,} checks, {res['nonfinite_checks']} not finite, filter resets "
@@ -785,7 +782,8 @@ def report(res: dict[str, Any]) -> None:
     last = res["lock_last"] or {}
     print(f"  lock timeout {res['lock_timeout_s']:g} s: {res['lock_ok']}/{res['lock_checks']} checks right, measured "
           f"{res['lock_measured_min_s']:.3f}..{res['lock_measured_max_s']:.3f} s; the last "
-          f"{last.get('measured_s', math.nan):.3f} s, write then refused: {last.get('refused') or '-'}: {_ok(c['lock'])}"
+          f"{last.get('measured_s', math.nan):.3f} s, write then refused: {last.get('refused') or '-'}: "
+          f"{_ok(c['lock'])}"
           + (f" ({res['first_lock_failure']})" if res["first_lock_failure"] else ""))
     ls = res["last_status"]
     print(f"  status: {res['status_frames']:,} frames, {res['status_bad']} wrong, the last "
