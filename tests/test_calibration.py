@@ -390,7 +390,8 @@ def test_text_output_lists_the_tempcomp_values() -> None:
     rows = [line.split() for line in out.splitlines() if line.startswith(("accel ", "gyro "))
             and len(line.split()) == 5]
     assert [(r[0], int(r[1]), r[2], r[3]) for r in rows] == \
-        [("accel", 8, a, c) for a in TC_AXES for c in TC_COEFS] + [("gyro", 250, a, c) for a in TC_AXES for c in TC_COEFS]
+        [("accel", 8, a, c) for a in TC_AXES for c in TC_COEFS] + \
+        [("gyro", 250, a, c) for a in TC_AXES for c in TC_COEFS]
     board = emulated_board(SEED, np.zeros(3))
     coefs = np.array([float(r[4]) for r in rows[:12]]).reshape(3, 4)
     err_mg = cal.comp_curve(coefs, GRID) - true_comp(board.imu.accel_offset, board.imu.accel_drift, GRID)

@@ -61,8 +61,9 @@ class NodeProcess:
         self.log_path = (log_dir or store.parent.parent) / f"{store.parent.name}-{store.stem}.log"
         self.log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
-             "--quiet", *extra], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
+            [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group,
+             "--config-store", str(store), "--quiet", *extra],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
         assert self.proc.stdout is not None
         self.banner = wait_for_line(self.log_path, "vimu run: bus ", self.proc)
         wait_for_line(self.log_path, "vimu run: configuration store ", self.proc)

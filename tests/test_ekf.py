@@ -144,7 +144,8 @@ def test_ekf_angles_stay_canonical_through_the_wrap_and_past_90_deg_of_pitch() -
     # the same attitude as the plain integral (eq. 2.2), which has left the canonical range
     sr, cr = np.sin(phi), np.cos(phi)
     w = np.radians(q)
-    plain = np.degrees([phi + 0.01 * w * sr * np.tan(theta), theta + 0.01 * w * cr, psi + 0.01 * w * sr / np.cos(theta)])
+    plain = np.degrees([phi + 0.01 * w * sr * np.tan(theta), theta + 0.01 * w * cr,
+                        psi + 0.01 * w * sr / np.cos(theta)])
     assert plain[1] > 90.0 and att.pitch < 90.0  # it did cross, and came back as the equivalent attitude
     assert np.allclose(_attitude_matrix(att.roll, att.pitch, att.yaw), _attitude_matrix(*plain), atol=1e-9)
     assert np.allclose(ekf.P, ekf.P.T) and np.all(np.linalg.eigvalsh(ekf.P) > 0)

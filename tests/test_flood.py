@@ -1,8 +1,8 @@
 """A flooded bus, in-process (issue 12, section 2): the node on python-can's ``virtual`` bus, on the real clock in a
 thread of its own, while a flooder thread sends 8,000 frames/s of foreign IDs and 1,000 frames/s on 0x0E5 (the mix
-of vimu.hil.flood: Gets, unknown commands, wrong DLC, BadRequest, others' answers; never a wrong Unlock key), with a burst
-beyond the RX FIFO every second, and a legitimate client Gets a parameter every 100 ms. Behaviour only, never speed:
-the node's own cycle median, every legitimate Get answered, one answer per flood request, the overflow counted.
+of vimu.hil.flood: Gets, unknown commands, wrong DLC, BadRequest, others' answers; never a wrong Unlock key), with a
+burst beyond the RX FIFO every second, and a legitimate client Gets a parameter every 100 ms. Behaviour only, never
+speed: the node's own cycle median, every legitimate Get answered, one answer per flood request, the overflow counted.
 The figures (p99, the config latency against its 50 ms goal, RSS over 60 s) are bench/bench_flood.py's.
 
 Both threads share the interpreter (the GIL): a flooder in another process cannot reach the in-process virtual bus.
@@ -87,8 +87,8 @@ def test_a_flooded_virtual_bus_the_node_keeps_its_cycle_and_answers() -> None:
     assert not runner.is_alive()
     print(f"flood {c.seconds:.1f} s: {c.foreign} foreign, {c.config} on 0x0E5 ({c.kinds}), {c.bursts} bursts of "
           f"{BURST}; {c.answers} answers to {c.expected} requests answered; legitimate Gets {legit}; node cycle "
-          f"median {statistics.median(periods) * 1e-6:.3f} ms over {len(periods)} cycles; Gets asked again {len(lost)}; overflows "
-          f"{node.rx_overflows}; requests handled {node.server.requests}")
+          f"median {statistics.median(periods) * 1e-6:.3f} ms over {len(periods)} cycles; "
+          f"Gets asked again {len(lost)}; overflows {node.rx_overflows}; requests handled {node.server.requests}")
 
     # the flood went out at its rates (a bound on the traffic, not the host's speed: each tick's share is sent)
     assert c.foreign >= 0.5 * 8000 * FLOOD_S and c.config >= 0.5 * 1000 * FLOOD_S, c

@@ -26,7 +26,8 @@ from vimu.firmware_sim.sensors.board import SensorBoard
 from vimu.firmware_sim.sensors.gps import BusGps
 from vimu.firmware_sim.units import DEG, RAD
 from vimu.analysis import hil_report
-from vimu.hil.rigs import GPS_VELOCITY_ID, RIG_COMMAND_ID, RIG_STATE_ID, GpsNode, GpsWindows, StepperRig, command, received, run_together
+from vimu.hil.rigs import (GPS_VELOCITY_ID, RIG_COMMAND_ID, RIG_STATE_ID, GpsNode, GpsWindows, StepperRig, command,
+                           received, run_together)
 from vimu.tools import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,7 +147,8 @@ def test_gps_node_draws_the_boards_fixes_and_flags_its_windows() -> None:
     outage gives frames without a fix, a degraded window fixes flagged 2 with the noise times its factor."""
     channel = f"gps-{uuid.uuid4().hex}"
     with can.Bus(interface="virtual", channel=channel) as bg, can.Bus(interface="virtual", channel=channel) as spy:
-        node = GpsNode(bg, VirtualClock(), seed=7, windows=GpsWindows(outages=[(2.0, 3.0)], degraded=[(4.0, 9.0, 10.0)]))
+        node = GpsNode(bg, VirtualClock(), seed=7,
+                       windows=GpsWindows(outages=[(2.0, 3.0)], degraded=[(4.0, 9.0, 10.0)]))
         for _ in range(1000):
             node.scheduler.run_cycle()
         frames = [FRAMES.decode(m, decode_choices=False) for m in iter(lambda: spy.recv(0.0), None)
@@ -279,8 +281,9 @@ def _synthetic_recording(path: Path, n: int = 3000) -> Path:
         imu = 20.0 * math.sin(0.5 * (k * 0.01 - 0.03)) + 0.2
         msgs.append(can.Message(timestamp=t + 0.001, arbitration_id=FRAMES.frame_id("IMU_Angles"), is_extended_id=False,
                                 data=FRAMES.encode_data("IMU_Angles", {
-                                    "Roll": imu, "Pitch": 0.0, "Yaw": 0.0, "AngleFilter": 2, "AngleValid": 1, "AngleFallback": 0,
-                                    "AngleInputLate": 0, "AngleSpeedAided": 0, "AngleCounter": k % 256})))
+                                    "Roll": imu, "Pitch": 0.0, "Yaw": 0.0, "AngleFilter": 2, "AngleValid": 1,
+                                    "AngleFallback": 0, "AngleInputLate": 0, "AngleSpeedAided": 0,
+                                    "AngleCounter": k % 256})))
     with can.Logger(str(path)) as w:
         for m in msgs:
             w.on_message_received(m)

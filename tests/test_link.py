@@ -214,7 +214,8 @@ def test_python_cans_own_error_for_each_failed_reopen_is_not_logged(caplog: pyte
 
     def opener(choice: BusChoice) -> can.BusABC:
         if iface.state == "gone":
-            socketcan_log.error("Could not access SocketCAN device %s (%s)", choice.channel, "[Errno 19] No such device")
+            socketcan_log.error("Could not access SocketCAN device %s (%s)", choice.channel,
+                                "[Errno 19] No such device")
         return iface.open(choice)
 
     clock = VirtualClock()

@@ -183,7 +183,8 @@ def test_after_an_overrun_the_firmware_reads_the_latest_sample_filtered_at_the_o
         b, c = stretched.read(truth), skipped.read(truth)
         assert np.array_equal(np.asarray(a.lsb6), np.asarray(b.lsb6))
         last_c = c
-    assert not np.array_equal(np.asarray(a.lsb6), np.asarray(last_c.lsb6))  # the low-pass run 4x slower would have been wrong
+    # the low-pass run 4x slower would have been wrong
+    assert not np.array_equal(np.asarray(a.lsb6), np.asarray(last_c.lsb6))
 
 
 def test_the_filter_integrates_over_the_stretched_cycle() -> None:

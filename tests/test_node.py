@@ -48,11 +48,13 @@ def test_failed_sends_are_counted_flagged_and_keep_the_timing() -> None:
     assert status[-1]["ErrSendFailed"] == 1
     bus.failing = False
     node.run(cycles=150)  # more than a second without failures
-    assert bus.sent and FRAMES.decode([m for m in bus.sent if m.arbitration_id == 0x103][-1]).signals["ErrSendFailed"] == 0
+    health = [m for m in bus.sent if m.arbitration_id == 0x103]
+    assert bus.sent and FRAMES.decode(health[-1]).signals["ErrSendFailed"] == 0
 
 
 def test_config_frames_over_a_virtual_bus() -> None:
-    with can.Bus(interface="virtual", channel="node-cfg") as port, can.Bus(interface="virtual", channel="node-cfg") as tool:
+    with can.Bus(interface="virtual", channel="node-cfg") as port, \
+            can.Bus(interface="virtual", channel="node-cfg") as tool:
         node = Node(VirtualClock(), port=port, noise=Bmi160Noise.none())
         tool.send(FRAMES.encode("IMU_Config", {"Command": 7, "Response": 0, "Write": 0, "ErrorCode": 0,
                                                "ProtocolVersion": 0, "FwMajor": 0, "FwMinor": 0, "FwPatch": 0,

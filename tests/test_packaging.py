@@ -18,7 +18,8 @@ def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path)
     with zipfile.ZipFile(wheel) as z:
         names = set(z.namelist())
         assert "vimu/dbc/vimu.dbc" in names and "vimu/py.typed" in names
-        assert {"vimu/firmware_sim/node.py", "vimu/tools/cli.py", "vimu/hil/client.py", "vimu/analysis/simulation.py"} <= names
+        assert {"vimu/firmware_sim/node.py", "vimu/tools/cli.py", "vimu/hil/client.py",
+                "vimu/analysis/simulation.py"} <= names
         assert not [n for n in names if n.split("/")[0] in ("dbc", "firmware_sim", "analysis", "hil", "tools")]
         assert any(n.endswith("entry_points.txt") and b"vimu = vimu.hil.pytest_plugin" in z.read(n) for n in names)
         assert any(n.endswith("entry_points.txt") and b"vimu = vimu.tools.cli:main" in z.read(n) for n in names)
@@ -30,8 +31,11 @@ def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path)
     env["PYTHONPATH"] = str(site)
     code = ("from vimu import dbc; import vimu.firmware_sim.frames as f; print(dbc.PATH); "
             "print(f.Frames().message('IMU_Config').frame_id)")
-    run = lambda code: subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
-                                      capture_output=True, text=True, cwd=outside, env=env, timeout=60)
+
+    def run(code: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}"],
+                              capture_output=True, text=True, cwd=outside, env=env, timeout=60)
+
     r = run(code)
     assert r.returncode == 0, r.stderr
     path, fid = r.stdout.split()
@@ -54,5 +58,6 @@ def test_the_vm_image_has_every_runtime_dependency() -> None:
     deps = tomllib.loads((repo / "pyproject.toml").read_text())["project"]["dependencies"]
     names = {re.split(r"[<>=!~ \[;]", d, maxsplit=1)[0].strip().lower().replace("_", "-") for d in deps}
     line = next(ln for ln in (repo / ".ci" / "vcan-tests").read_text().splitlines() if ln.startswith("EXTRA_PIP="))
-    vm = {re.split(r"[<>=!~]", w, maxsplit=1)[0].lower().replace("_", "-") for w in line.split("=", 1)[1].strip('"').split()}
+    vm = {re.split(r"[<>=!~]", w, maxsplit=1)[0].lower().replace("_", "-")
+          for w in line.split("=", 1)[1].strip('"').split()}
     assert names <= vm, f"missing from the VM image (.ci/vcan-tests EXTRA_PIP): {sorted(names - vm)}"

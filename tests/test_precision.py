@@ -81,7 +81,8 @@ def _assert_scalars(values: list[Any], dtype: type) -> None:
 # --- the arithmetic layer ---------------------------------------------------------------------------------------
 def test_arith_float32_functions_return_float32_and_agree_with_math() -> None:
     x, y = np.float32(0.7), np.float32(-2.5)
-    cases: list[tuple[Callable[..., Any], tuple[Any, ...], float]] = [(F32.sin, (x,), math.sin(0.7)), (F32.cos, (x,), math.cos(0.7)),
+    cases: list[tuple[Callable[..., Any], tuple[Any, ...], float]] = [
+                          (F32.sin, (x,), math.sin(0.7)), (F32.cos, (x,), math.cos(0.7)),
                           (F32.tan, (x,), math.tan(0.7)), (F32.sqrt, (x,), math.sqrt(0.7)),
                           (F32.asin, (x,), math.asin(0.7)), (F32.atan2, (x, y), math.atan2(0.7, -2.5)),
                           (F32.hypot, (x, y), math.hypot(0.7, -2.5)), (F32.copysign, (x, y), -0.7),

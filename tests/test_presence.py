@@ -1,6 +1,6 @@
 """Two nodes with the same base ID, or both answering 0x0E5, on one bus (issue 12, section 2): the second one's
-check at start (``vimu.firmware_sim.presence``) sees the first, and ``vimu run`` exits 2 before it sends anything but its
-Identify request, unless ``--allow-duplicate``. In-process on python-can's virtual bus (a node in a thread), then
+check at start (``vimu.firmware_sim.presence``) sees the first, and ``vimu run`` exits 2 before it sends anything but
+its Identify request, unless ``--allow-duplicate``. In-process on python-can's virtual bus (a node in a thread), then
 ``python -m vimu.firmware_sim`` in processes of their own on a private udp_multicast group (hop_limit=0)."""
 from __future__ import annotations
 

@@ -639,7 +639,8 @@ def test_a_bad_telemetry_file_is_one_line_and_exit_2(blob: bytes, tool: str) -> 
         path = Path(tmp) / "rec.csv"
         path.write_bytes(blob)
         if tool == "simulate":
-            argv = ["simulate", "--filter", "cf", "--telemetry", str(path), "--out", str(Path(tmp) / "out.csv"), "--duration", "0.05"]
+            argv = ["simulate", "--filter", "cf", "--telemetry", str(path), "--out", str(Path(tmp) / "out.csv"),
+                    "--duration", "0.05"]
         else:
             argv = ["run", "-i", "virtual", "-c", f"props-{os.getpid()}", "--telemetry", str(path), "--virtual-time",
                     "--duration", "0.05", "--config-store", str(Path(tmp) / "ee.json"), "--quiet"]

@@ -15,8 +15,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(autouse=True)
 def this_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The pytest processes of these tests load this checkout's plugin (its entry point names ``vimu.hil.pytest_plugin``),
-    not another copy an editable install points to: its directory first on their PYTHONPATH."""
+    """The pytest processes of these tests load this checkout's plugin (its entry point names
+    ``vimu.hil.pytest_plugin``), not another copy an editable install points to: its directory first on their
+    PYTHONPATH."""
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
 
 PIL_TEST = '''
@@ -298,7 +299,8 @@ def test_the_report_header_names_the_bus_the_fixtures_use(pytester: pytest.Pytes
     choice = next(line.partition("CHOICE ")[2].split() for line in r.outlines if "CHOICE " in line)
     assert len(header) == 1 and header[0].startswith(f"vimu: bus {choice[0]} channel {choice[1]} ")
     if not argv:  # where it came from: the run's own group, host-local
-        assert "hop_limit=0" in header[0] and "channel: vimu pytest plugin: a udp_multicast group of its own" in header[0]
+        assert "hop_limit=0" in header[0]
+        assert "channel: vimu pytest plugin: a udp_multicast group of its own" in header[0]
     else:
         assert header[0].endswith("(command line)")
 

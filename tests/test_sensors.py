@@ -86,7 +86,8 @@ def test_cutoff_filters_the_accelerometer_signal() -> None:
         out = []
         for k in range(400):
             t = k / 100.0
-            out.append(imu.accel_g(imu.read(_truth([0.5 * math.sin(2 * math.pi * 30 * t + 0.3), 0, -1], [0, 0, 0], t)))[0])
+            truth = _truth([0.5 * math.sin(2 * math.pi * 30 * t + 0.3), 0, -1], [0, 0, 0], t)
+            out.append(imu.accel_g(imu.read(truth))[0])
         return float(np.std(out[200:]))
 
     assert rms_out(40.50) > 0.3

@@ -58,7 +58,8 @@ def test_round_trip_through_the_writer(rec_path: tuple[Path, dict[str, np.ndarra
     tel = Telemetry(path)
     assert tel.recorded and tel.has_mag and tel.has_gps and tel.has_truth and tel.n == N
     assert tel.duration == pytest.approx(0.01 * (N - 1) + 0.01)
-    assert path.read_text().splitlines()[0] == "t,ax,ay,az,gx,gy,gz,mx,my,mz,vn,ve,vd,temp,roll_true,pitch_true,yaw_true"
+    header = "t,ax,ay,az,gx,gy,gz,mx,my,mz,vn,ve,vd,temp,roll_true,pitch_true,yaw_true"
+    assert path.read_text().splitlines()[0] == header
     for i in range(N):
         r = tel.readings(0.01 * i)
         np.testing.assert_array_equal(r.accel_g, rec["accel_g"][i])  # shortest round-trip floats: exact

@@ -59,7 +59,8 @@ NEW_BASE = 0x200
 FRAMES = Frames()
 FRAMES_200 = Frames(0x200)
 CONFIG = FRAMES.message("IMU_Config")
-CANDUMP_LINE = re.compile(r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(?P<data>[0-9A-Fa-f]*)$")
+CANDUMP_LINE = re.compile(r"^\((?P<t>\d+\.\d+)\)\s+(?P<iface>\S+)\s+"
+                          r"(?P<id>[0-9A-Fa-f]{3}|[0-9A-Fa-f]{8})#(?P<data>[0-9A-Fa-f]*)$")
 
 
 # --- can-utils -------------------------------------------------------------------------------------------------
@@ -209,7 +210,8 @@ class NodeProcess:
                 f"--- node stderr\n{self.stderr_path.read_text(errors='replace')}")
 
     def bus_line(self) -> str:
-        lines = [ln for ln in self.stderr_path.read_text(errors="replace").splitlines() if ln.startswith("vimu run: bus ")]
+        text = self.stderr_path.read_text(errors="replace")
+        lines = [ln for ln in text.splitlines() if ln.startswith("vimu run: bus ")]
         assert lines, f"the node did not print its bus\n{self.output()}"
         return lines[0]
 
@@ -558,8 +560,8 @@ def test_the_node_takes_the_ecus_wheel_speed_from_vcan0(start: StartFn) -> None:
     assert all(v == 0 for t, v in flags if t > t_end + 1.3), "still aided 1.3 s after the last wheel-speed frame"
 
 
-#: the dsPIC's ekf-gps filter task, the cost model's (vimu.firmware_sim.mcu; tests/test_mcu.py holds its cycles to a mean
-#: of 35 +- 3 ms in virtual time): the prediction alone, and with the GPS velocity update (10 Hz)
+#: the dsPIC's ekf-gps filter task, the cost model's (vimu.firmware_sim.mcu; tests/test_mcu.py holds its cycles to a
+#: mean of 35 +- 3 ms in virtual time): the prediction alone, and with the GPS velocity update (10 Hz)
 DSPIC_FILTER_MS = (24.8, 51.8)
 #: its read and transmit tasks together (the SPI and I2C transfers, the conversions, the CAN buffers)
 DSPIC_IO_MS = 1.7

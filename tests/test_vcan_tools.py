@@ -131,8 +131,8 @@ def test_vimu_hil_three_processes_on_vcan0(vcan0: str, tmp_path) -> None:  # typ
     out = tmp_path / "out"
     try:
         proc = subprocess.run([sys.executable, "-m", "vimu", "hil", "--filter", "cf", "--duration", "60",
-                               "--settle", "5", "--json", "--out", str(out), "--no-plot", "--id-filter", "102"], capture_output=True,
-                              text=True, cwd=REPO, timeout=400,
+                               "--settle", "5", "--json", "--out", str(out), "--no-plot", "--id-filter", "102"],
+                              capture_output=True, text=True, cwd=REPO, timeout=400,
                               env={**{k: v for k, v in os.environ.items() if not k.startswith("CAN_")},
                                    "PYTHONPATH": str(REPO), "PYTHONDONTWRITEBYTECODE": "1"})
     finally:
