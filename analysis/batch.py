@@ -28,6 +28,9 @@ FILTERS = {"ekf-gps": (True, False), "ekf-mag": (False, True), "ekf-gps-mag": (T
 
 @dataclass
 class MonteCarloResult:
+    """The errors of N seeded boards, one value per seed (deg, after the convergence window), and the time spent
+    in the vectorised filter steps."""
+
     filter_name: str
     n_seeds: int
     steps: int

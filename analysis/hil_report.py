@@ -35,6 +35,8 @@ class AnalysisError(VimuError, ValueError):
 
 @dataclass
 class Series:
+    """One signal of a HIL run against time: ``t`` in s from the rig's start, ``v`` in deg."""
+
     t: np.ndarray
     v: np.ndarray
 

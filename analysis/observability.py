@@ -57,6 +57,9 @@ RANK_TOL = 1e-7
 
 @dataclass
 class ObservabilityResult:
+    """What one setup's measurements can see along a run: the rank and null space of the observability matrix
+    per window and over the whole run, beside the EKF's covariance ``P`` over time and the node's fallback."""
+
     setup: str
     t: np.ndarray  # window start times
     rank: np.ndarray

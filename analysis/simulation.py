@@ -29,6 +29,9 @@ CONVERGENCE_S = 5.0
 
 @dataclass
 class SimResult:
+    """One offline run: the estimated (and, from a scenario, the true) roll, pitch, yaw per cycle in deg, and
+    the cycles the node spent on its fallback."""
+
     t: np.ndarray
     est: np.ndarray  # (n, 3) roll, pitch, yaw in deg
     true: np.ndarray | None  # (n, 3) or None

@@ -58,6 +58,9 @@ def check_ids(base_id: int, wheel_id: int) -> None:
 
 @dataclass(frozen=True)
 class Param:
+    """One row of the parameter table: name, its 0x0E5 signal (range, scale and unit come from the DBC), default,
+    when a write takes effect and whether a Save keeps it."""
+
     name: str
     signal: str
     default: float

@@ -11,6 +11,9 @@ import numpy as np
 
 @dataclass(slots=True)
 class Truth:
+    """The true motion at time ``t``, the input of the sensor models (eq. 2.2 relates ``omega`` to the Euler
+    rates)."""
+
     t: float
     #: Euler angles ZYX [phi, theta, psi], rad
     euler: np.ndarray

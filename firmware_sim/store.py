@@ -101,6 +101,9 @@ def default_path(interface: str | None = None, channel: object = None, node_id: 
 
 @dataclass
 class LoadResult:
+    """The outcome of reading the store at boot: the configuration to run, and why it is the default when the
+    image was missing, corrupt or another build's (a corrupt one is kept aside)."""
+
     config: Config
     status: str  # "ok", "missing", "corrupt" or "other-build" (an image of another firmware build: not loaded)
     message: str = ""

@@ -61,6 +61,9 @@ def foreign_ids(frames: Frames | None = None) -> list[int]:
 
 @dataclass(frozen=True)
 class FloodFrame:
+    """One 0x0E5 frame of the flood, whether the node answers it, and its kind (get, unknown, dlc, bad,
+    response)."""
+
     msg: can.Message
     #: the node answers it (exactly once)
     answered: bool
@@ -118,6 +121,8 @@ def is_flood_answer(msg: can.Message) -> bool:
 
 @dataclass
 class FloodCounts:
+    """What a flood sent and received: frames per kind, bursts, the node's answers, the sends refused."""
+
     foreign: int = 0
     config: int = 0
     #: the 0x0E5 frames sent that the node answers

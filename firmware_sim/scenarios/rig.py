@@ -37,6 +37,9 @@ _ZERO = np.zeros(3)
 
 
 class RigMotion(Scenario):
+    """The shaft's roll as the rig's ``RIG_State`` frames report it, carried forward at constant acceleration
+    between reports (``feed`` each frame)."""
+
     name = "rig"
     #: the node averages the motion over its period (sample_mean): the rig's motion is not sampled at an instant
     bandwidth_hz = 100.0

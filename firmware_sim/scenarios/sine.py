@@ -17,6 +17,9 @@ from vimu.firmware_sim.units import DEG
 
 
 class Sine(Scenario):
+    """Roll, pitch and yaw as sines at ``freq_hz`` x 1, 1.3 and 0.5 (seeded phases), at a forward speed with a
+    sinusoidal surge and heave."""
+
     name = "sine"
 
     def __init__(self, seed: int = 0, roll_amp_deg: float = 30.0, pitch_amp_deg: float = 8.0,

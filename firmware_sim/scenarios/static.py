@@ -12,6 +12,8 @@ _ZERO.setflags(write=False)  # shared by every Truth this scenario gives: nobody
 
 
 class Static(Scenario):
+    """At rest at a fixed attitude (level by default) and ambient temperature."""
+
     name = "static"
 
     def __init__(self, seed: int = 0, roll: float = 0.0, pitch: float = 0.0, yaw: float = 0.0,

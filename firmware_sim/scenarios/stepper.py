@@ -87,6 +87,9 @@ def check_step(angle: float, rate: float, dwell: float) -> None:
 
 
 class Stepper(Scenario):
+    """The HIL rig's roll sweeps ``0 -> +A -> -A -> 0`` in 1/16 microsteps, trapezoidal rate profile, dwells at
+    the end points (or the ``steps`` given)."""
+
     name = "stepper"
     duration: float
 

@@ -23,6 +23,8 @@ _ZERO.setflags(write=False)  # shared by every Truth: read-only
 
 
 class Thermal(Scenario):
+    """Level and at rest in a climate chamber whose ambient is swept from ``start_c`` to ``end_c`` and back."""
+
     name = "thermal"
     duration: float
 
