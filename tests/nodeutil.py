@@ -1,9 +1,16 @@
-"""Helpers for tests that drive a Node in virtual time without a bus."""
+"""Helpers for tests that drive a Node: in virtual time without a bus (``Harness``), or in real time in a thread on
+a virtual bus of the test's own (``virtual_channel``, ``running``)."""
 from __future__ import annotations
 
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import can
+import can.interfaces.virtual as virtual
 
 from vimu.firmware_sim.clock import VirtualClock
 from vimu.firmware_sim.frames import CONFIG_ID, Frames
@@ -72,3 +79,31 @@ def drain(bus: can.BusABC, limit: int = 100_000) -> list[can.Message]:
             break
         out.append(m)
     return out
+
+
+def virtual_channel(prefix: str = "vimu-test") -> str:
+    """A python-can ``virtual`` channel name no other test uses."""
+    return f"{prefix}-{uuid.uuid4().hex[:8]}"
+
+
+def wait_for_listeners(channel: str, n: int, timeout: float = 5.0) -> None:
+    """Wait until ``n`` buses are open on the virtual ``channel`` (a tool started in a thread has opened its own)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if len(virtual.channels.get(channel, ())) >= n:
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"no {n} buses on virtual channel {channel}")
+
+
+@contextmanager
+def running(node: Node, duration_s: float = 30.0) -> Iterator[Node]:
+    """``node`` running its cycle in a daemon thread for the block (``duration_s`` at most), then stopped."""
+    stop = threading.Event()
+    t = threading.Thread(target=node.run, kwargs={"duration_s": duration_s, "should_stop": stop.is_set}, daemon=True)
+    t.start()
+    try:
+        yield node
+    finally:
+        stop.set()
+        t.join(timeout=5)

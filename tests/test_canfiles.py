@@ -5,33 +5,19 @@ import csv
 import statistics
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import can
-import can.interfaces.virtual as virtual
 import pytest
 
 from vimu.firmware_sim.frames import Frames
 from vimu.tools import cli
 from vimu.tools.record import rotated_files
+from nodeutil import virtual_channel, wait_for_listeners
 
 FORMATS = (".trc", ".asc", ".blf", ".log", ".csv")
 # timestamp resolution of each format (seconds) when read back
 RESOLUTION = {".trc": 2e-6, ".asc": 2e-6, ".blf": 2e-6, ".log": 2e-6, ".csv": 2e-6}
-
-
-def _channel() -> str:
-    return f"vimu-test-{uuid.uuid4().hex[:8]}"
-
-
-def _wait_for_listeners(channel: str, n: int, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if len(virtual.channels.get(channel, ())) >= n:
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"no {n} buses on virtual channel {channel}")
 
 
 def _sample_frames() -> list[can.Message]:
@@ -49,7 +35,7 @@ def _sample_frames() -> list[can.Message]:
 
 def _record(tmp_path: Path, name: str, frames: list[can.Message], *extra: str) -> tuple[list[can.Message], Path, int]:
     """Run ``vimu record`` in a thread on a virtual bus, send ``frames``; the frames as the recorder's bus got them."""
-    ch = _channel()
+    ch = virtual_channel()
     out = tmp_path / name
     rc: list[int] = []
     t = threading.Thread(target=lambda: rc.append(cli.main(["record", "-i", "virtual", "-c", ch, "-o", str(out),
@@ -57,7 +43,7 @@ def _record(tmp_path: Path, name: str, frames: list[can.Message], *extra: str) -
     with can.Bus(interface="virtual", channel=ch, receive_own_messages=False) as tx, \
             can.Bus(interface="virtual", channel=ch) as spy:
         t.start()
-        _wait_for_listeners(ch, 3)
+        wait_for_listeners(ch, 3)
         for m in frames:
             tx.send(m)
             time.sleep(0.002)
@@ -101,7 +87,7 @@ def test_format_flag_adds_extension(tmp_path: Path) -> None:
 
 
 def test_record_bad_extension_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["record", "-i", "virtual", "-c", _channel(), "-o", str(tmp_path / "x.foo")]) == 2
+    assert cli.main(["record", "-i", "virtual", "-c", virtual_channel(), "-o", str(tmp_path / "x.foo")]) == 2
     err = capsys.readouterr().err
     assert "unknown log format '.foo'" in err and len(err.strip().splitlines()) == 1
 
@@ -129,7 +115,7 @@ def _write_log(path: Path, n: int = 30, gap: float = 0.02) -> None:
 
 
 def _replay(path: Path, *extra: str) -> list[can.Message]:
-    ch = _channel()
+    ch = virtual_channel()
     got: list[can.Message] = []
     with can.Bus(interface="virtual", channel=ch) as rx:
         assert cli.main(["replay", "-i", "virtual", "-c", ch, str(path), *extra]) == 0
@@ -163,7 +149,7 @@ def test_replay_corrupt_file_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
                                     name: str) -> None:
     path = tmp_path / name
     path.write_bytes(content)
-    ch = _channel()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as rx:
         assert cli.main(["replay", "-i", "virtual", "-c", ch, str(path)]) == 2
         assert rx.recv(timeout=0.1) is None
@@ -172,7 +158,7 @@ def test_replay_corrupt_file_exit_2(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def test_replay_missing_file_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["replay", "-i", "virtual", "-c", _channel(), str(tmp_path / "nope.trc")]) == 2
+    assert cli.main(["replay", "-i", "virtual", "-c", virtual_channel(), str(tmp_path / "nope.trc")]) == 2
     assert "no such file" in capsys.readouterr().err
 
 
@@ -288,7 +274,7 @@ def test_a_file_that_is_no_can_log_is_one_line_in_words_in_every_tool(tmp_path: 
         path.write_bytes(content)
     argv = {"decode": ["decode", str(path)], "plot": ["plot", str(path), "--signals", "Roll", "-o",
                                                       str(tmp_path / "p.png")],
-            "replay": ["replay", "-i", "virtual", "-c", _channel(), str(path)],
+            "replay": ["replay", "-i", "virtual", "-c", virtual_channel(), str(path)],
             "hil": ["hil", "--analyze", str(path), "--no-plot"]}[tool]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err

@@ -341,26 +341,19 @@ def test_follower_asks_after_an_answered_reset_or_defaults_and_passive_sends_not
 @pytest.fixture
 def node_at_0x200(tmp_path: Path):  # type: ignore[no-untyped-def]
     """A node at base 0x200 on a virtual bus, in real time in a thread."""
-    import threading
-
     from vimu.firmware_sim.clock import RealClock
     from vimu.firmware_sim.node import Node
     from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
     from vimu.firmware_sim.store import NvStore
+    from nodeutil import running
 
     ch = f"test-monitor-{random.getrandbits(32):08x}"
-    stop = threading.Event()
     with can.Bus(interface="virtual", channel=ch) as port:
         node = Node(RealClock(spin_ns=0), port=port, store=NvStore(tmp_path / "ee.json"), noise=Bmi160Noise.none())
         node.config.set_raw("can-id", 0x200)
         node.apply_config()
-        t = threading.Thread(target=node.run, kwargs={"duration_s": 30.0, "should_stop": stop.is_set}, daemon=True)
-        t.start()
-        try:
+        with running(node):
             yield ch, node
-        finally:
-            stop.set()
-            t.join(timeout=5)
 
 
 def test_monitor_finds_the_node_and_follows_it_when_it_moves(node_at_0x200, capsys: pytest.CaptureFixture[str]

@@ -7,13 +7,11 @@ import gzip
 import re
 import threading
 import time
-import uuid
 from pathlib import Path
 from collections.abc import Iterator
 from typing import Any
 
 import can
-import can.interfaces.virtual as virtual
 import pytest
 
 from vimu.firmware_sim.clock import RealClock
@@ -24,22 +22,10 @@ from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from vimu.firmware_sim.store import NvStore
 from vimu.tools import cli
 from vimu.tools.record import rotated_files
+from nodeutil import running, virtual_channel, wait_for_listeners
 
 FRAMES = Frames()
 T0 = 1_700_000_000.0
-
-
-def _channel() -> str:
-    return f"vimu-test-{uuid.uuid4().hex[:8]}"
-
-
-def _wait_for_listeners(channel: str, n: int, timeout: float = 5.0) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if len(virtual.channels.get(channel, ())) >= n:
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"no {n} buses on virtual channel {channel}")
 
 
 def _write(path: Path, messages: list[can.Message]) -> None:
@@ -79,7 +65,7 @@ def _recording_with_config(path: Path) -> None:
 def test_replay_leaves_config_frames_out_unless_asked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "cfg.asc"
     _recording_with_config(path)
-    ch = _channel()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as rx:
         assert cli.main(["replay", "-i", "virtual", "-c", ch, str(path)]) == 0
         got = _drain(rx)
@@ -102,17 +88,11 @@ def test_replay_leaves_config_frames_out_unless_asked(tmp_path: Path, capsys: py
 @pytest.fixture
 def live_node(tmp_path: Path) -> Iterator[tuple[str, Node]]:
     """A node on a virtual bus, in real time in a thread (stopped at the end of the test, 30 s at most)."""
-    ch = _channel()
-    stop = threading.Event()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as port:
         node = Node(RealClock(spin_ns=0), port=port, store=NvStore(tmp_path / "ee.json"), noise=Bmi160Noise.none())
-        t = threading.Thread(target=node.run, kwargs={"duration_s": 30.0, "should_stop": stop.is_set}, daemon=True)
-        t.start()
-        try:
+        with running(node):
             yield ch, node
-        finally:
-            stop.set()
-            t.join(timeout=5)
 
 
 def test_replay_into_a_live_node_does_not_reconfigure_it(tmp_path: Path, live_node: tuple[str, Node],
@@ -156,7 +136,7 @@ def _ids_log(path: Path) -> None:
 def test_replay_warns_about_ids_sent_live(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "ids.log"
     _ids_log(path)
-    ch = _channel()
+    ch = virtual_channel()
     stop = threading.Event()
     sender = _live_sender(ch, stop)
     with can.Bus(interface="virtual", channel=ch) as rx:
@@ -179,7 +159,7 @@ def test_replay_warns_about_ids_sent_live(tmp_path: Path, capsys: pytest.Capture
 def test_replay_without_live_sender_does_not_warn(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "ids.log"
     _ids_log(path)
-    ch = _channel()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as rx:
         assert cli.main(["replay", "-i", "virtual", "-c", ch, str(path)]) == 0
         assert len(_drain(rx)) == 30
@@ -188,7 +168,7 @@ def test_replay_without_live_sender_does_not_warn(tmp_path: Path, capsys: pytest
 
 # --- 2. record --max-bytes: the order of the files ---------------------------------------------------------------
 def test_rotated_files_are_listed_oldest_first(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    ch = _channel()
+    ch = virtual_channel()
     out = tmp_path / "rot.log"
     rc: list[int] = []
     t = threading.Thread(target=lambda: rc.append(cli.main(["record", "-i", "virtual", "-c", ch, "-o", str(out),
@@ -196,7 +176,7 @@ def test_rotated_files_are_listed_oldest_first(tmp_path: Path, capsys: pytest.Ca
     n = 200
     with can.Bus(interface="virtual", channel=ch, receive_own_messages=False) as tx:
         t.start()
-        _wait_for_listeners(ch, 2)
+        wait_for_listeners(ch, 2)
         for i in range(n):
             tx.send(can.Message(arbitration_id=0x100 + (i % 5), is_extended_id=False, data=i.to_bytes(2, "big")))
             time.sleep(0.002)
@@ -223,7 +203,7 @@ def test_rotated_files_are_listed_oldest_first(tmp_path: Path, capsys: pytest.Ca
 
 def test_rotation_of_a_format_python_can_cannot_rotate_is_bad_input(tmp_path: Path,
                                                                      capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["record", "-i", "virtual", "-c", _channel(), "-o", str(tmp_path / "x.trc"),
+    assert cli.main(["record", "-i", "virtual", "-c", virtual_channel(), "-o", str(tmp_path / "x.trc"),
                      "--duration", "0.2", "--max-bytes", "1000"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--max-bytes" in err and ".trc" in err
@@ -359,7 +339,7 @@ def test_replay_refuses_a_truncated_file(tmp_path: Path, capsys: pytest.CaptureF
     raw = full.read_bytes()
     cut = tmp_path / "cut.blf"
     cut.write_bytes(raw[: int(len(raw) * 0.6)])
-    ch = _channel()
+    ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as rx:
         assert cli.main(["replay", "-i", "virtual", "-c", ch, str(cut)]) == 2
         assert rx.recv(timeout=0.2) is None
