@@ -35,6 +35,23 @@ def _write(path: Path, messages: list[can.Message]) -> None:
     w.stop()
 
 
+def _truncated_blf(full: Path, messages: list[can.Message], cut: Path) -> Path:
+    """``messages`` written to ``full`` (a BLF), and its first 60 % of bytes to ``cut``."""
+    _write(full, messages)
+    raw = full.read_bytes()
+    cut.write_bytes(raw[: int(len(raw) * 0.6)])
+    return cut
+
+
+def _gyro_frames() -> list[can.Message]:
+    """:data:`N` IMU_Gyro frames 10 ms apart from :data:`T0`, GyroX counting up by 0.1 deg/s."""
+    msgs = [FRAMES.encode("IMU_Gyro", {"GyroX": 0.1 * i, "GyroY": 0, "GyroZ": 0, "Temperature": 25.0})
+            for i in range(N)]
+    for i, m in enumerate(msgs):
+        m.timestamp = T0 + i * 0.01
+    return msgs
+
+
 def _config_frame(command: str, t: float, **signals: Any) -> can.Message:
     code = COMMANDS[command]
     payload = {"Command": code, "Response": 0, "Write": 0, "ErrorCode": 0, **filler_values(code), **signals}
@@ -316,15 +333,7 @@ def test_truncated_gzip_log_is_reported(tmp_path: Path, capsys: pytest.CaptureFi
 
 
 def test_decode_csv_of_a_truncated_blf_writes_what_it_read(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    msgs = [FRAMES.encode("IMU_Gyro", {"GyroX": 0.1 * i, "GyroY": 0, "GyroZ": 0, "Temperature": 25.0})
-            for i in range(N)]
-    for i, m in enumerate(msgs):
-        m.timestamp = T0 + i * 0.01
-    full = tmp_path / "g.blf"
-    _write(full, msgs)
-    raw = full.read_bytes()
-    cut = tmp_path / "gcut.blf"
-    cut.write_bytes(raw[: int(len(raw) * 0.6)])
+    cut = _truncated_blf(tmp_path / "g.blf", _gyro_frames(), tmp_path / "gcut.blf")
     out = tmp_path / "sig.csv"
     rc, _, err = _decode(cut, capsys, "--csv", str(out))
     assert rc == 1
@@ -334,11 +343,7 @@ def test_decode_csv_of_a_truncated_blf_writes_what_it_read(tmp_path: Path, capsy
 
 
 def test_replay_refuses_a_truncated_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    full = tmp_path / "full.blf"
-    _write(full, _counter_frames())
-    raw = full.read_bytes()
-    cut = tmp_path / "cut.blf"
-    cut.write_bytes(raw[: int(len(raw) * 0.6)])
+    cut = _truncated_blf(tmp_path / "full.blf", _counter_frames(), tmp_path / "cut.blf")
     ch = virtual_channel()
     with can.Bus(interface="virtual", channel=ch) as rx:
         assert cli.main(["replay", "-i", "virtual", "-c", ch, str(cut)]) == 2
@@ -350,15 +355,7 @@ def test_replay_refuses_a_truncated_file(tmp_path: Path, capsys: pytest.CaptureF
 def test_plot_of_a_truncated_file_plots_what_it_read_and_exits_1(tmp_path: Path,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("matplotlib")
-    msgs = [FRAMES.encode("IMU_Gyro", {"GyroX": 0.1 * i, "GyroY": 0, "GyroZ": 0, "Temperature": 25.0})
-            for i in range(N)]
-    for i, m in enumerate(msgs):
-        m.timestamp = T0 + i * 0.01
-    full = tmp_path / "g.blf"
-    _write(full, msgs)
-    raw = full.read_bytes()
-    cut = tmp_path / "gcut.blf"
-    cut.write_bytes(raw[: int(len(raw) * 0.6)])
+    cut = _truncated_blf(tmp_path / "g.blf", _gyro_frames(), tmp_path / "gcut.blf")
     png = tmp_path / "fig.png"
     assert cli.main(["plot", str(cut), "--signals", "GyroX", "-o", str(png)]) == 1
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
