@@ -260,6 +260,7 @@ def node_on_virtual_bus(store: NvStore | None, scenario: Scenario | None = None,
             assert not thread.is_alive()
 
 
+@pytest.mark.slow
 def test_mag_calibration_round_trip_through_the_bus(tmp_path: Path) -> None:
     """The node's own magnetometer (its hard iron) is what the calibration sees: the tool records the node's
     IMU_MagRaw frames while it runs the magcal scenario, fits, uploads, and the node's compensated frames then

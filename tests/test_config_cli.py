@@ -38,6 +38,7 @@ def test_list_reads_every_parameter(node: NodeProcess) -> None:
     assert "gyro-cutoff" in text and "20.8Hz" in text
 
 
+@pytest.mark.slow
 def test_export_import_round_trip(node: NodeProcess, tmp_path: Path) -> None:
     g = node.group
     assert _vimu(g, "set", "gyro-range", "1000").returncode == 0
@@ -67,6 +68,7 @@ def test_export_import_round_trip(node: NodeProcess, tmp_path: Path) -> None:
     assert stored.raw["GyroRange"] == 1000 and stored.tc_get("accel", 2, 1, 3) == pytest.approx(0.0125)
 
 
+@pytest.mark.slow
 def test_zero_offsets_and_coefficients_read_back(node: NodeProcess, tmp_path: Path) -> None:
     """The zero offsets and the temperature coefficients: in list and export, restored by import, readable one
     by one (tempcomp get) and per active range (tempcomp list)."""
@@ -159,6 +161,7 @@ def test_bad_tempcomp_and_values(tmp_path: Path) -> None:
     assert r.returncode == 2 and "cannot read 'fast'" in r.stderr
 
 
+@pytest.mark.slow
 def test_list_shows_the_builds_defaults_and_export_leaves_the_ram_only_mode_out(tmp_path: Path) -> None:
     """Issue 20 (4): `vimu config list`'s default column is the node's build's (Identify's HwRevision names it), an
     export holds only what a Save keeps (no `mode`, which imported back silenced the node), and an import of a file

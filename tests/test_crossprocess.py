@@ -148,6 +148,7 @@ def _vimu(group: str, *args: str, timeout: float = 30) -> subprocess.CompletedPr
                           capture_output=True, text=True, env=env, timeout=timeout, cwd=REPO)
 
 
+@pytest.mark.slow
 def test_vimu_config_cli(node: NodeProcess) -> None:
     g = node.group
     r = _vimu(g, "set", "accel-range", "4g")
@@ -196,6 +197,7 @@ def test_kill_at_any_moment_keeps_the_store(group: str, tmp_path: Path, client_b
         n2.stop()
 
 
+@pytest.mark.slow
 def test_zero_pin_from_the_cli_zeroes_the_offsets(group: str, tmp_path: Path, client_bus: can.BusABC) -> None:
     node = NodeProcess(group, tmp_path / "ee.json", "--seed", "2")  # a device with gyro offsets of 0.32 deg/s
 
@@ -233,6 +235,7 @@ def test_a_nack_from_the_node_is_printed_in_words(group: str, tmp_path: Path) ->
         node.stop()
 
 
+@pytest.mark.slow
 def test_two_boards_sensor_and_estimator_in_two_processes(group: str, tmp_path: Path,
                                                           client_bus: can.BusABC) -> None:
     """The thesis' two-board setup (3.6) as two processes coupled only through CAN: the sensor board's readings

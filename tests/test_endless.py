@@ -17,6 +17,8 @@ from vimu.analysis import simulation
 from vimu.firmware_sim.kinematics import GRAVITY_NED, euler_rate_matrix, rotation_ned_to_body
 from vimu.firmware_sim.units import DEG, G0, RAD
 
+pytestmark = pytest.mark.slow
+
 HOUR = 3600.0
 
 

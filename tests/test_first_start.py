@@ -72,6 +72,7 @@ def _compiles_for(pid: int) -> list[int]:
     return out
 
 
+@pytest.mark.slow
 def test_an_empty_cache_sends_at_once_compiles_in_the_background_and_switches(tmp_path: Path) -> None:
     env = _env(tmp_path / "numba")
     complete = _complete(env)

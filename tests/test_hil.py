@@ -65,6 +65,7 @@ def _figures(err: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(err ** 2))), float(np.max(np.abs(err)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf-gps", "ekf-mag", "cf"])
 def test_hil_in_virtual_time_matches_simulate_within_the_frames_quantisation(name: str) -> None:
     """The IMU node on the rig's frames gives the figures `vimu simulate --scenario stepper` gives for the same
@@ -84,6 +85,7 @@ def test_hil_in_virtual_time_matches_simulate_within_the_frames_quantisation(nam
     assert hil_rms < 0.6
 
 
+@pytest.mark.slow
 def test_the_thesis_hil_ordering_magnetometer_setup_beats_gps_setup() -> None:
     """Thesis Figure 4.16 in virtual time: the GPS setup as built (the dsPIC33EP, its 6-state ekf-gps, ~28 Hz
     stretched cycles) against the magnetometer setup (ekf-mag on the STM32G4 at 100 Hz): the magnetometer setup
@@ -340,6 +342,7 @@ def test_analyze_rejects_what_is_not_a_hil_recording(tmp_path: Path, capsys: pyt
         assert err.count("\n") == 1 and "Traceback" not in err, err
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_vimu_hil_runs_three_processes_and_reports_from_the_recording(tmp_path: Path) -> None:
     """`vimu hil` on a private host-local udp_multicast group: rig, GPS node and IMU node as three processes, the
@@ -368,6 +371,7 @@ def test_vimu_hil_runs_three_processes_and_reports_from_the_recording(tmp_path: 
         assert rep2[key] == rep[key]
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_vimu_hil_join_records_what_is_on_the_bus(tmp_path: Path) -> None:
     """`vimu hil --join` starts nothing: the rig, the GPS node and the IMU node started by hand (as real devices would
@@ -404,6 +408,7 @@ def test_vimu_hil_join_records_what_is_on_the_bus(tmp_path: Path) -> None:
 
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_vimu_hil_id_filter_records_those_ids_and_the_reports(tmp_path: Path) -> None:
     """`vimu hil --id-filter 100` records IMU_Accel and the frames its report reads (RIG_State, GPS_Velocity,

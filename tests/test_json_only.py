@@ -62,6 +62,7 @@ def test_every_bench_with_json_is_checked() -> None:
     assert with_json == set(BENCHES) | set(SLOW), sorted(with_json ^ (set(BENCHES) | set(SLOW)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BENCHES))
 def test_a_bench_prints_json_only(name: str, tmp_path: Path) -> None:
     if name == "bench_broad.py":
@@ -117,6 +118,7 @@ NODE_TOOLS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 @pytest.mark.parametrize("name", sorted(NODE_TOOLS))
 def test_a_tool_against_a_node_prints_json_only(name: str, node: NodeProcess) -> None:
@@ -127,6 +129,7 @@ def test_a_tool_against_a_node_prints_json_only(name: str, node: NodeProcess) ->
     assert r.returncode == 0, r.stderr[-600:]
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_hil_and_its_analysis_print_json_only(tmp_path: Path) -> None:
     out, r = _json_stdout(_vimu("hil", "-i", "udp_multicast", "-c", _group(), "--filter", "cf", "--duration", "2",
@@ -140,6 +143,7 @@ def test_hil_and_its_analysis_print_json_only(tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr[-600:]
 
 
+@pytest.mark.slow
 def test_bench_pil_takes_the_bus_options_as_every_program_does() -> None:
     out, r = _json_stdout([sys.executable, str(BENCH / "bench_pil.py"), "--steps", "200", "--realtime-s", "0",
                            "-i", "virtual", "-c", "bench-pil-bus-option", "--json"])

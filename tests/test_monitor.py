@@ -142,6 +142,7 @@ def test_lazy_decode_with_units_and_moved_base() -> None:
 FRAMES_AT_200 = Frames(0x200)
 
 
+@pytest.mark.slow
 def test_receive_loop_on_a_virtual_bus() -> None:
     channel = f"test-monitor-{random.getrandbits(32):08x}"
     with can.Bus(interface="virtual", channel=channel) as rx, can.Bus(interface="virtual", channel=channel) as tx:
@@ -170,6 +171,7 @@ def _monitor(*args: str, timeout: float = 30) -> subprocess.CompletedProcess[str
                           env=_env(), timeout=timeout, cwd=REPO)
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_cli_monitor_json_against_a_node(tmp_path: Path) -> None:
     group = f"239.74.163.{random.randint(10, 250)}"
@@ -409,6 +411,7 @@ def test_monitor_sends_one_get_at_start_none_when_passive_or_given_the_base(flag
     assert ("base 0x200 (--base-id)" in err) == ("--base-id" in flags)
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_cli_monitor_follows_a_node_in_another_process_as_it_moves(tmp_path: Path) -> None:
     """The issue's case: a node at 0x200 (another process), the monitor without --base-id, and ``vimu config set

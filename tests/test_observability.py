@@ -21,6 +21,7 @@ def ride() -> scenarios.Scenario:
     return scenarios.make("ride", seed=0)
 
 
+@pytest.mark.slow
 def test_gps_leaves_yaw_unobservable_without_horizontal_acceleration(ride: scenarios.Scenario) -> None:
     s = observability.observability(ride, "imu-gps", 40.0).summary()
     assert s["rank_max"] == 6 and s["rank_min"] == 5  # turns and braking reveal the yaw, straights do not
@@ -33,6 +34,7 @@ def test_gps_leaves_yaw_unobservable_without_horizontal_acceleration(ride: scena
     assert st["run_unobservable"] == ["yaw"] and st["run_unobservable_axis_ned"] == pytest.approx([0, 0, 1], abs=1e-6)
 
 
+@pytest.mark.slow
 def test_magnetometer_never_observes_the_velocities(ride: scenarios.Scenario) -> None:
     s = observability.observability(ride, "imu-mag", 40.0).summary()
     assert s["rank_max"] <= 3

@@ -191,6 +191,7 @@ def test_realtime_uses_the_newest_inputs_on_its_own_tick() -> None:
 
 
 # --- the session, against a node in another process (the plugin's fixtures: udp_multicast, a group of its own) ---
+@pytest.mark.slow
 @pytest.mark.crossprocess
 @pytest.mark.parametrize("filt,scenario", [("ekf-gps", "sine"), ("ekf-gps-mag", "ride"), ("cf", "stepper")])
 def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scenario: str, vimu_pil: Any,
@@ -216,6 +217,7 @@ def test_lockstep_node_is_the_reference_to_the_last_float32_bit(filt: str, scena
         assert r.fallback[0] and not r.fallback[-1] and r.active[0] == r.backup == "ahrs" and r.active[-1] == filt
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 @pytest.mark.vimu_node(args=["--mcu", "stm32g4"])
 def test_lockstep_on_an_emulated_mcu_is_the_reference_to_the_last_float32_bit(vimu_pil: Any) -> None:
@@ -229,6 +231,7 @@ def test_lockstep_on_an_emulated_mcu_is_the_reference_to_the_last_float32_bit(vi
     assert 0 < max(v["max"] for v in r.deviation().values()) < 1e-5
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_faults_in_a_lockstep_session_reach_the_node_and_the_reference_alike(vimu_pil: Any) -> None:
     """``vimu pil --fault``: each fault goes to the node as a SIM_Fault frame before the step of its start, and to the
@@ -246,6 +249,7 @@ def test_faults_in_a_lockstep_session_reach_the_node_and_the_reference_alike(vim
     assert np.max(np.abs(r.node[during, 0] - free.node[during, 0])) > 5.0
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_lockstep_max_rate_holds_the_steps_back_and_changes_nothing_else(vimu_pil: Any) -> None:
     free = vimu_pil(scenario="sine", filter="ekf-gps").run(steps=300)
@@ -255,6 +259,7 @@ def test_lockstep_max_rate_holds_the_steps_back_and_changes_nothing_else(vimu_pi
     np.testing.assert_array_equal(capped.node, free.node)  # the pacing does not change a lockstep result
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 @pytest.mark.vimu_pil(pacing="realtime")
 def test_realtime_session_counts_late_inputs_and_stays_close(vimu_pil: Any) -> None:
@@ -303,6 +308,7 @@ def _vimu_pil(choice: Any, *argv: str) -> subprocess.CompletedProcess[str]:
                            *argv], capture_output=True, text=True, env=env, timeout=120)
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 @pytest.mark.vimu_node()
 def test_vimu_pil_against_a_node_in_another_process(vimu_node: Any, vimu_bus_choice: Any, tmp_path: Path) -> None:
@@ -324,6 +330,7 @@ def test_vimu_pil_against_a_node_in_another_process(vimu_node: Any, vimu_bus_cho
     assert r.returncode == 1 and "OUTSIDE the tolerance of 1e-09 deg" in r.stdout, r.stdout + r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 @pytest.mark.vimu_node(filter="ekf-gps")
 @pytest.mark.parametrize("sig,name,code", [(2, "Ctrl-C", 130), (15, "SIGTERM", 143)], ids=["SIGINT", "SIGTERM"])
@@ -356,6 +363,7 @@ def test_vimu_pil_interrupted_says_so_and_exits_130_or_143(vimu_node: Any, vimu_
     assert vimu_client.get_raw("mode") == NORMAL and vimu_client.get("filter") == 1  # ekf-gps, as it had
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_vimu_pil_without_a_node_or_with_bad_input(tmp_path: Path) -> None:
     import time

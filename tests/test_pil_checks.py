@@ -163,6 +163,7 @@ def test_lockstep_flags_wrong_rates_in_step_with_the_reference_and_recovers(benc
     np.testing.assert_array_equal(r.node, r.ref.astype(np.float32).astype(float))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["gyro-saturation", "gyro-stuck"])
 def test_realtime_flags_wrong_rates_as_the_reference_does_and_recovers(bench: Bench, kind: str) -> None:
     """On the node's own tick the fault starts when its SIM_Fault arrives (the cycle after, on the next step);
@@ -184,6 +185,7 @@ def test_realtime_flags_wrong_rates_as_the_reference_does_and_recovers(bench: Be
     assert bench.node.node.restarts_after_fault == session.ref.restarts_after_fault == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", ["noisy", "ideal"])
 def test_a_clean_lockstep_session_never_flags(bench: Bench, noise: str) -> None:
     """15 s of the ride, its first braking and corner among them: an ideal host's gyro reads exactly 0 deg/s on

@@ -231,6 +231,7 @@ def test_node_and_simulate_pass_the_precision_to_the_filter() -> None:
 
 
 # --- float32 against float64 ------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["sine", "ride", "stepper"])
 def test_float32_deviates_from_float64_slightly(scenario: str) -> None:
     """The SIL outputs of float32 and float64 on the same readings differ (float32 is really computed), by
@@ -246,6 +247,7 @@ def test_float32_deviates_from_float64_slightly(scenario: str) -> None:
         assert (r["float32"].fallback == r["float64"].fallback).mean() > 0.99
 
 
+@pytest.mark.slow
 def test_float32_covariance_symmetric_positive_definite_over_a_long_ride() -> None:
     """Ten minutes of the ride in float32 (ekf-gps-mag: a magnetometer update every cycle, GPS velocity and
     course every tenth): P stays symmetric to float32 rounding and positive definite at every check (once a

@@ -318,6 +318,7 @@ def _first(group: Group, tmp_path: Path, name: str, *extra: str) -> NodeProcess:
     return NodeProcess(group.name, tmp_path / name / "ee.json", *extra, log_dir=tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_a_second_node_on_the_same_base_exits_2_and_sends_nothing_but_the_probe(group: Group, tmp_path: Path) -> None:
     """The first node is the sensor board (no angle frames): an IMU_Angles on 0x102 could only be the second's."""
@@ -346,6 +347,7 @@ def test_a_second_node_on_the_same_base_exits_2_and_sends_nothing_but_the_probe(
         "vimu run: error: another node on this bus answers 0x0E5 (Identify answered: firmware 0.1.0 on host; in ")
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_allow_duplicate_starts_anyway_and_the_estimator_at_its_own_base_starts(group: Group, tmp_path: Path) -> None:
     first = _first(group, tmp_path, "a", "--role", "sensor")
@@ -373,6 +375,7 @@ def test_allow_duplicate_starts_anyway_and_the_estimator_at_its_own_base_starts(
     assert len([m for m in sensor_frames if m.arbitration_id == CONFIG_ID]) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_every_option_the_refusal_suggests_starts_the_node(group: Group, tmp_path: Path) -> None:
     """Issue 20: the refusal suggested --set can-id=0x200, which the 0x0E5 check then refused too (the first node
@@ -405,6 +408,7 @@ def test_every_option_the_refusal_suggests_starts_the_node(group: Group, tmp_pat
     assert old.returncode == 2 and "another node on this bus answers 0x0E5" in old.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_a_fleet_started_together_with_allow_duplicate_comes_up_with_one_0x0e5_server(group: Group,
                                                                                       tmp_path: Path) -> None:

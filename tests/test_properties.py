@@ -518,6 +518,7 @@ SAVE = ("cmd", CODES["Save"], 0, 0, bytes(5))
 RESET = ("cmd", CODES["Reset"], 0, 0, bytes(5))
 
 
+@pytest.mark.slow
 @_settings(300)
 @given(seq=actions)
 @example(seq=[UNLOCK, ("write", params.get("accel-range"), 0.2, 0), SAVE, ("cycles", 1), RESET, ("cycles", 2),
@@ -774,6 +775,7 @@ def toml_files(draw: Callable[[st.SearchStrategy[Any]], Any]) -> bytes:
 @example(blob=VALID_TOML.replace(b"[tempcomp.accel.8]", b"[tempcomp.accel]\n8 = 1\n[q]"), tool="import")
 @example(blob=VALID_TOML.replace(b"format = 1", b"format = 1\n\xff = 1"), tool="import")
 # vimu run applied --config after it had printed the bus and the store: the error was the third line
+@pytest.mark.slow
 @example(blob=VALID_TOML.replace(b"[params]", b"params = 5\n[paramz]"), tool="run")
 @example(blob=VALID_TOML.replace(b"rate = \"100Hz\"", b"rate = \"500Hz\""), tool="run")
 def test_a_bad_configuration_file_is_one_line_and_exit_2(blob: bytes, tool: str) -> None:

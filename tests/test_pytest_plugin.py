@@ -43,6 +43,7 @@ def test_node_frames(vimu_node, vimu_bus):
 '''
 
 
+@pytest.mark.slow
 def test_the_fixtures_work_in_another_project(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_user=PIL_TEST)
     r = pytester.runpytest_subprocess("-q", "-s", "-p", "no:cacheprovider")
@@ -68,6 +69,7 @@ def test_fails(vimu_node, vimu_client):
     assert "vimu node log" in text and "vimu run: bus udp_multicast" in text and "configuration store" in text
 
 
+@pytest.mark.slow
 def test_a_virtual_bus_runs_the_node_in_process(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_user='''
 def test_in_process(vimu_node, vimu_client, vimu_pil):
@@ -217,6 +219,7 @@ def test_parametrised_filter(vimu_filter, vimu_pil, vimu_client):
 '''
 
 
+@pytest.mark.slow
 def test_a_user_file_injects_faults_by_string_replays_a_recording_and_runs_the_node_s_filter(
         pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_user=USER_API_TEST)
@@ -256,6 +259,7 @@ def test_a_parametrisation_beats_the_markers(vimu_pil):
 '''
 
 
+@pytest.mark.slow
 def test_the_options_markers_and_parametrisation_choose_the_session_s_settings(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_user=OPTIONS_TEST)
     r = pytester.runpytest_subprocess("-q", "-p", "no:cacheprovider", "--vimu-interface", "virtual",
@@ -386,6 +390,7 @@ def test_session_node(vimu_node, vimu_client):
 '''
 
 
+@pytest.mark.slow
 def test_a_node_shared_by_a_module_or_the_session_is_reset_between_the_tests(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_a=SHARED_MODULE_TEST, test_b=OWN_NODE_TEST, test_c=SESSION_NODE_TEST,
                         test_d=SESSION_NODE_TEST)
@@ -431,6 +436,7 @@ def test_too_strict(vimu_pil):
 '''
 
 
+@pytest.mark.slow
 def test_a_failed_pil_assertion_reports_its_angle_step_and_files(pytester: pytest.Pytester) -> None:
     """Issue 21: the message names the angle, the worst step, the bound, the PNG and the CSV saved in the test's
     tmp_path; the report attaches the files, JUnit XML carries the figures as the test's properties."""

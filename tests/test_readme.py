@@ -31,7 +31,7 @@ import pytest
 from vimu.firmware_sim.samples import Truth
 from test_crossprocess import REPO, _group
 
-pytestmark = pytest.mark.crossprocess
+pytestmark = [pytest.mark.crossprocess, pytest.mark.slow]
 
 #: commands that run until Ctrl-C: interrupted this long after their bus banner
 INTERACTIVE_S = 2.0

@@ -13,6 +13,8 @@ from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.scenarios.telemetry import Telemetry
 from vimu.analysis.simulation import make_node, run
 
+pytestmark = pytest.mark.slow
+
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "broad"
 TRIALS = sorted(DATA.glob("*.csv.gz"))
 SECONDS = 200.0  # whole trials (about 190 s): the EKF crashed 150 s into trial 28

@@ -48,6 +48,7 @@ def _simulate(*args: str) -> subprocess.CompletedProcess[str]:
                           cwd=REPO, timeout=120)
 
 
+@pytest.mark.slow
 def test_set_gives_the_board_its_configuration_and_checks_it(tmp_path: Path) -> None:
     rec = _recording(tmp_path / "rec.csv")
     out = tmp_path / "o.csv"

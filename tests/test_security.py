@@ -20,6 +20,7 @@ def _wait(h: Harness, seconds: float) -> None:
     h.cycles(int(round(seconds * 100)))
 
 
+@pytest.mark.slow
 def test_three_wrong_keys_lock_unlock_out_for_10_s_doubling_to_a_limit() -> None:
     """Three wrong keys: every Unlock is Busy for 10 s, the right key too, the answer carrying the seconds left;
     after it the right key unlocks. Each further lockout doubles the delay, up to 320 s; the right key resets it."""

@@ -14,6 +14,8 @@ import pytest
 from vimu.firmware_sim import protocol
 from vimu.firmware_sim.protocol import ConfigServer
 
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -97,6 +97,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_kill_mid_write_never_loses_the_store(tmp_path: Path) -> None:
     path = tmp_path / "ee.json"
     seen = set()

@@ -113,6 +113,7 @@ def _loop(client: ConfigClient, serial: list[int], state: dict[str, Any]) -> Non
     raise AssertionError("the node was not killed within 1000 rounds")
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_kill_storm_the_store_is_old_or_new_never_corrupt(tmp_path: Path) -> None:
     path = tmp_path / "ee.json"
