@@ -119,6 +119,7 @@ def test_the_background_compile_ends_with_its_node(tmp_path: Path) -> None:
     assert _compiles_for(proc.pid) == []
 
 
+@pytest.mark.slow
 def test_a_batch_run_says_once_that_it_compiles(tmp_path: Path) -> None:
     """``vimu simulate`` with a cache not marked complete says in one line that it compiles (here numba finds
     the kernels in a copy of this run's cache, so the test takes seconds), and marks it: the next run says nothing."""

@@ -15,6 +15,7 @@ import time
 import uuid
 
 import can
+import pytest
 
 from vimu.firmware_sim.clock import RealClock
 from vimu.firmware_sim.node import RX_FIFO_DEPTH, Node
@@ -31,6 +32,7 @@ START_TIMEOUT_S = 20.0
 CLIENT_TIMEOUT_S = 2.0
 
 
+@pytest.mark.slow
 def test_a_flooded_virtual_bus_the_node_keeps_its_cycle_and_answers() -> None:
     channel = f"flood-{uuid.uuid4().hex}"
     node_bus = can.Bus(interface="virtual", channel=channel)

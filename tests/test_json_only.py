@@ -97,6 +97,7 @@ OFFLINE_TOOLS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(OFFLINE_TOOLS))
 def test_a_tool_without_a_node_prints_json_only(name: str, tmp_path: Path) -> None:
     from vimu.analysis import observability

@@ -185,6 +185,7 @@ def test_the_compiled_bm1422_is_bit_identical() -> None:
         assert np.array_equal(c.read(tr), p.read(tr))
 
 
+@pytest.mark.slow
 def test_the_compiled_batch_ekf_is_the_numpy_batch() -> None:
     """BatchEkf compiled (the scalar step on each filter) and numpy, N = 4 with different noise each, on the ride
     with a GPS fault: the same states to rounding and the same rejection counts and streaks."""
@@ -209,6 +210,7 @@ def test_the_compiled_batch_ekf_is_the_numpy_batch() -> None:
     assert c.P == pytest.approx(p.P, rel=1e-7, abs=1e-14)
 
 
+@pytest.mark.slow
 def test_simulate_compiled_and_numpy_give_the_same_ride() -> None:
     """The node end to end (sensors, filter, lag compensation) with VIMU_JIT=0 in another process and compiled
     here: the same angles on the ride to 1e-9 deg."""

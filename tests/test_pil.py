@@ -284,6 +284,7 @@ def test_no_node_is_a_clear_error_within_two_seconds() -> None:
         assert time.monotonic() - t0 < 2.5
 
 
+@pytest.mark.slow
 @pytest.mark.crossprocess
 def test_a_node_that_stops_answering_is_an_error_not_a_hang(vimu_node: Any, vimu_bus: can.BusABC,
                                                             vimu_client: Any) -> None:

@@ -200,6 +200,7 @@ def test_a_clean_lockstep_session_never_flags(bench: Bench, noise: str) -> None:
     assert bench.node.node.restarts_after_fault == session.ref.restarts_after_fault == 0
 
 
+@pytest.mark.slow
 def test_a_clean_realtime_session_never_flags(bench: Bench) -> None:
     _session, r, cs = bench.run("realtime", 300)
     assert r.answered >= 270 and cs and all(c.valid and c.angle_valid for c in cs)

@@ -157,6 +157,7 @@ def test_a_request_sent_before_ours_is_held_and_our_own_is_not(channel: str) -> 
     assert result.requests == 1
 
 
+@pytest.mark.slow
 def test_a_bus_full_of_frames_still_gets_the_probes_request(channel: str, spy: can.BusABC) -> None:
     """What the bus queued before the probe is read first, but for at most DRAIN_MAX_S: on a bus that queued more
     than a window reads (here 60,000 foreign frames) the request still goes out, and is said to."""

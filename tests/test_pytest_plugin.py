@@ -57,6 +57,7 @@ def test_the_fixtures_work_in_another_project(pytester: pytest.Pytester) -> None
     assert int(port) == udp_port(group) != 43113
 
 
+@pytest.mark.slow
 def test_a_failing_test_shows_the_node_log(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_user='''
 def test_fails(vimu_node, vimu_client):
@@ -81,6 +82,7 @@ def test_in_process(vimu_node, vimu_client, vimu_pil):
     r.assert_outcomes(passed=1)
 
 
+@pytest.mark.slow
 def test_the_in_process_node_takes_the_options_vimu_run_takes(pytester: pytest.Pytester) -> None:
     """The marker's args go through the same node builder as `vimu run`: --set and --role apply in process too."""
     pytester.makepyfile(test_user='''
@@ -413,6 +415,7 @@ def readme_example() -> str:
     return section.split("```python\n", 1)[1].split("```", 1)[0]
 
 
+@pytest.mark.slow
 def test_the_readme_example_runs_as_written(pytester: pytest.Pytester) -> None:
     """The example as a user copies it, with a recording at the path it names (5 s leaning 11.5 deg, at rest).
     Nothing is imported here: pytester takes back the modules a test imports (numpy cannot load twice)."""

@@ -71,6 +71,7 @@ def _export(path: Path, params: dict[str, str], zero_gyro: tuple[float, float, f
     return path
 
 
+@pytest.mark.slow
 def test_config_file_gives_the_board_its_configuration_then_set_over_it(tmp_path: Path) -> None:
     """--config FILE.toml (the export format): parameters and zero offsets for the run, then --set over it; the
     IDs checked as a whole (can-id 0x0EC alone would cover the wheel-speed ID 0x0F0; with wheel-id 0x300 it does
@@ -97,6 +98,7 @@ def test_config_file_gives_the_board_its_configuration_then_set_over_it(tmp_path
     assert node.frames.base_id == 0x0EC and node.frames.wheel_id == 0x300
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("text,error", [
     ('format = 1\n[params]\ngyro-range = "3000"\n', "board.toml: gyro-range: 3000"),
     ('format = 1\n[params]\ncan-id = "0x0EC"\n', "board.toml: wheel-id 0x0F0 would be one of the node's own"),

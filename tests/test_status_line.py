@@ -66,6 +66,7 @@ def test_on_a_terminal_every_half_second_in_place() -> None:
     assert all(w.startswith("\r") and w.endswith("\x1b[K") for w in written)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quiet", [False, True])
 def test_vimu_run_to_a_pipe(tmp_path: Path, quiet: bool) -> None:
     """The command itself, stderr to a pipe: one status line in 3 s (0.5 s apart: 6), none with --quiet; the final

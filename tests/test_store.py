@@ -192,6 +192,7 @@ def _node(env: dict[str, str], *argv: str) -> subprocess.Popen:
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 def test_a_second_node_on_the_same_store_is_refused(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
     first = _node(env, "-c", "bench-a", "--duration", "30")
