@@ -53,6 +53,7 @@ def _record(tmp_path: Path, name: str, frames: list[can.Message], *extra: str) -
     return [m for m in seen if m is not None], out, rc[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("suffix", FORMATS)
 def test_record_reads_back(tmp_path: Path, suffix: str) -> None:
     sent = _sample_frames()

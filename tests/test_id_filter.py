@@ -115,6 +115,7 @@ def bus_filters(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch)
     return str(request.param)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("text", ["100-101,7F0:7FF", "400~7F0"])
 def test_record_writes_only_the_filtered_ids(tmp_path: Path, text: str, bus_filters: str) -> None:
     ch = _channel()
@@ -129,6 +130,7 @@ def test_record_writes_only_the_filtered_ids(tmp_path: Path, text: str, bus_filt
     assert len(got) == 3 * len({k for k in SENT if f.matches(k[0])})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("text", ["100-101,7F0:7FF", "400~7F0"])
 def test_monitor_lists_only_the_filtered_ids(text: str, bus_filters: str) -> None:
     ch = _channel()

@@ -62,6 +62,7 @@ def _run(f: Any, samples: list[ImuSample], dts: list[float]) -> tuple[np.ndarray
     return np.array([o[:3] for o in out]), [o[3] for o in out]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ekf-gps", "ekf-mag", "ekf-gps-mag"])
 def test_the_compiled_ekf_step_is_the_numpy_step(ride40: Any, name: str) -> None:
     """Supervised EKF with its ahrs backup, compiled and numpy, on the same 40 s with a GPS fault (rejections,

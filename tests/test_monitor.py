@@ -391,6 +391,7 @@ def test_monitor_finds_the_node_and_follows_it_when_it_moves(node_at_0x200, caps
     assert err.strip().splitlines()[-1].endswith("base 0x300 (the node's: a can-id write answered on 0x0E5)")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flags,requests", [((), 1), (("--passive",), 0), (("--base-id", "0x200"), 0)])
 def test_monitor_sends_one_get_at_start_none_when_passive_or_given_the_base(flags: tuple[str, ...], requests: int,
                                                                              capsys: pytest.CaptureFixture[str]

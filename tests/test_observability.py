@@ -42,6 +42,7 @@ def test_magnetometer_never_observes_the_velocities(ride: scenarios.Scenario) ->
     assert share["vN"] == share["vE"] == share["vD"] == 1.0  # type: ignore[index]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["static", "ride"])
 def test_magnetometer_leaves_the_rotation_about_the_field_and_so_the_inclination_unobservable(scenario: str) -> None:
     """A single field vector: the rotation about it is unobservable in every window, for any motion (the rank does
@@ -73,6 +74,7 @@ def test_imu_alone_observes_nothing(ride: scenarios.Scenario) -> None:
     assert r.p_att_eig[-1].min() >= r.p_att_eig[0].min()  # the attitude covariance only grows
 
 
+@pytest.mark.slow
 def test_cli_json() -> None:
     r = subprocess.run([sys.executable, "-m", "vimu", "observability", "--setup", "imu-gps", "--scenario",
                         "static", "--duration", "5", "--json"], capture_output=True, text=True, cwd=REPO, timeout=120)

@@ -134,6 +134,7 @@ def _detect_steps(kind: str) -> int:
     return int(round(STUCK_S * RATE_HZ)) if kind == "gyro-stuck" else 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["gyro-saturation", "gyro-stuck"])
 def test_lockstep_flags_wrong_rates_in_step_with_the_reference_and_recovers(bench: Bench, kind: str) -> None:
     start, end = 300, 500  # the fault from 3 s for 2 s (a straight at constant speed on the ride)

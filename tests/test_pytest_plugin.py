@@ -106,6 +106,7 @@ def test_the_options_and_the_markers_are_registered(pytester: pytest.Pytester) -
     assert "vimu_node(" in r.stdout.str() and "vimu_pil(" in r.stdout.str()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
 def test_no_node_outlives_its_test_run(pytester: pytest.Pytester, how: str) -> None:
     """Ctrl-C runs the teardown; a pytest killed outright (a CI timeout: SIGKILL, no teardown, no atexit) takes
@@ -296,6 +297,7 @@ def test_bus(vimu_bus_choice):
 '''
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("argv", [(), ("--vimu-interface", "virtual")])
 def test_the_report_header_names_the_bus_the_fixtures_use(pytester: pytest.Pytester, argv: tuple[str, ...]) -> None:
     pytester.makepyfile(test_user=HEADER_TEST)

@@ -28,6 +28,7 @@ def _frozen(tmp_path: Path, *args: str) -> int:
     return int(proc.stderr.rsplit("frozen ", 1)[1].split()[0])
 
 
+@pytest.mark.slow
 def test_the_real_time_loop_starts_with_the_start_ups_objects_frozen(tmp_path: Path) -> None:
     assert _frozen(tmp_path) > 20_000
 

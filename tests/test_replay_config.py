@@ -115,6 +115,7 @@ def test_a_bad_config_file_is_one_line_and_exit_2(tmp_path: Path, text: str, err
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_run_takes_the_config_file_in_ram_and_says_so(tmp_path: Path) -> None:
     cfg = _export(tmp_path / "board.toml", {"rate": "50Hz", "filter": "ahrs"})
     store = tmp_path / "ee.json"
