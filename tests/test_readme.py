@@ -1,12 +1,13 @@
-"""The README's commands, section by section, as written, against nodes in other processes: the README cannot drift
-from the code.
+"""The commands of the README and of the guide's pages (``docs/*.md``), section by section, as written, against
+nodes in other processes: the documentation cannot drift from the code.
 
-Every line of every ``sh`` block is a command (a ``\\`` continues it, ``#`` starts a comment). Each section runs as a
-user at a terminal runs it: the node is the section's own ``vimu run`` (a later ``vimu run`` replaces it: one node
-serves 0x0E5 on a bus; an estimator joins the sensor board), or, for a section without one, a plain ``vimu run`` as
-``make run`` starts it; ``vimu rig`` and ``vimu gps`` stay up beside it; the other commands run to their end, and
-those that run until Ctrl-C (``vimu monitor``/``record`` without ``--duration``) get it after a while. The bus and
-the user's data directory come from the environment, as a user's shell gives them: ``CAN_INTERFACE=udp_multicast
+Every line of every ``sh`` block is a command (a ``\\`` continues it, ``#`` starts a comment). A section is a ``#``
+or ``##`` heading of one page (deeper ones belong to theirs). Each section runs as a user at a terminal runs it:
+the node is the section's own ``vimu run`` (a later ``vimu run`` replaces it: one node serves 0x0E5 on a bus; an
+estimator joins the sensor board), or, for a section without one, a plain ``vimu run`` as ``make run`` starts it;
+``vimu rig`` and ``vimu gps`` stay up beside it; the other commands run to their end, and those that run until
+Ctrl-C (``vimu monitor``/``record`` without ``--duration``) get it after a while. The bus and the user's data
+directory come from the environment, as a user's shell gives them: ``CAN_INTERFACE=udp_multicast
 CAN_CHANNEL=<a group of the test's own>`` and an ``XDG_DATA_HOME`` of the section's own (each section starts from
 fresh configuration stores, as a new user would). The files a command reads that a user brings (``phone.csv``
 ...) are made in the working directory first (``USER_FILES``); the project's data beside the repository
@@ -40,7 +41,7 @@ INTERACTIVE_S = 2.0
 COMMAND_TIMEOUT_S = 300.0
 #: a background program (`vimu run`, `rig`, `gps`) is up when its log has this line
 READY = {"run": "vimu run: no other node seen on this bus", "rig": "vimu rig: ", "gps": "vimu gps: fixes"}
-#: the README's commands this test cannot run as written, and why (each is covered elsewhere where it can be)
+#: the pages' commands this test cannot run as written, and why (each is covered elsewhere where it can be)
 NOT_RUN: dict[str, str] = {
     "make run": "creates .venv and starts the node on the machine-wide embedded default bus; the sections' `vimu run` "
                 "is the same node on the test's bus",
@@ -82,11 +83,20 @@ BACKGROUND = ("run", "rig", "gps")
 WARNS = ("vimu replay ",)
 
 
-# --- the README ------------------------------------------------------------------------------------------------
+# --- the pages --------------------------------------------------------------------------------------------------
+#: the pages whose sh blocks are run: the README, then the guide's pages
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+
+
 @dataclass
 class Section:
+    page: str
     title: str
     commands: list[str] = field(default_factory=list)
+
+    @property
+    def id(self) -> str:
+        return re.sub(r"\W+", "-", f"{Path(self.page).stem}-{self.title}").strip("-")
 
 
 def commands_of(block: str) -> list[str]:
@@ -107,22 +117,27 @@ def commands_of(block: str) -> list[str]:
     return out
 
 
-def readme_sections() -> list[Section]:
-    """The README's sections (``#`` and ``##`` headings; deeper ones belong to theirs) that hold sh blocks."""
+def page_sections(page: Path) -> list[Section]:
+    """One page's sections (``#`` and ``##`` headings; deeper ones belong to theirs) that hold sh blocks."""
+    name = page.relative_to(REPO).as_posix()
     sections: list[Section] = []
-    current = Section("(top)")
-    text = (REPO / "README.md").read_text()
-    for m in re.finditer(r"^(#{1,2}) ([^\n]+)$|^```sh\n(.*?)^```", text, re.M | re.S):
+    current = Section(name, "(top)")
+    for m in re.finditer(r"^(#{1,2}) ([^\n]+)$|^```sh\n(.*?)^```", page.read_text(), re.M | re.S):
         if m.group(2) is not None:
-            current = Section(m.group(2).strip())
+            current = Section(name, m.group(2).strip())
             sections.append(current)
         elif m.group(3) is not None:
             current.commands += commands_of(m.group(3))
     return [s for s in sections if s.commands]
 
 
+def readme_sections() -> list[Section]:
+    """The sections with sh blocks of every page: the README's, then each of ``docs/``."""
+    return [s for page in PAGES for s in page_sections(page)]
+
+
 def quick_tour() -> list[str]:
-    return next(s.commands for s in readme_sections() if s.title.startswith("A quick tour"))
+    return next(s.commands for s in page_sections(REPO / "README.md") if s.title.startswith("A quick tour"))
 
 
 # --- the files a user brings -------------------------------------------------------------------------------------
@@ -310,14 +325,16 @@ def test_the_readme_commands_are_what_this_test_runs() -> None:
     assert len(tour) >= 10 and tour[0] == "vimu monitor"
     assert any(c.startswith("vimu record ") for c in tour) and any(c.startswith("vimu replay ") for c in tour)
     assert len(SECTIONS) >= 8 and len(commands) >= 40
+    pages = {s.page for s in SECTIONS}
+    assert "README.md" in pages and len(pages) >= 6, f"sh blocks only on {sorted(pages)}"
     stale = [c for c in NOT_RUN if c not in commands]
-    assert not stale, f"NOT_RUN names commands the README no longer has: {stale}"
+    assert not stale, f"NOT_RUN names commands no page has any more: {stale}"
     for c in commands:
         if c not in NOT_RUN:
             argv_of(c)  # one command, of a program this test runs
 
 
-@pytest.mark.parametrize("section", SECTIONS, ids=[re.sub(r"\W+", "-", s.title).strip("-") for s in SECTIONS])
+@pytest.mark.parametrize("section", SECTIONS, ids=[s.id for s in SECTIONS])
 def test_readme_section_as_written(section: Section, tmp_path: Path) -> None:
     runnable = [c for c in section.commands if c not in NOT_RUN]
     if not runnable:

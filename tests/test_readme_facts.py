@@ -1,6 +1,8 @@
-"""What the README states of the frames, the node and its files, checked against the DBC and the code (issue 20,
-section 6): the frame table's signals and bit positions, the candump line's IDs and cycles, the PIL sample's step
-count, and every telemetry file a README command replays exists (or an earlier command of its block writes it)."""
+"""What the README and the guide's pages (``docs/``) state of the frames, the node and its files, checked against the
+DBC and the code (issue 20, section 6): the frame table's signals and bit positions, the candump line's IDs and
+cycles, the PIL sample's step count, every telemetry file a command replays exists (or an earlier command of its
+block writes it); and the pages hold together (issue 22, section 5): the README's contents line, every relative
+link reaching a file and every anchor a heading, the README a guide of at most 300 lines linking every page."""
 from __future__ import annotations
 
 import re
@@ -14,13 +16,17 @@ from vimu.firmware_sim.frames import OUTPUT_NAMES, Frames
 
 REPO = Path(__file__).resolve().parents[1]
 README = (REPO / "README.md").read_text()
+#: every page of the documentation: the README and the guide's pages
+PAGES = {p: p.read_text() for p in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]}
+FRAMES_PAGE = (REPO / "docs" / "protocol-and-frames.md").read_text()
+IN_THE_LOOP = (REPO / "docs" / "in-the-loop.md").read_text()
 DB = dbc.load()
 
 
 def _frame_rows() -> dict[str, list[str]]:
     """The rows of the frame table (``| ID | Message | Cycle | Bytes 0-1 | Bytes 2-3 | Bytes 4-5 | Bytes 6-7 |``),
     by message name: the cells."""
-    table = README.split("| ID (default) | Message | Cycle |", 1)[1].split("\n\n", 1)[0]
+    table = FRAMES_PAGE.split("| ID (default) | Message | Cycle |", 1)[1].split("\n\n", 1)[0]
     rows = {}
     for line in table.splitlines()[2:]:
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -107,21 +113,22 @@ def test_the_candump_line_lists_every_output_id_at_its_cycle() -> None:
 
 def test_the_pil_sample_sends_the_steps_of_its_command() -> None:
     """Issue 20: the sample said 2000 steps where the sine sends 6000 (its nominal 60 s at 100 Hz)."""
-    command = re.search(r"^vimu pil --scenario (\w+) --filter ([\w-]+) --out (\w+)", README, re.MULTILINE)
+    command = re.search(r"^vimu pil --scenario (\w+) --filter ([\w-]+) --out (\w+)", IN_THE_LOOP, re.MULTILINE)
     assert command is not None and "--duration" not in command.group(0)
     sample = re.search(rf"PIL lockstep, {command[2]} on scenario {command[1]}: (\d+) steps sent, (\d+) answered",
-                       README)
+                       IN_THE_LOOP)
     assert sample is not None
     steps = round((scenarios.make(command[1]).duration or 60.0) * 100)  # vimu pil: the nominal length, else 60 s
     assert int(sample[1]) == int(sample[2]) == steps
 
 
 def _blocks() -> list[list[str]]:
-    return [block.splitlines() for block in re.findall(r"```sh\n(.*?)```", README, re.DOTALL)]
+    return [block.splitlines() for text in PAGES.values()
+            for block in re.findall(r"```sh\n(.*?)```", text, re.DOTALL)]
 
 
 def test_every_telemetry_file_a_command_replays_exists() -> None:
-    """Issue 20: ``--telemetry ride_log.csv`` pointed nowhere. A file a README command reads is in the repository,
+    """Issue 20: ``--telemetry ride_log.csv`` pointed nowhere. A file a command of any page reads is in the repository,
     beside it (../shared, the project's data), or written by an earlier command of the same block."""
     checked = 0
     for block in _blocks():
@@ -149,3 +156,59 @@ def test_the_contents_name_every_section_in_order_and_each_link_reaches_it() -> 
     headings = re.findall(r"^## (.+)$", README, re.M)
     assert [name for name, _ in links] == headings
     assert [target for _, target in links] == [_anchor(h) for h in headings]
+
+
+
+def _unfenced(text: str) -> str:
+    """A page without its fenced blocks (a ``#`` comment in one is no heading, a ``[-i IF]`` no link)."""
+    return re.sub(r"^```.*?^```", "", text, flags=re.M | re.S)
+
+
+def _prose(text: str) -> str:
+    """A page without its fenced blocks and inline code."""
+    return re.sub(r"`[^`\n]*`", "", _unfenced(text))
+
+
+def _anchors(text: str) -> set[str]:
+    """The anchors of a page's headings, as GitHub makes them (a repeated one gets ``-1``, ``-2``, ...)."""
+    seen: dict[str, int] = {}
+    out = set()
+    for heading in re.findall(r"^#{1,6} (.+)$", _unfenced(text), re.M):
+        anchor = _anchor(heading)
+        out.add(f"{anchor}-{seen[anchor]}" if anchor in seen else anchor)
+        seen[anchor] = seen.get(anchor, 0) + 1
+    return out
+
+
+LINKED = [*PAGES, *(REPO / "bench" / "report").glob("*.md")]
+
+
+@pytest.mark.parametrize("page", LINKED, ids=[p.relative_to(REPO).as_posix() for p in LINKED])
+def test_every_relative_link_reaches_a_file_and_every_anchor_a_heading(page: Path) -> None:
+    """Issue 22: the README's text moved to ``docs/`` and its figures to ``bench/report/``; a link left pointing
+    where a section was is a dead end for the reader."""
+    text = page.read_text()
+    dead = []
+    for target in re.findall(r"\[[^\]]*\]\(([^)\s]+)\)", _prose(text)):
+        if re.match(r"[a-z]+:", target):
+            continue  # http(s), mailto: not this repository's
+        path, _, anchor = target.partition("#")
+        file = (page.parent / path).resolve() if path else page
+        if not file.exists() or REPO not in file.parents:
+            dead.append(f"{target}: no such file")
+        elif anchor and (file.suffix != ".md" or anchor not in _anchors(file.read_text())):
+            dead.append(f"{target}: no heading #{anchor} in {file.relative_to(REPO)}")
+    assert not dead, f"{page.relative_to(REPO)}: " + "; ".join(dead)
+
+
+def test_the_readme_is_a_guide_that_links_every_page() -> None:
+    """Issue 22: the README was 1,190 lines with the layout near its end. It stays at most 300 lines, links every page
+    of ``docs/``, and its layout section names where 0x0E5 is handled, where a filter, a reading source and a
+    subcommand go."""
+    assert len(README.splitlines()) <= 300, f"README.md: {len(README.splitlines())} lines"
+    linked = {target.split("#")[0] for target in re.findall(r"\]\((docs/[^)\s]+)\)", README)}
+    pages = {p.relative_to(REPO).as_posix() for p in PAGES if p.parent.name == "docs"}
+    assert pages and pages <= linked, f"README.md does not link {sorted(pages - linked)}"
+    layout = README.split("\n## Where to work", 1)[1].split("\n## ", 1)[0]
+    for where in ("protocol.py", "filters/", "registry.py", "sensors/source.py", "cli.py", "SUBCOMMANDS"):
+        assert where in layout, f"the layout section does not say where {where} is"
