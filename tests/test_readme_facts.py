@@ -158,7 +158,6 @@ def test_the_contents_name_every_section_in_order_and_each_link_reaches_it() -> 
     assert [target for _, target in links] == [_anchor(h) for h in headings]
 
 
-
 def _unfenced(text: str) -> str:
     """A page without its fenced blocks (a ``#`` comment in one is no heading, a ``[-i IF]`` no link)."""
     return re.sub(r"^```.*?^```", "", text, flags=re.M | re.S)
