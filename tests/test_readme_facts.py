@@ -160,7 +160,7 @@ def test_the_contents_name_every_section_in_order_and_each_link_reaches_it() -> 
 
 def _unfenced(text: str) -> str:
     """A page without its fenced blocks (a ``#`` comment in one is no heading, a ``[-i IF]`` no link)."""
-    return re.sub(r"^```.*?^```", "", text, flags=re.M | re.S)
+    return re.sub(r"^```.*?^```", "", text, flags=re.MULTILINE | re.DOTALL)
 
 
 def _prose(text: str) -> str:
@@ -172,7 +172,7 @@ def _anchors(text: str) -> set[str]:
     """The anchors of a page's headings, as GitHub makes them (a repeated one gets ``-1``, ``-2``, ...)."""
     seen: dict[str, int] = {}
     out = set()
-    for heading in re.findall(r"^#{1,6} (.+)$", _unfenced(text), re.M):
+    for heading in re.findall(r"^#{1,6} (.+)$", _unfenced(text), re.MULTILINE):
         anchor = _anchor(heading)
         out.add(f"{anchor}-{seen[anchor]}" if anchor in seen else anchor)
         seen[anchor] = seen.get(anchor, 0) + 1
