@@ -401,8 +401,9 @@ def test_a_node_shared_by_a_module_or_the_session_is_reset_between_the_tests(pyt
 
 
 def readme_example() -> str:
-    """The README's example of the plugin: the first python block of its section "PIL tests in pytest"."""
-    section = (REPO / "README.md").read_text().split("## PIL tests in pytest\n", 1)[1].split("\n## ", 1)[0]
+    """The docs' example of the plugin: the first python block of "PIL tests in pytest" (docs/in-the-loop.md)."""
+    page = (REPO / "docs" / "in-the-loop.md").read_text()
+    section = page.split("## PIL tests in pytest\n", 1)[1].split("\n## ", 1)[0]
     return section.split("```python\n", 1)[1].split("```", 1)[0]
 
 

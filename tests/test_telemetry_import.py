@@ -406,11 +406,11 @@ def test_header_less_file_by_column_numbers(tmp_path: Path, capsys: pytest.Captu
 
 def test_the_readme_example_runs_as_written(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    """README's "Importing your own logs" commands, on a FLU phone log in ms, m/s^2 and rad/s."""
+    """The "Importing your own logs" commands (docs/estimation.md), on a FLU phone log in ms, m/s^2 and rad/s."""
     import shlex
 
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = text.split("**Importing your own logs**", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    text = (Path(__file__).resolve().parents[1] / "docs" / "estimation.md").read_text()
+    block = text.split("### Importing your own logs\n", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
     commands = [shlex.split(c) for c in block.replace("\\\n", " ").splitlines() if c.startswith("vimu ")]
     assert [c[1] for c in commands] == ["telemetry", "simulate"]
     log = foreign_log(tmp_path / "log.csv", A_FLU)
