@@ -102,3 +102,36 @@ def test_ned_to_body_is_r_of_eq_2_4() -> None:
     v = np.array([23.8, 1.5, 40.5])
     for ang in [(0.3, -0.2, 1.1), (-1.0, 0.7, -2.9), (0.0, 0.0, 0.0)]:
         assert ned_to_body(*ang, v) == pytest.approx(rotation_ned_to_body(*ang) @ v)
+
+
+# --- the registry -----------------------------------------------------------------------------------------------
+def test_the_filter_registry_matches_the_dbc_and_builds_each_filter_by_its_code() -> None:
+    from vimu import dbc
+    from vimu.firmware_sim import filters
+    from vimu.firmware_sim.config import Config
+    from vimu.firmware_sim.filters.supervisor import Supervised
+
+    for message, signal in (("IMU_Config", "FilterType"), ("IMU_Angles", "AngleFilter")):
+        choices = dbc.load().get_message_by_name(message).get_signal_by_name(signal).choices or {}
+        assert {str(v): int(k) for k, v in choices.items()} == filters.CODES, (message, signal)
+    for name, code in filters.CODES.items():
+        f = filters.make(code, Config())
+        inner = f.ekf if isinstance(f, Supervised) else f
+        assert (type(inner).name, type(inner).code) == (name, code)
+        assert isinstance(f, Supervised) == name.startswith("ekf")
+    with pytest.raises(ValueError, match=r"unknown filter code 7; known: 0=cf, 1=ekf-gps"):
+        filters.make(7, Config())
+
+
+def test_importing_the_registries_imports_no_filter_or_scenario_module() -> None:
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import json, sys; import vimu.firmware_sim.filters, vimu.firmware_sim.scenarios; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.startswith(('vimu.firmware_sim.filters.', "
+            "'vimu.firmware_sim.scenarios.')))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60,
+                         cwd=Path(__file__).resolve().parents[1]).stdout
+    assert json.loads(out) == ["vimu.firmware_sim.filters.base", "vimu.firmware_sim.scenarios.base"]
