@@ -4,7 +4,9 @@ The node, the tools and the tests all load it through :func:`load`, from a check
 parse (strict) is kept in the user's cache directory (``vimu/dbc``), pickled under a name made of the DBC file's
 hash and the cantools and Python versions, so that the next process reads it in a fraction of the parse time (a
 command line starts faster); a changed DBC has another hash and is parsed afresh. A cache that cannot be read or
-written is parsed around, never an error.
+written is parsed around, never an error. Each entry starts with the SHA-256 of its pickle, checked before
+unpickling: a cut-short pickle can crash the interpreter outright (a segmentation fault in bitstruct.c's objects,
+not an exception), so a damaged entry is never unpickled.
 """
 from __future__ import annotations
 
@@ -20,6 +22,9 @@ if TYPE_CHECKING:
     from cantools.database.can import Database
 
 PATH: Path = Path(__file__).with_name("vimu.dbc")
+#: a cache entry's first bytes: the SHA-256 of the pickle after them (``.checked.pickle``: older vimus' entries,
+#: a bare pickle, keep their own names)
+_DIGEST = 32
 
 
 @lru_cache(maxsize=None)
@@ -50,17 +55,22 @@ def load_file(path: Path, cache: Path | None = None) -> Database:
     entry = None
     if cache is not None:
         version = f"cantools{cantools.__version__}-py{sys.version_info[0]}.{sys.version_info[1]}"
-        entry = cache / f"{path.stem}-{hashlib.sha256(data).hexdigest()[:24]}-{version}.pickle"
+        entry = cache / f"{path.stem}-{hashlib.sha256(data).hexdigest()[:24]}-{version}.checked.pickle"
         try:
-            db = pickle.loads(entry.read_bytes())
+            blob = entry.read_bytes()
+            digest, blob = blob[:_DIGEST], blob[_DIGEST:]
+            db = pickle.loads(blob) if hashlib.sha256(blob).digest() == digest else None
             if isinstance(db, Database):
                 return db
-        except Exception:  # none yet, or one cut short or of another make: parse, and write it anew
+        # none yet or unreadable (OSError); whole but of another make: what pickle documents (UnpicklingError,
+        # EOFError, ImportError and AttributeError for a class that moved, IndexError, ValueError: a protocol)
+        except (OSError, pickle.UnpicklingError, EOFError, ImportError, AttributeError, IndexError, ValueError):
             pass
     db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
     assert isinstance(db, Database)
     if entry is not None:
-        _write(entry, pickle.dumps(db, protocol=pickle.HIGHEST_PROTOCOL))
+        blob = pickle.dumps(db, protocol=pickle.HIGHEST_PROTOCOL)
+        _write(entry, hashlib.sha256(blob).digest() + blob)
     return db
 
 

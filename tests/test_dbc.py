@@ -120,6 +120,23 @@ def test_a_cached_parse_is_the_parse_and_no_parse_again(tmp_path: Path, monkeypa
             assert _decoded(cached.get_message_by_name(msg.name), data) == _decoded(msg, data), msg.name
 
 
+def test_a_cache_entry_of_another_make_is_parsed_around(tmp_path: Path) -> None:
+    import hashlib
+    import pickle
+
+    expected = dbc.load_file(dbc.PATH).as_dbc_string()
+    dbc.load_file(dbc.PATH, tmp_path)
+    (entry,) = tmp_path.iterdir()
+    pickled = pickle.dumps(dbc.load_file(dbc.PATH))
+    moved = pickled.replace(b"cantools.database.can.database", b"cantools.database.can.databasx")
+    renamed = pickled.replace(b"\x8c\x08Database", b"\x8c\x08Databasx")
+    assert moved != pickled and renamed != pickled
+    for foreign in (moved, renamed, pickle.dumps({"not": "a database"}), b"\x80\x09" + pickled[2:]):
+        entry.write_bytes(hashlib.sha256(foreign).digest() + foreign)  # whole, but not this vimu's
+        assert dbc.load_file(dbc.PATH, tmp_path).as_dbc_string() == expected
+        assert pickle.loads(entry.read_bytes()[32:]).as_dbc_string() == expected  # written anew
+
+
 def _decoded(msg: Any, data: bytes) -> object:
     try:
         return msg.decode(data, decode_choices=False)
@@ -146,6 +163,10 @@ def test_a_bad_or_unwritable_cache_is_parsed_around(tmp_path: Path, monkeypatch:
     _parse_forbidden(monkeypatch)  # and written anew
     assert dbc.load_file(dbc.PATH, tmp_path).as_dbc_string() == expected
     monkeypatch.undo()
+    blob = entry.read_bytes()
+    for n in [*range(0, len(blob), len(blob) // 97), *range(len(blob) - 40, len(blob))]:  # cut short anywhere
+        entry.write_bytes(blob[:n])
+        assert dbc.load_file(dbc.PATH, tmp_path).as_dbc_string() == expected
     blocked = tmp_path / "file"
     blocked.write_text("")  # a cache directory that is a file: no cache, no error
     assert dbc.load_file(dbc.PATH, blocked / "dbc").as_dbc_string() == expected
