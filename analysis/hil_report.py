@@ -85,6 +85,8 @@ def analyze(messages: Iterable[can.Message], base_id: int = DBC_BASE_ID, settle_
     frames = Frames(base_id)
     rig_id, gps_id = frames.frame_id("RIG_State"), frames.frame_id("GPS_Velocity")
     ang_id = frames.frame_id("IMU_Angles")
+    from cantools.database.errors import DecodeError  # the DBC above loaded it: importing this module stays cheap
+
     rig_t: list[float] = []
     rig_a: list[float] = []
     rig_r: list[float] = []
@@ -104,7 +106,7 @@ def analyze(messages: Iterable[can.Message], base_id: int = DBC_BASE_ID, settle_
             continue
         try:
             d = frames.decode(m, decode_choices=True)
-        except Exception:  # a frame that does not fit the DBC: not part of the report
+        except DecodeError:  # a frame that does not fit the DBC (too short): not part of the report
             continue
         if d is None:
             continue

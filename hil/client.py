@@ -11,6 +11,7 @@ import time
 from typing import Any, Callable, Mapping
 
 import can
+from cantools.database.errors import DecodeError
 
 from vimu.firmware_sim import params
 from vimu.firmware_sim.config import Config
@@ -63,7 +64,7 @@ class ConfigClient:
             if rx.arbitration_id == CONFIG_ID and not rx.is_extended_id and len(rx.data) == 8:
                 try:
                     resp = decode_raw(self._msg, bytes(rx.data))
-                except Exception:
+                except DecodeError:  # a mux value (command) this DBC does not know: not our answer
                     resp = None
             rejected = resp is not None and resp["Command"] == COMMANDS["Invalid"] and \
                 resp.get("RejectedCommand") == code

@@ -30,6 +30,8 @@ def collect(bus: can.BusABC, frames: Frames, names: Sequence[str], duration_s: f
     start = last = time.monotonic()
     end = start + duration_s
     seen = False
+    from cantools.database.errors import DecodeError  # loaded with the Frames already; a cheap module import
+
     while True:
         now = time.monotonic()
         if now >= end:
@@ -46,7 +48,7 @@ def collect(bus: can.BusABC, frames: Frames, names: Sequence[str], duration_s: f
             continue
         try:
             decoded = frames.decode(msg, decode_choices=False)
-        except Exception:  # a malformed frame on the ID: not a sample
+        except DecodeError:  # a malformed frame on the ID (too short): not a sample
             continue
         if decoded is None:
             continue

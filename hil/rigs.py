@@ -25,6 +25,7 @@ from typing import Callable, Iterator
 
 import can
 import numpy as np
+from cantools.database.errors import DecodeError
 
 from vimu.firmware_sim.clock import Clock
 from vimu.firmware_sim.frames import Frames, accept_only
@@ -116,7 +117,7 @@ class StepperRig:
             return
         try:
             d = FRAMES.decode(msg, decode_choices=False)
-        except Exception:  # too short for the DBC: ignored (a rig has no NACK)
+        except DecodeError:  # too short for the DBC: ignored (a rig has no NACK)
             return
         if d is None:
             return
@@ -223,7 +224,7 @@ class GpsNode:
                 if msg.arbitration_id == RIG_STATE_ID and not msg.is_remote_frame:
                     try:
                         d = FRAMES.decode(msg, decode_choices=False)
-                    except Exception:
+                    except DecodeError:  # too short for the DBC: not a rig state
                         continue
                     if d is not None:
                         s = d.signals

@@ -296,3 +296,35 @@ def test_a_file_that_is_no_can_log_is_one_line_in_words_in_every_tool(tmp_path: 
     for python in ("unpack", "Error", "Errno", "buffer", "struct", "Traceback"):
         assert python not in err, err
     assert not list(tmp_path.glob("*.png")) and not list(tmp_path.glob("*.json"))
+
+
+@pytest.mark.parametrize("suffix", [*FORMATS, ".db", ".log.gz"])
+def test_a_damaged_log_is_read_or_refused_in_one_line_never_a_python_error(tmp_path: Path, suffix: str) -> None:
+    """load_log catches what python-can's readers raise (canutils.READER_ERRORS), not Exception: a log cut short
+    anywhere or with bytes flipped is read up to the damage or refused as BadInput, and nothing else escapes."""
+    import random
+
+    from vimu.tools.canutils import BadInput, load_log
+
+    good = tmp_path / f"good{suffix}"
+    with can.Logger(str(good)) as logger:
+        for m in _sample_frames():
+            logger(m)
+    blob = good.read_bytes()
+    assert len(load_log(good).messages) == 60
+    rng = random.Random(suffix)
+    damaged = [blob[:n] for n in sorted(rng.sample(range(1, len(blob)), 25))]
+    for _ in range(25):
+        flipped = bytearray(blob)
+        for _ in range(rng.randint(1, 8)):
+            flipped[rng.randrange(len(flipped))] = rng.randrange(256)
+        damaged.append(bytes(flipped))
+    for i, data in enumerate(damaged):
+        path = tmp_path / f"bad{i}{suffix}"
+        path.write_bytes(data)
+        try:
+            contents = load_log(path)
+        except BadInput as exc:
+            assert "\n" not in str(exc) and str(exc).startswith(f"cannot read {str(path)!r}: ")
+        else:
+            assert len(contents.messages) <= 60 + 1

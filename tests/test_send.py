@@ -118,6 +118,7 @@ def test_dbc_mux_group_defaults() -> None:
     (["IMU_Angles", "AngleCounter=256"], "out of range"),
     (["IMU_Angles", "Roll=4000"], "out of range"),
     (["IMU_Angles", "AngleFilter=nope"], "choices"),
+    (["IMU_Angles", "Roll=nan"], "cannot encode IMU_Angles: cannot convert float NaN"),
     (["IMU_Angles", "Roll"], "SIGNAL=VALUE"),
     (["IMU_Config", "UnlockKey=1"], "multiplexer Command"),
     (["IMU_Config", "Command=Lock", "UnlockKey=1"], "belongs to Command=Unlock"),

@@ -10,6 +10,9 @@ import io
 import locale
 import logging
 import re
+import sqlite3
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
@@ -249,6 +252,12 @@ class LogContents:
 
 
 TEXT_SUFFIXES = (".asc", ".trc", ".log", ".csv")
+#: what python-can's readers raise on a file they cannot parse (read in can/io): the text readers' int()/split()
+#: (ValueError, IndexError, KeyError: a TRC column), BLF's BLFParseError, struct.error and zlib.error, TRC's
+#: NotImplementedError (a version it does not read), sqlite3's DatabaseError, gzip's EOFError and BadGzipFile (OSError)
+READER_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError, IndexError, KeyError, NotImplementedError, EOFError, OSError, struct.error, zlib.error,
+    sqlite3.Error, can.io.blf.BLFParseError, can.CanError)
 #: the formats python-can reads, by suffix, as a user knows them (for "not a CAN log in ... format")
 FORMAT_NAMES = {".asc": "Vector ASC", ".blf": "Vector BLF", ".csv": "python-can CSV", ".log": "candump -L",
                 ".trc": "PEAK TRC", ".mf4": "ASAM MF4", ".db": "python-can SQLite", ".txt": "python-can text"}
@@ -398,7 +407,7 @@ def load_log(path: str | Path) -> LogContents:
     except (OSError, ImportError) as exc:
         raise BadInput(f"cannot read {str(p)!r}: {exc.strerror if isinstance(exc, OSError) and exc.strerror else exc}"
                        ) from exc
-    except Exception as exc:  # noqa: BLE001 - a reader that checks the header at once (BLFParseError, ...)
+    except READER_ERRORS as exc:  # a reader that checks the header at once (BLFParseError, struct.error, ...)
         raise BadInput(f"cannot read {str(p)!r}: {_not_a_log(p, suffix, gzipped)}") from exc
     messages: list[can.Message] = []
     error: Exception | None = None
@@ -409,7 +418,7 @@ def load_log(path: str | Path) -> LogContents:
                 messages.append(msg)
     except EOFError:  # gzip: "Compressed file ended before the end-of-stream marker was reached"
         problem = problem or "truncated: the compressed stream ends early"
-    except Exception as exc:  # noqa: BLE001 - every reader has its own parse errors (BLFParseError, ValueError, ...)
+    except READER_ERRORS as exc:  # every reader has its own parse errors
         error = exc
     if messages:  # with no frame at all the file is no log of this format (below)
         problem = problem or skipped.problem()

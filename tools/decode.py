@@ -44,12 +44,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def decoded_frames(messages: list[can.Message], frames: Frames, decode_choices: bool = True
                    ) -> Iterator[tuple[float, can.Message, str | None, dict[str, Any] | None, str | None]]:
     """(t since the first frame, message, name or None, signals or None, decode error or None) per frame."""
+    from cantools.database.errors import DecodeError  # loaded with the frames' DBC already
+
     t0 = messages[0].timestamp
     for m in messages:
         t = m.timestamp - t0
         try:
             d = frames.decode(m, decode_choices=decode_choices)
-        except Exception as exc:  # cantools' DecodeError: a known ID with a wrong length or a bad mux value
+        except DecodeError as exc:  # a known ID with a wrong length or a bad mux value
             msg = frames.lookup(m.arbitration_id, m.is_extended_id)
             yield t, m, msg.name if msg else None, None, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             continue

@@ -253,11 +253,13 @@ class ReceiveList:
             return row._decoded
         result: tuple[dict[str, Any] | None, str | None] = (None, None)
         if frames is not None and not row.msg.is_remote_frame:
+            from cantools.database.errors import DecodeError  # loaded with the frames' DBC already
+
             try:
                 dec = frames.decode(row.msg, decode_choices=decode_choices)
                 if dec is not None:
                     result = (dict(dec.signals), None)
-            except Exception as exc:  # cantools' DecodeError: a frame of the wrong length, say
+            except DecodeError as exc:  # a frame of the wrong length, a mux value this DBC does not know
                 result = (None, str(exc) or type(exc).__name__)
         row._decoded_for = row.msg
         row._decoded_with = frames
@@ -329,9 +331,11 @@ class BaseFollower:
         data = bytes(msg.data)
         if msg.is_remote_frame or len(data) != 8 or not data[1] & 0x01:
             return  # a request (the answer tells) or no frame of the protocol
+        from cantools.database.errors import DecodeError  # loaded with the frames' DBC already
+
         try:
             r = decode_raw(self._config, data)
-        except Exception:  # cantools' DecodeError: a command this DBC does not know
+        except DecodeError:  # a command this DBC does not know
             return
         command, codes = int(r["Command"]), self._codes
         if command == codes["CanBaseId"]:
@@ -429,7 +433,7 @@ def bus_state_of(bus: can.BusABC | None) -> str | None:
         return None
     try:
         state = bus.state
-    except Exception:
+    except (can.CanError, OSError):  # an interface's driver call failed (VCIError, PcanError, a ctypes OSError)
         return None
     return getattr(state, "name", str(state))
 

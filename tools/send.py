@@ -182,10 +182,12 @@ def build_dbc_frame(name: str, assignments: list[str], base_id: int = DBC_BASE_I
             raise BadInput(f"{name}.{key} belongs to {owner}={groups}, not to the selected "
                            f"{owner}={given[owner]}")
     values = {s.name: given.get(s.name, _default(s)) for s in msg.signals if active(s)}
+    from cantools.database.errors import EncodeError  # loaded with the frames' DBC already
+
     try:
         # strict: cantools checks every value against its DBC range again
         return frames.encode(name, values, clamp=False)
-    except Exception as exc:  # cantools' EncodeError and friends: still bad input
+    except (EncodeError, ValueError) as exc:  # cantools' range check; ValueError: round(NaN) in its scaling
         raise BadInput(f"cannot encode {name}: {exc}") from exc
 
 
