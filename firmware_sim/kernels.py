@@ -185,7 +185,8 @@ def _finish_background(child: subprocess.Popen[bytes], err: IO[bytes]) -> None:
     if rc == 0:
         try:
             k = _load_now(announce=False)
-        except Exception as exc:  # noqa: BLE001 (a broken cache, numba's own errors: the numpy code goes on)
+        except Exception as exc:  # noqa: BLE001 deliberately broad: this thread's last resort (a broken cache, numba's
+            # many errors); an escape would end the thread before the deferral below ends: the numpy code goes on
             log.error("the compiled filter kernels did not load (%s): the filters stay on their numpy code", exc)
     elif not _ending:  # (ended at this process' exit: nothing to say)
         err.seek(0)

@@ -32,10 +32,11 @@ from typing import Any, Mapping, Protocol
 
 import can
 from cantools.database.errors import DecodeError
+from cantools.database.errors import Error as CantoolsError
 
 from vimu.firmware_sim import FIRMWARE_VERSION, PROTOCOL_VERSION, params
 from vimu.firmware_sim.config import FACTORY_KEY, Config, valid_key
-from vimu.firmware_sim.errors import ConfigError, StoreError
+from vimu.firmware_sim.errors import ConfigError, StoreError, VimuError
 from vimu.firmware_sim.frames import CONFIG_ID, Frames, decode_raw
 from vimu.firmware_sim.params import TC_AXES, TC_QUANTITIES, ParamError
 
@@ -139,7 +140,9 @@ class ConfigServer:
         """The response to one frame on 0x0E5, or None when the frame is not a request (e.g. a response)."""
         try:
             return self._handle(msg, now_ns)
-        except Exception:  # never let one frame crash the node
+        # one frame never stops the node: a reply the DBC cannot encode (cantools' EncodeError: a stored value out of
+        # its signal's range), a value error (ConfigError, NaN in a scaling), a table without the entry, the store
+        except (CantoolsError, ValueError, LookupError, VimuError):
             log.exception("internal error while handling %s", msg)
             return self._invalid(bytes(msg.data)[0] if msg.data else 0xFF, "BadRequest")
 

@@ -322,3 +322,15 @@ def test_random_frames_never_crash_the_node_nor_change_a_locked_config(h: Harnes
     assert answered > 1000
     assert h.node.config_crc == crc
     assert len([m for m in h.sent if m.arbitration_id == 0x100]) == 1  # still one accel frame per cycle
+
+
+def test_a_reply_the_dbc_cannot_encode_is_a_bad_request_not_a_stopped_node(h: Harness,
+                                                                          caplog: pytest.LogCaptureFixture) -> None:
+    """A stored value outside its signal's DBC range (a corrupt RAM copy): cantools' EncodeError on the reply is
+    caught (as the protocol's real exceptions, not Exception) and answered Invalid/BadRequest; the node goes on."""
+    h.node.config.raw["AccelRange"] = 300  # AccelRange is 8 bits in the DBC
+    r = h.request("AccelRange")
+    assert r["Command"] == COMMANDS["Invalid"] and r["error"] == "BadRequest" and r["RejectedCommand"] == 0x12
+    assert any("EncodeError" in (rec.exc_text or "") for rec in caplog.records)
+    h.node.config.raw["AccelRange"] = 8
+    assert h.request("AccelRange")["AccelRange"] == 8
