@@ -421,3 +421,32 @@ def test_vimu_hil_id_filter_records_those_ids_and_the_reports(tmp_path: Path) ->
     assert rep["imu_frames"] > 100 and rep["rig_frames"] > 100
     ids = {m.arbitration_id for m in can.LogReader(str(out / "hil-cf.trc"))}
     assert ids == {0x100, 0x102, RIG_STATE_ID, GPS_VELOCITY_ID}, sorted(hex(i) for i in ids)
+
+
+def test_frames_too_short_for_the_dbc_are_skipped_by_the_report_the_gps_node_and_the_recorder(tmp_path: Path) -> None:
+    """cantools' DecodeError (the one thing a decode raises) is caught where the host side decodes: the report, the
+    GPS node following the rig, the recorder skip a short frame and go on."""
+    from vimu.hil import recorder
+
+    path = _synthetic_recording(tmp_path / "rec.asc", n=1500)
+    clean = hil_report.analyze_file(path, settle_s=1.0)
+    messages = list(can.LogReader(str(path)))
+    short = [can.Message(timestamp=messages[0].timestamp + 2.0 + i * 1e-4, arbitration_id=fid, data=b"\x01",
+                         is_extended_id=False) for i, fid in enumerate((RIG_STATE_ID, GPS_VELOCITY_ID,
+                                                                        FRAMES.frame_id("IMU_Angles")))]
+    damaged = hil_report.analyze(sorted(messages + short, key=lambda m: m.timestamp))
+    assert damaged.lost == clean.lost and damaged.rms_deg == pytest.approx(clean.rms_deg, rel=0.05)
+    channel = f"gps-{uuid.uuid4().hex}"
+    with can.Bus(interface="virtual", channel=channel) as bg, can.Bus(interface="virtual", channel=channel) as tool:
+        node = GpsNode(bg, VirtualClock(), seed=1)
+        tool.send(can.Message(arbitration_id=RIG_STATE_ID, data=b"\x01\x02", is_extended_id=False))
+        tool.send(FRAMES.encode("RIG_State", {"RigAngle": 5.0, "RigRate": 0.0, "RigTime": 0.0, "RigCounter": 0,
+                                              "RigRunning": 1, "RigDone": 0, "RigProfile": 0}))
+        node.scheduler.run_cycle()
+        assert node.motion.frames == 1  # type: ignore[union-attr]
+        for m in (short[2], FRAMES.encode("IMU_Angles", {"Roll": 1.0, "Pitch": 0.0, "Yaw": 0.0, "AngleFilter": 0,
+                                                         "AngleValid": 1, "AngleFallback": 0, "AngleSpeedAided": 0,
+                                                         "AngleInputLate": 0, "AngleCounter": 0})):
+            tool.send(m)
+        got = recorder.collect(bg, FRAMES, ["IMU_Angles"], 0.3)
+    assert [s["Roll"] for _, s in got["IMU_Angles"]] == [1.0]
