@@ -255,7 +255,7 @@ TEXT_SUFFIXES = (".asc", ".trc", ".log", ".csv")
 #: what python-can's readers raise on a file they cannot parse (read in can/io): the text readers' int()/split()
 #: (ValueError, IndexError, KeyError: a TRC column), BLF's BLFParseError, struct.error and zlib.error, TRC's
 #: NotImplementedError (a version it does not read), sqlite3's DatabaseError, gzip's EOFError and BadGzipFile (OSError)
-READER_ERRORS: tuple[type[BaseException], ...] = (
+READER_ERRORS: tuple[type[Exception], ...] = (
     ValueError, IndexError, KeyError, NotImplementedError, EOFError, OSError, struct.error, zlib.error,
     sqlite3.Error, can.io.blf.BLFParseError, can.CanError)
 #: the formats python-can reads, by suffix, as a user knows them (for "not a CAN log in ... format")
