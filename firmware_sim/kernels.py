@@ -81,9 +81,9 @@ _background_s: float | None = None
 
 
 def workspace(n: int) -> np.ndarray:
-    """The EKF kernels' scratch space for a state of ``n`` (products, gains, the update's small matrices): one
+    """The EKF kernels' scratch space for a state of ``n`` (products, gains, the update's small matrices, Q): one
     array per filter, reused every step, so that a step allocates nothing."""
-    return np.zeros(19 * n + 36)
+    return np.zeros(19 * n + 36 + n * n)
 
 
 def as_f64(v: Any) -> np.ndarray:
@@ -247,13 +247,13 @@ def _cache_lock() -> Iterator[None]:
 
 def _cache_key() -> str | None:
     """What numba's cache of the kernels is valid for: the Python, numba's files (an upgrade rewrites them) and
-    _jit.py's modification time and size (numba's own check). None without numba."""
+    equations.py's modification time and size (numba's own check). None without numba."""
     spec = importlib.util.find_spec("numba")
     if spec is None or spec.origin is None:
         return None
     parts = [sys.version]
     numba_dir = os.path.dirname(spec.origin)
-    for path in (spec.origin, os.path.join(numba_dir, "_version.py"), os.path.join(_ROOT, "_jit.py")):
+    for path in (spec.origin, os.path.join(numba_dir, "_version.py"), os.path.join(_ROOT, "equations.py")):
         try:
             st = os.stat(path)
         except OSError:
@@ -305,7 +305,7 @@ def _mark_cached() -> None:
 #: the sources the compiled code depends on (the filters' and sensors' constants reach it as arguments): numba's cache
 #: knows only the file of a function, not the constants it takes from others, so the cache lives in a directory
 #: named after all of them
-_SOURCES = ("kernels.py", "kernel_state.py", "_jit.py", "units.py")
+_SOURCES = ("kernels.py", "kernel_state.py", "_jit.py", "equations.py", "units.py")
 
 
 def cache_dir() -> str:

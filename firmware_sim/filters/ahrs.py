@@ -60,7 +60,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from vimu.firmware_sim import kernels
+from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
 from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from vimu.firmware_sim.units import DEG, G0, RAD
@@ -367,33 +367,18 @@ class Ahrs(Filter):
             b[2] += k * (lg[2] - b[2])
 
     def _mag(self, m: object, dt: Any) -> None:
+        """Section 4, the heading: :func:`vimu.firmware_sim.equations.ahrs_heading` in this filter's precision."""
         o = self._o
         mx, my, mz = o.vec(m)
-        if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
-            return
-        # the field in the 6D frame, qrot(q_acc (x) q_gyr, m), written out
-        aw, ax, ay, az = self.q_acc
-        bw, bx, by, bz = self.q_gyr
-        w = aw * bw - ax * bx - ay * by - az * bz
-        a = aw * bx + ax * bw + ay * bz - az * by
-        b = aw * by - ax * bz + ay * bw + az * bx
-        c = aw * bz + ax * by - ay * bx + az * bw
-        tx, ty, tz = 2 * (b * mz - c * my), 2 * (c * mx - a * mz), 2 * (a * my - b * mx)
-        ex, ey, ez = mx + w * tx + b * tz - c * ty, my + w * ty + c * tx - a * tz, mz + w * tz + a * ty - b * tx
-        norm = o.sqrt(ex * ex + ey * ey + ez * ez)
-        dip = o.atan2(ez, o.hypot(ex, ey))
-        if abs(norm - self._field_norm) > 0.2 * self._field_norm or abs(dip - self._field_dip) > 10.0 * DEG:
+        outcome, delta = equations.of(o).ahrs_heading(*self.q_acc, *self.q_gyr, mx, my, mz, dt, self.delta,
+                                                      self.heading_known, self._field_norm, self._field_dip,
+                                                      self._field_az, self.tau_mag)
+        if outcome == 1:
             self.mag_disturbed += 1
             self._mag_work = (("mag", 0),)
-            return
-        target = o.remainder(self._field_az - o.atan2(ey, ex), TWO_PI)
-        self._mag_work = (("mag", 1),)
-        if not self.heading_known:
-            self.delta = target
-            self.heading_known = True
-            return
-        self.delta = o.remainder(self.delta + min(o.one, dt / self.tau_mag)
-                                 * o.remainder(target - self.delta, TWO_PI), TWO_PI)
+        elif outcome == 2:
+            self._mag_work = (("mag", 1),)
+            self.delta, self.heading_known = delta, True
 
     # --- outputs ---------------------------------------------------------------------------------------------
     def quaternion(self) -> Quat:

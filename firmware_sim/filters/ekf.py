@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from vimu.firmware_sim import kernels
+from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
 from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from vimu.firmware_sim.filters.complementary import accel_angles
@@ -128,22 +128,9 @@ def mag_model(phi: Any, theta: Any, psi: Any, m_ned: np.ndarray | tuple[Any, Any
 
 def _mag_model(phi: Any, theta: Any, psi: Any, m_ned: Any, o: Arith
                ) -> tuple[tuple[Any, Any, Any], tuple[tuple[Any, Any, Any], ...]]:
-    """:func:`mag_model` on scalars: h and the rows of dh."""
-    cos, sin = o.cos, o.sin
-    cf, sf, ct, st, cp, sp = cos(phi), sin(phi), cos(theta), sin(theta), cos(psi), sin(psi)
-    mn, me, md = m_ned
-    # R rows: r1 = [ct cp, ct sp, -st]; r2 = [sf st cp - cf sp, sf st sp + cf cp, sf ct];
-    #         r3 = [cf st cp + sf sp, cf st sp - sf cp, cf ct]
-    hn = cp * mn + sp * me  # the field's horizontal component along the heading
-    he = -sp * mn + cp * me  # ... across it
-    h = (ct * hn - st * md, sf * st * hn + cf * he + sf * ct * md, cf * st * hn - sf * he + cf * ct * md)
-    # d(hn)/dpsi = he, d(he)/dpsi = -hn
-    dh = (
-        (o.zero, -st * hn - ct * md, ct * he),
-        (cf * st * hn - sf * he + cf * ct * md, sf * ct * hn - sf * st * md, sf * st * he - cf * hn),
-        (-sf * st * hn - cf * he - sf * ct * md, cf * ct * hn - cf * st * md, cf * st * he + sf * hn),
-    )
-    return h, dh
+    """:func:`mag_model` on scalars: h and the rows of dh (:func:`vimu.firmware_sim.equations.mag_model`)."""
+    h0, h1, h2, *dh = equations.of(o).mag_model(phi, theta, psi, *m_ned)
+    return (h0, h1, h2), (tuple(dh[0:3]), tuple(dh[3:6]), tuple(dh[6:9]))
 
 
 def world_rotation(phi: float, theta: float, psi: float) -> np.ndarray:
@@ -481,34 +468,20 @@ class Ekf(Filter):
         return Work(self.name, self.n, self._w_pred, self._w_up, self._w_gated, self.joseph, self._o.name)
 
     def _layout(self) -> None:
-        """Flat indices of the entries of A = I + dt F that ``predict`` writes (those of F that are not always 0;
-        the others keep the identity's values in the preallocated A), in the order ``predict`` computes them;
-        the same for Q."""
-        n, ia = self.n, 6 + self.n_bg
-        idx = [r * n + c for r in range(3) for c in range(3, 6)][:8]  # dC/dTheta f (its (D, psi) entry is 0)
-        idx += [3 * n + 3, 3 * n + 4, 4 * n + 3, 5 * n + 3, 5 * n + 4]  # I + d(M omega)/dTheta (psi column: 0)
-        if self.n_bg:
-            idx += [3 * n + 6, 3 * n + 7, 3 * n + 8, 4 * n + 7, 4 * n + 8, 5 * n + 7, 5 * n + 8]  # -M (M21 = M31 = 0)
-        if self.n_ba:
-            idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]  # -C
-        self._a_idx = np.array(idx)
-        self._na = len(idx)
+        """A = I + dt F (its entries that are not always the identity's written by each prediction), Q, and the
+        bias states' random-walk rates."""
+        n = self.n
         self._A = np.eye(n, dtype=self.dtype)
-        self._A_flat = self._A.reshape(-1)  # a view: writing it writes A
-        self._AT = self._A.T  # a view too
+        self._AT = self._A.T  # a view
         self._Q = np.zeros((n, n), dtype=self.dtype)
-        self._Q_flat = self._Q.reshape(-1)
         nz = self.noise
-        self._q_all_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
-                                   + [i * n + i for i in range(6, n)])
         self._q_bias_rate_list = [nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba
         self._q_bias_rates = np.array(self._q_bias_rate_list, dtype=np.float64)
 
     def predict(self, s: ImuSample, dt: float) -> None:
-        """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q. The same equations as :func:`transition`, written
-        out on scalars for speed (a test checks the two agree); A's nonzero entries of F written into a
-        preallocated identity, x, A's entries and Q's converted to one array at once (or the compiled kernel, in
-        place: :func:`vimu.firmware_sim.kernels`)."""
+        """Eq. 3.7: x^- = x + dt f(x, u), P^- = A P A^T + Q: x, A and Q from
+        :func:`vimu.firmware_sim.equations.ekf_transition` (the one source of the model's equations, in this
+        filter's precision), then the product; or the compiled kernel, in place (:mod:`vimu.firmware_sim.kernels`)."""
         k = self._k
         if k is not None:
             self.x, self.P = _f64(self.x), _f64(self.P)
@@ -518,74 +491,15 @@ class Ekf(Filter):
             self._velocity_check()
             return
         o = self._o
-        cos, sin = o.cos, o.sin
         nz = self.noise
-        ax, ay, az = o.vec(s.accel_g)
-        gx, gy, gz = o.vec(s.gyro_dps)
         xl = o.vec(self.x)
-        dt = o.f(dt)
-        p_, q_, r_ = gx * DEG, gy * DEG, gz * DEG
-        fx, fy, fz = ax * G0, ay * G0, az * G0
-        if self.n_bg:
-            p_, q_, r_ = p_ - xl[6], q_ - xl[7], r_ - xl[8]
-        if self.n_ba:
-            ia = 6 + self.n_bg
-            fx, fy, fz = fx - xl[ia], fy - xl[ia + 1], fz - xl[ia + 2]
-        phi, theta, psi = xl[3], xl[4], xl[5]
-        cf, sf, ct, st, cp, sp = cos(phi), sin(phi), cos(theta), sin(theta), cos(psi), sin(psi)
-        # C = R^T (body -> NED)
-        c11, c12, c13 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
-        c21, c22, c23 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
-        c31, c32, c33 = -st, sf * ct, cf * ct
-        tt, sec = st / ct, 1.0 / ct
-        a_ = q_ * sf + r_ * cf
-        b_ = q_ * cf - r_ * sf
-        # dC/dTheta f (rows N, E, D; columns phi, theta, psi), sharing terms:
-        # dC/dphi f = [c13 fy - c12 fz, c23 fy - c22 fz, c33 fy - c32 fz]; dC/dpsi f = [-(C f)_E, (C f)_N, 0];
-        # dC/dtheta f = [cp g, sp g, -ct fx - st (sf fy + cf fz)] with g = -st fx + ct (sf fy + cf fz)
-        cfn = c11 * fx + c12 * fy + c13 * fz
-        cfe = c21 * fx + c22 * fy + c23 * fz
-        u = sf * fy + cf * fz
-        g_ = -st * fx + ct * u
-        xl[0] += dt * cfn
-        xl[1] += dt * cfe
-        xl[2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
-        xl[3] = o.remainder(phi + dt * (p_ + a_ * tt), TWO_PI)
-        xl[4] += dt * b_
-        xl[5] = o.remainder(psi + dt * a_ * sec, TWO_PI)
-        # after x: A's entries, then Q's, in one list (one array below)
-        xl += [
-            dt * (c13 * fy - c12 * fz), dt * cp * g_, -dt * cfe,
-            dt * (c23 * fy - c22 * fz), dt * sp * g_, dt * cfn,
-            dt * (c33 * fy - c32 * fz), dt * (-ct * fx - st * u),
-            1.0 + dt * b_ * tt, dt * a_ * sec * sec, -dt * a_, dt * b_ * sec, dt * a_ * sec * tt,
-        ]
-        m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
-        if self.n_bg:
-            xl += [-dt, -dt * m12, -dt * m13, -dt * m22, -dt * m23, -dt * m32, -dt * m33]
-        if self.n_ba:
-            xl += [-dt * c11, -dt * c12, -dt * c13, -dt * c21, -dt * c22, -dt * c23, -dt * c31, -dt * c32,
-                     -dt * c33]
-        # Q in one go: (dt sigma_a)^2 I on the velocities, dt^2 sigma_g^2 M M^T on the angles, bias random walks
-        qa = (dt * nz.accel_ms2) ** 2
-        qg = (dt * nz.gyro_rads) ** 2
-        mm01 = qg * (m12 * m22 + m13 * m23)
-        mm02 = qg * (m12 * m32 + m13 * m33)
-        mm12 = qg * (m22 * m32 + m23 * m33)
-        xl += [qa, qa, qa, qg * (1.0 + m12 * m12 + m13 * m13), mm01, mm02, mm01, qg * (m22 * m22 + m23 * m23), mm12,
-               mm02, mm12, qg * (m32 * m32 + m33 * m33)]
-        xl += [rate * dt for rate in self._q_bias_rate_list]
-        n, na = self.n, self._na
-        theta_new = xl[4]
-        buf = o.pack(xl)
-        self.x = buf[:n]
-        a = self._A
-        self._A_flat[self._a_idx] = buf[n:n + na]
-        self._Q_flat[self._q_all_idx] = buf[n + na:]
-        pm = a.dot(self.P).dot(self._AT)
+        equations.of(o).ekf_transition(xl, self._A, self._Q, o.vec(s.accel_g), o.vec(s.gyro_dps), o.f(dt),
+                                       nz.accel_ms2, nz.gyro_rads, self._q_bias_rate_list, self.n_bg, self.n_ba)
+        self.x = o.pack(xl)
+        pm = self._A.dot(self.P).dot(self._AT)
         pm += self._Q
         self.P = pm
-        if abs(theta_new) > HALF_PI:
+        if abs(xl[4]) > HALF_PI:
             self._canonical()
         self._velocity_check()
 
@@ -608,25 +522,9 @@ class Ekf(Filter):
         self.velocity_resets += 1
 
     def _canonical(self) -> None:
-        """Keep the Euler angles canonical: roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2]. A pitch past
-        +-90 deg is the same attitude as (phi + pi, pi - theta, psi + pi) (ZYX); the covariance follows the
-        map's Jacobian, which only flips the sign of the pitch row and column."""
-        o = self._o
-        x = self.x
-        phi, theta, psi = o.vec(x[3:6])
-        if abs(theta) <= HALF_PI and abs(phi) <= math.pi and abs(psi) <= math.pi:
-            return  # canonical already (the remainders below would leave these as they are)
-        theta = o.remainder(theta, TWO_PI)  # a whole turn of pitch is no rotation (a huge step)
-        x[4] = theta
-        if abs(theta) > HALF_PI:
-            x[3] = o.remainder(phi + math.pi, TWO_PI)
-            x[4] = o.copysign(math.pi, theta) - theta
-            x[5] = o.remainder(psi + math.pi, TWO_PI)
-            self.P[4, :] *= -1.0
-            self.P[:, 4] *= -1.0
-        else:
-            x[3] = o.remainder(phi, TWO_PI)
-            x[5] = o.remainder(psi, TWO_PI)
+        """Keep the Euler angles canonical (:func:`vimu.firmware_sim.equations.canonical`): roll and yaw in
+        [-pi, pi], pitch in [-pi/2, pi/2], the covariance's pitch row and column following."""
+        equations.of(self._o).canonical(self.x, self.P)
 
     def _update(self, y0: Any, y1: Any, y2: Any, ph: np.ndarray, hph: list[Any], r: float, kind: str) -> bool:
         """Update (eqs. 3.8-3.12) with the innovation ``y~ = (y0, y1, y2)``, ``ph = P H^T`` (n x 3) and ``hph =
