@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 
-from vimu.firmware_sim import kernels
+from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.filters import ekf as _ekf
 from vimu.firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA, MAG_MAGNITUDE_TOLERANCE,
                                       REJECT_STREAK_S, EkfNoise)
-from vimu.firmware_sim.units import DEG, G0
+from vimu.firmware_sim.units import DEG
 
 TWO_PI = 2 * np.pi
 
@@ -137,7 +137,7 @@ class BatchEkf:
         if self._k is not None:
             self._step_compiled(accel_g, gyro_dps, dt, gps_vel, mag_ut)
             return
-        self.predict(accel_g * G0, gyro_dps * DEG, dt)
+        self.predict(accel_g, gyro_dps, dt)
         if self.use_gps and gps_vel is not None:
             start = ~self.yaw_known & (np.hypot(gps_vel[:, 0], gps_vel[:, 1]) > 3.0)
             if start.any():  # as Ekf.step: a moving bike's yaw starts from its course
@@ -184,99 +184,37 @@ class BatchEkf:
         self.streak[kind] = np.where(taken, 0, np.where(over, streak + 1, streak))
 
     def _layout(self) -> None:
-        """Flat indices (into n*n) of A's Jacobian entries and of Q's entries, in the order predict computes them."""
-        n, ia = self.n, 6 + self.n_bg
-        idx = [r * n + c for r in range(3) for c in range(3, 6)]
-        idx += [3 * n + 3, 3 * n + 4, 4 * n + 3, 5 * n + 3, 5 * n + 4]
-        if self.n_bg:
-            idx += [r * n + c for r in range(3, 6) for c in range(6, 9)]
-        if self.n_ba:
-            idx += [r * n + c for r in range(3) for c in range(ia, ia + 3)]
-        self._a_idx = np.array(idx)
-        self._eye_flat = np.eye(n).ravel()
-        self._eye_rows = self._eye_flat[:6 * n].copy()  # A's first six rows, where all of its Jacobian entries are
-        self._a_list = [int(i) for i in self._a_idx]
-        assert max(self._a_list) < 6 * n
-        self._q_idx = np.array([i * n + i for i in (0, 1, 2)] + [r * n + c for r in range(3, 6) for c in range(3, 6)]
-                               + [i * n + i for i in range(6, n)])
+        """A's first six rows and Q, per filter along a last axis of N (what ekf_transition writes on rows of N;
+        A's entries it does not write keep the identity's), and the bias states' random-walk rates."""
+        n, N = self.n, self.N
+        self._a_rows = np.repeat(np.eye(n)[:6, :, None], N, axis=2)
+        self._q_rows = np.zeros((n, n, N))
         nz = self.noise
         self._q_bias = np.array([nz.gyro_bias_rw ** 2] * self.n_bg + [nz.accel_bias_rw ** 2] * self.n_ba)
 
-    def predict(self, f: np.ndarray, w: np.ndarray, dt: float) -> None:
-        """The scalar filter's predict (eq. 3.7, A_k of eq. 3.13), term by term on (N,) arrays."""
-        nz, n, N = self.noise, self.n, self.N
-        x = self.x
-        if self.n_bg:
-            w = w - x[:, 6:9]
-        if self.n_ba:
-            ia = 6 + self.n_bg
-            f = f - x[:, ia:ia + 3]
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        p_, q_, r_ = w[:, 0], w[:, 1], w[:, 2]
-        ang = x[:, 3:6].T
-        (cf, ct, cp), (sf, st, sp) = np.cos(ang), np.sin(ang)
-        c11, c12, c13 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
-        c21, c22, c23 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
-        c31, c32, c33 = -st, sf * ct, cf * ct
-        tt, sec = st / ct, 1.0 / ct
-        a_ = q_ * sf + r_ * cf
-        b_ = q_ * cf - r_ * sf
-        cfn = c11 * fx + c12 * fy + c13 * fz
-        cfe = c21 * fx + c22 * fy + c23 * fz
-        u = sf * fy + cf * fz
-        g_ = -st * fx + ct * u
-        xn = x.copy()
-        xn[:, 0] += dt * cfn
-        xn[:, 1] += dt * cfe
-        xn[:, 2] += dt * (c31 * fx + c32 * fy + c33 * fz + G0)
-        xn[:, 3] = _wrap(x[:, 3] + dt * (p_ + a_ * tt))
-        xn[:, 4] += dt * b_
-        xn[:, 5] = _wrap(x[:, 5] + dt * a_ * sec)
-        zero = np.zeros(N)
-        cols = [c13 * fy - c12 * fz, cp * g_, -cfe, c23 * fy - c22 * fz, sp * g_, cfn, c33 * fy - c32 * fz,
-                -ct * fx - st * u, zero, b_ * tt, a_ * sec * sec, -a_, b_ * sec, a_ * sec * tt]
-        m12, m13, m22, m23, m32, m33 = sf * tt, cf * tt, cf, -sf, sf * sec, cf * sec
-        if self.n_bg:
-            one = np.ones(N)
-            cols += [-one, -m12, -m13, zero, -m22, -m23, zero, -m32, -m33]
-        if self.n_ba:
-            cols += [-c11, -c12, -c13, -c21, -c22, -c23, -c31, -c32, -c33]
-        # A = I + dt F differs from the identity only in its first six rows (velocity and angles): with those rows
-        # A_S (6, n), A P A^T = [[A_S P A_S^T, A_S P_R], [P_R^T A_S^T, P_RR]] (R: the bias states), and A_S P
-        # holds A_S P_R already: two products of (6, n) rows instead of two dense (n, n) ones, P_RR left in place
-        a = np.tile(self._eye_rows, (N, 1))
-        for j, col in zip(self._a_list, cols):  # a column at a time: faster than a fancy-indexed add of them all
-            a[:, j] += dt * col
-        a = a.reshape(N, 6, n)
+    def predict(self, accel_g: np.ndarray, gyro_dps: np.ndarray, dt: float) -> None:
+        """The scalar filter's prediction (eq. 3.7): x^-, A's entries and Q from the one source of the model,
+        :func:`vimu.firmware_sim.equations.ekf_transition`, run on rows of N (``x.T``: ``x[3]`` the N rolls), then
+        the product. A = I + dt F differs from the identity only in its first six rows A_S (velocity and angles):
+        A P A^T = [[A_S P A_S^T, A_S P_R], [P_R^T A_S^T, P_RR]] (R: the bias states), two products of (6, n) rows
+        instead of two dense (n, n) ones, P_RR left in place."""
+        n = self.n
+        xt = np.ascontiguousarray(self.x.T)
+        q = self._q_rows
+        equations.UFUNC.ekf_transition(xt, self._a_rows, q, accel_g.T, gyro_dps.T, dt, self.noise.accel_ms2,
+                                       self.noise.gyro_rads, self._q_bias.tolist(), self.n_bg, self.n_ba)
+        a = np.ascontiguousarray(self._a_rows.transpose(2, 0, 1))  # (N, 6, n)
         p = self.P
         ap = np.matmul(a, p)  # (N, 6, n): A_S P
         pss = np.matmul(ap, a.transpose(0, 2, 1))
         if n > 6:
             p[:, 6:, :6] = ap[:, :, 6:].transpose(0, 2, 1)
-        qa = (dt * nz.accel_ms2) ** 2
-        qg = (dt * nz.gyro_rads) ** 2
-        mm01 = m12 * m22 + m13 * m23
-        mm02 = m12 * m32 + m13 * m33
-        mm12 = m22 * m32 + m23 * m33
-        # Q: (dt sigma_a)^2 on the velocities, dt^2 sigma_g^2 M M^T on the angles, the random walks on the biases
-        pss[:, 0, 0] += qa
-        pss[:, 1, 1] += qa
-        pss[:, 2, 2] += qa
-        pss[:, 3, 3] += qg * (1.0 + m12 * m12 + m13 * m13)
-        pss[:, 4, 4] += qg * (m22 * m22 + m23 * m23)
-        pss[:, 5, 5] += qg * (m32 * m32 + m33 * m33)
-        q01, q02, q12 = qg * mm01, qg * mm02, qg * mm12
-        pss[:, 3, 4] += q01
-        pss[:, 4, 3] += q01
-        pss[:, 3, 5] += q02
-        pss[:, 5, 3] += q02
-        pss[:, 4, 5] += q12
-        pss[:, 5, 4] += q12
+        pss += q[:6, :6].transpose(2, 0, 1)
         ap[:, :, :6] = pss
         p[:, :6, :] = ap  # the first six rows of each matrix: one contiguous run each
-        for i, qb in enumerate(self._q_bias.tolist()):
-            p[:, 6 + i, 6 + i] += qb * dt
-        self.x = xn
+        for i in range(6, n):
+            p[:, i, i] += q[i, i]
+        self.x = np.ascontiguousarray(xt.T)
         self.P = p
 
     def _update3(self, y: np.ndarray, h: np.ndarray | None, cols: slice, r: float, kind: str,
@@ -342,21 +280,9 @@ class BatchEkf:
         valid = np.abs(np.linalg.norm(m, axis=1) - ref) <= MAG_MAGNITUDE_TOLERANCE * ref
         self.rejected["mag"] += int(np.sum(~valid))
         x = self.x
-        phi, theta, psi = x[:, 3], x[:, 4], x[:, 5]
-        cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta), np.cos(psi), np.sin(psi)
-        mn, me, md = self.m_ref
-        hn = cp * mn + sp * me
-        he = -sp * mn + cp * me
-        h = np.stack((ct * hn - st * md, sf * st * hn + cf * he + sf * ct * md, cf * st * hn - sf * he + cf * ct * md),
-                     axis=1)
-        dh = np.zeros((self.N, 3, 3))
-        dh[:, 0, 1], dh[:, 0, 2] = -st * hn - ct * md, ct * he
-        dh[:, 1, 0] = cf * st * hn - sf * he + cf * ct * md
-        dh[:, 1, 1] = sf * ct * hn - sf * st * md
-        dh[:, 1, 2] = sf * st * he - cf * hn
-        dh[:, 2, 0] = -sf * st * hn - cf * he - sf * ct * md
-        dh[:, 2, 1] = cf * ct * hn - cf * st * md
-        dh[:, 2, 2] = cf * st * he + sf * hn
+        h0, h1, h2, *rows = equations.UFUNC.mag_model(x[:, 3], x[:, 4], x[:, 5], *self.m_ref.tolist())  # eq. 2.3
+        h = np.stack((h0, h1, h2), axis=1)
+        dh = np.stack(rows, axis=1).reshape(self.N, 3, 3)
         r = self.noise.mag_ut ** 2 + 0.042 ** 2 / 12
         self._update3(m - h, dh, slice(3, 6), r, "mag", valid)
 
