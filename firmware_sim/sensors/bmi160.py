@@ -17,11 +17,11 @@ import functools
 import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-from vimu.firmware_sim import kernels
+from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.samples import Truth
 from vimu.firmware_sim.sensors.lowpass import design, group_delay_s
 from vimu.firmware_sim.sensors.noise import NormalRows
@@ -148,45 +148,48 @@ class Bmi160:
         self._drifting = bool(np.any(self._drift6))
         self._drift_at_c = float("inf")
         self._drift_now = np.zeros(6)
-        self._drift_nowl = [0.0] * 6
         # the chain runs on one 6-vector [accel x y z (g), gyro x y z (deg/s)]
         self._offset6 = np.concatenate((self.accel_offset, self.gyro_offset))
-        self._offset6l = self._offset6.tolist()
         self._sigma6 = np.array([n.accel_white_g] * 3 + [n.gyro_white_dps] * 3)
         self._sigmal = (float(n.accel_white_g), float(n.gyro_white_dps))
         self._noisy = bool(np.any(self._sigma6))
         self._white = NormalRows(self.rng, 6)
         self._lp_key: tuple[float, float, float] | None = None
-        #: the compiled chain (:mod:`vimu.firmware_sim.kernels`) and its state array, or None: the code below
+        #: the compiled chain (:mod:`vimu.firmware_sim.kernels`), or None: the same source uncompiled
+        #: (:mod:`vimu.firmware_sim.equations`, ``bmi160_filter``); the chain's state (kernel_state's B_* layout): a
+        #: list of floats for the uncompiled chain, an array for the compiled one
         self._k: SimpleNamespace | None = None
+        self._st: Any = None
         self.configure(self.accel_range, self.gyro_range, self.accel_cutoff, self.gyro_cutoff, self.rate_hz)
+        self._st = self._new_state()
         k = kernels.load()
         if k is not None:
             self.use_kernels(k)
 
     def use_kernels(self, k: SimpleNamespace) -> None:
-        """From now on the compiled chain (kernels.bmi160_read, bit-identical), its state array filled from the
-        Python chain's (offsets, drift, ranges, low-pass coefficients and state): at construction, or mid-run when
-        the kernels were compiled in the background (:func:`vimu.firmware_sim.kernels.background`)."""
+        """From now on the compiled chain (kernels.bmi160_read), the state carried over into an array: at
+        construction, or mid-run when the kernels were compiled in the background
+        (:func:`vimu.firmware_sim.kernels.background`)."""
         if self._k is not None:
             return
-        st = np.zeros(kernels.BMI_STATE)
-        st[kernels.B_OFF:kernels.B_OFF + 6] = self._offset6
-        st[kernels.B_DRIFT:kernels.B_DRIFT + 6] = self._drift_now
+        self._st = np.array(self._st, dtype=np.float64)
+        self._lsb_out = np.empty(6, dtype=np.int16)
+        self._no_noise = np.zeros((1, 6))
+        self._k = k
+
+    def _new_state(self) -> list[float]:
+        """The chain's state (offsets, drift, ranges, low-pass coefficients, not primed, noise) as a list."""
+        st = [0.0] * kernels.BMI_STATE
+        st[kernels.B_OFF:kernels.B_OFF + 6] = self._offset6.tolist()
+        st[kernels.B_DRIFT:kernels.B_DRIFT + 6] = self._drift_now.tolist()
         st[kernels.B_DRIFTING] = float(self._drifting)
         st[kernels.B_FS:kernels.B_FS + 2] = self._fsl
         st[kernels.B_SENS:kernels.B_SENS + 2] = self._sensl
         st[kernels.B_LPA:kernels.B_LPA + 5] = self._lp_accel
         st[kernels.B_LPG:kernels.B_LPG + 5] = self._lp_gyro
-        if self._lp_z is not None:
-            st[kernels.B_Z:kernels.B_Z + 12] = self._lp_z
-            st[kernels.B_PRIMED] = 1.0
         st[kernels.B_SIGMA:kernels.B_SIGMA + 2] = self._sigmal
         st[kernels.B_NOISY] = float(self._noisy)
-        self._st = st
-        self._lsb_out = np.empty(6, dtype=np.int16)
-        self._no_noise = np.zeros((1, 6))
-        self._k = k
+        return st
 
     def configure(self, accel_range: int, gyro_range: int, accel_cutoff: float, gyro_cutoff: float,
                   rate_hz: float) -> None:
@@ -200,8 +203,8 @@ class Bmi160:
         self._inv_sens6 = 1.0 / self._sens6
         self._fsl = (float(accel_range), float(gyro_range))
         self._sensl = (float(self.accel_sens), float(self.gyro_sens))
-        compiled = self._k is not None
-        if compiled:
+        st = self._st
+        if st is not None:
             self._st[kernels.B_FS:kernels.B_FS + 2] = self._fsl
             self._st[kernels.B_SENS:kernels.B_SENS + 2] = self._sensl
         key = (accel_cutoff, gyro_cutoff, rate_hz)
@@ -210,9 +213,8 @@ class Bmi160:
             # [z1 x6, z2 x6] primed at the next input (steady state, no start-up transient)
             self._lp_accel: tuple[float, float, float, float, float] = design(accel_cutoff, rate_hz)
             self._lp_gyro: tuple[float, float, float, float, float] = design(gyro_cutoff, rate_hz)
-            self._lp_z: list[float] | None = None
             self._lp_key = key
-            if compiled:
+            if st is not None:
                 self._st[kernels.B_LPA:kernels.B_LPA + 5] = self._lp_accel
                 self._st[kernels.B_LPG:kernels.B_LPG + 5] = self._lp_gyro
                 self._st[kernels.B_PRIMED] = 0.0
@@ -269,10 +271,8 @@ class Bmi160:
         """The offsets' temperature drift at ``die_c`` (re-evaluated every 5 mK: the die warms slowly)."""
         if abs(die_c - self._drift_at_c) > 0.005:
             self._drift_now = self._drift6 @ np.array([die_c ** 3, die_c ** 2, die_c, 1.0])
-            self._drift_nowl = self._drift_now.tolist()
             self._drift_at_c = die_c
-            if self._k is not None:
-                self._st[kernels.B_DRIFT:kernels.B_DRIFT + 6] = self._drift_now
+            self._st[kernels.B_DRIFT:kernels.B_DRIFT + 6] = self._drift_now.tolist()
 
     def track(self, truth: Truth) -> None:
         """A sample the chip takes at its output data rate that no one reads: its low-pass runs on it (offset,
@@ -287,42 +287,14 @@ class Bmi160:
 
     def _filtered(self, truth: Truth) -> tuple[float, float, float, float, float, float, bool, bool, float]:
         """The chain up to the low-pass's output (one sample at the output data rate): offset, drift, saturation,
-        the low-pass; and the saturation flags and the die temperature."""
-        # on plain floats, each channel written out: the same operations in the same order as the chain on one
-        # 6-vector and lowpass.Butterworth2 (bit-identical), without numpy's call overhead on six elements
-        c = 1.0 / G0
-        fx, fy, fz = truth.specific_force.tolist()
-        p, q, r = truth.omega.tolist()
-        o = self._offset6l
-        x0, x1, x2 = fx * c + o[0], fy * c + o[1], fz * c + o[2]
-        x3, x4, x5 = p * RAD + o[3], q * RAD + o[4], r * RAD + o[5]
+        the low-pass (:func:`vimu.firmware_sim.equations.bmi160_filter`, uncompiled on the state list); and the
+        saturation flags and the die temperature."""
         die_c = self.die_temperature(truth)
         if self._drifting:
             self._drift_update(die_c)
-            d = self._drift_nowl
-            x0, x1, x2, x3, x4, x5 = x0 + d[0], x1 + d[1], x2 + d[2], x3 + d[3], x4 + d[4], x5 + d[5]
-        fa, fg = self._fsl
-        a_sat = not (-fa <= x0 <= fa and -fa <= x1 <= fa and -fa <= x2 <= fa)
-        if a_sat:  # saturated at the range's full scale
-            x0, x1, x2 = min(max(x0, -fa), fa), min(max(x1, -fa), fa), min(max(x2, -fa), fa)
-        g_sat = not (-fg <= x3 <= fg and -fg <= x4 <= fg and -fg <= x5 <= fg)
-        if g_sat:
-            x3, x4, x5 = min(max(x3, -fg), fg), min(max(x4, -fg), fg), min(max(x5, -fg), fg)
-        # the low-pass, transposed direct form II: y = b0 x + z1; z1 = b1 x - a1 y + z2; z2 = b2 x - a2 y
-        z = self._lp_z
-        b0, b1, b2, a1, a2 = self._lp_accel
-        g0, g1, g2, h1, h2 = self._lp_gyro
-        if z is None:  # steady state at the first input: z2 = (b2 - a2) x, z1 = (b1 - a1) x + z2
-            z = [(b1 - a1) * x0 + (b2 - a2) * x0, (b1 - a1) * x1 + (b2 - a2) * x1, (b1 - a1) * x2 + (b2 - a2) * x2,
-                 (g1 - h1) * x3 + (g2 - h2) * x3, (g1 - h1) * x4 + (g2 - h2) * x4, (g1 - h1) * x5 + (g2 - h2) * x5,
-                 (b2 - a2) * x0, (b2 - a2) * x1, (b2 - a2) * x2, (g2 - h2) * x3, (g2 - h2) * x4, (g2 - h2) * x5]
-        y0, y1, y2 = b0 * x0 + z[0], b0 * x1 + z[1], b0 * x2 + z[2]
-        y3, y4, y5 = g0 * x3 + z[3], g0 * x4 + z[4], g0 * x5 + z[5]
-        self._lp_z = [b1 * x0 - a1 * y0 + z[6], b1 * x1 - a1 * y1 + z[7], b1 * x2 - a1 * y2 + z[8],
-                      g1 * x3 - h1 * y3 + z[9], g1 * x4 - h1 * y4 + z[10], g1 * x5 - h1 * y5 + z[11],
-                      b2 * x0 - a2 * y0, b2 * x1 - a2 * y1, b2 * x2 - a2 * y2,
-                      g2 * x3 - h2 * y3, g2 * x4 - h2 * y4, g2 * x5 - h2 * y5]
-        return y0, y1, y2, y3, y4, y5, a_sat, g_sat, die_c
+        y0, y1, y2, y3, y4, y5, flags = equations.F64.bmi160_filter(self._st, truth.specific_force.tolist(),
+                                                                    truth.omega.tolist())
+        return y0, y1, y2, y3, y4, y5, bool(flags & 1), bool(flags & 2), die_c
 
     # --- register values to physical units (what the firmware does after the SPI read) ------------------------
     def physical(self, reading: Bmi160Reading) -> np.ndarray:
