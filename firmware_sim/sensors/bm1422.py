@@ -12,8 +12,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from vimu.firmware_sim import kernels
-from vimu.firmware_sim.kinematics import ned_to_body3
+from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.samples import Truth
 from vimu.firmware_sim.sensors.noise import NormalRows
 
@@ -62,7 +61,7 @@ class Bm1422:
         elements but the draw; the same operations in the same order as on a 3-vector)."""
         phi, theta, psi = truth.euler.tolist()
         fn, fe, fd = self.field_ned.tolist()
-        m0, m1, m2 = ned_to_body3(phi, theta, psi, fn, fe, fd)
+        m0, m1, m2, *_ = equations.F64.mag_model(phi, theta, psi, fn, fe, fd)  # R(Theta) m, eq. 2.3
         if not self._identity:
             m0, m1, m2 = (self.soft_iron @ np.array([m0, m1, m2])).tolist()
         h0, h1, h2 = self.hard_iron.tolist()
