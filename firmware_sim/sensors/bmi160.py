@@ -25,7 +25,6 @@ from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.samples import Truth
 from vimu.firmware_sim.sensors.lowpass import design, group_delay_s
 from vimu.firmware_sim.sensors.noise import NormalRows
-from vimu.firmware_sim.units import G0, RAD
 
 ACCEL_LSB_PER_G = {2: 16384.0, 4: 8192.0, 8: 4096.0, 16: 2048.0}
 GYRO_LSB_PER_DPS = {125: 262.4, 250: 131.2, 500: 65.6, 1000: 32.8, 2000: 16.4}
