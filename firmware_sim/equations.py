@@ -209,49 +209,77 @@ def ekf_predict(x: Any, p: Any, a: Any, accel_g: Any, gyro_dps: Any, dt: float, 
     return x[4]
 
 
-def inv3(s: Any, out: Any, extra: float) -> bool:
-    """``out`` = (S + extra I)^-1 by cofactors; False when singular, not finite, or not positive definite
-    (ekf._inv3)."""
-    a, b, c = s[0, 0] + extra, s[0, 1], s[0, 2]
-    d, e, f = s[1, 0], s[1, 1] + extra, s[1, 2]
-    g, h, i = s[2, 0], s[2, 1], s[2, 2] + extra
+def select(c: Any, a: Any, b: Any) -> Any:
+    """``a`` where ``c``, else ``b`` (both evaluated): a branch the batch's rows take elementwise (``np.where``)."""
+    return a if c else b
+
+
+def inv3(a: Any, b: Any, c: Any, d: Any, e: Any, f: Any, g: Any, h: Any, i: Any) -> tuple[Any, ...]:
+    """(ok, the nine entries of [[a, b, c], [d, e, f], [g, h, i]]^-1 row by row) by cofactors; ok False when it is
+    singular, not finite, or (an innovation covariance must be positive definite) has a determinant or a
+    diagonal entry <= 0 (the entries are then meaningless)."""
     co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * co_a + b * co_b + c * co_c
-    if not isfinite(det) or det <= 1e-300 or a <= 0.0 or e <= 0.0 or i <= 0.0:
-        return False
-    k = 1.0 / det
-    out[0, 0], out[0, 1], out[0, 2] = co_a * k, (c * h - b * i) * k, (b * f - c * e) * k
-    out[1, 0], out[1, 1], out[1, 2] = co_b * k, (a * i - c * g) * k, (c * d - a * f) * k
-    out[2, 0], out[2, 1], out[2, 2] = co_c * k, (b * g - a * h) * k, (a * e - b * d) * k
-    return True
+    ok = isfinite(det) & (det > 1e-300) & (a > 0.0) & (e > 0.0) & (i > 0.0)
+    k = 1.0 / select(ok, det, 1.0)
+    return (ok, co_a * k, (c * h - b * i) * k, (b * f - c * e) * k,
+            co_b * k, (a * i - c * g) * k, (c * d - a * f) * k,
+            co_c * k, (b * g - a * h) * k, (a * e - b * d) * k)
+
+
+def gate3(s00: Any, s01: Any, s02: Any, s10: Any, s11: Any, s12: Any, s20: Any, s21: Any, s22: Any, y0: Any,
+          y1: Any, y2: Any, r: Any, gate: float, allow: Any) -> tuple[Any, ...]:
+    r"""Eqs. 3.8-3.10's scalar part, for one 3-vector measurement with noise ``R = r I``: ``S = H P H^T + R``
+    (``s..`` the entries of H P H^T), ``S^-1`` (:func:`inv3`), the Mahalanobis distance ``d2 = y~^T S^-1 y~``
+    and the 99.9 % gate on it: beyond ``gate`` the measurement is REJECTED, or, when ``allow`` (a rejection streak
+    of REJECT_STREAK_S), taken DEWEIGHTED with its noise inflated so that the innovation sits on the gate:
+    ``S' = S + (d2 / gate - 1) r I``. SKIPPED: S singular or y~ not finite. Returns (outcome, d2, the nine entries
+    of the S^-1 the gain takes, row by row). Branch-free (:func:`select`): the batch runs it on rows of N."""
+    ok, i00, i01, i02, i10, i11, i12, i20, i21, i22 = inv3(s00 + r, s01, s02, s10, s11 + r, s12, s20, s21, s22 + r)
+    d2 = (y0 * (i00 * y0 + i01 * y1 + i02 * y2) + y1 * (i10 * y0 + i11 * y1 + i12 * y2)
+          + y2 * (i20 * y0 + i21 * y1 + i22 * y2))
+    fin = ok & isfinite(d2) & (d2 >= 0.0)
+    over = d2 > gate
+    dw = fin & over & allow
+    extra = select(dw, (d2 / gate - 1.0) * r, 0.0)
+    ok2, j00, j01, j02, j10, j11, j12, j20, j21, j22 = inv3(s00 + r + extra, s01, s02, s10, s11 + r + extra, s12,
+                                                            s20, s21, s22 + r + extra)
+    outcome = select(fin, select(over, select(allow, select(ok2, DEWEIGHTED, DEWEIGHT_SKIPPED), REJECTED), ACCEPTED),
+                     SKIPPED)
+    return (outcome, d2, select(dw, j00, i00), select(dw, j01, i01), select(dw, j02, i02), select(dw, j10, i10),
+            select(dw, j11, i11), select(dw, j12, i12), select(dw, j20, i20), select(dw, j21, i21),
+            select(dw, j22, i22))
+
+
+def course_gate(vn: Any, ve: Any, psi: Any, p_psi: Any, sigma2: float, sigma_v: float, min_speed: float,
+                gate: float) -> tuple[Any, Any, Any]:
+    """The GPS course as a yaw measurement (Ekf.update_course), its scalar part: below ``min_speed`` no course
+    (-1); the innovation ``y~ = wrap(atan2(v_E, v_N) - psi)``, ``s = P_psipsi + sigma_c^2 + (sigma_v / speed)^2``
+    (``sigma2`` = sigma_c^2), REJECTED when ``y~^2 / s`` exceeds ``gate`` (chi-square, one degree of freedom),
+    else ACCEPTED. Returns (outcome, y~, s). Branch-free: the batch's rows too."""
+    speed = hypot(vn, ve)
+    moving = speed >= min_speed
+    s = p_psi + (sigma2 + (sigma_v / select(moving, speed, 1.0)) ** 2)
+    y = remainder(atan2(ve, vn) - psi, _TWO_PI)
+    return select(moving, select(y * y / s > gate, REJECTED, ACCEPTED), -1), y, s
 
 
 def update3(x: Any, p: Any, y: Any, ph: Any, hph: Any, r: float, gate: float, allow: bool, ws: Any
             ) -> tuple[int, float]:
-    """Eqs. 3.8-3.12 (Ekf._update) with the innovation ``y``, ``ph = P H^T`` (n x 3, not a view of P) and
-    ``hph = H P H^T``: S = H P H^T + R, the gate on y^T S^-1 y (``allow``: de-weight instead of reject),
-    K = P H^T S^-1, x += K y, P -= K (P H^T)^T, symmetrised. Returns (outcome, y^T S^-1 y)."""
-    for k in range(3):
-        hph[k, k] += r
+    """Eqs. 3.8-3.12 compiled (Ekf._update) with the innovation ``y``, ``ph = P H^T`` (n x 3, not a view of P) and
+    ``hph = H P H^T``: :func:`gate3`, then K = P H^T S^-1, x += K y, P -= K (P H^T)^T, symmetrised, in place
+    (the numpy paths: the same products with ``dot``/``matmul``). Returns (outcome, y^T S^-1 y)."""
+    y0, y1, y2 = y[0], y[1], y[2]
+    outcome, d2, i00, i01, i02, i10, i11, i12, i20, i21, i22 = gate3(
+        hph[0, 0], hph[0, 1], hph[0, 2], hph[1, 0], hph[1, 1], hph[1, 2], hph[2, 0], hph[2, 1], hph[2, 2],
+        y0, y1, y2, r, gate, allow)
+    if outcome != ACCEPTED and outcome != DEWEIGHTED:
+        return outcome, d2
     n = x.shape[0]
     s_inv = ws[12 * n + 6:12 * n + 15].reshape((3, 3))
-    if not inv3(hph, s_inv, 0.0):
-        return SKIPPED, nan
-    y0, y1, y2 = y[0], y[1], y[2]
-    if not (isfinite(y0) and isfinite(y1) and isfinite(y2)):
-        return SKIPPED, nan
-    d2 = (y0 * (s_inv[0, 0] * y0 + s_inv[0, 1] * y1 + s_inv[0, 2] * y2)
-          + y1 * (s_inv[1, 0] * y0 + s_inv[1, 1] * y1 + s_inv[1, 2] * y2)
-          + y2 * (s_inv[2, 0] * y0 + s_inv[2, 1] * y1 + s_inv[2, 2] * y2))
-    if not isfinite(d2) or d2 < 0.0:
-        return SKIPPED, d2
-    outcome = ACCEPTED
-    if d2 > gate:
-        if not allow:
-            return REJECTED, d2
-        if not inv3(hph, s_inv, (d2 / gate - 1.0) * r):
-            return DEWEIGHT_SKIPPED, d2
-        outcome = DEWEIGHTED
+    s_inv[0, 0], s_inv[0, 1], s_inv[0, 2] = i00, i01, i02
+    s_inv[1, 0], s_inv[1, 1], s_inv[1, 2] = i10, i11, i12
+    s_inv[2, 0], s_inv[2, 1], s_inv[2, 2] = i20, i21, i22
     siy0 = s_inv[0, 0] * y0 + s_inv[0, 1] * y1 + s_inv[0, 2] * y2
     siy1 = s_inv[1, 0] * y0 + s_inv[1, 1] * y1 + s_inv[1, 2] * y2
     siy2 = s_inv[2, 0] * y0 + s_inv[2, 1] * y1 + s_inv[2, 2] * y2
@@ -333,17 +361,17 @@ def ekf_update_mag(x: Any, p: Any, m: Any, m_ref: Any, r: float, gate: float, al
     return update3(x, p, y, ph, hph, r, gate, allow, ws)
 
 
-def ekf_update_course(x: Any, p: Any, vn: float, ve: float, r: float, gate: float, ws: Any) -> int:
-    """The GPS course as a yaw measurement, H = e_psi (Ekf.update_course); ``r`` its variance. Returns
-    REJECTED beyond the gate, else ACCEPTED."""
-    y = remainder(atan2(ve, vn) - x[5], _TWO_PI)
+def ekf_update_course(x: Any, p: Any, vn: float, ve: float, sigma2: float, sigma_v: float, min_speed: float,
+                      gate: float, ws: Any) -> int:
+    """The GPS course update compiled (Ekf.update_course): :func:`course_gate`, then H = e_psi, K = P e_psi / s,
+    x += K y~, P -= K (P e_psi)^T, symmetrised, in place. Returns the outcome (-1: too slow for a course)."""
+    outcome, y, s = course_gate(vn, ve, x[5], p[5, 5], sigma2, sigma_v, min_speed, gate)
+    if outcome != ACCEPTED:
+        return outcome
     n = x.shape[0]
     ph = ws[18 * n + 36:19 * n + 36]
     for i in range(n):
         ph[i] = p[i, 5]
-    s = ph[5] + r
-    if y * y / s > gate:
-        return REJECTED
     for i in range(n):
         x[i] += ph[i] / s * y
     for i in range(n):
@@ -692,9 +720,7 @@ def ekf_step(x: Any, p: Any, a: Any, accel_g: Any, gyro_dps: Any, dt: float, prm
         outcome, _ = ekf_update_velocity(x, p, gps, prm[4], gate3, io[3] != 0.0, ws)
         io[9] = outcome
         if io[5] != 0.0:
-            speed = hypot(vn, ve)
-            if speed >= prm[10]:
-                io[10] = ekf_update_course(x, p, vn, ve, prm[6] + (prm[7] / speed) ** 2, gate1, ws)
+            io[10] = ekf_update_course(x, p, vn, ve, prm[6], prm[7], prm[10], gate1, ws)
     if io[1] != 0.0:
         outcome, _ = ekf_update_mag(x, p, mag, m_ref, prm[5], gate3, io[4] != 0.0, prm[8], prm[9], ws)
         io[11] = outcome
@@ -730,7 +756,8 @@ def ekf_batch_step(x: Any, p: Any, a: Any, accel_g: Any, gyro_dps: Any, dt: floa
 
 
 #: every function above, in the order they are defined (what :func:`bind` rebinds and _jit compiles)
-KERNELS = ("remainder", "canonical", "ekf_transition", "ekf_predict", "inv3", "update3", "ekf_update_velocity",
+KERNELS = ("remainder", "select", "canonical", "ekf_transition", "ekf_predict", "inv3", "gate3", "course_gate",
+           "update3", "ekf_update_velocity",
            "mag_model", "ekf_update_mag", "ekf_update_course", "finite", "ahrs_lp", "ahrs_advance", "ahrs_heading",
            "ahrs_mag", "ahrs_euler", "bmi160_filter", "_lsb", "bmi160_read", "ekf_step", "bm1422_read",
            "ekf_batch_step")
@@ -760,7 +787,7 @@ def _remainder_np(x: Any, y: Any) -> Any:
 F64 = bind(remainder=math.remainder)
 #: uncompiled with numpy's ufuncs: float32 scalars (each operation rounded to single precision) and arrays over N
 UFUNC = bind(cos=np.cos, sin=np.sin, tan=np.tan, sqrt=np.sqrt, atan2=np.arctan2, hypot=np.hypot, asin=np.arcsin,
-             copysign=np.copysign, remainder=_remainder_np)
+             copysign=np.copysign, remainder=_remainder_np, isfinite=np.isfinite, select=np.where)
 
 
 _OF: dict[int, tuple[Any, SimpleNamespace]] = {}

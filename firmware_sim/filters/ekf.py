@@ -187,29 +187,10 @@ def transition(x: np.ndarray, f: np.ndarray, w: np.ndarray, dt: float, n_bg: int
     return x_new, a
 
 
-def _inv3(a: Any, b: Any, c: Any, d: Any, e: Any, f: Any, g: Any, h: Any, i: Any) -> list[list[Any]] | None:
-    """Inverse of [[a, b, c], [d, e, f], [g, h, i]] by cofactors; None when it is singular, not finite, or (for
-    an innovation covariance, which must be positive definite) has a determinant <= 0."""
-    co_a, co_b, co_c = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * co_a + b * co_b + c * co_c
-    if not math.isfinite(det) or det <= 1e-300 or a <= 0.0 or e <= 0.0 or i <= 0.0:
-        return None
-    k = 1.0 / det
-    return [[co_a * k, (c * h - b * i) * k, (b * f - c * e) * k],
-            [co_b * k, (a * i - c * g) * k, (c * d - a * f) * k],
-            [co_c * k, (b * g - a * h) * k, (a * e - b * d) * k]]
-
-
 def _f64(v: Any) -> np.ndarray:
     """``v`` as a contiguous, writeable float64 array (no copy when it is one): what the compiled kernels take
     (:func:`vimu.firmware_sim.kernels.as_f64`)."""
     return kernels.as_f64(v)
-
-
-def _quad3(m: list[list[Any]], y0: Any, y1: Any, y2: Any) -> Any:
-    """y^T M y."""
-    return (y0 * (m[0][0] * y0 + m[0][1] * y1 + m[0][2] * y2) + y1 * (m[1][0] * y0 + m[1][1] * y1 + m[1][2] * y2)
-            + y2 * (m[2][0] * y0 + m[2][1] * y1 + m[2][2] * y2))
 
 
 #: a start above this speed (m/s) levels on the accelerometer less the centripetal acceleration (eq. 2.1's omega x v)
@@ -528,39 +509,14 @@ class Ekf(Filter):
 
     def _update(self, y0: Any, y1: Any, y2: Any, ph: np.ndarray, hph: list[Any], r: float, kind: str) -> bool:
         """Update (eqs. 3.8-3.12) with the innovation ``y~ = (y0, y1, y2)``, ``ph = P H^T`` (n x 3) and ``hph =
-        H P H^T`` (its 9 entries row by row): S = H P H^T + R, K = P H^T S^-1, x = x^- + K y~, P = (I - K H) P^-
-        (= P^- - K (P H^T)^T), symmetrised."""
-        s11, s12, s13, s21, s22, s23, s31, s32, s33 = hph
-        s11 += r
-        s22 += r
-        s33 += r
-        s_inv = _inv3(s11, s12, s13, s21, s22, s23, s31, s32, s33)
-        if s_inv is None or not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
-            self.skipped[kind] = self.skipped.get(kind, 0) + 1  # a singular S or a non-finite innovation
-            self._w_gated += ((kind, 3),)
+        H P H^T`` (its 9 entries row by row): S, its inverse, the gate and the de-weighting from the one source
+        (:func:`vimu.firmware_sim.equations.gate3`, in this filter's precision), then K = P H^T S^-1,
+        x = x^- + K y~, P = (I - K H) P^- (= P^- - K (P H^T)^T), symmetrised; counted as the compiled update."""
+        outcome, _, a, b, c, d, e, f, g, h, i = equations.of(self._o).gate3(
+            *hph, y0, y1, y2, r, CHI2_3_999, self._deweight_allowed(kind))
+        if not self._outcome(kind, outcome):
             return False
-        d2 = _quad3(s_inv, y0, y1, y2)
-        if not math.isfinite(d2) or d2 < 0.0:
-            self.skipped[kind] = self.skipped.get(kind, 0) + 1
-            self._w_gated += ((kind, 3),)
-            return False
-        if d2 > CHI2_3_999:
-            self.rejected[kind] += 1
-            self._streak[kind] += 1
-            if self._streak[kind] * self._period_s[kind] < REJECT_STREAK_S:
-                self._w_gated += ((kind, 3),)
-                return False
-            # rejected for too long: the filter, not the sensor, is off. Take the measurement de-weighted so that
-            # its innovation sits on the gate (no lock-out, no jump)
-            extra = (d2 / CHI2_3_999 - 1.0) * r
-            s_inv = _inv3(s11 + extra, s12, s13, s21, s22 + extra, s23, s31, s32, s33 + extra)
-            if s_inv is None:
-                self.skipped[kind] = self.skipped.get(kind, 0) + 1
-                self._w_gated += ((kind, 3),)
-                return False
-        self._streak[kind] = 0
         # K = P H^T S^-1 and K y~ = P H^T (S^-1 y~) in one product: P H^T [S^-1 | S^-1 y~]
-        (a, b, c), (d, e, f), (g, h, i) = s_inv
         kk = ph.dot(self._o.pack([a, b, c, a * y0 + b * y1 + c * y2, d, e, f, d * y0 + e * y1 + f * y2,
                                   g, h, i, g * y0 + h * y1 + i * y2]).reshape(3, 4))
         self.x = self.x + kk[:, 3]
@@ -569,10 +525,6 @@ class Ekf(Filter):
         p *= 0.5
         self.P = p
         self._canonical()
-        self.accepted[kind] += 1
-        self.last_correction_t = self.t
-        self.last_update_t[kind] = self.t
-        self._w_up += ((kind, 3),)
         return True
 
     def _outcome(self, kind: str, outcome: int) -> bool:
@@ -626,36 +578,35 @@ class Ekf(Filter):
         ``COURSE_SIGMA^2 + (sigma_v / speed)^2``. It resolves the roll-yaw ambiguity of an accelerating straight."""
         o = self._o
         vn, ve, _ = o.vec(v)
-        speed = o.hypot(vn, ve)
-        if speed < COURSE_MIN_SPEED:
-            return False
         k = self._k
         if k is not None:
-            if k.ekf_update_course(self.x, self.P, vn, ve, COURSE_SIGMA ** 2 + (self.noise.gps_ms / speed) ** 2,
-                                   CHI2_1_999, self._ws) == kernels.ACCEPTED:
-                self._w_up += (("course", 1),)
-                return True
-            self.rejected["course"] = self.rejected.get("course", 0) + 1
-            self._w_gated += (("course", 1),)
-            return False
-        y = o.remainder(o.atan2(ve, vn) - o.f(self.x[5]), TWO_PI)
-        r = COURSE_SIGMA ** 2 + (self.noise.gps_ms / speed) ** 2
+            outcome = k.ekf_update_course(self.x, self.P, vn, ve, COURSE_SIGMA ** 2, self.noise.gps_ms,
+                                          COURSE_MIN_SPEED, CHI2_1_999, self._ws)
+            return self._course_outcome(outcome)
         p = self.P
-        ph = p[:, 5].copy()
-        s_ = o.f(ph[5]) + r
-        if y * y / s_ > CHI2_1_999:
-            self.rejected["course"] = self.rejected.get("course", 0) + 1
-            self._w_gated += (("course", 1),)
+        outcome, y, s_ = equations.of(o).course_gate(vn, ve, o.f(self.x[5]), o.f(p[5, 5]), COURSE_SIGMA ** 2,
+                                                     self.noise.gps_ms, COURSE_MIN_SPEED, CHI2_1_999)
+        if not self._course_outcome(outcome):
             return False
-        k = ph / s_
-        self.x = self.x + k * y
-        p = p - np.outer(k, ph)
+        ph = p[:, 5].copy()
+        kg = ph / s_
+        self.x = self.x + kg * y
+        p = p - np.outer(kg, ph)
         p = p + p.T  # symmetrised: 0.5 (P + P^T)
         p *= 0.5
         self.P = p
         self._canonical()
-        self._w_up += (("course", 1),)
         return True
+
+    def _course_outcome(self, outcome: int) -> bool:
+        """A course update's outcome (equations.course_gate's) counted; whether it is taken."""
+        if outcome == kernels.ACCEPTED:
+            self._w_up += (("course", 1),)
+            return True
+        if outcome == kernels.REJECTED:
+            self.rejected["course"] = self.rejected.get("course", 0) + 1
+            self._w_gated += (("course", 1),)
+        return False
 
     def update_mag(self, m: np.ndarray) -> bool:
         """Magnetometer update, h = R(Theta) m_ref; skipped when |m| is off |m_ref| by more than 20 %."""

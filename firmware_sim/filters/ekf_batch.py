@@ -35,25 +35,6 @@ def _sym(p: np.ndarray) -> np.ndarray:
     return out
 
 
-def _inv3(s: np.ndarray) -> np.ndarray:
-    """The inverses of (N, 3, 3) matrices by their adjugates (numpy's batched LU costs tens of times more at 3 x 3;
-    the innovation covariances are symmetric positive definite, far from singular)."""
-    a, b, c = s[:, 0, 0], s[:, 0, 1], s[:, 0, 2]
-    d, e, f = s[:, 1, 0], s[:, 1, 1], s[:, 1, 2]
-    g, h, i = s[:, 2, 0], s[:, 2, 1], s[:, 2, 2]
-    co00, co01, co02 = e * i - f * h, f * g - d * i, d * h - e * g
-    inv_det = 1.0 / (a * co00 + b * co01 + c * co02)
-    out = np.empty_like(s)
-    out[:, 0, 0], out[:, 1, 0], out[:, 2, 0] = co00 * inv_det, co01 * inv_det, co02 * inv_det
-    out[:, 0, 1] = (c * h - b * i) * inv_det
-    out[:, 1, 1] = (a * i - c * g) * inv_det
-    out[:, 2, 1] = (b * g - a * h) * inv_det
-    out[:, 0, 2] = (b * f - c * e) * inv_det
-    out[:, 1, 2] = (c * d - a * f) * inv_det
-    out[:, 2, 2] = (a * e - b * d) * inv_det
-    return out
-
-
 class BatchEkf:
     def __init__(self, n_filters: int, noise: EkfNoise | None = None, use_gps: bool = True, use_mag: bool = False,
                  gyro_bias: bool = True, accel_bias: bool = True, mag_field_ned: np.ndarray | None = None,
@@ -219,61 +200,50 @@ class BatchEkf:
 
     def _update3(self, y: np.ndarray, h: np.ndarray | None, cols: slice, r: float, kind: str,
                  valid: np.ndarray | None = None) -> None:
+        """Eqs. 3.8-3.12 on the N filters: S, its inverse, the gate and the de-weighting from the scalar filter's
+        one source (:func:`vimu.firmware_sim.equations.gate3` on rows of N), counted as the compiled step counts;
+        then K = P H^T S^-1, x += K y~, P -= K (P H^T)^T, symmetrised, on the filters that took it."""
         p = self.P
         # contiguous operands throughout: numpy's stacked matmul on strided views takes a slow path
         ph = np.ascontiguousarray(p[:, :, cols]) if h is None else \
             np.matmul(np.ascontiguousarray(p[:, :, cols]), np.ascontiguousarray(h.transpose(0, 2, 1)))
         hph = ph[:, cols, :] if h is None else np.matmul(h, ph[:, cols, :])
-        s = hph + r * np.eye(3)
-        s_inv = _inv3(s)
-        d2 = np.einsum("ni,ni->n", y, np.matmul(s_inv, y[:, :, None])[:, :, 0])
-        over = d2 > CHI2_3_999
-        streak = self.streak[kind]
-        take_anyway = over & ((streak + 1) * self.period_s[kind] >= REJECT_STREAK_S)
-        if np.any(take_anyway):
-            extra = np.where(take_anyway, d2 / CHI2_3_999 - 1.0, 0.0) * r
-            s_inv = _inv3(s + extra[:, None, None] * np.eye(3))
-        accept = ~over | take_anyway
+        allow = (self.streak[kind] + 1) * self.period_s[kind] >= REJECT_STREAK_S
+        outcome, _, *s_inv = equations.UFUNC.gate3(*hph.reshape(self.N, 9).T, *y.T, r, CHI2_3_999, allow)
         if valid is not None:
-            accept &= valid
-            over &= valid
-        self.rejected[kind] += int(np.sum(over))
-        self.streak[kind] = np.where(accept, 0, np.where(over, streak + 1, streak))
-        k = np.matmul(ph, s_inv)
-        g = accept.astype(float)
-        x = self.x + g[:, None] * np.matmul(k, y[:, :, None])[:, :, 0]
+            outcome = np.where(valid, outcome, kernels.MAGNITUDE)
+        self._count(kind, outcome)
+        taken = (outcome == kernels.ACCEPTED) | (outcome == kernels.DEWEIGHTED)
+        k = np.matmul(ph, np.stack(s_inv, axis=1).reshape(self.N, 3, 3))
+        ky = np.matmul(k, y[:, :, None])[:, :, 0]
+        x = self.x + np.where(taken[:, None], ky, 0.0)
         x[:, 3] = _wrap(x[:, 3])
         x[:, 5] = _wrap(x[:, 5])
         self.x = x
         kph = np.matmul(k, np.ascontiguousarray(ph.transpose(0, 2, 1)))
-        if not accept.all():
-            kph *= g[:, None, None]
-        pn = p - kph
-        self.P = _sym(pn)
+        if not taken.all():
+            kph[~taken] = 0.0
+        self.P = _sym(p - kph)
 
     def update_velocity(self, v: np.ndarray) -> None:
         self._update3(v - self.x[:, 0:3], None, slice(0, 3), self.noise.gps_ms ** 2, "gps")
 
     def update_course(self, v: np.ndarray) -> None:
-        speed = np.hypot(v[:, 0], v[:, 1])
-        moving = speed >= COURSE_MIN_SPEED
-        y = _wrap(np.arctan2(v[:, 1], v[:, 0]) - self.x[:, 5])
-        r = COURSE_SIGMA ** 2 + (self.noise.gps_ms / np.maximum(speed, 1e-9)) ** 2
+        """The course update (:func:`vimu.firmware_sim.equations.course_gate` on rows of N), H = e_psi."""
+        outcome, y, s = equations.UFUNC.course_gate(v[:, 0], v[:, 1], self.x[:, 5], self.P[:, 5, 5], COURSE_SIGMA ** 2,
+                                                    self.noise.gps_ms, COURSE_MIN_SPEED, CHI2_1_999)
+        self.rejected["course"] += int(np.count_nonzero(outcome == kernels.REJECTED))
+        accept = outcome == kernels.ACCEPTED
         ph = self.P[:, :, 5].copy()
-        s = ph[:, 5] + r
-        accept = moving & (y * y / s <= CHI2_1_999)
-        self.rejected["course"] += int(np.sum(moving & ~accept))
         k = ph / s[:, None]
-        g = accept.astype(float)
-        x = self.x + (g * y)[:, None] * k
+        x = self.x + np.where(accept, y, 0.0)[:, None] * k
         x[:, 3] = _wrap(x[:, 3])
         x[:, 5] = _wrap(x[:, 5])
         self.x = x
         kph = k[:, :, None] * ph[:, None, :]
         if not accept.all():
-            kph *= g[:, None, None]
-        pn = self.P - kph
-        self.P = _sym(pn)
+            kph[~accept] = 0.0
+        self.P = _sym(self.P - kph)
 
     def update_mag(self, m: np.ndarray) -> None:
         ref = float(np.linalg.norm(self.m_ref))
