@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from vimu.firmware_sim import equations, kernels
-from vimu.firmware_sim.filters.arith import F64, TWO_PI, Arith, arith
+from vimu.firmware_sim.filters.arith import F64, Arith, arith
 from vimu.firmware_sim.filters.base import Attitude, Filter, ImuSample, Work
 from vimu.firmware_sim.filters.complementary import accel_angles
 from vimu.firmware_sim.units import DEG, G0, RAD, wrap_deg
