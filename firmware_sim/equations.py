@@ -17,7 +17,7 @@ within 1e-9 deg on the ride).
 from __future__ import annotations
 
 import math
-from math import asin, atan2, copysign, cos, hypot, isfinite, nan, pi, sin, sqrt, tan
+from math import asin, atan2, copysign, cos, hypot, isfinite, nan, pi, sin, sqrt
 from types import FunctionType, SimpleNamespace
 from typing import Any
 
@@ -207,6 +207,11 @@ def ekf_predict(x: Any, p: Any, a: Any, accel_g: Any, gyro_dps: Any, dt: float, 
     if abs(x[4]) > _HALF_PI:
         canonical(x, p)
     return x[4]
+
+
+def num(v: float) -> Any:
+    """A constant stored as state, in the binding's precision (``Arith.f``: a float32 ahrs' state stays float32)."""
+    return v
 
 
 def select(c: Any, a: Any, b: Any) -> Any:
@@ -406,15 +411,16 @@ def finite(x: Any, p: Any) -> bool:
 
 # --- ahrs -------------------------------------------------------------------------------------------------------
 def ahrs_lp(st: Any, x0: float, x1: float, x2: float, dt: float, tau: float) -> tuple[float, float, float]:
-    """ahrs._Butter2 on the state's LP slots: cut-off sqrt(2) / (2 pi tau), transposed direct form II, started at
-    steady state on its first input; the coefficients follow dt."""
+    """The inclination's second-order Butterworth low-pass on the state's LP slots: cut-off sqrt(2) / (2 pi tau)
+    (VQF's choice), transposed direct form II, started at steady state on its first input; the coefficients follow
+    dt (computed in double, ``math``, then held in the state's precision: constants of a rate)."""
     if abs(dt - st[LP_DT]) > 1e-3 * max(dt, 1e-9):
-        fc = sqrt(2.0) / (2.0 * pi * tau)
-        c = tan(pi * fc * dt)
-        d = c * c + sqrt(2.0) * c + 1.0
+        fc = math.sqrt(2.0) / (2.0 * math.pi * tau)
+        c = math.tan(math.pi * fc * float(dt))
+        d = c * c + math.sqrt(2.0) * c + 1.0
         b0 = c * c / d
-        st[LP_B], st[LP_B + 1], st[LP_B + 2] = b0, 2 * b0, b0
-        st[LP_A], st[LP_A + 1] = 2 * (c * c - 1.0) / d, (1.0 - sqrt(2.0) * c + c * c) / d
+        st[LP_B], st[LP_B + 1], st[LP_B + 2] = num(b0), num(2 * b0), num(b0)
+        st[LP_A], st[LP_A + 1] = num(2 * (c * c - 1.0) / d), num((1.0 - math.sqrt(2.0) * c + c * c) / d)
         st[LP_DT] = dt
     b0, b1, b2 = st[LP_B], st[LP_B + 1], st[LP_B + 2]
     a1, a2 = st[LP_A], st[LP_A + 1]
@@ -423,7 +429,7 @@ def ahrs_lp(st: Any, x0: float, x1: float, x2: float, dt: float, tau: float) -> 
         st[s], st[s + 1] = x0 * (1.0 - b0), x0 * (b2 - a2)
         st[s + 2], st[s + 3] = x1 * (1.0 - b0), x1 * (b2 - a2)
         st[s + 4], st[s + 5] = x2 * (1.0 - b0), x2 * (b2 - a2)
-        st[LP_PRIMED] = 1.0
+        st[LP_PRIMED] = num(1.0)
     y0 = b0 * x0 + st[s]
     st[s] = b1 * x0 - a1 * y0 + st[s + 1]
     st[s + 1] = b2 * x0 - a2 * y0
@@ -448,7 +454,7 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
     if st[REST_PRIMED] == 0.0:
         st[REST_G], st[REST_G + 1], st[REST_G + 2] = gx, gy, gz
         st[REST_A], st[REST_A + 1], st[REST_A + 2] = fx, fy, fz
-        st[REST_PRIMED] = 1.0
+        st[REST_PRIMED] = num(1.0)
     else:
         g = REST_G
         a = REST_A
@@ -466,9 +472,9 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
         moving = speed > prm[4]  # nan: no speed known
         still = (dg < 2.0 * _DEG and da < 0.05 and sqrt(gx * gx + gy * gy + gz * gz) < prm[2]
                  and abs(norm - 1.0) < prm[3] and not moving)
-        st[REST_T] = st[REST_T] + dt if still else 0.0
+        st[REST_T] = st[REST_T] + dt if still else num(0.0)
         at_rest = st[REST_T] >= rest_s
-        st[AT_REST] = 1.0 if at_rest else 0.0
+        st[AT_REST] = num(1.0) if at_rest else num(0.0)
         if at_rest:
             b = BIAS
             st[b] += k * (st[g] - st[b])
@@ -482,14 +488,14 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
         uy += wz * v
         uz -= wy * v
     if st[STARTED] == 0.0:
-        st[STARTED] = 1.0
-        n = sqrt(ux * ux + uy * uy + uz * uz)  # to_down(u)
+        st[STARTED] = num(1.0)
+        n = sqrt(ux * ux + uy * uy + uz * uz)  # the smallest rotation taking u onto down (0, 0, 1)
         q = Q_ACC
-        st[q], st[q + 1], st[q + 2], st[q + 3] = 1.0, 0.0, 0.0, 0.0
+        st[q], st[q + 1], st[q + 2], st[q + 3] = num(1.0), num(0.0), num(0.0), num(0.0)
         if n > 0.0:
             w2 = 0.5 * (1.0 + uz / n)
-            if w2 < 1e-12:
-                st[q], st[q + 1] = 0.0, 1.0
+            if w2 < 1e-12:  # pointing straight up: any horizontal axis
+                st[q], st[q + 1] = num(0.0), num(1.0)
             else:
                 w = sqrt(w2)
                 st[q], st[q + 1], st[q + 2] = w, 0.5 * (uy / n) / w, -0.5 * (ux / n) / w
@@ -512,7 +518,7 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
     if n > 0.0 and isfinite(n):
         qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
     else:
-        qw, qx, qy, qz = 1.0, 0.0, 0.0, 0.0
+        qw, qx, qy, qz = num(1.0), num(0.0), num(0.0), num(0.0)
     st[Q_GYR], st[Q_GYR + 1], st[Q_GYR + 2], st[Q_GYR + 3] = qw, qx, qy, qz
     # 2. inclination
     tx, ty, tz = 2 * (qy * uz - qz * uy), 2 * (qz * ux - qx * uz), 2 * (qx * uy - qy * ux)
@@ -540,7 +546,7 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
         if n > 0.0 and isfinite(n):
             st[q], st[q + 1], st[q + 2], st[q + 3] = qw / n, qx / n, qy / n, qz / n
         else:
-            st[q], st[q + 1], st[q + 2], st[q + 3] = 1.0, 0.0, 0.0, 0.0
+            st[q], st[q + 1], st[q + 2], st[q + 3] = num(1.0), num(0.0), num(0.0), num(0.0)
     return True
 
 
@@ -578,7 +584,7 @@ def ahrs_mag(st: Any, mx: float, my: float, mz: float, dt: float, field_norm: fl
                                   field_norm, field_dip, field_az, tau_mag)
     if outcome == 2:
         st[DELTA] = delta
-        st[HEADING_KNOWN] = 1.0
+        st[HEADING_KNOWN] = num(1.0)
     return outcome
 
 
@@ -596,7 +602,7 @@ def ahrs_euler(st: Any) -> tuple[float, float, float]:
     w, x, y, z = dw * w - dz * z, dw * x - dz * y, dw * y + dz * x, dw * z + dz * w
     n = sqrt(w * w + x * x + y * y + z * z)
     if not n > 0.0 or not isfinite(n):
-        w, x, y, z = 1.0, 0.0, 0.0, 0.0
+        w, x, y, z = num(1.0), num(0.0), num(0.0), num(0.0)
     else:
         w, x, y, z = w / n, x / n, y / n, z / n
     r20 = 2 * (x * z - w * y)
@@ -604,7 +610,7 @@ def ahrs_euler(st: Any) -> tuple[float, float, float]:
     r22 = 1 - 2 * (x * x + y * y)
     r10 = 2 * (x * y + w * z)
     r00 = 1 - 2 * (y * y + z * z)
-    return atan2(r21, r22), -asin(max(-1.0, min(1.0, r20))), atan2(r10, r00)
+    return atan2(r21, r22), -asin(max(num(-1.0), min(num(1.0), r20))), atan2(r10, r00)
 
 
 # --- the BMI160 -------------------------------------------------------------------------------------------------
@@ -756,7 +762,7 @@ def ekf_batch_step(x: Any, p: Any, a: Any, accel_g: Any, gyro_dps: Any, dt: floa
 
 
 #: every function above, in the order they are defined (what :func:`bind` rebinds and _jit compiles)
-KERNELS = ("remainder", "select", "canonical", "ekf_transition", "ekf_predict", "inv3", "gate3", "course_gate",
+KERNELS = ("remainder", "num", "select", "canonical", "ekf_transition", "ekf_predict", "inv3", "gate3", "course_gate",
            "update3", "ekf_update_velocity",
            "mag_model", "ekf_update_mag", "ekf_update_course", "finite", "ahrs_lp", "ahrs_advance", "ahrs_heading",
            "ahrs_mag", "ahrs_euler", "bmi160_filter", "_lsb", "bmi160_read", "ekf_step", "bm1422_read",
@@ -799,5 +805,5 @@ def of(o: Any) -> SimpleNamespace:
     hit = _OF.get(id(o))
     if hit is None or hit[0] is not o:
         names = ("cos", "sin", "tan", "sqrt", "atan2", "hypot", "asin", "copysign", "remainder")
-        hit = _OF[id(o)] = (o, bind(**{name: getattr(o, name) for name in names}))
+        hit = _OF[id(o)] = (o, bind(num=o.f, **{name: getattr(o, name) for name in names}))
     return hit[1]

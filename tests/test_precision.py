@@ -61,10 +61,9 @@ def _scalar_state(f: Any) -> list[Any]:
     if isinstance(f, CompiledAhrs):  # float64 with the compiled step: its state is one float64 array
         assert f._st.dtype == np.float64
         return [*f.q_gyr, *f.q_acc, f.delta, *f.bias, f._rest_t, f.accel_long, f.speed_ms]
-    lp = f._lp.s
-    assert lp is not None and f._rest_lp_g is not None and f._rest_lp_a is not None
-    return [*f.q_gyr, *f.q_acc, f.delta, *f.bias, *(v for row in lp for v in row), *f._rest_lp_g,
-            *f._rest_lp_a, f._rest_t, f.accel_long, *f._lp.b, *f._lp.a, f.speed_ms]
+    # its state list (quaternions, heading, bias, the low-pass's state and coefficients, the rest detector's means
+    # and flags) as it is, not through the attributes
+    return [*f._st, *f.q_gyr, *f.q_acc, f.delta, *f.bias, f._rest_t, f.accel_long, f.speed_ms]
 
 
 def _assert_scalars(values: list[Any], dtype: type) -> None:
@@ -210,8 +209,6 @@ def test_float32_step_passes_no_double_into_its_functions(ride20: Any, name: str
     parts = [f.ekf, f.backup] if isinstance(f, Supervised) else [f]
     for part in parts:
         part._o = strict  # type: ignore[attr-defined]
-        if isinstance(part, Ahrs):
-            part._lp._o = strict
     for s, dt in zip(samples, dts):
         f.step(s, dt)
     if isinstance(f, Supervised):
