@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from vimu.firmware_sim import equations
 from vimu.firmware_sim.units import G0
 
 GRAVITY_NED = np.array([0.0, 0.0, G0])
@@ -56,11 +57,10 @@ def specific_force(phi: float, theta: float, psi: float, accel_ned: np.ndarray) 
 
 
 def ned_to_body3(phi: float, theta: float, psi: float, vn: float, ve: float, vd: float) -> tuple[float, float, float]:
-    """R(Theta) v for one vector, on floats in and out (the per-cycle path of the sensor models)."""
-    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
-    hn = cp * vn + sp * ve
-    he = -sp * vn + cp * ve
-    return ct * hn - st * vd, sf * st * hn + cf * he + sf * ct * vd, cf * st * hn - sf * he + cf * ct * vd
+    """R(Theta) v for one vector, on floats in and out: the one source of R(Theta) (eq. 2.4), the magnetometer
+    model's ``h = R(Theta) m`` (:func:`vimu.firmware_sim.equations.mag_model`, float64, its Jacobian unused)."""
+    h0, h1, h2, *_ = equations.F64.mag_model(phi, theta, psi, vn, ve, vd)
+    return h0, h1, h2
 
 
 def ned_to_body(phi: float, theta: float, psi: float, v: np.ndarray) -> np.ndarray:
