@@ -9,10 +9,13 @@ subset of Python that numba compiles. One source, three bindings of the same cod
   (:class:`~vimu.firmware_sim.filters.ekf_batch.BatchEkf` passes ``x.T``, so that ``x[3]`` is the N rolls).
 
 A binding replaces the module's elementary functions (``cos``, ``sqrt``, ``remainder``, ...) in the functions'
-globals; nothing else differs, so a change here is one edit for every path. The functions that run on state arrays
-with loops (the covariance products, the updates, the ahrs step on its state array) are used compiled; the numpy
-paths compute the same products with ``dot`` (written once there as the matrix expression: a test keeps the two
-within 1e-9 deg on the ride).
+globals; nothing else differs, so a change here is one edit for every path. Every path runs the model, the
+magnetometer model, the update's gate (:func:`gate3`, :func:`course_gate`: branch-free, so rows of N too) and the
+whole ahrs step (on a list of scalars uncompiled, an array compiled). What stays per path is the covariance products
+of the EKF (A P A^T, K = P H^T S^-1, P - K (P H^T)^T): compiled as loops over A's and H's nonzero entries; the numpy
+paths as ``dot``/``matmul`` (the same matrix expression: run uncompiled, the loops would be Python loops over n^2
+entries each update, and numba's ``@`` takes neither a stack of N nor float32 scalars). A test keeps the paths within
+1e-9 deg on the ride.
 """
 from __future__ import annotations
 
