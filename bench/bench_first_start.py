@@ -3,7 +3,7 @@ to its cycle.
 
     python bench/bench_first_start.py [--rounds 3] [--group 239.74.X.Y] [--timeout 900] [--after 10] [--json]
 
-A node (``python -m vimu.firmware_sim``) in another process on a udp_multicast group of its own (hop_limit=0), a receiver
+A node (``python -m vimu run``) in another process on a udp_multicast group of its own (hop_limit=0), a receiver
 here, NUMBA_CACHE_DIR a temporary directory of this run:
 
 1. the first start (the cache empty, as after ``pip install``) until ``--after`` seconds after the switch: the
@@ -58,7 +58,7 @@ def start(group: str, env: dict[str, str], work: Path, name: str, after_s: float
     log_path = work / f"{name}.log"
     with open_bus(choose("udp_multicast", group)) as bus, open(log_path, "w") as log:
         t0 = time.time()
-        proc = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group,
+        proc = subprocess.Popen([sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group,
                                  "--config-store", str(work / f"{name}.json"), "--quiet"], cwd=ROOT, env=env,
                                 stdout=subprocess.DEVNULL, stderr=log)
         stamps: list[float] = []

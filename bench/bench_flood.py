@@ -20,7 +20,7 @@ the node's own final status line). RSS at the flood's start and end (memory flat
    process cannot reach an in-process virtual bus, so this is the faithful arrangement, and the harder one for the
    node (the flooder's Python competes with it for the one interpreter lock). RSS is the whole process's.
 2. ``--vcan`` (in the VM of ../shared/vcan-vm, whose CPU is emulated, about 14x slower than the host): the node as
-   ``vimu run`` runs it (``python -m vimu.firmware_sim``, on vcan0 by itself, through the reopening Link), the flooder a
+   ``vimu run`` runs it (``python -m vimu run``, on vcan0 by itself, through the reopening Link), the flooder a
    process of its own (python-can socketcan, pre-built frames written to its socket), the client this process
    (python-can socketcan, kernel filters 0x0E5, 0x100, IMU_Health). RSS is the node process's. The kernel's receive
    filter drops the foreign IDs before the node sees them (as the board's CAN controller does).
@@ -250,7 +250,7 @@ def bench_vcan(args: argparse.Namespace) -> dict[str, Any] | None:
     # every boot, would stall the node for minutes; the bus behaviour is the same
     env.setdefault("VIMU_JIT", "0")
     err = (tmp / "node.stderr").open("wb")
-    node = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "--quiet", "--config-store", str(tmp / "ee.json")],
+    node = subprocess.Popen([sys.executable, "-m", "vimu", "run", "--quiet", "--config-store", str(tmp / "ee.json")],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=err)
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (CONFIG_ID, ACCEL_ID, HEALTH_ID)]
     bus = can.Bus(interface="socketcan", channel=VCAN, can_filters=filters)

@@ -6,7 +6,7 @@
 
 CPU time is always the OS's (``/proc/PID/stat``: utime + stime) over a window that starts once every node runs.
 
-1. Alone: one ``vimu run`` as a user starts it (``python -m vimu.firmware_sim -i udp_multicast -c GROUP --quiet``, a
+1. Alone: one ``vimu run`` as a user starts it (``python -m vimu run -i udp_multicast -c GROUP --quiet``, a
    configuration store of its own) on a bus of its own (a udp_multicast group of its own, ``hop_limit=0``: host-
    local, opened through ``vimu.firmware_sim.bus``, so it gets that module's port rule too), pinned to ``--cpu``, for
    ``--alone-s`` s: CPU in % of one core, the start-to-start period of its IMU_Angles frames as this process
@@ -140,7 +140,7 @@ class Listener:
 
 
 def start_node(group: str, store: Path, cpu: int | None, extra: list[str]) -> subprocess.Popen[str]:
-    argv = [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
+    argv = [sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
             "--quiet", *extra]
     env = {k: v for k, v in os.environ.items() if k not in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE")}
     return subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,

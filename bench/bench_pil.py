@@ -5,7 +5,7 @@
     bash bench/in-vm.sh bench/bench_pil.py --transports vcan          # SocketCAN vcan0 in ../shared/vcan-vm
 
 Every leg is one ``vimu.hil.pil.PilSession`` (what ``vimu pil`` runs) against one node, the node started as the pytest
-plugin starts it (``vimu.hil.pytest_plugin.NodeHandle``: in this process for ``virtual``, ``python -m vimu.firmware_sim`` in
+plugin starts it (``vimu.tools.pytest_plugin.NodeHandle``: in this process for ``virtual``, ``python -m vimu run`` in
 another process otherwise, each with its own temporary configuration store):
 
 1. Reference, same process: the cost of one lockstep step offline (host sensor models + encode, the node's cycle
@@ -44,8 +44,9 @@ from typing import Any
 import numpy as np
 
 from vimu.firmware_sim import filters, scenarios
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import BusChoice, add_bus_arguments, choose, open_bus, vcan0_exists
+from vimu.tools import argtypes
+from vimu.firmware_sim.bus import BusChoice, choose, open_bus, vcan0_exists
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.errors import BusSelectionError
 from vimu.firmware_sim.clock import VirtualClock
 from vimu.firmware_sim.config import Config
@@ -54,7 +55,7 @@ from vimu.firmware_sim.node import Node
 from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from vimu.firmware_sim.sensors.pil import MODES
 from vimu.hil.pil import WINDOW, HostSensors, PilResult, PilSession
-from vimu.hil.pytest_plugin import NodeHandle
+from vimu.tools.pytest_plugin import NodeHandle
 
 TARGET = {"virtual": 5000.0, "udp": 2000.0, "vcan": None}
 REAL_TIME_STEPS_S = 100.0

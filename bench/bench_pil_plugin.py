@@ -6,7 +6,7 @@
     python bench/bench_pil_plugin.py --profile prof/                       # cProfile of every host side and node
 
 The same lockstep session (``--scenario``, ``--filter``, ``--steps``) two ways, each against a fresh node in another
-process (``python -m vimu.firmware_sim ... --quiet [--mcu M]`` with a configuration store of its own, as the plugin's
+process (``python -m vimu run ... --quiet [--mcu M]`` with a configuration store of its own, as the plugin's
 ``vimu_node`` starts it), in the same run, the legs' order rotated from round to round (``--runs`` rounds per MCU),
 so that the load of the shared host falls on every leg alike:
 
@@ -46,8 +46,10 @@ from pathlib import Path
 from typing import Any
 
 
-from vimu.firmware_sim import argtypes, filters, mcu
-from vimu.firmware_sim.bus import BusChoice, add_bus_arguments, choose
+from vimu.firmware_sim import filters, mcu
+from vimu.tools import argtypes
+from vimu.firmware_sim.bus import BusChoice, choose
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.errors import BusSelectionError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -152,7 +154,7 @@ def start_node(repo: Path, choice: BusChoice, tmp: Path, mcu_name: str,
                profile: Path | None) -> subprocess.Popen[bytes]:
     """The node as the plugin's ``vimu_node`` starts it (under cProfile with ``profile``), once it is up."""
     log = tmp / "node.log"
-    cmd = _python(profile) + ["-m", "vimu.firmware_sim", *_bus_flags(choice, False), "--config-store",
+    cmd = _python(profile) + ["-m", "vimu", "run", *_bus_flags(choice, False), "--config-store",
                               str(tmp / "eeprom.json"), "--quiet", *_node_args(mcu_name)]
     with open(log, "wb") as fh:
         proc = subprocess.Popen(cmd, cwd=repo, env=_env(repo), stdout=fh, stderr=subprocess.STDOUT)
@@ -263,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.baseline is not None:
         args.baseline = args.baseline.resolve()
-        if not (args.baseline / "hil" / "pytest_plugin.py").is_file():
+        if not any((args.baseline / room / "pytest_plugin.py").is_file() for room in ("tools", "hil")):
             argtypes.print_error("bench_pil_plugin", f"--baseline {args.baseline}: no vimu checkout there")
             return 2
     try:

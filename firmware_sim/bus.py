@@ -13,7 +13,6 @@ itself (``can.logger``, ``can.viewer``, a user's script); two ports are two buse
 """
 from __future__ import annotations
 
-import argparse
 import gc
 import ipaddress
 import logging
@@ -75,27 +74,6 @@ class BusChoice:
 
     def kwargs(self) -> dict[str, Any]:
         return {"interface": self.interface, "channel": self.channel, **self.options}
-
-
-def add_bus_arguments(parser: argparse.ArgumentParser, again: bool = False) -> None:
-    """``-i/-c/-b``. ``again=True`` adds them to a sub-command's parser as well (``vimu config get rate -c X``):
-    there they set nothing unless given, so that the parent's values stand."""
-    g = parser.add_argument_group("bus (python-can)")
-    kw: dict[str, Any] = {"default": argparse.SUPPRESS} if again else {}
-    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, virtual, udp_multicast",
-                   **kw)
-    g.add_argument("-c", "--channel", help="channel, e.g. vcan0, PCAN_USBBUS1, 239.74.163.2", **kw)
-    g.add_argument("-b", "--bitrate", type=_bitrate, help="bit rate in bit/s, e.g. 500000", **kw)
-
-
-def _bitrate(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of bit/s, e.g. 500000") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not a positive number of bit/s")
-    return value
 
 
 def vcan0_exists() -> bool:
@@ -221,9 +199,3 @@ def isolate_multicast_group(bus: can.BusABC) -> None:
             sock.recv(65536, socket.MSG_DONTWAIT)
         except OSError:  # EAGAIN: the queue is empty
             return
-
-
-def open_from_args(args: argparse.Namespace, **extra: Any) -> tuple[can.BusABC, BusChoice]:
-    choice = choose(args.interface, args.channel, args.bitrate)
-    return open_bus(choice, **extra), choice
-

@@ -121,18 +121,18 @@ def test_programs_print_the_bus_and_fail_cleanly_without_one(tmp_path: Path) -> 
     # VIMU_JIT=0: a fresh HOME has no compiled kernels, and compiling them (minutes on a loaded host) is not tested here
     env = {**os.environ, "PYTHONPATH": str(REPO), "HOME": str(tmp_path), "VIMU_JIT": "0"}
     env.pop("CAN_INTERFACE", None)
-    for argv in (["-m", "vimu.firmware_sim", "-i", "socketcan", "-c", "vcan9", "--duration", "1"],
+    for argv in (["-m", "vimu", "run", "-i", "socketcan", "-c", "vcan9", "--duration", "1"],
                  ["-m", "vimu", "config", "-i", "socketcan", "-c", "vcan9", "get", "rate"]):
         r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=env, timeout=60)
         assert r.returncode == 2, r
         assert "cannot open the CAN bus socketcan channel vcan9" in r.stderr
         assert "Traceback" not in r.stderr
-    r = subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", "x", "--duration", "0.2",
+    r = subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "-c", "x", "--duration", "0.2",
                         "--config-store", str(tmp_path / "ee.json"), "--quiet"],
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stderr.startswith("vimu run: bus virtual channel x (command line)") and not r.stdout
-    r = subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "--duration", "0.2",
+    r = subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "--duration", "0.2",
                         "--config-store", str(tmp_path / "ee.json"), "--quiet"],
                        capture_output=True, text=True, env={**env, "CAN_CHANNEL": "y"}, timeout=60)
     assert r.returncode == 0, r.stderr

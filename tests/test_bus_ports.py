@@ -70,7 +70,7 @@ def test_the_readme_gives_python_can_each_groups_port() -> None:
 
 @pytest.fixture(scope="module")
 def bus_a(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str]]:
-    """A node on bus A (``python -m vimu.firmware_sim -i udp_multicast -c A``); yields A and a group B without one."""
+    """A node on bus A (``python -m vimu run -i udp_multicast -c A``); yields A and a group B without one."""
     a = _group()
     b = _group()
     while b == a:

@@ -19,7 +19,8 @@ from vimu.tools import cli
 REPO = Path(__file__).resolve().parents[1]
 #: the subcommands' modules: every one in tools/ but the entry point and what the subcommands share
 SUBCOMMAND_MODULES = {f"vimu.tools.{f.stem}" for f in (REPO / "tools").glob("*.py")} - {
-    "vimu.tools.__init__", "vimu.tools.cli", "vimu.tools.common", "vimu.tools.canutils"}
+    "vimu.tools.__init__", "vimu.tools.cli", "vimu.tools.common", "vimu.tools.canutils", "vimu.tools.argtypes",
+    "vimu.tools.busargs"}
 
 
 def _modules_after(*argv: str) -> tuple[int, set[str]]:

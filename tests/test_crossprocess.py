@@ -50,7 +50,7 @@ READY = "vimu run: no other node seen on this bus"
 
 
 class NodeProcess:
-    """``python -m vimu.firmware_sim`` on a group of its own; its stderr (the banner, the log) in a file beside the
+    """``python -m vimu run`` on a group of its own; its stderr (the banner, the log) in a file beside the
     store. Ready when the banner says which bus and store it uses and the check for another node passed (``ready``:
     the line to wait for)."""
 
@@ -61,7 +61,7 @@ class NodeProcess:
         self.log_path = (log_dir or store.parent.parent) / f"{store.parent.name}-{store.stem}.log"
         self.log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
+            [sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group, "--config-store", str(store),
              "--quiet", *extra], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=self.log, text=True)
         assert self.proc.stdout is not None
         self.banner = wait_for_line(self.log_path, "vimu run: bus ", self.proc)

@@ -42,7 +42,7 @@ def _complete(env: dict[str, str]) -> Path:
 def _node(group: str, tmp_path: Path, env: dict[str, str]) -> tuple[subprocess.Popen[str], Path]:
     log = tmp_path / "node.log"
     with open(log, "w") as f:
-        proc = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group,
+        proc = subprocess.Popen([sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group,
                                  "--config-store", str(tmp_path / "ee.json"), "--quiet"], cwd=REPO, env=env,
                                 stdout=subprocess.DEVNULL, stderr=f, text=True)
     return proc, log

@@ -175,7 +175,7 @@ def test_cli_monitor_json_against_a_node(tmp_path: Path) -> None:
     group = f"239.74.163.{random.randint(10, 250)}"
     log = open(tmp_path / "node.log", "w")
     node = subprocess.Popen(
-        [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group, "--config-store",
+        [sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group, "--config-store",
          str(tmp_path / "ee.json"), "--quiet"], cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=log, text=True)
     try:
         from test_crossprocess import READY, wait_for_line
@@ -221,14 +221,14 @@ def test_cli_in_process_not_a_tty_prints_the_list_once(monkeypatch: pytest.Monke
     args = cli.build_parser().parse_args(["monitor", "-i", "virtual", "-c", channel, "--duration", "0.3"])
     out = io.StringIO()
     with can.Bus(interface="virtual", channel=channel) as tx:
-        real_open = monitor.open_bus_or_report
+        real_open = monitor.open_bus_of
 
         def open_and_send(a: types.SimpleNamespace, prog: str):  # type: ignore[no-untyped-def]
             opened = real_open(a, prog)
             tx.send(FRAMES.encode("IMU_Accel", {"AccelX": 0.0, "AccelY": 0.0, "AccelZ": -1.0}))
             return opened
 
-        monkeypatch.setattr(monitor, "open_bus_or_report", open_and_send)
+        monkeypatch.setattr(monitor, "open_bus_of", open_and_send)
         assert monitor.main(args, out=out) == 0
     text = out.getvalue()
     assert "\x1b" not in text

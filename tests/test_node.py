@@ -6,7 +6,7 @@ from typing import Any
 
 import can
 
-from vimu.firmware_sim import app
+from vimu.tools import run
 from vimu.firmware_sim.clock import VirtualClock
 from vimu.firmware_sim.node import Node
 from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
@@ -83,7 +83,7 @@ def test_bitrate_takes_effect_on_reset_through_the_hook(tmp_path: Path) -> None:
 
 def test_run_virtual_time_sends_one_frame_set_per_virtual_tick(tmp_path: Path) -> None:
     with can.Bus(interface="virtual", channel="run-vt") as listener:
-        rc = app.main(["-i", "virtual", "-c", "run-vt", "--virtual-time", "--duration", "2", "--quiet",
+        rc = run.main(["-i", "virtual", "-c", "run-vt", "--virtual-time", "--duration", "2", "--quiet",
                        "--config-store", str(tmp_path / "ee.json")])
         assert rc == 0
         ids = [m.arbitration_id for m in iter(lambda: listener.recv(0), None)]

@@ -20,7 +20,7 @@ def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path)
         assert "vimu/dbc/vimu.dbc" in names and "vimu/py.typed" in names
         assert {"vimu/firmware_sim/node.py", "vimu/tools/cli.py", "vimu/hil/client.py", "vimu/analysis/simulation.py"} <= names
         assert not [n for n in names if n.split("/")[0] in ("dbc", "firmware_sim", "analysis", "hil", "tools")]
-        assert any(n.endswith("entry_points.txt") and b"vimu = vimu.hil.pytest_plugin" in z.read(n) for n in names)
+        assert any(n.endswith("entry_points.txt") and b"vimu = vimu.tools.pytest_plugin" in z.read(n) for n in names)
         assert any(n.endswith("entry_points.txt") and b"vimu = vimu.tools.cli:main" in z.read(n) for n in names)
         site = tmp_path / "site"
         z.extractall(site)

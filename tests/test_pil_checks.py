@@ -22,7 +22,7 @@ from vimu.firmware_sim.node import STUCK_S, Node
 from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from vimu.firmware_sim.sensors.pil import MODES
 from vimu.hil.pil import HostSensors, PilResult, PilSession
-from vimu.hil.pytest_plugin import NodeHandle
+from vimu.tools.pytest_plugin import NodeHandle
 from nodeutil import Harness, drain
 
 F = Frames()

@@ -1,7 +1,7 @@
 """Two nodes with the same base ID, or both answering 0x0E5, on one bus (issue 12, section 2): the second one's
 check at start (``vimu.firmware_sim.presence``) sees the first, and ``vimu run`` exits 2 before it sends anything but its
 Identify request, unless ``--allow-duplicate``. In-process on python-can's virtual bus (a node in a thread), then
-``python -m vimu.firmware_sim`` in processes of their own on a private udp_multicast group (hop_limit=0)."""
+``python -m vimu run`` in processes of their own on a private udp_multicast group (hop_limit=0)."""
 from __future__ import annotations
 
 import os
@@ -278,7 +278,7 @@ def test_a_request_that_came_during_the_probe_is_answered_once_the_node_runs(cha
     assert node.server.requests == 1
 
 
-# --- python -m vimu.firmware_sim in processes of their own -----------------------------------------------------------
+# --- python -m vimu run in processes of their own --------------------------------------------------------------------
 class Group:
     """A private udp_multicast group (hop_limit=0) and a bus on it, to watch what the nodes send."""
 
@@ -296,10 +296,10 @@ def group() -> Iterator[Group]:
 
 def _second(group: Group, store: Path, *extra: str, duration: str = "1"
             ) -> tuple[subprocess.CompletedProcess[str], list[can.Message]]:
-    """``python -m vimu.firmware_sim`` on the group (``--duration``), and the frames on the bus while it ran."""
+    """``python -m vimu run`` on the group (``--duration``), and the frames on the bus while it ran."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     bus = group.bus
-    argv = [sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group.name,
+    argv = [sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group.name,
             "--config-store", str(store), "--quiet", "--duration", duration, *extra]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
     drain(bus)
@@ -412,7 +412,7 @@ def test_a_fleet_started_together_with_allow_duplicate_comes_up_with_one_0x0e5_s
     come up, and 0x0E5 stays one node's (the first to probe): a client's Identify gets one answer, not four."""
     n = 4
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    procs = [subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "udp_multicast", "-c", group.name,
+    procs = [subprocess.Popen([sys.executable, "-m", "vimu", "run", "-i", "udp_multicast", "-c", group.name,
                                "--config-store", str(tmp_path / f"{k}.json"), "--quiet", "--set",
                                f"can-id=0x{k + 1}00", "--allow-duplicate"], stdout=subprocess.DEVNULL,
                               stderr=subprocess.PIPE, text=True, env=env, cwd=REPO) for k in range(n)]

@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(autouse=True)
 def this_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The pytest processes of these tests load this checkout's plugin (its entry point names ``vimu.hil.pytest_plugin``),
+    """The pytest processes of these tests load this checkout's plugin (its entry point names ``vimu.tools.pytest_plugin``),
     not another copy an editable install points to: its directory first on their PYTHONPATH."""
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from vimu.firmware_sim.app import STATUS_CHANGE_MIN_S, STATUS_EVERY_S, STATUS_OFF_TTY_S, StatusLine
+from vimu.tools.status import STATUS_CHANGE_MIN_S, STATUS_EVERY_S, STATUS_OFF_TTY_S, StatusLine
 from nodeutil import Harness
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,7 +70,7 @@ def test_on_a_terminal_every_half_second_in_place() -> None:
 def test_vimu_run_to_a_pipe(tmp_path: Path, quiet: bool) -> None:
     """The command itself, stderr to a pipe: one status line in 3 s (0.5 s apart: 6), none with --quiet; the final
     line stays."""
-    r = subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "--duration", "3", "--config-store",
+    r = subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "--duration", "3", "--config-store",
                         str(tmp_path / "ee.json"), *(["--quiet"] if quiet else [])], capture_output=True, text=True,
                        env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO, timeout=120)
     assert r.returncode == 0, r.stderr

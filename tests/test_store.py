@@ -160,7 +160,7 @@ def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> Non
     """The start line names the store, the node's build and whose configuration runs: an MCU build on a store of
     its own by default; on a host image given with --config-store, its own defaults (and it says so)."""
     env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
-    run = lambda *argv: subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", "bench", "--quiet",
+    run = lambda *argv: subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "-c", "bench", "--quiet",
                                         "--duration", "0.2", "--virtual-time", *argv], env=env, cwd=REPO,
                                        capture_output=True, text=True, timeout=120)  # noqa: E731
     host = tmp_path / "vimu" / "eeprom-virtual-bench.json"
@@ -184,7 +184,7 @@ def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> Non
 
 
 def _node(env: dict[str, str], *argv: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "--quiet", *argv], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "vimu", "run", "-i", "virtual", "--quiet", *argv], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -240,7 +240,7 @@ def _run_node(tmp_path: Path, *argv: str, timeout: float = 60.0) -> "subprocess.
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", f"tel-{tmp_path.name}",
+    return subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "-c", f"tel-{tmp_path.name}",
                            "--config-store", str(tmp_path / "ee.json"), "--quiet", *argv], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=timeout)
 

@@ -2,7 +2,7 @@
 
 Run inside ``../shared/vcan-vm`` (``.ci/vcan-tests``): the default pytest run deselects the ``vcan`` marker, and
 every test here skips when ``vcan0`` or can-utils are missing (fails instead with ``VIMU_VCAN_REQUIRED=1``, as in
-the VM). The node runs as a subprocess, exactly as a user starts it (``python -m vimu.firmware_sim`` with no bus flags:
+the VM). The node runs as a subprocess, exactly as a user starts it (``python -m vimu run`` with no bus flags:
 it must pick SocketCAN ``vcan0`` by itself). All timing comes from candump's own kernel timestamps
 (``candump -L``), never from this process.
 
@@ -188,7 +188,7 @@ def median_period_s(frames: list[Frame]) -> float:
 
 # --- the node ---------------------------------------------------------------------------------------------------
 class NodeProcess:
-    """``python -m vimu.firmware_sim`` on the default bus, with its own configuration store."""
+    """``python -m vimu run`` on the default bus, with its own configuration store."""
 
     def __init__(self, tmp: Path, args: tuple[str, ...] = ()) -> None:
         if "--filter" not in args and not any(a.startswith("filter=") for a in args):
@@ -200,7 +200,7 @@ class NodeProcess:
         env["PYTHONDONTWRITEBYTECODE"] = "1"
         with self.stdout_path.open("wb") as out, self.stderr_path.open("wb") as err:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "vimu.firmware_sim", "--config-store", str(tmp / "ee.json"), "--quiet", *args],
+                [sys.executable, "-m", "vimu", "run", "--config-store", str(tmp / "ee.json"), "--quiet", *args],
                 cwd=REPO, env=env, stdout=out, stderr=err)
 
     def output(self) -> str:

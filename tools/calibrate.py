@@ -34,9 +34,10 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from vimu.firmware_sim import argtypes, params, scenarios
+from vimu.firmware_sim import params, scenarios
+from vimu.tools import argtypes
 from vimu.analysis import calibration as cal
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.firmware_sim.params import TC_RANGES
@@ -45,7 +46,7 @@ from vimu.firmware_sim.sensors.bmi160 import drift_at
 from vimu.firmware_sim.sensors.board import SensorBoard
 from vimu.hil.client import DEFAULT_TIMEOUT_S, ConfigClient
 from vimu.hil.recorder import collect
-from vimu.tools.common import NO_NODE, open_bus_or_report
+from vimu.tools.common import NO_NODE, open_bus_of
 
 PROG = "vimu calibrate"
 SCENARIO = {"temp": "thermal", "mag": "magcal"}
@@ -416,10 +417,7 @@ def _write(client: ConfigClient, result: dict[str, Any], report: dict[str, Any])
 
 
 def _upload(args: argparse.Namespace, result: dict[str, Any]) -> int:
-    opened = open_bus_or_report(args, "calibrate")
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "calibrate")
     report: dict[str, Any] = {"written": 0, "verified": False, "saved": False}
     result["upload"] = report
     try:
@@ -464,10 +462,7 @@ def _record_bus(bus: Any, frames: Frames, names: list[str], duration: float, des
 
 def _mag_from_bus(args: argparse.Namespace) -> int:
     plt = _pyplot() if args.plot else None
-    opened = open_bus_or_report(args, "calibrate")
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "calibrate")
     frames = Frames(args.base_id)
     result: dict[str, Any] = {"kind": "mag"}
     try:

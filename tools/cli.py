@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import signal
 import sys
 import traceback
-from typing import Any, Collection, Sequence
+from typing import Collection, Sequence
 
-from vimu.firmware_sim import __version__, argtypes
+from vimu.firmware_sim import __version__
+from vimu.tools import argtypes
+from vimu.tools.common import interruption, sigterm_interrupts
 
 #: name -> (module, the help line ``vimu --help`` lists), in the order it lists them. The module's register()
 #: adds the full parser; tests/test_cli_lazy.py checks that both give the same help line.
@@ -73,11 +74,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # bad options (one line, 2), --help, --version: the code, also when called in-process
         return exc.code if isinstance(exc.code, int) else 2
-    old_term = _terminate_like_ctrl_c()
     try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:  # 128 + the signal, as a shell reports it
-        return 143 if _terminated else 130
+        # SIGTERM (a service manager, `timeout`, `kill`) ends a tool as Ctrl-C does (vimu run stops on its own)
+        with sigterm_interrupts():
+            return int(args.func(args) or 0)
+    except KeyboardInterrupt as exc:  # 128 + the signal, as a shell reports it
+        return interruption(exc)[1]
     except BrokenPipeError:  # `vimu ... | head`: the reader left; no error message, no traceback
         import os
 
@@ -89,28 +91,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         argtypes.print_error(f"vimu {args.command}", str(exc) or type(exc).__name__)
         return 2
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-
-
-_terminated = False
-
-
-def _on_term(signum: int, frame: object) -> None:
-    global _terminated
-    _terminated = True
-    raise KeyboardInterrupt
-
-
-def _terminate_like_ctrl_c() -> Any:
-    """SIGTERM (a service manager, `timeout`, `kill`) ends a tool as Ctrl-C does: a recording is flushed and
-    closed, a replay says how many frames it sent. ``vimu run`` installs its own handlers. Returns the handler
-    that was there (None when not in the main thread: no signals there)."""
-    try:
-        return signal.signal(signal.SIGTERM, _on_term)
-    except ValueError:
-        return None
 
 
 if __name__ == "__main__":

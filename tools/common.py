@@ -1,17 +1,17 @@
-"""What the subcommands share: opening the bus the python-can way, with the one-line error and the bus line; the
-``-o/--out`` option; the exit codes of no node and of an interruption."""
+"""What the subcommands share: opening the bus the python-can way, with the bus line; the ``-o/--out`` option; the
+exit codes of no node and of an interruption; the signals (SIGTERM as Ctrl-C, or a loop that runs until one)."""
 from __future__ import annotations
 
 import argparse
 import signal
 import sys
 from contextlib import contextmanager
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
-import can
+if TYPE_CHECKING:  # python-can only for a tool that opens a bus (`vimu --help` loads none of it)
+    import can
 
-from vimu.firmware_sim.bus import BusChoice, open_from_args
-from vimu.firmware_sim.errors import VimuError
+    from vimu.firmware_sim.bus import BusChoice
 
 
 #: the exit code of every tool when no node answers on 0x0E5 (1 is the tool's own failure: a NACK, a deviation
@@ -24,22 +24,46 @@ class Terminated(KeyboardInterrupt):
 
 
 @contextmanager
+def on_signals(handler: Callable[[int, Any], None], signums: Sequence[int]) -> Iterator[None]:
+    """Within: ``handler`` handles the signals ``signums``; the handlers that were there come back after. Nothing
+    changes outside the main thread (no signals there). What every "until a signal" of the tools is made of."""
+    old: dict[int, Any] = {}
+    try:
+        for s in signums:
+            old[s] = signal.signal(s, handler)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+@contextmanager
 def sigterm_interrupts() -> Iterator[None]:
     """Within: SIGTERM raises :class:`Terminated` (a KeyboardInterrupt), so that the tool stops as on Ctrl-C and can
-    tell which one it was (:func:`interruption`). Nothing changes outside the main thread (no signals there)."""
+    tell which one it was (:func:`interruption`): a recording is flushed and closed, a replay says how many frames
+    it sent. ``vimu`` runs every tool so (:func:`vimu.tools.cli.main`)."""
 
     def on_term(signum: int, frame: object) -> None:
         raise Terminated
 
-    try:
-        old = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:
-        old = None
-    try:
+    with on_signals(on_term, (signal.SIGTERM,)):
         yield
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
+
+
+@contextmanager
+def until_signal() -> Iterator[Callable[[], bool]]:
+    """Within: Ctrl-C and SIGTERM interrupt nothing, they ask a loop to stop: yields ``stopped()``, true once one
+    came, for a scheduler's ``should_stop`` (``vimu run``, ``vimu rig``, ``vimu gps`` end their cycle first)."""
+    came: list[int] = []
+
+    def on_signal(signum: int, frame: object) -> None:
+        came.append(signum)
+
+    with on_signals(on_signal, (signal.SIGINT, signal.SIGTERM)):
+        yield lambda: bool(came)
 
 
 def interruption(exc: KeyboardInterrupt) -> tuple[str, int]:
@@ -48,15 +72,13 @@ def interruption(exc: KeyboardInterrupt) -> tuple[str, int]:
     return ("SIGTERM", 128 + signal.SIGTERM) if isinstance(exc, Terminated) else ("Ctrl-C", 128 + signal.SIGINT)
 
 
-def open_bus_or_report(args: argparse.Namespace, prog: str, **extra: Any) -> tuple[can.BusABC, BusChoice] | None:
-    """The bus of ``args`` (flags, python-can's configuration, the embedded default), announced on stderr as
-    ``vimu PROG: bus ...``; None after a one-line error on stderr (the caller exits 2). ``extra`` goes to
-    ``can.Bus`` (e.g. ``can_filters``)."""
-    try:
-        bus, choice = open_from_args(args, **extra)
-    except VimuError as exc:
-        print(f"vimu {prog}: error: {exc}", file=sys.stderr)
-        return None
+def open_bus_of(args: argparse.Namespace, prog: str, **extra: Any) -> tuple[can.BusABC, BusChoice]:
+    """The bus of ``args`` (flags, python-can's configuration, the embedded default), open and announced on stderr
+    as ``vimu PROG: bus ...``. ``extra`` goes to ``can.Bus`` (e.g. ``can_filters``). No bus: BusSelectionError,
+    which :func:`vimu.tools.cli.main` prints as one line, exit 2."""
+    from vimu.tools.busargs import open_from_args
+
+    bus, choice = open_from_args(args, **extra)
     print(f"vimu {prog}: bus {choice.describe()}", file=sys.stderr, flush=True)
     return bus, choice
 

@@ -30,16 +30,17 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vimu.firmware_sim import argtypes, params
+from vimu.firmware_sim import params
+from vimu.tools import argtypes
 from vimu.firmware_sim.config import Config, valid_key
 from vimu.firmware_sim.protocol import UNLOCK_KEY
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.configfile import EXPORT_FORMAT, TcRow, read_export, tc_row as _tc_row
 from vimu.firmware_sim.errors import ConfigError, NackError, ProtocolError, ResponseTimeoutError
 from vimu.firmware_sim.store import write_atomically
 from vimu.firmware_sim.params import TC_AXES, TC_COEFS, TC_QUANTITIES, TC_RANGES
 from vimu.hil.client import DEFAULT_TIMEOUT_S, ConfigClient
-from vimu.tools.common import NO_NODE, open_bus_or_report
+from vimu.tools.common import NO_NODE, open_bus_of
 
 ACTIONS = ("unlock", "lock", "save", "defaults", "reset", "zero", "identify")
 WRITES = ("save", "defaults", "zero")
@@ -221,10 +222,7 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"vimu config: error: {exc}", file=sys.stderr)
         return 2
-    opened = open_bus_or_report(args, "config")
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "config")
     try:
         client = ConfigClient(bus, timeout=args.timeout, key=args.key)
         result, line = _run(client, args, prepared)

@@ -24,7 +24,7 @@ from typing import Any, Iterator
 
 import can
 
-from vimu.firmware_sim import argtypes
+from vimu.tools import argtypes
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.tools.canutils import BadInput, format_frame, load_log
 from vimu.tools.common import add_out_argument

@@ -18,11 +18,12 @@ import signal
 import sys
 from typing import Callable
 
-from vimu.firmware_sim import argtypes, scenarios
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim import scenarios
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.clock import RealClock, freeze_heap
 from vimu.hil.rigs import GpsNode, GpsWindows
-from vimu.tools.common import open_bus_or_report
+from vimu.tools.common import open_bus_of
 
 PROG = "gps"
 
@@ -72,10 +73,7 @@ def main(args: argparse.Namespace) -> int:
     if not args.sigma >= 0.0 or not 0.0 <= args.dropout <= 1.0:
         argtypes.print_error(f"vimu {PROG}", "--sigma must be >= 0 and --dropout within 0..1")
         return 2
-    opened = open_bus_or_report(args, PROG)
-    if opened is None:
-        return 2
-    bus, _ = opened
+    bus, _ = open_bus_of(args, PROG)
     stop = {"flag": False}
 
     def _on_signal(signum: int, frame: object) -> None:

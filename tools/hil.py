@@ -35,15 +35,16 @@ from typing import Any, Callable
 
 import can
 
-from vimu.firmware_sim import argtypes, filters, mcu
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim import filters, mcu
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.errors import ConfigError, VimuError
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.firmware_sim.scenarios.stepper import StepListError
 from vimu.analysis import hil_report
 from vimu.hil.rigs import GPS_VELOCITY_ID, RIG_STATE_ID, command
 from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, load_log, parse_id_filter
-from vimu.tools.common import add_out_argument, open_bus_or_report
+from vimu.tools.common import add_out_argument, open_bus_of
 from vimu.tools.gps import add_gps_arguments
 from vimu.tools.rig import add_profile_arguments, profiles_from_args
 
@@ -179,10 +180,7 @@ def main(args: argparse.Namespace) -> int:
     report_ids = (RIG_STATE_ID, GPS_VELOCITY_ID, Frames(args.base_id).frame_id("IMU_Angles"))
     bus_kwargs, left = bus_filter(id_filter, also=report_ids)
     keep = None if left is None else (lambda fid: fid in report_ids or left(fid))
-    opened = open_bus_or_report(args, PROG, **bus_kwargs)
-    if opened is None:
-        return 2
-    bus, _ = opened
+    bus, _ = open_bus_of(args, PROG, **bus_kwargs)
     motion_s = args.duration if args.duration is not None else profiles[0].duration + 1.0
     reports: list[hil_report.HilReport] = []
     failed = False

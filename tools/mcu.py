@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from vimu.firmware_sim import argtypes, mcu, params, scenarios
+from vimu.firmware_sim import mcu, params, scenarios
+from vimu.tools import argtypes
 
 from vimu.analysis import simulation
 

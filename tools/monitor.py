@@ -55,11 +55,11 @@ from typing import Any, Callable, TextIO
 
 import can
 
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, Frames, decode_raw
 from vimu.tools.canutils import ID_FILTER_SYNTAX, IdFilter, bus_filter, parse_id_filter
-from vimu.tools.common import open_bus_or_report
+from vimu.tools.common import open_bus_of
 
 DEFAULT_LOAD_BITRATE = 1_000_000
 REFRESH_S = 0.25
@@ -530,10 +530,7 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     id_filter: IdFilter | None = parse_id_filter(args.id_filter) if args.id_filter else None  # BadInput: exit 2
     follow = args.base_id is None
     bus_kwargs, keep = bus_filter(id_filter, also=(CONFIG_ID,) if follow else ())
-    opened = open_bus_or_report(args, "monitor", **bus_kwargs)
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "monitor", **bus_kwargs)
     bitrate = int(args.bitrate_for_load or args.bitrate or choice.options.get("bitrate") or DEFAULT_LOAD_BITRATE)
     rl = ReceiveList(Frames(DBC_BASE_ID if follow else args.base_id))
     send = None if args.passive else lambda msg: bus.send(msg, timeout=SEND_TIMEOUT_S)

@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from vimu.firmware_sim import argtypes, scenarios
+from vimu.firmware_sim import scenarios
+from vimu.tools import argtypes
 
 from vimu.analysis import observability
 from vimu.tools.canutils import BadInput

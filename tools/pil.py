@@ -23,13 +23,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vimu.firmware_sim import argtypes, filters, mcu
-from vimu.firmware_sim.app import add_source_arguments, make_board, make_source
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.firmware_sim import filters, mcu
+from vimu.tools import argtypes
+from vimu.firmware_sim.assembly import WorldOptions, make_board, make_source
+from vimu.tools.busargs import add_bus_arguments
 from vimu.hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilSession
 from vimu.hil.pilresult import plot, write_csv
 from vimu.tools.canutils import BadInput
-from vimu.tools.common import NO_NODE, add_out_argument, interruption, open_bus_or_report, sigterm_interrupts
+from vimu.tools.common import NO_NODE, add_out_argument, interruption, open_bus_of, sigterm_interrupts
+from vimu.tools.nodeargs import add_source_arguments
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -88,18 +90,16 @@ def main(args: argparse.Namespace) -> int:
             import matplotlib  # noqa: F401
         except ImportError:
             raise BadInput("--out writes a plot: it needs matplotlib (pip install 'vimu[plot]')") from None
-    source = make_source(args)
+    world = WorldOptions.of(args)
+    source = make_source(world)
     from vimu.firmware_sim import kernels
 
     # the reference model starts on its numpy code when the kernels' cache is empty (compiled meanwhile)
     compiling = kernels.background()
     if compiling is not None:
         print(f"vimu pil: {compiling}", file=sys.stderr, flush=True)
-    board = make_board(args)
-    opened = open_bus_or_report(args, "pil")
-    if opened is None:
-        return 2
-    bus, choice = opened
+    board = make_board(world)
+    bus, choice = open_bus_of(args, "pil")
     bar = None
     answered = [0]
     duration = args.duration if args.duration is not None else (source.duration or 60.0)

@@ -16,7 +16,7 @@ import difflib
 import sys
 from pathlib import Path
 
-from vimu.firmware_sim import argtypes
+from vimu.tools import argtypes
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.tools.canutils import BadInput, load_log
 from vimu.tools.common import add_out_argument

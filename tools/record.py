@@ -37,10 +37,10 @@ import can.util
 from can.io.trc import TRCFileVersion, TRCWriter
 from can.typechecking import StringPathLike
 
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, parse_id_filter, writer_suffixes
-from vimu.tools.common import add_out_argument, open_bus_or_report
+from vimu.tools.common import add_out_argument, open_bus_of
 
 DEFAULT_SUFFIX = ".trc"
 
@@ -188,10 +188,7 @@ def main(args: argparse.Namespace) -> int:
         raise BadInput(f"cannot write {str(path)!r}: no directory {str(path.parent)!r}")
     id_filter = parse_id_filter(args.id_filter) if args.id_filter else None
     bus_kwargs, keep = bus_filter(id_filter)
-    opened = open_bus_or_report(args, "record", **bus_kwargs)
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "record", **bus_kwargs)
     rot = f", rotating at {args.max_bytes} bytes" if args.max_bytes else ""
     only = "" if id_filter is None else f", only IDs {id_filter.text}"
     print(f"vimu record: recording to {path}{rot}{only} "

@@ -28,11 +28,11 @@ from typing import Iterable, Sequence
 
 import can
 
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.frames import CONFIG_ID
 from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, IdFilter, format_frame, id_matches, load_log, parse_id_filter
-from vimu.tools.common import open_bus_or_report
+from vimu.tools.common import open_bus_of
 
 DEFAULT_LISTEN_S = 0.4
 MAX_LISTEN_S = 10.0
@@ -142,10 +142,7 @@ def main(args: argparse.Namespace) -> int:
         if not frames:
             raise BadInput(f"nothing to send from {args.file!r}: its {left_out} frames are all on the configuration "
                            f"ID 0x{CONFIG_ID:03X} (--include-config sends them)")
-    opened = open_bus_or_report(args, "replay")
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "replay")
     sent = [0]
     try:
         if left_out:

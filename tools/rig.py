@@ -17,12 +17,12 @@ import logging
 import signal
 import sys
 
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.clock import RealClock, freeze_heap
 from vimu.firmware_sim.scenarios.stepper import StepListError
 from vimu.hil.rigs import StepperRig, stepper_profiles
-from vimu.tools.common import open_bus_or_report
+from vimu.tools.common import open_bus_of
 
 PROG = "rig"
 
@@ -69,10 +69,7 @@ def main(args: argparse.Namespace) -> int:
     except (StepListError, ValueError) as exc:
         argtypes.print_error(f"vimu {PROG}", str(exc))
         return 2
-    opened = open_bus_or_report(args, PROG)
-    if opened is None:
-        return 2
-    bus, _ = opened
+    bus, _ = open_bus_of(args, PROG)
     stop = {"flag": False}
 
     def _on_signal(signum: int, frame: object) -> None:

@@ -32,11 +32,11 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.tools.canutils import BadInput, format_frame, parse_frame
-from vimu.tools.common import int_auto, open_bus_or_report
+from vimu.tools.common import int_auto, open_bus_of
 
 if TYPE_CHECKING:
     from cantools.database.can import Message as DbcMessage
@@ -210,10 +210,7 @@ def _send(bus: can.BusABC, msg: can.Message) -> None:
 def main(args: argparse.Namespace) -> int:
     # bad input raises BadInput: vimu.tools.cli prints it in one line and exits 2 (--debug: the traceback)
     msg = build_frame(args.frame, args.signals, args.base_id)
-    opened = open_bus_or_report(args, "send")
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "send")
     count = args.count if args.count is not None else (None if args.period is not None else 1)
     sent = 0
     try:

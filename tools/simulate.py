@@ -14,15 +14,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vimu.firmware_sim import argtypes, filters, mcu
+from vimu.firmware_sim import filters, mcu
+from vimu.tools import argtypes
 
 from vimu.analysis import simulation
-from vimu.firmware_sim.app import (add_config_arguments, add_mcu_arguments, add_source_arguments, apply_settings,
-                              fault_plan, make_board, make_source)
+from vimu.firmware_sim.assembly import WorldOptions, apply_settings, fault_plan, make_board, make_source
 from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise, range_advice
 from vimu.tools.canutils import BadInput
 from vimu.tools.common import add_out_argument
+from vimu.tools.nodeargs import add_config_arguments, add_mcu_arguments, add_source_arguments
 
 if TYPE_CHECKING:
     from vimu.analysis.batch import MonteCarloResult
@@ -199,8 +200,9 @@ def main(args: argparse.Namespace) -> int:
     _check_output(args.plot, "--plot")
     if args.plot is not None:
         _pyplot()
-    source = make_source(args)
-    board = make_board(args)
+    world = WorldOptions.of(args)
+    source = make_source(world)
+    board = make_board(world)
     for warning in clipped_ranges(source, config):
         print(f"vimu simulate: warning: the telemetry's {warning}", file=sys.stderr)
     duration = args.duration if args.duration is not None else (source.duration or 60.0)
@@ -209,7 +211,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"vimu simulate: the telemetry file ends after {end:g} s: simulating {end:g} s, not {duration:g} "
               f"(--loop replays it again)", file=sys.stderr)
         duration = end
-    plan = fault_plan(args)
+    plan = fault_plan(world)
     node = simulation.make_node(source, args.filter, seed=args.seed, mag_field=args.mag_field, board=board,
                                 config=config, mcu=args.mcu, precision=args.precision, faults=plan)
     for f in plan.faults:

@@ -55,7 +55,8 @@ from typing import IO, Any, Iterator
 
 import numpy as np
 
-from vimu.firmware_sim import argtypes, params
+from vimu.firmware_sim import params
+from vimu.tools import argtypes
 from vimu.firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
 from vimu.firmware_sim.sensors.bmi160 import range_advice
 from vimu.firmware_sim.units import G0, RAD

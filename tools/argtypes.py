@@ -1,4 +1,4 @@
-"""Command-line parsing shared by ``vimu`` and ``python -m vimu.firmware_sim``: argparse, with one-line errors and
+"""Command-line parsing shared by every ``vimu`` program: argparse, with one-line errors and
 value types that name what they expect.
 
 * :class:`ArgumentParser` is argparse's, with two changes: an error is one line (``vimu run: error: argument

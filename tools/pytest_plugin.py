@@ -6,7 +6,7 @@ example; each has its docstring in ``pytest --fixtures``.
   (``--vimu-interface``/``--vimu-channel``/``--vimu-bitrate``, python-can's configuration, vcan0), but never the
   machine-wide embedded udp_multicast group: the run takes a group of its own (hop_limit=0, the group's own port).
   The report header names it.
-* ``vimu_node``: a running node on the bus (``python -m vimu.firmware_sim``; in-process on a ``virtual`` bus) with a
+* ``vimu_node``: a running node on the bus (``python -m vimu run``; in-process on a ``virtual`` bus) with a
   temporary store, its log attached to a failing test's report, stopped at teardown (also on Ctrl-C, and with a
   killed pytest on Linux). ``@pytest.mark.vimu_node(scenario=, filter=, mcu=, args=[...], scope=)``; ``scope``
   ``"module"`` or ``"session"`` shares one node, reset between the tests (:meth:`NodeHandle.reset`).
@@ -228,7 +228,7 @@ class NodeHandle:
         for key in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE"):
             env.pop(key, None)  # the flags say it all; hop_limit=0 and the group's port are added for udp_multicast
         with open(self.log, "wb") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", *bus, *argv], stdout=log,
+            self.proc = subprocess.Popen([sys.executable, "-m", "vimu", "run", *bus, *argv], stdout=log,
                                          stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent())
         _RUNNING.add(self.proc)
         end = time.monotonic() + NODE_START_TIMEOUT_S
@@ -247,21 +247,22 @@ class NodeHandle:
     def _start_in_process(self, argv: list[str]) -> None:
         import logging
 
-        from vimu.firmware_sim import app, kernels
-        from vimu.firmware_sim.argtypes import ArgumentParser
+        from vimu.firmware_sim import assembly, kernels
         from vimu.firmware_sim.clock import RealClock
         from vimu.firmware_sim.store import NvStore
+        from vimu.tools.argtypes import ArgumentParser
+        from vimu.tools.nodeargs import add_run_arguments
 
         parser = ArgumentParser(prog="vimu node")
-        app.add_arguments(parser)
-        args = parser.parse_args(argv)
+        add_run_arguments(parser)
+        opts = assembly.NodeOptions.of(parser.parse_args(argv))
         self._bus = open_bus(self.choice)
         kernels.background()  # an empty cache: the node starts on its numpy code, switches when compiled
         handler = logging.FileHandler(self.log)
         logging.getLogger("vimu").addHandler(handler)
         self._handler = handler
-        self.node = app.build_node(args, RealClock(), self._bus, NvStore(self.store), app.make_source(args),
-                                   app.make_board(args))
+        self.node = assembly.build_node(opts, RealClock(), self._bus, NvStore(self.store),
+                                        assembly.make_source(opts), assembly.make_board(opts))
         self._thread = threading.Thread(target=self.node.run, kwargs={"should_stop": self._stop.is_set},
                                         name="vimu-node", daemon=True)
         self._thread.start()
@@ -528,7 +529,7 @@ def vimu_pil(request: pytest.FixtureRequest, vimu_node: NodeHandle, vimu_bus: ca
 def _session(bus: can.BusABC, defaults: dict[str, Any], call: dict[str, Any]) -> Any:
     """The session of a vimu_pil call: the call's options over the defaults (a call naming its source, a scenario
     or a recording, sets both)."""
-    from vimu.firmware_sim.app import source_of
+    from vimu.firmware_sim.assembly import source_of
     from vimu.hil.plugin_session import PluginSession
 
     if any(call.get(k) is not None for k in SESSION_SOURCE):
