@@ -38,7 +38,7 @@ from vimu.firmware_sim import params, scenarios
 from vimu.tools import argtypes
 from vimu.analysis import calibration as cal
 from vimu.tools.busargs import add_bus_arguments
-from vimu.firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError
+from vimu.firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError, VimuError
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.firmware_sim.params import TC_RANGES
 from vimu.firmware_sim.scenarios.base import Scenario
@@ -60,8 +60,8 @@ MIN_SAMPLES = 100
 RADIUS_TOLERANCE = 0.3
 
 
-class InputError(ValueError):
-    """Bad input: a one-line error and exit code 2, before anything is sent."""
+class InputError(VimuError, ValueError):
+    """Bad input (or a fit without enough data): :func:`vimu.tools.cli.main` prints it in one line and exits 2."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -482,9 +482,8 @@ def _mag_from_bus(args: argparse.Namespace) -> int:
                             np.full(len(raw), math.nan), raw, source=source)
         try:
             result = _mag(args, rec, None)
-        except ValueError as exc:
-            _err(str(exc))
-            return 2
+        except ValueError as exc:  # a fit without enough data
+            raise InputError(str(exc)) from None
         sphere = result["_fits"]["sphere"]
         chosen = result["_fits"]["ellipsoid"] if result["offsets_from"] == "ellipsoid" else sphere
         result["offsets_before"] = before
@@ -560,8 +559,7 @@ def main(args: argparse.Namespace) -> int:
             except OSError as exc:
                 raise InputError(f"--plot: cannot write {args.plot}: {exc.strerror or exc}") from None
     except ValueError as exc:  # InputError, TelemetryError, ConfigError, a fit without enough data
-        _err(str(exc))
-        return 2
+        raise exc if isinstance(exc, VimuError) else InputError(str(exc)) from None
     if not args.json:
         (_print_temp if args.kind == "temp" else _print_mag)(result)
         if args.plot:

@@ -217,11 +217,7 @@ def _prepare(args: argparse.Namespace) -> Any:
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        prepared = _prepare(args)
-    except ConfigError as exc:
-        print(f"vimu config: error: {exc}", file=sys.stderr)
-        return 2
+    prepared = _prepare(args)  # a ConfigError: one line, exit 2 (vimu.tools.cli)
     bus, choice = open_bus_of(args, "config")
     try:
         client = ConfigClient(bus, timeout=args.timeout, key=args.key)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 from typing import Callable
 
@@ -23,7 +22,8 @@ from vimu.tools import argtypes
 from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.clock import RealClock, freeze_heap
 from vimu.hil.rigs import GpsNode, GpsWindows
-from vimu.tools.common import open_bus_of
+from vimu.tools.canutils import BadInput
+from vimu.tools.common import open_bus_of, until_signal
 
 PROG = "gps"
 
@@ -71,29 +71,21 @@ def windows(args: argparse.Namespace) -> GpsWindows:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
     if not args.sigma >= 0.0 or not 0.0 <= args.dropout <= 1.0:
-        argtypes.print_error(f"vimu {PROG}", "--sigma must be >= 0 and --dropout within 0..1")
-        return 2
+        raise BadInput("--sigma must be >= 0 and --dropout within 0..1")
     bus, _ = open_bus_of(args, PROG)
-    stop = {"flag": False}
-
-    def _on_signal(signum: int, frame: object) -> None:
-        stop["flag"] = True
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        source = scenarios.make(args.scenario, seed=args.seed) if args.scenario else None
-        node = GpsNode(bus, RealClock(), source, seed=args.seed, sigma=args.sigma, dropout=args.dropout,
-                       windows=windows(args), lever_arm=tuple(args.lever_arm))
-        print(f"vimu {PROG}: fixes at 10 Hz from " + (f"scenario {args.scenario}" if source is not None else
-                                                      "the rig's RIG_State frames") +
-              f", noise {args.sigma:g} m/s, seed {args.seed}", file=sys.stderr, flush=True)
-        until = None if args.duration is None else node.clock.now_ns() + int(args.duration * 1e9)
-        freeze_heap()
-        node.scheduler.run(until_ns=until, should_stop=lambda: stop["flag"])
-        print(f"vimu {PROG}: stopped: {node.sent} frames sent ({node.gps.fixes} fixes, {node.gps.lost} without)",
-              file=sys.stderr, flush=True)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        bus.shutdown()
+    with until_signal() as stopped:
+        try:
+            source = scenarios.make(args.scenario, seed=args.seed) if args.scenario else None
+            node = GpsNode(bus, RealClock(), source, seed=args.seed, sigma=args.sigma, dropout=args.dropout,
+                           windows=windows(args), lever_arm=tuple(args.lever_arm))
+            print(f"vimu {PROG}: fixes at 10 Hz from " + (f"scenario {args.scenario}" if source is not None else
+                                                          "the rig's RIG_State frames") +
+                  f", noise {args.sigma:g} m/s, seed {args.seed}", file=sys.stderr, flush=True)
+            until = None if args.duration is None else node.clock.now_ns() + int(args.duration * 1e9)
+            freeze_heap()
+            node.scheduler.run(until_ns=until, should_stop=stopped)
+            print(f"vimu {PROG}: stopped: {node.sent} frames sent ({node.gps.fixes} fixes, {node.gps.lost} without)",
+                  file=sys.stderr, flush=True)
+        finally:
+            bus.shutdown()
     return 0

@@ -43,7 +43,7 @@ from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.firmware_sim.scenarios.stepper import StepListError
 from vimu.analysis import hil_report
 from vimu.hil.rigs import GPS_VELOCITY_ID, RIG_STATE_ID, command
-from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, bus_filter, load_log, parse_id_filter
+from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, IdFilter, bus_filter, load_log, parse_id_filter
 from vimu.tools.common import add_out_argument, open_bus_of
 from vimu.tools.gps import add_gps_arguments
 from vimu.tools.rig import add_profile_arguments, profiles_from_args
@@ -153,30 +153,33 @@ def _say(text: str) -> None:
     print(f"vimu {PROG}: {text}", file=sys.stderr, flush=True)
 
 
+def _checked(args: argparse.Namespace) -> tuple[list, list[tuple[str, str]], IdFilter | None]:  # type: ignore[type-arg]
+    """The run's profiles, its (filter, processor) runs and its ID filter, its output folder made; BadInput (one
+    line, exit 2) for what is wrong."""
+    try:
+        profiles = profiles_from_args(args)
+    except (StepListError, ValueError) as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        runs = resolve_filters(args)
+    except (argparse.ArgumentTypeError, ConfigError) as exc:
+        raise BadInput(f"--set: {exc}") from None
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"--out {args.out}: {exc}") from None
+    try:
+        id_filter = parse_id_filter(args.id_filter) if args.id_filter else None
+    except BadInput as exc:
+        raise BadInput(f"--id-filter: {exc}") from None
+    return profiles, runs, id_filter
+
+
 def main(args: argparse.Namespace) -> int:
     if args.analyze:
         return _analyze_only(args)
     args.out = args.out if args.out is not None else Path(DEFAULT_OUT)
-    try:
-        profiles = profiles_from_args(args)
-    except (StepListError, ValueError) as exc:
-        argtypes.print_error(f"vimu {PROG}", str(exc))
-        return 2
-    try:
-        runs = resolve_filters(args)
-    except (argparse.ArgumentTypeError, ConfigError) as exc:
-        argtypes.print_error(f"vimu {PROG}", f"--set: {exc}")
-        return 2
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        argtypes.print_error(f"vimu {PROG}", f"--out {args.out}: {exc}")
-        return 2
-    try:
-        id_filter = parse_id_filter(args.id_filter) if args.id_filter else None
-    except BadInput as exc:
-        argtypes.print_error(f"vimu {PROG}", f"--id-filter: {exc}")
-        return 2
+    profiles, runs, id_filter = _checked(args)
     report_ids = (RIG_STATE_ID, GPS_VELOCITY_ID, Frames(args.base_id).frame_id("IMU_Angles"))
     bus_kwargs, left = bus_filter(id_filter, also=report_ids)
     keep = None if left is None else (lambda fid: fid in report_ids or left(fid))
@@ -335,12 +338,8 @@ def _analyze_only(args: argparse.Namespace) -> int:
     reports = []
     incomplete = False
     for rec in args.analyze:
-        try:
-            log = load_log(rec)  # a missing, empty or corrupt file: one line (BadInput), exit 2
-            reports.append(hil_report.analyze(log.messages, base_id=args.base_id, settle_s=args.settle, source=rec))
-        except (BadInput, VimuError) as exc:
-            argtypes.print_error(f"vimu {PROG}", str(exc))
-            return 2
+        log = load_log(rec)  # a missing, empty or corrupt file: one line (BadInput), exit 2
+        reports.append(hil_report.analyze(log.messages, base_id=args.base_id, settle_s=args.settle, source=rec))
         if log.problem is not None:
             _say(f"warning: {log.warning()}")
             incomplete = True

@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -59,7 +58,7 @@ from vimu.tools import argtypes
 from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, Frames, decode_raw
 from vimu.tools.canutils import ID_FILTER_SYNTAX, IdFilter, bus_filter, parse_id_filter
-from vimu.tools.common import open_bus_of
+from vimu.tools.common import open_bus_of, sigterm_interrupts
 
 DEFAULT_LOAD_BITRATE = 1_000_000
 REFRESH_S = 0.25
@@ -571,40 +570,31 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
         out.write(HOME + "".join(line + CLEAR_EOL + "\n" for line in lines) + CLEAR_EOS)
         out.flush()
 
-    def on_term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    old_term = None
-    try:
-        old_term = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:  # not the main thread
-        pass
-    try:
-        if live:
-            out.write(HOME + CLEAR)
-            out.flush()
-        end = start + args.duration if args.duration is not None else None
+    with sigterm_interrupts():  # SIGTERM ends the list as Ctrl-C does (vimu.tools.cli does the same)
         try:
-            follow_node()  # the first Get of can-id goes out now
-            receive_loop(bus, rl, end, tick if live else follow_node if follower is not None else None, add=add)
-            follow_node()
-        except KeyboardInterrupt:
-            pass
-        elapsed = time.monotonic() - start
-        state = bus_state_of(bus)
-        if args.json:
-            rows = rl.snapshot(decode_choices=False)
-            print(json.dumps([r.as_json(elapsed, bitrate) for r in rows]), file=out)
-        elif live:
-            tick()
-        else:
-            rows = rl.snapshot(decode_choices=True, clear_changed=False)
-            load = load_percent(rl.bits, elapsed, bitrate)
-            print("\n".join(render(rows, header(load), False)), file=out)
-        print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}; {base()}", file=sys.stderr)
-        out.flush()
-        return 0
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-        bus.shutdown()
+            if live:
+                out.write(HOME + CLEAR)
+                out.flush()
+            end = start + args.duration if args.duration is not None else None
+            try:
+                follow_node()  # the first Get of can-id goes out now
+                receive_loop(bus, rl, end, tick if live else follow_node if follower is not None else None, add=add)
+                follow_node()
+            except KeyboardInterrupt:
+                pass
+            elapsed = time.monotonic() - start
+            state = bus_state_of(bus)
+            if args.json:
+                rows = rl.snapshot(decode_choices=False)
+                print(json.dumps([r.as_json(elapsed, bitrate) for r in rows]), file=out)
+            elif live:
+                tick()
+            else:
+                rows = rl.snapshot(decode_choices=True, clear_changed=False)
+                load = load_percent(rl.bits, elapsed, bitrate)
+                print("\n".join(render(rows, header(load), False)), file=out)
+            print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}; {base()}", file=sys.stderr)
+            out.flush()
+            return 0
+        finally:
+            bus.shutdown()

@@ -27,7 +27,7 @@ from vimu.firmware_sim import filters, mcu
 from vimu.tools import argtypes
 from vimu.firmware_sim.assembly import WorldOptions, make_board, make_source
 from vimu.tools.busargs import add_bus_arguments
-from vimu.hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilError, PilSession
+from vimu.hil.pil import ANSWER_TIMEOUT_S, TOLERANCE, WINDOW, NoNodeError, PilSession
 from vimu.hil.pilresult import plot, write_csv
 from vimu.tools.canutils import BadInput
 from vimu.tools.common import NO_NODE, add_out_argument, interruption, open_bus_of, sigterm_interrupts
@@ -125,9 +125,6 @@ def main(args: argparse.Namespace) -> int:
     except NoNodeError as exc:
         print(f"vimu pil: error: {exc}", file=sys.stderr)
         return NO_NODE
-    except PilError as exc:
-        print(f"vimu pil: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: no verdict (1 would say "deviation too large")
         if bar is not None:
             bar.close()

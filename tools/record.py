@@ -196,8 +196,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         rec = record(bus, path, args.duration, args.max_bytes, keep)
     except OSError as exc:
-        print(f"vimu record: error: cannot write {str(path)!r}: {exc}", file=sys.stderr)
-        return 2
+        raise BadInput(f"cannot write {str(path)!r}: {exc}") from None
     finally:
         bus.shutdown()
     files = rec.files

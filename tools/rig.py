@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 
 from vimu.tools import argtypes
@@ -22,7 +21,8 @@ from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.clock import RealClock, freeze_heap
 from vimu.firmware_sim.scenarios.stepper import StepListError
 from vimu.hil.rigs import StepperRig, stepper_profiles
-from vimu.tools.common import open_bus_of
+from vimu.tools.canutils import BadInput
+from vimu.tools.common import open_bus_of, until_signal
 
 PROG = "rig"
 
@@ -67,30 +67,22 @@ def main(args: argparse.Namespace) -> int:
     try:
         profiles = profiles_from_args(args)
     except (StepListError, ValueError) as exc:
-        argtypes.print_error(f"vimu {PROG}", str(exc))
-        return 2
+        raise BadInput(str(exc)) from None
     bus, _ = open_bus_of(args, PROG)
-    stop = {"flag": False}
-
-    def _on_signal(signum: int, frame: object) -> None:
-        stop["flag"] = True
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        rig = StepperRig(bus, RealClock(), profiles, autostart=args.autostart, loop=args.loop)
-        for i, p in enumerate(profiles):
-            what = f"step list {args.profile[i]}" if args.profile else \
-                f"sweeps +-{p.amplitude_deg:g} deg at {', '.join(f'{r:.1f}' for r in p.rates_dps)} deg/s"
-            print(f"vimu {PROG}: profile {i}: {what}, {p.duration:.1f} s", file=sys.stderr, flush=True)
-        print(f"vimu {PROG}: " + ("running" if args.autostart else "waiting for RIG_Command start"),
-              file=sys.stderr, flush=True)
-        until = None if args.duration is None else rig.clock.now_ns() + int(args.duration * 1e9)
-        freeze_heap()
-        rig.scheduler.run(until_ns=until, should_stop=lambda: stop["flag"])
-        print(f"vimu {PROG}: stopped: {rig.sent} frames sent, {rig.commands} commands, profile {rig.index} at "
-              f"{rig.t:.2f} s" + (" (done)" if rig.done else ""), file=sys.stderr, flush=True)
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        bus.shutdown()
+    with until_signal() as stopped:
+        try:
+            rig = StepperRig(bus, RealClock(), profiles, autostart=args.autostart, loop=args.loop)
+            for i, p in enumerate(profiles):
+                what = f"step list {args.profile[i]}" if args.profile else \
+                    f"sweeps +-{p.amplitude_deg:g} deg at {', '.join(f'{r:.1f}' for r in p.rates_dps)} deg/s"
+                print(f"vimu {PROG}: profile {i}: {what}, {p.duration:.1f} s", file=sys.stderr, flush=True)
+            print(f"vimu {PROG}: " + ("running" if args.autostart else "waiting for RIG_Command start"),
+                  file=sys.stderr, flush=True)
+            until = None if args.duration is None else rig.clock.now_ns() + int(args.duration * 1e9)
+            freeze_heap()
+            rig.scheduler.run(until_ns=until, should_stop=stopped)
+            print(f"vimu {PROG}: stopped: {rig.sent} frames sent, {rig.commands} commands, profile {rig.index} at "
+                  f"{rig.t:.2f} s" + (" (done)" if rig.done else ""), file=sys.stderr, flush=True)
+        finally:
+            bus.shutdown()
     return 0

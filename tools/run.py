@@ -17,7 +17,6 @@ from vimu.firmware_sim.node import Node
 from vimu.firmware_sim.scenarios import Scenario
 from vimu.firmware_sim.sensors.board import SensorBoard
 from vimu.firmware_sim.store import NvStore
-from vimu.tools import argtypes
 from vimu.tools.common import until_signal
 from vimu.tools.nodeargs import add_run_arguments
 from vimu.tools.status import StatusLine, status_line
@@ -33,8 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``vimu run``: the node of ``args`` on its bus until ``--duration``, a telemetry file's end or a signal; 2
-    (after one line) when it cannot start: a bad option, no bus, its store held by another node, a duplicate."""
+    """``vimu run``: the node of ``args`` on its bus until ``--duration``, a telemetry file's end or a signal. A
+    VimuError when it cannot start (a bad option, no bus, its store held by another node): nothing was sent."""
     logging.basicConfig(level=logging.INFO, format="vimu: %(message)s", stream=sys.stderr)
     opts = NodeOptions.of(args)
     try:
@@ -52,15 +51,13 @@ def run(args: argparse.Namespace) -> int:
         # before the store is taken: a bus that cannot be opened leaves nothing behind. Once open, the link
         # reopens it when it goes away (an interface down or deleted) and the node goes on meanwhile
         bus = Link(choice)
-    except (VimuError, OSError) as exc:
-        argtypes.print_error(PROG, str(exc))
-        return 2
+    except OSError as exc:  # VimuError goes as it is
+        raise exc if isinstance(exc, VimuError) else VimuError(str(exc)) from None
     try:
         store.acquire()
-    except VimuError as exc:  # another node holds this store: nothing was sent yet
+    except VimuError:  # another node holds this store: nothing was sent yet
         bus.shutdown()
-        argtypes.print_error(PROG, str(exc))
-        return 2
+        raise
     try:
         return _run(args, opts, source, board, choice, store, bus, compiling)
     finally:
@@ -131,7 +128,7 @@ def _cycle(args: argparse.Namespace, node: Node, source: Scenario, stopped: Call
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``vimu run ARGV`` in this process (the exit code)."""
-    parser = argtypes.ArgumentParser(prog=PROG, description=__doc__)
-    add_run_arguments(parser)
-    return run(parser.parse_args(argv))
+    """``vimu run ARGV`` in this process, as the command line runs it (the exit code)."""
+    from vimu.tools import cli
+
+    return cli.main(["run", *(argv or [])])
