@@ -20,7 +20,7 @@ from vimu.firmware_sim.kinematics import rotation_ned_to_body
 from vimu.firmware_sim.scenarios.telemetry import Telemetry
 from vimu.firmware_sim.units import DEG, G0
 from vimu.tools import cli
-from vimu.tools import telemetry as imp
+from vimu.analysis import telemetry_import as imp
 
 ROLL, PITCH, YAW = 10.0, -5.0, 30.0  # deg, ZYX: right side down 10 deg, nose down 5 deg
 RATES_FRD = np.array([5.0, -3.0, 20.0])  # deg/s: every axis distinct and signed

@@ -218,6 +218,8 @@ def _one_run(args: argparse.Namespace, bus: can.BusABC, name: str, proc: str, la
     seen: dict[str, Any] = {"imu": 0, "rig_done": False, "rig": 0}
 
     class Watch(can.Listener):
+        """Counts the node's angle frames and the rig's state frames; notes the rig's RigDone."""
+
         def on_message_received(self, msg: can.Message) -> None:
             if msg.arbitration_id == angle_id:
                 seen["imu"] += 1
