@@ -32,9 +32,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+import can
 import numpy as np
+from cantools.database import Message
+from cantools.database.errors import DecodeError
 
 from vimu.firmware_sim.errors import ConfigError
+from vimu.firmware_sim.frames import decode_raw
 from vimu.firmware_sim.samples import Readings, Truth
 
 log = logging.getLogger("vimu.faults")
@@ -395,3 +399,22 @@ def from_frame(values: dict[str, Any], now_s: float) -> Fault | None:
     if KINDS[kind][3] is None and not kind.endswith("-stuck"):  # a kind without a value (an outage, tx-fail)
         value = None
     return Fault(kind, now_s, int(values["FaultDuration"]) * 0.01, target, value)
+
+
+def apply_frame(plan: FaultPlan, msg: can.Message, message: Message, now_s: float) -> bool:
+    """Apply a received ``SIM_Fault`` (``message``: its DBC definition) to ``plan`` at ``now_s``: a fault injected,
+    or every fault cleared. False (said) for a frame that cannot be: a remote frame, one too short for the DBC
+    (cantools' DecodeError), one naming no kind or target (ConfigError): a receive error, not a stopped node."""
+    try:
+        if msg.is_remote_frame:
+            raise ValueError("a remote frame")
+        fault = from_frame(decode_raw(message, bytes(msg.data[:message.length])), now_s)
+    except (DecodeError, ConfigError, ValueError) as exc:
+        log.warning("SIM_Fault ignored: %s", exc)
+        return False
+    if fault is None:
+        log.info("every fault cleared (SIM_Fault)")
+        plan.clear()
+    else:
+        plan.add(fault)
+    return True

@@ -17,18 +17,25 @@ reading gets wrong, modelled from the geometry:
 * Below ``min_speed_ms`` (2 km/h) a tooth period is too long to time: the ECU reports 0.
 
 ``read`` returns ``(front, rear)`` in m/s on the cycles where the ECU's frame comes, else None.
+:class:`WheelInput` is the node's side: the ECU's frames from the bus, and the speed the filters get each cycle.
 """
 from __future__ import annotations
 
 import math
 
+import can
 import numpy as np
+from cantools.database.errors import DecodeError
 
-from vimu.firmware_sim.samples import Truth
+from vimu.firmware_sim.frames import WHEEL_SPEED_NAME, Frames, decode_raw
+from vimu.firmware_sim.samples import Readings, Truth
 from vimu.firmware_sim.sensors.noise import NormalRows
-from vimu.firmware_sim.units import G0
+from vimu.firmware_sim.units import DEG, G0
 
 KMH = 1.0 / 3.6
+#: the scenario's own wheel speeds (or a recording's speed) come back this long (s) after the last frame on the bus
+WHEEL_TIMEOUT_S = 0.5
+WHEEL_INVALID_RAW = 0xFFFF
 RESOLUTION_MS = 0.01 * KMH
 
 
@@ -71,3 +78,60 @@ class WheelSpeed:
             reading = 0.0 if reading < self.min_speed_ms else round(reading / RESOLUTION_MS) * RESOLUTION_MS
             out.append(reading)
         return out[0], out[1]
+
+
+class WheelInput:
+    """The wheel speed the filters get: the ECU's ``ECU_WheelSpeed`` frames from the bus (in every mode: the ECU
+    sends them whatever the node does), else the scenario's wheel model or a recording's speed column; the wheel
+    of parameter wheel-source, corrected for the tyre's lean (wheel-crown)."""
+
+    def __init__(self, frames: Frames) -> None:
+        self.frames = frames
+        #: frames taken from the bus
+        self.received = 0
+        self.source, self.crown = 1, 0.0
+        self.reset()
+
+    def reset(self) -> None:
+        #: the bus's wheel speeds (front, rear, m/s; NaN: no reading) new since the last cycle, and the cycle time
+        #: (s) of the last frame
+        self._rx: tuple[float, float] | None = None
+        self._bus_t: float | None = None
+
+    def accept(self, msg: can.Message) -> bool:
+        """Take the ECU's frame; False for one too short for the DBC layout (a receive error). A remote frame is
+        ignored."""
+        if msg.is_remote_frame:
+            return True
+        message = self.frames.message(WHEEL_SPEED_NAME)
+        try:
+            raw = decode_raw(message, bytes(msg.data[:message.length]))
+        except DecodeError:  # too short: one bad frame, not a stopped node
+            return False
+        speeds = [math.nan if int(raw[n]) == WHEEL_INVALID_RAW
+                  else int(raw[n]) * float(message.get_signal_by_name(n).scale) / 3.6
+                  for n in ("WheelSpeedFront", "WheelSpeedRear")]
+        self._rx = (speeds[0], speeds[1])
+        self.received += 1
+        return True
+
+    def speed(self, r: Readings, t: float, roll_deg: float) -> float | None:
+        """The speed (m/s along the body x axis) this cycle, or None. The bus's frame when one came since the last
+        cycle; while the bus had one in the last WHEEL_TIMEOUT_S, nothing else (the bus wins over the scenario's
+        wheel model). A leaned tyre rolls on r0 (1 - k (1 - cos phi)): the wheel reads v / that (``roll_deg``:
+        the last output, within a fraction of a degree of this cycle's)."""
+        wheels, self._rx = self._rx, None  # each frame's reading counts once
+        if self.source == 0:
+            return None
+        if wheels is not None:
+            self._bus_t = t
+        elif self._bus_t is None or not t - self._bus_t <= WHEEL_TIMEOUT_S:
+            wheels = r.wheels_ms
+            if wheels is None:
+                return r.speed_ms  # a recording's speed column: a vehicle speed already
+        if wheels is None:
+            return None
+        value = wheels[self.source - 1]
+        if not math.isfinite(value):
+            return None
+        return value * (1.0 - self.crown * (1.0 - math.cos(roll_deg * DEG)))
