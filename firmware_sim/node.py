@@ -42,6 +42,7 @@ from vimu.firmware_sim.filters.supervisor import Supervised
 from vimu.firmware_sim.frames import CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, Frames
 from vimu.firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
 from vimu.firmware_sim.mcu import get as get_mcu
+from vimu.firmware_sim.nvconfig import StoredConfig
 from vimu.firmware_sim.outputs import DataFrames
 from vimu.firmware_sim.pil_steps import PilSteps
 from vimu.firmware_sim.protocol import ConfigServer
@@ -57,8 +58,7 @@ from vimu.firmware_sim.sensors.bus_inputs import BusInputs
 from vimu.firmware_sim.sensors.gps import BusGps
 from vimu.firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilCounters, PilInputs
 from vimu.firmware_sim.sensors.remote import RemoteImu
-from vimu.firmware_sim.sensors.source import (ChipSource, PilSource, ReadingSource, RecordingSource, RemoteSource,
-                                              Request, Taken)
+from vimu.firmware_sim.sensors.source import PilSource, ReadingSource, Request, Taken, source_for
 from vimu.firmware_sim.sensors.wheel import WheelInput
 from vimu.firmware_sim.status import StatusFrames
 from vimu.firmware_sim.store import NvStore
@@ -105,6 +105,10 @@ class Node:
     rx_overflows = _alias("can", "rx_overflows")
     sensor_read_errors = _alias("checks", "read_errors")
     wheel_frames = _alias("wheel", "received")
+    store = _alias("stored", "store")
+    store_status = _alias("stored", "status")
+    store_build = _alias("stored", "build")
+    store_write_failed = _alias("stored", "write_failed")
     _pil_time_ns = _alias("steps", "time_ns")
     _pil_last_counter = _alias("steps", "last_counter")
 
@@ -114,9 +118,8 @@ class Node:
                  sink: Callable[[can.Message], None] | None = None, board: SensorBoard | None = None,
                  transmit: bool = True, role: str = "board", sensor_base_id: int = 0x100,
                  mcu: Mcu | str = "host", precision: str | None = None, faults: FaultPlan | None = None) -> None:
-        self.duties = role_named(role)
-        self.role, self.serves_config = role, self.duties.serves_config
-        self.clock, self.store = clock, store
+        self.duties, self.role, self.clock = role_named(role), role, clock
+        self.serves_config = self.duties.serves_config
         self.scenario = scenario if scenario is not None else Static(seed=seed)
         self.frames = Frames()
         self.server = ConfigServer(self.frames, self)
@@ -131,18 +134,17 @@ class Node:
         self.faults = faults if faults is not None else FaultPlan(seed=seed)
         self.can = CanController(clock, self.faults, sink)
         self.checks, self.comp, self.steps = InputChecks(), Compensation(), PilSteps()
-        self.data, self.status = DataFrames(self.frames), StatusFrames(self.frames, clock.now_ns())
-        self.wheel = WheelInput(self.frames)
+        self.data, self.status, self.wheel = DataFrames(self.frames), StatusFrames(self.frames, clock.now_ns()), \
+            WheelInput(self.frames)
         self.remote = RemoteImu(sensor_base_id) if self.duties.remote else None
         gps = self.board.gps if isinstance(self.board.gps, BusGps) else None
         rig = self.scenario if isinstance(self.scenario, RigMotion) else None
         self.inputs = BusInputs(self.frames, clock, self.wheel, self.remote, rig, gps)
         #: the processor in the loop's inputs; the mode (normal, pil-lockstep, pil-realtime)
         self.pil, self.mode = PilInputs(self.frames), NORMAL
-        self.base_source: ReadingSource = (RemoteSource(self.remote) if self.remote is not None
-                                           else RecordingSource(self.scenario) if self.scenario.recorded
-                                           else ChipSource(self.scenario, self.board))
-        self.source = self.base_source
+        self.source: ReadingSource
+        #: the role's and the scenario's source (normal mode), and this cycle's (a PIL mode's: the frames)
+        self.base_source = self.source = source_for(self.scenario, self.board, self.remote)
         tasks = [("read", self.read_sensors), ("filter", self.run_filter)]
         if transmit:  # an offline simulation may leave the CAN task out: it does not touch the angles
             tasks.append(("transmit", self.transmit))
@@ -151,25 +153,20 @@ class Node:
         self.config = Config()
         self.filter: filters.Filter | None = None
         self._filter_built_from: tuple[int, ...] = ()
+        #: this cycle's sample, the truth the sensors saw (None unless modelled), the filter's output
         self.sample: ImuSample | None = None
-        #: the truth the sensors saw this cycle (None unless modelled: a recording, PIL, the sensor board)
         self.truth: Truth | None = None
-        self.attitude = Attitude(0.0, 0.0, 0.0, valid=False)
-        self.t0_ns = clock.now_ns()
+        self.attitude, self.t0_ns = Attitude(0.0, 0.0, 0.0, valid=False), clock.now_ns()
         self._inputs = CycleInputs(idle=True)
-        #: data frames taken from the CAN controller, and at the last read
-        self._rx_data_frames = self._rx_data_frames_read = 0
-        self.restarts_after_fault = 0
+        #: data frames taken from the CAN controller, and at the last read; filter restarts after wrong rates
+        self._rx_data_frames = self._rx_data_frames_read = self.restarts_after_fault = 0
         #: this cycle's readings were at full scale; its magnetometer reading raw and hard-iron compensated
         self.saturated = False
         self.mag_raw: np.ndarray | None = None
         self.mag_comp: np.ndarray | None = None
         self._prev_sample_t: float | None = None
         self._zero_input = self._reset_pending = self._idle = self._pil_cycle = self._input_late = False
-        #: what the last boot found in the store (ok, missing, corrupt, other-build, none), and the image's build
-        self.store_status, self.store_write_failed = "none", False
-        self.store_build: str | None = None
-        self.active_bitrate = self.boots = 0
+        self.stored, self.active_bitrate, self.boots = StoredConfig(store, self.mcu), 0, 0
         #: called with the new bit rate (bit/s) when a reset makes a changed bit rate effective
         self.on_bitrate_change: Callable[[int], None] | None = None
         #: built while the kernels compile in the background: numpy code until the first cycle after it
@@ -180,7 +177,7 @@ class Node:
     # --- life cycle and configuration (the Device interface of the 0x0E5 protocol) ---------------------------
     def boot(self) -> None:
         """Power-on or reset: load the non-volatile store, apply it, lock the configuration."""
-        self.config = self._load()
+        self.config = self.stored.load(quiet=not self.boots)
         self.server.lock()
         self.filter, self._prev_sample_t = None, None
         self.base_source.reset()
@@ -194,19 +191,6 @@ class Node:
         self.active_bitrate = bitrate
         self.scheduler.stats.reset_counters()
         self.boots += 1
-
-    def _load(self) -> Config:
-        """The store's configuration (another build's image, a corrupt or missing one: this build's defaults)."""
-        if self.store is None:
-            self.store_status, self.store_build = "none", None
-            return self.defaults()
-        result = self.store.load(build=self.mcu.name)
-        self.store_status, self.store_build = result.status, result.build
-        if result.status == "corrupt":
-            log.error("%s", result.message)
-        elif self.boots:  # at power-on `vimu run`'s start line says it (app.store_line)
-            log.info("%s", result.message)
-        return result.config if result.status == "ok" else self.defaults()
 
     def apply_config(self) -> None:
         """Make the RAM configuration effective (all parameters but the bit rate act at once)."""
@@ -247,15 +231,11 @@ class Node:
 
     def save(self) -> None:
         """The RAM configuration into the store (StoreError, and ErrStoreWrite set, when it cannot be)."""
-        self.store_write_failed = True
-        if self.store is None:
-            raise StoreError("this node runs without a non-volatile store")
-        self.store.save(self.config, build=self.mcu.name)
-        self.store_write_failed = False
+        self.stored.save(self.config)
 
     def defaults(self) -> Config:
         """The firmware build's defaults: the parameter table's, with the MCU build's own."""
-        return self.mcu.config()
+        return self.stored.defaults()
 
     def restore_defaults(self) -> None:
         """The build's defaults in RAM; the unlock key stays (a security setting, not a parameter)."""

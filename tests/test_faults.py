@@ -216,7 +216,7 @@ def test_an_ideal_board_at_rest_is_not_taken_for_a_stuck_gyro() -> None:
     clock = VirtualClock()
     node = Node(clock, noise=Bmi160Noise.none())
     node.run(duration_s=2.0)
-    assert node.attitude.valid and not node._rates_bad
+    assert node.attitude.valid and not node.checks.rates_bad
     health = node.health(clock.now_ns())
     assert health["AccelStuck"] == health["GyroStuck"] == 0
 

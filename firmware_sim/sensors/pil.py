@@ -25,6 +25,7 @@ from typing import Any
 
 import can
 import numpy as np
+from cantools.database.errors import DecodeError
 
 from vimu.firmware_sim.frames import Frames
 from vimu.firmware_sim.sensors.bm1422 import UT_PER_LSB
@@ -118,7 +119,7 @@ class PilInputs:
         """Take an input frame (True), or count it rejected: wrong length, invalid registers, another range."""
         try:
             d = self.frames.decode(msg, decode_choices=False)
-        except Exception:  # cantools' DecodeError: wrong length
+        except DecodeError:  # wrong length
             self.counters.rejected += 1
             return False
         if d is None or d.name not in INPUT_BITS:
@@ -151,7 +152,7 @@ class PilInputs:
         """The step frame decoded, or None (counted rejected) when it cannot be."""
         try:
             d = self.frames.decode(msg, decode_choices=False)
-        except Exception:
+        except DecodeError:  # wrong length
             self.counters.rejected += 1
             return None
         if d is None or d.name != "PIL_Step":

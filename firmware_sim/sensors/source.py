@@ -55,11 +55,9 @@ class Taken:
 
 class ReadingSource(Protocol):
     """Where readings come from. ``watched``: the rates the filter integrates are checked (the chips' and the PIL
-    host's, which stand for them; not a recording's nor the sensor board's); ``own_sensors``: the node's own
-    (IMU_Health's stuck flags are its); ``expects_gps``: a fix should come (IMU_Health.GpsLost)."""
+    host's, which stand for them; not a recording's nor the sensor board's); ``expects_gps``: a fix should come (IMU_Health.GpsLost)."""
 
     watched: bool
-    own_sensors: bool
     expects_gps: bool
 
     def read(self, req: Request) -> Taken | None:
@@ -75,7 +73,7 @@ class ChipSource:
     """The chips read on the scenario's motion (or the rig's, in HIL). After an overrun the BMI160's low-pass runs
     on the samples it took meanwhile; motion faster than the loop's Nyquist is averaged over the cycle."""
 
-    watched, own_sensors = True, True
+    watched = True
 
     def __init__(self, scenario: Scenario, board: SensorBoard) -> None:
         self.scenario, self.board = scenario, board
@@ -110,7 +108,7 @@ class ChipSource:
 class RecordingSource:
     """A recording's readings, as the BMI160 would deliver them at its configured ranges."""
 
-    watched, own_sensors, expects_gps = False, True, False
+    watched, expects_gps = False, False
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
@@ -128,7 +126,7 @@ class PilSource:
     """The PIL host's input frames. ``step`` gives the step being run (pil-lockstep); without it (pil-realtime)
     ``receive`` empties the RX FIFO first and the newest inputs are used."""
 
-    watched, own_sensors, expects_gps = True, True, False
+    watched, expects_gps = True, False
 
     def __init__(self, pil: PilInputs, step: Callable[[], StepFrame | None] | None = None,
                  receive: Callable[[], None] | None = None) -> None:
@@ -156,7 +154,7 @@ class RemoteSource:
     """The sensor board's frames (the estimator): as old as the sensor board's low-pass (configured alike) and the
     cycle they waited in the RX FIFO; lag-comp advances the angles by that."""
 
-    watched, own_sensors, expects_gps = False, False, False
+    watched, expects_gps = False, False
 
     def __init__(self, remote: RemoteImu) -> None:
         self.remote = remote
@@ -170,3 +168,10 @@ class RemoteSource:
             return None
         r.delay_s = req.delay_s + req.period_s
         return Taken(r, late=not fresh)
+
+
+def source_for(scenario: Scenario, board: SensorBoard, remote: RemoteImu | None) -> ReadingSource:
+    """The source of a role's normal mode: the sensor board's frames (the estimator), a recording, or the chips."""
+    if remote is not None:
+        return RemoteSource(remote)
+    return RecordingSource(scenario) if scenario.recorded else ChipSource(scenario, board)
