@@ -98,9 +98,9 @@ def offline_reference(filter_name: str, steps: int = 2000, repeats: int = 3) -> 
         for k in range(steps):
             frames, _ = host.step(k)
             for m in frames:
-                node._on_frame(m, 0)
+                node.receive(m, 0)
             for m in frames:
-                ref._on_frame(m, 0)
+                ref.receive(m, 0)
             sink = node.port
             assert isinstance(sink, _Sink)
             for m in sink.out:

@@ -28,23 +28,18 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from vimu.firmware_sim import filters, kernels
 from vimu.firmware_sim.checks import HEALTH_HOLD_S, STUCK_S, InputChecks
 from vimu.firmware_sim.clock import Clock
 from vimu.firmware_sim.compensation import ZERO_SAMPLES, Compensation
-from vimu.firmware_sim.config import Config
 from vimu.firmware_sim.controller import PIN_ID, RX_ERROR, RX_FIFO_DEPTH, CanController
-from vimu.firmware_sim.errors import ConfigError, StoreError
 from vimu.firmware_sim.faults import FaultPlan, apply_frame
 from vimu.firmware_sim.filters.base import Attitude, ImuSample
-from vimu.firmware_sim.filters.ekf import Ekf
-from vimu.firmware_sim.filters.supervisor import Supervised
 from vimu.firmware_sim.frames import CONFIG_ID, FAULT_NAME, PIL_INPUT_NAMES, Frames
 from vimu.firmware_sim.mcu import CycleInputs, Mcu, TaskCosts
 from vimu.firmware_sim.mcu import get as get_mcu
 from vimu.firmware_sim.nvconfig import StoredConfig
 from vimu.firmware_sim.outputs import DataFrames
-from vimu.firmware_sim.pil_steps import PilSteps
+from vimu.firmware_sim.pil_steps import PilSteps, corrections
 from vimu.firmware_sim.protocol import ConfigServer
 from vimu.firmware_sim.roles import role as role_named
 from vimu.firmware_sim.samples import Readings, Truth
@@ -52,6 +47,7 @@ from vimu.firmware_sim.scenarios import Scenario
 from vimu.firmware_sim.scenarios.rig import RigMotion
 from vimu.firmware_sim.scenarios.static import Static
 from vimu.firmware_sim.scheduler import CostModel, Scheduler
+from vimu.firmware_sim.settings import FILTER_BUILT_FROM, BoardSettings
 from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
 from vimu.firmware_sim.sensors.board import SensorBoard
 from vimu.firmware_sim.sensors.bus_inputs import BusInputs
@@ -64,12 +60,8 @@ from vimu.firmware_sim.status import StatusFrames
 from vimu.firmware_sim.store import NvStore
 from vimu.firmware_sim.units import DEG, RAD, wrap_deg
 
-__all__ = ["Node", "lag_compensated", "RX_FIFO_DEPTH", "STUCK_S", "ZERO_SAMPLES", "PIN_ID"]
+__all__ = ["Node", "lag_compensated", "RX_FIFO_DEPTH", "STUCK_S", "ZERO_SAMPLES", "PIN_ID", "FILTER_BUILT_FROM"]
 log = logging.getLogger("vimu.node")
-#: the parameters the filter is built from: a change of any restarts the filter
-FILTER_BUILT_FROM = ("FilterType", "CfAlpha", "MagFieldN", "MagFieldE", "MagFieldD", "EkfTimeout", "EkfRollVarMax",
-                     "EkfAccelNoise", "EkfGyroNoise", "EkfGpsNoise", "EkfMagNoise", "EkfBiasStates", "EkfBackup",
-                     "EkfFallbackRule", "Mode")
 
 
 def lag_compensated(att: Attitude, gyro_dps: np.ndarray, delay_s: float) -> Attitude:
@@ -109,7 +101,15 @@ class Node:
     store_status = _alias("stored", "status")
     store_build = _alias("stored", "build")
     store_write_failed = _alias("stored", "write_failed")
-    _pil_time_ns = _alias("steps", "time_ns")
+    config = _alias("settings", "config")
+    filter = _alias("settings", "filter")
+    config_crc = _alias("settings", "config_crc")
+    active_bitrate = _alias("settings", "active_bitrate")
+    boots = _alias("settings", "boots")
+    on_bitrate_change = _alias("settings", "on_bitrate_change")
+    stored = _alias("settings", "stored")
+    #: the virtual time of the pil-lockstep steps run so far (ns): what a PIL session's offline reference is at
+    pil_time_ns = _alias("steps", "time_ns")
     _pil_last_counter = _alias("steps", "last_counter")
 
     def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
@@ -122,7 +122,6 @@ class Node:
         self.serves_config = self.duties.serves_config
         self.scenario = scenario if scenario is not None else Static(seed=seed)
         self.frames = Frames()
-        self.server = ConfigServer(self.frames, self)
         self.rng = np.random.default_rng(seed)
         self.board = board if board is not None else SensorBoard.default(self.rng, noise)
         self.imu: Bmi160 = self.board.imu
@@ -130,6 +129,9 @@ class Node:
         self.mcu = get_mcu(mcu) if isinstance(mcu, str) else mcu
         self.precision = np.dtype(precision if precision is not None else self.mcu.precision).name
         self.hw_revision = self.mcu.hw_revision
+        #: the configuration side (0x0E5 acts on it): the RAM configuration, the store, the filter they build
+        self.settings = BoardSettings(self, StoredConfig(store, self.mcu), self.precision)
+        self.server = ConfigServer(self.frames, self.settings)
         #: the injected faults (``--fault``, SIM_Fault): the emulator's, not the firmware's
         self.faults = faults if faults is not None else FaultPlan(seed=seed)
         self.can = CanController(clock, self.faults, sink)
@@ -150,9 +152,6 @@ class Node:
             tasks.append(("transmit", self.transmit))
         self.task_costs = TaskCosts(self.mcu, self) if cost_model is None and self.mcu.emulated else None
         self.scheduler = Scheduler(clock, 10_000_000, tasks, cost_model if cost_model is not None else self.task_costs)
-        self.config = Config()
-        self.filter: filters.Filter | None = None
-        self._filter_built_from: tuple[int, ...] = ()
         #: this cycle's sample, the truth the sensors saw (None unless modelled), the filter's output
         self.sample: ImuSample | None = None
         self.truth: Truth | None = None
@@ -165,106 +164,32 @@ class Node:
         self.mag_raw: np.ndarray | None = None
         self.mag_comp: np.ndarray | None = None
         self._prev_sample_t: float | None = None
-        self._zero_input = self._reset_pending = self._idle = self._pil_cycle = self._input_late = False
-        self.stored, self.active_bitrate, self.boots = StoredConfig(store, self.mcu), 0, 0
-        #: called with the new bit rate (bit/s) when a reset makes a changed bit rate effective
-        self.on_bitrate_change: Callable[[int], None] | None = None
-        #: built while the kernels compile in the background: numpy code until the first cycle after it
-        self._kernels_pending = kernels.deferred()
+        self._idle = self._pil_cycle = self._input_late = False
         self.attach(port)
         self.boot()
 
-    # --- life cycle and configuration (the Device interface of the 0x0E5 protocol) ---------------------------
+    # --- life cycle (the configuration side: :class:`~vimu.firmware_sim.settings.BoardSettings`) ---------------
     def boot(self) -> None:
         """Power-on or reset: load the non-volatile store, apply it, lock the configuration."""
-        self.config = self.stored.load(quiet=not self.boots)
+        self.settings.boot()
+
+    def power_on(self) -> None:
+        """The cycle's state at a boot: 0x0E5 locked, no previous sample, the source and the compensation afresh."""
         self.server.lock()
-        self.filter, self._prev_sample_t = None, None
+        self._prev_sample_t = None
         self.base_source.reset()
         self.comp.clear(zero=True)
-        self.apply_config()
-        bitrate = int(self.config.value("bitrate"))
-        if self.boots and bitrate != self.active_bitrate:
-            log.info("CAN bit rate now %d kbit/s", bitrate)
-            if self.on_bitrate_change is not None:
-                self.on_bitrate_change(bitrate * 1000)
-        self.active_bitrate = bitrate
-        self.scheduler.stats.reset_counters()
-        self.boots += 1
 
     def apply_config(self) -> None:
         """Make the RAM configuration effective (all parameters but the bit rate act at once)."""
-        cfg = self.config
-        wheel_id = self.frames.wheel_id
-        self.frames.set_base(cfg.raw["CanBaseId"], cfg.raw["WheelSpeedId"])
-        if self.frames.wheel_id != wheel_id:
-            self._install_rx_filters()
-        self.wheel.source, self.wheel.crown = int(cfg.raw["WheelSpeedSource"]), float(cfg.value("wheel-crown"))
-        rate = float(cfg.value("rate"))
-        self.scheduler.period_ns = round(1e9 / rate)
-        self._accel_range, self._gyro_range = int(cfg.value("accel-range")), int(cfg.value("gyro-range"))
-        self.imu.configure(self._accel_range, self._gyro_range, float(cfg.value("accel-cutoff")),
-                           float(cfg.value("gyro-cutoff")), rate)
-        key = tuple(cfg.raw[n] for n in FILTER_BUILT_FROM)
-        if self.filter is None or key != self._filter_built_from:
-            self.filter = filters.make(cfg.raw["FilterType"], cfg, dtype=self.precision)
-            self._filter_built_from = key
-        self.comp.configure(cfg, self._accel_range, self._gyro_range)
-        if int(cfg.raw["Mode"]) != self.mode:
-            self._enter_mode(int(cfg.raw["Mode"]))
-        self._mag_field_norm = math.sqrt(sum(float(cfg.value(f"mag-field-{a}")) ** 2 for a in "ned"))
-        self.config_crc = cfg.crc16()
-
-    def _use_kernels(self) -> None:
-        """The background compile is over: the sensors and the filter switch to the compiled kernels, their state
-        carried over (the same equations: the run goes on as it would have), at the start of a cycle."""
-        self._kernels_pending = False
-        k = kernels.load()
-        if k is None:  # the compile failed (said): the numpy code goes on
-            return
-        self.board.use_kernels(k)
-        if self.filter is not None:
-            self.filter.use_kernels(k)
-        took = kernels.background_seconds()
-        log.info("the filters and sensors run the compiled kernels from cycle %d on (compiled in the background in "
-                 "%.1f s)", self.scheduler.stats.cycles, took if took is not None else 0.0)
-
-    def save(self) -> None:
-        """The RAM configuration into the store (StoreError, and ErrStoreWrite set, when it cannot be)."""
-        self.stored.save(self.config)
-
-    def defaults(self) -> Config:
-        """The firmware build's defaults: the parameter table's, with the MCU build's own."""
-        return self.stored.defaults()
-
-    def restore_defaults(self) -> None:
-        """The build's defaults in RAM; the unlock key stays (a security setting, not a parameter)."""
-        key = self.config.unlock_key
-        self.config = self.defaults()
-        self.config.unlock_key = key
-        self.apply_config()
+        self.settings.apply_config()
 
     def cycle_inputs(self) -> CycleInputs:
         """What this cycle's read-sensors task fetched (for the MCU's execution-time model)."""
         return self._inputs
 
     def request_reset(self) -> None:
-        self._reset_pending = True
-
-    def zero(self) -> None:
-        """Capture the current offsets: the mean of the last readings becomes (0, 0, -1 g) and 0 deg/s."""
-        self.config.zero_accel, self.config.zero_gyro = self.comp.zero_offsets()
-        self.apply_config()
-        log.info("zero offsets captured: accel %s g, gyro %s deg/s", self.config.zero_accel, self.config.zero_gyro)
-
-    def set_zero_input(self, grounded: bool) -> None:
-        """The datasheet's zero-offset input pin: grounding it (an open -> grounded edge) captures the offsets."""
-        if grounded and not self._zero_input:
-            try:
-                self.zero()
-            except ConfigError as exc:
-                log.warning("zero input ignored: %s", exc)
-        self._zero_input = grounded
+        self.settings.request_reset()
 
     def inject(self, msg: can.Message) -> None:
         """Queue a received frame (offline runs and tests without a bus)."""
@@ -274,10 +199,10 @@ class Node:
         """Leave 0x0E5 to another node on the bus (``vimu run --allow-duplicate`` when one answers it): its requests
         no longer pass the acceptance filter."""
         self.serves_config = False
-        self._install_rx_filters()
+        self.install_rx_filters()
 
     # --- modes -----------------------------------------------------------------------------------------------
-    def _enter_mode(self, mode: int) -> None:
+    def enter_mode(self, mode: int) -> None:
         """Readings from the role's source (normal) or from the PIL frames; the filter starts again (apply_config
         builds it anew: the mode is part of its key), and so do the PIL step count and time. Entering a PIL mode
         starts a session: its counters (PIL_Status) start at 0; normal mode keeps them."""
@@ -289,7 +214,7 @@ class Node:
         self.steps.reset()
         self.source = (self.base_source if mode == NORMAL
                        else PilSource(self.pil, step=lambda: self.steps.step) if mode == LOCKSTEP
-                       else PilSource(self.pil, receive=lambda: self.can.drain_inputs(self._on_frame_now)))
+                       else PilSource(self.pil, receive=lambda: self.can.drain_inputs(self.receive)))
         self.source.reset()
         self.base_source.reset()
         self._prev_sample_t = None
@@ -307,7 +232,7 @@ class Node:
             return False
         if not self.steps.advance(step, self.pil):
             for out in self.steps.last_outputs:
-                self._send(out)
+                self.can.send(out)
             return False
         self.scheduler.period_ns = step.dt_ns
         self.scheduler.run_now()
@@ -324,22 +249,21 @@ class Node:
         return self.inputs.rig is not None
 
     # --- received frames -------------------------------------------------------------------------------------
-    def _on_frame_now(self, msg: can.Message) -> None:
-        self._on_frame(msg, self.clock.now_ns())
-
-    def _on_frame(self, msg: can.Message, now: int) -> None:
+    def receive(self, msg: can.Message, now: int | None = None) -> None:
         """A received frame: configuration and pins answered or applied, a fault injected, data frames taken, PIL
-        inputs taken (ignored outside a PIL mode), a PIL step run (lockstep) or noted (real time)."""
+        inputs taken (ignored outside a PIL mode), a PIL step run (lockstep) or noted (real time). ``now``: when it
+        arrived (ns; None: the clock's now)."""
+        now = self.clock.now_ns() if now is None else now
         fid = msg.arbitration_id
         if msg.is_extended_id or msg.is_error_frame or fid not in self.can.rx_ids:
             return
         if fid == CONFIG_ID:
             response = self.server.handle(msg, now)
             if response is not None:
-                self._send(response)
+                self.can.send(response)
         elif fid == PIN_ID:
             if len(msg.data) >= 1 and not msg.is_remote_frame:
-                self.set_zero_input(bool(msg.data[0] & 0x01))
+                self.settings.set_zero_input(bool(msg.data[0] & 0x01))
         elif fid == self._fault_id:
             t = self._task_time((now - self.t0_ns) * 1e-9)
             self.can.rx_errors += not apply_frame(self.faults, msg, self.frames.message(FAULT_NAME), t)
@@ -350,7 +274,7 @@ class Node:
             self.pil.counters.ignored += 1
         elif fid != self._pil_step_id:
             self._rx_data_frames += 1
-            self.pil.accept(msg, self._accel_range, self._gyro_range)
+            self.pil.accept(msg, self.settings.accel_range, self.settings.gyro_range)
         elif self.mode == LOCKSTEP:
             self.lockstep(msg)
         elif (step := self.pil.step(msg)) is not None:
@@ -360,8 +284,7 @@ class Node:
     def read_sensors(self) -> None:
         """The read task: the source's readings (none yet: the cycle idles), the sensor faults applied at that seam,
         the checks, then the compensation; the sample the filter steps on."""
-        if self._kernels_pending and not kernels.deferred():
-            self._use_kernels()
+        self.settings.use_kernels_when_built()
         t = self._task_time((self.scheduler.cycle_start_ns - self.t0_ns) * 1e-9)
         plan = self.faults
         plan.cycle(t)
@@ -370,7 +293,7 @@ class Node:
         inputs = self._inputs = CycleInputs()
         self._pil_cycle = self.mode != NORMAL  # this cycle runs on PIL readings: the CAN task answers with its state
         period = self.scheduler.period_ns * 1e-9
-        taken = self.source.read(Request(t, period, self._accel_range, self._gyro_range, self.imu.gyro_delay_s,
+        taken = self.source.read(Request(t, period, self.settings.accel_range, self.settings.gyro_range, self.imu.gyro_delay_s,
                                          plan, inputs))
         self.truth = None if taken is None else taken.truth
         self._idle = inputs.idle = taken is None
@@ -392,7 +315,7 @@ class Node:
         checked (:class:`~vimu.firmware_sim.checks.InputChecks`); the filter starts afresh once the rates it
         integrates are right again."""
         r, failed = taken.readings, set(taken.unreadable)
-        ranges = (self._accel_range, self._gyro_range)
+        ranges = (self.settings.accel_range, self.settings.gyro_range)
         if self.faults.active:
             sigma = float(getattr(self.board.gps, "vel_sigma", 0.1) or 0.1)
             r, injected = self.faults.readings(r, self.checks.kept, full_scale(*ranges), sigma, taken.truth is not None)
@@ -401,7 +324,7 @@ class Node:
             self.restarts_after_fault += 1
             if self.filter is not None:
                 self.filter.reset()
-            ekf = self._ekf()
+            ekf = self.settings.ekf()
             if ekf is not None:  # on the road: level in motion (the centripetal and the braking accelerations)
                 ekf.start_in_motion()
         return r
@@ -420,10 +343,10 @@ class Node:
         self._inputs.filtered = True
         dt = self.scheduler.period_ns * 1e-9 if self._prev_sample_t is None else s.t - self._prev_sample_t
         self._prev_sample_t = s.t
-        before = self._corrections() if self.mode != NORMAL else None
+        before = corrections(self.settings.ekf()) if self.mode != NORMAL else None
         att = self.filter.step(s, dt)
         if before is not None:
-            self.steps.note_corrections(before, self._corrections())
+            self.steps.note_corrections(before, corrections(self.settings.ekf()))
         if s.delay_s and self.comp.lag_comp:
             att = lag_compensated(att, s.gyro_dps, s.delay_s)
         if self.checks.rates_bad:
@@ -441,11 +364,9 @@ class Node:
         now = self.clock.now_ns()
         if self.status.due(now):
             for msg in self.status.encode(self, now):
-                self._send(msg)
+                self.can.send(msg)
             self.checks.saturated_accel = self.checks.saturated_gyro = False
-        if self._reset_pending:
-            self._reset_pending = False
-            self.boot()
+        self._reboot_if_asked()
 
     def _send_data(self) -> None:
         s, a, f, d = self.sample, self.attitude, self.filter, self.duties
@@ -455,16 +376,16 @@ class Node:
             stale = self.remote is not None and self.remote.stale
             out.append(self.data.angles(a, f.code, f.speed_aided(), stale, self._input_late))
         if self.board.mag is not None and d.sends_readings:
-            out += self.data.mag(self.mag_raw, self.mag_comp, self._mag_field_norm)
+            out += self.data.mag(self.mag_raw, self.mag_comp, self.settings.mag_field_norm)
         for msg in out:
-            self._send(msg)
+            self.can.send(msg)
 
     def _send_pil(self) -> None:
         step = self.steps.last_counter if self.mode == LOCKSTEP else self.pil.used_counter
         saturated = self.saturated and not self._idle  # the readings the cycle ran on (a fault's too)
         for msg in self.steps.outputs(self.frames, self.attitude, (step or 0) & 0xFFFF, self.pil, saturated,
-                                      self._ekf(), self.scheduler.stats.last_task_ns.get("filter", 0)):
-            self._send(msg)
+                                      self.settings.ekf(), self.scheduler.stats.last_task_ns.get("filter", 0)):
+            self.can.send(msg)
 
     def pil_flags(self) -> int:
         """This cycle's PIL state flags (``sensors.pil.FLAG_BITS``): how a PIL host reads its reference's."""
@@ -475,9 +396,9 @@ class Node:
         """Connect the CAN controller to ``port`` (None: offline)."""
         self.can.port = port
         self._pil_step_id = self.frames.frame_id("PIL_Step")
-        self._install_rx_filters()
+        self.install_rx_filters()
 
-    def _install_rx_filters(self) -> None:
+    def install_rx_filters(self) -> None:
         self._fault_id = self.frames.frame_id(FAULT_NAME)
         self.can.accept_only({PIN_ID, self._fault_id} | ({CONFIG_ID} if self.serves_config else set())
                              | {self.frames.frame_id(n) for n in PIL_INPUT_NAMES} | self.inputs.ids())
@@ -486,28 +407,12 @@ class Node:
         """The CAN task empties the RX FIFO (in lockstep the main loop reads the bus, and runs the steps)."""
         now = self.clock.now_ns()
         lockstep = self.mode == LOCKSTEP
-        self.can.service(lambda m: self._on_frame(m, now), not lockstep, self._pil_step_id if lockstep else -1)
-
-    def _send(self, msg: can.Message) -> None:
-        self.can.send(msg)
-
-    def _ekf(self) -> Ekf | None:
-        """The EKF the filter runs (inside its CF-backup supervisor), None for the CF."""
-        inner = self.filter.ekf if isinstance(self.filter, Supervised) else self.filter
-        return inner if isinstance(inner, Ekf) else None
-
-    def _corrections(self) -> tuple[int, int, int, int]:
-        """The EKF's accepted and rejected GPS and magnetometer updates so far (zeros for the CF)."""
-        ekf = self._ekf()
-        if ekf is None:
-            return 0, 0, 0, 0
-        acc, rej = ekf.accepted, ekf.rejected
-        return acc.get("gps", 0), rej.get("gps", 0), acc.get("mag", 0), rej.get("mag", 0)
+        self.can.service(lambda m: self.receive(m, now), not lockstep, self._pil_step_id if lockstep else -1)
 
     def health(self, now: int) -> dict[str, int]:
         """The IMU_Health signals at ``now`` (ns): the counters, and the flags of the sensors (on the read task's
         time: in pil-lockstep the steps') and the bus."""
-        ekf, c = self._ekf(), self.can
+        ekf, c = self.settings.ekf(), self.can
         rejected = None if ekf is None else ekf.rejected.get("gps", 0) + ekf.skipped.get("gps", 0)
         flags = self.checks.flags(self._task_time((now - self.t0_ns) * 1e-9), rejected,
                                   not self.duties.remote, self.source.expects_gps)
@@ -546,7 +451,11 @@ class Node:
         configuration request is answered at once (a Reset between steps too)."""
         msg = self.can.recv(timeout) if self.port is not None else self.can.inbox.popleft()
         if msg is not None and msg is not RX_ERROR:
-            self._on_frame(msg, self.clock.now_ns())
-        if self._reset_pending:
-            self._reset_pending = False
+            self.receive(msg, self.clock.now_ns())
+        self._reboot_if_asked()
+
+    def _reboot_if_asked(self) -> None:
+        """A Reset answered: the node reboots (at the end of its cycle, in lockstep between steps)."""
+        if self.settings.reset_pending:
+            self.settings.reset_pending = False
             self.boot()

@@ -12,6 +12,14 @@ from vimu.firmware_sim.sensors.pil import FALLBACK, SATURATED, STALE, STEP_LOST,
 from vimu.firmware_sim.units import RAD
 
 
+def corrections(ekf: Ekf | None) -> tuple[int, int, int, int]:
+    """The EKF's accepted and rejected GPS and magnetometer updates so far (zeros for the CF)."""
+    if ekf is None:
+        return 0, 0, 0, 0
+    acc, rej = ekf.accepted, ekf.rejected
+    return acc.get("gps", 0), rej.get("gps", 0), acc.get("mag", 0), rej.get("mag", 0)
+
+
 class PilSteps:
     """The step being run and the steps so far; the corrections the last step made; the outputs last sent (a
     repeated step gets them again)."""

@@ -494,8 +494,8 @@ class PilSession:
                 for m in frames:
                     self.bus.send(m)
                 for m in frames:  # the reference gets exactly what the node gets
-                    ref._on_frame(m, 0)
-                a["t"][k_next] = ref._pil_time_ns * 1e-9
+                    ref.receive(m, 0)
+                a["t"][k_next] = ref.pil_time_ns * 1e-9
                 a["ref"][k_next] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
                 a["ref_flags"][k_next] = ref.pil_flags()
                 if truth is not None:
@@ -602,8 +602,8 @@ class PilSession:
             for m in frames:
                 self.bus.send(m)
             for m in frames:
-                ref._on_frame(m, 0)
-            a["t"][k] = ref._pil_time_ns * 1e-9
+                ref.receive(m, 0)
+            a["t"][k] = ref.pil_time_ns * 1e-9
             a["ref"][k] = (ref.attitude.roll, ref.attitude.pitch, ref.attitude.yaw)
             a["ref_flags"][k] = ref.pil_flags()
             if truth is not None:

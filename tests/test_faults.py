@@ -153,7 +153,7 @@ def test_gps_degraded_fixes_are_rejected_and_flagged() -> None:
     assert all(v == 0 for _, v in r.signal("IMU_Health", "GpsRejected", 6.0, 20.0))
     flagged = [v for _, v in r.signal("IMU_Health", "GpsRejected", 20.0, 30.0)]
     assert sum(flagged) > 0.5 * len(flagged)
-    ekf = r.node._ekf()
+    ekf = r.node.settings.ekf()
     assert ekf is not None and ekf.rejected["gps"] > 20
 
 
@@ -164,7 +164,7 @@ def test_a_mag_disturbance_is_flagged_and_rejected() -> None:
     during = [v for _, v in r.signal("IMU_Mag", "MagDisturbed", 10.05, 15.0)]
     assert during and all(during)
     assert not any(v for _, v in r.signal("IMU_Mag", "MagDisturbed", 15.05, 17.0))
-    ekf = r.node._ekf()
+    ekf = r.node.settings.ekf()
     assert ekf is not None and ekf.rejected["mag"] > 50
 
 
@@ -328,7 +328,7 @@ def test_faults_leave_the_stored_configuration_alone(tmp_path: Path) -> None:
     node = Node(clock, store=store, noise=Bmi160Noise.none(), sink=lambda m: None)
     node.config.set("rate", 50)
     node.apply_config()
-    node.save()
+    node.settings.save()
     before = store.path.read_bytes()
     for kind in KINDS:
         node.faults.add(Fault(kind, 1.0, 1.0 if kind not in ("clock-stall",) else 0.0))

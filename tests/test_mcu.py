@@ -239,7 +239,7 @@ def test_a_host_builds_saved_configuration_does_not_run_on_the_dspic(tmp_path) -
     assert abs(float(np.median(s.window_periods_ms(0x100))) - 35.0) < 3.0  # the README's ~36 ms, not 265
     assert path.read_bytes() == host_image  # booting changed nothing
     # the dsPIC's Save: its own image in the store, the host's kept beside it, byte for byte
-    node.save()
+    node.settings.save()
     assert NvStore(path).load(build="dspic33ep").status == "ok"
     aside = list(tmp_path.glob("ee.json.host-*"))
     assert len(aside) == 1 and aside[0].read_bytes() == host_image

@@ -72,7 +72,7 @@ def test_bitrate_takes_effect_on_reset_through_the_hook(tmp_path: Path) -> None:
     node.apply_config()
     node.run(cycles=2)
     assert calls == [] and node.active_bitrate == 1000
-    node.save()
+    node.settings.save()
     node.request_reset()
     node.run(cycles=1)
     assert calls == [250_000] and node.active_bitrate == 250

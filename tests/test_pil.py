@@ -38,7 +38,7 @@ def host_for(h: Harness, scenario: str = "sine", seed: int = 0) -> HostSensors:
 
 def feed(h: Harness, frames: list[can.Message]) -> None:
     for m in frames:
-        h.node._on_frame(m, h.clock.now_ns())
+        h.node.receive(m, h.clock.now_ns())
 
 
 def states(h: Harness) -> list[dict[str, Any]]:
@@ -60,7 +60,7 @@ def test_one_cycle_per_step_with_the_steps_dt() -> None:
     assert h.node.scheduler.stats.cycles == 1
     for k in range(1, 50):
         feed(h, host.step(k)[0])
-    assert h.node.scheduler.stats.cycles == 50 and h.node._pil_time_ns == 50 * 10_000_000
+    assert h.node.scheduler.stats.cycles == 50 and h.node.pil_time_ns == 50 * 10_000_000
     st = states(h)
     assert [s["PilStepEcho"] for s in st] == list(range(50))
     assert all(s["PilInputsFresh"] & 3 == 3 and s["PilInputStale"] == 0 for s in st)

@@ -222,7 +222,7 @@ class Offline:
         for _ in range(n):
             frames, _ = self.host.step(self.k)
             for m in edit(frames) if edit is not None else frames:
-                self.h.node._on_frame(m, self.h.clock.now_ns())
+                self.h.node.receive(m, self.h.clock.now_ns())
             self.h.clock.advance_ns(5_000_000)
             self.k += 1
 
@@ -281,7 +281,7 @@ def _sim_fault(kind: str, duration_s: float, target: str = "all") -> can.Message
 def test_a_read_error_fault_in_pil_fails_the_reads_on_the_steps_time() -> None:
     o = Offline()
     o.steps(100)
-    o.h.node._on_frame(_sim_fault("read-error", 0.5, "imu"), o.h.clock.now_ns())
+    o.h.node.receive(_sim_fault("read-error", 0.5, "imu"), o.h.clock.now_ns())
     o.steps(250)
     cs = o.cycles()
     last = _last_step(150)
@@ -298,7 +298,7 @@ def test_gps_lost_in_lockstep_on_the_steps_time() -> None:
     """No fix for 0.5 s of the steps' time is GpsLost, whatever the node's own clock did meanwhile."""
     o = Offline()
     o.steps(100)  # the host's fixes come on every tenth step: the last one before the outage is step 90
-    o.h.node._on_frame(_sim_fault("gps-outage", 2.0), o.h.clock.now_ns())
+    o.h.node.receive(_sim_fault("gps-outage", 2.0), o.h.clock.now_ns())
     o.steps(200)
     cs = o.cycles()
     assert not any(h["GpsLost"] for h in healths(cs, 0, 90 + 45))  # within 0.5 s of the last fix

@@ -36,5 +36,5 @@ def test_short_frames_on_every_input_are_counted_not_raised() -> None:
     node.apply_config()
     before = node.pil.counters.rejected
     for name in ("PIL_Accel", "PIL_Step"):
-        node._on_frame(can.Message(arbitration_id=f.frame_id(name), data=b"\x01", is_extended_id=False), 0)
+        node.receive(can.Message(arbitration_id=f.frame_id(name), data=b"\x01", is_extended_id=False), 0)
     assert node.pil.counters.rejected == before + 2 and node.scheduler.stats.cycles == 1
