@@ -9,6 +9,7 @@ from collections import deque
 
 import numpy as np
 
+from vimu.firmware_sim.faults import FaultPlan
 from vimu.firmware_sim.samples import Readings
 from vimu.firmware_sim.sensors.bmi160 import full_scale
 
@@ -48,6 +49,15 @@ class InputChecks:
         self._imu_fail_since: float | None = None
         #: the gyro's rates are wrong now (stuck, saturated, reads failing): the angles are not valid
         self.rates_bad = False
+
+    def run(self, r: Readings, unreadable: set[str], modelled: bool, t: float, plan: FaultPlan,
+            ranges: tuple[int, int], gps_sigma: float, watched: bool) -> tuple[Readings, bool]:
+        """A cycle's readings with the injected sensor faults (a failed read keeps the last value and counts), then
+        :meth:`check`-ed; with them True when the filter starts afresh (``modelled``: the truth is known)."""
+        if plan.active:
+            r, injected = plan.readings(r, self.kept, full_scale(*ranges), gps_sigma, modelled)
+            unreadable = unreadable | injected
+        return r, self.check(r, t, unreadable, ranges, watched)
 
     def check(self, r: Readings, t: float, failed: set[str], ranges: tuple[int, int], watched: bool) -> bool:
         """Watch a cycle's readings (``failed``: the sensors whose read failed); ``watched``: the rates are checked

@@ -42,19 +42,19 @@ from vimu.firmware_sim.outputs import DataFrames
 from vimu.firmware_sim.pil_steps import PilSteps, corrections
 from vimu.firmware_sim.protocol import ConfigServer
 from vimu.firmware_sim.roles import role as role_named
-from vimu.firmware_sim.samples import Readings, Truth
+from vimu.firmware_sim.samples import Truth
 from vimu.firmware_sim.scenarios import Scenario
 from vimu.firmware_sim.scenarios.rig import RigMotion
 from vimu.firmware_sim.scenarios.static import Static
 from vimu.firmware_sim.scheduler import CostModel, Scheduler
 from vimu.firmware_sim.settings import FILTER_BUILT_FROM, BoardSettings
-from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise, full_scale
+from vimu.firmware_sim.sensors.bmi160 import Bmi160, Bmi160Noise
 from vimu.firmware_sim.sensors.board import SensorBoard
 from vimu.firmware_sim.sensors.bus_inputs import BusInputs
 from vimu.firmware_sim.sensors.gps import BusGps
-from vimu.firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilCounters, PilInputs
+from vimu.firmware_sim.sensors.pil import LOCKSTEP, MODES, NORMAL, PilInputs
 from vimu.firmware_sim.sensors.remote import RemoteImu
-from vimu.firmware_sim.sensors.source import PilSource, ReadingSource, Request, Taken, source_for
+from vimu.firmware_sim.sensors.source import PilSource, ReadingSource, Request, source_for
 from vimu.firmware_sim.sensors.wheel import WheelInput
 from vimu.firmware_sim.status import StatusFrames
 from vimu.firmware_sim.store import NvStore
@@ -208,10 +208,7 @@ class Node:
         starts a session: its counters (PIL_Status) start at 0; normal mode keeps them."""
         log.info("mode %s", {v: k for k, v in MODES.items()}.get(mode, str(mode)))
         self.mode = mode
-        self.pil.reset()
-        if mode != NORMAL:
-            self.pil.counters = PilCounters()
-        self.steps.reset()
+        self.steps.start(mode, self.pil)
         self.source = (self.base_source if mode == NORMAL
                        else PilSource(self.pil, step=lambda: self.steps.step) if mode == LOCKSTEP
                        else PilSource(self.pil, receive=lambda: self.can.drain_inputs(self.receive)))
@@ -227,12 +224,8 @@ class Node:
     def lockstep(self, msg: can.Message) -> bool:
         """pil-lockstep: run one cycle for a PIL_Step frame (True), with its dt. A step that repeats the last is not
         run again (its outputs are sent again). The offline reference of a PIL session drives its node alike."""
-        step = self.pil.step(msg)
+        step = self.steps.take(msg, self.pil, self.can.send)
         if step is None:
-            return False
-        if not self.steps.advance(step, self.pil):
-            for out in self.steps.last_outputs:
-                self.can.send(out)
             return False
         self.scheduler.period_ns = step.dt_ns
         self.scheduler.run_now()
@@ -297,41 +290,22 @@ class Node:
                                          plan, inputs))
         self.truth = None if taken is None else taken.truth
         self._idle = inputs.idle = taken is None
-        if taken is not None:
-            self._input_late = taken.late
-            r = self._checked(taken, t)
-            inputs.temp_comp = self.comp.tc_active
-        self._count_rx(inputs)
+        inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read
+        self._rx_data_frames_read = self._rx_data_frames
         if taken is None:  # no readings yet: the filter waits, the CAN task sends only its status
             return
+        self._input_late, inputs.temp_comp = taken.late, self.comp.tc_active
+        sigma = float(getattr(self.board.gps, "vel_sigma", 0.1) or 0.1)
+        r, restart = self.checks.run(taken.readings, set(taken.unreadable), taken.truth is not None, t, plan,
+                                     (self.settings.accel_range, self.settings.gyro_range), sigma, self.source.watched)
+        if restart:  # the rates the filter integrates are right again: it starts afresh
+            self.restarts_after_fault += 1
+            self.settings.restart_filter()
         out, self.mag_comp, mag, gps = self.comp.apply(r, period)
         self.mag_raw = r.mag_ut
         speed = self.wheel.speed(r, t, self.attitude.roll)
         self.sample = ImuSample(t, out[:3], out[3:], r.temp_c, mag, gps, r.delay_s, speed)
         self.saturated = r.saturated
-
-    def _checked(self, taken: Taken, t: float) -> Readings:
-        """The readings with the injected sensor faults (a failed read keeps the last value and counts), then
-        checked (:class:`~vimu.firmware_sim.checks.InputChecks`); the filter starts afresh once the rates it
-        integrates are right again."""
-        r, failed = taken.readings, set(taken.unreadable)
-        ranges = (self.settings.accel_range, self.settings.gyro_range)
-        if self.faults.active:
-            sigma = float(getattr(self.board.gps, "vel_sigma", 0.1) or 0.1)
-            r, injected = self.faults.readings(r, self.checks.kept, full_scale(*ranges), sigma, taken.truth is not None)
-            failed |= injected
-        if self.checks.check(r, t, failed, ranges, self.source.watched):
-            self.restarts_after_fault += 1
-            if self.filter is not None:
-                self.filter.reset()
-            ekf = self.settings.ekf()
-            if ekf is not None:  # on the road: level in motion (the centripetal and the braking accelerations)
-                ekf.start_in_motion()
-        return r
-
-    def _count_rx(self, inputs: CycleInputs) -> None:
-        inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read
-        self._rx_data_frames_read = self._rx_data_frames
 
     def run_filter(self) -> None:
         """The filter task: one step on the sample, with the time since the previous one (not on the sensor board of

@@ -3,12 +3,15 @@ repeated; their virtual time), and the state frames that answer each cycle on PI
 PIL_State, PIL_Filter, PIL_Bias): the angles in float32, the step echoed, the filter's flags and task time."""
 from __future__ import annotations
 
+from typing import Callable
+
 import can
 
 from vimu.firmware_sim.filters.base import Attitude
 from vimu.firmware_sim.filters.ekf import Ekf
 from vimu.firmware_sim.frames import Frames
-from vimu.firmware_sim.sensors.pil import FALLBACK, SATURATED, STALE, STEP_LOST, VALID, PilInputs, StepFrame
+from vimu.firmware_sim.sensors.pil import (FALLBACK, NORMAL, SATURATED, STALE, STEP_LOST, VALID, PilCounters,
+                                           PilInputs, StepFrame)
 from vimu.firmware_sim.units import RAD
 
 
@@ -36,6 +39,26 @@ class PilSteps:
         self.step_lost = False
         #: the EKF's GPS and magnetometer updates accepted and rejected in the last step (1 or 0 each)
         self.corrections = [0, 0, 0, 0]
+
+    def start(self, mode: int, pil: PilInputs) -> None:
+        """A new mode: the PIL inputs and the steps afresh. Entering a PIL mode starts a session: its counters
+        (PIL_Status) start at 0; normal mode keeps them."""
+        pil.reset()
+        if mode != NORMAL:
+            pil.counters = PilCounters()
+        self.reset()
+
+    def take(self, msg: can.Message, pil: PilInputs, send: Callable[[can.Message], None]) -> StepFrame | None:
+        """pil-lockstep: the step a PIL_Step frame asks to run; None when it is not one, or repeats the last (its
+        outputs are sent again)."""
+        step = pil.step(msg)
+        if step is None:
+            return None
+        if not self.advance(step, pil):
+            for out in self.last_outputs:
+                send(out)
+            return None
+        return step
 
     def advance(self, step: StepFrame, pil: PilInputs) -> bool:
         """pil-lockstep: take ``step`` (True: run its cycle). A step that repeats the last is not run again; a jump

@@ -115,6 +115,14 @@ class BoardSettings:
         inner = self.filter.ekf if isinstance(self.filter, Supervised) else self.filter
         return inner if isinstance(inner, Ekf) else None
 
+    def restart_filter(self) -> None:
+        """The filter afresh after wrong rates; an EKF levels in motion (the centripetal and braking accelerations)."""
+        if self.filter is not None:
+            self.filter.reset()
+        ekf = self.ekf()
+        if ekf is not None:
+            ekf.start_in_motion()
+
     def use_kernels_when_built(self) -> None:
         """At the start of a cycle, once the background compile is over: the sensors and the filter switch to the
         compiled kernels, their state carried over (the same equations: the run goes on as it would have)."""
