@@ -85,7 +85,7 @@ def _alias(part: str, name: str) -> Any:
 
 class Node:
     """The IMU board's firmware: the three tasks of each cycle (read the sensors, run the filter, transmit) on its
-    :class:`~vimu.firmware_sim.scheduler.Scheduler`, the 0x0E5 configuration server and store. ``role`` (board,
+    :class:`~vimu.firmware_sim.scheduler.Scheduler`; the 0x0E5 server acts on its ``settings``. ``role`` (board,
     sensor, estimator) and ``scenario`` (a motion, a recording, the rig's motion) choose the reading source and the
     frames sent. One code path on a bus, in virtual time and offline (``port=None``)."""
 
