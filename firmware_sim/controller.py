@@ -10,6 +10,7 @@ from typing import Callable, Iterable
 
 import can
 
+from vimu.firmware_sim.checks import HEALTH_HOLD_S
 from vimu.firmware_sim.clock import Clock
 from vimu.firmware_sim.faults import FaultPlan
 from vimu.firmware_sim.frames import CONFIG_ID, accept_only
@@ -44,6 +45,12 @@ class CanController:
         self.rx_ids: set[int] = set()
         #: frames injected (offline runs, tests) or kept for the CAN task
         self.inbox: deque[can.Message] = deque()
+
+    def health(self, now: int) -> dict[str, int]:
+        """The controller's IMU_Health signals at ``now`` (ns): its counters, the RX overflow flag (held a second)."""
+        return {"TxFailCount": min(self.send_errors, 65535), "RxOverflowCount": min(self.rx_overflows, 65535),
+                "RxErrorCount": min(self.rx_errors, 255),
+                "ErrRxOverflow": int(now - self.overflow_ns < HEALTH_HOLD_S * 1e9)}
 
     def accept_only(self, ids: Iterable[int]) -> None:
         """The acceptance filter: kernel receive filters where the interface has them (SocketCAN); elsewhere the

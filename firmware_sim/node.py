@@ -28,7 +28,7 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from vimu.firmware_sim.checks import HEALTH_HOLD_S, STUCK_S, InputChecks
+from vimu.firmware_sim.checks import STUCK_S, InputChecks
 from vimu.firmware_sim.clock import Clock
 from vimu.firmware_sim.compensation import ZERO_SAMPLES, Compensation
 from vimu.firmware_sim.controller import PIN_ID, RX_ERROR, RX_FIFO_DEPTH, CanController
@@ -83,34 +83,24 @@ def _alias(part: str, name: str) -> Any:
                     lambda self, v: setattr(getattr(self, part), name, v), doc=f"``{part}.{name}``")
 
 
+def _aliases(part: str, *names: str) -> tuple[Any, ...]:
+    return tuple(_alias(part, n) for n in names)
+
+
 class Node:
     """The IMU board's firmware: the three tasks of each cycle (read the sensors, run the filter, transmit) on its
     :class:`~vimu.firmware_sim.scheduler.Scheduler`; the 0x0E5 server acts on its ``settings``. ``role`` (board,
     sensor, estimator) and ``scenario`` (a motion, a recording, the rig's motion) choose the reading source and the
     frames sent. One code path on a bus, in virtual time and offline (``port=None``)."""
 
-    port = _alias("can", "port")
-    sink = _alias("can", "sink")
-    frames_sent = _alias("can", "frames_sent")
-    send_errors = _alias("can", "send_errors")
-    rx_errors = _alias("can", "rx_errors")
-    rx_overflows = _alias("can", "rx_overflows")
-    sensor_read_errors = _alias("checks", "read_errors")
-    wheel_frames = _alias("wheel", "received")
-    store = _alias("stored", "store")
-    store_status = _alias("stored", "status")
-    store_build = _alias("stored", "build")
-    store_write_failed = _alias("stored", "write_failed")
-    config = _alias("settings", "config")
-    filter = _alias("settings", "filter")
-    config_crc = _alias("settings", "config_crc")
-    active_bitrate = _alias("settings", "active_bitrate")
-    boots = _alias("settings", "boots")
-    on_bitrate_change = _alias("settings", "on_bitrate_change")
-    stored = _alias("settings", "stored")
+    port, sink, frames_sent, send_errors, rx_errors, rx_overflows = _aliases(
+        "can", "port", "sink", "frames_sent", "send_errors", "rx_errors", "rx_overflows")
+    store, store_status, store_build, store_write_failed = _aliases("stored", "store", "status", "build", "write_failed")
+    config, filter, config_crc, active_bitrate, boots, on_bitrate_change, stored = _aliases(
+        "settings", "config", "filter", "config_crc", "active_bitrate", "boots", "on_bitrate_change", "stored")
+    sensor_read_errors, wheel_frames = _alias("checks", "read_errors"), _alias("wheel", "received")
     #: the virtual time of the pil-lockstep steps run so far (ns): what a PIL session's offline reference is at
-    pil_time_ns = _alias("steps", "time_ns")
-    _pil_last_counter = _alias("steps", "last_counter")
+    pil_time_ns, _pil_last_counter = _aliases("steps", "time_ns", "last_counter")
 
     def __init__(self, clock: Clock, port: can.BusABC | None = None, store: NvStore | None = None,
                  scenario: Scenario | None = None, seed: int = 0, noise: Bmi160Noise | None = None,
@@ -384,15 +374,13 @@ class Node:
         self.can.service(lambda m: self.receive(m, now), not lockstep, self._pil_step_id if lockstep else -1)
 
     def health(self, now: int) -> dict[str, int]:
-        """The IMU_Health signals at ``now`` (ns): the counters, and the flags of the sensors (on the read task's
-        time: in pil-lockstep the steps') and the bus."""
-        ekf, c = self.settings.ekf(), self.can
+        """The IMU_Health signals at ``now`` (ns): the CAN controller's, and the sensors' flags on the read task's
+        time (in pil-lockstep the steps')."""
+        ekf = self.settings.ekf()
         rejected = None if ekf is None else ekf.rejected.get("gps", 0) + ekf.skipped.get("gps", 0)
-        flags = self.checks.flags(self._task_time((now - self.t0_ns) * 1e-9), rejected,
-                                  not self.duties.remote, self.source.expects_gps)
-        return {"TxFailCount": min(c.send_errors, 65535), "RxOverflowCount": min(c.rx_overflows, 65535),
-                "SensorReadErrors": min(self.checks.read_errors, 65535), "RxErrorCount": min(c.rx_errors, 255),
-                "ErrRxOverflow": int(now - c.overflow_ns < HEALTH_HOLD_S * 1e9), **flags}
+        return {**self.can.health(now), "SensorReadErrors": min(self.checks.read_errors, 65535),
+                **self.checks.flags(self._task_time((now - self.t0_ns) * 1e-9), rejected, not self.duties.remote,
+                                    self.source.expects_gps)}
 
     # --- running ---------------------------------------------------------------------------------------------
     def run(self, duration_s: float | None = None, cycles: int | None = None,
@@ -403,22 +391,19 @@ class Node:
         until = None if duration_s is None else self.clock.now_ns() + int(duration_s * 1e9)
         st = self.scheduler.stats
         start = st.cycles
-
-        def stop() -> bool:
-            return should_stop is not None and should_stop()
-
+        stop = should_stop if should_stop is not None else (lambda: False)
         while not stop():
             left = None if cycles is None else cycles - (st.cycles - start)
             if left is not None and left <= 0 or until is not None and self.clock.now_ns() >= until:
                 break
-            if self.mode == LOCKSTEP:
-                if self.port is None and not self.can.inbox:  # offline: the frames injected are all there are
-                    break
-                self._lockstep_next(0.05)
-                continue
-            self.scheduler.run(cycles=left, until_ns=until, should_stop=lambda: stop() or self.mode == LOCKSTEP)
             if self.mode != LOCKSTEP:
+                self.scheduler.run(cycles=left, until_ns=until, should_stop=lambda: stop() or self.mode == LOCKSTEP)
+                if self.mode != LOCKSTEP:
+                    break
+            elif self.port is None and not self.can.inbox:  # offline: the frames injected are all there are
                 break
+            else:
+                self._lockstep_next(0.05)
 
     def _lockstep_next(self, timeout: float) -> None:
         """pil-lockstep: the next frame (the bus's, or offline the next injected); a step runs its cycle, a
