@@ -211,3 +211,28 @@ def test_the_readme_is_a_guide_that_links_every_page() -> None:
     layout = README.split("\n## Where to work", 1)[1].split("\n## ", 1)[0]
     for where in ("protocol.py", "filters/", "registry.py", "sensors/source.py", "cli.py", "SUBCOMMANDS"):
         assert where in layout, f"the layout section does not say where {where} is"
+
+
+def test_every_path_the_layout_names_exists() -> None:
+    """The layout section's tree and its "where things go" list name real files and folders: a module moved or
+    renamed without the README fails here. In the tree a name is under the top-level folder its block starts with
+    (``node.py`` under ``firmware_sim/``); in the list paths are written from the checkout's root."""
+    layout = README.split("\n## Where to work", 1)[1].split("\n## ", 1)[0]
+    tree, rest = layout.split("```\n", 2)[1], layout.split("```\n", 2)[2]
+    missing, top = [], REPO
+    for line in tree.splitlines():
+        first = line.split()[0] if line.strip() else ""
+        if not line.startswith(" ") and first.endswith("/"):
+            top = REPO / first.rstrip("/")
+        elif not line.startswith(" ") and "/" in first:  # dbc/vimu.dbc
+            top = REPO / first.split("/")[0]
+        words = re.findall(r"(?<![\w.`-])([\w]+(?:/[\w]+)*(?:\.py|\.dbc|/))(?=[\s,:;)]|$)", line.split("  ", 1)[0]
+                           + " " + line.split("  ", 1)[-1])
+        for w in words:
+            if not any((base / w).exists() for base in (REPO, top, top / "sensors", top / "filters")):
+                missing.append(w)
+    for path in re.findall(r"`((?:dbc|firmware_sim|analysis|hil|tools|tests|bench|docs)/[\w/.]+)`", rest):
+        if "<" not in path and not (REPO / path).exists():
+            missing.append(path)
+    assert not missing, f"the README's layout names paths that do not exist: {sorted(set(missing))}"
+    assert len(re.findall(r"\.py\b", tree)) >= 30  # the tree was read
