@@ -23,7 +23,7 @@ from vimu.firmware_sim.node import STUCK_S, Node
 from vimu.firmware_sim.sensors.bmi160 import Bmi160Noise
 from vimu.firmware_sim.sensors.pil import MODES
 from vimu.hil.pil import HostSensors, PilResult, PilSession
-from vimu.hil.pytest_plugin import NodeHandle
+from vimu.tools.pytest_plugin import NodeHandle
 from nodeutil import Harness, drain
 
 F = Frames()
@@ -227,7 +227,7 @@ class Offline:
         for _ in range(n):
             frames, _ = self.host.step(self.k)
             for m in edit(frames) if edit is not None else frames:
-                self.h.node._on_frame(m, self.h.clock.now_ns())
+                self.h.node.receive(m, self.h.clock.now_ns())
             self.h.clock.advance_ns(5_000_000)
             self.k += 1
 
@@ -286,7 +286,7 @@ def _sim_fault(kind: str, duration_s: float, target: str = "all") -> can.Message
 def test_a_read_error_fault_in_pil_fails_the_reads_on_the_steps_time() -> None:
     o = Offline()
     o.steps(100)
-    o.h.node._on_frame(_sim_fault("read-error", 0.5, "imu"), o.h.clock.now_ns())
+    o.h.node.receive(_sim_fault("read-error", 0.5, "imu"), o.h.clock.now_ns())
     o.steps(250)
     cs = o.cycles()
     last = _last_step(150)
@@ -303,7 +303,7 @@ def test_gps_lost_in_lockstep_on_the_steps_time() -> None:
     """No fix for 0.5 s of the steps' time is GpsLost, whatever the node's own clock did meanwhile."""
     o = Offline()
     o.steps(100)  # the host's fixes come on every tenth step: the last one before the outage is step 90
-    o.h.node._on_frame(_sim_fault("gps-outage", 2.0), o.h.clock.now_ns())
+    o.h.node.receive(_sim_fault("gps-outage", 2.0), o.h.clock.now_ns())
     o.steps(200)
     cs = o.cycles()
     assert not any(h["GpsLost"] for h in healths(cs, 0, 90 + 45))  # within 0.5 s of the last fix

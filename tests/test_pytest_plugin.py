@@ -16,7 +16,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(autouse=True)
 def this_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
     """The pytest processes of these tests load this checkout's plugin (its entry point names
-    ``vimu.hil.pytest_plugin``), not another copy an editable install points to: its directory first on their
+    ``vimu.tools.pytest_plugin``), not another copy an editable install points to: its directory first on their
     PYTHONPATH."""
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
 
@@ -412,8 +412,9 @@ def test_a_node_shared_by_a_module_or_the_session_is_reset_between_the_tests(pyt
 
 
 def readme_example() -> str:
-    """The README's example of the plugin: the first python block of its section "PIL tests in pytest"."""
-    section = (REPO / "README.md").read_text().split("## PIL tests in pytest\n", 1)[1].split("\n## ", 1)[0]
+    """The docs' example of the plugin: the first python block of "PIL tests in pytest" (docs/in-the-loop.md)."""
+    page = (REPO / "docs" / "in-the-loop.md").read_text()
+    section = page.split("## PIL tests in pytest\n", 1)[1].split("\n## ", 1)[0]
     return section.split("```python\n", 1)[1].split("```", 1)[0]
 
 

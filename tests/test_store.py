@@ -163,7 +163,7 @@ def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> Non
     env = {**os.environ, "PYTHONPATH": str(REPO), "XDG_DATA_HOME": str(tmp_path)}
 
     def run(*argv: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "-c", "bench", "--quiet",
+        return subprocess.run([sys.executable, "-m", "vimu", "run", "-i", "virtual", "-c", "bench", "--quiet",
                                "--duration", "0.2", "--virtual-time", *argv], env=env, cwd=REPO,
                               capture_output=True, text=True, timeout=120)
 
@@ -188,7 +188,7 @@ def test_vimu_run_says_which_builds_configuration_it_runs(tmp_path: Path) -> Non
 
 
 def _node(env: dict[str, str], *argv: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "vimu.firmware_sim", "-i", "virtual", "--quiet", *argv], cwd=REPO,
+    return subprocess.Popen([sys.executable, "-m", "vimu", "run", "-i", "virtual", "--quiet", *argv], cwd=REPO,
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -55,11 +54,11 @@ from typing import Any, Callable, TextIO
 
 import can
 
-from vimu.firmware_sim import argtypes
-from vimu.firmware_sim.bus import add_bus_arguments
+from vimu.tools import argtypes
+from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.frames import CONFIG_ID, DBC_BASE_ID, Frames, decode_raw
 from vimu.tools.canutils import ID_FILTER_SYNTAX, IdFilter, bus_filter, parse_id_filter
-from vimu.tools.common import open_bus_or_report
+from vimu.tools.common import open_bus_of, sigterm_interrupts
 
 DEFAULT_LOAD_BITRATE = 1_000_000
 REFRESH_S = 0.25
@@ -253,11 +252,13 @@ class ReceiveList:
             return row._decoded
         result: tuple[dict[str, Any] | None, str | None] = (None, None)
         if frames is not None and not row.msg.is_remote_frame:
+            from cantools.database.errors import DecodeError  # loaded with the frames' DBC already
+
             try:
                 dec = frames.decode(row.msg, decode_choices=decode_choices)
                 if dec is not None:
                     result = (dict(dec.signals), None)
-            except Exception as exc:  # cantools' DecodeError: a frame of the wrong length, say
+            except DecodeError as exc:  # a frame of the wrong length, a mux value this DBC does not know
                 result = (None, str(exc) or type(exc).__name__)
         row._decoded_for = row.msg
         row._decoded_with = frames
@@ -329,9 +330,11 @@ class BaseFollower:
         data = bytes(msg.data)
         if msg.is_remote_frame or len(data) != 8 or not data[1] & 0x01:
             return  # a request (the answer tells) or no frame of the protocol
+        from cantools.database.errors import DecodeError  # loaded with the frames' DBC already
+
         try:
             r = decode_raw(self._config, data)
-        except Exception:  # cantools' DecodeError: a command this DBC does not know
+        except DecodeError:  # a command this DBC does not know
             return
         command, codes = int(r["Command"]), self._codes
         if command == codes["CanBaseId"]:
@@ -429,7 +432,7 @@ def bus_state_of(bus: can.BusABC | None) -> str | None:
         return None
     try:
         state = bus.state
-    except Exception:
+    except (can.CanError, OSError):  # an interface's driver call failed (VCIError, PcanError, a ctypes OSError)
         return None
     return getattr(state, "name", str(state))
 
@@ -530,10 +533,7 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     id_filter: IdFilter | None = parse_id_filter(args.id_filter) if args.id_filter else None  # BadInput: exit 2
     follow = args.base_id is None
     bus_kwargs, keep = bus_filter(id_filter, also=(CONFIG_ID,) if follow else ())
-    opened = open_bus_or_report(args, "monitor", **bus_kwargs)
-    if opened is None:
-        return 2
-    bus, choice = opened
+    bus, choice = open_bus_of(args, "monitor", **bus_kwargs)
     bitrate = int(args.bitrate_for_load or args.bitrate or choice.options.get("bitrate") or DEFAULT_LOAD_BITRATE)
     rl = ReceiveList(Frames(DBC_BASE_ID if follow else args.base_id))
     send = None if args.passive else lambda msg: bus.send(msg, timeout=SEND_TIMEOUT_S)
@@ -574,40 +574,31 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
         out.write(HOME + "".join(line + CLEAR_EOL + "\n" for line in lines) + CLEAR_EOS)
         out.flush()
 
-    def on_term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    old_term = None
-    try:
-        old_term = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:  # not the main thread
-        pass
-    try:
-        if live:
-            out.write(HOME + CLEAR)
-            out.flush()
-        end = start + args.duration if args.duration is not None else None
+    with sigterm_interrupts():  # SIGTERM ends the list as Ctrl-C does (vimu.tools.cli does the same)
         try:
-            follow_node()  # the first Get of can-id goes out now
-            receive_loop(bus, rl, end, tick if live else follow_node if follower is not None else None, add=add)
-            follow_node()
-        except KeyboardInterrupt:
-            pass
-        elapsed = time.monotonic() - start
-        state = bus_state_of(bus)
-        if args.json:
-            rows = rl.snapshot(decode_choices=False)
-            print(json.dumps([r.as_json(elapsed, bitrate) for r in rows]), file=out)
-        elif live:
-            tick()
-        else:
-            rows = rl.snapshot(decode_choices=True, clear_changed=False)
-            load = load_percent(rl.bits, elapsed, bitrate)
-            print("\n".join(render(rows, header(load), False)), file=out)
-        print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}; {base()}", file=sys.stderr)
-        out.flush()
-        return 0
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-        bus.shutdown()
+            if live:
+                out.write(HOME + CLEAR)
+                out.flush()
+            end = start + args.duration if args.duration is not None else None
+            try:
+                follow_node()  # the first Get of can-id goes out now
+                receive_loop(bus, rl, end, tick if live else follow_node if follower is not None else None, add=add)
+                follow_node()
+            except KeyboardInterrupt:
+                pass
+            elapsed = time.monotonic() - start
+            state = bus_state_of(bus)
+            if args.json:
+                rows = rl.snapshot(decode_choices=False)
+                print(json.dumps([r.as_json(elapsed, bitrate) for r in rows]), file=out)
+            elif live:
+                tick()
+            else:
+                rows = rl.snapshot(decode_choices=True, clear_changed=False)
+                load = load_percent(rl.bits, elapsed, bitrate)
+                print("\n".join(render(rows, header(load), False)), file=out)
+            print(f"vimu monitor: {_summary(rl, elapsed, bitrate, state)}; {base()}", file=sys.stderr)
+            out.flush()
+            return 0
+        finally:
+            bus.shutdown()
