@@ -89,6 +89,7 @@ def _plain(group: str) -> can.BusABC:
     return can.Bus(**{**readme_script_kwargs(), "channel": group, "port": udp_port(group)})
 
 
+@pytest.mark.slow
 def test_a_plain_python_can_client_for_bus_b_hears_none_of_bus_a(bus_a: tuple[str, str]) -> None:
     a, b = bus_a
     with _plain(a) as on_a, _plain(b) as on_b:

@@ -23,6 +23,7 @@ def node(tmp_path: Path):  # type: ignore[no-untyped-def]
     n.stop()
 
 
+@pytest.mark.slow
 def test_list_reads_every_parameter(node: NodeProcess) -> None:
     r = _vimu(node.group, "--json", "list")
     assert r.returncode == 0, r.stderr

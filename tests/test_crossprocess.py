@@ -223,6 +223,7 @@ def test_zero_pin_from_the_cli_zeroes_the_offsets(group: str, tmp_path: Path, cl
     assert after < 0.05
 
 
+@pytest.mark.slow
 def test_a_nack_from_the_node_is_printed_in_words(group: str, tmp_path: Path) -> None:
     # a store on a file system nobody can write, root included (an EEPROM that fails): the node runs on it,
     # unlocked, and answers Save with StoreFailed

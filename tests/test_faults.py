@@ -168,6 +168,7 @@ def test_a_mag_disturbance_is_flagged_and_rejected() -> None:
     assert ekf is not None and ekf.rejected["mag"] > 50
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["gyro-stuck", "gyro-saturation", "read-error"])
 def test_wrong_rates_make_the_angles_invalid_and_the_filter_start_afresh(kind: str) -> None:
     """A gyro stuck (at the ride's rate when it stuck), at full scale, or unreadable: within 0.3 s the angles are

@@ -78,6 +78,7 @@ def test_dspic_ekf_mag_runs_at_about_10_hz() -> None:
     assert abs(float(np.median(s.window_periods_ms(0x100))) - 100.0) < 8.0
 
 
+@pytest.mark.slow
 def test_dspic_cf_and_stm32g4_ekf_mag_fit_the_10_ms_budget() -> None:
     for mcu_name, filt in (("dspic33ep", "cf"), ("stm32g4", "ekf-mag"), ("stm32g4", "ekf-gps-mag")):
         s = Sniffer(mcu_name, filt)

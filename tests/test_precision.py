@@ -101,6 +101,7 @@ def test_arith_float32_functions_return_float32_and_agree_with_math() -> None:
 
 
 # --- the state's dtype ------------------------------------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: np.dtype(d).name)
 @pytest.mark.parametrize("name", ["ekf-gps", "ekf-mag", "ekf-gps-mag"])
 def test_ekf_state_and_covariance_in_the_chosen_precision(ride20: Any, name: str, dtype: type) -> None:

@@ -696,6 +696,7 @@ def no_send(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 @given(trace=trace_files(), tool=st.sampled_from(["decode", "replay"]))
 @example(trace=(".blf", VALID_TRACES[".blf"][:-7]), tool="decode")
 # python-can's TRC reader logged one line per line it could not parse, on stderr beside the error (fixed in load_log)
+@pytest.mark.slow
 @example(trace=(".trc", b""), tool="decode")
 @example(trace=(".trc", VALID_TRACES[".trc"] + b"garbage line\n"), tool="decode")
 @example(trace=(".trc", VALID_TRACES[".trc"] + b"garbage line\n"), tool="replay")
