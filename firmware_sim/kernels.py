@@ -51,7 +51,8 @@ import tempfile
 import threading
 import time
 from types import SimpleNamespace
-from typing import IO, Any, Iterator
+from typing import IO, Any
+from collections.abc import Iterator
 
 import numpy as np
 

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import can
 import numpy as np

@@ -3,7 +3,7 @@ repeated; their virtual time), and the state frames that answer each cycle on PI
 PIL_State, PIL_Filter, PIL_Bias): the angles in float32, the step echoed, the filter's flags and task time."""
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import can
 

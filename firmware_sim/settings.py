@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Callable, Protocol
+from typing import Protocol
+from collections.abc import Callable
 
 from vimu.firmware_sim import filters, kernels
 from vimu.firmware_sim.compensation import Compensation

@@ -4,7 +4,8 @@ frames were rejected), the emulator's ``SIM_HostStatus`` (host stalls, counted a
 ``IMU_Health`` and ``SIM_FaultStatus``."""
 from __future__ import annotations
 
-from typing import Iterator, Protocol
+from typing import Protocol
+from collections.abc import Iterator
 
 import can
 

@@ -8,7 +8,7 @@ import contextvars
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 
 def _temporary() -> Path:

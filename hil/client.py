@@ -8,7 +8,8 @@
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 import can
 from cantools.database.errors import DecodeError

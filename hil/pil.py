@@ -27,7 +27,8 @@ import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence, Union
+from typing import Any, Union
+from collections.abc import Callable, Iterable, Sequence
 
 import can
 import numpy as np

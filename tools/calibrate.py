@@ -30,7 +30,8 @@ import argparse
 import json
 import math
 import sys
-from typing import Any, Iterator
+from typing import Any
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -38,7 +39,7 @@ from vimu.firmware_sim import params, scenarios
 from vimu.tools import argtypes
 from vimu.analysis import calibration as cal
 from vimu.tools.busargs import add_bus_arguments
-from vimu.firmware_sim.errors import NackError, ProtocolError, ResponseTimeoutError, VimuError
+from vimu.firmware_sim.errors import ProtocolError, ResponseTimeoutError, VimuError
 from vimu.firmware_sim.frames import DBC_BASE_ID, Frames
 from vimu.firmware_sim.params import TC_RANGES
 from vimu.firmware_sim.scenarios.base import Scenario

@@ -15,7 +15,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import can
 import can.io.blf
@@ -344,7 +344,7 @@ class _ReaderWarnings(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         self.records.append(record)
 
-    def __enter__(self) -> "_ReaderWarnings":
+    def __enter__(self) -> _ReaderWarnings:
         self._propagate = self._logger.propagate
         self._logger.addHandler(self)
         self._logger.propagate = False

@@ -9,7 +9,7 @@ import argparse
 import importlib
 import sys
 import traceback
-from typing import Collection, Sequence
+from collections.abc import Collection, Sequence
 
 from vimu.firmware_sim import __version__
 from vimu.tools import argtypes

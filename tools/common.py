@@ -6,7 +6,8 @@ import argparse
 import signal
 import sys
 from contextlib import contextmanager
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Iterator, Sequence
 
 if TYPE_CHECKING:  # python-can only for a tool that opens a bus (`vimu --help` loads none of it)
     import can

@@ -20,7 +20,8 @@ import argparse
 import csv
 import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
+from collections.abc import Iterator
 
 import can
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from typing import Callable
+from collections.abc import Callable
 
 from vimu.firmware_sim import scenarios
 from vimu.tools import argtypes

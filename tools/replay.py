@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import can
 

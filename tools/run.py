@@ -5,7 +5,7 @@ import argparse
 import logging
 import sys
 import time
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from vimu.firmware_sim import assembly, kernels, presence
 from vimu.firmware_sim.assembly import PROG, NodeOptions

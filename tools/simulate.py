@@ -117,7 +117,7 @@ def _check_output(path: Path | None, option: str) -> None:
         raise BadInput(f"{option} {path}: no directory {path.parent}")
 
 
-def write_batch_csv(path: Path, r: "MonteCarloResult") -> None:
+def write_batch_csv(path: Path, r: MonteCarloResult) -> None:
     """One row per seed of the Monte Carlo run: its index and its roll RMS, roll max and pitch RMS (deg)."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -126,7 +126,7 @@ def write_batch_csv(path: Path, r: "MonteCarloResult") -> None:
             w.writerow([k, f"{r.roll_rms[k]:.4f}", f"{r.roll_max[k]:.4f}", f"{r.pitch_rms[k]:.4f}"])
 
 
-def plot_batch(path: Path, r: "MonteCarloResult", title: str) -> None:
+def plot_batch(path: Path, r: MonteCarloResult, title: str) -> None:
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     for ax, (label, arr) in zip(axes, (("roll RMS (deg)", r.roll_rms), ("roll max (deg)", r.roll_max),

@@ -2,7 +2,8 @@
 it (:class:`StatusLine`: in place on a terminal, a line a minute and on a change off one)."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
+from collections.abc import Callable
 
 import numpy as np
 

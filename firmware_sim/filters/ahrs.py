@@ -161,7 +161,7 @@ class Ahrs(Filter):
     at_rest = _Slot(AT_REST, bool)
     _started = _Slot(STARTED, bool)
 
-    def __new__(cls, *args: Any, **kwargs: Any) -> "Ahrs":
+    def __new__(cls, *args: Any, **kwargs: Any) -> Ahrs:
         # float64 with the compiled kernels: the same filter, its step compiled (CompiledAhrs)
         dtype = kwargs.get("dtype", args[5] if len(args) > 5 else np.float64)
         if cls is Ahrs and np.dtype(dtype).type is np.float64 and kernels.load() is not None:

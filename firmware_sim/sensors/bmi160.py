@@ -17,7 +17,8 @@ import functools
 import math
 from dataclasses import dataclass, field
 from types import SimpleNamespace
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -48,7 +49,7 @@ class Bmi160Noise:
     gyro_drift_dps: float = 0.3
 
     @classmethod
-    def none(cls) -> "Bmi160Noise":
+    def none(cls) -> Bmi160Noise:
         return cls(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
@@ -95,7 +96,7 @@ def range_advice(kind: str, peak: float, configured: int, which: str = "configur
     return f"{head}: replay with --set {name}={fits}", fits
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lsb_scale6(accel_range: int, gyro_range: int) -> np.ndarray:
     return np.array([1.0 / ACCEL_LSB_PER_G[accel_range]] * 3 + [1.0 / GYRO_LSB_PER_DPS[gyro_range]] * 3)
 

@@ -27,7 +27,7 @@ class SensorBoard:
     def default(cls, rng: np.random.Generator, noise: Bmi160Noise | None = None, gps_sigma: float = 0.1,
                 mag_sigma: float = 0.3, field_ned: np.ndarray | None = None,
                 hard_iron: np.ndarray | None = None, gps_lean_degraded: bool = False,
-                soft_iron: np.ndarray | None = None) -> "SensorBoard":
+                soft_iron: np.ndarray | None = None) -> SensorBoard:
         """The board with the Magneto 7 click and an external 10 Hz GPS; ``noise=Bmi160Noise.none()`` and zero
         sigmas give ideal sensors (still quantised). ``hard_iron`` (uT) and ``soft_iron`` (3x3) are the
         magnetometer's iron (default none)."""

@@ -8,7 +8,7 @@ at or above Nyquist passes its input unchanged). One filter per channel, each wi
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
+from collections.abc import Callable
 
 from vimu.firmware_sim.faults import FaultPlan
 from vimu.firmware_sim.mcu import CycleInputs
