@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 nan = int(np.sum(~np.all(np.isfinite(est), axis=1)))
                 row[name] = {"rmse": inclination_rmse(down_from_euler(est), true_down[:n], cols["movement"][:n]),
                              "nan_rows": nan, "fallback_share": float(np.mean(res.fallback))}
-            except Exception as exc:  # a crash is a figure here
+            except Exception as exc:  # noqa: BLE001 - a filter that crashes on a trial is a figure of the table
                 row[name] = {"error": f"{type(exc).__name__}: {exc}"}
         table[trial] = row
     if args.json:  # JSON only

@@ -363,7 +363,7 @@ def _batch_one(n_seeds: int, duration_s: float, filter_name: str) -> dict:
         with kernels.disabled():  # the numpy-vectorised batch, as without numba
             plain = fn(scenarios.make("ride", seed=0), name, n_seeds=n_seeds, duration_s=duration_s,
                        gyro_bias=bias, accel_bias=bias)
-    except Exception as exc:  # a module being written: report, do not fail
+    except Exception as exc:  # noqa: BLE001 - the batch path failing is reported as a figure, the rest still runs
         return batch_not_available(f"vimu.analysis.batch.monte_carlo failed: {type(exc).__name__}: {exc}")
     return {"available": True, "n_seeds": n_seeds, "duration_s": duration_s, "filter": filter_name,
             "steps_per_s": steps, "numpy_steps_per_s": float(plain.steps_per_s),

@@ -40,6 +40,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -279,7 +280,7 @@ def run_virtual_fleet(n: int, window_s: float, cpu: int | None) -> dict[str, Any
         p.start()
     try:
         start.wait(timeout=START_TIMEOUT_S)
-    except Exception:  # threading.BrokenBarrierError: a node did not come up
+    except threading.BrokenBarrierError:  # a node did not come up
         done.set()
         return {"error": "a node did not start", "stderr": [f"exit {p.exitcode}" for p in procs]}
     c0, t0 = [cpu_s(p.pid) for p in procs], time.monotonic()

@@ -45,6 +45,7 @@ from typing import Any
 
 import can
 import numpy as np
+from cantools.database.errors import DecodeError
 
 from vimu.firmware_sim import protocol, scenarios
 from vimu.firmware_sim.clock import RealClock, VirtualClock
@@ -313,7 +314,7 @@ class Monitor:
             return
         try:
             d = self.frames.decode(msg, decode_choices=False)
-        except Exception:  # cantools' DecodeError: a frame the DBC cannot read
+        except DecodeError:  # a frame the DBC cannot read
             self.decode_errors += 1
             return
         if d is None:

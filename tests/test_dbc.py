@@ -140,7 +140,7 @@ def test_a_cache_entry_of_another_make_is_parsed_around(tmp_path: Path) -> None:
 def _decoded(msg: Any, data: bytes) -> object:
     try:
         return msg.decode(data, decode_choices=False)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - two parses compared: whatever one raises, the other must raise alike
         return repr(exc)
 
 

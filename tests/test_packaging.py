@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -14,8 +15,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_wheel_carries_the_dbc_and_finds_it_outside_the_checkout(tmp_path: Path) -> None:
+    # built from a copy: a build in the checkout leaves build/ and vimu.egg-info/ there, and a stale egg-info on the
+    # path names entry points (the pytest plugin's) of its day to every later pytest in that checkout
+    src = tmp_path / "src"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info",
+                                                             "__pycache__", "bench", "tests"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"),
-                        str(REPO)], capture_output=True, text=True, timeout=300)
+                        str(src)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     (wheel,) = (tmp_path / "dist").glob("vimu-*.whl")
     with zipfile.ZipFile(wheel) as z:

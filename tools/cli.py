@@ -86,7 +86,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
-    except Exception as exc:  # bad input (the tools raise it) or a bug: one line, exit 2; --debug adds the traceback
+    except Exception as exc:  # noqa: BLE001 - the last resort: bad input the tools raise, or a bug: one line either
+        # way, exit 2 (never a traceback unless --debug)
         if args.debug:
             traceback.print_exc()
         argtypes.print_error(f"vimu {args.command}", str(exc) or type(exc).__name__)
