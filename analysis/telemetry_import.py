@@ -251,7 +251,7 @@ def _resolve(header: list[str] | None, mapping: dict[str, str], width: int) -> t
         if key not in found:
             where = f"the header: {', '.join(header)}" if header is not None else "no header"
             raise TelemetryError(f"required column {key!r} missing ({where}); map it with --columns {key}=NAME")
-    for group, keys in GROUPS.items():
+    for keys in GROUPS.values():
         present = [k for k in keys if k in found]
         if present and len(present) != len(keys):
             missing = next(k for k in keys if k not in found)
@@ -339,7 +339,8 @@ def read_log(path: Path, mapping: dict[str, str], delim: str | None = None, no_h
                 line = lines.line
                 if len(row) < need:
                     short = min((k for k in keys if index[k] >= len(row)), key=lambda k: index[k])
-                    raise TelemetryError(f"{path}: line {line}: {len(row)} cells, no column {_label(short, index, header)}")
+                    raise TelemetryError(
+                        f"{path}: line {line}: {len(row)} cells, no column {_label(short, index, header)}")
                 for k in keys:
                     cell = row[index[k]].strip()
                     if k == "t":
@@ -366,7 +367,8 @@ def read_log(path: Path, mapping: dict[str, str], delim: str | None = None, no_h
     except UnicodeDecodeError as exc:
         raise TelemetryError(f"{path}: not a text file ({exc.reason})") from None
     except GZIP_ERRORS as exc:
-        raise TelemetryError(f"{path}: line {lines.line + 1}: corrupt gzip stream ({exc or type(exc).__name__})") from None
+        raise TelemetryError(
+            f"{path}: line {lines.line + 1}: corrupt gzip stream ({exc or type(exc).__name__})") from None
     if not t_list:
         raise TelemetryError(f"{path}: no data rows" + ("" if no_header else " after the header"))
     sources = {k: (header[i] if header is not None else f"#{i + 1}") for k, i in index.items()}
@@ -583,7 +585,8 @@ def report(path: Path, raw: RawLog, c: Converted, opts: ImportOptions, r: Resamp
     if r is not None and r.merged_fixes:
         warnings.append(f"{r.merged_fixes} GPS fixes fell on a row with a later fix and were dropped")
     out: dict[str, Any] = {
-        "input": str(path), "rows": int(len(c.t)), "t_first_s": raw.t_first * opts.units.get("t", 1.0), "duration_s": round(float(c.t[-1]), 6),
+        "input": str(path), "rows": int(len(c.t)), "t_first_s": raw.t_first * opts.units.get("t", 1.0),
+        "duration_s": round(float(c.t[-1]), 6),
         "median_dt_s": round(float(np.median(dt)), 9) if len(dt) else None,
         "rate_hz": round(rate_in, 4) if len(dt) else None,
         "p99_dt_s": round(float(np.percentile(dt, 99)), 9) if len(dt) else None,

@@ -697,11 +697,11 @@ def ekf_step(x: Any, p: Any, a: Any, accel_g: Any, gyro_dps: Any, dt: float, prm
     cycle, the magnetometer update, and the finiteness of the result.
 
     ``prm``: [sigma_a, sigma_g, n_bg, n_ba, R_gps, R_mag, sigma_course^2, sigma_gps, |m_ref|, magnitude tolerance,
-    the course's minimum speed, the velocity variance after forgetting, q_bias...]. ``io`` in: [0] GPS this cycle, [1] magnetometer this cycle, [2] yaw known, [3], [4] de-weighting
-    allowed (GPS, magnetometer), [5] course aiding, [6] the velocity variance bound (VELOCITY_VARIANCE_MAX when the
-    check is due, else inf); out: [7] the velocity was
-    forgotten, [8] the yaw was set from the course, [9] the velocity outcome, [10] the course outcome (-1: too slow
-    for one), [11] the magnetometer outcome, [12] finite."""
+    the course's minimum speed, the velocity variance after forgetting, q_bias...]. ``io`` in: [0] GPS this cycle,
+    [1] magnetometer this cycle, [2] yaw known, [3], [4] de-weighting allowed (GPS, magnetometer), [5] course
+    aiding, [6] the velocity variance bound (VELOCITY_VARIANCE_MAX when the check is due, else inf); out: [7] the
+    velocity was forgotten, [8] the yaw was set from the course, [9] the velocity outcome, [10] the course outcome
+    (-1: too slow for one), [11] the magnetometer outcome, [12] finite."""
     n_bg, n_ba = int(prm[2]), int(prm[3])
     ekf_predict(x, p, a, accel_g, gyro_dps, dt, prm[0], prm[1], prm[12:], n_bg, n_ba, ws)
     io[7] = 0.0

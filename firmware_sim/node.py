@@ -96,7 +96,8 @@ class Node:
 
     port, sink, frames_sent, send_errors, rx_errors, rx_overflows = _aliases(
         "can", "port", "sink", "frames_sent", "send_errors", "rx_errors", "rx_overflows")
-    store, store_status, store_build, store_write_failed = _aliases("stored", "store", "status", "build", "write_failed")
+    store, store_status, store_build, store_write_failed = _aliases(
+        "stored", "store", "status", "build", "write_failed")
     config, filter, config_crc, active_bitrate, boots, on_bitrate_change, stored = _aliases(
         "settings", "config", "filter", "config_crc", "active_bitrate", "boots", "on_bitrate_change", "stored")
     sensor_read_errors, wheel_frames = _alias("checks", "read_errors"), _alias("wheel", "received")
@@ -277,8 +278,8 @@ class Node:
         inputs = self._inputs = CycleInputs()
         self._pil_cycle = self.mode != NORMAL  # this cycle runs on PIL readings: the CAN task answers with its state
         period = self.scheduler.period_ns * 1e-9
-        taken = self.source.read(Request(t, period, self.settings.accel_range, self.settings.gyro_range, self.imu.gyro_delay_s,
-                                         plan, inputs))
+        taken = self.source.read(Request(t, period, self.settings.accel_range, self.settings.gyro_range,
+                                         self.imu.gyro_delay_s, plan, inputs))
         self.truth = None if taken is None else taken.truth
         self._idle = inputs.idle = taken is None
         inputs.rx_frames += self._rx_data_frames - self._rx_data_frames_read

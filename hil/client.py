@@ -57,7 +57,8 @@ class ConfigClient:
             left = deadline - time.monotonic()
             if left <= 0:
                 raise ResponseTimeoutError(
-                    f"no response to {command} on 0x{CONFIG_ID:03X} within {self.timeout:g} s: is the node on this bus?")
+                    f"no response to {command} on 0x{CONFIG_ID:03X} within {self.timeout:g} s: "
+                    "is the node on this bus?")
             rx = self.bus.recv(left)
             if rx is None:
                 continue

@@ -2,8 +2,8 @@
 
 The host runs the simulation: the motion (any scenario, or a telemetry CSV) through the sensor models (the board
 ``vimu simulate`` emulates: BMI160, BM1422, GPS), and sends every step's readings to the node as PIL frames
-(``vimu.firmware_sim.sensors.pil``: the sensors' own registers), the step frame last. The node, in a PIL mode, ignores its
-own sensors, runs its filter on the received readings and answers every cycle with its state in float32
+(``vimu.firmware_sim.sensors.pil``: the sensors' own registers), the step frame last. The node, in a PIL mode,
+ignores its own sensors, runs its filter on the received readings and answers every cycle with its state in float32
 (``PIL_Attitude``, ``PIL_State``, ``PIL_Filter``, ``PIL_Bias``). Beside it the host runs the reference in-process
 (model in the loop): the firmware's own Node, offline, in float64, fed with exactly the frames the node received,
 so node and reference differ by what the transport and the state frames' float32 leave, nothing else.
@@ -27,7 +27,7 @@ import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Union
+from typing import Any
 from collections.abc import Callable, Iterable, Sequence
 
 import can
@@ -64,7 +64,7 @@ GPS_STEP_HZ = 10.0
 TOLERANCE = {"lockstep": 1e-3, "realtime": 0.5}
 #: a fault as a session takes it: a Fault, or what ``--fault`` takes (a spec such as ``gps-outage@30+10``, or a
 #: TOML file of them)
-FaultLike = Union[Fault, str, os.PathLike[str]]
+FaultLike = Fault | str | os.PathLike[str]
 
 
 class PilError(ProtocolError):

@@ -339,9 +339,11 @@ def _print_mag(result: dict[str, Any]) -> None:
             print("  note: the ellipsoid fits clearly better (soft iron): --fit ellipsoid takes its centre")
     if "truth" in result:
         t = result["truth"]
-        print("  emulated hard iron " + ", ".join(f"{v:g}" for v in t["hard_iron"]) + f" uT: {result['offsets_from']} centre error "
+        print("  emulated hard iron " + ", ".join(f"{v:g}" for v in t["hard_iron"])
+              + f" uT: {result['offsets_from']} centre error "
               + ", ".join(f"{v:+.3f}" for v in t["center_error"]) + f" uT; field {t['field_ut']:.3f} uT")
-    print(f"parameters ({result['offsets_from']} centre): " + ", ".join(f"{n} = {v:.3f} uT" for n, v in result["offsets"].items()))
+    print(f"parameters ({result['offsets_from']} centre): "
+          + ", ".join(f"{n} = {v:.3f} uT" for n, v in result["offsets"].items()))
 
 
 def _plot(plt: Any, result: dict[str, Any], rec: cal.Recording, path: str) -> None:

@@ -69,7 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = command_in(argv)
     known = command in SUBCOMMANDS
-    parser = build_parser([command] if known and command is not None else (), list_others=not known)  # else argparse lists them all
+    # a known command: only its own parser (no list of the others); else argparse lists them all
+    parser = build_parser([command] if known and command is not None else (), list_others=not known)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # bad options (one line, 2), --help, --version: the code, also when called in-process

@@ -13,9 +13,9 @@ seconds of motion) and the processes stop. ``--join`` starts nothing: the rig, G
 on the bus already; it records, starts the rig and reports. Several filters are run one after the other and
 layered in one plot, ``DIR/hil.png`` (thesis Figures 4.9, 4.13, 4.16).
 
-The report (``vimu.analysis.hil_report``): roll error RMS / max / p99 after convergence, the IMU's latency against the rig,
-frames lost (rig, IMU angles, GPS), the share of the run on the EKF's backup. ``--analyze`` gives it from any
-recording python-can reads (a real rig's too), written beside the (first) recording and named after it
+The report (``vimu.analysis.hil_report``): roll error RMS / max / p99 after convergence, the IMU's latency
+against the rig, frames lost (rig, IMU angles, GPS), the share of the run on the EKF's backup. ``--analyze`` gives
+it from any recording python-can reads (a real rig's too), written beside the (first) recording and named after it
 (``DIR/hil-NAME.png``, ``DIR/hil-NAME-report.json``) so that a run's own ``hil.png`` stays, or into ``--out DIR``
 as a run writes them. ``--json`` prints the reports as JSON on stdout.
 Exit codes: 0 reported; 1 a run failed (a process ended early, no frames) or a recording is incomplete (reported

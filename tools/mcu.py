@@ -76,9 +76,10 @@ def measure(m: mcu.Mcu, filter_name: str, bias: str, rate: float, duration_s: fl
 
 def main(args: argparse.Namespace) -> int:
     if not args.table:
-        rows: list[dict[str, Any]] = [{"mcu": m.name, "part": m.part, "hw_revision": m.hw_revision, "clock_mhz": m.clock_hz / 1e6,
-                 "cycles_per_flop": m.flop_cycles, "cycles_per_trig": m.trig_cycles, "precision": m.precision,
-                 "defaults": m.defaults, "summary": m.summary} for m in mcu.MCUS.values()]
+        rows: list[dict[str, Any]] = [
+            {"mcu": m.name, "part": m.part, "hw_revision": m.hw_revision, "clock_mhz": m.clock_hz / 1e6,
+             "cycles_per_flop": m.flop_cycles, "cycles_per_trig": m.trig_cycles, "precision": m.precision,
+             "defaults": m.defaults, "summary": m.summary} for m in mcu.MCUS.values()]
         if args.json:
             print(json.dumps(rows))
             return 0

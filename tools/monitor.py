@@ -2,9 +2,9 @@
 
 One row per arbitration ID: the message name from the DBC at the node's base ID (below), the count, the cycle
 time from the frames' timestamps (last, mean, min, max, in ms), the DLC, the data bytes (on a terminal the bytes
-that changed since the previous refresh are shown in reverse video) and the decoded signals with their units. The header shows the bus load, the error frames the interface reported
-(``is_error_frame``) and the bus state when the interface reports one (an interface that does not override
-python-can's ``BusABC.state`` has no state to show).
+that changed since the previous refresh are shown in reverse video) and the decoded signals with their units. The
+header shows the bus load, the error frames the interface reported (``is_error_frame``) and the bus state when the
+interface reports one (an interface that does not override python-can's ``BusABC.state`` has no state to show).
 
 Bus load: the bits of every frame received over the refresh interval (the whole run for the final figures),
 divided by the bit rate (``--bitrate-for-load``; default ``-b``, else the configured bit rate, else 1 Mbit/s). A
@@ -474,7 +474,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id-filter", metavar="IDS", help=f"list only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--bitrate-for-load", type=argtypes.count(1), metavar="BIT/S",
                    help="bit rate for the bus load (default: -b, else the configured bit rate, else 1000000)")
-    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                   help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true", help="print the final list as JSON (nothing live)")
     p.set_defaults(func=main)
 

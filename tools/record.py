@@ -52,7 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_out_argument(p, "FILE", "the log file; its extension picks the format", required=True, aliases=["--output"])
     p.add_argument("-f", "--format", metavar="FMT", help="format when FILE has no extension: trc (default), asc, "
                                                           "blf, log, csv, ...")
-    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S", help="stop after S seconds (default: at Ctrl-C)")
+    p.add_argument("--duration", type=argtypes.positive_seconds, metavar="S",
+                   help="stop after S seconds (default: at Ctrl-C)")
     p.add_argument("--id-filter", metavar="IDS", help=f"record only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--max-bytes", type=argtypes.count(0), default=0, metavar="N",
                    help="rotate when FILE has about N bytes (.asc .blf .csv .log .txt): FILE keeps the newest part, "

@@ -31,7 +31,8 @@ import can
 from vimu.tools import argtypes
 from vimu.tools.busargs import add_bus_arguments
 from vimu.firmware_sim.frames import CONFIG_ID
-from vimu.tools.canutils import ID_FILTER_SYNTAX, BadInput, IdFilter, format_frame, id_matches, load_log, parse_id_filter
+from vimu.tools.canutils import (ID_FILTER_SYNTAX, BadInput, IdFilter, format_frame, id_matches, load_log,
+                                 parse_id_filter)
 from vimu.tools.common import open_bus_of
 
 DEFAULT_LISTEN_S = 0.4
@@ -44,7 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, formatter_class=argtypes.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
     p.add_argument("file", metavar="FILE", help="a log file python-can reads: .trc .asc .blf .log .csv ...")
-    p.add_argument("--speed", type=argtypes.positive_number, default=1.0, metavar="X", help="replay X times as fast (default 1)")
+    p.add_argument("--speed", type=argtypes.positive_number, default=1.0, metavar="X",
+                   help="replay X times as fast (default 1)")
     p.add_argument("--loop", action="store_true", help="start again after the last frame, until Ctrl-C")
     p.add_argument("--id-filter", metavar="IDS", help=f"only these IDs, {ID_FILTER_SYNTAX}")
     p.add_argument("--include-config", action="store_true",

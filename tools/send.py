@@ -49,8 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("frame", metavar="FRAME|MESSAGE", help="ID#DATA (can-utils syntax) or a DBC message name")
     p.add_argument("signals", nargs="*", metavar="SIGNAL=VALUE", help="signal values of a DBC message")
     p.add_argument("--period", type=_period, metavar="MS", help="send cyclically, one frame every MS milliseconds")
-    p.add_argument("--count", type=argtypes.count(1), metavar="N", help="number of frames to send (default 1; with --period: "
-                                                           "until Ctrl-C)")
+    p.add_argument("--count", type=argtypes.count(1), metavar="N",
+                   help="number of frames to send (default 1; with --period: until Ctrl-C)")
     p.add_argument("--base-id", type=argtypes.base_id, default=DBC_BASE_ID, metavar="ID",
                    help="base ID of the output messages (default 0x100)")
     p.set_defaults(func=main)
@@ -79,10 +79,10 @@ def _parse_value(msg: DbcMessage, sig_name: str, text: str) -> Any:
     except ValueError:
         pass
     if sig.choices:
-        for raw, name in sig.choices.items():
+        for name in sig.choices.values():
             if str(name) == text:
                 return str(name)  # cantools maps choice names to raw values
-        for raw, name in sig.choices.items():
+        for name in sig.choices.values():
             if str(name).lower() == text.lower():
                 return str(name)
         names = ", ".join(str(n) for n in sig.choices.values())

@@ -100,7 +100,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="an interval longer than this is a gap (default 0.1 s)")
     imp.add_argument("--fill-gaps", action="store_true",
                      help="interpolate the sensors across gaps (default: refuse a file with gaps)")
-    imp.add_argument("--delimiter", type=_arg(ti.delimiter), metavar="C", help="cell delimiter (default: from the header)")
+    imp.add_argument("--delimiter", type=_arg(ti.delimiter), metavar="C",
+                     help="cell delimiter (default: from the header)")
     imp.add_argument("--no-header", action="store_true", help="the first line is data: --columns by number")
     imp.add_argument("--json", action="store_true", help="print the report as JSON")
     imp.set_defaults(func=main)
@@ -128,7 +129,8 @@ def main(args: argparse.Namespace) -> int:
     gaps = int(np.sum(np.diff(c.t) > args.max_gap))
     refuse = gaps > 0 and not args.fill_gaps
     r = None if refuse else resample(c, args.rate, args.max_gap)
-    rep = report(path, raw, c, ImportOptions(args.axes, args.units, args.mag_axes, args.rate, args.max_gap, args.out), r)
+    opts = ImportOptions(args.axes, args.units, args.mag_axes, args.rate, args.max_gap, args.out)
+    rep = report(path, raw, c, opts, r)
     if refuse:
         rep["output"] = None
     print(json.dumps(rep) if args.json else format_report(rep), flush=True)

@@ -97,10 +97,11 @@ class Filter(ABC):
         """What the last step computed (:class:`Work`)."""
         return Work(self.name, 0, True)
 
-    def use_kernels(self, k: Any) -> None:
+    def use_kernels(self, k: Any) -> None:  # noqa: B027 - a no-op by design for filters without a compiled step
         """Run the compiled kernels ``k`` (:mod:`vimu.firmware_sim.kernels`) from the next step on, the state carried
         over, when this filter has a compiled step and does not run it yet (built while they were compiled in the
-        background); a filter without one ignores it."""
+        background). An optional hook: this default does nothing, for a filter without a compiled step (it ignores
+        the kernels); a filter with one overrides it."""
 
     def speed_aided(self) -> bool:
         """The output takes the vehicle's speed into account this cycle (the centripetal and braking acceleration

@@ -88,7 +88,9 @@ def body_to_ned(phi: Any, theta: Any, psi: Any, *, o: Arith = F64) -> np.ndarray
 
 def dC_times(phi: float, theta: float, psi: float, f: np.ndarray) -> np.ndarray:
     """[dC/dphi f, dC/dtheta f, dC/dpsi f] as a 3x3 matrix (columns), the velocity row of F."""
-    cf, sf, ct, st, cp, sp = math.cos(phi), math.sin(phi), math.cos(theta), math.sin(theta), math.cos(psi), math.sin(psi)
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
     fx, fy, fz = f
     d_phi = ((cf * st * cp + sf * sp) * fy + (-sf * st * cp + cf * sp) * fz,
              (cf * st * sp - sf * cp) * fy + (-sf * st * sp - cf * cp) * fz,

@@ -14,8 +14,8 @@ import numpy as np
 
 from vimu.firmware_sim import equations, kernels
 from vimu.firmware_sim.filters import ekf as _ekf
-from vimu.firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA, MAG_MAGNITUDE_TOLERANCE,
-                                      REJECT_STREAK_S, EkfNoise)
+from vimu.firmware_sim.filters.ekf import (CHI2_1_999, CHI2_3_999, COURSE_MIN_SPEED, COURSE_SIGMA,
+                                           MAG_MAGNITUDE_TOLERANCE, REJECT_STREAK_S, EkfNoise)
 from vimu.firmware_sim.units import DEG
 
 TWO_PI = 2 * np.pi
@@ -140,7 +140,8 @@ class BatchEkf:
         assert self._k is not None
         has_gps = self.use_gps and gps_vel is not None
         has_mag = self.use_mag and mag_ut is not None
-        io[:, 0], io[:, 1], io[:, 2], io[:, 5], io[:, 6] = has_gps, has_mag, self.yaw_known, self.course_aiding, math.inf
+        io[:, 0], io[:, 1], io[:, 2] = has_gps, has_mag, self.yaw_known
+        io[:, 5], io[:, 6] = self.course_aiding, math.inf
         io[:, 3] = has_gps and ((self.streak["gps"] + 1) * self.period_s["gps"] >= REJECT_STREAK_S)
         io[:, 4] = has_mag and ((self.streak["mag"] + 1) * self.period_s["mag"] >= REJECT_STREAK_S)
         f64 = kernels.as_f64

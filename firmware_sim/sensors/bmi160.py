@@ -2,8 +2,9 @@
 
 Signal chain per axis, each sample:
 
-    truth -> + constant offset + temperature drift of the offset (a cubic per axis) -> saturate at the range's full scale -> 3 dB low-pass (configured cut-off, run at
-    the board's sampling rate) -> + white noise -> quantise to the range's LSB -> int16
+    truth -> + constant offset + temperature drift of the offset (a cubic per axis)
+          -> saturate at the range's full scale -> 3 dB low-pass (configured cut-off, run at the board's sampling rate)
+          -> + white noise -> quantise to the range's LSB -> int16
 
 The white-noise figures are those of the output (after the low-pass), per sample.
 

@@ -56,7 +56,8 @@ class Taken:
 
 class ReadingSource(Protocol):
     """Where readings come from. ``watched``: the rates the filter integrates are checked (the chips' and the PIL
-    host's, which stand for them; not a recording's nor the sensor board's); ``expects_gps``: a fix should come (IMU_Health.GpsLost)."""
+    host's, which stand for them; not a recording's nor the sensor board's); ``expects_gps``: a fix should come
+    (IMU_Health.GpsLost)."""
 
     watched: bool
     expects_gps: bool
