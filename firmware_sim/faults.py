@@ -208,6 +208,7 @@ def from_arguments(specs: Iterable[str]) -> list[Fault]:
 
 @dataclass
 class FaultCounters:
+    """What the fault plan did so far (SIM_FaultStatus): faults started, ended, frames dropped, sends failed."""
     started: int = 0
     ended: int = 0
     #: received frames the rx-loss fault dropped

@@ -42,6 +42,8 @@ def accel_angles(ax: Any, ay: Any, az: Any, *, o: Arith = F64) -> tuple[Any, Any
 
 
 class ComplementaryFilter(Filter):
+    """The thesis' complementary filter (eqs. 2.11-2.15 above): the gyro's Euler rates integrated, pulled towards the
+    accelerometer's roll and pitch with weight ``1 - alpha`` each step."""
     name = "cf"
     code = 0
 

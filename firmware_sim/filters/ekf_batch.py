@@ -36,6 +36,8 @@ def _sym(p: np.ndarray) -> np.ndarray:
 
 
 class BatchEkf:
+    """N independent EKFs stepped at once (Monte Carlo studies): the scalar filter's equations
+    (:mod:`~vimu.firmware_sim.equations`) on rows of N."""
     def __init__(self, n_filters: int, noise: EkfNoise | None = None, use_gps: bool = True, use_mag: bool = False,
                  gyro_bias: bool = True, accel_bias: bool = True, mag_field_ned: np.ndarray | None = None,
                  course_aiding: bool = True) -> None:

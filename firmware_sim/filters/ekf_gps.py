@@ -7,6 +7,7 @@ from vimu.firmware_sim.filters.ekf import Ekf
 
 
 class EkfGps(Ekf):
+    """The IMU + GPS EKF (thesis 3.3.1): the velocity update on the cycles a fix arrives; no magnetometer."""
     name = "ekf-gps"
     code = 1
     use_gps = True

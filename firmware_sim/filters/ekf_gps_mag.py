@@ -5,6 +5,7 @@ from vimu.firmware_sim.filters.ekf import Ekf
 
 
 class EkfGpsMag(Ekf):
+    """The EKF with both updates, GPS velocity (10 Hz) and the magnetometer (100 Hz): beyond the thesis."""
     name = "ekf-gps-mag"
     code = 3
     use_gps = True

@@ -13,6 +13,7 @@ from vimu.firmware_sim.filters.ekf import Ekf
 
 
 class EkfMag(Ekf):
+    """The IMU + magnetometer EKF (thesis 3.3.2): the update h = R(Theta) m (eq. 2.3) every cycle; no GPS."""
     name = "ekf-mag"
     code = 2
     use_mag = True

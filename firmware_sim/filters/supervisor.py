@@ -45,6 +45,8 @@ MIN_DWELL_S = 1.0
 
 
 class Supervised(Filter):
+    """An EKF watched by the node: its output while healthy, the backup filter's (ahrs or CF) while it is not
+    (the rule of thesis 4.1, or also while it cannot observe the inclination)."""
     def __init__(self, ekf: Ekf, backup: ComplementaryFilter | Ahrs, timeout_s: float = 5.0,
                  roll_var_max_deg2: float = 4.0, rule: str = "observability") -> None:
         if rule not in RULES:

@@ -116,6 +116,7 @@ def _lsb(v: float) -> int:
 
 @dataclass
 class Bmi160Reading:
+    """One read of the BMI160's data registers: accel and gyro in LSB (int16), temperature, saturation flags."""
     accel_lsb: np.ndarray  # int16[3]
     gyro_lsb: np.ndarray  # int16[3]
     temp_lsb: int  # int16

@@ -24,6 +24,7 @@ def design(fc: float, fs: float) -> tuple[float, float, float, float, float]:
 
 
 class Butterworth2:
+    """The BMI160's second-order Butterworth low-pass on ``n`` channels (bilinear transform, one cut-off each)."""
     def __init__(self, fc: float | Sequence[float], fs: float, n: int = 3) -> None:
         self.n = n
         self.design(fc, fs)

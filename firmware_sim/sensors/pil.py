@@ -55,6 +55,7 @@ def state_bits(signals: dict[str, Any]) -> int:
 
 @dataclass
 class PilCounters:
+    """A PIL session's counts as PIL_Status reports them: steps run, lost, repeated, late inputs, rejected frames."""
     steps: int = 0
     #: the step counter jumped: steps that never arrived
     lost: int = 0
@@ -76,6 +77,7 @@ class PilCounters:
 
 @dataclass
 class StepFrame:
+    """One decoded PIL_Step: its counter, the step's dt (ns) and the BMI160 temperature register."""
     counter: int
     dt_ns: int
     temp_lsb: int

@@ -27,6 +27,7 @@ NAMES = ("IMU_Accel", "IMU_Gyro", "IMU_Mag")
 
 @dataclass
 class RemoteCounters:
+    """The estimator's counts of the sensor board's frames: received, cycles without fresh ones, rejected."""
     frames: int = 0
     #: cycles without a fresh accelerometer and gyro frame
     missing: int = 0

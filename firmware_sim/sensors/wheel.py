@@ -40,6 +40,8 @@ RESOLUTION_MS = 0.01 * KMH
 
 
 class WheelSpeed:
+    """The wheel-speed sensors' model: the rolling radius shrinking with the lean (r0 - rho (1 - cos roll)), slip,
+    a scale error and noise, no reading below walking pace; a frame every ``period_s``."""
     def __init__(self, rng: np.random.Generator, period_s: float = 0.02, r0_front: float = 0.30,
                  rho_front: float = 0.06, r0_rear: float = 0.315, rho_rear: float = 0.09,
                  slip_k: float = 0.05, scale_sigma: float = 0.005, noise_ms: float = 0.02,
