@@ -471,10 +471,13 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
         dg = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
         d0, d1, d2 = fx - st[a], fy - st[a + 1], fz - st[a + 2]
         da = sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        norm = sqrt(fx * fx + fy * fy + fz * fz)
+        # the means, not the sample: the noise of one sample must not end a rest (a 1.01 g accelerometer with
+        # 5 mg of noise is over 1.02 g one sample in 50, and a rest needs 150 in a row); the bias up to the
+        # zero-rate offset per axis, |f| to within the accelerometer's few percent of 1 g
+        rate = max(abs(st[g]), max(abs(st[g + 1]), abs(st[g + 2])))
+        norm = sqrt(st[a] * st[a] + st[a + 1] * st[a + 1] + st[a + 2] * st[a + 2])
         moving = speed > prm[4]  # nan: no speed known
-        still = (dg < 2.0 * _DEG and da < 0.05 and sqrt(gx * gx + gy * gy + gz * gz) < prm[2]
-                 and abs(norm - 1.0) < prm[3] and not moving)
+        still = dg < 2.0 * _DEG and da < 0.05 and rate < prm[2] and abs(norm - 1.0) < prm[3] and not moving
         st[REST_T] = st[REST_T] + dt if still else num(0.0)
         at_rest = st[REST_T] >= rest_s
         st[AT_REST] = num(1.0) if at_rest else num(0.0)

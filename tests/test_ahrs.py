@@ -148,3 +148,69 @@ def test_a_balanced_turn_leans_with_the_recordings_speed_column(tmp_path) -> Non
         rolls[with_speed] = float(np.median(r.est[-500:, 0]))
     assert rolls[True] == pytest.approx(40.0, abs=0.3)
     assert abs(rolls[False] - 40.0) > 20.0
+
+
+def _path(kind: str) -> Ahrs:
+    """The filter on one of its three paths: compiled float64, uncompiled float64 (math), float32 (numpy)."""
+    from vimu.firmware_sim import kernels
+
+    if kind == "float32":
+        return Ahrs(FIELD, dtype=np.float32)
+    if kind == "plain":
+        with kernels.disabled():
+            return Ahrs(FIELD)
+    return Ahrs(FIELD)
+
+
+def _steady(f: Ahrs, accel_g: np.ndarray, gyro_dps: np.ndarray, seconds: float, seed: int,
+            speed_ms: float | None = None) -> float:
+    """``seconds`` of constant readings with a real sensor's white noise (5 mg, 0.1 deg/s per sample); the share
+    of the cycles the filter was at rest."""
+    rng = np.random.default_rng(seed)
+    n, rest = int(seconds / DT), 0
+    for k in range(n):
+        f.step(ImuSample(k * DT, accel_g + rng.normal(0.0, 0.005, 3), gyro_dps + rng.normal(0.0, 0.1, 3), 25.0,
+                         speed_ms=speed_ms), DT)
+        rest += f.at_rest
+    return rest / n
+
+
+@pytest.mark.parametrize("kind", ["compiled", "plain", "float32"])
+@pytest.mark.parametrize("scale", [0.975, 1.025, 1.03])
+def test_a_rest_is_taken_and_the_bias_learned_with_a_real_accelerometers_scale_error(kind: str,
+                                                                                     scale: float) -> None:
+    """Issue 23: a still sensor, 15 deg of roll, whose accelerometer reads 1 g with a 2.5-3 % scale error and whose
+    gyro has a 0.5 deg/s z bias (the BMI160 allows 3), with noise: the rest is found within 2 s and after 10 s
+    the bias is learned to 0.03 deg/s on each axis (the old detector compared each sample's |f| with 1 g within
+    0.02 g: no rest, no bias)."""
+    f = _path(kind)
+    accel = scale * np.array([0.0, -math.sin(15 * DEG), -math.cos(15 * DEG)])
+    share = _steady(f, accel, np.array([0.0, 0.0, 0.5]), 10.0, seed=7)
+    assert f.at_rest and share > 0.8, share
+    assert np.allclose(np.array(f.bias, dtype=float) * RAD, (0.0, 0.0, 0.5), atol=0.03), np.array(f.bias) * RAD
+
+
+@pytest.mark.parametrize("kind", ["compiled", "float32"])
+@pytest.mark.parametrize("lean_deg, yaw_rate_dps", [(30.0, 16.0), (20.0, 3.0)], ids=["town", "motorway"])
+def test_a_steady_corner_is_not_a_rest(kind: str, lean_deg: float, yaw_rate_dps: float) -> None:
+    """A steady balanced corner, no speed told (the IMU alone): constant rates (0, r sin lean, r cos lean) and
+    1/cos(lean) g down the body z axis, with noise, 30 s: never a rest, no bias learned. Town: 30 deg at 20 m/s
+    (16 deg/s, beyond any gyro bias); motorway: 20 deg at 3 deg/s (68 m/s), under the 3 deg/s a bias may be, but
+    1.064 g, beyond what an accelerometer reads at rest."""
+    f = _path(kind)
+    lean, r = lean_deg * DEG, yaw_rate_dps
+    share = _steady(f, np.array([0.0, 0.0, -1.0 / math.cos(lean)]),
+                    np.array([0.0, r * math.sin(lean), r * math.cos(lean)]), 30.0, seed=8)
+    assert share == 0.0 and np.allclose(np.array(f.bias, dtype=float), 0.0), (share, np.array(f.bias) * RAD)
+
+
+def test_a_slow_corner_with_a_speed_is_not_a_rest() -> None:
+    """Under 3 deg/s and 1.05 g (8 deg of lean at 2.5 deg/s, 32 m/s) a corner is, to an IMU, a rest with a bias;
+    the speed tells them apart: with the wheel's 32 m/s no rest, no bias; without it the rest is taken (the limit
+    stated in the module)."""
+    lean, r = 8 * DEG, 2.5
+    accel = np.array([0.0, 0.0, -1.0 / math.cos(lean)])
+    gyro = np.array([0.0, r * math.sin(lean), r * math.cos(lean)])
+    f = Ahrs(FIELD)
+    assert _steady(f, accel, gyro, 20.0, seed=9, speed_ms=32.0) == 0.0 and np.allclose(f.bias, 0.0)
+    assert _steady(Ahrs(FIELD), accel, gyro, 20.0, seed=9) > 0.5

@@ -32,10 +32,16 @@ Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``
    the down axis (0, 0, 1), applied in full every cycle (the low-pass is the filtering). The 6D attitude is
    ``q6 = q_acc (x) q_gyr``.
 
-3. **Rest and gyro bias**: at rest (the gyro within 2 deg/s and the accelerometer within 0.05 g of their 1 s means,
-   the rates under 3 deg/s, the specific force within 0.02 g of 1 g and no speed, for ``rest_s`` = 1.5 s: a long
-   steady corner is as steady as a rest, but it turns, reads 1/cos(lean) g and moves) the bias follows the
-   low-passed gyro with a 1 s time constant (a rest is the one time the gyro reads its bias alone).
+3. **Rest and gyro bias**: at rest (each sample's gyro within 2 deg/s and accelerometer within 0.05 g of their 1 s
+   means, as VQF's deviation tests; the means' rates each under 3 deg/s, the bias the gyro may carry, and their
+   |f| within 0.05 g of 1 g, what an accelerometer may read; no speed; for ``rest_s`` = 1.5 s) the bias follows the
+   low-passed gyro with a 1 s time constant (a rest is the one time the gyro reads its bias alone). The tests are
+   on the means, not on the samples: a rest of 150 samples in a row must survive the noise (a test of each
+   sample's |f| against 1.02 g took a rest 2 % of the time from a 1.01 g accelerometer with 5 mg of noise, none from
+   a 1.015 g one). A long steady corner is as steady as a rest, but it turns (a real one faster than 3 deg/s),
+   reads 1/cos(lean) g and moves: without a speed, a corner under 3 deg/s and 18 deg of lean is, to an IMU, a
+   rest with a bias (the speed tells them apart, and the field turning in body axes, which the detector does not
+   use).
 
 4. **Heading from the magnetometer, heading only**: the field in the 6D frame, ``m6 = q6 m q6*``, gives an azimuth;
    the heading offset ``delta`` (a rotation about the down axis) brings it onto the configured field's azimuth,
@@ -68,10 +74,11 @@ from vimu.firmware_sim.kernel_state import (AHRS_STATE, AT_REST, BIAS, DELTA, HE
 from vimu.firmware_sim.units import DEG, RAD
 
 Quat = tuple[Any, Any, Any, Any]  #: scalars of the filter's precision
-#: a rest: rates below the gyro's zero-rate offset (BMI160 datasheet: +-3 deg/s), |f| within 0.02 g of 1 g (a
-#: balanced turn at 11 deg of lean reads 1.02 g), no speed above 0.5 m/s
+#: a rest, on the 1 s means: each rate below the gyro's zero-rate offset (BMI160 datasheet: +-3 deg/s per axis),
+#: |f| within 0.05 g of 1 g (a real accelerometer reads 1 g to a few percent: the BMI160's zero-g offset is
+#: +-40 mg, its sensitivity +-1 %; a balanced turn at 18 deg of lean reads 1.05 g), no speed above 0.5 m/s
 REST_MAX_RATE = 3.0 * DEG
-REST_NORM_TOL_G = 0.02
+REST_NORM_TOL_G = 0.05
 REST_MAX_SPEED = 0.5
 #: a speed reading is used this long after it came (a wheel-speed frame at 50 Hz, a GPS fix at 10 Hz), then none
 SPEED_HOLD_S = 1.0
