@@ -38,6 +38,8 @@ from vimu.firmware_sim.units import RAD as _RAD
 _PI = pi
 _TWO_PI = 2.0 * pi
 _HALF_PI = 0.5 * pi
+#: the ahrs' rest bias is the mean of the rest's gyro over this long at most (the noise averaged, a drift followed)
+_REST_MEMORY_S = 20.0
 
 
 
@@ -481,8 +483,9 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
         st[REST_T] = st[REST_T] + dt if still else num(0.0)
         at_rest = st[REST_T] >= rest_s
         st[AT_REST] = num(1.0) if at_rest else num(0.0)
-        if at_rest:
+        if at_rest:  # the bias: the mean of the low-passed gyro over the rest so far (its last 20 s at most)
             b = BIAS
+            k = dt / min(st[REST_T] - rest_s + dt, _REST_MEMORY_S)
             st[b] += k * (st[g] - st[b])
             st[b + 1] += k * (st[g + 1] - st[b + 1])
             st[b + 2] += k * (st[g + 2] - st[b + 2])

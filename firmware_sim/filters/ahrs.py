@@ -34,14 +34,19 @@ Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``
 
 3. **Rest and gyro bias**: at rest (each sample's gyro within 2 deg/s and accelerometer within 0.05 g of their 1 s
    means, as VQF's deviation tests; the means' rates each under 3 deg/s, the bias the gyro may carry, and their
-   |f| within 0.05 g of 1 g, what an accelerometer may read; no speed; for ``rest_s`` = 1.5 s) the bias follows the
-   low-passed gyro with a 1 s time constant (a rest is the one time the gyro reads its bias alone). The tests are
-   on the means, not on the samples: a rest of 150 samples in a row must survive the noise (a test of each
-   sample's |f| against 1.02 g took a rest 2 % of the time from a 1.01 g accelerometer with 5 mg of noise, none from
-   a 1.015 g one). A long steady corner is as steady as a rest, but it turns (a real one faster than 3 deg/s),
-   reads 1/cos(lean) g and moves: without a speed, a corner under 3 deg/s and 18 deg of lean is, to an IMU, a
-   rest with a bias (the speed tells them apart, and the field turning in body axes, which the detector does not
-   use).
+   |f| within 0.05 g of 1 g, what an accelerometer may read; no speed; for ``rest_s`` = 1.5 s) the bias is the mean
+   of the low-passed gyro over the rest, over its last 20 s at most (a rest is the one time the gyro reads its bias
+   alone; 20 s average a 0.15 deg/s noise down to 3 mdeg/s and still follow a warm-up drift of the 0.01 deg/s in
+   half a minute seen on the BROAD rests):
+
+       b_k = b_(k-1) + (dt / min(t_rest - rest_s + dt, 20 s)) (omega_lp,k - b_(k-1))
+
+   The tests are on the means, not on the samples: a rest of 150 samples in a row must survive the noise (a test of
+   each sample's |f| against 1.02 g took a rest 2 % of the time from a 1.01 g accelerometer with 5 mg of noise,
+   none from a 1.015 g one). A long steady corner is as steady as a rest, but it turns (a real one faster than
+   3 deg/s), reads 1/cos(lean) g and moves: without a speed, a corner under 3 deg/s and 18 deg of lean is, to an
+   IMU, a rest with a bias (the speed tells them apart, and the field turning in body axes, which the detector
+   does not use).
 
 4. **Heading from the magnetometer, heading only**: the field in the 6D frame, ``m6 = q6 m q6*``, gives an azimuth;
    the heading offset ``delta`` (a rotation about the down axis) brings it onto the configured field's azimuth,
