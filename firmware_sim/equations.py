@@ -483,9 +483,9 @@ def ahrs_advance(st: Any, fx: float, fy: float, fz: float, gx: float, gy: float,
         st[REST_T] = st[REST_T] + dt if still else num(0.0)
         at_rest = st[REST_T] >= rest_s
         st[AT_REST] = num(1.0) if at_rest else num(0.0)
-        if at_rest:  # the bias: the mean of the low-passed gyro over the rest so far (its last 20 s at most)
+        if at_rest:  # the bias: the mean of the low-passed gyro over the rest (at least 1 s, at most 20 s of it)
             b = BIAS
-            k = dt / min(st[REST_T] - rest_s + dt, _REST_MEMORY_S)
+            k = dt / min(max(st[REST_T] - rest_s + dt, 1.0), _REST_MEMORY_S)
             st[b] += k * (st[g] - st[b])
             st[b + 1] += k * (st[g + 1] - st[b + 1])
             st[b + 2] += k * (st[g + 2] - st[b + 2])

@@ -35,11 +35,12 @@ Frames: body FRD, Earth NED. ``q`` rotates body vectors into the Earth frame, ``
 3. **Rest and gyro bias**: at rest (each sample's gyro within 2 deg/s and accelerometer within 0.05 g of their 1 s
    means, as VQF's deviation tests; the means' rates each under 3 deg/s, the bias the gyro may carry, and their
    |f| within 0.05 g of 1 g, what an accelerometer may read; no speed; for ``rest_s`` = 1.5 s) the bias is the mean
-   of the low-passed gyro over the rest, over its last 20 s at most (a rest is the one time the gyro reads its bias
-   alone; 20 s average a 0.15 deg/s noise down to 3 mdeg/s and still follow a warm-up drift of the 0.01 deg/s in
-   half a minute seen on the BROAD rests):
+   of the low-passed gyro over the rest, over its last 20 s at most and its first second not more than a 1 s
+   low-pass (a rest is the one time the gyro reads its bias alone; 20 s average a 0.15 deg/s noise down to
+   3 mdeg/s and still follow a warm-up drift of the 0.01 deg/s in half a minute seen on the BROAD rests; the first
+   samples of a rest still hold the motion's tail in the low-pass and get no more weight than that):
 
-       b_k = b_(k-1) + (dt / min(t_rest - rest_s + dt, 20 s)) (omega_lp,k - b_(k-1))
+       b_k = b_(k-1) + dt / min(max(t_rest - rest_s + dt, 1 s), 20 s) (omega_lp,k - b_(k-1))
 
    The tests are on the means, not on the samples: a rest of 150 samples in a row must survive the noise (a test of
    each sample's |f| against 1.02 g took a rest 2 % of the time from a 1.01 g accelerometer with 5 mg of noise,
