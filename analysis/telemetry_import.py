@@ -20,7 +20,7 @@ import numpy as np
 
 from vimu.firmware_sim import params
 from vimu.firmware_sim.errors import TelemetryError
-from vimu.firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, number, open_text
+from vimu.firmware_sim.scenarios.telemetry import GZIP_ERRORS, Telemetry, incomplete_group, number, open_text
 from vimu.firmware_sim.sensors.bmi160 import range_advice
 from vimu.firmware_sim.units import G0, RAD
 
@@ -251,12 +251,9 @@ def _resolve(header: list[str] | None, mapping: dict[str, str], width: int) -> t
         if key not in found:
             where = f"the header: {', '.join(header)}" if header is not None else "no header"
             raise TelemetryError(f"required column {key!r} missing ({where}); map it with --columns {key}=NAME")
-    for keys in GROUPS.values():
-        present = [k for k in keys if k in found]
-        if present and len(present) != len(keys):
-            missing = next(k for k in keys if k not in found)
-            raise TelemetryError(f"column {missing!r} missing: {', '.join(keys)} come together "
-                           f"(map it with --columns {missing}=NAME)")
+    if (gap := incomplete_group(GROUPS.values(), found)) is not None:
+        raise TelemetryError(f"column {gap[0]!r} missing: {', '.join(gap[1])} come together "
+                             f"(map it with --columns {gap[0]}=NAME)")
     quat_mapped = any(k in mapping for k in GROUPS["quat"])
     if quat_mapped and any(k in mapping for k in GROUPS["euler"]):
         raise TelemetryError("--columns maps both Euler angles and a quaternion: give one reference")

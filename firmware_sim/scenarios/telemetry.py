@@ -69,6 +69,16 @@ GZIP_MAGIC = b"\x1f\x8b"
 GZIP_ERRORS = (gzip.BadGzipFile, EOFError, zlib.error)
 
 
+def incomplete_group(groups: Iterable[tuple[str, ...]], columns: Iterable[str]) -> tuple[str, tuple[str, ...]] | None:
+    """The first column missing from a group that is only partly among ``columns`` (a group's columns come
+    together), with its group; None when every group is whole or absent."""
+    have = set(columns)
+    for group in groups:
+        if have.intersection(group) and not have.issuperset(group):
+            return next(c for c in group if c not in have), group
+    return None
+
+
 class Telemetry(Scenario):
     """A telemetry file, loaded whole. Attributes: ``n`` rows; ``t_file`` (n,) the file's times, ``t_rel`` the
     same from 0; ``accel_g``, ``gyro_dps`` (n, 3); ``mag_ut`` (n, 3) or None; ``gps_vel`` (n, 3, NaN rows without a
@@ -274,14 +284,10 @@ def _read(path: str) -> dict[str, np.ndarray]:
                 if name not in index:
                     raise TelemetryError(f"{path}: line {reader.line_num}: required column {name!r} missing "
                                          f"(header: {', '.join(names)})")
-            wanted = list(REQUIRED)
-            for group in GROUPS.values():
-                present = [c for c in group if c in index]
-                if present and len(present) != len(group):
-                    missing = next(c for c in group if c not in index)
-                    raise TelemetryError(f"{path}: line {reader.line_num}: column {missing!r} missing "
-                                         f"(the {'/'.join(group)} columns come together)")
-                wanted.extend(present)
+            if (gap := incomplete_group(GROUPS.values(), index)) is not None:
+                raise TelemetryError(f"{path}: line {reader.line_num}: column {gap[0]!r} missing "
+                                     f"(the {'/'.join(gap[1])} columns come together)")
+            wanted = list(REQUIRED) + [c for group in GROUPS.values() for c in group if c in index]
             gps_cols = [c for c in GROUPS["gps"] if c in index]
             truth_cols = set(GROUPS["truth"])
             optional_cells = truth_cols | set(gps_cols) | set(GROUPS["speed"])
